@@ -1,0 +1,241 @@
+"""One typed configuration for the whole package.
+
+Every default lives here. YAML files, CLI flags and ROS parameters are
+parsed into these dataclasses (``from_dict`` / ``to_dict``) and then passed
+down into the core; no module keeps defaults of its own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal, Mapping, TypeVar
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, of the wrong type or out of range."""
+
+
+@dataclass(frozen=True)
+class ErpConfig:
+    """Equirectangular output grid (DESIGN.md section 2)."""
+
+    height: int = 64
+    width: int = 256
+    phi_max_deg: float = 45.0  # latitude range is +-phi_max
+
+    def __post_init__(self) -> None:
+        if self.height < 2 or self.width < 4:
+            raise ConfigError(f"erp: height/width too small ({self.height}x{self.width})")
+        if not 0.0 < self.phi_max_deg <= 90.0:
+            raise ConfigError(f"erp.phi_max_deg must be in (0, 90], got {self.phi_max_deg}")
+
+
+@dataclass(frozen=True)
+class HypothesisConfig:
+    """Inverse-depth hypotheses: evenly spaced in 1/depth."""
+
+    num_invdepth: int = 48  # hypotheses at full ERP resolution
+    min_depth: float = 0.5  # metres; the rig config's omnimvs_sweep_min_depth overrides it
+    max_depth: float = math.inf  # inf -> first hypothesis is inverse depth 0
+
+    def __post_init__(self) -> None:
+        if self.num_invdepth < 2:
+            raise ConfigError(f"num_invdepth must be >= 2, got {self.num_invdepth}")
+        if not (self.min_depth > 0 and self.max_depth > self.min_depth):
+            raise ConfigError(
+                f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}"
+            )
+
+
+FusionKind = Literal["vct", "mean", "romni"]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """FreeOmniMVS network options. Presets: :func:`model_preset`."""
+
+    preset: str = "cpu"
+    input_height: int = 192  # fisheye images are resized to this before the encoder
+    input_width: int = 200
+    erp: ErpConfig = field(default_factory=ErpConfig)
+    num_invdepth: int = 48  # output hypotheses (sweep uses num_invdepth // 2)
+    feature_channels: int = 16  # C
+    encoder_width: int = 32  # channels of the fisheye encoder's residual stack
+    encoder_dilations: tuple[int, ...] = (1, 2, 4)  # one residual block per entry
+    hidden_channels: int = 32  # GRU hidden state
+    context_channels: int = 32
+    iterations: int = 4
+    corr_levels: int = 2
+    corr_radius: int = 2
+    fusion: FusionKind = "vct"
+    topk: int | None = 3  # None: no top-k (plain softmax over all valid pairs)
+    tau_init: float = 0.1  # VCT softmax temperature (learned, kept positive)
+    learn_tau: bool = True
+    gumbel_train: bool = True
+    context_fuser: bool = True
+    in_channels: int = 1  # grayscale input
+
+    def __post_init__(self) -> None:
+        if self.fusion not in ("vct", "mean", "romni"):
+            raise ConfigError(f"model.fusion must be vct|mean|romni, got {self.fusion!r}")
+        if self.topk is not None and self.topk < 1:
+            raise ConfigError(f"model.topk must be >= 1 or none, got {self.topk}")
+        if self.iterations < 1:
+            raise ConfigError(f"model.iterations must be >= 1, got {self.iterations}")
+        if self.num_invdepth % 2:
+            raise ConfigError(f"model.num_invdepth must be even, got {self.num_invdepth}")
+
+    @property
+    def sweep_erp(self) -> ErpConfig:
+        """The sweep runs at half ERP resolution."""
+        return ErpConfig(self.erp.height // 2, self.erp.width // 2, self.erp.phi_max_deg)
+
+    @property
+    def sweep_num_invdepth(self) -> int:
+        return self.num_invdepth // 2
+
+
+def model_preset(name: str, **overrides: Any) -> ModelConfig:
+    """``paper``: the published sizes (GPU). ``cpu``: sized for a 2-core CPU."""
+    presets: dict[str, dict[str, Any]] = {
+        "paper": dict(
+            input_height=768,
+            input_width=800,
+            erp=ErpConfig(160, 640, 45.0),
+            num_invdepth=192,
+            feature_channels=32,
+            hidden_channels=128,
+            context_channels=128,
+            iterations=12,
+            corr_levels=4,
+            corr_radius=4,
+        ),
+        "cpu": dict(),
+    }
+    if name not in presets:
+        raise ConfigError(f"unknown model preset {name!r}; choose one of {sorted(presets)}")
+    values = {**presets[name], **overrides, "preset": name}
+    return ModelConfig(**values)
+
+
+@dataclass(frozen=True)
+class CorruptionConfig:
+    """Circular occlusions of the occlusion-augmented test sets (DESIGN.md section 6)."""
+
+    probability: float = 0.3  # chance that one image is occluded at all
+    min_count: int = 1  # occlusions per occluded image, uniform in [min_count, max_count]
+    max_count: int = 4
+    min_radius_frac: float = 0.01  # radius uniform in [min, max] x min(H, W)
+    max_radius_frac: float = 0.1
+    kinds: tuple[str, ...] = ("noise", "blur")  # drawn uniformly per occlusion
+    noise_amplitude: float = 0.5  # additive uniform noise, fraction of the dtype's full range
+    blur_kernel: int = 15  # Gaussian blur kernel size (odd)
+    blur_sigma: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.probability <= 1.0:
+            raise ConfigError(f"corruption.probability must be in [0, 1], got {self.probability}")
+        if not 1 <= self.min_count <= self.max_count:
+            raise ConfigError(
+                f"corruption: need 1 <= min_count <= max_count, got {self.min_count}, {self.max_count}"
+            )
+        if not 0.0 < self.min_radius_frac <= self.max_radius_frac:
+            raise ConfigError(
+                "corruption: need 0 < min_radius_frac <= max_radius_frac, got "
+                f"{self.min_radius_frac}, {self.max_radius_frac}"
+            )
+        object.__setattr__(self, "kinds", tuple(self.kinds))  # YAML gives a list
+        unknown = sorted(set(self.kinds) - {"noise", "blur"})
+        if not self.kinds or unknown:
+            raise ConfigError(f"corruption.kinds must be a non-empty subset of noise|blur, got {self.kinds}")
+        if self.blur_kernel < 1 or self.blur_kernel % 2 == 0:
+            raise ConfigError(f"corruption.blur_kernel must be odd and >= 1, got {self.blur_kernel}")
+        if self.blur_sigma <= 0 or self.noise_amplitude < 0:
+            raise ConfigError(
+                f"corruption: need blur_sigma > 0 and noise_amplitude >= 0, got "
+                f"{self.blur_sigma}, {self.noise_amplitude}"
+            )
+
+
+SynthScene = Literal["things", "indoor", "outdoor", "mixed"]
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Synthetic OmniMVS-format data generator (``core/data/synth``)."""
+
+    scene: SynthScene = "things"
+    image_height: int = 384  # fisheye images; the rig calibration is scaled to this size
+    image_width: int = 400
+    gt_height: int = 320  # ERP ground truth, +-90 deg latitude
+    gt_width: int = 640
+    rgb: bool = False  # False: grayscale uint8 PNG
+    supersample: int = 1  # s x s rays per fisheye pixel
+    texture_size: int = 256  # texels per texture side (power of two)
+    num_procedural: int = 10  # fresh procedural textures per frame (photographs are added)
+    min_objects: int = 10  # "things" scenes
+    max_objects: int = 40
+    max_distance: float = 30.0  # metres: farthest object surface ("things")
+    depth_margin: float = 0.3  # metres: every surface stays beyond rig.min_depth + margin
+    exposure_jitter: float = 0.08  # per-camera gain uniform in [1 - j, 1 + j]
+    vignetting: float = 0.3  # max relative darkening at the edge of the field of view
+    noise_std: float = 1.5  # Gaussian sensor noise, grey levels (0..255)
+    blur_sigma: float = 0.5  # optical blur, pixels (0: none)
+    gamma: float = 2.2  # linear radiance -> stored intensity
+
+    def __post_init__(self) -> None:
+        if self.scene not in ("things", "indoor", "outdoor", "mixed"):
+            raise ConfigError(f"synth.scene must be things|indoor|outdoor|mixed, got {self.scene!r}")
+        if min(self.image_height, self.image_width, self.gt_height, self.gt_width) < 2:
+            raise ConfigError("synth: image and ground-truth sizes must be >= 2")
+        if self.supersample < 1:
+            raise ConfigError(f"synth.supersample must be >= 1, got {self.supersample}")
+        if self.texture_size < 4 or self.texture_size & (self.texture_size - 1):
+            raise ConfigError(f"synth.texture_size must be a power of two >= 4, got {self.texture_size}")
+        if not 1 <= self.min_objects <= self.max_objects:
+            raise ConfigError(f"synth: need 1 <= min_objects <= max_objects, got {self.min_objects}, {self.max_objects}")
+        if self.depth_margin < 0 or self.max_distance <= 0:
+            raise ConfigError("synth: depth_margin must be >= 0 and max_distance > 0")
+        if not 0 <= self.exposure_jitter < 1 or not 0 <= self.vignetting < 1:
+            raise ConfigError("synth: exposure_jitter and vignetting must be in [0, 1)")
+        if self.noise_std < 0 or self.blur_sigma < 0 or self.gamma <= 0:
+            raise ConfigError("synth: noise_std, blur_sigma must be >= 0 and gamma > 0")
+
+
+# ---------------------------------------------------------------- helpers
+
+
+def from_dict(cls: type[T], data: Mapping[str, Any] | None, where: str = "") -> T:
+    """Build dataclass ``cls`` from a mapping, recursing into nested dataclasses.
+
+    Unknown keys are an error (a typo in a YAML file must not be ignored).
+    """
+    data = dict(data or {})
+    names = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ConfigError(f"{where or cls.__name__}: unknown key(s) {unknown}")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        f = names[name]
+        ftype = f.type if not isinstance(f.type, str) else _resolve(f.type)
+        if dataclasses.is_dataclass(ftype) and isinstance(value, Mapping):
+            value = from_dict(ftype, value, f"{where}.{name}" if where else name)
+        kwargs[name] = value
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:
+        raise ConfigError(f"{where or cls.__name__}: {exc}") from exc
+
+
+def _resolve(type_name: str) -> Any:
+    return {"ErpConfig": ErpConfig, "HypothesisConfig": HypothesisConfig}.get(type_name, type_name)
+
+
+def to_dict(obj: Any) -> dict[str, Any]:
+    """Plain-dict form of a config dataclass (YAML/JSON/checkpoint friendly)."""
+    return dataclasses.asdict(obj)

@@ -1,0 +1,258 @@
+"""Fisheye camera models behind one interface.
+
+Camera frame: x right (image columns), y down (image rows), z forward.
+Pixels are ``(x=column, y=row)``; integer coordinates are pixel centres.
+Every method takes numpy arrays or torch tensors and returns the same kind.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from typing import Any, Sequence
+
+import numpy as np
+
+from ._backend import Array, ops, polyval, to_float_array
+
+_EPS = 1e-12
+
+
+class CameraModel(ABC):
+    """A calibrated camera: project camera-frame points, unproject pixels."""
+
+    model_name: str = ""
+    height: int
+    width: int
+    max_fov_deg: float
+
+    @abstractmethod
+    def project(self, points_cam: Array) -> tuple[Array, Array]:
+        """Camera-frame points (..., 3) -> pixels (..., 2) as (x, y) and a validity mask (...)."""
+
+    @abstractmethod
+    def unproject(self, pixels: Array) -> tuple[Array, Array]:
+        """Pixels (..., 2) as (x, y) -> unit rays (..., 3) in the camera frame and a validity mask."""
+
+    @abstractmethod
+    def scaled(self, height: int, width: int) -> "CameraModel":
+        """The same camera seen at another image resolution."""
+
+    @abstractmethod
+    def to_dict(self) -> dict[str, Any]:
+        """Rig-YAML fields describing this camera."""
+
+    # ------------------------------------------------------------ shared helpers
+    @property
+    def half_fov_rad(self) -> float:
+        return math.radians(self.max_fov_deg) / 2.0
+
+    def _in_image(self, px: Array) -> Array:
+        x, y = px[..., 0], px[..., 1]
+        return (x >= -0.5) & (x <= self.width - 0.5) & (y >= -0.5) & (y <= self.height - 0.5)
+
+    def pixel_grid(self) -> np.ndarray:
+        """All pixel centres, (H, W, 2) as (x, y)."""
+        ys, xs = np.mgrid[0 : self.height, 0 : self.width].astype(np.float64)
+        return np.stack([xs, ys], axis=-1)
+
+    def _scale_factors(self, height: int, width: int) -> tuple[float, float]:
+        if height <= 0 or width <= 0:
+            raise ValueError(f"cannot scale camera to {height}x{width}")
+        return height / self.height, width / self.width
+
+
+class OcamCamera(CameraModel):
+    """Scaramuzza's omnidirectional model with the OmniMVS conventions (DESIGN.md section 2)."""
+
+    model_name = "ocam"
+
+    def __init__(
+        self,
+        poly: Sequence[float],
+        inv_poly: Sequence[float],
+        center_rowcol: Sequence[float],
+        affine: Sequence[float],
+        image_size_hw: Sequence[int],
+        max_fov_deg: float,
+    ) -> None:
+        self.poly = [float(v) for v in poly]  # a0, a1, ... (increasing powers of rho)
+        self.inv_poly = [float(v) for v in inv_poly]  # b0, b1, ... (increasing powers of t)
+        self.xc, self.yc = (float(v) for v in center_rowcol)  # row, column of the optical centre
+        self.c, self.d, self.e = (float(v) for v in affine)
+        self.height, self.width = (int(v) for v in image_size_hw)
+        self.max_fov_deg = float(max_fov_deg)
+        det = self.c - self.d * self.e
+        if abs(det) < 1e-9:
+            raise ValueError("ocam affine matrix [[c, d], [e, 1]] is singular")
+        self._det = det
+
+    def project(self, points_cam: Array) -> tuple[Array, Array]:
+        xp = ops(points_cam)
+        p = to_float_array(points_cam)
+        X, Y, Z = p[..., 0], p[..., 1], p[..., 2]
+        n = xp.sqrt(X * X + Y * Y)
+        t = xp.atan2(-Z, n)  # -pi/2 on the optical axis
+        rho = polyval(self.inv_poly, t)
+        n_safe = xp.where(n > _EPS, n, n * 0 + 1.0)
+        u = Y / n_safe * rho
+        v = X / n_safe * rho
+        row = u * self.c + v * self.d + self.xc
+        col = u * self.e + v + self.yc
+        px = xp.stack([col, row], -1)
+        valid = (t + math.pi / 2 <= self.half_fov_rad) & self._in_image(px) & xp.isfinite(row)
+        return px, valid
+
+    def unproject(self, pixels: Array) -> tuple[Array, Array]:
+        xp = ops(pixels)
+        px = to_float_array(pixels)
+        dr = px[..., 1] - self.xc
+        dc = px[..., 0] - self.yc
+        u = (dr - self.d * dc) / self._det
+        v = (-self.e * dr + self.c * dc) / self._det
+        rho = xp.sqrt(u * u + v * v)
+        z = polyval(self.poly, rho)
+        ray = xp.stack([v, u, -z], -1)
+        norm = xp.sqrt((ray * ray).sum(-1))[..., None]
+        ray = ray / norm
+        angle = xp.atan2(rho, -z)  # from the optical axis
+        valid = (angle <= self.half_fov_rad) & self._in_image(px)
+        return ray, valid
+
+    def scaled(self, height: int, width: int) -> "OcamCamera":
+        sy, sx = self._scale_factors(height, width)
+        # rho scales with the column scale sx (the affine keeps col = u*e + v); rows pick up sy/sx.
+        return OcamCamera(
+            poly=[a * sx ** (1 - k) for k, a in enumerate(self.poly)],
+            inv_poly=[b * sx for b in self.inv_poly],
+            center_rowcol=[(self.xc + 0.5) * sy - 0.5, (self.yc + 0.5) * sx - 0.5],
+            affine=[self.c * sy / sx, self.d * sy / sx, self.e],
+            image_size_hw=[height, width],
+            max_fov_deg=self.max_fov_deg,
+        )
+
+    def with_fitted_inverse(self, degree: int = 12, samples: int = 2000) -> "OcamCamera":
+        """A copy whose ``inv_poly`` is re-fitted to ``poly`` by least squares (for own calibrations)."""
+        rho_max = math.hypot(self.height, self.width)
+        rho = np.linspace(0.0, rho_max, samples)
+        z = polyval(self.poly, rho)
+        t = np.arctan2(z, rho)  # t = atan2(-Z, n) with Z = -z, n = rho
+        keep = (t + math.pi / 2) <= self.half_fov_rad + 0.05
+        coeffs = np.polynomial.polynomial.polyfit(t[keep], rho[keep], degree)
+        return OcamCamera(
+            self.poly, coeffs.tolist(), [self.xc, self.yc], [self.c, self.d, self.e],
+            [self.height, self.width], self.max_fov_deg,
+        )
+
+    def inverse_round_trip_error(self, stride: int = 8) -> float:
+        """Max pixel -> ray -> pixel error (px) over the valid image: how well inv_poly inverts poly."""
+        px = self.pixel_grid()[::stride, ::stride]
+        ray, valid = self.unproject(px)
+        px2, valid2 = self.project(ray)
+        both = valid & valid2
+        if not both.any():
+            return math.inf
+        return float(np.linalg.norm(px2 - px, axis=-1)[both].max())
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "model": "ocam",
+            "poly": [len(self.poly), *self.poly],
+            "inv_poly": [len(self.inv_poly), *self.inv_poly],
+            "center": [self.xc, self.yc],
+            "affine": [self.c, self.d, self.e],
+            "image_size": [self.height, self.width],
+            "max_fov": self.max_fov_deg,
+        }
+
+
+class EquidistantCamera(CameraModel):
+    """Kannala-Brandt fisheye model, the ROS ``equidistant`` CameraInfo distortion model."""
+
+    model_name = "equidistant"
+
+    def __init__(
+        self,
+        fx: float,
+        fy: float,
+        cx: float,
+        cy: float,
+        dist_k1k2k3k4: Sequence[float],
+        image_size_hw: Sequence[int],
+        max_fov_deg: float,
+    ) -> None:
+        self.fx, self.fy, self.cx, self.cy = float(fx), float(fy), float(cx), float(cy)
+        if self.fx <= 0 or self.fy <= 0:
+            raise ValueError(f"equidistant focal lengths must be positive, got fx={fx}, fy={fy}")
+        k = [float(v) for v in dist_k1k2k3k4]
+        if len(k) != 4:
+            raise ValueError(f"equidistant distortion needs 4 coefficients (k1..k4), got {len(k)}")
+        self.k = k
+        self.height, self.width = (int(v) for v in image_size_hw)
+        self.max_fov_deg = float(max_fov_deg)
+
+    @classmethod
+    def from_camera_info(
+        cls, k: Sequence[float], d: Sequence[float], height: int, width: int, max_fov_deg: float
+    ) -> "EquidistantCamera":
+        """From CameraInfo ``k`` (3x3 row-major) and ``d`` (k1..k4)."""
+        k = [float(v) for v in k]
+        if len(k) != 9:
+            raise ValueError(f"CameraInfo k must have 9 entries, got {len(k)}")
+        return cls(k[0], k[4], k[2], k[5], list(d)[:4], (height, width), max_fov_deg)
+
+    def _distort(self, theta: Array) -> Array:
+        t2 = theta * theta
+        k1, k2, k3, k4 = self.k
+        return theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+
+    def project(self, points_cam: Array) -> tuple[Array, Array]:
+        xp = ops(points_cam)
+        p = to_float_array(points_cam)
+        X, Y, Z = p[..., 0], p[..., 1], p[..., 2]
+        r = xp.sqrt(X * X + Y * Y)
+        theta = xp.atan2(r, Z)
+        theta_d = self._distort(theta)
+        r_safe = xp.where(r > _EPS, r, r * 0 + 1.0)
+        x = self.fx * theta_d * X / r_safe + self.cx
+        y = self.fy * theta_d * Y / r_safe + self.cy
+        px = xp.stack([x, y], -1)
+        valid = (theta <= self.half_fov_rad) & self._in_image(px) & xp.isfinite(x)
+        return px, valid
+
+    def unproject(self, pixels: Array) -> tuple[Array, Array]:
+        xp = ops(pixels)
+        px = to_float_array(pixels)
+        mx = (px[..., 0] - self.cx) / self.fx
+        my = (px[..., 1] - self.cy) / self.fy
+        theta_d = xp.sqrt(mx * mx + my * my)
+        theta = theta_d * 1.0
+        k1, k2, k3, k4 = self.k
+        for _ in range(20):  # Newton on f(theta) = distort(theta) - theta_d
+            t2 = theta * theta
+            f = self._distort(theta) - theta_d
+            df = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+            theta = theta - f / df
+        residual = xp.abs(self._distort(theta) - theta_d)
+        td_safe = xp.where(theta_d > _EPS, theta_d, theta_d * 0 + 1.0)
+        s = xp.sin(theta) / td_safe
+        s = xp.where(theta_d > _EPS, s, s * 0 + 1.0)  # limit sin(theta)/theta_d -> 1 near the axis
+        ray = xp.stack([mx * s, my * s, xp.cos(theta)], -1)
+        valid = (theta >= 0) & (theta <= self.half_fov_rad) & (residual < 1e-6) & self._in_image(px)
+        return ray, valid
+
+    def scaled(self, height: int, width: int) -> "EquidistantCamera":
+        sy, sx = self._scale_factors(height, width)
+        return EquidistantCamera(
+            self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
+            self.k, (height, width), self.max_fov_deg,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "model": "equidistant",
+            "K": [self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0],
+            "D": list(self.k),
+            "image_size": [self.height, self.width],
+            "max_fov": self.max_fov_deg,
+        }

@@ -1,0 +1,280 @@
+"""Multi-camera rig calibration: the OmniMVS ``config.yaml`` format, loaded and validated."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import yaml
+
+from ._backend import Array, add_vec, matvec
+from .camera import CameraModel, EquidistantCamera, OcamCamera
+
+
+_LOG = logging.getLogger(__name__)
+# A published inverse polynomial worse than this (pixel -> ray -> pixel, px) is re-fitted from the direct one.
+INV_POLY_REFIT_TOL_PX = 0.02
+
+
+class RigCalibrationError(ValueError):
+    """The rig calibration is malformed; the message names the offending field."""
+
+
+def rodrigues(rvec: Sequence[float]) -> np.ndarray:
+    """Rotation vector -> 3x3 rotation matrix."""
+    r = np.asarray(rvec, dtype=np.float64)
+    angle = float(np.linalg.norm(r))
+    if angle < 1e-15:
+        return np.eye(3)
+    k = r / angle
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * kx @ kx
+
+
+def rotation_to_rodrigues(rotation: np.ndarray) -> np.ndarray:
+    """3x3 rotation matrix -> rotation vector (inverse of :func:`rodrigues`)."""
+    cos_angle = np.clip((np.trace(rotation) - 1) / 2, -1.0, 1.0)
+    angle = math.acos(cos_angle)
+    if angle < 1e-12:
+        return np.zeros(3)
+    if math.pi - angle < 1e-6:  # near 180 degrees: axis from the symmetric part
+        m = (rotation + np.eye(3)) / 2
+        axis = np.sqrt(np.clip(np.diag(m), 0, None))
+        i = int(np.argmax(axis))
+        axis = m[i] / axis[i]
+        return axis / np.linalg.norm(axis) * angle
+    w = np.array([rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]])
+    return w / (2 * math.sin(angle)) * angle
+
+
+@dataclass
+class RigCamera:
+    """One camera of the rig: intrinsics plus the camera -> rig pose (X_rig = R X_cam + t)."""
+
+    cam_id: int
+    img_dir: str
+    camera: CameraModel
+    rotation: np.ndarray  # (3, 3) camera -> rig
+    translation: np.ndarray  # (3,) camera centre in the rig frame
+    invalid_mask: str | None = None
+
+    def rig_to_camera(self, points_rig: Array) -> Array:
+        return matvec(self.rotation.T, add_vec(points_rig, -self.translation))
+
+    def camera_to_rig(self, points_cam: Array) -> Array:
+        return add_vec(matvec(self.rotation, points_cam), self.translation)
+
+    @property
+    def pose(self) -> list[float]:
+        return [*rotation_to_rodrigues(self.rotation).tolist(), *self.translation.tolist()]
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"cam_id": self.cam_id, "img_dir": self.img_dir}
+        d.update(self.camera.to_dict())
+        if self.invalid_mask:
+            d["invalid_mask"] = self.invalid_mask
+        d["pose"] = self.pose
+        return d
+
+
+@dataclass
+class RigCalibration:
+    """All cameras of the rig plus the sweep's minimum depth and the dataset block."""
+
+    cameras: list[RigCamera]
+    min_depth: float
+    dataset: dict[str, Any] = field(default_factory=dict)
+    source: str = "<memory>"
+
+    @property
+    def num_views(self) -> int:
+        return len(self.cameras)
+
+    def scaled(self, height: int, width: int) -> "RigCalibration":
+        """Every camera at image size ``height x width``."""
+        cams = [dataclasses.replace(c, camera=c.camera.scaled(height, width)) for c in self.cameras]
+        return dataclasses.replace(self, cameras=cams)
+
+    def with_camera(self, index: int, camera: CameraModel) -> "RigCalibration":
+        """A copy with camera ``index``'s intrinsics replaced (extrinsics kept)."""
+        cams = list(self.cameras)
+        cams[index] = dataclasses.replace(cams[index], camera=camera)
+        return dataclasses.replace(self, cameras=cams)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The OmniMVS ``config.yaml`` content."""
+        return {
+            "config": {"omnimvs_sweep_min_depth": self.min_depth},
+            "dataset": copy.deepcopy(self.dataset),
+            "cameras": [c.to_dict() for c in self.cameras],
+        }
+
+    def fingerprint(self) -> str:
+        """Hash of the geometry (intrinsics, extrinsics, min depth); dataset bookkeeping excluded."""
+        geo = {"min_depth": self.min_depth, "cameras": [c.to_dict() for c in self.cameras]}
+        for cam in geo["cameras"]:
+            cam.pop("img_dir", None)
+            cam.pop("invalid_mask", None)
+        blob = json.dumps(geo, sort_keys=True, default=float).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+# ------------------------------------------------------------------ parsing
+
+
+def _numbers(value: Any, field_name: str, count: int | None = None) -> list[float]:
+    if not isinstance(value, (list, tuple)):
+        raise RigCalibrationError(f"{field_name}: expected a list of numbers, got {type(value).__name__}")
+    try:
+        nums = [float(v) for v in value]
+    except (TypeError, ValueError) as exc:
+        raise RigCalibrationError(f"{field_name}: not a number ({exc})") from None
+    if not all(math.isfinite(v) for v in nums):
+        raise RigCalibrationError(f"{field_name}: non-finite value in {nums}")
+    if count is not None and len(nums) != count:
+        raise RigCalibrationError(f"{field_name}: expected {count} numbers, got {len(nums)}")
+    return nums
+
+
+def _counted_poly(value: Any, field_name: str) -> list[float]:
+    """OmniMVS polynomials are stored count-first: [n, a0, ..., a_{n-1}]."""
+    nums = _numbers(value, field_name)
+    if not nums:
+        raise RigCalibrationError(f"{field_name}: empty polynomial")
+    n = nums[0]
+    if n != int(n) or int(n) != len(nums) - 1:
+        raise RigCalibrationError(
+            f"{field_name}: polynomial count {nums[0]:g} does not match the {len(nums) - 1} coefficients given"
+        )
+    return nums[1:]
+
+
+def _require(mapping: Mapping[str, Any], key: str, where: str) -> Any:
+    if key not in mapping:
+        raise RigCalibrationError(f"{where}: missing field '{key}'")
+    return mapping[key]
+
+
+def camera_from_dict(d: Mapping[str, Any], where: str) -> CameraModel:
+    """Parse one camera's intrinsics (``model: ocam`` or ``model: equidistant``)."""
+    model = str(d.get("model", "ocam"))
+    size = _numbers(_require(d, "image_size", where), f"{where}.image_size", 2)
+    if any(s <= 0 or s != int(s) for s in size):
+        raise RigCalibrationError(f"{where}.image_size: must be two positive integers, got {size}")
+    fov = _numbers([_require(d, "max_fov", where)], f"{where}.max_fov", 1)[0]
+    if not 0 < fov <= 360:
+        raise RigCalibrationError(f"{where}.max_fov: must be in (0, 360] degrees, got {fov}")
+    try:
+        if model == "ocam":
+            ocam = OcamCamera(
+                poly=_counted_poly(_require(d, "poly", where), f"{where}.poly"),
+                inv_poly=_counted_poly(_require(d, "inv_poly", where), f"{where}.inv_poly"),
+                center_rowcol=_numbers(_require(d, "center", where), f"{where}.center", 2),
+                affine=_numbers(d.get("affine", [1.0, 0.0, 0.0]), f"{where}.affine", 3),
+                image_size_hw=[int(s) for s in size],
+                max_fov_deg=fov,
+            )
+            return _checked_inverse(ocam, where)
+        if model == "equidistant":
+            k = _numbers(_require(d, "K", where), f"{where}.K", 9)
+            dist = _numbers(_require(d, "D", where), f"{where}.D", 4)
+            return EquidistantCamera.from_camera_info(k, dist, int(size[0]), int(size[1]), fov)
+    except ValueError as exc:
+        if isinstance(exc, RigCalibrationError):
+            raise
+        raise RigCalibrationError(f"{where}: {exc}") from None
+    raise RigCalibrationError(f"{where}.model: unsupported camera model {model!r} (ocam, equidistant)")
+
+
+def _checked_inverse(cam: OcamCamera, where: str) -> OcamCamera:
+    """Images are rendered with ``poly`` and swept with ``inv_poly``: the two must agree.
+
+    Some published calibrations carry an inverse polynomial that is off by pixels; the
+    direct polynomial is the calibrated one, so the inverse is re-fitted from it.
+    """
+    error = cam.inverse_round_trip_error()
+    if error <= INV_POLY_REFIT_TOL_PX:
+        return cam
+    refit = cam.with_fitted_inverse(degree=14)
+    new_error = refit.inverse_round_trip_error()
+    _LOG.warning("%s: inv_poly disagrees with poly by %.3f px; re-fitted (now %.1e px)", where, error, new_error)
+    return refit
+
+
+def rig_from_dict(d: Mapping[str, Any], source: str = "<dict>") -> RigCalibration:
+    """Validate and parse an OmniMVS-style rig configuration mapping."""
+    if not isinstance(d, Mapping):
+        raise RigCalibrationError(f"{source}: top level must be a mapping")
+    cams_raw = _require(d, "cameras", source)
+    if not isinstance(cams_raw, list) or len(cams_raw) < 2:
+        raise RigCalibrationError(f"{source}.cameras: need a list of at least 2 cameras")
+    cameras = []
+    seen_ids = set()
+    for i, raw in enumerate(cams_raw):
+        where = f"{source}.cameras[{i}]"
+        if not isinstance(raw, Mapping):
+            raise RigCalibrationError(f"{where}: must be a mapping")
+        cam_id = int(raw.get("cam_id", i + 1))
+        if cam_id in seen_ids:
+            raise RigCalibrationError(f"{where}.cam_id: duplicate id {cam_id}")
+        seen_ids.add(cam_id)
+        pose = _numbers(_require(raw, "pose", where), f"{where}.pose", 6)
+        cameras.append(
+            RigCamera(
+                cam_id=cam_id,
+                img_dir=str(raw.get("img_dir", f"cam{cam_id}")),
+                camera=camera_from_dict(raw, where),
+                rotation=rodrigues(pose[:3]),
+                translation=np.asarray(pose[3:], dtype=np.float64),
+                invalid_mask=raw.get("invalid_mask"),
+            )
+        )
+    config = d.get("config") or {}
+    min_depth = _numbers([config.get("omnimvs_sweep_min_depth", 0.5)], f"{source}.config.omnimvs_sweep_min_depth", 1)[0]
+    if min_depth <= 0:
+        raise RigCalibrationError(f"{source}.config.omnimvs_sweep_min_depth: must be > 0, got {min_depth}")
+    dataset = dict(d.get("dataset") or {})
+    return RigCalibration(cameras=cameras, min_depth=min_depth, dataset=dataset, source=source)
+
+
+def load_rig(path: str | os.PathLike[str]) -> RigCalibration:
+    """Load and validate a rig ``config.yaml``."""
+    path = Path(path)
+    if not path.is_file():
+        raise RigCalibrationError(f"rig calibration file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise RigCalibrationError(f"{path}: invalid YAML ({exc})") from None
+    return rig_from_dict(data, source=str(path))
+
+
+def save_rig(rig: RigCalibration, path: str | os.PathLike[str]) -> None:
+    Path(path).write_text(yaml.safe_dump(rig.to_dict(), sort_keys=False))
+
+
+def package_share_dir() -> Path:
+    """The package's ``share/freeomnimvs_ros`` (installed) or the source checkout root."""
+    candidates = [Path(__file__).resolve().parents[3]]  # source checkout / editable install
+    for prefix in [*os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep), sys.prefix]:
+        if prefix:
+            candidates.append(Path(prefix) / "share" / "freeomnimvs_ros")
+    for cand in candidates:
+        if (cand / "config" / "sunny_rig.yaml").is_file():
+            return cand
+    raise FileNotFoundError("cannot locate the freeomnimvs_ros share directory (config/sunny_rig.yaml)")
+
+
+def default_rig_path() -> Path:
+    """The packaged default rig: the real Sunny rig calibration (768x800 ocam, 4 x 220 deg)."""
+    return package_share_dir() / "config" / "sunny_rig.yaml"

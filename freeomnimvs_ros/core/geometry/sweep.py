@@ -1,0 +1,100 @@
+"""Spherical-sweep lookup table: where every (hypothesis, ERP pixel) lands in every camera.
+
+Built once per calibration and configuration and cached on disk, keyed by a hash
+of both, so a node or a training run never rebuilds it per frame.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..config import ErpConfig
+from .erp import InvDepthHypotheses, erp_rays
+from .rig import RigCalibration
+
+_LOG = logging.getLogger(__name__)
+SWEEP_FORMAT_VERSION = 1  # bump when the table's meaning changes
+
+
+@dataclass
+class SweepGrid:
+    """Sampling coordinates of the sweep volume.
+
+    ``grid``: float32 (V, D, h, w, 2), (x, y) normalised for ``grid_sample(align_corners=False)``.
+    ``valid``: bool (V, D, h, w), the point is inside camera v's field of view and image.
+    """
+
+    grid: np.ndarray
+    valid: np.ndarray
+    erp: ErpConfig
+    hypotheses: InvDepthHypotheses
+    key: str
+
+    @property
+    def num_views(self) -> int:
+        return self.grid.shape[0]
+
+
+def sweep_key(rig: RigCalibration, erp: ErpConfig, num_invdepth: int) -> str:
+    text = f"v{SWEEP_FORMAT_VERSION}|{rig.fingerprint()}|{erp.height}x{erp.width}@{erp.phi_max_deg}|{num_invdepth}"
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def build_sweep_grid(rig: RigCalibration, erp: ErpConfig, num_invdepth: int) -> SweepGrid:
+    """Project ``invdepth_d * ray`` points of every ERP pixel into every camera."""
+    hyps = InvDepthHypotheses(num_invdepth, rig.min_depth)
+    rays_hw3 = erp_rays(erp)  # (h, w, 3)
+    invdepth_d = hyps.invdepths()  # (D,)
+    grids, valids = [], []
+    for cam in rig.cameras:
+        # point / depth = ray - invdepth * t in the rig frame keeps the direction and stays finite at
+        # inverse depth 0 (a point at infinity projects along the ray, independent of the baseline)
+        scaled_pts = rays_hw3[None] - invdepth_d[:, None, None, None] * cam.translation  # (D, h, w, 3)
+        pts_cam = scaled_pts @ cam.rotation  # R^T applied to row vectors
+        px, valid = cam.camera.project(pts_cam)
+        norm_x = (px[..., 0] + 0.5) / cam.camera.width * 2 - 1
+        norm_y = (px[..., 1] + 0.5) / cam.camera.height * 2 - 1
+        grids.append(np.stack([norm_x, norm_y], -1).astype(np.float32))
+        valids.append(valid)
+    return SweepGrid(
+        grid=np.stack(grids), valid=np.stack(valids), erp=erp, hypotheses=hyps,
+        key=sweep_key(rig, erp, num_invdepth),
+    )
+
+
+def default_cache_dir() -> Path:
+    env = os.environ.get("FREEOMNIMVS_CACHE")
+    if env:
+        return Path(env)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "freeomnimvs_ros" / "sweep"
+
+
+def load_or_build_sweep_grid(
+    rig: RigCalibration, erp: ErpConfig, num_invdepth: int, cache_dir: str | os.PathLike[str] | None = None
+) -> SweepGrid:
+    """The sweep table from the on-disk cache, or built and stored there on a miss."""
+    key = sweep_key(rig, erp, num_invdepth)
+    directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    path = directory / f"sweep_{key}.npz"
+    hyps = InvDepthHypotheses(num_invdepth, rig.min_depth)
+    if path.is_file():
+        try:
+            with np.load(path) as data:
+                return SweepGrid(data["grid"], data["valid"], erp, hyps, key)
+        except (OSError, KeyError, ValueError) as exc:  # a truncated or foreign file: rebuild it
+            _LOG.warning("ignoring unreadable sweep cache %s (%s)", path, exc)
+    sweep = build_sweep_grid(rig, erp, num_invdepth)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+        np.savez(tmp, grid=sweep.grid, valid=sweep.valid)
+        os.replace(tmp, path)  # atomic: concurrent readers never see a partial file
+    except OSError as exc:  # a read-only home must not stop the node
+        _LOG.warning("cannot write sweep cache %s (%s); continuing without it", path, exc)
+    return sweep

@@ -1,0 +1,266 @@
+"""Camera models, rig calibration, ERP conventions and the sweep table."""
+
+from __future__ import annotations
+
+import copy
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from freeomnimvs_ros.core.config import ErpConfig
+from freeomnimvs_ros.core.geometry import (
+    EquidistantCamera,
+    InvDepthHypotheses,
+    OcamCamera,
+    RigCalibrationError,
+    build_sweep_grid,
+    default_rig_path,
+    erp_lonlat,
+    erp_pixel_of_ray,
+    erp_rays,
+    load_or_build_sweep_grid,
+    load_rig,
+    rig_from_dict,
+    rig_to_ros,
+)
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+REAL = SHARED / "data" / "real"
+
+
+def _real_rig(name: str):
+    path = REAL / name / "config.yaml"
+    if not path.is_file():
+        pytest.skip(f"{path} not available")
+    return load_rig(path)
+
+
+def _round_trip_error(cam, stride: int = 3) -> float:
+    px = cam.pixel_grid()[::stride, ::stride]
+    ray, valid = cam.unproject(px)
+    px2, valid2 = cam.project(ray)
+    both = valid & valid2
+    assert both.mean() > 0.3
+    return float(np.linalg.norm(px2 - px, axis=-1)[both].max())
+
+
+@pytest.mark.parametrize("name", ["sunny_single", "itbt_sample"])
+def test_real_rig_round_trip_below_1e2_px(name):
+    rig = _real_rig(name)
+    assert rig.num_views == 4
+    for cam in rig.cameras:
+        assert _round_trip_error(cam.camera) < 1e-2, cam.cam_id
+
+
+def test_fitted_inverse_polynomial_round_trips_far_better():
+    cam = load_rig(default_rig_path()).cameras[0].camera
+    assert isinstance(cam, OcamCamera)
+    assert _round_trip_error(cam.with_fitted_inverse(degree=14)) < 2e-3
+
+
+def test_optical_axis_lands_on_centre():
+    rig = load_rig(default_rig_path())
+    for cam in rig.cameras:
+        px, valid = cam.camera.project(np.array([0.0, 0.0, 3.0]))
+        assert valid
+        np.testing.assert_allclose(px, [cam.camera.yc, cam.camera.xc], atol=1e-9)  # (col, row)
+    eq = EquidistantCamera(200, 210, 399.5, 383.2, [0.01, -0.002, 0.0003, 0.0], (768, 800), 200)
+    px, valid = eq.project(np.array([0.0, 0.0, 1.0]))
+    assert valid and np.allclose(px, [399.5, 383.2])
+
+
+def test_equidistant_round_trip_numpy_and_torch():
+    eq = EquidistantCamera(190, 191, 400, 380, [0.02, -0.01, 0.002, -0.0002], (768, 800), 200)
+    assert _round_trip_error(eq) < 1e-6
+    px = torch.tensor([[100.0, 200.0], [400.0, 380.0], [700.0, 60.0]], dtype=torch.float64)
+    ray_t, valid_t = eq.unproject(px)
+    ray_n, valid_n = eq.unproject(px.numpy())
+    assert isinstance(ray_t, torch.Tensor)
+    np.testing.assert_allclose(ray_t.numpy(), ray_n, atol=1e-12)
+    assert (valid_t.numpy() == valid_n).all()
+
+
+def test_field_of_view_limits_validity():
+    cam = load_rig(default_rig_path()).cameras[0].camera
+    # 100 deg off-axis: inside 220/2; 120 deg off-axis: outside
+    for angle, expected in ((100, True), (120, False)):
+        a = math.radians(angle)
+        _, valid = cam.project(np.array([math.sin(a), 0.0, math.cos(a)]))
+        assert bool(valid) is expected
+
+
+@pytest.mark.parametrize("factor", [0.5, 0.25])
+def test_scaled_camera_matches_resampled_pixels(factor):
+    rig = load_rig(default_rig_path())
+    for cam in (rig.cameras[1].camera, EquidistantCamera(190, 191, 400, 380, [0.02, -0.01, 0, 0], (768, 800), 200)):
+        small = cam.scaled(int(cam.height * factor), int(cam.width * factor))
+        rays = np.array([[0.3, -0.2, 1.0], [-1.0, 0.1, 0.2], [0.5, 0.5, -0.1]])
+        px_full, v_full = cam.project(rays)
+        px_small, v_small = small.project(rays)
+        np.testing.assert_allclose(px_small, (px_full + 0.5) * factor - 0.5, atol=1e-6)
+        assert (v_full == v_small).all()
+        # and unprojection follows the same scaling
+        r_small, _ = small.unproject(px_small)
+        np.testing.assert_allclose(r_small, rays / np.linalg.norm(rays, axis=-1, keepdims=True), atol=1e-4)
+
+
+def test_erp_conventions():
+    erp = ErpConfig(9, 16, 45.0)
+    theta, phi = erp_lonlat(erp)
+    rays = erp_rays(erp)
+    mid = (erp.height - 1) // 2
+    # column w/2 looks forward (+z), column w/4 left (-x), 3w/4 right (+x), column 0 backwards
+    np.testing.assert_allclose(rays[mid, 8], [0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(rays[mid, 4], [-1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(rays[mid, 12], [1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(rays[mid, 0], [0, 0, -1], atol=1e-12)
+    # first row is -phi_max (up, since y is down), last row +phi_max
+    assert math.isclose(phi[0, 0], -math.pi / 4) and math.isclose(phi[-1, 0], math.pi / 4)
+    assert rays[0, 8, 1] < 0 and rays[-1, 8, 1] > 0
+    np.testing.assert_allclose(np.linalg.norm(rays, axis=-1), 1.0)
+    # ray -> pixel inverts pixel -> ray
+    ys, xs = np.mgrid[0:9, 0:16]
+    np.testing.assert_allclose(erp_pixel_of_ray(rays, erp), np.stack([xs, ys], -1), atol=1e-9)
+
+
+def test_rep103_axes():
+    pts = np.array([[0.0, 0.0, 2.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # forward, right, up (rig)
+    np.testing.assert_allclose(rig_to_ros(pts), [[2, 0, 0], [0, -1, 0], [0, 0, 1]])
+
+
+def test_hypotheses_index_invdepth_depth():
+    hyp = InvDepthHypotheses(192, 0.5)
+    assert hyp.index_to_invdepth(0) == 0.0 and math.isclose(hyp.index_to_invdepth(191), 2.0)
+    assert math.isclose(hyp.invdepth_to_index(1.0), 95.5)
+    assert math.isclose(hyp.depth_to_index(2.0), 47.75)
+    assert np.isinf(hyp.index_to_depth(np.array([0.0])))[0]
+    assert math.isclose(float(hyp.index_to_depth(np.array([191.0]))[0]), 0.5)
+    t = hyp.index_to_depth(torch.tensor([0.0, 95.5]))
+    assert torch.isinf(t[0]) and torch.isclose(t[1], torch.tensor(1.0))
+
+
+def test_sunny_stitch_is_photometrically_coherent():
+    """The four real Sunny images stitched at 20 m agree where cameras overlap (rows/cols swapped do not)."""
+    import cv2
+
+    rig = _real_rig("sunny_single")
+    erp = ErpConfig(160, 320, 90.0)
+    rays = erp_rays(erp) * 20.0
+    images = [cv2.imread(str(REAL / "sunny_single" / c.img_dir / "0001.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+              for c in rig.cameras]
+
+    def disagreement(swap: bool) -> float:
+        samples, valids = [], []
+        for cam, img in zip(rig.cameras, images):
+            px, valid = cam.camera.project(cam.rig_to_camera(rays))
+            if swap:
+                px = px[..., ::-1]
+            samp = cv2.remap(img, px[..., 0].astype(np.float32), px[..., 1].astype(np.float32), cv2.INTER_LINEAR)
+            samples.append(samp)
+            valids.append(valid)
+        diffs = []
+        for i in range(4):
+            j = (i + 1) % 4  # neighbouring cameras overlap
+            both = valids[i] & valids[j]
+            diffs.append(np.abs(samples[i] - samples[j])[both])
+        return float(np.median(np.concatenate(diffs)))
+
+    good, swapped = disagreement(False), disagreement(True)
+    assert good < 12.0
+    assert swapped > 2.0 * good
+
+
+def test_sweep_lut_matches_direct_projection(tmp_path):
+    rig = load_rig(default_rig_path())
+    erp = ErpConfig(16, 32, 45.0)
+    sweep = build_sweep_grid(rig, erp, 8)
+    assert sweep.grid.shape == (4, 8, 16, 32, 2) and sweep.valid.shape == (4, 8, 16, 32)
+    d, y, x = 5, 7, 20
+    invdepth = sweep.hypotheses.index_to_invdepth(d)
+    point = erp_rays(erp)[y, x] / invdepth
+    for v, cam in enumerate(rig.cameras):
+        px, valid = cam.camera.project(cam.rig_to_camera(point))
+        expected = [(px[0] + 0.5) / cam.camera.width * 2 - 1, (px[1] + 0.5) / cam.camera.height * 2 - 1]
+        np.testing.assert_allclose(sweep.grid[v, d, y, x], expected, atol=1e-5)
+        assert sweep.valid[v, d, y, x] == valid
+    # inverse depth 0: the point at infinity ignores the baseline
+    for v, cam in enumerate(rig.cameras):
+        px, _ = cam.camera.project(cam.rotation.T @ erp_rays(erp)[y, x])
+        np.testing.assert_allclose((sweep.grid[v, 0, y, x, 0] + 1) / 2 * cam.camera.width - 0.5, px[0], atol=1e-3)
+
+
+def test_sweep_cache_hit_and_rebuild_on_change(tmp_path, monkeypatch):
+    rig = load_rig(default_rig_path())
+    erp = ErpConfig(8, 16, 45.0)
+    first = load_or_build_sweep_grid(rig, erp, 4, cache_dir=tmp_path)
+    files = list(tmp_path.glob("sweep_*.npz"))
+    assert len(files) == 1
+    import freeomnimvs_ros.core.geometry.sweep as sweep_mod
+
+    calls = []
+    monkeypatch.setattr(sweep_mod, "build_sweep_grid", lambda *a: calls.append(a) or first)
+    again = load_or_build_sweep_grid(rig, erp, 4, cache_dir=tmp_path)
+    assert not calls and again.key == first.key and np.array_equal(again.grid, first.grid)
+    # a changed calibration or configuration is a miss
+    moved = copy.deepcopy(rig)
+    moved.cameras[0].translation[2] += 0.01
+    load_or_build_sweep_grid(moved, erp, 4, cache_dir=tmp_path)
+    load_or_build_sweep_grid(rig, erp, 6, cache_dir=tmp_path)
+    assert len(calls) == 2
+
+
+# ------------------------------------------------------------ validation errors
+
+
+def _sunny_dict() -> dict:
+    return yaml.safe_load(default_rig_path().read_text())
+
+
+@pytest.mark.parametrize(
+    "mutate, field",
+    [
+        (lambda d: d.pop("cameras"), "cameras"),
+        (lambda d: d["cameras"].pop() and d["cameras"].pop() and d["cameras"].pop(), "cameras"),
+        (lambda d: d["cameras"][1].pop("inv_poly"), "cameras[1]: missing field 'inv_poly'"),
+        (lambda d: d["cameras"][2]["poly"].__setitem__(0, 7), "cameras[2].poly"),
+        (lambda d: d["cameras"][0]["center"].__setitem__(1, float("nan")), "cameras[0].center"),
+        (lambda d: d["cameras"][3].__setitem__("image_size", [768]), "cameras[3].image_size"),
+        (lambda d: d["cameras"][0].__setitem__("pose", [0, 0, 0, 0, 0]), "cameras[0].pose"),
+        (lambda d: d["cameras"][0].__setitem__("model", "pinhole"), "cameras[0].model"),
+        (lambda d: d["config"].__setitem__("omnimvs_sweep_min_depth", -1), "omnimvs_sweep_min_depth"),
+    ],
+)
+def test_rig_validation_names_the_bad_field(mutate, field):
+    data = _sunny_dict()
+    mutate(data)
+    with pytest.raises(RigCalibrationError, match=field.replace("[", r"\[").replace("]", r"\]")):
+        rig_from_dict(data, source="rig")
+
+
+def test_rig_round_trips_through_dict_and_equidistant_yaml():
+    rig = load_rig(default_rig_path())
+    again = rig_from_dict(rig.to_dict())
+    assert again.fingerprint() == rig.fingerprint()
+    for a, b in zip(rig.cameras, again.cameras):
+        np.testing.assert_allclose(a.rotation, b.rotation, atol=1e-12)
+    eq = EquidistantCamera(190, 191, 400, 380, [0.02, -0.01, 0.0, 0.0], (768, 800), 200)
+    mixed = rig_from_dict(rig.with_camera(2, eq).to_dict())
+    assert isinstance(mixed.cameras[2].camera, EquidistantCamera)
+    assert mixed.fingerprint() != rig.fingerprint()
+
+
+def test_inaccurate_published_inverse_polynomial_is_refitted():
+    """The indoor rig's published inv_poly is off by pixels; the loader re-fits it from poly."""
+    path = REAL / "itbt_sample" / "config.yaml"
+    if not path.is_file():
+        pytest.skip(f"{path} not available")
+    raw = yaml.safe_load(path.read_text())["cameras"][0]
+    published = OcamCamera(raw["poly"][1:], raw["inv_poly"][1:], raw["center"], raw["affine"], raw["image_size"], raw["max_fov"])
+    assert published.inverse_round_trip_error() > 1.0
+    loaded = load_rig(path).cameras[0].camera
+    assert loaded.poly == published.poly  # the direct (calibrated) polynomial is kept
+    assert loaded.inverse_round_trip_error() < 1e-3
