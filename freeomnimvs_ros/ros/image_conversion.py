@@ -1,0 +1,248 @@
+"""``sensor_msgs/Image`` <-> numpy, without cv_bridge.
+
+Conventions
+-----------
+* Single-channel encodings (``mono8``, ``8UC1``, ``mono16``, ``16UC1``,
+  ``32FC1``) come out as ``(H, W)`` arrays of ``uint8`` / ``uint16`` /
+  ``float32``.
+* **Colour always comes out as RGB**: ``rgb8``, ``bgr8``, ``rgba8`` and
+  ``bgra8`` give an ``(H, W, 3)`` ``uint8`` array in R, G, B order (alpha is
+  dropped; ``keep_alpha=True`` gives ``(H, W, 4)`` RGBA). Symmetrically,
+  :func:`array_to_image` takes RGB(A) arrays and writes them in the channel
+  order of the requested encoding.
+* :func:`image_to_array` is zero-copy whenever it can be: the result is a
+  (possibly strided, possibly read-write) view of ``msg.data``, also for
+  padded rows (``step > width * bytes_per_pixel``), for ``bgr8`` (a view with
+  a negative channel stride) and for alpha dropping. A copy is made only
+  to byte-swap multi-byte data whose ``is_bigendian`` differs from the host,
+  and for ``bgra8`` with ``keep_alpha=True``. Pass ``copy=True`` to get an
+  owned, C-contiguous array (e.g. to keep it after the message is gone or to
+  modify it without touching the message).
+* :func:`array_to_image` writes a compact message (``step = width * bpp``),
+  in host byte order (``is_bigendian = 0`` on little-endian hosts), with one
+  copy of the pixels into ``msg.data``.
+
+Bad input raises :class:`ImageConversionError` (a ``ValueError``) whose
+message names the problem (encoding, size, step, data length) and the
+topic when one is given.
+"""
+
+from __future__ import annotations
+
+import array
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+from sensor_msgs.msg import Image
+from std_msgs.msg import Header
+
+__all__ = [
+    "ENCODINGS",
+    "ImageConversionError",
+    "array_to_image",
+    "image_to_array",
+    "image_to_gray",
+    "to_gray",
+]
+
+_HOST_BIG_ENDIAN = sys.byteorder == "big"
+
+
+class ImageConversionError(ValueError):
+    """An image message or array cannot be converted (encoding, size, step, data)."""
+
+
+@dataclass(frozen=True)
+class _Encoding:
+    dtype: np.dtype  # native-order element type
+    channels: int
+    order: str  # "gray" or a permutation of "rgb"/"rgba"
+
+    @property
+    def bytes_per_pixel(self) -> int:
+        return self.dtype.itemsize * self.channels
+
+
+ENCODINGS: dict[str, _Encoding] = {
+    "mono8": _Encoding(np.dtype(np.uint8), 1, "gray"),
+    "8UC1": _Encoding(np.dtype(np.uint8), 1, "gray"),
+    "mono16": _Encoding(np.dtype(np.uint16), 1, "gray"),
+    "16UC1": _Encoding(np.dtype(np.uint16), 1, "gray"),
+    "32FC1": _Encoding(np.dtype(np.float32), 1, "gray"),
+    "rgb8": _Encoding(np.dtype(np.uint8), 3, "rgb"),
+    "bgr8": _Encoding(np.dtype(np.uint8), 3, "bgr"),
+    "rgba8": _Encoding(np.dtype(np.uint8), 4, "rgba"),
+    "bgra8": _Encoding(np.dtype(np.uint8), 4, "bgra"),
+}
+"""Supported encodings (names as in ``sensor_msgs/image_encodings``)."""
+
+# Index of R, G, B (and A) inside the stored pixel, per channel order.
+_RGB_INDEX = {"rgb": (0, 1, 2), "bgr": (2, 1, 0), "rgba": (0, 1, 2, 3), "bgra": (2, 1, 0, 3)}
+
+
+def _where(topic: str | None) -> str:
+    return f"{topic}: " if topic else ""
+
+
+def _encoding(name: str, topic: str | None) -> _Encoding:
+    try:
+        return ENCODINGS[name]
+    except KeyError:
+        raise ImageConversionError(
+            f"{_where(topic)}unsupported image encoding {name!r}; "
+            f"supported: {', '.join(ENCODINGS)}"
+        ) from None
+
+
+def image_to_array(
+    msg: Image, *, topic: str | None = None, copy: bool = False, keep_alpha: bool = False
+) -> np.ndarray:
+    """Pixels of ``msg`` as numpy: ``(H, W)`` mono/depth, ``(H, W, 3)`` RGB.
+
+    Zero-copy view of ``msg.data`` where possible (see the module docstring);
+    ``copy=True`` returns an owned C-contiguous array. ``keep_alpha=True``
+    returns ``(H, W, 4)`` RGBA for ``rgba8``/``bgra8``.
+    """
+    enc = _encoding(msg.encoding, topic)
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    where = _where(topic)
+    if height <= 0 or width <= 0:
+        raise ImageConversionError(f"{where}{msg.encoding} image has zero size {width}x{height}")
+    bpp = enc.bytes_per_pixel
+    if step < width * bpp:
+        raise ImageConversionError(
+            f"{where}{msg.encoding} image {width}x{height}: step {step} < width * {bpp} bytes "
+            f"per pixel = {width * bpp}"
+        )
+    data = msg.data
+    nbytes = len(data)  # array('B') / bytes: len is the byte count
+    if nbytes == 0:
+        raise ImageConversionError(f"{where}{msg.encoding} image {width}x{height} has empty data")
+    if nbytes != step * height:
+        raise ImageConversionError(
+            f"{where}{msg.encoding} image {width}x{height}, step {step}: data has {nbytes} bytes, "
+            f"expected step * height = {step * height}"
+        )
+    dtype = enc.dtype
+    swap = dtype.itemsize > 1 and bool(msg.is_bigendian) != _HOST_BIG_ENDIAN
+    if swap:
+        dtype = dtype.newbyteorder()
+    item = dtype.itemsize
+    # A strided view straight onto the message buffer: rows are `step` bytes
+    # apart, the padding at the end of each row is simply never addressed.
+    shape: tuple[int, ...] = (height, width, enc.channels)
+    out = np.ndarray(shape, dtype=dtype, buffer=data, strides=(step, bpp, item))
+    if enc.order == "gray":
+        out = out[:, :, 0]
+    else:
+        index = _RGB_INDEX[enc.order]
+        if not keep_alpha:
+            index = index[:3]
+        if index == (2, 1, 0):
+            out = out[:, :, 2::-1]  # a view with a negative channel stride
+        elif index == tuple(range(len(index))):
+            out = out[:, :, : len(index)]  # a view (drops alpha if asked)
+        else:
+            out = out[:, :, list(index)]  # fancy index: a copy (bgra8 + keep_alpha)
+    if swap:
+        return out.astype(enc.dtype, order="C")  # the only byte-swapping copy
+    if copy and out.base is not None:
+        return np.array(out, order="C", copy=True)
+    return out
+
+
+def array_to_image(
+    array_: np.ndarray,
+    encoding: str,
+    header: Header | None = None,
+    *,
+    frame_id: str | None = None,
+) -> Image:
+    """Build an ``Image`` from ``array_`` (``(H, W)`` or ``(H, W, 1)`` mono, RGB(A) colour).
+
+    The dtype must match the encoding exactly (``uint8`` for ``mono8``/
+    ``8UC1``/colour, ``uint16`` for ``mono16``/``16UC1``, ``float32`` for
+    ``32FC1``): nothing is cast silently. Colour input is RGB (``rgb8``,
+    ``bgr8``) or RGBA (``rgba8``, ``bgra8``). The message is compact
+    (``step = width * bpp``) and in host byte order.
+    """
+    enc = _encoding(encoding, None)
+    a = np.asarray(array_)
+    if a.dtype.newbyteorder("=") != enc.dtype:
+        raise ImageConversionError(f"encoding {encoding} needs dtype {enc.dtype}, got {a.dtype}")
+    if not a.dtype.isnative:
+        a = a.astype(enc.dtype)  # foreign byte order -> host order
+    if enc.channels == 1 and a.ndim == 3 and a.shape[2] == 1:
+        a = a[:, :, 0]
+    expected = "(H, W)" if enc.channels == 1 else f"(H, W, {enc.channels})"
+    if (enc.channels == 1 and a.ndim != 2) or (
+        enc.channels > 1 and (a.ndim != 3 or a.shape[2] != enc.channels)
+    ):
+        raise ImageConversionError(f"encoding {encoding} needs shape {expected}, got {a.shape}")
+    height, width = a.shape[:2]
+    if height == 0 or width == 0:
+        raise ImageConversionError(f"encoding {encoding}: zero-size array {a.shape}")
+    if enc.order not in ("gray", "rgb", "rgba"):
+        a = a[:, :, list(_RGB_INDEX[enc.order])]  # RGB(A) -> stored order (gather == inverse)
+    a = np.ascontiguousarray(a)
+    msg = Image(check_fields=True)  # a checked message keeps an array('B') as-is (no 2nd copy)
+    if header is not None:
+        msg.header = header
+    if frame_id is not None:
+        msg.header.frame_id = frame_id
+    msg.height = height
+    msg.width = width
+    msg.encoding = encoding
+    msg.is_bigendian = int(_HOST_BIG_ENDIAN and enc.dtype.itemsize > 1)
+    msg.step = width * enc.bytes_per_pixel
+    msg.data = _as_byte_array(a)
+    return msg
+
+
+def _as_byte_array(a: np.ndarray) -> array.array:
+    """One memcpy of a C-contiguous array into the ``array('B')`` rclpy stores."""
+    out = array.array("B")
+    out.frombytes(a.reshape(-1).view(np.uint8))
+    return out
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    """Luminance of an RGB ``(H, W, 3)`` (or RGBA) image; ``(H, W)`` is returned as is.
+
+    BT.601 weights (0.299, 0.587, 0.114), like OpenCV. The result keeps the
+    input dtype: integers are rounded (8-bit uses exact fixed-point
+    arithmetic), floats stay float.
+    """
+    a = np.asarray(image)
+    if a.ndim == 2:
+        return a
+    if a.ndim != 3 or a.shape[2] not in (3, 4):
+        raise ImageConversionError(f"to_gray needs (H, W) or (H, W, 3|4) RGB(A), got {a.shape}")
+    r, g, b = a[..., 0], a[..., 1], a[..., 2]
+    if a.dtype == np.uint8:
+        # 77 + 150 + 29 = 256: exact in uint16, max 255 * 256 + 128 < 2**16.
+        acc = np.multiply(r, 77, dtype=np.uint16)
+        acc += np.multiply(g, 150, dtype=np.uint16)
+        acc += np.multiply(b, 29, dtype=np.uint16)
+        acc += 128
+        acc >>= 8
+        return acc.astype(np.uint8)
+    if np.issubdtype(a.dtype, np.floating):
+        out = np.multiply(r, 0.299, dtype=np.float32 if a.dtype.itemsize <= 4 else a.dtype)
+        out += 0.587 * g
+        out += 0.114 * b
+        return out.astype(a.dtype, copy=False)
+    if np.issubdtype(a.dtype, np.unsignedinteger):
+        acc = np.multiply(r, 19595, dtype=np.uint64)  # 16.16 fixed point
+        acc += np.multiply(g, 38470, dtype=np.uint64)
+        acc += np.multiply(b, 7471, dtype=np.uint64)
+        acc += 1 << 15
+        acc >>= 16
+        return acc.astype(a.dtype)
+    raise ImageConversionError(f"to_gray: unsupported dtype {a.dtype}")
+
+
+def image_to_gray(msg: Image, *, topic: str | None = None) -> np.ndarray:
+    """``(H, W)`` grayscale of any supported image (mono as is, colour via :func:`to_gray`)."""
+    return to_gray(image_to_array(msg, topic=topic))

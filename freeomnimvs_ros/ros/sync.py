@@ -1,0 +1,238 @@
+"""Approximate-time synchroniser for N streams (pure Python, no rclpy).
+
+Policy ("pivot on the newest head")
+-----------------------------------
+Each active stream keeps a bounded queue of messages sorted by stamp; its
+*head* is its oldest queued message. Whenever every active stream has a
+head:
+
+1. ``lo``/``hi`` = oldest/newest head stamp. If ``hi - lo <= slop`` the
+   heads form a :class:`MatchedSet`; they are removed and the set is ready.
+2. Otherwise no set can contain a head older than ``hi - slop`` (the
+   stream that owns ``hi`` has nothing older), so every head older than
+   ``hi - slop`` is dropped and counted in ``dropped_unmatched[stream]``;
+   repeat.
+
+This is greedy (earliest set first). When the streams' period is larger
+than twice ``slop`` - the intended use: triggered cameras, slop well below
+half a frame period - every matchable set is unique and greedy is optimal.
+If several sets become complete at once (e.g. a backlog), :meth:`add`
+returns the **newest** one and counts the older ones in
+``dropped_superseded`` (a depth estimator wants the latest frame);
+``matched`` counts the sets returned. After :meth:`set_active_streams`,
+:meth:`poll` returns a set that became complete without a new message.
+
+A message whose stamp is not newer than the last matched stamp of its
+stream arrives too late to be matched: it is dropped and counted in
+``dropped_unmatched``. Queues hold at most ``queue_size`` messages per
+stream; on overflow the oldest is dropped (``dropped_queue_overflow``), so
+memory is bounded whatever the rates.
+
+Degraded mode: :meth:`set_active_streams` excludes streams (a dead camera).
+Matching then runs across the active streams only, the excluded slots of a
+:class:`MatchedSet` are ``None``, and messages added to an inactive stream
+are dropped (``dropped_inactive``).
+
+Stamps are float seconds, ``(sec, nanosec)`` pairs or anything with ``sec``
+and ``nanosec`` attributes (``builtin_interfaces/Time``); they are handled
+internally as integer nanoseconds, so comparisons are exact. NaN, infinite
+and negative stamps raise :class:`SyncError`.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass
+from typing import Any, Generic, Sequence, TypeVar
+
+__all__ = ["ApproximateTimeSync", "MatchedSet", "SyncError", "stamp_to_ns"]
+
+T = TypeVar("T")
+
+Stamp = Any  # float seconds | (sec, nanosec) | object with .sec / .nanosec
+
+
+class SyncError(ValueError):
+    """Invalid stamp, stream index, mask or synchroniser parameter."""
+
+
+def stamp_to_ns(stamp: Stamp) -> int:
+    """Integer nanoseconds of a stamp; raises :class:`SyncError` for invalid ones."""
+    if hasattr(stamp, "sec") and hasattr(stamp, "nanosec"):
+        stamp = (stamp.sec, stamp.nanosec)
+    if isinstance(stamp, tuple):
+        if len(stamp) != 2:
+            raise SyncError(f"stamp tuple must be (sec, nanosec), got {stamp!r}")
+        sec, nsec = stamp
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in (sec, nsec)):
+            raise SyncError(f"stamp (sec, nanosec) must be integers, got {stamp!r}")
+        if sec < 0 or not 0 <= nsec < 1_000_000_000:
+            raise SyncError(f"stamp (sec, nanosec) out of range: {stamp!r}")
+        return sec * 1_000_000_000 + nsec
+    if isinstance(stamp, bool) or not isinstance(stamp, (int, float)):
+        raise SyncError(f"stamp must be seconds or (sec, nanosec), got {type(stamp).__name__}")
+    if not math.isfinite(stamp) or stamp < 0:
+        raise SyncError(f"stamp must be finite and >= 0 seconds, got {stamp!r}")
+    if isinstance(stamp, int):
+        return stamp * 1_000_000_000
+    return round(stamp * 1e9)
+
+
+@dataclass(frozen=True)
+class MatchedSet(Generic[T]):
+    """One synchronised set: per-stream items and stamps (``None`` for inactive streams)."""
+
+    items: tuple[T | None, ...]
+    stamps_ns: tuple[int | None, ...]
+
+    @property
+    def stamp_ns(self) -> int:
+        """Newest stamp in the set (nanoseconds)."""
+        return max(s for s in self.stamps_ns if s is not None)
+
+    @property
+    def stamp_s(self) -> float:
+        return self.stamp_ns * 1e-9
+
+    @property
+    def spread_s(self) -> float:
+        """Newest minus oldest stamp of the set, seconds (<= slop)."""
+        present = [s for s in self.stamps_ns if s is not None]
+        return (max(present) - min(present)) * 1e-9
+
+    @property
+    def active(self) -> tuple[bool, ...]:
+        return tuple(s is not None for s in self.stamps_ns)
+
+
+class ApproximateTimeSync(Generic[T]):
+    """Match messages of ``num_streams`` streams whose stamps lie within ``slop_s``."""
+
+    def __init__(self, num_streams: int, slop_s: float, queue_size: int = 10) -> None:
+        if not isinstance(num_streams, int) or num_streams < 1:
+            raise SyncError(f"num_streams must be a positive integer, got {num_streams!r}")
+        if not (isinstance(slop_s, (int, float)) and math.isfinite(slop_s) and slop_s >= 0):
+            raise SyncError(f"slop_s must be finite and >= 0, got {slop_s!r}")
+        if not isinstance(queue_size, int) or queue_size < 1:
+            raise SyncError(f"queue_size must be a positive integer, got {queue_size!r}")
+        self.num_streams = num_streams
+        self.slop_s = float(slop_s)
+        self.queue_size = queue_size
+        self._slop_ns = round(slop_s * 1e9)
+        # Per stream: parallel sorted lists of stamps and items (oldest first).
+        self._stamps: list[list[int]] = [[] for _ in range(num_streams)]
+        self._items: list[list[Any]] = [[] for _ in range(num_streams)]
+        self._last_matched: list[int] = [-1] * num_streams
+        self._active: list[bool] = [True] * num_streams
+        self.matched = 0
+        self.dropped_unmatched = [0] * num_streams
+        self.dropped_queue_overflow = [0] * num_streams
+        self.dropped_inactive = [0] * num_streams
+        self.dropped_superseded = 0
+
+    # ------------------------------------------------------------- public
+
+    @property
+    def active_streams(self) -> tuple[bool, ...]:
+        return tuple(self._active)
+
+    def set_active_streams(self, mask: Sequence[bool]) -> None:
+        """Choose the streams that take part in matching (at least one).
+
+        Queued messages of a stream being deactivated are dropped (counted in
+        ``dropped_inactive``); a re-activated stream starts with an empty queue.
+        """
+        mask = [bool(m) for m in mask]
+        if len(mask) != self.num_streams:
+            raise SyncError(f"mask needs {self.num_streams} entries, got {len(mask)}")
+        if not any(mask):
+            raise SyncError("at least one stream must stay active")
+        for i, on in enumerate(mask):
+            if self._active[i] and not on:
+                self.dropped_inactive[i] += len(self._stamps[i])
+                self._stamps[i].clear()
+                self._items[i].clear()
+        self._active = mask
+
+    def add(self, stream_index: int, stamp: Stamp, item: T) -> MatchedSet[T] | None:
+        """Queue ``item`` of stream ``stream_index``; return a complete set if one is ready."""
+        if isinstance(stream_index, bool) or not isinstance(stream_index, int) or not (
+            0 <= stream_index < self.num_streams
+        ):
+            raise SyncError(
+                f"stream_index must be in [0, {self.num_streams - 1}], got {stream_index!r}"
+            )
+        ns = stamp_to_ns(stamp)
+        i = stream_index
+        if not self._active[i]:
+            self.dropped_inactive[i] += 1
+            return None
+        if ns <= self._last_matched[i]:
+            self.dropped_unmatched[i] += 1  # too late: its stream already moved past it
+            return None
+        stamps, items = self._stamps[i], self._items[i]
+        pos = bisect.bisect_right(stamps, ns)  # stable for equal stamps; handles reordering
+        stamps.insert(pos, ns)
+        items.insert(pos, item)
+        if len(stamps) > self.queue_size:
+            del stamps[0], items[0]
+            self.dropped_queue_overflow[i] += 1
+        return self._match()
+
+    def poll(self) -> MatchedSet[T] | None:
+        """Try to match without a new message (e.g. after :meth:`set_active_streams`)."""
+        return self._match()
+
+    def reset(self) -> None:
+        """Forget every queued message and the late-message horizon (counters are kept)."""
+        for i in range(self.num_streams):
+            self._stamps[i].clear()
+            self._items[i].clear()
+            self._last_matched[i] = -1
+
+    def queued(self) -> tuple[int, ...]:
+        """Number of messages waiting per stream."""
+        return tuple(len(s) for s in self._stamps)
+
+    def stats(self) -> dict[str, Any]:
+        """Counters, e.g. for ``diagnostic_msgs`` key/values."""
+        return {
+            "matched": self.matched,
+            "dropped_unmatched": list(self.dropped_unmatched),
+            "dropped_queue_overflow": list(self.dropped_queue_overflow),
+            "dropped_inactive": list(self.dropped_inactive),
+            "dropped_superseded": self.dropped_superseded,
+            "queued": list(self.queued()),
+            "active": list(self._active),
+        }
+
+    # ------------------------------------------------------------ private
+
+    def _match(self) -> MatchedSet[T] | None:
+        active = [i for i in range(self.num_streams) if self._active[i]]
+        best: MatchedSet[T] | None = None
+        while all(self._stamps[i] for i in active):
+            heads = [self._stamps[i][0] for i in active]
+            hi = max(heads)
+            if hi - min(heads) <= self._slop_ns:
+                items: list[Any] = [None] * self.num_streams
+                stamps: list[int | None] = [None] * self.num_streams
+                for i in active:
+                    stamps[i] = ns = self._stamps[i].pop(0)
+                    items[i] = self._items[i].pop(0)
+                    self._last_matched[i] = ns
+                if best is not None:
+                    self.dropped_superseded += 1
+                best = MatchedSet(tuple(items), tuple(stamps))
+                continue
+            floor = hi - self._slop_ns
+            for i in active:
+                stamps_i = self._stamps[i]
+                n = bisect.bisect_left(stamps_i, floor)
+                if n:
+                    del stamps_i[:n], self._items[i][:n]
+                    self.dropped_unmatched[i] += n
+        if best is not None:
+            self.matched += 1
+        return best

@@ -1,0 +1,216 @@
+"""sensor_msgs/Image <-> numpy: round trips, padding, endianness, errors, zero-copy."""
+
+from __future__ import annotations
+
+import array
+import sys
+
+import numpy as np
+import pytest
+from sensor_msgs.msg import Image
+from std_msgs.msg import Header
+
+from freeomnimvs_ros.ros.depth_io import depth_to_image, image_to_depth
+from freeomnimvs_ros.ros.image_conversion import (
+    ENCODINGS,
+    ImageConversionError,
+    array_to_image,
+    image_to_array,
+    image_to_gray,
+    to_gray,
+)
+
+RNG = np.random.default_rng(0)
+H, W = 5, 7
+
+
+def _sample(encoding: str) -> np.ndarray:
+    """An RGB(A)/mono array suitable for ``encoding``."""
+    enc = ENCODINGS[encoding]
+    shape = (H, W) if enc.channels == 1 else (H, W, enc.channels)
+    if enc.dtype == np.float32:
+        return RNG.standard_normal(shape).astype(np.float32)
+    return RNG.integers(0, np.iinfo(enc.dtype).max, shape, endpoint=True).astype(enc.dtype)
+
+
+def _raw(encoding: str, stored: np.ndarray, step: int, bigendian: bool) -> Image:
+    """Build an Image by hand from an array in *stored* channel order, rows padded to ``step``."""
+    dt = stored.dtype.newbyteorder(">" if bigendian else "<")
+    rows = np.ascontiguousarray(stored.astype(dt)).reshape(stored.shape[0], -1).view(np.uint8)
+    buf = np.full((stored.shape[0], step), 0xAB, np.uint8)  # padding bytes are garbage on purpose
+    buf[:, : rows.shape[1]] = rows
+    return Image(height=stored.shape[0], width=stored.shape[1], encoding=encoding,
+                 is_bigendian=int(bigendian), step=step, data=buf.tobytes())
+
+
+@pytest.mark.parametrize("encoding", sorted(ENCODINGS))
+def test_round_trip_every_encoding(encoding: str) -> None:
+    a = _sample(encoding)
+    header = Header(frame_id="cam0")
+    header.stamp.sec = 12
+    msg = array_to_image(a, encoding, header)
+    enc = ENCODINGS[encoding]
+    assert isinstance(msg, Image)
+    assert (msg.height, msg.width, msg.encoding) == (H, W, encoding)
+    assert msg.step == W * enc.bytes_per_pixel
+    assert len(msg.data) == msg.step * H
+    assert msg.is_bigendian == int(sys.byteorder == "big" and enc.dtype.itemsize > 1)
+    assert msg.header.frame_id == "cam0" and msg.header.stamp.sec == 12
+    back = image_to_array(msg)
+    expected = a[..., :3] if enc.channels == 4 else a
+    assert back.dtype == enc.dtype and back.shape == expected.shape
+    np.testing.assert_array_equal(back, expected)
+    if enc.channels == 4:
+        np.testing.assert_array_equal(image_to_array(msg, keep_alpha=True), a)
+
+
+def test_channel_order_in_the_message_bytes() -> None:
+    rgb = np.zeros((1, 2, 3), np.uint8)
+    rgb[0, 0] = (10, 20, 30)
+    rgb[0, 1] = (40, 50, 60)
+    assert list(array_to_image(rgb, "rgb8").data) == [10, 20, 30, 40, 50, 60]
+    assert list(array_to_image(rgb, "bgr8").data) == [30, 20, 10, 60, 50, 40]
+    rgba = np.concatenate([rgb, np.full((1, 2, 1), 99, np.uint8)], axis=2)
+    assert list(array_to_image(rgba, "bgra8").data) == [30, 20, 10, 99, 60, 50, 40, 99]
+    # and decoding a hand-made bgr8 message gives RGB
+    msg = Image(height=1, width=1, encoding="bgr8", step=3, data=bytes([1, 2, 3]))
+    assert image_to_array(msg).tolist() == [[[3, 2, 1]]]
+
+
+@pytest.mark.parametrize("encoding", sorted(ENCODINGS))
+def test_padded_step_is_a_zero_copy_view(encoding: str) -> None:
+    a = _sample(encoding)
+    enc = ENCODINGS[encoding]
+    stored = a if enc.order in ("gray", "rgb", "rgba") else a[..., list((2, 1, 0, 3)[: enc.channels])]
+    step = W * enc.bytes_per_pixel + 13  # odd padding: rows are not even aligned
+    msg = _raw(encoding, stored, step, bigendian=sys.byteorder == "big")
+    out = image_to_array(msg)
+    expected = a[..., :3] if enc.channels == 4 else a
+    np.testing.assert_array_equal(out, expected)
+    assert np.shares_memory(out, np.frombuffer(msg.data, np.uint8))
+    owned = image_to_array(msg, copy=True)
+    np.testing.assert_array_equal(owned, expected)
+    assert owned.flags.c_contiguous and not np.shares_memory(owned, np.frombuffer(msg.data, np.uint8))
+
+
+@pytest.mark.parametrize("encoding", ["mono16", "16UC1", "32FC1"])
+def test_foreign_byte_order_is_swapped(encoding: str) -> None:
+    a = _sample(encoding)
+    foreign_big = sys.byteorder == "little"
+    msg = _raw(encoding, a, W * a.itemsize + 2, bigendian=foreign_big)
+    out = image_to_array(msg)
+    assert out.dtype == ENCODINGS[encoding].dtype and out.dtype.isnative
+    np.testing.assert_array_equal(out, a)
+
+
+def test_big_endian_mono16_known_bytes() -> None:
+    msg = Image(height=1, width=2, encoding="mono16", is_bigendian=1, step=4,
+                data=bytes([0x01, 0x02, 0xFF, 0x00]))
+    assert image_to_array(msg).tolist() == [[0x0102, 0xFF00]]
+    msg.is_bigendian = 0
+    assert image_to_array(msg).tolist() == [[0x0201, 0x00FF]]
+
+
+def test_mono8_ignores_is_bigendian_and_is_zero_copy() -> None:
+    a = _sample("mono8")
+    msg = array_to_image(a, "mono8")
+    msg.is_bigendian = 1
+    out = image_to_array(msg)
+    np.testing.assert_array_equal(out, a)
+    assert np.shares_memory(out, np.frombuffer(msg.data, np.uint8))
+
+
+def test_array_to_image_is_compact_copy_and_accepts_views() -> None:
+    big = _sample("rgb8")
+    view = big[:, ::2]  # non-contiguous input
+    msg = array_to_image(view, "rgb8")
+    assert isinstance(msg.data, array.array) and msg.data.typecode == "B"
+    assert msg.step == view.shape[1] * 3
+    np.testing.assert_array_equal(image_to_array(msg), view)
+    assert not np.shares_memory(np.frombuffer(msg.data, np.uint8), big)
+    # (H, W, 1) mono and foreign-order input are accepted
+    m = _sample("mono16")
+    msg = array_to_image(m.astype(m.dtype.newbyteorder())[:, :, None], "mono16")
+    np.testing.assert_array_equal(image_to_array(msg), m)
+
+
+def _bad(**overrides) -> Image:
+    fields = dict(height=2, width=3, encoding="mono16", is_bigendian=0, step=6, data=bytes(12))
+    fields.update(overrides)
+    return Image(**fields)
+
+
+@pytest.mark.parametrize(
+    "overrides, words",
+    [
+        (dict(encoding="yuv422"), ["yuv422", "unsupported"]),
+        (dict(encoding=""), ["unsupported"]),
+        (dict(data=b""), ["empty"]),
+        (dict(data=bytes(11)), ["11 bytes", "12"]),
+        (dict(data=bytes(13)), ["13 bytes", "12"]),
+        (dict(step=5, data=bytes(10)), ["step 5", "6"]),
+        (dict(width=0, step=0, data=b""), ["zero size", "0x2"]),
+        (dict(height=0, data=b""), ["zero size", "3x0"]),
+    ],
+)
+def test_bad_messages_raise_named_errors(overrides: dict, words: list[str]) -> None:
+    with pytest.raises(ImageConversionError) as info:
+        image_to_array(_bad(**overrides), topic="/cam1/image_raw")
+    text = str(info.value)
+    assert text.startswith("/cam1/image_raw: ")
+    for word in words:
+        assert word in text
+    assert isinstance(info.value, ValueError)
+
+
+@pytest.mark.parametrize(
+    "arr, encoding, word",
+    [
+        (np.zeros((2, 3), np.float64), "32FC1", "float32"),
+        (np.zeros((2, 3), np.uint16), "mono8", "uint8"),
+        (np.zeros((2, 3, 3), np.uint8), "mono8", "shape"),
+        (np.zeros((2, 3), np.uint8), "rgb8", "shape"),
+        (np.zeros((2, 3, 3), np.uint8), "rgba8", "shape"),
+        (np.zeros((0, 3), np.uint8), "mono8", "zero-size"),
+        (np.zeros((2, 3), np.uint8), "jpeg", "jpeg"),
+    ],
+)
+def test_bad_arrays_raise_named_errors(arr: np.ndarray, encoding: str, word: str) -> None:
+    with pytest.raises(ImageConversionError, match=word):
+        array_to_image(arr, encoding)
+
+
+def test_to_gray() -> None:
+    rgb = np.array([[[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 255], [10, 20, 30]]],
+                   np.uint8)
+    expected = np.rint(rgb.astype(np.float64) @ [0.299, 0.587, 0.114])
+    gray = to_gray(rgb)
+    assert gray.dtype == np.uint8 and gray.shape == (1, 5)
+    assert np.abs(gray.astype(int) - expected).max() <= 1
+    assert gray[0, 3] == 255  # white stays white exactly
+    f = to_gray(rgb.astype(np.float32) / 255)
+    assert f.dtype == np.float32
+    np.testing.assert_allclose(f * 255, expected, atol=0.51)
+    mono = _sample("mono8")
+    assert to_gray(mono) is mono
+    # image_to_gray on a bgr8 message equals the gray of its RGB
+    msg = array_to_image(rgb, "bgr8")
+    np.testing.assert_array_equal(image_to_gray(msg), gray)
+    with pytest.raises(ImageConversionError):
+        to_gray(np.zeros((2, 2, 2), np.uint8))
+
+
+def test_depth_image_32fc1_and_16uc1() -> None:
+    d = np.array([[1.0, np.nan, np.inf], [0.0015, 70.0, 2.5]], np.float32)
+    msg = depth_to_image(d, Header(frame_id="rig"))
+    assert msg.encoding == "32FC1" and msg.step == 12
+    back = image_to_depth(msg)
+    np.testing.assert_array_equal(back, d)  # NaN/inf preserved (assert_array_equal: NaN == NaN)
+    msg16 = depth_to_image(d, encoding="16UC1")
+    assert image_to_array(msg16).tolist() == [[1000, 0, 0], [2, 0, 2500]]
+    mm = image_to_depth(msg16)
+    assert np.isnan(mm[0, 1]) and mm[1, 2] == pytest.approx(2.5)
+    with pytest.raises(ImageConversionError):
+        depth_to_image(d, encoding="mono8")
+    with pytest.raises(ImageConversionError):
+        depth_to_image(np.zeros((2, 2), np.uint16))

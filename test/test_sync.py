@@ -1,0 +1,196 @@
+"""ApproximateTimeSync: matching policy, drops and their counters, bounds, degraded mode."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from freeomnimvs_ros.ros.sync import ApproximateTimeSync, MatchedSet, SyncError, stamp_to_ns
+
+
+def _feed(sync: ApproximateTimeSync, events: list[tuple[int, float]]) -> list[MatchedSet]:
+    out = []
+    for stream, stamp in events:
+        m = sync.add(stream, stamp, f"{stream}@{stamp}")
+        if m is not None:
+            out.append(m)
+    return out
+
+
+def test_exact_matches_four_streams() -> None:
+    sync = ApproximateTimeSync(4, slop_s=0.005, queue_size=5)
+    sets = []
+    for k in range(10):
+        t = 100.0 + k / 30
+        for cam in (2, 0, 3, 1):  # arrival order differs from stream order
+            m = sync.add(cam, t, (cam, k))
+            if cam != 1:
+                assert m is None
+            else:
+                sets.append(m)
+    assert len(sets) == 10 and sync.matched == 10
+    assert sets[3].items == ((0, 3), (1, 3), (2, 3), (3, 3))
+    assert sets[3].spread_s == 0.0 and sets[3].active == (True,) * 4
+    assert sets[3].stamp_ns == stamp_to_ns(100.0 + 3 / 30)
+    assert sync.dropped_unmatched == [0] * 4 and sync.queued() == (0, 0, 0, 0)
+
+
+def test_jitter_within_slop_matches() -> None:
+    sync = ApproximateTimeSync(3, slop_s=0.010)
+    jitter = [0.0, 0.004, -0.005]  # spread 9 ms <= 10 ms
+    sets = []
+    for k in range(5):
+        for cam in range(3):
+            m = sync.add(cam, 10 + 0.1 * k + jitter[cam], k)
+            if m:
+                sets.append(m)
+    assert [m.items for m in sets] == [(k, k, k) for k in range(5)]
+    assert all(m.spread_s <= 0.010 + 1e-12 for m in sets)
+    assert sync.dropped_unmatched == [0, 0, 0]
+
+
+def test_boundary_slop_is_inclusive_and_exact_in_ns() -> None:
+    sync = ApproximateTimeSync(2, slop_s=0.01)
+    assert sync.add(0, (5, 0), "a") is None
+    m = sync.add(1, (5, 10_000_000), "b")  # exactly slop apart
+    assert m is not None and m.items == ("a", "b")
+    assert sync.add(0, (6, 0), "c") is None
+    assert sync.add(1, (6, 10_000_001), "d") is None  # 1 ns beyond slop
+    assert sync.dropped_unmatched == [1, 0]  # "c" can never match any more
+
+
+def test_far_apart_stamps_produce_nothing_and_are_counted() -> None:
+    sync = ApproximateTimeSync(2, slop_s=0.01, queue_size=100)
+    # stream 1 is 50 ms behind stream 0 every frame (20 Hz): nothing can match
+    events = []
+    for k in range(20):
+        events += [(0, 1.0 + 0.05 * k), (1, 1.0 + 0.05 * k + 0.025)]
+    assert _feed(sync, events) == []
+    assert sync.matched == 0
+    assert sum(sync.dropped_unmatched) >= 38  # all but the last pending ones
+    assert sum(sync.queued()) <= 2
+    assert sum(sync.dropped_unmatched) + sum(sync.queued()) == 40
+
+
+def test_out_of_order_arrivals_within_a_stream_and_across_streams() -> None:
+    sync = ApproximateTimeSync(2, slop_s=0.002)
+    # stream 0 delivers t=2 before t=1; stream 1 lags behind with both
+    assert _feed(sync, [(0, 2.0), (0, 1.0)]) == []
+    assert sync.queued() == (2, 0)
+    sets = _feed(sync, [(1, 1.001), (1, 2.0005)])
+    assert [m.items for m in sets] == [("0@1.0", "1@1.001"), ("0@2.0", "1@2.0005")]
+    # a message older than what its stream already matched is late: dropped and counted
+    assert sync.add(0, 1.5, "late") is None
+    assert sync.dropped_unmatched == [1, 0] and sync.queued() == (0, 0)
+
+
+def test_queue_bound_and_overflow_counter() -> None:
+    sync = ApproximateTimeSync(2, slop_s=0.001, queue_size=3)
+    for k in range(1000):  # stream 1 is silent: stream 0 must not grow without bound
+        sync.add(0, k * 0.01, k)
+        assert sync.queued()[0] <= 3
+    assert sync.dropped_queue_overflow == [997, 0]
+    m = sync.add(1, 9.99, "x")  # the newest of stream 0 (k = 999) is still there
+    assert m is not None and m.items == (999, "x")
+    assert sync.dropped_unmatched == [2, 0]  # k = 997, 998 passed over
+
+
+def test_backlog_returns_newest_set_and_counts_superseded() -> None:
+    sync = ApproximateTimeSync(2, slop_s=0.001, queue_size=10)
+    _feed(sync, [(0, 1.0), (0, 2.0), (0, 3.0)])
+    m = sync.add(1, 1.0, "b1")
+    assert m.items == ("0@1.0", "b1")
+    # stream 1 deactivated -> stream 0's backlog (2.0, 3.0) becomes complete at once
+    sync.set_active_streams([True, False])
+    m = sync.poll()
+    assert m is not None and m.items == ("0@3.0", None) and m.active == (True, False)
+    assert sync.dropped_superseded == 1 and sync.matched == 2
+
+
+def test_inactive_stream_excluded_and_reincluded() -> None:
+    sync = ApproximateTimeSync(4, slop_s=0.005)
+    sync.add(3, 0.9, "stale-cam3")
+    sync.set_active_streams([True, True, True, False])  # camera 3 died
+    assert sync.dropped_inactive == [0, 0, 0, 1] and sync.active_streams == (True, True, True, False)
+    sets = _feed(sync, [(0, 1.0), (1, 1.001), (3, 1.0), (2, 1.002)])
+    assert len(sets) == 1
+    assert sets[0].items == ("0@1.0", "1@1.001", "2@1.002", None)
+    assert sets[0].stamps_ns[3] is None and sets[0].active == (True, True, True, False)
+    assert sync.dropped_inactive == [0, 0, 0, 2]
+    sync.set_active_streams([True] * 4)  # camera 3 is back
+    assert _feed(sync, [(0, 1.1), (1, 1.1), (2, 1.1)]) == []  # waits for camera 3 again
+    sets = _feed(sync, [(3, 1.1)])
+    assert len(sets) == 1 and None not in sets[0].items
+    with pytest.raises(SyncError, match="at least one"):
+        sync.set_active_streams([False] * 4)
+    with pytest.raises(SyncError, match="4 entries"):
+        sync.set_active_streams([True] * 3)
+
+
+@pytest.mark.parametrize(
+    "stamp", [math.nan, math.inf, -math.inf, -0.5, (1, -1), (1, 1_000_000_000), (-1, 0),
+              (1.0, 0), "1.0", None, True]
+)
+def test_invalid_stamps_rejected(stamp) -> None:
+    sync = ApproximateTimeSync(2, 0.01)
+    with pytest.raises(SyncError):
+        sync.add(0, stamp, "x")
+    assert sync.queued() == (0, 0)
+
+
+def test_stamp_forms_and_parameter_validation() -> None:
+    class Time:  # duck-typed builtin_interfaces/Time
+        sec, nanosec = 3, 250_000_000
+
+    assert stamp_to_ns(Time()) == stamp_to_ns((3, 250_000_000)) == stamp_to_ns(3.25) == 3_250_000_000
+    assert stamp_to_ns(2) == 2_000_000_000
+    for bad in [dict(num_streams=0), dict(slop_s=-1), dict(slop_s=math.nan), dict(queue_size=0)]:
+        kwargs = dict(num_streams=2, slop_s=0.01, queue_size=3) | bad
+        with pytest.raises(SyncError):
+            ApproximateTimeSync(**kwargs)
+    sync = ApproximateTimeSync(2, 0.01)
+    for bad_index in (-1, 2, 1.0, True):
+        with pytest.raises(SyncError, match="stream_index"):
+            sync.add(bad_index, 1.0, "x")
+
+
+def test_builtin_interfaces_time_and_stats() -> None:
+    from builtin_interfaces.msg import Time
+
+    sync = ApproximateTimeSync(2, 0.01)
+    sync.add(0, Time(sec=4, nanosec=5), "a")
+    m = sync.add(1, Time(sec=4, nanosec=6_000_000), "b")
+    assert m is not None and m.stamp_ns == 4_006_000_000
+    stats = sync.stats()
+    assert stats["matched"] == 1 and stats["queued"] == [0, 0] and stats["active"] == [True, True]
+
+
+def test_random_streams_never_violate_slop_or_order() -> None:
+    import random
+
+    rnd = random.Random(3)
+    sync = ApproximateTimeSync(4, slop_s=0.004, queue_size=4)
+    events = []
+    for k in range(300):
+        for cam in range(4):
+            if rnd.random() < 0.9:  # 10 % frame loss
+                events.append((cam, 50 + k / 20 + rnd.uniform(-0.0025, 0.0025)))
+    # arrivals are shuffled within small windows (out-of-order across and within streams)
+    for i in range(0, len(events) - 3, 4):
+        window = events[i:i + 4]
+        rnd.shuffle(window)
+        events[i:i + 4] = window
+    sets = _feed(sync, events)
+    assert len(sets) > 100
+    last = [-1] * 4
+    for m in sets:
+        present = [s for s in m.stamps_ns if s is not None]
+        assert max(present) - min(present) <= 4_000_000
+        for cam, s in enumerate(m.stamps_ns):
+            assert s > last[cam]
+            last[cam] = s
+    total = len(events)
+    accounted = (4 * sync.matched + 4 * sync.dropped_superseded + sum(sync.dropped_unmatched)
+                 + sum(sync.dropped_queue_overflow) + sum(sync.queued()))
+    assert accounted == total
