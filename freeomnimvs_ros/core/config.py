@@ -86,8 +86,20 @@ class ModelConfig:
             raise ConfigError(f"model.topk must be >= 1 or none, got {self.topk}")
         if self.iterations < 1:
             raise ConfigError(f"model.iterations must be >= 1, got {self.iterations}")
-        if self.num_invdepth % 2:
-            raise ConfigError(f"model.num_invdepth must be even, got {self.num_invdepth}")
+        if self.num_invdepth % 2 or self.num_invdepth < 4:
+            raise ConfigError(f"model.num_invdepth must be even and >= 4, got {self.num_invdepth}")
+        if self.erp.height % 2 or self.erp.height < 4 or self.erp.width % 4:
+            raise ConfigError(
+                f"model.erp must have an even height >= 4 and a width divisible by 4 "
+                f"(half-resolution sweep + stride-2 context), got {self.erp.height}x{self.erp.width}"
+            )
+        if self.corr_levels < 1 or self.corr_radius < 0:
+            raise ConfigError("model.corr_levels must be >= 1 and model.corr_radius >= 0")
+        if not self.tau_init > 0:
+            raise ConfigError(f"model.tau_init must be > 0, got {self.tau_init}")
+        object.__setattr__(self, "encoder_dilations", tuple(int(d) for d in self.encoder_dilations))
+        if not self.encoder_dilations or min(self.encoder_dilations) < 1:
+            raise ConfigError(f"model.encoder_dilations must be >= 1, got {self.encoder_dilations}")
 
     @property
     def sweep_erp(self) -> ErpConfig:
@@ -204,6 +216,68 @@ class SynthConfig:
             raise ConfigError("synth: exposure_jitter and vignetting must be in [0, 1)")
         if self.noise_std < 0 or self.blur_sigma < 0 or self.gamma <= 0:
             raise ConfigError("synth: noise_std, blur_sigma must be >= 0 and gamma > 0")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training run options (``omni_train``). The model options live in :class:`ModelConfig`."""
+
+    datasets: tuple[str, ...] = ()  # OmniMVS-format folders
+    split: str | None = "train"  # split of each dataset (None: all frames)
+    out_dir: str = "runs/train"
+    epochs: int = 10
+    max_steps: int | None = None  # stop early after this many optimiser steps
+    batch_size: int = 2
+    max_lr: float = 5e-4  # OneCycle peak (DESIGN.md section 3)
+    weight_decay: float = 1e-5
+    gamma: float = 0.9  # sequence-loss decay
+    grad_clip: float = 1.0
+    seed: int = 0
+    num_workers: int = 0
+    cache_in_memory: bool = True  # keep resized samples in RAM after the first epoch
+    checkpoint_every: int = 200  # steps
+    # augmentation: photometric jitter, the DESIGN.md section 6 occlusions, a dropped camera
+    photometric_jitter: float = 0.15
+    occlusion_prob: float = 0.3
+    view_dropout_prob: float = 0.1
+    mixed_precision: bool = True  # bf16 autocast on CUDA only
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 1 or self.epochs < 1:
+            raise ConfigError("train: batch_size and epochs must be >= 1")
+        if not 0 <= self.view_dropout_prob <= 1 or not 0 <= self.occlusion_prob <= 1:
+            raise ConfigError("train: probabilities must be in [0, 1]")
+
+
+@dataclass(frozen=True)
+class SyncConfig:
+    """Approximate-time matching of the camera images (``ros/sync.py``)."""
+
+    slop_s: float = 0.01  # max newest - oldest stamp in a set; keep < half a frame period
+    queue_size: int = 10  # per camera; the oldest message is dropped beyond it
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.slop_s) and self.slop_s >= 0):
+            raise ConfigError(f"sync.slop_s must be finite and >= 0, got {self.slop_s}")
+        if self.queue_size < 1:
+            raise ConfigError(f"sync.queue_size must be >= 1, got {self.queue_size}")
+
+
+@dataclass(frozen=True)
+class PointCloudConfig:
+    """ERP depth -> PointCloud2 (``ros/pointcloud.py``)."""
+
+    stride: int = 1  # use ERP pixels [::stride, ::stride]
+    max_range: float = math.inf  # metres; farther points are invalid
+    organized: bool = True  # True: h x w grid with NaN; False: 1 x N valid points
+    intensity: bool = True  # fill intensity from the (ERP-resampled) gray image, else 0
+
+    def __post_init__(self) -> None:
+        if self.stride < 1:
+            raise ConfigError(f"pointcloud.stride must be >= 1, got {self.stride}")
+        if not self.max_range > 0:
+            raise ConfigError(f"pointcloud.max_range must be > 0, got {self.max_range}")
 
 
 # ---------------------------------------------------------------- helpers
