@@ -1,0 +1,157 @@
+"""Inference API: a set of fisheye images in, an ERP depth map out. Used by the node and the demo."""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Literal, Sequence
+
+import numpy as np
+import torch
+
+from .checkpoint import default_checkpoint_path, load_model
+from .config import ErpConfig, ModelConfig
+from .data.samples import prepare_images
+from .geometry.erp import InvDepthHypotheses
+from .geometry.rig import RigCalibration, default_rig_path, load_rig
+from .geometry.sweep import SweepGrid, load_or_build_sweep_grid
+from .model import FreeOmniMVS
+
+__all__ = ["DepthEstimator", "DepthResult", "prepare_images", "resolve_device"]
+_LOG = logging.getLogger(__name__)
+_PRECISIONS = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` -> CUDA when available, else CPU; ``cuda`` without CUDA is an error."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' requested but CUDA is not available")
+    if device != "cpu" and not device.startswith("cuda"):
+        raise ValueError(f"device must be auto, cpu or cuda[:N], got {device!r}")
+    return torch.device(device)
+
+
+@dataclass
+class DepthResult:
+    """One ERP depth estimate."""
+
+    invdepth: np.ndarray  # float32 (h, w), 1/m
+    depth: np.ndarray  # float32 (h, w), metres, +inf where the inverse depth is ~0
+    confidence: np.ndarray  # float32 (h, w) in [0, 1]
+    erp: ErpConfig
+    latency_s: float
+    views_used: list[bool]
+
+
+class DepthEstimator:
+    """FreeOmniMVS with its rig: owns the model, the device and the cached sweep table."""
+
+    # inverse depth below this is "infinitely far" (about 1 km): +inf in the depth output
+    FAR_INVDEPTH = 1e-3
+
+    def __init__(
+        self,
+        model_cfg: ModelConfig | None = None,
+        rig: RigCalibration | None = None,
+        checkpoint: str | os.PathLike[str] | None = "default",
+        device: str = "auto",
+        precision: Literal["fp32", "fp16", "bf16"] = "fp32",
+        cache_dir: str | os.PathLike[str] | None = None,
+    ) -> None:
+        self.device = resolve_device(device)
+        if precision not in _PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(_PRECISIONS)}, got {precision!r}")
+        if precision != "fp32" and self.device.type != "cuda":
+            _LOG.warning("precision %s is only used on CUDA; running fp32 on %s", precision, self.device)
+            precision = "fp32"
+        self.precision = precision
+        if checkpoint == "default":
+            checkpoint = default_checkpoint_path()
+        if checkpoint is None:
+            self.model = FreeOmniMVS(model_cfg or ModelConfig())
+            self.checkpoint: Path | None = None
+        else:
+            self.model, _ = load_model(checkpoint)
+            self.checkpoint = Path(checkpoint)
+        self.model.eval().to(self.device)
+        self.cache_dir = cache_dir
+        self.sweep: SweepGrid | None = None
+        self._sweep_tensors: tuple[torch.Tensor, torch.Tensor] | None = None
+        self.rig: RigCalibration = rig if rig is not None else load_rig(default_rig_path())
+        self.set_rig(self.rig)
+
+    @property
+    def model_cfg(self) -> ModelConfig:
+        return self.model.cfg
+
+    @property
+    def erp(self) -> ErpConfig:
+        return self.model.cfg.erp
+
+    def configure(self, iterations: int | None = None, topk: int | None | str = "keep") -> None:
+        """Change inference-only options (they need no new weights)."""
+        changes = {}
+        if iterations is not None:
+            changes["iterations"] = int(iterations)
+        if topk != "keep":
+            changes["topk"] = None if topk in (None, 0, "none") else int(topk)
+        if changes:
+            self.model.cfg = replace(self.model.cfg, **changes)
+
+    def set_rig(self, rig: RigCalibration) -> None:
+        """Use ``rig``: the sweep table is rebuilt only when the geometry changed (and cached on disk)."""
+        cfg = self.model_cfg
+        key_changed = self.sweep is None or self.rig.fingerprint() != rig.fingerprint()
+        self.rig = rig
+        if not key_changed:
+            return
+        self.sweep = load_or_build_sweep_grid(rig, cfg.sweep_erp, cfg.sweep_num_invdepth, self.cache_dir)
+        self._sweep_tensors = (
+            torch.from_numpy(self.sweep.grid).to(self.device),
+            torch.from_numpy(self.sweep.valid).to(self.device),
+        )
+        self.hypotheses = InvDepthHypotheses(cfg.num_invdepth, rig.min_depth)
+
+    @torch.no_grad()
+    def estimate(
+        self,
+        images: Sequence[np.ndarray | None],
+        iterations: int | None = None,
+        topk: int | None | str = "keep",
+    ) -> DepthResult:
+        """Depth from one image per rig camera (None = camera absent; at least 2 must be present)."""
+        if len(images) != self.rig.num_views:
+            raise ValueError(f"expected {self.rig.num_views} images (one per rig camera), got {len(images)}")
+        self.configure(topk=topk)
+        batch_np, present_np = prepare_images(images, self.model_cfg)
+        if present_np.sum() < 2:
+            raise ValueError(f"need at least 2 cameras, got {int(present_np.sum())}")
+        start = time.perf_counter()
+        batch = torch.from_numpy(batch_np)[None].to(self.device)
+        present = torch.from_numpy(present_np)[None].to(self.device)
+        grid, valid = self._sweep_tensors
+        autocast = torch.autocast("cuda", dtype=_PRECISIONS[self.precision], enabled=self.precision != "fp32"
+                                  and self.device.type == "cuda")
+        with autocast:
+            out = self.model(batch, grid, valid, view_present=present, iters=iterations)
+        index = out.index_predictions[-1][0].float()
+        confidence = out.confidence[0].float().clamp(0, 1)
+        invdepth = self.hypotheses.index_to_invdepth(index).clamp_min(0)
+        invdepth_np = invdepth.cpu().numpy().astype(np.float32)
+        latency = time.perf_counter() - start
+        with np.errstate(divide="ignore"):
+            depth = np.where(invdepth_np > self.FAR_INVDEPTH, 1.0 / np.maximum(invdepth_np, 1e-12), math.inf)
+        return DepthResult(
+            invdepth=invdepth_np,
+            depth=depth.astype(np.float32),
+            confidence=confidence.cpu().numpy().astype(np.float32),
+            erp=self.erp,
+            latency_s=latency,
+            views_used=present_np.tolist(),
+        )

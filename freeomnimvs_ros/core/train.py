@@ -1,0 +1,263 @@
+"""Train FreeOmniMVS on OmniMVS-format datasets (``omni_train``).
+
+AdamW + OneCycle (max lr 5e-4) on the gamma = 0.9 sequence loss (DESIGN.md section 3),
+resumable from ``<out>/last.pt``, logging to ``<out>/log.csv`` with a loss-curve PNG.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import logging
+import math
+import random
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .checkpoint import load_model, read_checkpoint, save_checkpoint
+from .config import ModelConfig, TrainConfig, model_preset, to_dict
+from .data.corruption import corrupt_images
+from .data.omnimvs import OmniMVSDataset
+from .data.samples import ModelSample, ModelSampleSet
+from .geometry.sweep import load_or_build_sweep_grid
+from .inference import resolve_device
+from .model import FreeOmniMVS, sequence_loss
+
+_LOG = logging.getLogger("freeomnimvs_ros.train")
+LOG_FIELDS = ["step", "epoch", "loss", "mae_last", "lr", "seconds"]
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def augment(sample: ModelSample, cfg: TrainConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Photometric jitter, DESIGN.md section 6 occlusions and a dropped camera -> (V,1,H,W) float, present (V,)."""
+    images = list(sample.images_u8)
+    if cfg.occlusion_prob > 0 and rng.random() < 0.5:  # half the batches see the corruption protocol
+        images = corrupt_images(images, int(rng.integers(1 << 30)), seed=int(rng.integers(1 << 30)))
+    stack = np.stack(images).astype(np.float32) / 255.0
+    if cfg.photometric_jitter > 0:
+        j = cfg.photometric_jitter
+        gain = rng.uniform(1 - j, 1 + j, size=(len(images), 1, 1))
+        bias = rng.uniform(-j / 3, j / 3, size=(len(images), 1, 1))
+        stack = np.clip(stack * gain + bias, 0, 1)
+    present = np.ones(len(images), dtype=bool)
+    if len(images) > 2 and rng.random() < cfg.view_dropout_prob:
+        dead = int(rng.integers(len(images)))
+        present[dead] = False
+        stack[dead] = 0
+    return stack[:, None].astype(np.float32), present
+
+
+def collate(samples: list[tuple[np.ndarray, np.ndarray, ModelSample]]) -> dict[str, torch.Tensor]:
+    return {
+        "images": torch.from_numpy(np.stack([s[0] for s in samples])),
+        "present": torch.from_numpy(np.stack([s[1] for s in samples])),
+        "gt_index": torch.from_numpy(np.stack([s[2].gt_index for s in samples])),
+        "mask": torch.from_numpy(np.stack([s[2].train_mask for s in samples])),
+    }
+
+
+def build_sample_sets(datasets: Sequence[str], split: str | None, model_cfg: ModelConfig, cache: bool) -> list[ModelSampleSet]:
+    sets = [ModelSampleSet(OmniMVSDataset(root, split=split), model_cfg, cache_in_memory=cache) for root in datasets]
+    keys = {s.rig.fingerprint() for s in sets}
+    if len(keys) > 1:
+        raise ValueError("all training datasets must share one rig calibration (the sweep table is per rig)")
+    return sets
+
+
+def plot_loss_curve(log_path: Path, png_path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(log_path.open()))
+    if not rows:
+        return
+    steps = np.array([int(r["step"]) for r in rows])
+    loss = np.array([float(r["loss"]) for r in rows])
+    mae = np.array([float(r["mae_last"]) for r in rows])
+    k = max(1, len(loss) // 50)
+    smooth = np.convolve(loss, np.ones(k) / k, mode="valid")
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    ax[0].plot(steps, loss, alpha=0.3, label="loss")
+    ax[0].plot(steps[k - 1 :], smooth, label=f"loss (mean of {k})")
+    ax[0].set_xlabel("step"), ax[0].set_ylabel("sequence loss"), ax[0].set_yscale("log"), ax[0].legend()
+    ax[1].plot(steps[k - 1 :], np.convolve(mae, np.ones(k) / k, mode="valid"))
+    ax[1].set_xlabel("step"), ax[1].set_ylabel("train MAE, last iteration (model bins)")
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)
+
+
+def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, show_progress: bool = True) -> Path:
+    """Run (or resume) a training job; returns the path of the final checkpoint."""
+    out = Path(train_cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    seed_everything(train_cfg.seed)
+    device = resolve_device(train_cfg.device)
+    last_path = out / "last.pt"
+    state: dict[str, Any] = {}
+    if resume and last_path.is_file():
+        model, state = load_model(last_path)
+        if to_dict(model.cfg) != to_dict(model_cfg):
+            _LOG.warning("resuming with the checkpoint's model config, not the one given")
+        model_cfg = model.cfg
+        print(f"resuming from {last_path} at step {state['step']}")
+    else:
+        model = FreeOmniMVS(model_cfg)
+    model.to(device).train()
+
+    sets = build_sample_sets(train_cfg.datasets, train_cfg.split, model_cfg, train_cfg.cache_in_memory)
+    items = [(si, i) for si, s in enumerate(sets) for i in range(len(s))]
+    if not items:
+        raise ValueError("no training samples")
+    sweep = load_or_build_sweep_grid(sets[0].rig, model_cfg.sweep_erp, model_cfg.sweep_num_invdepth)
+    grid = torch.from_numpy(sweep.grid).to(device)
+    grid_valid = torch.from_numpy(sweep.valid).to(device)
+
+    steps_per_epoch = max(1, len(items) // train_cfg.batch_size)
+    total_steps = steps_per_epoch * train_cfg.epochs
+    if train_cfg.max_steps is not None:
+        total_steps = min(total_steps, train_cfg.max_steps)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg.max_lr, weight_decay=train_cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, train_cfg.max_lr, total_steps=total_steps + 1, pct_start=0.05, anneal_strategy="linear"
+    )
+    step = 0
+    if state:
+        optimizer.load_state_dict(state["optimizer"])
+        step = int(state["step"])
+        if int(state.get("total_steps", -1)) == total_steps:
+            scheduler.load_state_dict(state["scheduler"])
+        else:  # a longer/shorter run than the checkpoint's: follow the new schedule from `step`
+            with warnings.catch_warnings():  # stepping the schedule alone is intended here
+                warnings.simplefilter("ignore", UserWarning)
+                for _ in range(min(step, total_steps)):
+                    scheduler.step()
+
+    log_path = out / "log.csv"
+    new_log = not log_path.is_file() or step == 0
+    log_file = log_path.open("w" if new_log else "a", newline="")
+    writer = csv.DictWriter(log_file, fieldnames=LOG_FIELDS)
+    if new_log:
+        writer.writeheader()
+    (out / "config.json").write_text(
+        json.dumps({"model": to_dict(model_cfg), "train": to_dict(train_cfg), "command": sys.argv}, indent=2, default=str)
+    )
+
+    use_amp = train_cfg.mixed_precision and device.type == "cuda"
+    rng = np.random.default_rng([train_cfg.seed, step])
+    start = time.time()
+    progress = tqdm(total=total_steps, initial=step, desc="train", disable=not show_progress, dynamic_ncols=True)
+
+    def checkpoint(path: Path) -> None:
+        save_checkpoint(path, model, {
+            "step": step, "total_steps": total_steps, "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "train_config": json.loads(json.dumps(to_dict(train_cfg), default=str)),
+        })
+
+    while step < total_steps:
+        order = rng.permutation(len(items))
+        for b in range(steps_per_epoch):
+            if step >= total_steps:
+                break
+            chosen = [items[k] for k in order[b * train_cfg.batch_size : (b + 1) * train_cfg.batch_size]]
+            loaded = [sets[si].load(i) for si, i in chosen]
+            batch = collate([(*augment(s, train_cfg, rng), s) for s in loaded])
+            images = batch["images"].to(device)
+            present = batch["present"].to(device)
+            gt = batch["gt_index"].to(device)
+            mask = batch["mask"].to(device)
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
+                output = model(images, grid, grid_valid, view_present=present)
+            predictions = [p.float() for p in output.index_predictions]
+            loss = sequence_loss(predictions, gt, mask, gamma=train_cfg.gamma)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            step += 1
+            with torch.no_grad():
+                mae = ((predictions[-1] - gt).abs() * mask).sum() / mask.sum().clamp_min(1)
+            writer.writerow({
+                "step": step, "epoch": step // steps_per_epoch, "loss": f"{loss.item():.5f}",
+                "mae_last": f"{mae.item():.4f}", "lr": f"{scheduler.get_last_lr()[0]:.3e}",
+                "seconds": f"{time.time() - start:.1f}",
+            })
+            progress.update(1)
+            progress.set_postfix(loss=f"{loss.item():.3f}", mae=f"{mae.item():.2f}")
+            if step % train_cfg.checkpoint_every == 0:
+                log_file.flush()
+                checkpoint(last_path)
+                plot_loss_curve(log_path, out / "loss_curve.png")
+    progress.close()
+    log_file.close()
+    checkpoint(last_path)
+    final = out / "final.pt"
+    save_checkpoint(final, model, {"step": step})  # weights + config only: what gets shipped
+    plot_loss_curve(log_path, out / "loss_curve.png")
+    return final
+
+
+def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="omni_train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", nargs="+", required=True, help="OmniMVS-format dataset folders")
+    p.add_argument("--split", default="train", help="split of each dataset ('all' for every frame)")
+    p.add_argument("--out", default=TrainConfig.out_dir, help="run directory (checkpoints, log, loss curve)")
+    p.add_argument("--preset", default="cpu", help="model preset: cpu | paper")
+    p.add_argument("--fusion", choices=["vct", "mean", "romni"], help="override the preset's fusion")
+    p.add_argument("--topk", help="override top-k (1|2|3|none)")
+    p.add_argument("--no-context-fuser", action="store_true", help="plain mean context instead of the fuser")
+    p.add_argument("--epochs", type=int, default=TrainConfig.epochs)
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
+    p.add_argument("--lr", type=float, default=TrainConfig.max_lr, help="OneCycle max learning rate")
+    p.add_argument("--seed", type=int, default=TrainConfig.seed)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--checkpoint-every", type=int, default=TrainConfig.checkpoint_every)
+    p.add_argument("--no-resume", action="store_true", help="start afresh even if <out>/last.pt exists")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    overrides: dict[str, Any] = {}
+    if args.fusion:
+        overrides["fusion"] = args.fusion
+    if args.topk:
+        overrides["topk"] = None if args.topk == "none" else int(args.topk)
+    if args.no_context_fuser:
+        overrides["context_fuser"] = False
+    model_cfg = model_preset(args.preset, **overrides)
+    train_cfg = TrainConfig(
+        datasets=tuple(args.data), split=None if args.split == "all" else args.split, out_dir=args.out,
+        epochs=args.epochs, max_steps=args.max_steps, batch_size=args.batch_size, max_lr=args.lr, seed=args.seed,
+        device=args.device, checkpoint_every=args.checkpoint_every,
+    )
+    final = train(train_cfg, model_cfg, resume=not args.no_resume)
+    print(f"final checkpoint: {final}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,152 @@
+"""Training, checkpoints, evaluation and the inference API on a tiny model and a tiny dataset."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from freeomnimvs_ros.core.checkpoint import CheckpointError, load_model, read_checkpoint, save_checkpoint
+from freeomnimvs_ros.core.config import ErpConfig, ModelConfig, TrainConfig
+from freeomnimvs_ros.core.data.omnimvs import write_config, write_sample
+from freeomnimvs_ros.core.data.samples import erp_targets, prepare_images
+from freeomnimvs_ros.core.geometry import default_rig_path, erp_lonlat, load_rig
+from freeomnimvs_ros.core.inference import DepthEstimator
+from freeomnimvs_ros.core.model import FreeOmniMVS
+from freeomnimvs_ros.core.train import train
+
+torch.set_num_threads(1)
+
+TINY = ModelConfig(
+    preset="cpu", input_height=48, input_width=50, erp=ErpConfig(8, 32, 45.0), num_invdepth=8,
+    feature_channels=8, encoder_width=8, encoder_dilations=(1,), hidden_channels=8, context_channels=8,
+    iterations=2, corr_levels=1, corr_radius=1,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny_ds")
+    rig = load_rig(default_rig_path()).scaled(48, 50)
+    write_config(root, rig, 1, 4)
+    rng = np.random.default_rng(0)
+    for i in range(1, 5):
+        gt = np.full((320, 640), 1 / 5.0, np.float32)
+        gt[:60] = 0.0  # sky on top
+        write_sample(root, i, [rng.integers(0, 255, (48, 50), dtype=np.uint8) for _ in range(4)], gt)
+    return root
+
+
+def test_erp_targets_follow_latitude_and_masks():
+    theta, phi = erp_lonlat(ErpConfig(320, 640, 90.0))
+    gt = (0.1 + 0.2 * (phi + math.pi / 2)).astype(np.float32)  # inverse depth grows with latitude
+    gt[:10] = 0.0  # a sky cap
+    erp = ErpConfig(16, 64, 45.0)
+    targets = erp_targets(gt, erp, min_depth=0.5)
+    _, phi_dst = erp_lonlat(erp)
+    np.testing.assert_allclose(targets.invdepth, 0.1 + 0.2 * (phi_dst + math.pi / 2), atol=0.2 * math.pi / 319 + 1e-6)
+    assert targets.eval_valid.all() and not targets.sky.any()  # the +-45 deg band misses the sky cap
+    near = erp_targets(np.full((320, 640), 3.0, np.float32), erp, min_depth=0.5)  # nearer than min depth
+    assert not near.train_mask.any()
+
+
+def test_prepare_images_resizes_and_marks_absent():
+    batch, present = prepare_images([np.full((96, 100), 255, np.uint8), None, np.zeros((96, 100, 3), np.uint8)], TINY)
+    assert batch.shape == (3, 1, 48, 50) and batch.dtype == np.float32
+    assert present.tolist() == [True, False, True]
+    assert batch[0].min() == 1.0 and batch[1].max() == 0.0
+
+
+def test_train_resume_checkpoint_log_and_curve(tiny_dataset, tmp_path):
+    cfg = TrainConfig(datasets=(str(tiny_dataset),), split=None, out_dir=str(tmp_path / "run"), epochs=1,
+                      batch_size=2, checkpoint_every=1, device="cpu")
+    final = train(cfg, TINY, show_progress=False)
+    assert read_checkpoint(tmp_path / "run" / "last.pt")["step"] == 2
+    # resuming a longer run continues from step 2 instead of starting again
+    longer = dataclasses.replace(cfg, epochs=2)
+    train(longer, TINY, show_progress=False)
+    rows = list(csv.DictReader((tmp_path / "run" / "log.csv").open()))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4]
+    assert all(math.isfinite(float(r["loss"])) for r in rows)
+    assert (tmp_path / "run" / "loss_curve.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["model"]["num_invdepth"] == 8
+    model, payload = load_model(final)
+    assert model.cfg == TINY and payload["format"] == 1
+
+
+def test_training_reduces_loss_on_a_fixed_batch():
+    """Sanity of the loss/gradient path: a few AdamW steps on one batch lower the sequence loss."""
+    from freeomnimvs_ros.core.geometry import build_sweep_grid
+    from freeomnimvs_ros.core.model import sequence_loss
+
+    torch.manual_seed(0)
+    rig = load_rig(default_rig_path())
+    sweep = build_sweep_grid(rig, TINY.sweep_erp, TINY.sweep_num_invdepth)
+    grid, valid = torch.from_numpy(sweep.grid), torch.from_numpy(sweep.valid)
+    model = FreeOmniMVS(TINY).train()
+    images = torch.rand(1, 4, 1, 48, 50)
+    gt = torch.full((1, 8, 32), 3.0)
+    mask = torch.ones_like(gt, dtype=torch.bool)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    losses = []
+    for _ in range(15):
+        loss = sequence_loss(model(images, grid, valid).index_predictions, gt, mask)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0]
+
+
+def test_checkpoint_safe_load_and_config_mismatch(tmp_path):
+    model = FreeOmniMVS(TINY)
+    path = tmp_path / "ck.pt"
+    save_checkpoint(path, model)
+    torch.load(path, weights_only=True)  # loadable without unpickling code
+    payload = torch.load(path, weights_only=True)
+    payload["model_config"]["not_a_field"] = 1
+    torch.save(payload, tmp_path / "bad_cfg.pt")
+    with pytest.raises(CheckpointError, match="not_a_field"):
+        load_model(tmp_path / "bad_cfg.pt")
+    payload = torch.load(path, weights_only=True)
+    payload["model_config"]["feature_channels"] = 12  # weights no longer fit the config
+    torch.save(payload, tmp_path / "bad_shape.pt")
+    with pytest.raises(CheckpointError, match="do not match"):
+        load_model(tmp_path / "bad_shape.pt")
+    with pytest.raises(CheckpointError, match="not found"):
+        load_model(tmp_path / "missing.pt")
+
+
+def test_estimator_outputs_and_missing_camera(tmp_path):
+    est = DepthEstimator(TINY, checkpoint=None, device="cpu", cache_dir=tmp_path)
+    images = [np.random.default_rng(v).integers(0, 255, (768, 800), dtype=np.uint8) for v in range(4)]
+    res = est.estimate(images)
+    assert res.depth.shape == (8, 32) and res.depth.dtype == np.float32
+    assert np.all((res.depth > 0) | np.isinf(res.depth))
+    assert np.all((res.confidence >= 0) & (res.confidence <= 1))
+    far = res.invdepth <= est.FAR_INVDEPTH
+    assert np.isinf(res.depth[far]).all() and np.isfinite(res.depth[~far]).all()
+    degraded = est.estimate([images[0], None, images[2], images[3]])
+    assert degraded.views_used == [True, False, True, True]
+    with pytest.raises(ValueError, match="at least 2"):
+        est.estimate([images[0], None, None, None])
+    with pytest.raises(ValueError, match="expected 4 images"):
+        est.estimate(images[:3])
+
+
+def test_evaluate_cli_writes_metrics_and_pictures(tiny_dataset, tmp_path):
+    from freeomnimvs_ros.core.evaluate import main
+
+    ck = tmp_path / "ck.pt"
+    save_checkpoint(ck, FreeOmniMVS(TINY))
+    assert main(["--checkpoint", str(ck), "--data", str(tiny_dataset), "--split", "all", "--out", str(tmp_path / "ev"),
+                 "--images", "1", "--device", "cpu"]) == 0
+    results = json.loads((tmp_path / "ev" / "metrics.json").read_text())["results"]
+    metrics = results[tiny_dataset.name]
+    assert metrics["n_frames"] == 4 and metrics["n_valid"] > 0 and 0 <= metrics["bad1"] <= 100
+    assert len(list((tmp_path / "ev" / "images").glob("*.png"))) == 1
