@@ -1,0 +1,42 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>freeomnimvs_ros</name>
+  <version>0.1.0</version>
+  <description>
+    360-degree depth on an equirectangular (ERP) grid from four fisheye
+    cameras with FreeOmniMVS, a reference-free multi-view stereo network,
+    published as a depth image and a point cloud.
+  </description>
+  <maintainer email="maintainer@example.com">FreeOmniMVS ROS maintainers</maintainer>
+  <license>Apache-2.0</license>
+
+  <buildtool_depend>ament_python</buildtool_depend>
+
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-opencv</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <!-- PyTorch: rosdep key python3-torch (Debian/Ubuntu package python3-torch).
+       Not verified against rosdistro here: check with `rosdep resolve python3-torch`;
+       the pinned CPU wheel (pip install torch==2.13.0) is the tested alternative. -->
+  <exec_depend>python3-torch</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-skimage</exec_depend>
+  <!-- Keys not verified against rosdistro: tifffile (Debian package
+       python3-tifffile) and rosbags (PyPI only; no Debian package).
+       `rosdep check` reports them if a key is missing; install them with
+       pip install tifffile==2026.3.3 rosbags==0.11.9. -->
+  <exec_depend>python3-tifffile</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>
