@@ -68,8 +68,8 @@ class ModelConfig:
     encoder_dilations: tuple[int, ...] = (1, 2, 4)  # one residual block per entry
     hidden_channels: int = 32  # GRU hidden state
     context_channels: int = 32
-    iterations: int = 4
-    corr_levels: int = 2
+    iterations: int = 5
+    corr_levels: int = 3  # level l pools 2^l sweep bins; window of 2 r + 1 bins per level
     corr_radius: int = 2
     fusion: FusionKind = "vct"
     topk: int | None = 3  # None: no top-k (plain softmax over all valid pairs)
@@ -278,6 +278,137 @@ class PointCloudConfig:
             raise ConfigError(f"pointcloud.stride must be >= 1, got {self.stride}")
         if not self.max_range > 0:
             raise ConfigError(f"pointcloud.max_range must be > 0, got {self.max_range}")
+
+
+def _param(default: Any, description: str, **kwargs: Any) -> Any:
+    """A :class:`NodeConfig` field: its default plus the ROS parameter description."""
+    if isinstance(default, (list, tuple)):
+        value = tuple(default)
+        return field(default_factory=lambda: value, metadata={"description": description}, **kwargs)
+    return field(default=default, metadata={"description": description}, **kwargs)
+
+
+_RIG_CAMERAS = (1, 2, 3, 4)
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """Every parameter of the ``depth_node`` (``ros/depth_node.py``), flat, with its default.
+
+    The field names are the ROS parameter names; the node declares its
+    parameters from these fields (description in each field's metadata) and
+    builds this dataclass from the values it got, so the validation below is
+    the node's parameter validation. No rclpy here.
+    """
+
+    image_topics: tuple[str, ...] = _param(
+        tuple(f"/omni/cam{i}/image_raw" for i in _RIG_CAMERAS),
+        "sensor_msgs/Image topic of each rig camera, in rig order (one entry per camera)")
+    camera_info_topics: tuple[str, ...] = _param(
+        tuple(f"/omni/cam{i}/camera_info" for i in _RIG_CAMERAS),
+        "sensor_msgs/CameraInfo topic of each rig camera, in rig order (used when use_camera_info)")
+    reliability: str = _param(
+        "best_effort", "QoS reliability of the image/camera_info subscriptions: best_effort|reliable")
+    qos_depth: int = _param(5, "QoS history depth (keep last) of the input subscriptions")
+    frame_id: str = _param("omni_rig", "frame_id of every output (REP 103 rig frame, x forward, y left, z up)")
+    rig_calibration: str = _param(
+        "", "OmniMVS rig YAML (intrinsics + camera->rig poses); empty: the packaged Sunny rig")
+    use_camera_info: bool = _param(
+        True, "an 'equidistant' CameraInfo replaces that camera's intrinsics (extrinsics and max_fov "
+        "stay from rig_calibration); other distortion models are ignored with a warning")
+    checkpoint: str = _param(
+        "default", "network weights: 'default' = the packaged weights (startup fails if absent), a "
+        ".pt path, or 'none' = untrained random network (testing only, the depth is meaningless)")
+    model_preset: str = _param("cpu", "network size preset (cpu|paper); only used with checkpoint 'none'")
+    device: str = _param("auto", "inference device: auto|cpu|cuda|cuda:N")
+    precision: str = _param("fp32", "inference precision: fp32|fp16|bf16 (fp16/bf16 on CUDA only)")
+    iterations: int = _param(0, "recurrent refinement iterations; 0 = the checkpoint's value")
+    topk: int = _param(-1, "VCT top-k pairs per voxel; -1 = the checkpoint's value, 0 = no top-k")
+    torch_threads: int = _param(0, "torch CPU threads (torch.set_num_threads); 0 = torch's default")
+    sweep_cache_dir: str = _param(
+        "", "directory of the on-disk sweep-table cache; empty: $XDG_CACHE_HOME/freeomnimvs_ros/sweep")
+    sync_slop: float = _param(
+        SyncConfig.slop_s, "approximate-time sync: max newest - oldest stamp of a set, seconds")
+    sync_queue_size: int = _param(SyncConfig.queue_size, "approximate-time sync: queued messages per camera")
+    camera_timeout: float = _param(
+        0.5, "a camera silent for longer than this (s, wall clock) is dropped from the view set until it returns")
+    black_level: float = _param(
+        0.01, "an image whose mean is below this fraction of full scale is 'black' (0 disables)")
+    saturated_fraction: float = _param(
+        0.95, "an image is 'saturated' when this fraction of its lit pixels is at >= 98% of full scale "
+        "(1 disables: lit pixels are those above black_level)")
+    frozen_frames: int = _param(
+        10, "this many consecutive bit-identical frames mark a camera frozen (0 disables)")
+    corrupt_frames: int = _param(
+        3, "consecutive black/saturated frames before a camera is dropped, and consecutive good "
+        "frames before it is taken back")
+    min_confidence: float = _param(
+        0.0, "depth pixels with confidence below this are published as NaN (no estimate); 0 = off")
+    publish_confidence: bool = _param(False, "also publish the confidence map (32FC1, [0, 1]) on /omni/confidence")
+    cloud_stride: int = _param(PointCloudConfig.stride, "point cloud uses ERP pixels [::stride, ::stride]")
+    cloud_max_range: float = _param(0.0, "point cloud: points farther than this (m) are invalid; 0 = no limit")
+    cloud_organized: bool = _param(
+        PointCloudConfig.organized, "point cloud: true = ERP-shaped grid with NaN points, false = 1 x N valid points")
+    diagnostics_period: float = _param(1.0, "seconds between /diagnostics messages")
+
+    def __post_init__(self) -> None:
+        for name in ("image_topics", "camera_info_topics"):
+            value = tuple(str(v) for v in getattr(self, name))
+            object.__setattr__(self, name, value)
+            if not value or not all(value):
+                raise ConfigError(f"{name} must be a non-empty list of topic names, got {list(value)}")
+        if len(self.image_topics) != len(self.camera_info_topics):
+            raise ConfigError(
+                f"image_topics ({len(self.image_topics)}) and camera_info_topics "
+                f"({len(self.camera_info_topics)}) must have one entry per rig camera")
+        if self.reliability not in ("best_effort", "reliable"):
+            raise ConfigError(f"reliability must be best_effort|reliable, got {self.reliability!r}")
+        if self.precision not in ("fp32", "fp16", "bf16"):
+            raise ConfigError(f"precision must be fp32|fp16|bf16, got {self.precision!r}")
+        if self.device != "auto" and self.device != "cpu" and not self.device.startswith("cuda"):
+            raise ConfigError(f"device must be auto|cpu|cuda[:N], got {self.device!r}")
+        if not self.checkpoint:
+            raise ConfigError("checkpoint must be 'default', 'none' or a path")
+        checks = {
+            "qos_depth": self.qos_depth >= 1,
+            "iterations": self.iterations >= 0,
+            "topk": self.topk >= -1,
+            "torch_threads": self.torch_threads >= 0,
+            "sync_queue_size": self.sync_queue_size >= 1,
+            "sync_slop": math.isfinite(self.sync_slop) and self.sync_slop >= 0,
+            "camera_timeout": math.isfinite(self.camera_timeout) and self.camera_timeout > 0,
+            "black_level": 0.0 <= self.black_level < 1.0,
+            "saturated_fraction": 0.0 < self.saturated_fraction <= 1.0,
+            "frozen_frames": self.frozen_frames >= 0 and self.frozen_frames != 1,
+            "corrupt_frames": self.corrupt_frames >= 1,
+            "min_confidence": 0.0 <= self.min_confidence <= 1.0,
+            "cloud_stride": self.cloud_stride >= 1,
+            "cloud_max_range": self.cloud_max_range >= 0,
+            "diagnostics_period": self.diagnostics_period > 0,
+        }
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            raise ConfigError("depth_node: out of range: " + ", ".join(f"{n}={getattr(self, n)!r}" for n in bad))
+
+    @property
+    def num_cameras(self) -> int:
+        return len(self.image_topics)
+
+    def sync_config(self) -> SyncConfig:
+        return SyncConfig(slop_s=self.sync_slop, queue_size=self.sync_queue_size)
+
+    def pointcloud_config(self) -> PointCloudConfig:
+        return PointCloudConfig(
+            stride=self.cloud_stride,
+            max_range=self.cloud_max_range if self.cloud_max_range > 0 else math.inf,
+            organized=self.cloud_organized,
+            intensity=False,  # the node packs the confidence as intensity
+        )
+
+    @staticmethod
+    def description(name: str) -> str:
+        """The ROS parameter description of field ``name``."""
+        return {f.name: f.metadata["description"] for f in dataclasses.fields(NodeConfig)}[name]
 
 
 # ---------------------------------------------------------------- helpers

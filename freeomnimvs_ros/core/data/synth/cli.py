@@ -1,0 +1,96 @@
+"""Command line: render a synthetic OmniMVS-format dataset.
+
+python -m freeomnimvs_ros.core.data.synth.cli --scene things --frames 100 --seed 0 \
+    --size 384 400 --out /work/data_synth/synth_things [--occlusion] [--preview] [--resume]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+from ...config import SynthConfig
+from ...geometry import default_rig_path, load_rig
+from .preview import write_preview
+from .render import SynthRenderer
+from .writer import generate
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m freeomnimvs_ros.core.data.synth.cli", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scene", choices=["things", "indoor", "outdoor", "mixed"], default="things")
+    p.add_argument("--frames", type=int, required=True, help="number of frames")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"), default=(384, 400), help="fisheye image size")
+    p.add_argument("--out", required=True, help="dataset folder to write")
+    p.add_argument("--rig", default=None, help="rig config.yaml (default: the packaged Sunny rig)")
+    p.add_argument("--start-index", type=int, default=1, help="index of the first frame")
+    p.add_argument("--split-name", default=None, help="record the frames under this name in splits.yaml")
+    p.add_argument("--resume", action="store_true", help="skip frames already written completely")
+    p.add_argument("--occlusion", action="store_true", help="also write an occluded copy (DESIGN.md section 6)")
+    p.add_argument("--occlusion-out", default=None, help="folder of the occluded copy (default: OUT-occ)")
+    p.add_argument("--occlusion-seed", type=int, default=0)
+    p.add_argument("--preview", action="store_true", help="write OUT/preview.png of the first frame")
+    p.add_argument("--rgb", action="store_true", help="RGB images instead of grayscale")
+    p.add_argument("--supersample", type=int, default=None, help="s x s rays per pixel (default from SynthConfig)")
+    p.add_argument("--gt-size", type=int, nargs=2, metavar=("H", "W"), default=None, help="GT ERP size (h = w/2)")
+    p.add_argument("--no-noise", action="store_true", help="no sensor noise, vignetting or exposure jitter")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> SynthConfig:
+    cfg = SynthConfig(scene=args.scene, image_height=args.size[0], image_width=args.size[1], rgb=args.rgb)
+    if args.supersample is not None:
+        cfg = dataclasses.replace(cfg, supersample=args.supersample)
+    if args.gt_size is not None:
+        cfg = dataclasses.replace(cfg, gt_height=args.gt_size[0], gt_width=args.gt_size[1])
+    if args.no_noise:
+        cfg = dataclasses.replace(cfg, noise_std=0.0, vignetting=0.0, exposure_jitter=0.0)
+    return cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.frames < 1:
+        raise SystemExit("--frames must be >= 1")
+    cfg = config_from_args(args)
+    rig = load_rig(args.rig or default_rig_path())
+    renderer = SynthRenderer(rig, cfg)
+    indices = list(range(args.start_index, args.start_index + args.frames))
+
+    def progress(it):
+        if args.quiet:
+            return it
+        from tqdm import tqdm
+
+        return tqdm(it, total=len(indices), desc=f"synth {cfg.scene}", unit="frame")
+
+    t0 = time.perf_counter()
+    done = generate(renderer, args.out, args.seed, indices, resume=args.resume, split_name=args.split_name,
+                    progress=progress)
+    elapsed = time.perf_counter() - t0
+    if done:
+        print(f"rendered {len(done)} frames in {elapsed:.1f} s ({60 * len(done) / elapsed:.1f} frames/min) -> {args.out}")
+    else:
+        print(f"nothing to render: all {len(indices)} frames exist in {args.out}")
+    if args.occlusion:
+        from ..corruption import corrupt_dataset
+
+        occ = args.occlusion_out or str(Path(args.out).resolve()) + "-occ"
+        corrupt_dataset(args.out, occ, indices=indices, seed=args.occlusion_seed)
+        print(f"occluded copy -> {occ}")
+    if args.preview:
+        frame = renderer.render(args.seed, indices[0])
+        path = write_preview(Path(args.out) / "preview.png", frame.images, frame.invdepth,
+                             max_invdepth=1.0 / renderer.free)
+        print(f"preview -> {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

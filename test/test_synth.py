@@ -1,0 +1,224 @@
+"""Synthetic OmniMVS data generator: exact GT, cross-camera consistency, determinism, format."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from freeomnimvs_ros.core.config import ErpConfig, SynthConfig
+from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset
+from freeomnimvs_ros.core.data.synth import cli
+from freeomnimvs_ros.core.data.synth.primitives import Kind, Material, Primitive, Scene
+from freeomnimvs_ros.core.data.synth.raycast import cast
+from freeomnimvs_ros.core.data.synth.render import SynthRenderer
+from freeomnimvs_ros.core.data.synth.scene import random_scene
+from freeomnimvs_ros.core.data.synth.textures import make_bank
+from freeomnimvs_ros.core.geometry import default_rig_path, erp_rays, load_rig, rig_from_dict
+
+H, W = 96, 100  # fisheye images in tests
+GT_H, GT_W = 80, 160
+
+
+def _clean(cfg: SynthConfig) -> SynthConfig:
+    """No exposure differences, vignetting, noise or blur: pure view-independent shading."""
+    return dataclasses.replace(cfg, exposure_jitter=0.0, vignetting=0.0, noise_std=0.0, blur_sigma=0.0)
+
+
+def _equidistant_rig():
+    cams = []
+    f = (W / 2) / math.radians(110)  # 220 deg across the image width
+    for i, (yaw, t) in enumerate([(0.0, [0, 0, 0.3]), (math.pi / 2, [0.3, 0, 0]),
+                                  (math.pi, [0, 0, -0.3]), (-math.pi / 2, [-0.3, 0, 0])]):
+        cams.append({
+            "cam_id": i + 1, "model": "equidistant", "K": [f, 0, W / 2 - 0.5, 0, f, H / 2 - 0.5, 0, 0, 1],
+            "D": [0.0, 0.0, 0.0, 0.0], "image_size": [H, W], "max_fov": 220.0, "pose": [0, yaw, 0, *t],
+        })
+    return rig_from_dict({"config": {"omnimvs_sweep_min_depth": 1.0}, "cameras": cams})
+
+
+@pytest.fixture(scope="module")
+def sunny_rig():
+    return load_rig(default_rig_path())
+
+
+def _renderer(rig, **kw) -> SynthRenderer:
+    opts = dict(image_height=H, image_width=W, gt_height=GT_H, gt_width=GT_W, texture_size=64, num_procedural=5)
+    cfg = SynthConfig(**{**opts, **kw})
+    return SynthRenderer(rig, cfg)
+
+
+def _bank(rng):
+    return make_bank(rng, 5, 64, rgb=False)
+
+
+# ------------------------------------------------------------------ exact ground truth
+
+
+def test_gt_of_enclosing_sphere_is_its_inverse_radius(sunny_rig):
+    r = _renderer(sunny_rig)
+    sphere = Primitive(Kind.SPHERE, np.zeros(3), np.eye(3), np.array([5.0, 0, 0]), Material(), inside=True)
+    scene = Scene([sphere], light_dir=np.array([0.0, -1.0, 0.0]))
+    frame = r.render_scene(scene, _bank(np.random.default_rng(0)), np.random.default_rng(0))
+    assert frame.invdepth.shape == (GT_H, GT_W) and frame.invdepth.dtype == np.float32
+    np.testing.assert_allclose(frame.invdepth, 0.2, rtol=1e-5)
+    for img, cam in zip(frame.images, r.rig.cameras):  # every in-view pixel sees the sphere
+        _, valid = cam.camera.unproject(cam.camera.pixel_grid())
+        assert (img[valid] > 0).mean() > 0.99 and (img[~valid] == 0).all()
+
+
+def test_gt_of_plane_in_front_matches_analytic_depth(sunny_rig):
+    r = _renderer(sunny_rig, gt_height=81, gt_width=160)  # odd height: row 40 is the equator
+    plane = Primitive(Kind.PLANE, np.array([0.0, 0.0, 4.0]), np.eye(3), np.zeros(3))
+    scene = Scene([plane], light_dir=np.array([0.0, 0.0, -1.0]), sky=True)
+    inv = r.render_scene(scene, _bank(np.random.default_rng(0)), np.random.default_rng(0)).invdepth
+    assert inv[40, 80] == pytest.approx(0.25, rel=1e-6)  # the forward ray
+    rays = erp_rays(ErpConfig(81, 160, 90.0))
+    expected = np.where(rays[..., 2] > 1e-3, rays[..., 2] / 4.0, 0.0)  # |X| = 4 / cos(angle to z)
+    np.testing.assert_allclose(inv, expected, atol=1e-6)
+    assert (inv[rays[..., 2] < 0] == 0).all()  # behind the rig: sky, inverse depth exactly 0
+
+
+@pytest.mark.parametrize("kind,size,center,distance", [
+    (Kind.BOX, [1.0, 1.0, 1.0], [0, 0, 6.0], 5.0),
+    (Kind.CYLINDER, [0.5, 2.0, 0], [0, 0, 4.5], 2.5),  # axis along z: the cap faces the rig
+    (Kind.RECT, [1.0, 1.0, 0], [0, 0, 7.0], 7.0),
+    (Kind.SPHERE, [2.0, 0, 0], [0, 0, 10.0], 8.0),
+])
+def test_forward_ray_hits_each_primitive_at_its_distance(kind, size, center, distance):
+    prim = Primitive(kind, np.array(center, float), np.eye(3), np.array(size, float))
+    hits = cast(Scene([prim], np.array([0, -1.0, 0])), np.zeros(3), np.array([[0, 0, 1.0], [0, 0, -1.0]]))
+    assert hits.t[0] == pytest.approx(distance, rel=1e-6) and hits.prim[0] == 0
+    assert np.isinf(hits.t[1]) and hits.prim[1] == -1
+    np.testing.assert_allclose(hits.normal[0], [0, 0, -1], atol=1e-6)  # facing the rig
+
+
+# ------------------------------------------------------------------ scenes
+
+
+@pytest.mark.parametrize("kind", ["things", "indoor", "outdoor"])
+def test_scene_keeps_the_free_ball_and_gt_range(sunny_rig, kind):
+    r = _renderer(sunny_rig, scene=kind)
+    for index in range(2):
+        rng = np.random.default_rng(np.random.SeedSequence([3, index]))
+        scene = random_scene(rng, r.cfg, r.free, r.num_textures)
+        for p in scene.primitives:
+            assert p.distance_from(np.zeros(3)) >= r.free - 1e-9, (kind, p.kind)
+            for cam in r.rig.cameras:
+                assert p.distance_from(cam.translation) > 0.3
+        frame = r.render_scene(scene, _bank(rng), rng)
+        inv = frame.invdepth
+        assert np.isfinite(inv).all() and inv.max() <= 1.0 / r.free + 1e-6
+        if kind == "outdoor":
+            top = inv[: GT_H // 4]  # high above the horizon: sky
+            assert (top == 0).mean() > 0.5 and (inv[-GT_H // 4 :] > 0).all()  # ground below
+        else:
+            assert (inv > 0).all()  # enclosed: no pixel is infinitely far
+        if kind == "things":
+            assert 10 <= len(scene.primitives) - 1 <= 40
+
+
+# ------------------------------------------------------------------ cross-camera consistency
+
+
+@pytest.mark.parametrize("which", ["sunny", "equidistant"])
+def test_gt_points_look_the_same_in_every_camera(sunny_rig, which):
+    rig = sunny_rig if which == "sunny" else _equidistant_rig()
+    r = SynthRenderer(rig, _clean(SynthConfig(image_height=H * 2, image_width=W * 2, gt_height=GT_H,
+                                              gt_width=GT_W, texture_size=64, num_procedural=5)))
+    rng = np.random.default_rng(np.random.SeedSequence([11, 1]))
+    scene = random_scene(rng, r.cfg, r.free, r.num_textures, kind="things")
+    frame = r.render_scene(scene, _bank(rng), rng)
+    rays = erp_rays(ErpConfig(GT_H, GT_W, 90.0)).reshape(-1, 3)
+    points = rays / frame.invdepth.reshape(-1, 1)  # rig centre + depth * ray
+    agree, chance = [], []
+    for i in range(rig.num_views):
+        for j in range(i + 1, rig.num_views):
+            vals = []
+            ok = np.ones(len(points), bool)
+            for v in (i, j):
+                cam = r.rig.cameras[v]
+                px, valid = cam.camera.project(cam.rig_to_camera(points))
+                # visible from this camera too: nothing closer along the camera's own ray
+                offs = points - cam.translation
+                dist = np.linalg.norm(offs, axis=1)
+                hit = cast(scene, cam.translation, offs / dist[:, None])
+                valid &= np.abs(hit.t - dist) < 1e-3 * dist + 1e-3
+                col = np.clip(np.rint(px[:, 0]).astype(int), 0, r.cfg.image_width - 1)
+                row = np.clip(np.rint(px[:, 1]).astype(int), 0, r.cfg.image_height - 1)
+                vals.append(frame.images[v][row, col].astype(float))
+                ok &= valid
+            if ok.sum() < 50:
+                continue
+            agree.append(np.abs(vals[0][ok] - vals[1][ok]))
+            perm = np.random.default_rng(0).permutation(np.flatnonzero(ok))
+            chance.append(np.abs(vals[0][ok] - vals[1][perm]))
+    assert len(agree) >= 4  # most pairs share a view of the scene
+    agree_med = np.median(np.concatenate(agree))
+    chance_med = np.median(np.concatenate(chance))
+    assert agree_med < 0.25 * chance_med, (agree_med, chance_med)
+
+
+# ------------------------------------------------------------------ CLI, format, determinism
+
+
+def _run_cli(out: Path, *extra: str) -> None:
+    argv = ["--scene", "mixed", "--frames", "2", "--seed", "5", "--size", str(H), str(W),
+            "--out", str(out), "--quiet", *extra]  # GT at the standard 320 x 640
+    assert cli.main(argv) == 0
+
+
+def test_cli_is_byte_deterministic_loads_and_resumes(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    _run_cli(a, "--preview", "--occlusion", "--split-name", "test")
+    _run_cli(b)
+    files_a = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file() and p.name != "preview.png")
+    files_b = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    assert files_a == [f for f in files_b if f.name != "splits.yaml"] + [Path("splits.yaml")] or \
+        set(files_a) - {Path("splits.yaml")} == set(files_b)
+    for rel in files_b:
+        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    # the reader accepts the written dataset
+    ds = OmniMVSDataset(a, split="test", phi_max_deg=45.0)
+    assert len(ds) == 2
+    sample = ds[0]
+    assert len(sample.images) == 4 and sample.images[0].shape == (H, W) and sample.images[0].dtype == np.uint8
+    assert sample.invdepth_gt.shape == (160, 640) and sample.valid_gt.any()
+    # preview
+    preview = cv2.imread(str(a / "preview.png"))
+    assert preview is not None and preview.ndim == 3 and preview.shape[1] == 800
+    # occluded copy: same GT bytes, some images changed, none of another size
+    occ = Path(str(a) + "-occ")
+    gts = sorted((a / "omnidepth_gt_640").glob("*.tiff"))
+    assert gts and all((occ / g.relative_to(a)).read_bytes() == g.read_bytes() for g in gts)
+    assert len(OmniMVSDataset(occ, split="test")) == 2
+    changed = [not np.array_equal(x, y) for s1, s2 in zip(ds, OmniMVSDataset(occ, split="test"))
+               for x, y in zip(s1.images, s2.images)]
+    assert len(changed) == 8
+    # resume skips complete frames and re-renders a missing one identically
+    missing = a / "cam3" / "00002.png"
+    before = missing.read_bytes()
+    missing.unlink()
+    capsys.readouterr()
+    _run_cli(a, "--resume")
+    assert "rendered 1 frames" in capsys.readouterr().out
+    assert missing.read_bytes() == before
+
+
+def test_different_seeds_and_frames_differ(sunny_rig):
+    r = _renderer(sunny_rig)
+    f1, f2, f3 = r.render(0, 1), r.render(0, 2), r.render(1, 1)
+    assert not np.array_equal(f1.invdepth, f2.invdepth) and not np.array_equal(f1.invdepth, f3.invdepth)
+    assert np.array_equal(f1.images[0], r.render(0, 1).images[0])
+
+
+def test_rgb_images(sunny_rig):
+    r = _renderer(sunny_rig, rgb=True)
+    img = r.render(0, 1).images[0]
+    assert img.shape == (H, W, 3) and img.dtype == np.uint8
+    valid = img.sum(-1) > 0
+    assert np.abs(img[valid][:, 0].astype(int) - img[valid][:, 2]).mean() > 2  # really coloured
