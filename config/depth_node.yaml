@@ -1,0 +1,40 @@
+# depth_node parameters with their defaults (freeomnimvs_ros.core.config.NodeConfig).
+# ros2 run freeomnimvs_ros depth_node --ros-args --params-file config/depth_node.yaml
+# Reference: docs/ros_interface.md. Read-only (set by the model, not settable here):
+# erp_height, erp_width, erp_phi_max_deg.
+/**:
+  ros__parameters:
+    # inputs, one entry per rig camera in rig order
+    image_topics: ["/omni/cam1/image_raw", "/omni/cam2/image_raw", "/omni/cam3/image_raw", "/omni/cam4/image_raw"]
+    camera_info_topics: ["/omni/cam1/camera_info", "/omni/cam2/camera_info", "/omni/cam3/camera_info", "/omni/cam4/camera_info"]
+    reliability: "best_effort"     # best_effort | reliable
+    qos_depth: 5
+    frame_id: "omni_rig"
+    # calibration
+    rig_calibration: ""            # "" = packaged Sunny rig (config/sunny_rig.yaml)
+    use_camera_info: true          # equidistant CameraInfo replaces the YAML intrinsics
+    # network
+    checkpoint: "default"          # default | /path/to/weights.pt | none (untrained, testing only)
+    model_preset: "cpu"            # only with checkpoint none
+    device: "auto"                 # auto | cpu | cuda | cuda:N
+    precision: "fp32"              # fp32 | fp16 | bf16 (CUDA)
+    iterations: 0                  # 0 = checkpoint's value
+    topk: -1                       # -1 = checkpoint's value, 0 = no top-k
+    torch_threads: 0               # 0 = torch default
+    sweep_cache_dir: ""            # "" = $XDG_CACHE_HOME/freeomnimvs_ros/sweep
+    # synchronisation
+    sync_slop: 0.01                # seconds
+    sync_queue_size: 10
+    # camera health / degraded mode
+    camera_timeout: 0.5            # seconds without a message -> camera dropped
+    black_level: 0.01              # mean < 1% of full scale -> black frame (0 = off)
+    saturated_fraction: 0.95       # share of lit pixels at >= 98% full scale -> saturated
+    frozen_frames: 10              # identical consecutive frames -> frozen (0 = off)
+    corrupt_frames: 3              # bad frames to drop / good frames to take back
+    # outputs
+    min_confidence: 0.0            # depth below this confidence -> NaN (0 = off)
+    publish_confidence: false
+    cloud_stride: 1
+    cloud_max_range: 0.0           # metres, 0 = no limit
+    cloud_organized: true
+    diagnostics_period: 1.0        # seconds

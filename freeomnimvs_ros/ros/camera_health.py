@@ -1,0 +1,172 @@
+"""Per-camera liveness and image sanity for the depth node (pure Python + numpy, no rclpy).
+
+A camera is **usable** when it is *alive* (a message arrived within
+``timeout_s``, wall clock) and not *corrupt*. Each frame gets a verdict:
+
+* ``black``: the mean intensity is below ``black_level`` x full scale
+  (lens cap, dead sensor, exposure stuck at 0);
+* ``saturated``: at least ``saturated_fraction`` of the *lit* pixels (those
+  above the black level; the black corners outside a fisheye's image circle
+  do not count) are at >= 98 % of full scale;
+* ``frozen``: the frame is bit-identical to the previous ``frozen_frames - 1``
+  frames (a driver repeating its last buffer; real sensors always have noise);
+* ``ok`` otherwise.
+
+``corrupt_frames`` consecutive black/saturated frames, or one ``frozen``
+verdict, mark the camera corrupt; ``corrupt_frames`` consecutive ``ok``
+frames take it back. Full scale is 255 for uint8, 65535 for uint16 and 1.0
+for float images. The statistics use every 4th pixel of every 4th row
+(cheap, and plenty for a whole-image verdict); the frozen check uses a CRC32
+of all the bytes.
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["CameraHealth", "FrameVerdict", "HealthThresholds", "classify_image", "full_scale"]
+
+_SATURATION_LEVEL = 0.98
+_SUBSAMPLE = 4
+
+
+class FrameVerdict(str, enum.Enum):
+    OK = "ok"
+    BLACK = "black"
+    SATURATED = "saturated"
+    FROZEN = "frozen"
+
+
+@dataclass(frozen=True)
+class HealthThresholds:
+    black_level: float = 0.01  # fraction of full scale; 0 disables
+    saturated_fraction: float = 0.95  # of the lit pixels; 1.0 still detects fully saturated images
+    frozen_frames: int = 10  # 0 disables
+    corrupt_frames: int = 3
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.black_level < 1.0:
+            raise ValueError(f"black_level must be in [0, 1), got {self.black_level}")
+        if not 0.0 < self.saturated_fraction <= 1.0:
+            raise ValueError(f"saturated_fraction must be in (0, 1], got {self.saturated_fraction}")
+        if self.frozen_frames < 0 or self.frozen_frames == 1:
+            raise ValueError(f"frozen_frames must be 0 (off) or >= 2, got {self.frozen_frames}")
+        if self.corrupt_frames < 1:
+            raise ValueError(f"corrupt_frames must be >= 1, got {self.corrupt_frames}")
+
+
+def full_scale(dtype: np.dtype) -> float:
+    dtype = np.dtype(dtype)
+    if np.issubdtype(dtype, np.integer):
+        return float(np.iinfo(dtype).max)
+    return 1.0
+
+
+def classify_image(image: np.ndarray, thresholds: HealthThresholds) -> FrameVerdict:
+    """Black / saturated / ok verdict of one image ``(H, W)`` or ``(H, W, C)`` (no history)."""
+    a = np.asarray(image)
+    if a.ndim not in (2, 3) or a.size == 0:
+        raise ValueError(f"image must be (H, W) or (H, W, C), got shape {a.shape}")
+    sample = a[::_SUBSAMPLE, ::_SUBSAMPLE]
+    if sample.ndim == 3:
+        sample = sample.max(axis=2)  # a pixel is lit / saturated by its brightest channel
+    scale = full_scale(a.dtype)
+    values = sample.astype(np.float32, copy=False)
+    if np.issubdtype(a.dtype, np.floating):
+        values = np.nan_to_num(values, nan=0.0)
+    if thresholds.black_level > 0 and float(values.mean()) < thresholds.black_level * scale:
+        return FrameVerdict.BLACK
+    lit = values > max(thresholds.black_level, 1e-6) * scale
+    n_lit = int(np.count_nonzero(lit))
+    if n_lit:
+        n_sat = int(np.count_nonzero(values >= _SATURATION_LEVEL * scale))
+        if n_sat >= thresholds.saturated_fraction * n_lit:
+            return FrameVerdict.SATURATED
+    return FrameVerdict.OK
+
+
+class CameraHealth:
+    """Liveness, input rate and corruption state of one camera."""
+
+    def __init__(self, thresholds: HealthThresholds, timeout_s: float, now: float) -> None:
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        self.thresholds = thresholds
+        self.timeout_s = float(timeout_s)
+        self.last_arrival = now  # startup counts as an arrival: a camera never seen dies after timeout_s
+        self.alive = True
+        self.corrupt = False
+        self.reason = ""  # why the camera is not usable ("" when usable)
+        self.frames = 0
+        self.dropped_bad = 0  # messages rejected before the health check (conversion, stamp, size)
+        self.corrupt_verdicts = collections.Counter()
+        self._arrivals: collections.deque[float] = collections.deque(maxlen=64)
+        self._bad_run = 0
+        self._good_run = 0
+        self._last_crc: int | None = None
+        self._same_run = 0
+
+    @property
+    def usable(self) -> bool:
+        return self.alive and not self.corrupt
+
+    def on_message(self, now: float) -> bool:
+        """A message (good or bad) arrived: the camera is alive. Returns True if that changed."""
+        self.last_arrival = now
+        self._arrivals.append(now)
+        changed = not self.alive
+        self.alive = True
+        if changed:
+            self.reason = self._corrupt_reason if self.corrupt else ""
+        return changed
+
+    def on_frame(self, image: np.ndarray, data: object | None = None) -> FrameVerdict:
+        """Judge a converted frame (``data``: its raw bytes buffer for the frozen check)."""
+        self.frames += 1
+        verdict = classify_image(image, self.thresholds)
+        th = self.thresholds
+        if th.frozen_frames:
+            buf = data if data is not None else np.ascontiguousarray(image).view(np.uint8).reshape(-1)
+            crc = zlib.crc32(memoryview(buf).cast("B"))
+            self._same_run = self._same_run + 1 if crc == self._last_crc else 1
+            self._last_crc = crc
+            if self._same_run >= th.frozen_frames and verdict is FrameVerdict.OK:
+                verdict = FrameVerdict.FROZEN
+        if verdict is FrameVerdict.OK:
+            self._good_run += 1
+            self._bad_run = 0
+            if self.corrupt and self._good_run >= th.corrupt_frames:
+                self.corrupt = False
+                self.reason = "" if self.alive else self.reason
+        else:
+            self.corrupt_verdicts[verdict.value] += 1
+            self._bad_run += 1
+            self._good_run = 0
+            if verdict is FrameVerdict.FROZEN or self._bad_run >= th.corrupt_frames:
+                self.corrupt = True
+                self._corrupt_reason = f"corrupt images ({verdict.value})"
+                self.reason = self._corrupt_reason
+        return verdict
+
+    def check_timeout(self, now: float) -> bool:
+        """Mark the camera dead if silent for longer than the timeout. Returns True if that changed."""
+        if self.alive and now - self.last_arrival > self.timeout_s:
+            self.alive = False
+            self.reason = f"no message for {now - self.last_arrival:.2f} s (timeout {self.timeout_s:g} s)"
+            return True
+        return False
+
+    def rate_hz(self, now: float, window_s: float = 2.0) -> float:
+        """Input message rate over the last ``window_s`` seconds."""
+        recent = [t for t in self._arrivals if now - t <= window_s]
+        if len(recent) < 2:
+            return 0.0
+        span = max(now - recent[0], recent[-1] - recent[0])
+        return (len(recent) - 1) / span if span > 0 else 0.0
+
+    _corrupt_reason = ""

@@ -1,0 +1,114 @@
+"""``sensor_msgs/CameraInfo`` -> camera model, and image-size checks against the calibration.
+
+Pure Python: the functions take any object with the CameraInfo attributes
+(``distortion_model``, ``k``, ``d``, ``height``, ``width``), so they are
+testable without rclpy.
+
+* Only ``distortion_model: equidistant`` (Kannala-Brandt, DESIGN.md section 2)
+  is turned into a camera (:class:`EquidistantCamera`); ``max_fov`` comes from
+  the rig calibration's camera (a CameraInfo has no field of view). Other
+  models raise :class:`UnsupportedModel` (the node ignores them with a
+  throttled warning and keeps the rig YAML's intrinsics).
+* A CameraInfo whose size differs from the images of its camera is scaled
+  to the image size when the aspect ratios agree (within 1 %), and rejected
+  with :class:`CameraInfoError` otherwise.
+* :func:`check_image_size` is the same rule for an image against the
+  calibration it will be swept with (the sweep table is in normalised image
+  coordinates, so a uniformly scaled image is fine).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+from freeomnimvs_ros.core.geometry.camera import CameraModel, EquidistantCamera
+
+__all__ = [
+    "ASPECT_TOLERANCE",
+    "CameraInfoError",
+    "UnsupportedModel",
+    "camera_from_info",
+    "check_image_size",
+    "info_key",
+]
+
+ASPECT_TOLERANCE = 0.01  # relative difference of width / height
+
+
+class CameraInfoError(ValueError):
+    """A CameraInfo (or an image size) cannot be used with the rig calibration."""
+
+
+class UnsupportedModel(CameraInfoError):
+    """The CameraInfo's distortion model is not ``equidistant``."""
+
+    def __init__(self, model: str) -> None:
+        super().__init__(f"distortion_model {model!r} is not supported (only 'equidistant')")
+        self.model = model
+
+
+def info_key(info: Any) -> tuple:
+    """Everything of a CameraInfo that matters for the camera model (to detect changes cheaply)."""
+    return (
+        str(info.distortion_model),
+        tuple(float(v) for v in info.k),
+        tuple(float(v) for v in info.d),
+        int(info.height),
+        int(info.width),
+    )
+
+
+def _aspect_matches(h1: int, w1: int, h2: int, w2: int) -> bool:
+    return abs((w1 / h1) / (w2 / h2) - 1.0) <= ASPECT_TOLERANCE
+
+
+def check_image_size(height: int, width: int, calib_height: int, calib_width: int, what: str = "image") -> None:
+    """Raise :class:`CameraInfoError` unless ``height x width`` is a uniform scaling of the calibration size."""
+    if height <= 0 or width <= 0:
+        raise CameraInfoError(f"{what} has zero size {width}x{height}")
+    if (height, width) != (calib_height, calib_width) and not _aspect_matches(
+        height, width, calib_height, calib_width
+    ):
+        raise CameraInfoError(
+            f"{what} size {width}x{height} (w x h) does not fit the calibration size "
+            f"{calib_width}x{calib_height}: aspect ratio {width / height:.3f} vs "
+            f"{calib_width / calib_height:.3f}"
+        )
+
+
+def camera_from_info(
+    info: Any, rig_camera: CameraModel, image_hw: Sequence[int] | None = None
+) -> EquidistantCamera:
+    """Camera model of an ``equidistant`` CameraInfo, at the image size ``image_hw`` when given.
+
+    ``rig_camera`` (the rig YAML's model of the same camera) provides
+    ``max_fov``. Raises :class:`UnsupportedModel` or :class:`CameraInfoError`.
+    """
+    model = str(info.distortion_model)
+    if model != "equidistant":
+        raise UnsupportedModel(model)
+    height, width = int(info.height), int(info.width)
+    if height <= 0 or width <= 0:
+        raise CameraInfoError(f"CameraInfo has zero size {width}x{height} (uncalibrated?)")
+    k = [float(v) for v in info.k]
+    d = [float(v) for v in info.d]
+    if len(k) != 9 or not all(math.isfinite(v) for v in k):
+        raise CameraInfoError(f"CameraInfo k must be 9 finite numbers, got {k}")
+    if len(d) != 4 or not all(math.isfinite(v) for v in d):
+        raise CameraInfoError(f"equidistant CameraInfo d must be 4 finite numbers (k1..k4), got {d}")
+    try:
+        camera = EquidistantCamera.from_camera_info(k, d, height, width, rig_camera.max_fov_deg)
+    except ValueError as exc:
+        raise CameraInfoError(f"CameraInfo is not a valid equidistant camera: {exc}") from None
+    if image_hw is not None:
+        ih, iw = (int(v) for v in image_hw)
+        if (ih, iw) != (height, width):
+            if ih <= 0 or iw <= 0 or not _aspect_matches(ih, iw, height, width):
+                raise CameraInfoError(
+                    f"CameraInfo size {width}x{height} (w x h) does not match the images "
+                    f"({iw}x{ih}) and is not a uniform scaling of them (aspect ratio "
+                    f"{width / height:.3f} vs {iw / max(ih, 1):.3f}): rejected"
+                )
+            camera = camera.scaled(ih, iw)
+    return camera

@@ -1,0 +1,618 @@
+"""``depth_node``: four fisheye image streams in, 360-degree ERP depth + point cloud out.
+
+Run: ``ros2 run freeomnimvs_ros depth_node [--ros-args --params-file config/depth_node.yaml]``.
+The interface (topics, parameters, QoS, REP 118/103 semantics, degraded mode)
+is documented in ``docs/ros_interface.md``; every parameter and its default
+is a field of :class:`freeomnimvs_ros.core.config.NodeConfig`.
+
+Threading. Executor callbacks only convert (zero-copy views of the message
+buffers), check and synchronise; they never run the network. A complete
+set goes to a :class:`LatestWorker` (one pending slot: the newest set wins,
+replaced sets are counted as stale), whose thread applies calibration
+changes (sweep table rebuilt there, cached on disk), runs the estimator,
+packs the outputs and publishes them itself (rclpy publishers may be used
+from any thread). Memory is bounded: per-camera sync queues of
+``sync_queue_size``, one set in progress and one pending.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import re
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+import rclpy
+import rclpy.utilities
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from std_msgs.msg import Header
+
+from freeomnimvs_ros.core.config import ConfigError, NodeConfig, model_preset
+from freeomnimvs_ros.core.geometry.rig import RigCalibration, default_rig_path, load_rig
+from freeomnimvs_ros.ros.camera_health import CameraHealth, FrameVerdict, HealthThresholds
+from freeomnimvs_ros.ros.camera_info import (
+    CameraInfoError,
+    UnsupportedModel,
+    camera_from_info,
+    check_image_size,
+    info_key,
+)
+from freeomnimvs_ros.ros.depth_io import depth_to_image
+from freeomnimvs_ros.ros.image_conversion import ImageConversionError, image_to_array
+from freeomnimvs_ros.ros.inference_worker import LatestWorker
+from freeomnimvs_ros.ros.pointcloud import erp_depth_to_pointcloud2
+from freeomnimvs_ros.ros.sync import ApproximateTimeSync, MatchedSet, SyncError, stamp_to_ns
+
+__all__ = ["DEPTH_TOPIC", "DepthNode", "POINTS_TOPIC", "CONFIDENCE_TOPIC", "StartupError", "main"]
+
+DEPTH_TOPIC = "/omni/depth"
+POINTS_TOPIC = "/omni/points"
+CONFIDENCE_TOPIC = "/omni/confidence"
+DIAGNOSTICS_TOPIC = "/diagnostics"
+READ_ONLY_PARAMETERS = {
+    "erp_height": "ERP output height in pixels (read-only: set by the model)",
+    "erp_width": "ERP output width in pixels, 360 degrees of longitude (read-only: set by the model)",
+    "erp_phi_max_deg": "ERP latitude range is +-erp_phi_max_deg degrees (read-only: set by the model)",
+}
+CHECKPOINT_NONE = "none"
+_ERROR_THROTTLE_S = 5.0
+_WARN_THROTTLE_S = 10.0
+_REJOIN_GRACE_S = 0.1  # s: see DepthNode._camera_state_changed
+
+
+class StartupError(RuntimeError):
+    """The node cannot start (bad parameters, calibration or checkpoint); the message says why."""
+
+
+@dataclass
+class _Frame:
+    """One accepted camera image waiting in the synchroniser."""
+
+    image: np.ndarray  # zero-copy view of the message buffer
+    stamp_ns: int
+    arrival: float  # time.monotonic() when the callback started
+    callback_s: float = 0.0  # time the callback spent on it (conversion, checks, sync)
+
+
+@dataclass
+class _Job:
+    frames: tuple[_Frame | None, ...]
+    stamp_ns: int  # newest stamp of the set: the stamp of the outputs
+    submitted: float  # time.monotonic()
+
+
+class _Throttle:
+    """Allow one message per key per period (rclpy throttles per call site, not per topic)."""
+
+    def __init__(self) -> None:
+        self._last: dict[Any, float] = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, key: Any, period_s: float) -> bool:
+        now = time.monotonic()
+        with self._lock:
+            last = self._last.get(key)
+            if last is not None and now - last < period_s:
+                return False
+            self._last[key] = now
+            if len(self._last) > 1024:  # bounded, whatever the variety of errors
+                self._last.clear()
+            return True
+
+
+def _problem_key(text: str) -> str:
+    return re.sub(r"[-+]?\d[\d.e+-]*", "#", text)[:120]
+
+
+def _time_msg(ns: int) -> Time:
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def _kv(key: str, value: Any) -> KeyValue:
+    if isinstance(value, float):
+        value = f"{value:.4g}"
+    return KeyValue(key=key, value=str(value))
+
+
+class DepthNode(Node):
+    """FreeOmniMVS depth node (see the module docstring and ``docs/ros_interface.md``)."""
+
+    def __init__(self, node_name: str = "depth_node", **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        try:
+            self._setup()
+        except Exception as exc:
+            self._teardown()
+            super().destroy_node()
+            if isinstance(exc, StartupError):
+                raise
+            raise StartupError(f"{type(exc).__name__}: {exc}") from exc
+
+    # ------------------------------------------------------------ startup
+
+    def _setup(self) -> None:
+        self.worker: LatestWorker[_Job] | None = None
+        self.cfg = cfg = self._declare_parameters()
+        if cfg.torch_threads:
+            import torch
+
+            torch.set_num_threads(cfg.torch_threads)
+        self.base_rig = self._load_rig(cfg)
+        self.estimator = self._load_estimator(cfg, self.base_rig)
+        erp = self.estimator.erp
+        values = {"erp_height": erp.height, "erp_width": erp.width, "erp_phi_max_deg": float(erp.phi_max_deg)}
+        for name, value in values.items():
+            self.declare_parameter(
+                name, value, ParameterDescriptor(description=READ_ONLY_PARAMETERS[name], read_only=True),
+                ignore_override=True,
+            )
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        n = cfg.num_cameras
+        now = time.monotonic()
+        self._lock = threading.RLock()
+        self._throttle = _Throttle()
+        thresholds = HealthThresholds(cfg.black_level, cfg.saturated_fraction, cfg.frozen_frames, cfg.corrupt_frames)
+        self.health = [CameraHealth(thresholds, cfg.camera_timeout, now) for _ in range(n)]
+        self.sync: ApproximateTimeSync[_Frame] = ApproximateTimeSync(n, cfg.sync_slop, cfg.sync_queue_size)
+        self._calib_hw = [(c.camera.height, c.camera.width) for c in self.base_rig.cameras]
+        self._last_image_hw: list[tuple[int, int] | None] = [None] * n
+        self._info_keys: list[tuple | None] = [None] * n
+        self._pending_info: dict[int, CameraInfo] = {}
+        self._info_cameras: dict[int, Any] = {}  # camera index -> model from CameraInfo (applied)
+        self.dropped_bad_input = 0
+        self.dropped_too_few_cameras = 0
+        self.published = 0
+        self.last_views_used: list[bool] = []
+        self.last_output_stamp_ns: int | None = None
+        self.timings: collections.deque[dict[str, float]] = collections.deque(maxlen=200)
+        self.calibration_rebuilds = 0
+        self._last_return = 0.0
+
+        self._pc = cfg.pointcloud_config()
+        input_qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=cfg.qos_depth,
+            reliability=ReliabilityPolicy.BEST_EFFORT if cfg.reliability == "best_effort" else ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE,
+        )
+        output_qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE,
+        )
+        self.depth_pub = self.create_publisher(Image, DEPTH_TOPIC, output_qos)
+        self.points_pub = self.create_publisher(PointCloud2, POINTS_TOPIC, output_qos)
+        self.confidence_pub = (
+            self.create_publisher(Image, CONFIDENCE_TOPIC, output_qos) if cfg.publish_confidence else None
+        )
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        self.worker = LatestWorker(self._process, prepare=self._apply_calibration, on_error=self._on_worker_error)
+        self._image_subs = [
+            self.create_subscription(Image, topic, lambda msg, i=i: self._on_image(i, msg), input_qos)
+            for i, topic in enumerate(cfg.image_topics)
+        ]
+        self._info_subs = (
+            [
+                self.create_subscription(CameraInfo, topic, lambda msg, i=i: self._on_camera_info(i, msg), input_qos)
+                for i, topic in enumerate(cfg.camera_info_topics)
+            ]
+            if cfg.use_camera_info
+            else []
+        )
+        self._liveness_timer = self.create_timer(min(0.1, cfg.camera_timeout / 4), self._check_liveness)
+        self._diagnostics_timer = self.create_timer(cfg.diagnostics_period, self._publish_diagnostics)
+        self.get_logger().info(
+            f"ready: {n} cameras {list(cfg.image_topics)}, model {self.estimator.model_cfg.preset} on "
+            f"{self.estimator.device}, checkpoint {self.estimator.checkpoint or 'none (UNTRAINED, testing only)'}, "
+            f"ERP {erp.height}x{erp.width} +-{erp.phi_max_deg:g} deg -> {DEPTH_TOPIC}, {POINTS_TOPIC}"
+        )
+
+    def _declare_parameters(self) -> NodeConfig:
+        defaults = NodeConfig()
+        values: dict[str, Any] = {}
+        for f in dataclasses.fields(NodeConfig):
+            default = getattr(defaults, f.name)
+            if isinstance(default, tuple):
+                default = list(default)
+            param = self.declare_parameter(f.name, default, ParameterDescriptor(description=f.metadata["description"]))
+            value = param.value
+            values[f.name] = tuple(value) if isinstance(value, (list, tuple)) else value
+        try:
+            return NodeConfig(**values)
+        except ConfigError as exc:
+            raise StartupError(f"invalid parameter: {exc}") from None
+
+    def _load_rig(self, cfg: NodeConfig) -> RigCalibration:
+        path = cfg.rig_calibration or default_rig_path()
+        rig = load_rig(path)
+        if rig.num_views != cfg.num_cameras:
+            raise StartupError(
+                f"rig calibration {path} has {rig.num_views} cameras but image_topics has "
+                f"{cfg.num_cameras} entries (one topic per rig camera, in rig order)"
+            )
+        return rig
+
+    def _load_estimator(self, cfg: NodeConfig, rig: RigCalibration):
+        from freeomnimvs_ros.core.checkpoint import CheckpointError
+        from freeomnimvs_ros.core.inference import DepthEstimator
+
+        if cfg.checkpoint == CHECKPOINT_NONE:
+            checkpoint, model_cfg = None, model_preset(cfg.model_preset)
+            self.get_logger().warn(
+                "checkpoint 'none': running an UNTRAINED network (testing only; the depth is meaningless)"
+            )
+        else:
+            checkpoint, model_cfg = cfg.checkpoint, None
+        try:
+            est = DepthEstimator(
+                model_cfg, rig, checkpoint=checkpoint, device=cfg.device, precision=cfg.precision,
+                cache_dir=cfg.sweep_cache_dir or None,
+            )
+        except CheckpointError as exc:
+            hint = (
+                " (the packaged weights freeomnimvs_ros/weights/freeomnimvs_cpu.pt are not installed; "
+                "pass checkpoint:=<file.pt>, or checkpoint:=none for an untrained test network)"
+                if cfg.checkpoint == "default" else ""
+            )
+            raise StartupError(f"cannot load checkpoint {cfg.checkpoint!r}: {exc}{hint}") from None
+        est.configure(
+            iterations=cfg.iterations or None,
+            topk="keep" if cfg.topk < 0 else (None if cfg.topk == 0 else cfg.topk),
+        )
+        return est
+
+    def _on_set_parameters(self, params: Sequence[Any]) -> SetParametersResult:
+        names = ", ".join(p.name for p in params)
+        return SetParametersResult(
+            successful=False, reason=f"depth_node parameters are read at startup ({names}); restart the node"
+        )
+
+    # --------------------------------------------------------- callbacks
+
+    def _on_image(self, i: int, msg: Image) -> None:
+        arrival = time.monotonic()
+        t0 = time.perf_counter()
+        topic = self.cfg.image_topics[i]
+        with self._lock:
+            health = self.health[i]
+            if health.on_message(arrival):
+                self._camera_state_changed(i)
+            try:
+                stage = "stamp"
+                stamp_ns = stamp_to_ns(msg.header.stamp)
+                if stamp_ns == 0:
+                    raise SyncError("stamp is 0 (unset)")
+                stage = "image"
+                image = image_to_array(msg, topic=topic)
+                stage = "size"
+                check_image_size(image.shape[0], image.shape[1], *self._calib_hw[i])
+            except (ImageConversionError, CameraInfoError, SyncError, ValueError, TypeError) as exc:
+                health.dropped_bad += 1
+                self.dropped_bad_input += 1
+                text = str(exc)
+                if self._throttle((topic, stage, _problem_key(text)), _ERROR_THROTTLE_S):
+                    self.get_logger().error(f"{topic}: bad {stage}, message dropped: {text}")
+                return
+            was_usable = health.usable
+            verdict = health.on_frame(image, msg.data)
+            if health.usable != was_usable:
+                self._camera_state_changed(i)
+            if verdict is not FrameVerdict.OK and self._throttle((topic, verdict.value), _WARN_THROTTLE_S):
+                self.get_logger().warn(f"{topic}: {verdict.value} image (camera {i + 1})")
+            if not health.usable:
+                return
+            self._last_image_hw[i] = (int(image.shape[0]), int(image.shape[1]))
+            frame = _Frame(image, stamp_ns, arrival)
+            matched = self.sync.add(i, stamp_ns, frame)
+            frame.callback_s = time.perf_counter() - t0
+            if matched is not None:
+                self._submit(matched)
+
+    def _on_camera_info(self, i: int, msg: CameraInfo) -> None:
+        topic = self.cfg.camera_info_topics[i]
+        model = str(msg.distortion_model)
+        if model != "equidistant":
+            if self._throttle((topic, "model", model), _WARN_THROTTLE_S):
+                self.get_logger().warn(
+                    f"{topic}: distortion_model {model!r} is not supported (only 'equidistant'); "
+                    f"camera {i + 1} keeps the rig calibration's intrinsics"
+                )
+            return
+        try:
+            key = info_key(msg)
+        except (TypeError, ValueError) as exc:
+            if self._throttle((topic, "info"), _ERROR_THROTTLE_S):
+                self.get_logger().error(f"{topic}: unusable CameraInfo: {exc}")
+            return
+        with self._lock:
+            if key == self._info_keys[i]:
+                return  # the usual case: the same CameraInfo at the camera rate
+            self._info_keys[i] = key
+            self._pending_info[i] = msg
+        if self.worker is not None:
+            self.worker.poke()  # the rig is rebuilt on the worker thread
+
+    def _check_liveness(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            for i, health in enumerate(self.health):
+                if health.check_timeout(now):
+                    self._camera_state_changed(i)
+            if now - self._last_return > _REJOIN_GRACE_S:
+                self._set_active([h.usable for h in self.health])
+
+    # ---------------------------------------------------- view-set state
+
+    def _camera_state_changed(self, i: int) -> None:
+        """Camera ``i`` became (un)usable: update the synchroniser's active streams. Lock held.
+
+        A returning camera joins at once. A corrupt one leaves at once. Silent
+        cameras leave in :meth:`_check_liveness`, and not within
+        ``_REJOIN_GRACE_S`` of a return: when every camera was silent and the
+        streams come back, the rest of the first set is only milliseconds
+        behind, and it must not be cut down to the cameras heard first.
+        """
+        health = self.health[i]
+        topic = self.cfg.image_topics[i]
+        if health.usable:
+            self.get_logger().info(f"camera {i + 1} ({topic}) is back in the view set")
+            self._last_return = time.monotonic()
+            self._set_active([a or j == i for j, a in enumerate(self.sync.active_streams)])
+        else:
+            self.get_logger().warn(f"camera {i + 1} ({topic}) dropped from the view set: {health.reason}")
+            if health.alive:  # corrupt images
+                self._set_active([h.usable for h in self.health])
+
+    def _set_active(self, mask: list[bool]) -> None:
+        if sum(mask) < 2:
+            mask = [True] * len(mask)  # no depth possible: queue every stream, wait for complete sets
+        if tuple(mask) != self.sync.active_streams:
+            self.sync.set_active_streams(mask)
+            matched = self.sync.poll()
+            if matched is not None:
+                self._submit(matched)
+
+    def _submit(self, matched: MatchedSet[_Frame]) -> None:
+        frames = tuple(matched.items)
+        present = [f is not None for f in frames]
+        if sum(present) < 2:
+            self.dropped_too_few_cameras += 1
+            if self._throttle("too_few", _WARN_THROTTLE_S):
+                self.get_logger().warn(f"only {sum(present)} usable camera(s): no depth (need >= 2)")
+            return
+        stamp_ns = max(f.stamp_ns for f in frames if f is not None)
+        if self.worker is not None:
+            self.worker.submit(_Job(frames, stamp_ns, time.monotonic()))
+
+    # ------------------------------------------------------ worker thread
+
+    def _apply_calibration(self) -> None:
+        """Turn pending CameraInfo messages into a rig; rebuild the sweep table if the geometry changed."""
+        with self._lock:
+            pending, self._pending_info = self._pending_info, {}
+            image_hw = list(self._last_image_hw)
+        if not pending:
+            return
+        changed = False
+        for i, info in sorted(pending.items()):
+            topic = self.cfg.camera_info_topics[i]
+            try:
+                cam = camera_from_info(info, self.base_rig.cameras[i].camera, image_hw[i])
+            except UnsupportedModel:
+                continue
+            except CameraInfoError as exc:
+                if self._throttle((topic, "reject", _problem_key(str(exc))), _ERROR_THROTTLE_S):
+                    self.get_logger().error(f"{topic}: CameraInfo rejected, camera {i + 1} keeps its intrinsics: {exc}")
+                continue
+            self._info_cameras[i] = cam
+            changed = True
+        if not changed:
+            return
+        rig = self.base_rig
+        for i, cam in sorted(self._info_cameras.items()):
+            rig = rig.with_camera(i, cam)
+        if rig.fingerprint() == self.estimator.rig.fingerprint():
+            return
+        start = time.perf_counter()
+        self.estimator.set_rig(rig)
+        self.calibration_rebuilds += 1
+        with self._lock:
+            self._calib_hw = [(c.camera.height, c.camera.width) for c in rig.cameras]
+        self.get_logger().info(
+            f"CameraInfo intrinsics in use for camera(s) {[i + 1 for i in sorted(self._info_cameras)]}; "
+            f"sweep table ready in {time.perf_counter() - start:.2f} s"
+        )
+
+    def _process(self, job: _Job) -> None:
+        start = time.monotonic()
+        t0 = time.perf_counter()
+        images = [f.image if f is not None else None for f in job.frames]
+        result = self.estimator.estimate(images)
+        t1 = time.perf_counter()
+        depth = result.depth
+        if self.cfg.min_confidence > 0:
+            depth = np.where(result.confidence < self.cfg.min_confidence, np.float32(np.nan), depth)
+        header = Header(stamp=_time_msg(job.stamp_ns), frame_id=self.cfg.frame_id)
+        depth_msg = depth_to_image(depth, header)
+        cloud_msg = erp_depth_to_pointcloud2(
+            depth, result.erp, header, intensity=result.confidence, stride=self._pc.stride,
+            max_range=self._pc.max_range, organized=self._pc.organized,
+        )
+        conf_msg = depth_to_image(result.confidence, header) if self.confidence_pub is not None else None
+        t2 = time.perf_counter()
+        self.depth_pub.publish(depth_msg)
+        self.points_pub.publish(cloud_msg)
+        if conf_msg is not None:
+            self.confidence_pub.publish(conf_msg)
+        t3 = time.perf_counter()
+        end = time.monotonic()
+        last_arrival = max(f.arrival for f in job.frames if f is not None)
+        with self._lock:
+            self.published += 1
+            self.last_views_used = list(result.views_used)
+            self.last_output_stamp_ns = job.stamp_ns
+            self.timings.append({
+                "callbacks_s": sum(f.callback_s for f in job.frames if f is not None),
+                "queue_wait_s": start - job.submitted,
+                "estimate_s": t1 - t0,  # preprocessing (grey, resize) + network
+                "model_s": result.latency_s,  # network only
+                "pack_s": t2 - t1,
+                "publish_s": t3 - t2,
+                "end_to_end_s": end - last_arrival,
+            })
+
+    def _on_worker_error(self, exc: BaseException) -> None:
+        if self._throttle(("worker", type(exc).__name__), _ERROR_THROTTLE_S):
+            self.get_logger().error(f"inference failed, set dropped: {type(exc).__name__}: {exc}")
+
+    # -------------------------------------------------------- diagnostics
+
+    def diagnostics(self) -> DiagnosticArray:
+        """The current /diagnostics message (also used by tests)."""
+        now = time.monotonic()
+        name = self.get_name()
+        statuses = []
+        with self._lock:
+            usable = [h.usable for h in self.health]
+            for i, h in enumerate(self.health):
+                status = DiagnosticStatus(
+                    level=DiagnosticStatus.OK if h.usable else DiagnosticStatus.WARN,
+                    name=f"{name}: camera {i + 1}",
+                    hardware_id=self.cfg.image_topics[i],
+                    message="ok" if h.usable else h.reason or "not usable",
+                )
+                status.values = [
+                    _kv("topic", self.cfg.image_topics[i]),
+                    _kv("rate_hz", h.rate_hz(now)),
+                    _kv("alive", h.alive),
+                    _kv("usable", h.usable),
+                    _kv("frames", h.frames),
+                    _kv("dropped_bad_input", h.dropped_bad),
+                    _kv("corrupt_frames", dict(h.corrupt_verdicts)),
+                    _kv("sync_dropped_unmatched", self.sync.dropped_unmatched[i]),
+                    _kv("intrinsics", "camera_info" if i in self._info_cameras else "rig_calibration"),
+                ]
+                statuses.append(status)
+            sync = self.sync.stats()
+            timings = list(self.timings)[-20:]
+            published = self.published
+            too_few = self.dropped_too_few_cameras
+            bad = self.dropped_bad_input
+        worker = self.worker
+        n_usable = sum(usable)
+        sync_status = DiagnosticStatus(level=DiagnosticStatus.OK, name=f"{name}: sync", message="ok")
+        sync_status.values = [
+            _kv("matched_sets", sync["matched"]),
+            _kv("dropped_unmatched", sum(sync["dropped_unmatched"])),
+            _kv("dropped_queue_overflow", sum(sync["dropped_queue_overflow"])),
+            _kv("dropped_superseded", sync["dropped_superseded"]),
+            _kv("dropped_inactive", sum(sync["dropped_inactive"])),
+            _kv("dropped_stale_sets", worker.dropped_stale if worker else 0),
+            _kv("dropped_bad_input", bad),
+            _kv("dropped_too_few_cameras", too_few),
+            _kv("slop_s", self.cfg.sync_slop),
+        ]
+        if n_usable < 2:
+            level, message = DiagnosticStatus.ERROR, f"{n_usable} usable camera(s): no depth"
+        elif n_usable < len(usable):
+            level, message = DiagnosticStatus.WARN, f"degraded: {n_usable}/{len(usable)} cameras"
+        else:
+            level, message = DiagnosticStatus.OK, "ok"
+        if worker is not None and not worker.alive:
+            level, message = DiagnosticStatus.ERROR, "inference worker stopped"
+        inference = DiagnosticStatus(level=level, name=f"{name}: inference", message=message)
+
+        def mean_ms(key: str) -> float:
+            return 1e3 * float(np.mean([t[key] for t in timings])) if timings else float("nan")
+
+        inference.values = [
+            _kv("cameras_alive", f"{n_usable}/{len(usable)}"),
+            _kv("published", published),
+            _kv("latency_model_ms", mean_ms("model_s")),
+            _kv("latency_end_to_end_ms", mean_ms("end_to_end_s")),
+            _kv("inference_errors", worker.errors if worker else 0),
+            _kv("device", self.estimator.device),
+            _kv("checkpoint", self.estimator.checkpoint or "none (untrained)"),
+        ]
+        msg = DiagnosticArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.status = [*statuses, sync_status, inference]
+        return msg
+
+    def _publish_diagnostics(self) -> None:
+        self.diagnostics_pub.publish(self.diagnostics())
+
+    # ----------------------------------------------------------- shutdown
+
+    def _teardown(self) -> None:
+        worker = getattr(self, "worker", None)
+        if worker is not None:
+            worker.stop(timeout=10.0)
+
+    def destroy_node(self) -> None:
+        self._teardown()
+        super().destroy_node()
+
+
+def usage() -> str:
+    """``--help`` text: the command line and every parameter with its default."""
+    defaults = NodeConfig()
+    lines = [
+        "usage: depth_node [-h] [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] [-r FROM:=TO ...]]",
+        "",
+        f"FreeOmniMVS 360-degree ERP depth from fisheye cameras -> {DEPTH_TOPIC}, {POINTS_TOPIC}, "
+        f"{CONFIDENCE_TOPIC}, {DIAGNOSTICS_TOPIC}.",
+        "Defaults: config/depth_node.yaml; reference: docs/ros_interface.md.",
+        "",
+        "parameters (name = default: description):",
+    ]
+    for f in dataclasses.fields(NodeConfig):
+        value = getattr(defaults, f.name)
+        value = list(value) if isinstance(value, tuple) else value
+        lines.append(f"  {f.name} = {value!r}: {f.metadata['description']}")
+    lines += ["", "read-only:"] + [f"  {k}: {v}" for k, v in READ_ONLY_PARAMETERS.items()]
+    return "\n".join(lines)
+
+
+def main(args: list[str] | None = None) -> int:
+    argv = list(args if args is not None else sys.argv)
+    user_args = rclpy.utilities.remove_ros_args(argv)[1:]
+    if {"-h", "--help"} & set(user_args):
+        print(usage())
+        return 0
+    if user_args:
+        print(f"depth_node: unknown argument(s) {user_args}\n\n{usage()}", file=sys.stderr)
+        return 2
+    rclpy.init(args=argv)
+    try:
+        node = DepthNode()
+    except StartupError as exc:
+        rclpy.logging.get_logger("depth_node").fatal(f"startup failed: {exc}")
+        rclpy.try_shutdown()
+        return 1
+    executor = MultiThreadedExecutor(num_threads=2)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown(timeout_sec=2.0)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

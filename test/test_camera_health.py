@@ -1,0 +1,88 @@
+"""Camera liveness / corruption detection (ros/camera_health.py), no rclpy."""
+
+import numpy as np
+import pytest
+
+from freeomnimvs_ros.ros.camera_health import CameraHealth, FrameVerdict, HealthThresholds, classify_image
+
+
+def _fisheye(seed=0, h=96, w=100, dtype=np.uint8):
+    """Textured image circle with black corners, like a 220-degree fisheye."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[:h, :w]
+    inside = (yy - h / 2) ** 2 + (xx - w / 2) ** 2 < (0.48 * min(h, w)) ** 2
+    scale = np.iinfo(dtype).max if np.issubdtype(dtype, np.integer) else 1.0
+    img = rng.uniform(0.2, 0.8, (h, w)) * scale * inside
+    return img.astype(dtype)
+
+
+TH = HealthThresholds(black_level=0.01, saturated_fraction=0.95, frozen_frames=4, corrupt_frames=2)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
+def test_classify_ok_black_saturated(dtype):
+    img = _fisheye(dtype=dtype)
+    assert classify_image(img, TH) is FrameVerdict.OK
+    assert classify_image(np.zeros_like(img), TH) is FrameVerdict.BLACK
+    scale = np.iinfo(dtype).max if np.issubdtype(dtype, np.integer) else 1.0
+    dark_noise = (np.random.default_rng(1).uniform(0, 0.005, img.shape) * scale).astype(dtype)
+    assert classify_image(dark_noise, TH) is FrameVerdict.BLACK
+    sat = np.where(img > 0, scale, 0).astype(dtype)  # saturated circle, black corners
+    assert classify_image(sat, TH) is FrameVerdict.SATURATED
+    half = img.copy()
+    half[: img.shape[0] // 2][half[: img.shape[0] // 2] > 0] = scale  # bright sky, not broken
+    assert classify_image(half, TH) is FrameVerdict.OK
+
+
+def test_classify_colour_and_disabled_black():
+    rgb = np.stack([_fisheye(s) for s in range(3)], -1)
+    assert classify_image(rgb, TH) is FrameVerdict.OK
+    off = HealthThresholds(black_level=0.0, saturated_fraction=0.95, frozen_frames=0, corrupt_frames=1)
+    assert classify_image(np.zeros((8, 8), np.uint8), off) is FrameVerdict.OK
+    with pytest.raises(ValueError):
+        classify_image(np.zeros((0, 4), np.uint8), TH)
+
+
+def test_black_frames_mark_corrupt_and_good_frames_recover():
+    h = CameraHealth(TH, timeout_s=0.5, now=0.0)
+    assert h.usable
+    assert h.on_frame(np.zeros((96, 100), np.uint8)) is FrameVerdict.BLACK
+    assert h.usable  # one bad frame is tolerated (corrupt_frames = 2)
+    h.on_frame(np.zeros((96, 100), np.uint8))
+    assert not h.usable and "black" in h.reason
+    h.on_frame(_fisheye(1))
+    assert not h.usable  # needs corrupt_frames good frames back
+    h.on_frame(_fisheye(2))
+    assert h.usable and h.reason == ""
+    assert h.corrupt_verdicts["black"] == 2
+
+
+def test_frozen_frames():
+    h = CameraHealth(TH, timeout_s=0.5, now=0.0)
+    img = _fisheye(3)
+    verdicts = [h.on_frame(img.copy()) for _ in range(4)]
+    assert verdicts[:3] == [FrameVerdict.OK] * 3 and verdicts[3] is FrameVerdict.FROZEN
+    assert not h.usable and "frozen" in h.reason
+    other = img.copy()
+    other[50, 50] ^= 1  # one changed bit is a new frame
+    h.on_frame(other)
+    h.on_frame(img)
+    assert h.usable
+    off = CameraHealth(HealthThresholds(frozen_frames=0), 0.5, 0.0)
+    assert all(off.on_frame(img) is FrameVerdict.OK for _ in range(20))
+
+
+def test_timeout_and_rate():
+    h = CameraHealth(TH, timeout_s=0.5, now=0.0)
+    for k in range(11):
+        h.on_message(k * 0.1)
+    assert h.rate_hz(1.0) == pytest.approx(10.0, rel=0.05)
+    assert not h.check_timeout(1.4)
+    assert h.check_timeout(1.6) and not h.alive and "timeout" in h.reason
+    assert not h.check_timeout(1.7)  # reported once
+    assert h.rate_hz(10.0) == 0.0
+    assert h.on_message(1.8) and h.usable
+    with pytest.raises(ValueError):
+        CameraHealth(TH, timeout_s=0.0, now=0.0)
+    with pytest.raises(ValueError):
+        HealthThresholds(frozen_frames=1)

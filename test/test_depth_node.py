@@ -1,0 +1,439 @@
+"""depth_node end to end: real rclpy, in-process (MultiThreadedExecutor), bounded waits.
+
+One node (untrained network, ``checkpoint: none``, cpu preset, 1 refinement
+iteration, 1 torch thread) serves every scenario; a synthetic scene from
+``core/data/synth`` is rendered once through the rig at 192x200.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ["ROS_DOMAIN_ID"] = "77"
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+torch.set_num_threads(1)
+
+rclpy = pytest.importorskip("rclpy")
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from rcl_interfaces.msg import Log  # noqa: E402
+from rclpy.executors import MultiThreadedExecutor  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
+
+from freeomnimvs_ros.core.config import NodeConfig, SynthConfig, to_dict  # noqa: E402
+from freeomnimvs_ros.core.data.samples import erp_targets  # noqa: E402
+from freeomnimvs_ros.core.data.synth.render import SynthRenderer  # noqa: E402
+from freeomnimvs_ros.core.geometry.camera import EquidistantCamera  # noqa: E402
+from freeomnimvs_ros.core.geometry.erp import erp_rays  # noqa: E402
+from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig  # noqa: E402
+from freeomnimvs_ros.ros.depth_io import image_to_depth  # noqa: E402
+from freeomnimvs_ros.ros.depth_node import READ_ONLY_PARAMETERS, DepthNode  # noqa: E402
+from freeomnimvs_ros.ros.image_conversion import array_to_image  # noqa: E402
+from freeomnimvs_ros.ros.pointcloud import unpack_pointcloud2  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+PARAMS_FILE = ROOT / "config" / "depth_node.yaml"
+WEIGHTS = ROOT / "freeomnimvs_ros" / "weights" / "freeomnimvs_cpu.pt"
+H, W = 192, 200
+TOPICS = [f"/omni/cam{i}/image_raw" for i in range(1, 5)]
+INFO_TOPICS = [f"/omni/cam{i}/camera_info" for i in range(1, 5)]
+WAIT = 20.0  # generous upper bound for one inference on a loaded 2-core machine
+
+
+class Harness:
+    """A tester node: camera publishers, output subscribers, /rosout capture."""
+
+    def __init__(self, prefix: str = "/omni") -> None:
+        self.node = rclpy.create_node("depth_node_tester")
+        self.lock = threading.Lock()
+        self.depth: list[Image] = []
+        self.points: list[PointCloud2] = []
+        self.confidence: list[Image] = []
+        self.diagnostics: list[DiagnosticArray] = []
+        self.logs: list[Log] = []
+        self.pubs = [self.node.create_publisher(Image, t, 10) for t in TOPICS]
+        self.info_pubs = [self.node.create_publisher(CameraInfo, t, 10) for t in INFO_TOPICS]
+        self.node.create_subscription(Image, f"{prefix}/depth", self._add(self.depth), 10)
+        self.node.create_subscription(PointCloud2, f"{prefix}/points", self._add(self.points), 10)
+        self.node.create_subscription(Image, f"{prefix}/confidence", self._add(self.confidence), 10)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._add(self.diagnostics), 10)
+        rosout_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.node.create_subscription(Log, "/rosout", self._add(self.logs), rosout_qos)
+        self.stamp = 1000  # seconds; every published set gets a fresh one
+        self.counter = 0
+
+    def _add(self, target):
+        def callback(msg):
+            with self.lock:
+                target.append(msg)
+                if len(target) > 500:
+                    del target[:100]
+        return callback
+
+    def next_stamp(self) -> int:
+        self.stamp += 1
+        return self.stamp
+
+    def image_msg(self, image: np.ndarray, stamp_sec: int, nanosec: int = 0) -> Image:
+        img = image.copy()
+        self.counter += 1
+        img[0, 0] = self.counter % 256  # consecutive frames are never bit-identical (frozen check)
+        img[0, 1] = (self.counter // 256) % 256
+        msg = array_to_image(img, "mono8")
+        msg.header.stamp.sec = stamp_sec
+        msg.header.stamp.nanosec = nanosec
+        msg.header.frame_id = "cam"
+        return msg
+
+    def publish_set(self, images, cams=(0, 1, 2, 3), stamp=None, replace=None) -> int:
+        stamp = self.next_stamp() if stamp is None else stamp
+        for i in cams:
+            msg = (replace or {}).get(i) or self.image_msg(images[i], stamp)
+            self.pubs[i].publish(msg)
+        return stamp
+
+    def wait_for(self, predicate, timeout: float = WAIT, poll: float = 0.02):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                value = predicate()
+            if value:
+                return value
+            time.sleep(poll)
+        return None
+
+    def depth_with_stamp(self, stamp: int):
+        return next((m for m in self.depth if m.header.stamp.sec == stamp), None)
+
+    def error_logs(self, text: str, level: int = Log.ERROR):
+        return [m for m in self.logs if m.level >= level and text in m.msg]
+
+    def camera_status(self, index: int):
+        if not self.diagnostics:
+            return None
+        return next(s for s in self.diagnostics[-1].status if s.name.endswith(f"camera {index + 1}"))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rig = load_rig(default_rig_path())
+    cfg = SynthConfig(image_height=H, image_width=W, gt_height=64, gt_width=128, texture_size=64,
+                      num_procedural=3, min_objects=8, max_objects=16, max_distance=15.0)
+    frame = SynthRenderer(rig, cfg).render(seed=7, index=0)
+    return frame
+
+
+@pytest.fixture(scope="module")
+def ros(tmp_path_factory):
+    rclpy.init()
+    cache = tmp_path_factory.mktemp("sweep")
+    overrides = {
+        "checkpoint": "none", "iterations": 1, "torch_threads": 1, "sweep_cache_dir": str(cache),
+        "camera_timeout": 0.5, "corrupt_frames": 2, "publish_confidence": True, "diagnostics_period": 0.3,
+    }
+    node = DepthNode(parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+    harness = Harness()
+    executor = MultiThreadedExecutor(num_threads=3)
+    executor.add_node(node)
+    executor.add_node(harness.node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    time.sleep(0.5)  # discovery
+    try:
+        yield node, harness, cache
+    finally:
+        executor.shutdown(timeout_sec=5)
+        node.destroy_node()
+        harness.node.destroy_node()
+        rclpy.shutdown()
+        thread.join(5)
+
+
+def _answer(harness, images, cams=(0, 1, 2, 3), timeout=WAIT, period=0.5):
+    """Publish sets (fresh stamps) until one of them comes back as depth; returns (stamp, msg)."""
+    deadline = time.monotonic() + timeout
+    stamps = []
+    while time.monotonic() < deadline:
+        stamps.append(harness.publish_set(images, cams))
+        got = harness.wait_for(lambda: next(
+            (m for m in reversed(harness.depth) if m.header.stamp.sec in stamps), None), timeout=period)
+        if got is not None:
+            return got.header.stamp.sec, got
+    raise AssertionError(f"no depth for any of the stamps {stamps} within {timeout} s")
+
+
+def test_depth_points_confidence_of_one_set(ros, scene):
+    node, harness, _ = ros
+    erp = node.estimator.erp
+    stamp, depth_msg = _answer(harness, scene.images)
+    assert depth_msg.header.frame_id == "omni_rig"
+    assert (depth_msg.height, depth_msg.width, depth_msg.encoding) == (erp.height, erp.width, "32FC1")
+    assert depth_msg.header.stamp.nanosec == 0
+    cloud = harness.wait_for(lambda: next((m for m in harness.points if m.header.stamp.sec == stamp), None), 5)
+    conf = harness.wait_for(lambda: next((m for m in harness.confidence if m.header.stamp.sec == stamp), None), 5)
+    assert cloud is not None and conf is not None
+    assert cloud.header.frame_id == "omni_rig"
+    assert [(f.name, f.offset, f.datatype, f.count) for f in cloud.fields] == [
+        ("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1), ("intensity", 12, 7, 1)]
+    assert cloud.point_step == 16 and cloud.row_step == 16 * cloud.width and not cloud.is_bigendian
+    assert (cloud.height, cloud.width) == (erp.height, erp.width)  # organised, stride 1
+    assert len(cloud.data) == cloud.row_step * cloud.height
+
+    depth = image_to_depth(depth_msg)
+    assert not np.isnan(depth).any() and (depth > 0).all()  # min_confidence = 0: every pixel has an estimate
+    rays = erp_rays(erp)  # rig frame x right, y down, z forward -> REP 103 x fwd, y left, z up
+    finite = np.isfinite(depth)
+    expected = np.stack([rays[..., 2], -rays[..., 0], -rays[..., 1]], -1) * np.where(finite, depth, np.nan)[..., None]
+    pts = unpack_pointcloud2(cloud)
+    got = np.stack([pts["x"], pts["y"], pts["z"]], -1)
+    np.testing.assert_allclose(got[finite], expected[finite], rtol=1e-5, atol=1e-5)
+    assert np.isnan(got[~finite]).all()
+    confidence = image_to_depth(conf)
+    np.testing.assert_array_equal(pts["intensity"], confidence)
+    assert ((confidence >= 0) & (confidence <= 1)).all()
+    assert node.last_views_used == [True] * 4
+
+
+@pytest.mark.skipif(not WEIGHTS.is_file(), reason=f"shipped weights {WEIGHTS.name} not present")
+def test_shipped_weights_depth_close_to_truth(ros, scene, tmp_path):
+    _, _, cache = ros
+    topics = [f"/wcheck/cam{i}/image_raw" for i in range(1, 5)]
+    node = DepthNode(
+        "depth_node_weights",
+        parameter_overrides=[Parameter("image_topics", value=topics), Parameter("torch_threads", value=1),
+                             Parameter("sweep_cache_dir", value=str(cache)), Parameter("use_camera_info", value=False)],
+        cli_args=["--ros-args", "-r", "/omni/depth:=/wcheck/depth", "-r", "/omni/points:=/wcheck/points"],
+    )
+    tester = rclpy.create_node("weights_tester")
+    got = []
+    tester.create_subscription(Image, "/wcheck/depth", got.append, 10)
+    pubs = [tester.create_publisher(Image, t, 10) for t in topics]
+    executor = MultiThreadedExecutor(num_threads=2)
+    executor.add_node(node)
+    executor.add_node(tester)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    try:
+        time.sleep(0.5)
+        deadline = time.monotonic() + 3 * WAIT
+        k = 0
+        while not got and time.monotonic() < deadline:
+            k += 1
+            for i, pub in enumerate(pubs):
+                msg = array_to_image(scene.images[i], "mono8")
+                msg.header.stamp.sec = 500 + k
+                pub.publish(msg)
+            end = time.monotonic() + 3.0
+            while not got and time.monotonic() < end:
+                time.sleep(0.05)
+        assert got, "no depth from the node with the shipped weights"
+        depth = image_to_depth(got[0])
+        erp = node.estimator.erp
+        targets = erp_targets(scene.invdepth, erp, node.estimator.rig.min_depth)
+        valid = targets.eval_valid & (targets.invdepth > 0)
+        truth = 1.0 / targets.invdepth[valid]
+        ratio = np.maximum(depth[valid] / truth, truth / depth[valid])
+        assert np.mean(ratio < 1.25) > 0.6, f"only {np.mean(ratio < 1.25):.0%} of pixels within 1.25x"
+    finally:
+        executor.shutdown(timeout_sec=5)
+        node.destroy_node()
+        tester.destroy_node()
+        thread.join(5)
+
+
+def test_stamps_beyond_slop_give_no_output(ros, scene):
+    node, harness, _ = ros
+    unmatched_before = sum(node.sync.dropped_unmatched)
+    stamps = []
+    for _ in range(3):
+        base = harness.next_stamp()
+        stamps.append(base)
+        for i in range(4):  # 0.1 s apart, slop 0.01 s
+            harness.pubs[i].publish(harness.image_msg(scene.images[i], base, nanosec=100_000_000 * i))
+        time.sleep(0.15)
+    time.sleep(1.5)
+    with harness.lock:
+        assert not [m for m in harness.depth if m.header.stamp.sec in stamps]
+    assert sum(node.sync.dropped_unmatched) > unmatched_before
+    _answer(harness, scene.images)  # and it still answers a matching set
+
+
+def test_bad_input_is_logged_dropped_and_survived(ros, scene):
+    node, harness, _ = ros
+    before = node.dropped_bad_input
+    good = scene.images[0]
+
+    def msg(encoding="mono8", height=H, width=W, step=W, data=None, sec=None, nanosec=0):
+        m = Image(height=height, width=width, encoding=encoding, step=step)
+        m.data = bytes(step * height) if data is None else data
+        m.header.stamp.sec = harness.stamp if sec is None else sec
+        m.header.stamp.nanosec = nanosec
+        return m
+
+    cases = {
+        "unsupported image encoding": dict(encoding="yuv422_weird"),
+        "empty data": dict(data=b""),
+        "does not fit the calibration size": dict(height=100, width=300, step=300),  # wrong aspect ratio
+        "expected step * height": dict(encoding="rgb8", step=3 * W, data=bytes(W * H)),  # 1 channel of 3
+        "out of range": dict(nanosec=2_000_000_000),  # garbage stamp (Time cannot hold NaN)
+        "stamp is 0": dict(sec=0),
+    }
+    stamps = []
+    for problem, kwargs in cases.items():
+        stamp = harness.next_stamp()
+        stamps.append(stamp)
+        bad = msg(**{"sec": stamp, **kwargs})
+        harness.publish_set(scene.images, stamp=stamp, replace={0: bad})
+        time.sleep(0.05)
+    for problem in cases:
+        found = harness.wait_for(lambda p=problem: harness.error_logs(p), timeout=5)
+        assert found, f"no error log for {problem!r}"
+        assert TOPICS[0] in found[-1].msg
+    time.sleep(0.5)
+    with harness.lock:
+        assert not [m for m in harness.depth if m.header.stamp.sec in stamps]
+    assert node.dropped_bad_input - before == len(cases)
+    assert node.health[0].dropped_bad >= len(cases)
+    assert node.worker.alive
+    _answer(harness, scene.images)  # the next good set is answered
+    del good
+
+
+def _usable_in_diagnostics(harness, index, usable):
+    def check():
+        status = harness.camera_status(index)
+        level = DiagnosticStatus.OK if usable else DiagnosticStatus.WARN
+        return status is not None and status.level == level
+    return harness.wait_for(check, timeout=5)
+
+
+def test_dropped_camera_degraded_and_recovery(ros, scene):
+    node, harness, _ = ros
+    t0 = time.monotonic()
+    stamp, _ = _answer(harness, scene.images, cams=(0, 1, 2), timeout=WAIT, period=0.25)
+    assert time.monotonic() - t0 < 0.5 + WAIT
+    assert node.last_views_used == [True, True, True, False]
+    assert _usable_in_diagnostics(harness, 3, usable=False)
+    status = harness.camera_status(3)
+    assert "no message" in status.message
+    inference = next(s for s in harness.diagnostics[-1].status if s.name.endswith("inference"))
+    assert inference.level == DiagnosticStatus.WARN and {kv.key: kv.value for kv in inference.values}["cameras_alive"] == "3/4"
+    assert harness.error_logs("camera 4 (/omni/cam4/image_raw) dropped", level=Log.WARN)
+    # camera 4 returns
+    deadline = time.monotonic() + WAIT
+    while node.last_views_used != [True] * 4 and time.monotonic() < deadline:
+        _answer(harness, scene.images, timeout=WAIT, period=0.25)
+    assert node.last_views_used == [True] * 4
+    assert _usable_in_diagnostics(harness, 3, usable=True)
+    assert harness.error_logs("camera 4 (/omni/cam4/image_raw) is back", level=Log.INFO)
+
+
+def test_black_camera_is_dropped_and_taken_back(ros, scene):
+    node, harness, _ = ros
+    black = [img if i != 1 else np.zeros_like(img) for i, img in enumerate(scene.images)]
+    deadline = time.monotonic() + WAIT
+    while node.last_views_used != [True, False, True, True] and time.monotonic() < deadline:
+        _answer(harness, black, timeout=WAIT, period=0.25)
+    assert node.last_views_used == [True, False, True, True]
+    assert not node.health[1].usable and "black" in node.health[1].reason
+    assert _usable_in_diagnostics(harness, 1, usable=False)
+    deadline = time.monotonic() + WAIT
+    while node.last_views_used != [True] * 4 and time.monotonic() < deadline:
+        _answer(harness, scene.images, timeout=WAIT, period=0.25)
+    assert node.last_views_used == [True] * 4 and node.health[1].usable
+
+
+def _equidistant_info(width, height, model="equidistant"):
+    info = CameraInfo(width=width, height=height, distortion_model=model)
+    f = 0.48 * min(width, height) / math.radians(110)  # image circle of a 220-degree lens
+    info.k = [f, 0.0, (width - 1) / 2, 0.0, f, (height - 1) / 2, 0.0, 0.0, 1.0]
+    info.d = [0.0, 0.0, 0.0, 0.0] if model == "equidistant" else [0.0] * 5
+    return info
+
+
+def test_camera_info(ros, scene):
+    node, harness, _ = ros
+    harness.info_pubs[2].publish(_equidistant_info(W, H, model="plumb_bob"))
+    assert harness.wait_for(lambda: harness.error_logs("'plumb_bob' is not supported", level=Log.WARN), 5)
+    assert harness.error_logs(INFO_TOPICS[2], level=Log.WARN)
+    # rejected: 4:3 CameraInfo for 200x192 images
+    harness.info_pubs[1].publish(_equidistant_info(640, 480))
+    assert harness.wait_for(lambda: harness.error_logs("CameraInfo rejected"), 5)
+    assert not isinstance(node.estimator.rig.cameras[1].camera, EquidistantCamera)
+    # accepted: same aspect at twice the size -> scaled to the images
+    rebuilds = node.calibration_rebuilds
+    for _ in range(3):  # the same CameraInfo at the camera rate rebuilds nothing more
+        harness.info_pubs[0].publish(_equidistant_info(2 * W, 2 * H))
+        time.sleep(0.1)
+    assert harness.wait_for(lambda: node.calibration_rebuilds == rebuilds + 1, 10)
+    cam = node.estimator.rig.cameras[0].camera
+    assert isinstance(cam, EquidistantCamera) and (cam.height, cam.width) == (H, W)
+    assert cam.max_fov_deg == node.base_rig.cameras[0].camera.max_fov_deg
+    np.testing.assert_allclose(node.estimator.rig.cameras[0].rotation, node.base_rig.cameras[0].rotation)
+    _answer(harness, scene.images)
+    time.sleep(0.3)
+    assert node.calibration_rebuilds == rebuilds + 1
+
+
+def test_parameters_match_nodeconfig_and_params_file(ros, tmp_path):
+    node, _, cache = ros
+    fields = {f.name for f in dataclasses.fields(NodeConfig)}
+    data = yaml.safe_load(PARAMS_FILE.read_text())
+    params = data["/**"]["ros__parameters"]
+    defaults = {k: list(v) if isinstance(v, tuple) else v for k, v in to_dict(NodeConfig()).items()}
+    assert params == defaults
+    declared = set(node._parameters) - {"use_sim_time", "start_type_description_service"}  # rclpy built-ins
+    assert declared == fields | set(READ_ONLY_PARAMETERS)
+    for name in fields:
+        assert node.describe_parameter(name).description == NodeConfig.description(name) != ""
+    erp = node.estimator.erp
+    for name, value in {"erp_height": erp.height, "erp_width": erp.width, "erp_phi_max_deg": erp.phi_max_deg}.items():
+        assert node.get_parameter(name).value == value and node.describe_parameter(name).read_only
+    result = node.set_parameters([Parameter("min_confidence", value=0.5)])[0]
+    assert not result.successful and "restart" in result.reason
+    doc = (ROOT / "docs" / "ros_interface.md").read_text()
+    missing = [n for n in sorted(fields | set(READ_ONLY_PARAMETERS)) if f"`{n}`" not in doc]
+    assert not missing, f"docs/ros_interface.md lacks {missing}"
+
+    # the real entry point parses --ros-args --params-file; the missing checkpoint is a clear startup error
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "ROS_DOMAIN_ID": "78"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "freeomnimvs_ros.ros.depth_node", "--ros-args", "--params-file", str(PARAMS_FILE),
+         "-p", f"checkpoint:={tmp_path / 'missing.pt'}", "-p", f"sweep_cache_dir:={cache}"],
+        capture_output=True, text=True, timeout=60, env=env, cwd=ROOT,
+    )
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    assert "cannot load checkpoint" in proc.stderr and "missing.pt" in proc.stderr
+
+
+def test_params_file_loads_in_rclpy(ros):
+    _, _, cache = ros
+    context = rclpy.Context()
+    rclpy.init(context=context, args=["--ros-args", "--params-file", str(PARAMS_FILE), "-p", "checkpoint:=none",
+                                      "-p", f"sweep_cache_dir:={cache}", "-p", "image_topics:=[/p/c1,/p/c2,/p/c3,/p/c4]"])
+    try:
+        node = DepthNode("depth_node_params", context=context)
+        try:
+            cfg = node.cfg
+            expected = dataclasses.replace(NodeConfig(), checkpoint="none", sweep_cache_dir=str(cache),
+                                           image_topics=("/p/c1", "/p/c2", "/p/c3", "/p/c4"))
+            assert cfg == expected
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
