@@ -120,12 +120,17 @@ def model_preset(name: str, **overrides: Any) -> ModelConfig:
             erp=ErpConfig(160, 640, 45.0),
             num_invdepth=192,
             feature_channels=32,
+            encoder_width=64,
+            encoder_dilations=(1, 1, 2, 4),
             hidden_channels=128,
             context_channels=128,
             iterations=12,
             corr_levels=4,
             corr_radius=4,
         ),
+        # cpu = the ModelConfig defaults: 192x200 input, ERP 64x256, 48 hypotheses (24 swept),
+        # C=16, 5 iterations, 3 correlation levels; one inference forward (batch 1, 4 views)
+        # measured ~0.29 s with 1 thread (benchmarks/bench_model.py).
         "cpu": dict(),
     }
     if name not in presets:

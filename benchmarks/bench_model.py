@@ -1,0 +1,86 @@
+"""Latency of one FreeOmniMVS forward pass (inference, batch 1) on the CPU.
+
+    python benchmarks/bench_model.py --preset cpu [--threads N] [--runs 10] [--views 4]
+
+Uses a random sweep grid (latency does not depend on the geometry) and
+prints the median/min/max wall-clock latency over ``--runs`` timed runs after
+warm-up, plus the median CPU time per forward and the load average (the
+machine may be shared: compare CPU time with the wall clock).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
+
+from freeomnimvs_ros.core.config import model_preset
+from freeomnimvs_ros.core.model import FreeOmniMVS
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's default)")
+    ap.add_argument("--runs", type=int, default=10)
+    ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--views", type=int, default=4)
+    ap.add_argument("--fusion", default=None, help="override cfg.fusion (vct|mean|romni)")
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    overrides = {"fusion": args.fusion} if args.fusion else {}
+    cfg = model_preset(args.preset, **overrides)
+    dev = torch.device(args.device)
+    model = FreeOmniMVS(cfg).to(dev).eval()
+    gen = torch.Generator().manual_seed(0)
+    v, d = args.views, cfg.sweep_num_invdepth
+    h, w = cfg.sweep_erp.height, cfg.sweep_erp.width
+    images = torch.rand(1, v, cfg.in_channels, cfg.input_height, cfg.input_width, generator=gen).to(dev)
+    grid = (torch.rand(v, d, h, w, 2, generator=gen) * 2 - 1).to(dev)
+    valid = (torch.rand(v, d, h, w, generator=gen) < 0.7).to(dev)
+
+    def once() -> tuple[float, float]:
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        t0, c0 = time.perf_counter(), time.process_time()
+        with torch.inference_mode():
+            model(images, grid, valid)
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        return time.perf_counter() - t0, time.process_time() - c0
+
+    for _ in range(args.warmup):
+        once()
+    runs = [once() for _ in range(args.runs)]
+    times = [r[0] for r in runs]
+    cpu = [r[1] for r in runs]
+    n_params = sum(p.numel() for p in model.parameters())
+    print(
+        f"preset={args.preset} fusion={cfg.fusion} threads={torch.get_num_threads()} device={dev} "
+        f"views={v} input={cfg.input_height}x{cfg.input_width} erp={cfg.erp.height}x{cfg.erp.width} "
+        f"D={cfg.num_invdepth} (sweep {d}) C={cfg.feature_channels} iters={cfg.iterations} params={n_params}"
+    )
+    print(f"median {statistics.median(times) * 1000:.1f} ms  min {min(times) * 1000:.1f} ms  "
+          f"max {max(times) * 1000:.1f} ms over {len(times)} runs (wall clock)")
+    # CPU time of this process: a load-independent check when other jobs share the cores
+    print(f"cpu time per forward: median {statistics.median(cpu) * 1000:.1f} ms "
+          f"(summed over threads); load average {_loadavg()}")
+
+
+def _loadavg() -> str:
+    try:
+        return Path("/proc/loadavg").read_text().split()[0]
+    except OSError:
+        return "n/a"
+
+
+if __name__ == "__main__":
+    main()

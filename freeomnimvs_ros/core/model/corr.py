@@ -1,0 +1,205 @@
+"""Stage 2: pair correlations, their fusion (VCT | mean | romni) and the correlation pyramid.
+
+Scale: pair correlations are cosine similarities in [-1, 1] (DESIGN.md's
+normalised inner product without the 1/C factor, pitfall 1), so the VCT
+self-similarity S = c c^T / sqrt(Vp) is O(1) and a temperature tau of ~0.1
+makes the attention discriminate.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .layers import sample_depth
+
+
+@functools.lru_cache(maxsize=32)
+def _pairs(num_views: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    first, second = zip(*[(i, j) for i in range(num_views) for j in range(i + 1, num_views)])
+    return first, second
+
+
+def pair_index(num_views: int, device: torch.device | None = None) -> torch.Tensor:
+    """All C(V, 2) unordered view pairs (i < j), lexicographic: (Vp, 2) long."""
+    if num_views < 2:
+        raise ValueError(f"need at least 2 views for pair correlation, got {num_views}")
+    first, second = _pairs(num_views)
+    return torch.tensor([first, second], dtype=torch.long, device=device).t()
+
+
+def pair_correlation(
+    feats: torch.Tensor, valid: torch.Tensor, eps: float = 1e-6
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cosine similarity over channels for every view pair.
+
+    feats: (B, V, C, D, H, W); valid: (B, V, D, H, W) bool.
+    Returns pair_corr (B, Vp, D, H, W) in [-1, 1] (0 where invalid) and
+    pair_valid (B, Vp, D, H, W) bool (both views valid).
+    """
+    b, v, c = feats.shape[:3]
+    pairs = pair_index(v, feats.device)
+    # Per-voxel Gram matrix of the V feature vectors, one batched matmul (channels-last copy):
+    # far cheaper on CPU than materialising both members of every pair.
+    x = feats.reshape(b, v, c, -1).permute(0, 3, 1, 2).contiguous()  # (B, N, V, C)
+    gram = torch.matmul(x, x.transpose(-1, -2))  # (B, N, V, V)
+    inv_norm = gram.diagonal(dim1=-2, dim2=-1).clamp_min(eps * eps).rsqrt()  # (B, N, V)
+    i, j = pairs[:, 0], pairs[:, 1]
+    corr = (gram[..., i, j] * inv_norm[..., i] * inv_norm[..., j]).transpose(1, 2)  # (B, Vp, N)
+    pair_valid = valid[:, pairs[:, 0]] & valid[:, pairs[:, 1]]
+    corr = corr.reshape(pair_valid.shape).clamp(-1.0, 1.0)
+    return corr * pair_valid.to(corr.dtype), pair_valid
+
+
+def sample_gumbel(shape: torch.Size, like: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """Standard Gumbel(0, 1) noise of ``shape`` on ``like``'s device/dtype."""
+    u = torch.rand(shape, generator=generator, device=like.device, dtype=like.dtype)
+    tiny = torch.finfo(like.dtype).tiny
+    return -torch.log(-torch.log(u.clamp(tiny, 1.0 - 1e-7)))
+
+
+def vct_fuse(
+    pair_corr: torch.Tensor,
+    pair_valid: torch.Tensor,
+    tau: torch.Tensor | float,
+    topk: int | None = 3,
+    training: bool = False,
+    generator: torch.Generator | None = None,
+    gumbel: bool = True,
+    return_weights: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """View-pair Correlation Transformer (DESIGN.md section 3, stage 2), parameter-free but tau.
+
+    Per voxel with pair vector c (Vp): S = c c^T / sqrt(Vp); columns of masked
+    pairs are excluded; A = softmax(S / tau) row-wise over the kept columns;
+    c~ = A c; fused = mean of c~ over the valid pairs (rows).
+
+    * inference (``training=False``): hard top-k per row of S (k = ``topk``,
+      all valid columns when fewer than k are valid; ``None``: no top-k).
+    * training with ``gumbel``: no hard mask, A = softmax((S + G) / tau) with
+      G ~ Gumbel(0, tau) i.e. logits S / tau + Gumbel(0, 1): a Gumbel-softmax
+      relaxation whose hard samples follow the inference distribution softmax(S / tau).
+
+    pair_corr: (B, Vp, D, H, W); pair_valid: same shape, bool.
+    Returns fused (B, D, H, W) (0 where no pair is valid), voxel_valid
+    (B, D, H, W) bool (>= 1 valid pair) and, if ``return_weights``, the
+    attention A (B, Vp, Vp, D, H, W) (rows of invalid pairs and masked columns are 0).
+    """
+    vp = pair_corr.shape[1]
+    m = pair_valid
+    c = torch.where(m, pair_corr, 0.0)  # (B, Vp, D, H, W), masked pairs -> 0
+    tau_t = torch.as_tensor(tau, dtype=c.dtype, device=c.device)
+    # Layout (B, Vp_i, Vp_j, D, H, W): dim 1 = row i (the pair refined), dim 2 = column j (attended).
+    # Pair dims lead so that the softmax over j is vectorised over voxels (a last-dim softmax of
+    # size Vp is ~8x slower on CPU).
+    logits = c.unsqueeze(2) * (c.unsqueeze(1) / (math.sqrt(vp) * tau_t))  # S / tau
+    if training and gumbel:
+        logits = logits + sample_gumbel(logits.shape, logits, generator)
+    any_valid = m.any(dim=1, keepdim=True)  # (B, 1, D, H, W): >= 1 valid pair at the voxel
+    if not training and topk is not None and topk < vp:
+        # Row i of S is c_i * c: its k largest entries are the k largest valid c_j when
+        # c_i > 0 and the k smallest when c_i < 0, so top-k is taken on c (Vp) once per voxel.
+        neg_inf = float("-inf")
+        hi = torch.zeros_like(m).scatter_(1, c.masked_fill(~m, neg_inf).topk(topk, dim=1).indices, True)
+        lo = torch.zeros_like(m).scatter_(1, (-c).masked_fill(~m, neg_inf).topk(topk, dim=1).indices, True)
+        keep = torch.where((c >= 0).unsqueeze(2), hi.unsqueeze(1), lo.unsqueeze(1)) & m.unsqueeze(1)
+    else:
+        keep = m.unsqueeze(1)  # (B, 1, Vp_j, D, H, W)
+    # Every row of a voxel with a valid pair keeps >= 1 column (rows of invalid pairs have c_i = 0,
+    # so finite logits, and are dropped below). A voxel without valid pairs keeps all columns
+    # (all c = 0 there) instead of an all -inf row: no NaN, and its result is 0 anyway.
+    keep = keep | ~any_valid.unsqueeze(1)
+    attn = torch.softmax(logits.masked_fill(~keep, float("-inf")), dim=2)  # A: (B, Vp, Vp, D, H, W)
+    refined = torch.linalg.vecdot(attn, c.unsqueeze(1), dim=2) * m  # c~ = A c, invalid rows -> 0
+    count = m.sum(dim=1)
+    fused = refined.sum(dim=1) / count.clamp(min=1).to(c.dtype)
+    weights = attn * (m.unsqueeze(2) & m.unsqueeze(1)) if return_weights else None
+    return fused, count > 0, weights
+
+
+def mean_fuse(pair_corr: torch.Tensor, pair_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Plain mean of the valid pair correlations: (B, Vp, D, H, W) -> (B, D, H, W) and validity."""
+    w = pair_valid.to(pair_corr.dtype)
+    count = w.sum(dim=1)
+    return (pair_corr * w).sum(dim=1) / count.clamp(min=1), count > 0
+
+
+class RomniFusion(nn.Module):
+    """RomniStereo's reference-centric cost: views 1+3 -> reference, 2+4 -> target.
+
+    Each side mixes its two views with learned per-voxel softmax weights (1x1x1
+    conv MLP on the concatenated features; absent/out-of-FOV views masked); the
+    cost is <ref, tgt> / sqrt(C). Requires exactly 4 views.
+    """
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.channels = channels
+        self.ref_weights = self._mlp(channels)
+        self.tgt_weights = self._mlp(channels)
+
+    @staticmethod
+    def _mlp(c: int) -> nn.Module:
+        return nn.Sequential(nn.Conv3d(2 * c, c, 1), nn.ReLU(inplace=True), nn.Conv3d(c, 2, 1))
+
+    @staticmethod
+    def _mix(mlp: nn.Module, fa: torch.Tensor, fb: torch.Tensor, va: torch.Tensor, vb: torch.Tensor):
+        logits = mlp(torch.cat([fa, fb], dim=1))  # (B, 2, D, H, W)
+        m = torch.stack([va, vb], dim=1)
+        logits = logits.masked_fill(~m, float("-inf"))
+        any_valid = m.any(dim=1, keepdim=True)
+        w = torch.softmax(torch.where(any_valid, logits, torch.zeros_like(logits)), dim=1) * m
+        return w[:, :1] * fa + w[:, 1:] * fb, any_valid[:, 0]
+
+    def forward(
+        self, feats: torch.Tensor, valid: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """feats (B, 4, C, D, H, W), valid (B, 4, D, H, W) ->
+        cost (B, D, H, W), voxel_valid (B, D, H, W), reference (B, C, D, H, W), reference validity."""
+        if feats.shape[1] != 4:
+            raise ValueError(f"romni fusion needs exactly 4 views, got {feats.shape[1]}")
+        ref, ref_ok = self._mix(self.ref_weights, feats[:, 0], feats[:, 2], valid[:, 0], valid[:, 2])
+        tgt, tgt_ok = self._mix(self.tgt_weights, feats[:, 1], feats[:, 3], valid[:, 1], valid[:, 3])
+        ok = ref_ok & tgt_ok
+        cost = (ref * tgt).sum(dim=1) / math.sqrt(self.channels) * ok
+        return cost, ok, ref, ref_ok
+
+
+class CorrPyramid:
+    """Multi-level lookup in a consistency volume (B, D, H, W), pooled by 2 along depth per level.
+
+    ``lookup(d)`` with d (B, 1, H, W) a continuous sweep index returns
+    (B, levels * (2r + 1), H, W): at level l the window d / 2^l + {-r..r} (bin
+    centres aligned with the average pooling), linearly interpolated, zeros outside.
+    """
+
+    def __init__(self, volume: torch.Tensor, levels: int, radius: int) -> None:
+        self.radius = radius
+        self.volumes = [volume.unsqueeze(1)]  # (B, 1, D_l, H, W)
+        for _ in range(levels - 1):
+            v = self.volumes[-1]
+            if v.shape[2] < 2:
+                break
+            b, _, dl, h, w = v.shape
+            pooled = F.avg_pool1d(v.permute(0, 3, 4, 1, 2).reshape(-1, 1, dl), 2, 2)
+            self.volumes.append(pooled.view(b, h, w, 1, dl // 2).permute(0, 3, 4, 1, 2))
+        self.levels = levels
+
+    @property
+    def num_channels(self) -> int:
+        return self.levels * (2 * self.radius + 1)
+
+    def lookup(self, d: torch.Tensor) -> torch.Tensor:
+        offsets = torch.arange(-self.radius, self.radius + 1, device=d.device, dtype=d.dtype).view(1, -1, 1, 1)
+        out = []
+        for lvl in range(self.levels):
+            if lvl < len(self.volumes):
+                pos = (d + 0.5) / 2 ** lvl - 0.5 + offsets  # (B, 2r+1, H, W)
+                out.append(sample_depth(self.volumes[lvl], pos)[:, 0])
+            else:  # depth too short for this level: constant zeros keep the channel count fixed
+                out.append(d.new_zeros(d.shape[0], offsets.shape[1], *d.shape[2:]))
+        return torch.cat(out, dim=1)

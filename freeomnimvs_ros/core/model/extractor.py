@@ -1,0 +1,71 @@
+"""Stage 1: shared fisheye encoder and the spherical sweep of its features."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class ResidualBlock(nn.Module):
+    """Two 3x3 convs (same dilation) with instance norm and an identity skip."""
+
+    def __init__(self, channels: int, dilation: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation)
+        self.norm1 = nn.InstanceNorm2d(channels, affine=True)
+        self.norm2 = nn.InstanceNorm2d(channels, affine=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (N, C, H, W) -> (N, C, H, W)
+        y = F.relu(self.norm1(self.conv1(x)))
+        y = self.norm2(self.conv2(y))
+        return F.relu(x + y)
+
+
+class FisheyeEncoder(nn.Module):
+    """Shared per-view CNN: 3x3 stride-2 stem, dilated residual stack, 1x1 head to C channels.
+
+    Input (N, in_channels, H, W) in [-1, 1]; output (N, out_channels, H/2, W/2).
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        width: int = 32,
+        dilations: Sequence[int] = (1, 2, 4),
+    ) -> None:
+        super().__init__()
+        self.stem = nn.Sequential(
+            nn.Conv2d(in_channels, width, 3, stride=2, padding=1),
+            nn.InstanceNorm2d(width, affine=True),
+            nn.ReLU(inplace=True),
+        )
+        self.blocks = nn.Sequential(*[ResidualBlock(width, int(d)) for d in dilations])
+        self.head = nn.Conv2d(width, out_channels, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.blocks(self.stem(x)))
+
+
+def sweep_features(
+    feats: torch.Tensor, grid: torch.Tensor, valid: torch.Tensor
+) -> torch.Tensor:
+    """Sample per-view feature maps onto the spherical sweep volume.
+
+    feats: (B, V, C, Hf, Wf); grid: (V, D, h, w, 2) normalised (x=col, y=row),
+    align_corners=False; valid: (B, V, D, h, w) bool (FOV and camera presence).
+    Returns (B, V, C, D, h, w); voxels that are not valid are exactly zero.
+    """
+    b, v, c, hf, wf = feats.shape
+    _, d, h, w, _ = grid.shape
+    src = feats.transpose(0, 1).reshape(v, b * c, hf, wf)  # views as the batch of grid_sample
+    out = F.grid_sample(
+        src, grid.reshape(v, d * h, w, 2).to(src.dtype),
+        mode="bilinear", padding_mode="zeros", align_corners=False,
+    )  # (V, B*C, D*h, w)
+    out = out.view(v, b, c, d, h, w).transpose(0, 1)  # (B, V, C, D, h, w)
+    return out * valid.unsqueeze(2).to(out.dtype)

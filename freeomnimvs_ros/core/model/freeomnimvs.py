@@ -1,0 +1,168 @@
+"""The FreeOmniMVS network: encoder + sweep -> pair fusion (VCT) -> context -> recurrent updater.
+
+Index domains: the sweep has D' = num_invdepth // 2 hypotheses, hypothesis i
+at inverse depth i * max / (D' - 1); the output has D = num_invdepth, index j
+at j * max / (D - 1). So j = i * (D - 1) / (D' - 1) (not 2 i); the updater runs
+on sweep indices at half ERP resolution, the output is rescaled and convex-upsampled.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..config import ModelConfig
+from .context import ErpContextNet, ViewSymmetricFuser
+from .corr import CorrPyramid, RomniFusion, mean_fuse, pair_correlation, vct_fuse
+from .extractor import FisheyeEncoder, sweep_features
+from .layers import convex_upsample, sample_depth, straight_through_clamp
+from .update import UpdateBlock
+
+
+@dataclass
+class ModelOutput:
+    """Network output.
+
+    index_predictions: list of (B, h, w) continuous indices in [0, num_invdepth - 1]
+        at full ERP size; one per iteration in training, only the last in eval.
+    confidence: (B, h, w) in [0, 1]: the fused consistency at the predicted depth
+        mapped to [0, 1] ((cos + 1) / 2 for vct/mean, sigmoid for romni), times the
+        fraction of the interpolated voxels that have >= 1 valid pair (0 where no two
+        cameras see the point), convex-upsampled like the index.
+    consistency: (B, D', h', w') fused consistency volume (sweep resolution).
+    voxel_valid: (B, D', h', w') bool, at least one valid pair (romni: ref and tgt side).
+    """
+
+    index_predictions: list[torch.Tensor]
+    confidence: torch.Tensor
+    consistency: torch.Tensor
+    voxel_valid: torch.Tensor
+
+
+class FreeOmniMVS(nn.Module):
+    """Reference-free omnidirectional MVS (see module docstring and DESIGN.md section 3)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        c = cfg.feature_channels
+        self.encoder = FisheyeEncoder(cfg.in_channels, c, cfg.encoder_width, cfg.encoder_dilations)
+        if cfg.fusion == "romni":
+            self.romni = RomniFusion(c)
+        if cfg.fusion == "vct":
+            raw = math.log(math.expm1(cfg.tau_init))  # softplus^-1: tau = softplus(raw) > 0
+            if cfg.learn_tau:
+                self.tau_raw = nn.Parameter(torch.tensor(raw))
+            else:
+                self.register_buffer("tau_raw", torch.tensor(raw))
+        if cfg.fusion != "romni":  # romni: context = reference feature
+            self.fuser = ViewSymmetricFuser(c, learned=cfg.context_fuser)
+        self.context_net = ErpContextNet(2 * c, cfg.context_channels, cfg.hidden_channels)
+        self.hidden_init = nn.Conv2d(c + cfg.context_channels, cfg.hidden_channels, 1)
+        corr_ch = cfg.corr_levels * (2 * cfg.corr_radius + 1)
+        self.update = UpdateBlock(corr_ch, c, cfg.context_channels, cfg.hidden_channels, factor=2)
+
+    @property
+    def tau(self) -> torch.Tensor:
+        """VCT softmax temperature (positive)."""
+        return F.softplus(self.tau_raw)
+
+    def forward(
+        self,
+        images: torch.Tensor,
+        sweep_grid: torch.Tensor,
+        sweep_valid: torch.Tensor,
+        view_present: torch.Tensor | None = None,
+        iters: int | None = None,
+    ) -> ModelOutput:
+        """images (B, V, Cin, Hin, Win) in [0, 1]; sweep_grid (V, D', h', w', 2); sweep_valid (V, D', h', w')
+        bool; view_present (B, V) bool or None; iters overrides cfg.iterations."""
+        cfg = self.cfg
+        b, v = images.shape[:2]
+        if v < 2:
+            raise ValueError(f"need at least 2 views, got {v}")
+        if sweep_grid.shape[0] != v or sweep_valid.shape[0] != v:
+            raise ValueError(f"sweep grid has {sweep_grid.shape[0]} views, images have {v}")
+        iters = cfg.iterations if iters is None else int(iters)
+        if iters < 1:
+            raise ValueError(f"iters must be >= 1, got {iters}")
+        dev = images.device
+
+        # Stage 1: encoder + sweep
+        x = images.flatten(0, 1).to(torch.float32) * 2.0 - 1.0  # (B*V, Cin, H, W) in [-1, 1]
+        if x.shape[-2:] != (cfg.input_height, cfg.input_width):
+            x = F.interpolate(x, size=(cfg.input_height, cfg.input_width), mode="bilinear", align_corners=False)
+        feats = self.encoder(x)
+        feats = feats.view(b, v, *feats.shape[1:])  # (B, V, C, Hf, Wf)
+        valid = sweep_valid.to(dev, torch.bool).unsqueeze(0).expand(b, -1, -1, -1, -1)
+        if view_present is not None:
+            valid = valid & view_present.to(dev, torch.bool)[:, :, None, None, None]
+        swept = sweep_features(feats, sweep_grid.to(dev), valid)  # (B, V, C, D', h', w')
+
+        # Stage 2: consistency volume + context volume
+        if cfg.fusion == "romni":
+            cost, voxel_valid, ctx_vol, ctx_valid = self.romni(swept, valid)
+        else:
+            corr, pair_valid = pair_correlation(swept, valid)  # (B, Vp, D', h', w')
+            if cfg.fusion == "vct":
+                cost, voxel_valid, _ = vct_fuse(
+                    corr, pair_valid, self.tau, cfg.topk, training=self.training, gumbel=cfg.gumbel_train
+                )
+            else:
+                cost, voxel_valid = mean_fuse(corr, pair_valid)
+            ctx_vol, ctx_valid = self.fuser(swept, valid)  # (B, C, D', h', w')
+
+        # Stage 3: context and recurrent refinement at sweep resolution
+        dsw = cost.shape[1]
+        n_valid_d = ctx_valid.sum(dim=1, keepdim=True).clamp(min=1).unsqueeze(1)  # (B, 1, 1, h', w')
+        pooled = torch.cat(
+            [ctx_vol.sum(dim=2, keepdim=True) / n_valid_d, ctx_vol.amax(dim=2, keepdim=True)], dim=1
+        )[:, :, 0]  # (B, 2C, h', w')
+        gates, ctx2d = self.context_net(pooled)
+        pyramid = CorrPyramid(cost, cfg.corr_levels, cfg.corr_radius)
+        d = cost.new_zeros(b, 1, *cost.shape[-2:])  # d0 = 0 (sweep index)
+        h = torch.tanh(self.hidden_init(torch.cat([sample_depth(ctx_vol, d)[:, :, 0], ctx2d], dim=1)))
+        scale = (cfg.num_invdepth - 1) / (dsw - 1)  # sweep index -> output index
+        preds: list[torch.Tensor] = []
+        mask = None
+        for it in range(iters):
+            d = d.detach()  # RAFT: each step's gradient flows through its own delta and the hidden state
+            need_mask = self.training or it == iters - 1
+            h, delta, mask = self.update(
+                h, gates, ctx2d, pyramid.lookup(d), d, sample_depth(ctx_vol, d)[:, :, 0], need_mask
+            )
+            d = straight_through_clamp(d + delta, 0.0, dsw - 1.0)
+            if need_mask:
+                up = convex_upsample(d * scale, mask, 2)[:, 0]
+                preds.append(straight_through_clamp(up, 0.0, cfg.num_invdepth - 1.0))
+
+        # confidence: fused consistency at the predicted depth, in [0, 1]
+        with torch.no_grad():
+            c_at = sample_depth(cost.unsqueeze(1), d)[:, 0]  # (B, 1, h', w')
+            ok_at = sample_depth(voxel_valid.unsqueeze(1).to(cost.dtype), d)[:, 0]
+            conf = torch.sigmoid(c_at) if cfg.fusion == "romni" else (c_at + 1.0) / 2.0
+            conf = convex_upsample((conf * ok_at).clamp(0, 1), mask.detach(), 2)[:, 0].clamp(0, 1)
+        return ModelOutput(preds, conf, cost, voxel_valid)
+
+
+def sequence_loss(
+    index_predictions: list[torch.Tensor], gt_index: torch.Tensor, valid_mask: torch.Tensor, gamma: float = 0.9
+) -> torch.Tensor:
+    """sum_i gamma^(M - i) * mean over valid pixels |gt - d_i| (index domain, DESIGN.md section 3).
+
+    index_predictions: M tensors (B, h, w); gt_index (B, h, w); valid_mask (B, h, w) bool.
+    With no valid pixel the loss is 0 (still attached to the graph).
+    """
+    m = len(index_predictions)
+    w = valid_mask.to(gt_index.dtype)
+    n = w.sum().clamp(min=1.0)
+    loss = index_predictions[0].new_zeros(())
+    for i, pred in enumerate(index_predictions):
+        err = (pred - gt_index).abs()
+        err = torch.where(valid_mask, err, torch.zeros_like(err))  # gt may be NaN/inf outside the mask
+        loss = loss + gamma ** (m - 1 - i) * err.sum() / n
+    return loss

@@ -1,0 +1,84 @@
+"""ERP building blocks shared by the model: seam-free convs and depth sampling.
+
+Every 2D conv on the ERP grid wraps around in longitude (width) and zero-pads
+in latitude (height), so column 0 and column w-1 are neighbours (DESIGN.md
+section 7, "the ERP seam").
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def circular_pad_width(x: torch.Tensor, pad: int) -> torch.Tensor:
+    """Wrap ``pad`` columns around in longitude: (B, C, H, W) -> (B, C, H, W + 2 pad)."""
+    if pad == 0:
+        return x
+    return torch.cat([x[..., -pad:], x, x[..., :pad]], dim=-1)
+
+
+class ErpConv2d(nn.Conv2d):
+    """``nn.Conv2d`` with 'same' padding: circular in longitude, zero in latitude.
+
+    The wrap-around is one concatenation; the zero latitude padding is left to the conv.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int = 3,
+        stride: int = 1,
+        dilation: int = 1,
+        bias: bool = True,
+    ) -> None:
+        pad = dilation * (kernel_size - 1) // 2
+        super().__init__(
+            in_channels, out_channels, kernel_size, stride=stride, padding=(pad, 0),
+            dilation=dilation, bias=bias,
+        )
+        self._pad_w = pad
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, Cin, H, W) -> (B, Cout, H/s, W/s)
+        return super().forward(circular_pad_width(x, self._pad_w))
+
+
+def sample_depth(volume: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """Linear interpolation of ``volume`` (B, C, D, H, W) along depth at ``d`` (B, K, H, W).
+
+    ``d`` is a continuous index into the D axis; positions outside [0, D-1]
+    read zeros (zero padding, like ``grid_sample``). Returns (B, C, K, H, W).
+    Differentiable w.r.t. ``volume`` and ``d``. One gather for both neighbours.
+    """
+    b, c, depth, h, w = volume.shape
+    k = d.shape[1]
+    d0 = torch.floor(d)
+    frac = d - d0
+    idx = torch.cat([d0, d0 + 1.0], dim=1).long()  # (B, 2K, H, W): lower and upper neighbour
+    inside = (idx >= 0) & (idx < depth)
+    weight = torch.cat([1.0 - frac, frac], dim=1) * inside  # (B, 2K, H, W)
+    gathered = torch.gather(volume, 2, idx.clamp(0, depth - 1).unsqueeze(1).expand(b, c, 2 * k, h, w))
+    return (gathered * weight.unsqueeze(1)).view(b, c, 2, k, h, w).sum(dim=2)
+
+
+def convex_upsample(x: torch.Tensor, mask: torch.Tensor, factor: int = 2) -> torch.Tensor:
+    """Convex upsampling (RAFT): each fine pixel is a softmax-weighted mix of a 3x3 coarse window.
+
+    x: (B, C, h, w); mask: (B, 9 * factor**2, h, w) logits. The window wraps in
+    longitude and replicates in latitude. Returns (B, C, factor*h, factor*w); the
+    output of a map with values in [a, b] stays in [a, b].
+    """
+    b, c, h, w = x.shape
+    weights = torch.softmax(mask.view(b, 1, 9, factor, factor, h, w), dim=2)
+    padded = F.pad(circular_pad_width(x, 1), (0, 0, 1, 1), mode="replicate")
+    windows = F.unfold(padded, kernel_size=3)  # (B, C*9, h*w)
+    windows = windows.view(b, c, 9, 1, 1, h, w)
+    up = (weights * windows).sum(dim=2)  # (B, C, f, f, h, w)
+    return up.permute(0, 1, 4, 2, 5, 3).reshape(b, c, factor * h, factor * w)
+
+
+def straight_through_clamp(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+    """Clamp the value to [lo, hi] but pass the gradient through unchanged."""
+    return x + (x.clamp(lo, hi) - x).detach()

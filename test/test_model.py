@@ -1,0 +1,234 @@
+"""FreeOmniMVS network: contract, symmetry, seam, variants, gradients (tiny sizes, CPU)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from freeomnimvs_ros.core.config import ConfigError, ErpConfig, ModelConfig, model_preset
+from freeomnimvs_ros.core.model import FreeOmniMVS, ModelOutput, sequence_loss
+
+torch.set_num_threads(1)
+
+
+def tiny_cfg(**kw) -> ModelConfig:
+    base = dict(
+        input_height=24, input_width=28, erp=ErpConfig(8, 32, 45.0), num_invdepth=8,
+        feature_channels=8, encoder_width=8, encoder_dilations=(1, 2), hidden_channels=16,
+        context_channels=16, iterations=2, corr_levels=2, corr_radius=1,
+    )
+    base.update(kw)
+    return ModelConfig(**base)
+
+
+def inputs(cfg: ModelConfig, views: int = 4, batch: int = 1, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    d, h, w = cfg.sweep_num_invdepth, cfg.sweep_erp.height, cfg.sweep_erp.width
+    images = torch.rand(batch, views, cfg.in_channels, cfg.input_height, cfg.input_width, generator=g)
+    grid = torch.rand(views, d, h, w, 2, generator=g) * 2 - 1
+    valid = torch.rand(views, d, h, w, generator=g) > 0.25
+    return images, grid, valid
+
+
+def make(cfg: ModelConfig, seed: int = 0) -> FreeOmniMVS:
+    torch.manual_seed(seed)
+    return FreeOmniMVS(cfg)
+
+
+def test_contract_shapes_ranges_train_and_eval():
+    cfg = tiny_cfg()
+    model = make(cfg)
+    images, grid, valid = inputs(cfg, batch=2)
+    model.train()
+    out = model(images, grid, valid)
+    assert isinstance(out, ModelOutput)
+    assert len(out.index_predictions) == cfg.iterations
+    for p in out.index_predictions:
+        assert p.shape == (2, cfg.erp.height, cfg.erp.width)
+        assert torch.isfinite(p).all() and p.min() >= 0 and p.max() <= cfg.num_invdepth - 1
+    model.eval()
+    with torch.no_grad():
+        out = model(images, grid, valid, iters=3)
+    assert len(out.index_predictions) >= 1
+    assert out.index_predictions[-1].shape == (2, cfg.erp.height, cfg.erp.width)
+    assert out.confidence.shape == (2, cfg.erp.height, cfg.erp.width)
+    assert out.confidence.min() >= 0 and out.confidence.max() <= 1
+    assert out.consistency.shape == (2, cfg.sweep_num_invdepth, cfg.sweep_erp.height, cfg.sweep_erp.width)
+    assert out.consistency.abs().max() <= 1.0 + 1e-6
+
+
+def test_view_permutation_invariance_eval():
+    cfg = tiny_cfg()
+    model = make(cfg).eval()
+    images, grid, valid = inputs(cfg)
+    with torch.no_grad():
+        ref = model(images, grid, valid)
+        perm = [2, 0, 3, 1]
+        out = model(images[:, perm], grid[perm], valid[perm])
+    torch.testing.assert_close(out.index_predictions[-1], ref.index_predictions[-1], atol=1e-4, rtol=0)
+    torch.testing.assert_close(out.confidence, ref.confidence, atol=1e-5, rtol=0)
+
+
+def test_absent_camera_equals_removed_camera():
+    cfg = tiny_cfg()
+    model = make(cfg).eval()
+    images, grid, valid = inputs(cfg)
+    present = torch.tensor([[True, True, False, True]])
+    keep = [0, 1, 3]
+    with torch.no_grad():
+        masked = model(images, grid, valid, view_present=present)
+        removed = model(images[:, keep], grid[keep], valid[keep])
+        full = model(images, grid, valid)
+    torch.testing.assert_close(masked.index_predictions[-1], removed.index_predictions[-1], atol=2e-3, rtol=0)
+    assert not torch.allclose(full.index_predictions[-1], masked.index_predictions[-1], atol=1e-4)
+
+
+@pytest.mark.parametrize("views", [2, 3, 6])
+@pytest.mark.parametrize("fusion", ["vct", "mean"])
+def test_any_number_of_cameras(views, fusion):
+    cfg = tiny_cfg(fusion=fusion, iterations=1)
+    model = make(cfg).eval()
+    images, grid, valid = inputs(cfg, views=views)
+    with torch.no_grad():
+        out = model(images, grid, valid)
+    assert out.index_predictions[-1].shape == (1, cfg.erp.height, cfg.erp.width)
+    assert torch.isfinite(out.index_predictions[-1]).all()
+
+
+def test_romni_requires_four_views_and_one_view_rejected():
+    cfg = tiny_cfg(fusion="romni", iterations=1)
+    images, grid, valid = inputs(cfg, views=3)
+    with pytest.raises(ValueError):
+        make(cfg)(images, grid, valid)
+    cfg = tiny_cfg()
+    images, grid, valid = inputs(cfg, views=1)
+    with pytest.raises(ValueError):
+        make(cfg)(images, grid, valid)
+
+
+def test_seam_model_commutes_with_longitude_roll():
+    """Rolling the sweep (= the ERP grid) by s columns rolls the output by 2 s: no seam anywhere."""
+    cfg = tiny_cfg()
+    model = make(cfg).eval()
+    images, grid, valid = inputs(cfg)
+    s = 4  # even: the stride-2 context branch samples the same phase
+    with torch.no_grad():
+        ref = model(images, grid, valid)
+        out = model(images, grid.roll(s, dims=3), valid.roll(s, dims=3))
+    torch.testing.assert_close(
+        out.index_predictions[-1], ref.index_predictions[-1].roll(2 * s, dims=-1), atol=1e-4, rtol=0
+    )
+    torch.testing.assert_close(out.confidence, ref.confidence.roll(2 * s, dims=-1), atol=1e-5, rtol=0)
+
+
+VARIANTS = [
+    dict(fusion="vct"),
+    dict(fusion="vct", topk=None, context_fuser=False),
+    dict(fusion="vct", learn_tau=False, gumbel_train=False),
+    dict(fusion="mean"),
+    dict(fusion="romni"),
+]
+
+
+@pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: "-".join(f"{k}={x}" for k, x in v.items()))
+def test_gradients_reach_every_parameter(variant):
+    cfg = tiny_cfg(**variant)
+    model = make(cfg).train()
+    names = [n for n, _ in model.named_parameters()]
+    assert any(n.startswith("romni.") for n in names) == (cfg.fusion == "romni")
+    assert ("tau_raw" in names) == (cfg.fusion == "vct" and cfg.learn_tau)
+    assert any(n.startswith("fuser.") for n in names) == (cfg.context_fuser and cfg.fusion != "romni")
+    images, grid, valid = inputs(cfg)
+    out = model(images, grid, valid)
+    gt = torch.rand(1, cfg.erp.height, cfg.erp.width) * (cfg.num_invdepth - 1)
+    loss = sequence_loss(out.index_predictions, gt, torch.ones_like(gt, dtype=torch.bool))
+    loss.backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None, name
+        assert torch.isfinite(p.grad).all(), name
+        assert p.grad.abs().sum() > 0, name
+
+
+def test_romni_fusion_uses_the_romni_weights():
+    cfg = tiny_cfg(fusion="romni", iterations=1)
+    model = make(cfg).eval()
+    images, grid, valid = inputs(cfg)
+    with torch.no_grad():
+        a = model(images, grid, valid).consistency
+        for p in model.romni.ref_weights.parameters():
+            p.add_(torch.randn_like(p))
+        b = model(images, grid, valid).consistency
+    assert not torch.allclose(a, b)
+
+
+def test_training_is_stochastic_eval_is_deterministic():
+    cfg = tiny_cfg()
+    model = make(cfg)
+    images, grid, valid = inputs(cfg)
+    model.train()
+    a = model(images, grid, valid).consistency
+    b = model(images, grid, valid).consistency
+    assert not torch.allclose(a, b)
+    model.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(model(images, grid, valid).consistency, model(images, grid, valid).consistency)
+
+
+def test_tau_positive_and_learned():
+    cfg = tiny_cfg(tau_init=0.2)
+    model = make(cfg)
+    assert abs(float(model.tau.detach()) - 0.2) < 1e-6
+    with torch.no_grad():
+        model.tau_raw.fill_(-30.0)
+    assert float(model.tau.detach()) > 0
+
+
+def test_sequence_loss_values():
+    gt = torch.tensor([[[1.0, 2.0, float("nan")]]])
+    valid = torch.tensor([[[True, True, False]]])
+    preds = [torch.tensor([[[0.0, 0.0, 5.0]]]), torch.tensor([[[1.0, 3.0, 5.0]]])]
+    # gamma^(M-i): first prediction weighted 0.9, last 1.0; means over the 2 valid pixels
+    expect = 0.9 * (1.0 + 2.0) / 2 + 1.0 * (0.0 + 1.0) / 2
+    assert abs(float(sequence_loss(preds, gt, valid, gamma=0.9)) - expect) < 1e-6
+    assert float(sequence_loss(preds, gt, torch.zeros_like(valid))) == 0.0
+
+
+def test_index_scaling_half_to_full_resolution():
+    """Sweep index i -> output index i (D-1)/(D'-1): the last sweep hypothesis is the last output bin."""
+    cfg = tiny_cfg(iterations=1)
+    model = make(cfg).eval()
+    images, grid, valid = inputs(cfg)
+    with torch.no_grad():
+        for p in model.update.delta[-1].parameters():
+            p.zero_()
+        model.update.delta[-1].bias.fill_(100.0)  # push d to the far end: clamped at D'-1
+        out = model(images, grid, valid)
+    torch.testing.assert_close(out.index_predictions[-1], torch.full_like(out.index_predictions[-1], cfg.num_invdepth - 1.0))
+
+
+def test_config_validation_and_presets():
+    paper = model_preset("paper")
+    assert (paper.input_height, paper.input_width, paper.num_invdepth, paper.feature_channels) == (768, 800, 192, 32)
+    assert (paper.erp.height, paper.erp.width, paper.iterations) == (160, 640, 12)
+    cpu = model_preset("cpu")
+    assert cpu.erp.width % 8 == 0 and cpu.erp.width >= 256
+    with pytest.raises(ConfigError):
+        dataclasses.replace(cpu, num_invdepth=2)
+    with pytest.raises(ConfigError):
+        dataclasses.replace(cpu, erp=ErpConfig(64, 250, 45.0))
+    with pytest.raises(ConfigError):
+        model_preset("nope")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA not available")
+def test_cuda_matches_cpu():
+    cfg = tiny_cfg()
+    model = make(cfg).eval()
+    images, grid, valid = inputs(cfg)
+    with torch.no_grad():
+        ref = model(images, grid, valid)
+        gpu = model.cuda()(images.cuda(), grid.cuda(), valid.cuda())
+    torch.testing.assert_close(gpu.index_predictions[-1].cpu(), ref.index_predictions[-1], atol=1e-2, rtol=0)
+    torch.testing.assert_close(gpu.confidence.cpu(), ref.confidence, atol=1e-3, rtol=0)

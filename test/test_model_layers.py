@@ -1,0 +1,106 @@
+"""Model building blocks: seam-free ERP conv, depth sampling, correlation pyramid, convex upsampling."""
+
+from __future__ import annotations
+
+import torch
+
+from freeomnimvs_ros.core.model import CorrPyramid, ErpConv2d, convex_upsample, sample_depth
+from freeomnimvs_ros.core.model.context import ErpContextNet, ViewSymmetricFuser
+from freeomnimvs_ros.core.model.update import UpdateBlock
+
+torch.set_num_threads(1)
+
+
+def test_erp_conv_commutes_with_longitude_roll_and_not_zero_padded():
+    torch.manual_seed(0)
+    conv = ErpConv2d(3, 4, 3, dilation=2)
+    x = torch.randn(1, 3, 6, 16)
+    for s in (1, 5, -3):
+        torch.testing.assert_close(conv(x.roll(s, dims=-1)), conv(x).roll(s, dims=-1), atol=1e-6, rtol=0)
+    zero_padded = torch.nn.functional.conv2d(x, conv.weight, conv.bias, padding=2, dilation=2)
+    assert not torch.allclose(zero_padded.roll(3, -1), torch.nn.functional.conv2d(
+        x.roll(3, -1), conv.weight, conv.bias, padding=2, dilation=2), atol=1e-4)
+    # interior columns equal a plain conv; latitude is zero padded
+    torch.testing.assert_close(conv(x)[..., 2:-2], zero_padded[..., 2:-2], atol=1e-6, rtol=0)
+
+
+def test_erp_blocks_commute_with_roll():
+    torch.manual_seed(1)
+    net = ErpContextNet(6, 8, 8).eval()
+    x = torch.randn(1, 6, 4, 16)
+    (cz, _, _), ctx = net(x)
+    (cz2, _, _), ctx2 = net(x.roll(2, dims=-1))
+    torch.testing.assert_close(ctx2, ctx.roll(2, dims=-1), atol=1e-5, rtol=0)
+    torch.testing.assert_close(cz2, cz.roll(2, dims=-1), atol=1e-5, rtol=0)
+    block = UpdateBlock(corr_channels=6, volume_context=4, context_channels=8, hidden=8)
+    args = [torch.randn(1, 8, 4, 16), tuple(torch.randn(1, 8, 4, 16) for _ in range(3)), torch.randn(1, 8, 4, 16),
+            torch.randn(1, 6, 4, 16), torch.rand(1, 1, 4, 16), torch.randn(1, 4, 4, 16)]
+    h, delta, mask = block(*args)
+
+    def roll(t):
+        return tuple(roll(u) for u in t) if isinstance(t, tuple) else t.roll(3, dims=-1)
+
+    h2, delta2, mask2 = block(*[roll(a) for a in args])
+    for a, b in ((h2, h), (delta2, delta), (mask2, mask)):
+        torch.testing.assert_close(a, b.roll(3, dims=-1), atol=1e-5, rtol=0)
+
+
+def test_sample_depth_linear_and_zero_outside():
+    vol = torch.arange(5.0).view(1, 1, 5, 1, 1).expand(1, 2, 5, 2, 3).contiguous()
+    vol[:, 1] *= 10
+    d = torch.tensor([0.0, 1.25, 3.5, 4.0, -1.0, 5.0]).view(1, 6, 1, 1).expand(1, 6, 2, 3)
+    out = sample_depth(vol, d)
+    torch.testing.assert_close(out[0, 0, :, 0, 0], torch.tensor([0.0, 1.25, 3.5, 4.0, 0.0, 0.0]))
+    torch.testing.assert_close(out[0, 1, :, 1, 2], torch.tensor([0.0, 12.5, 35.0, 40.0, 0.0, 0.0]))
+    # partially outside: linear blend with the zero padding
+    half = sample_depth(vol, torch.full((1, 1, 2, 3), 4.5))
+    torch.testing.assert_close(half[0, 0, 0], torch.full((2, 3), 2.0))
+
+
+def test_corr_pyramid_levels_and_window():
+    torch.manual_seed(2)
+    vol = torch.randn(1, 8, 2, 3)
+    pyr = CorrPyramid(vol, levels=3, radius=1)
+    assert pyr.num_channels == 9
+    d = torch.full((1, 1, 2, 3), 3.0)
+    out = pyr.lookup(d)
+    assert out.shape == (1, 9, 2, 3)
+    torch.testing.assert_close(out[:, 0:3], vol[:, 2:5])  # level 0: bins 2, 3, 4
+    pooled = (vol[:, 0::2] + vol[:, 1::2]) / 2  # level 1 bin k covers bins 2k, 2k+1 (centre 2k + 0.5)
+    at = (3.0 + 0.5) / 2 - 0.5  # = 1.25
+    expect = pooled[:, 1] * 0.75 + pooled[:, 2] * 0.25
+    torch.testing.assert_close(out[:, 4], expect)
+    assert at == 1.25
+
+
+def test_convex_upsample_is_convex_and_seam_free():
+    torch.manual_seed(3)
+    x = torch.rand(1, 1, 4, 8) * 5
+    mask = torch.randn(1, 36, 4, 8) * 3
+    up = convex_upsample(x, mask, 2)
+    assert up.shape == (1, 1, 8, 16)
+    assert up.min() >= x.min() - 1e-6 and up.max() <= x.max() + 1e-6
+    torch.testing.assert_close(convex_upsample(torch.full_like(x, 2.5), mask, 2), torch.full_like(up, 2.5))
+    torch.testing.assert_close(convex_upsample(x.roll(1, -1), mask.roll(1, -1), 2), up.roll(2, -1))
+    # a one-hot mask on the window centre reproduces nearest upsampling
+    onehot = torch.full((1, 9, 2, 2, 4, 8), -1e4)
+    onehot[:, 4] = 1e4
+    near = convex_upsample(x, onehot.view(1, 36, 4, 8), 2)
+    torch.testing.assert_close(near, x.repeat_interleave(2, -1).repeat_interleave(2, -2))
+
+
+def test_view_symmetric_fuser_masks_and_is_symmetric():
+    torch.manual_seed(4)
+    fuser = ViewSymmetricFuser(6)
+    f = torch.randn(1, 4, 6, 3, 2, 5)
+    valid = torch.rand(1, 4, 3, 2, 5) > 0.3
+    out, ok = fuser(f, valid)
+    out_p, ok_p = fuser(f[:, [3, 1, 0, 2]], valid[:, [3, 1, 0, 2]])
+    torch.testing.assert_close(out, out_p, atol=1e-6, rtol=0)
+    assert torch.equal(ok, ok_p)
+    f2 = f.clone()
+    f2[~valid.unsqueeze(2).expand_as(f)] = 1e3  # masked views must not leak in
+    torch.testing.assert_close(fuser(f2, valid)[0], out)
+    assert torch.isfinite(out).all() and (out[~ok.unsqueeze(1).expand_as(out)] == 0).all()
+    mean, _ = ViewSymmetricFuser(6, learned=False)(f, torch.ones_like(valid))
+    torch.testing.assert_close(mean, f.mean(dim=1))
