@@ -25,29 +25,7 @@ from .data.omnimvs import OmniMVSDataset
 from .data.samples import ModelSampleSet
 from .inference import DepthEstimator
 from .metrics import METRIC_NAMES, MetricAccumulator, format_table, invdepth_to_index
-
-
-def colorize_invdepth(invdepth: np.ndarray, max_invdepth: float) -> np.ndarray:
-    """Inverse depth -> BGR uint8 colour map (near = warm, far/sky = dark)."""
-    scaled = np.clip(np.nan_to_num(invdepth) / max_invdepth, 0, 1)
-    return cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
-
-
-def colorize_error(error_bins: np.ndarray, valid: np.ndarray, max_error: float = 10.0) -> np.ndarray:
-    """|index error| -> BGR colour map (black where not evaluated)."""
-    scaled = np.clip(np.nan_to_num(error_bins) / max_error, 0, 1)
-    img = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_INFERNO)
-    img[~valid] = 0
-    return img
-
-
-def frame_panel(images_u8: np.ndarray, pred: np.ndarray, gt: np.ndarray, err_img: np.ndarray, max_inv: float) -> np.ndarray:
-    """Fisheyes on top, then prediction / GT / error ERPs stacked."""
-    w = pred.shape[1] * 3
-    fish = np.concatenate(list(images_u8), axis=1)
-    fish = cv2.cvtColor(cv2.resize(fish, (w, int(fish.shape[0] * w / fish.shape[1]))), cv2.COLOR_GRAY2BGR)
-    up = lambda img: cv2.resize(img, (w, img.shape[0] * 3), interpolation=cv2.INTER_NEAREST)  # noqa: E731
-    return np.concatenate([fish, up(colorize_invdepth(pred, max_inv)), up(colorize_invdepth(gt, max_inv)), up(err_img)], 0)
+from .visualize import colorize_error, colorize_invdepth, frame_panel  # noqa: F401  (re-exported)
 
 
 def evaluate_dataset(
