@@ -67,12 +67,15 @@ def test_train_resume_checkpoint_log_and_curve(tiny_dataset, tmp_path):
                       batch_size=2, checkpoint_every=1, device="cpu")
     final = train(cfg, TINY, show_progress=False)
     assert read_checkpoint(tmp_path / "run" / "last.pt")["step"] == 2
+    # a row logged after the last checkpoint (a killed run) is dropped on resume: that step is trained again
+    with (tmp_path / "run" / "log.csv").open("a") as f:
+        f.write("3,1,999.0,9.0,1e-4,1.0\n")
     # resuming a longer run continues from step 2 instead of starting again
     longer = dataclasses.replace(cfg, epochs=2)
     train(longer, TINY, show_progress=False)
     rows = list(csv.DictReader((tmp_path / "run" / "log.csv").open()))
     assert [int(r["step"]) for r in rows] == [1, 2, 3, 4]
-    assert all(math.isfinite(float(r["loss"])) for r in rows)
+    assert all(math.isfinite(float(r["loss"])) and float(r["loss"]) != 999.0 for r in rows)
     assert (tmp_path / "run" / "loss_curve.png").stat().st_size > 1000
     assert json.loads((tmp_path / "run" / "config.json").read_text())["model"]["num_invdepth"] == 8
     model, payload = load_model(final)

@@ -78,6 +78,15 @@ def build_sample_sets(datasets: Sequence[str], split: str | None, model_cfg: Mod
     return sets
 
 
+def truncate_log(log_path: Path, last_step: int) -> None:
+    """Drop log rows written after the checkpoint a run resumes from (they are trained again)."""
+    rows = [r for r in csv.DictReader(log_path.open()) if int(r["step"]) <= last_step]
+    with log_path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
 def plot_loss_curve(log_path: Path, png_path: Path) -> None:
     import matplotlib
 
@@ -151,6 +160,8 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
 
     log_path = out / "log.csv"
     new_log = not log_path.is_file() or step == 0
+    if not new_log:
+        truncate_log(log_path, step)
     log_file = log_path.open("w" if new_log else "a", newline="")
     writer = csv.DictWriter(log_file, fieldnames=LOG_FIELDS)
     if new_log:
