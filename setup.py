@@ -60,6 +60,7 @@ CONSOLE_SCRIPTS = [
     "omni_train = freeomnimvs_ros.core.train:main",
     "omni_evaluate = freeomnimvs_ros.core.evaluate:main",
     "omni_synth = freeomnimvs_ros.core.data.synth.cli:main",
+    "omni_bag = freeomnimvs_ros.ros.bag_tools:main",
 ]
 
 setup(

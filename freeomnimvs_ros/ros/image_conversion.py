@@ -33,9 +33,13 @@ import array
 import sys
 from dataclasses import dataclass
 
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
-from sensor_msgs.msg import Image
-from std_msgs.msg import Header
+
+if TYPE_CHECKING:  # rclpy messages are imported lazily: raw_to_array serves rosbags messages too
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import Header
 
 __all__ = [
     "ENCODINGS",
@@ -43,6 +47,7 @@ __all__ = [
     "array_to_image",
     "image_to_array",
     "image_to_gray",
+    "raw_to_array",
     "to_gray",
 ]
 
@@ -104,28 +109,50 @@ def image_to_array(
     ``copy=True`` returns an owned C-contiguous array. ``keep_alpha=True``
     returns ``(H, W, 4)`` RGBA for ``rgba8``/``bgra8``.
     """
-    enc = _encoding(msg.encoding, topic)
-    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    return raw_to_array(
+        msg.encoding, msg.height, msg.width, msg.step, msg.is_bigendian, msg.data,
+        topic=topic, copy=copy, keep_alpha=keep_alpha,
+    )
+
+
+def raw_to_array(
+    encoding: str,
+    height: int,
+    width: int,
+    step: int,
+    is_bigendian: int | bool,
+    data: Any,
+    *,
+    topic: str | None = None,
+    copy: bool = False,
+    keep_alpha: bool = False,
+) -> np.ndarray:
+    """:func:`image_to_array` on the raw ``sensor_msgs/Image`` fields (any message class).
+
+    ``data`` is anything with the buffer protocol (``array('B')``, ``bytes``, a
+    ``uint8`` numpy array as in ``rosbags`` messages). Same checks, same views.
+    """
+    enc = _encoding(encoding, topic)
+    height, width, step = int(height), int(width), int(step)
     where = _where(topic)
     if height <= 0 or width <= 0:
-        raise ImageConversionError(f"{where}{msg.encoding} image has zero size {width}x{height}")
+        raise ImageConversionError(f"{where}{encoding} image has zero size {width}x{height}")
     bpp = enc.bytes_per_pixel
     if step < width * bpp:
         raise ImageConversionError(
-            f"{where}{msg.encoding} image {width}x{height}: step {step} < width * {bpp} bytes "
+            f"{where}{encoding} image {width}x{height}: step {step} < width * {bpp} bytes "
             f"per pixel = {width * bpp}"
         )
-    data = msg.data
     nbytes = len(data)  # array('B') / bytes: len is the byte count
     if nbytes == 0:
-        raise ImageConversionError(f"{where}{msg.encoding} image {width}x{height} has empty data")
+        raise ImageConversionError(f"{where}{encoding} image {width}x{height} has empty data")
     if nbytes != step * height:
         raise ImageConversionError(
-            f"{where}{msg.encoding} image {width}x{height}, step {step}: data has {nbytes} bytes, "
+            f"{where}{encoding} image {width}x{height}, step {step}: data has {nbytes} bytes, "
             f"expected step * height = {step * height}"
         )
     dtype = enc.dtype
-    swap = dtype.itemsize > 1 and bool(msg.is_bigendian) != _HOST_BIG_ENDIAN
+    swap = dtype.itemsize > 1 and bool(is_bigendian) != _HOST_BIG_ENDIAN
     if swap:
         dtype = dtype.newbyteorder()
     item = dtype.itemsize
@@ -186,6 +213,8 @@ def array_to_image(
     if enc.order not in ("gray", "rgb", "rgba"):
         a = a[:, :, list(_RGB_INDEX[enc.order])]  # RGB(A) -> stored order (gather == inverse)
     a = np.ascontiguousarray(a)
+    from sensor_msgs.msg import Image
+
     msg = Image(check_fields=True)  # a checked message keeps an array('B') as-is (no 2nd copy)
     if header is not None:
         msg.header = header

@@ -1,0 +1,782 @@
+"""``omni_bag``: rosbag2 tools for FreeOmniMVS, built on ``rosbags`` (no rclpy needed).
+
+Subcommands (usage: ``docs/bag_tools.md``):
+
+* ``record-dataset DATASET_DIR OUT_BAG``: an OmniMVS-format dataset -> a rosbag2
+  with the node's input topics (``/omni/camN/image_raw``, ``/omni/camN/camera_info``)
+  and, when the dataset has ground truth, ``/omni/depth_gt``.
+* ``evaluate BAG``: offline replay through :class:`DepthEstimator`; DESIGN.md
+  section 5 metrics when the bag has ``/omni/depth_gt``; colour-map pictures;
+  optionally ``--write-bag`` with the predicted ``/omni/depth``.
+* ``info BAG``: topics, message counts, duration.
+
+Conventions of the bags written here
+------------------------------------
+* Stamps: the k-th recorded frame (k = 0, 1, ...) has ``header.stamp`` and
+  log time ``start + k / rate`` (``--start`` 1 s by default: a zero stamp means
+  "unset" in ROS and the depth node drops it). All messages of a frame carry
+  the same stamp.
+* ``/omni/camN/image_raw``: ``mono8`` / ``mono16`` / ``rgb8`` exactly as the PNG
+  is stored (compact rows, host byte order), ``frame_id`` ``camN``.
+* ``/omni/camN/camera_info``: one per image, same stamp. Equidistant cameras:
+  ``distortion_model`` ``equidistant``, ``K``, ``D = [k1..k4]``, ``R = I``,
+  ``P = [K | 0]``. Ocam cameras (which CameraInfo cannot express): width and
+  height only, ``distortion_model`` ``ocam``, ``K``/``P`` zero - informational,
+  the node ignores non-equidistant models and uses the rig YAML.
+* ``/omni/depth_gt``: ``32FC1`` metric depth (REP 118: ``+inf`` = sky, GT
+  inverse depth 0) on the **full +-90 deg ground-truth grid** of the dataset
+  (320 x 640 for the 640-wide GT), ``frame_id`` ``omni_rig``, same ERP
+  convention as ``/omni/depth`` (DESIGN.md section 2, rig frame). Depth is
+  ``1 / inverse depth`` in float32, so rendering holes (inverse depth < 1e-3)
+  stay recognisable; ``evaluate`` converts back and resamples onto the
+  model's grid exactly as ``omni_evaluate`` does, whatever the model's ERP.
+* The dataset's ``config.yaml`` (the rig) is stored in the bag's
+  ``metadata.yaml`` ``custom_data`` (key :data:`RIG_KEY`); ``evaluate`` uses it
+  unless ``--rig`` is given, so a bag carries its own calibration and truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+__all__ = [
+    "BagToolError",
+    "EvalReport",
+    "bag_info",
+    "evaluate_bag",
+    "main",
+    "record_dataset",
+]
+
+IMAGE_TYPE = "sensor_msgs/msg/Image"
+INFO_TYPE = "sensor_msgs/msg/CameraInfo"
+GT_TOPIC = "/omni/depth_gt"
+DEPTH_TOPIC = "/omni/depth"
+CONFIDENCE_TOPIC = "/omni/confidence"
+RIG_KEY = "freeomnimvs_ros.rig_yaml"
+FRAMES_KEY = "freeomnimvs_ros.frames"
+FRAME_ID = "omni_rig"
+BAG_VERSION = 8  # rosbag2 metadata version (readable by Jazzy's ros2 bag)
+_NS = 1_000_000_000
+
+
+class BagToolError(Exception):
+    """A user error (bad bag, bad arguments, mismatching rig): printed without a traceback."""
+
+
+def image_topic(view: int) -> str:
+    return f"/omni/cam{view + 1}/image_raw"
+
+
+def info_topic(view: int) -> str:
+    return f"/omni/cam{view + 1}/camera_info"
+
+
+# ------------------------------------------------------------------ rosbags messages
+
+_TYPESTORE = None
+
+
+def typestore():
+    """The ROS 2 Jazzy typestore of ``rosbags`` (cached)."""
+    global _TYPESTORE
+    if _TYPESTORE is None:
+        from rosbags.typesys import Stores, get_typestore
+
+        _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+    return _TYPESTORE
+
+
+def _header(stamp_ns: int, frame_id: str):
+    ts = typestore()
+    sec, nanosec = divmod(int(stamp_ns), _NS)
+    Time = ts.types["builtin_interfaces/msg/Time"]
+    return ts.types["std_msgs/msg/Header"](stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id)
+
+
+def header_stamp_ns(msg: Any) -> int:
+    return int(msg.header.stamp.sec) * _NS + int(msg.header.stamp.nanosec)
+
+
+def default_encoding(array: Any) -> str:
+    """Encoding of an image array as stored: (H, W) uint8 mono8, uint16 mono16, float32 32FC1; (H, W, 3) uint8 rgb8."""
+    import numpy as np
+
+    a = np.asarray(array)
+    if a.ndim == 2 and a.dtype == np.uint8:
+        return "mono8"
+    if a.ndim == 2 and a.dtype == np.uint16:
+        return "mono16"
+    if a.ndim == 2 and a.dtype == np.float32:
+        return "32FC1"
+    if a.ndim == 3 and a.shape[2] == 3 and a.dtype == np.uint8:
+        return "rgb8"
+    if a.ndim == 3 and a.shape[2] == 4 and a.dtype == np.uint8:
+        return "rgba8"
+    raise BagToolError(f"no image encoding for an array of {a.dtype} {a.shape}")
+
+
+def array_to_bag_image(array: Any, stamp_ns: int, frame_id: str, encoding: str | None = None):
+    """numpy -> a ``rosbags`` ``sensor_msgs/Image`` (compact rows, host byte order, RGB(A) order kept)."""
+    import numpy as np
+
+    from .image_conversion import ENCODINGS, _HOST_BIG_ENDIAN
+
+    a = np.asarray(array)
+    encoding = encoding or default_encoding(a)
+    if encoding not in ("mono8", "8UC1", "mono16", "16UC1", "32FC1", "rgb8", "rgba8"):
+        raise BagToolError(f"bag images are written as mono8/mono16/32FC1/rgb8/rgba8, not {encoding!r}")
+    enc = ENCODINGS[encoding]
+    channels = 1 if a.ndim == 2 else a.shape[2]
+    if a.dtype.newbyteorder("=") != enc.dtype or channels != enc.channels or a.ndim not in (2, 3):
+        raise BagToolError(f"encoding {encoding} needs {enc.dtype} with {enc.channels} channel(s), got {a.dtype} {a.shape}")
+    a = np.ascontiguousarray(a.astype(enc.dtype, copy=False))
+    height, width = a.shape[:2]
+    return typestore().types[IMAGE_TYPE](
+        header=_header(stamp_ns, frame_id),
+        height=height,
+        width=width,
+        encoding=encoding,
+        is_bigendian=int(_HOST_BIG_ENDIAN and enc.dtype.itemsize > 1),
+        step=width * enc.bytes_per_pixel,
+        data=a.reshape(-1).view(np.uint8).copy(),
+    )
+
+
+def bag_image_to_array(msg: Any, topic: str | None = None, copy: bool = False):
+    """A ``rosbags`` Image -> numpy, with the node's checks (``image_conversion.raw_to_array``)."""
+    from .image_conversion import raw_to_array
+
+    return raw_to_array(msg.encoding, msg.height, msg.width, msg.step, msg.is_bigendian, msg.data,
+                        topic=topic, copy=copy)
+
+
+def camera_info_msg(camera: Any, stamp_ns: int, frame_id: str):
+    """CameraInfo of a rig camera model (equidistant: K, D; ocam: size only, informational)."""
+    import numpy as np
+
+    ts = typestore()
+    info = camera.to_dict()
+    model = info.get("model", "ocam")
+    if model == "equidistant":
+        k = np.asarray(info["K"], np.float64)
+        d = np.asarray(info["D"], np.float64)
+        p = np.array([k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, 0.0, 0.0, 1.0, 0.0])
+    else:
+        k, d, p = np.zeros(9), np.zeros(0), np.zeros(12)
+    roi = ts.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+    return ts.types[INFO_TYPE](
+        header=_header(stamp_ns, frame_id),
+        height=int(camera.height),
+        width=int(camera.width),
+        distortion_model=str(model),
+        d=d,
+        k=k,
+        r=np.eye(3).reshape(-1),
+        p=p,
+        binning_x=0,
+        binning_y=0,
+        roi=roi,
+    )
+
+
+def invdepth_to_depth(invdepth: Any):
+    """GT inverse depth -> float32 depth (REP 118: 0 -> +inf, NaN stays NaN)."""
+    import numpy as np
+
+    inv = np.asarray(invdepth, np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(inv > 0, np.float32(1.0) / inv, np.where(inv == 0, np.float32(np.inf), np.float32(np.nan))).astype(np.float32)
+
+
+def depth_to_invdepth(depth: Any):
+    """Inverse of :func:`invdepth_to_depth` (+inf -> 0)."""
+    import numpy as np
+
+    d = np.asarray(depth, np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(np.isposinf(d), np.float32(0.0), np.float32(1.0) / d).astype(np.float32)
+
+
+# ------------------------------------------------------------------ bag access
+
+
+def _open_reader(path: str | Path):
+    from rosbags.rosbag2 import Reader
+
+    path = Path(path)
+    if not path.exists():
+        raise BagToolError(f"bag not found: {path}")
+    reader = Reader(path)
+    reader.open()
+    return reader
+
+
+def bag_custom_data(path: str | Path) -> dict[str, str]:
+    """``custom_data`` of a bag directory's ``metadata.yaml`` ({} if none)."""
+    import yaml
+
+    meta = Path(path) / "metadata.yaml"
+    if not meta.is_file():
+        return {}
+    try:
+        data = yaml.safe_load(meta.read_text()) or {}
+    except yaml.YAMLError:
+        return {}
+    info = data.get("rosbag2_bagfile_information", {}) if isinstance(data, dict) else {}
+    return dict(info.get("custom_data") or {})
+
+
+def _storage_plugin(name: str):
+    from rosbags.rosbag2 import StoragePlugin
+
+    plugins = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}
+    if name not in plugins:
+        raise BagToolError(f"--storage must be sqlite3 or mcap, got {name!r}")
+    return plugins[name]
+
+
+def _new_writer(path: str | Path, storage: str):
+    from rosbags.rosbag2 import Writer
+
+    path = Path(path)
+    if path.exists():
+        raise BagToolError(f"{path} exists already; choose a new output bag path")
+    if not path.parent.is_dir():
+        raise BagToolError(f"output folder {path.parent} does not exist")
+    return Writer(path, version=BAG_VERSION, storage_plugin=_storage_plugin(storage))
+
+
+# ------------------------------------------------------------------ record-dataset
+
+
+def record_dataset(
+    dataset_dir: str | Path,
+    out_bag: str | Path,
+    split: str | None = None,
+    rate: float = 10.0,
+    frames: int | None = None,
+    storage: str = "sqlite3",
+    start: float = 1.0,
+    show_progress: bool = True,
+) -> dict[str, Any]:
+    """Write an OmniMVS dataset as a rosbag2 (see the module docstring). Returns a summary."""
+    import math
+
+    from tqdm import tqdm
+
+    from ..core.data.omnimvs import OmniMVSDataset
+
+    if not (math.isfinite(rate) and rate > 0):
+        raise BagToolError(f"--rate must be > 0 frames per second, got {rate}")
+    if not (math.isfinite(start) and start > 0):
+        raise BagToolError(f"--start must be > 0 seconds (a zero stamp means 'unset'), got {start}")
+    if frames is not None and frames < 1:
+        raise BagToolError(f"--frames must be >= 1, got {frames}")
+    root = Path(dataset_dir)
+    if not (root / "config.yaml").is_file():
+        raise BagToolError(f"{root} is not an OmniMVS dataset (no config.yaml)")
+    dataset = OmniMVSDataset(root, split=None if split in (None, "all") else split)
+    indices = dataset.indices if frames is None else dataset.indices[:frames]
+    if not indices:
+        raise BagToolError(f"{root}: split {split!r} has no frames")
+    rig = dataset.rig
+    ts = typestore()
+    writer = _new_writer(out_bag, storage)
+    writer.set_custom_data(RIG_KEY, (root / "config.yaml").read_text())
+    writer.set_custom_data(FRAMES_KEY, ",".join(str(i) for i in indices))
+    start_ns, period_ns = round(start * _NS), _NS / rate
+    counts = {"frames": 0, "images": 0, "gt": 0}
+    with writer:
+        img_conns = [writer.add_connection(image_topic(v), IMAGE_TYPE, typestore=ts) for v in range(rig.num_views)]
+        info_conns = [writer.add_connection(info_topic(v), INFO_TYPE, typestore=ts) for v in range(rig.num_views)]
+        gt_conn = writer.add_connection(GT_TOPIC, IMAGE_TYPE, typestore=ts) if dataset.has_gt else None
+        for k, index in enumerate(tqdm(indices, desc=f"record {root.name}", disable=not show_progress)):
+            stamp = start_ns + round(k * period_ns)
+            images = dataset.load_images(index)
+            for v, (image, cam) in enumerate(zip(images, rig.cameras)):
+                frame_id = f"cam{v + 1}"
+                msg = array_to_bag_image(image, stamp, frame_id)
+                writer.write(img_conns[v], stamp, ts.serialize_cdr(msg, IMAGE_TYPE))
+                info = camera_info_msg(cam.camera, stamp, frame_id)
+                writer.write(info_conns[v], stamp, ts.serialize_cdr(info, INFO_TYPE))
+                counts["images"] += 1
+            if gt_conn is not None:
+                gt = dataset.load_gt_full(index)
+                msg = array_to_bag_image(invdepth_to_depth(gt), stamp, FRAME_ID, "32FC1")
+                writer.write(gt_conn, stamp, ts.serialize_cdr(msg, IMAGE_TYPE))
+                counts["gt"] += 1
+            counts["frames"] += 1
+    return {**counts, "bag": str(out_bag), "duration_s": (len(indices) - 1) / rate}
+
+
+# ------------------------------------------------------------------ info
+
+
+def bag_info(bag: str | Path) -> dict[str, Any]:
+    """Topics (type, count), message count, start/end/duration in seconds."""
+    reader = _open_reader(bag)
+    try:
+        topics = {name: {"type": t.msgtype, "count": t.msgcount} for name, t in sorted(reader.topics.items())}
+        count = reader.message_count
+        start = reader.start_time if count else 0
+        end = reader.end_time - 1 if count else 0  # rosbags: end_time is one past the last message
+    finally:
+        reader.close()
+    custom = bag_custom_data(bag)
+    return {
+        "topics": topics,
+        "messages": count,
+        "start_s": start / _NS,
+        "end_s": end / _NS,
+        "duration_s": max(0, end - start) / _NS,
+        "rig_embedded": RIG_KEY in custom,
+        "dataset_frames": len(custom[FRAMES_KEY].split(",")) if custom.get(FRAMES_KEY) else None,
+    }
+
+
+def format_info(info: dict[str, Any], bag: str | Path) -> str:
+    width = max([len(t) for t in info["topics"]] + [5])
+    lines = [f"bag: {bag}", f"messages: {info['messages']}, duration {info['duration_s']:.3f} s "
+             f"({info['start_s']:.3f} .. {info['end_s']:.3f} s)"]
+    for name, t in info["topics"].items():
+        lines.append(f"  {name:<{width}}  {t['count']:>6}  {t['type']}")
+    if info["rig_embedded"]:
+        lines.append(f"rig calibration embedded (custom_data {RIG_KEY})"
+                     + (f", {info['dataset_frames']} dataset frames" if info["dataset_frames"] else ""))
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ evaluate
+
+
+@dataclass
+class EvalReport:
+    """What ``evaluate`` did. ``metrics`` is None when the bag has no ground truth."""
+
+    sets: int = 0  # synchronised image sets estimated
+    metrics: dict[str, float] | None = None
+    table: str | None = None
+    pictures: list[Path] = field(default_factory=list)
+    bad_messages: dict[str, int] = field(default_factory=dict)  # per topic: undecodable / bad encoding / size
+    inference_errors: int = 0
+    dropped_unmatched: int = 0  # images that found no complete set
+    gt_unmatched: int = 0  # GT messages without an estimated set within the slop
+    sets_without_gt: int = 0
+    written: int = 0  # /omni/depth messages in --write-bag
+    notes: list[str] = field(default_factory=list)
+
+    def summary(self) -> str:
+        bad = sum(self.bad_messages.values())
+        parts = [f"{self.sets} image sets estimated"]
+        if bad:
+            parts.append(f"{bad} bad messages skipped ({', '.join(f'{t}: {n}' for t, n in self.bad_messages.items())})")
+        if self.dropped_unmatched:
+            parts.append(f"{self.dropped_unmatched} images without a complete set")
+        if self.inference_errors:
+            parts.append(f"{self.inference_errors} inference errors")
+        if self.metrics is not None:
+            parts.append(f"{int(self.metrics['n_frames'])} frames with ground truth")
+            if self.sets_without_gt:
+                parts.append(f"{self.sets_without_gt} sets without ground truth")
+            if self.gt_unmatched:
+                parts.append(f"{self.gt_unmatched} GT messages without a set")
+        if self.written:
+            parts.append(f"{self.written} depth maps written")
+        return "; ".join(parts)
+
+
+def _natural_key(text: str) -> list[Any]:
+    import re
+
+    return [int(tok) if tok.isdigit() else tok for tok in re.split(r"(\d+)", text)]
+
+
+def _choose_image_topics(reader: Any, image_topics: Sequence[str] | None) -> list[str]:
+    available = {c.topic: c.msgtype for c in reader.connections}
+    if image_topics:
+        missing = [t for t in image_topics if t not in available]
+        if missing:
+            raise BagToolError(f"image topics not in the bag: {', '.join(missing)} (bag topics: {', '.join(sorted(available))})")
+        wrong = [t for t in image_topics if available[t] != IMAGE_TYPE]
+        if wrong:
+            raise BagToolError(f"not sensor_msgs/Image topics: {', '.join(f'{t} ({available[t]})' for t in wrong)}")
+        return list(image_topics)
+    topics = sorted((t for t, m in available.items() if m == IMAGE_TYPE and t not in (GT_TOPIC, DEPTH_TOPIC, CONFIDENCE_TOPIC)),
+                    key=_natural_key)
+    if not topics:
+        listed = ", ".join(f"{t} ({m})" for t, m in sorted(available.items())) or "none"
+        raise BagToolError(f"the bag has no camera image topics (sensor_msgs/Image other than {GT_TOPIC}); topics: {listed}")
+    return topics
+
+
+def _load_rig(rig_path: str | None, bag: Path):
+    import yaml
+
+    from ..core.geometry.rig import default_rig_path, load_rig, rig_from_dict
+
+    if rig_path:
+        return load_rig(rig_path), str(rig_path)
+    text = bag_custom_data(bag).get(RIG_KEY)
+    if text:
+        try:
+            return rig_from_dict(yaml.safe_load(text), source=f"{bag} (custom_data {RIG_KEY})"), "bag"
+        except yaml.YAMLError as exc:
+            raise BagToolError(f"{bag}: embedded rig YAML is invalid ({exc}); pass --rig") from None
+    return load_rig(default_rig_path()), "packaged"
+
+
+def _fisheye_strip(images: Sequence[Any], width: int):
+    import cv2
+    import numpy as np
+
+    from ..core.data.samples import to_gray_unit
+
+    height = max(1, round(width / len(images) * images[0].shape[0] / images[0].shape[1]))
+    tiles = [cv2.resize((to_gray_unit(im) * 255).round().astype(np.uint8), (width // len(images), height),
+                        interpolation=cv2.INTER_AREA) for im in images]
+    strip = np.concatenate(tiles, axis=1)
+    strip = cv2.resize(strip, (width, height), interpolation=cv2.INTER_NEAREST)
+    return cv2.cvtColor(strip, cv2.COLOR_GRAY2BGR)
+
+
+def _picture(images: Sequence[Any], pred_inv: Any, max_inv: float, gt_inv: Any = None, err_img: Any = None):
+    """Fisheyes on top, then prediction (and GT, |index error|) ERP colour maps, BGR uint8."""
+    import cv2
+    import numpy as np
+
+    from ..core.evaluate import colorize_invdepth
+
+    scale = max(1, 768 // pred_inv.shape[1])
+    w = pred_inv.shape[1] * scale
+
+    def up(img):
+        return cv2.resize(img, (w, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
+
+    rows = [_fisheye_strip([im for im in images if im is not None], w), up(colorize_invdepth(pred_inv, max_inv))]
+    if gt_inv is not None:
+        rows += [up(colorize_invdepth(gt_inv, max_inv)), up(err_img)]
+    return np.concatenate(rows, axis=0)
+
+
+def evaluate_bag(
+    bag: str | Path,
+    checkpoint: str = "default",
+    rig_path: str | None = None,
+    out_dir: str | Path = "runs/bag_eval",
+    write_bag: str | Path | None = None,
+    images: int = 3,
+    slop: float = 0.01,
+    image_topics: Sequence[str] | None = None,
+    use_camera_info: bool = True,
+    device: str = "cpu",
+    storage: str = "sqlite3",
+    show_progress: bool = True,
+) -> EvalReport:
+    """Replay a bag through the estimator (see the module docstring); returns an :class:`EvalReport`."""
+    import json
+    import math
+
+    import cv2
+    import numpy as np
+    from tqdm import tqdm
+
+    from ..core.data.samples import erp_targets
+    from ..core.evaluate import colorize_error
+    from ..core.inference import DepthEstimator
+    from ..core.metrics import MetricAccumulator, format_table, invdepth_to_index
+    from .camera_info import CameraInfoError, camera_from_info, check_image_size
+    from .image_conversion import ImageConversionError
+    from .sync import ApproximateTimeSync
+
+    bag = Path(bag)
+    if not (math.isfinite(slop) and slop >= 0):
+        raise BagToolError(f"--slop must be >= 0 seconds, got {slop}")
+    out_dir = Path(out_dir)
+    report = EvalReport()
+    ts = typestore()
+    reader = _open_reader(bag)
+    writer = None
+    try:
+        topics = _choose_image_topics(reader, image_topics)
+        rig, rig_source = _load_rig(rig_path, bag)
+        if write_bag is not None and Path(write_bag).exists():
+            raise BagToolError(f"{write_bag} exists already; choose a new output bag path")
+        if len(topics) != rig.num_views:
+            raise BagToolError(
+                f"the bag has {len(topics)} camera image topics ({', '.join(topics)}) but the rig "
+                f"({rig_source}) has {rig.num_views} cameras; pass --image-topics (one per rig camera, in rig order) or --rig"
+            )
+        conns = {c.topic: c for c in reader.connections}
+        img_conns = [conns[t] for t in topics]
+        stream_of = {c.id: i for i, c in enumerate(img_conns)}
+        gt_conn = conns.get(GT_TOPIC) if conns.get(GT_TOPIC) is not None and conns[GT_TOPIC].msgtype == IMAGE_TYPE else None
+        bad = report.bad_messages
+
+        def count_bad(topic: str, problem: str) -> None:
+            bad[topic] = bad.get(topic, 0) + 1
+            if len(report.notes) < 20:
+                report.notes.append(f"{topic}: {problem}")
+
+        # CameraInfo: the first 'equidistant' message of a camera replaces its intrinsics (as the node does).
+        if use_camera_info:
+            info_conns = {}
+            for i, t in enumerate(topics):
+                name = t.rsplit("/", 1)[0] + "/camera_info"
+                if name in conns and conns[name].msgtype == INFO_TYPE:
+                    info_conns[conns[name].id] = (i, name)
+            done: set[int] = set()
+            if info_conns:
+                for conn, _, raw in reader.messages([conns[n] for _, n in info_conns.values()]):
+                    i, name = info_conns[conn.id]
+                    if i in done:
+                        continue
+                    try:
+                        info = ts.deserialize_cdr(raw, INFO_TYPE)
+                    except Exception as exc:  # noqa: BLE001 - corrupt message data
+                        count_bad(name, f"undecodable ({exc})")
+                        continue
+                    if str(info.distortion_model) != "equidistant":
+                        done.add(i)  # informational (e.g. ocam): the rig YAML stays
+                        continue
+                    cam = rig.cameras[i].camera
+                    try:
+                        rig = rig.with_camera(i, camera_from_info(info, cam, (cam.height, cam.width)))
+                    except CameraInfoError as exc:
+                        count_bad(name, str(exc))
+                    done.add(i)
+                    if len(done) == len(info_conns):
+                        break
+
+        if checkpoint == "none":
+            estimator = DepthEstimator(rig=rig, checkpoint=None, device=device)
+            report.notes.append("checkpoint 'none': untrained network, the depth is meaningless")
+        else:
+            estimator = DepthEstimator(rig=rig, checkpoint=checkpoint, device=device)
+        max_inv = 1.0 / rig.min_depth
+        acc = MetricAccumulator(min_depth=rig.min_depth) if gt_conn is not None else None
+
+        if write_bag is not None:
+            writer = _new_writer(write_bag, storage)
+            writer.open()
+            depth_conn = writer.add_connection(DEPTH_TOPIC, IMAGE_TYPE, typestore=ts)
+            conf_conn = writer.add_connection(CONFIDENCE_TOPIC, IMAGE_TYPE, typestore=ts)
+
+        sync: ApproximateTimeSync = ApproximateTimeSync(rig.num_views, slop, queue_size=10)
+        slop_ns = round(slop * _NS)
+        pending: dict[int, dict[str, Any]] = {}  # set stamp -> estimate waiting for its GT
+        gts: dict[int, Any] = {}  # GT stamp -> inverse depth, waiting for its set
+        max_pending = 32
+        out_dir.mkdir(parents=True, exist_ok=True)
+        metrics_frames: list[dict[str, Any]] = []
+
+        def finish(entry: dict[str, Any], gt_full: Any | None) -> None:
+            err_img = gt_inv = None
+            if gt_full is not None:
+                targets = erp_targets(gt_full, estimator.erp, rig.min_depth)
+                acc.update(entry["invdepth"], targets.invdepth, targets.eval_valid, targets.sky)
+                gt_inv = targets.invdepth
+                if entry["picture"] is not None:
+                    err = np.abs(invdepth_to_index(entry["invdepth"], rig.min_depth) - invdepth_to_index(gt_inv, rig.min_depth))
+                    err_img = colorize_error(err, targets.eval_valid)
+                metrics_frames.append({"stamp_ns": entry["stamp"]})
+            elif acc is not None:
+                report.sets_without_gt += 1
+            if entry["picture"] is not None:
+                path = out_dir / f"depth_{entry['n']:05d}_{entry['stamp'] // _NS}.{entry['stamp'] % _NS:09d}.png"
+                cv2.imwrite(str(path), _picture(entry["picture"], entry["invdepth"], max_inv, gt_inv, err_img))
+                report.pictures.append(path)
+
+        def nearest(table: dict[int, Any], stamp: int) -> int | None:
+            best = min(table, key=lambda s: abs(s - stamp), default=None)
+            return best if best is not None and abs(best - stamp) <= slop_ns else None
+
+        wanted = img_conns + ([gt_conn] if gt_conn is not None else [])
+        total = sum(c.msgcount for c in wanted)
+        for conn, _, raw in tqdm(reader.messages(wanted), total=total, desc=f"evaluate {bag.name}",
+                                 disable=not show_progress):
+            try:
+                msg = ts.deserialize_cdr(raw, conn.msgtype)
+            except Exception as exc:  # noqa: BLE001 - corrupt message data
+                count_bad(conn.topic, f"undecodable ({exc})")
+                continue
+            stamp = header_stamp_ns(msg)
+            if gt_conn is not None and conn.id == gt_conn.id:
+                try:
+                    depth = bag_image_to_array(msg, conn.topic)
+                    if msg.encoding != "32FC1" or depth.shape[1] != 2 * depth.shape[0]:
+                        raise ImageConversionError(f"{conn.topic}: ground truth must be 32FC1 on a +-90 deg (h, 2h) grid, "
+                                                   f"got {msg.encoding} {depth.shape}")
+                except ImageConversionError as exc:
+                    count_bad(conn.topic, str(exc))
+                    continue
+                gt_full = depth_to_invdepth(depth)
+                match = nearest(pending, stamp)
+                if match is not None:
+                    finish(pending.pop(match), gt_full)
+                else:
+                    gts[stamp] = gt_full
+                    while len(gts) > max_pending:
+                        gts.pop(min(gts))
+                        report.gt_unmatched += 1
+                continue
+            i = stream_of[conn.id]
+            cam = rig.cameras[i].camera
+            try:
+                if stamp <= 0:
+                    raise ImageConversionError(f"{conn.topic}: stamp 0 (unset)")
+                image = bag_image_to_array(msg, conn.topic)
+                check_image_size(image.shape[0], image.shape[1], cam.height, cam.width, f"{conn.topic} image")
+            except (ImageConversionError, CameraInfoError) as exc:
+                count_bad(conn.topic, str(exc))
+                continue
+            matched = sync.add(i, divmod(stamp, _NS), image)  # (sec, nanosec): an int would be seconds
+            if matched is None:
+                continue
+            try:
+                result = estimator.estimate(list(matched.items))
+            except ValueError as exc:
+                report.inference_errors += 1
+                report.notes.append(f"set at {matched.stamp_s:.6f} s: {exc}")
+                continue
+            set_stamp = matched.stamp_ns
+            if writer is not None:
+                writer.write(depth_conn, set_stamp, ts.serialize_cdr(
+                    array_to_bag_image(result.depth, set_stamp, FRAME_ID, "32FC1"), IMAGE_TYPE))
+                writer.write(conf_conn, set_stamp, ts.serialize_cdr(
+                    array_to_bag_image(result.confidence, set_stamp, FRAME_ID, "32FC1"), IMAGE_TYPE))
+                report.written += 1
+            entry = {"n": report.sets, "stamp": set_stamp, "invdepth": result.invdepth,
+                     "picture": list(matched.items) if report.sets < images else None}
+            report.sets += 1
+            if gt_conn is None:
+                finish(entry, None)
+                continue
+            match = nearest(gts, set_stamp)
+            if match is not None:
+                finish(entry, gts.pop(match))
+            else:
+                pending[set_stamp] = entry
+                while len(pending) > max_pending:
+                    finish(pending.pop(min(pending)), None)
+        for stamp in sorted(pending):
+            finish(pending.pop(stamp), None)
+        report.gt_unmatched += len(gts)
+        report.dropped_unmatched = sum(sync.dropped_unmatched) + sum(sync.dropped_queue_overflow) + sum(sync.queued())
+    finally:
+        reader.close()
+        if writer is not None:
+            writer.close()
+
+    if acc is not None:
+        report.metrics = acc.result()
+        report.table = format_table({bag.name: report.metrics}, columns=(
+            "bad1", "bad3", "bad5", "mae", "rmse", "absrel", "delta125", "sky_phantom", "n_frames"))
+        (out_dir / "metrics.json").write_text(json.dumps(
+            {"bag": str(bag), "checkpoint": str(checkpoint), "rig": rig_source, "results": report.metrics,
+             "frames": metrics_frames}, indent=2))
+    return report
+
+
+# ------------------------------------------------------------------ CLI
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="omni_bag", description="rosbag2 tools for FreeOmniMVS (docs/bag_tools.md)")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    r = sub.add_parser("record-dataset", help="write an OmniMVS dataset as a rosbag2 (images, camera_info, GT)")
+    r.add_argument("dataset_dir", help="OmniMVS-format dataset folder (with config.yaml)")
+    r.add_argument("out_bag", help="output bag folder (must not exist)")
+    r.add_argument("--split", default="all", help="split to record (splits.yaml or published name); 'all': every frame")
+    r.add_argument("--rate", type=float, default=10.0, help="frames per second of the stamps (default 10)")
+    r.add_argument("--frames", type=int, default=None, help="record only the first N frames of the split")
+    r.add_argument("--start", type=float, default=1.0, help="stamp of the first frame, seconds (default 1; 0 is 'unset')")
+    r.add_argument("--storage", default="sqlite3", choices=("sqlite3", "mcap"))
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    e = sub.add_parser("evaluate", help="replay a bag through the estimator; metrics if it has /omni/depth_gt")
+    e.add_argument("bag")
+    e.add_argument("--checkpoint", default="default", help="'default' (packaged weights), a .pt path, or 'none' (untrained)")
+    e.add_argument("--rig", default=None, help="rig YAML; default: the one embedded in the bag, else the packaged rig")
+    e.add_argument("--out", default="runs/bag_eval", help="folder for pictures and metrics.json (default runs/bag_eval)")
+    e.add_argument("--images", type=int, default=3, help="number of sets rendered as pictures (default 3)")
+    e.add_argument("--write-bag", default=None, metavar="OUT_BAG", help="also write /omni/depth (+ /omni/confidence) here")
+    e.add_argument("--storage", default="sqlite3", choices=("sqlite3", "mcap"), help="storage of --write-bag")
+    e.add_argument("--image-topics", nargs="+", default=None, help="camera topics in rig order (default: all Image topics)")
+    e.add_argument("--slop", type=float, default=0.01, help="approximate-time sync slop, seconds (default 0.01)")
+    e.add_argument("--no-camera-info", action="store_true", help="ignore equidistant CameraInfo (use the rig YAML only)")
+    e.add_argument("--device", default="cpu", help="auto|cpu|cuda[:N] (default cpu)")
+    e.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    i = sub.add_parser("info", help="topics, message counts and duration of a bag")
+    i.add_argument("bag")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return _run(args)
+    except KeyboardInterrupt:
+        print("omni_bag: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # user errors only; anything else is a bug and keeps its traceback
+        if not _is_user_error(exc):
+            raise
+        print(f"omni_bag: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _is_user_error(exc: BaseException) -> bool:
+    from rosbags.rosbag2 import ReaderError, WriterError
+
+    from ..core.checkpoint import CheckpointError
+    from ..core.data.omnimvs import DatasetError
+    from ..core.geometry.rig import RigCalibrationError
+
+    return isinstance(exc, (BagToolError, ReaderError, WriterError, CheckpointError, DatasetError,
+                            RigCalibrationError, FileNotFoundError, PermissionError, NotADirectoryError))
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.command == "record-dataset":
+        summary = record_dataset(args.dataset_dir, args.out_bag, args.split, args.rate, args.frames,
+                                 args.storage, args.start, show_progress=not args.quiet)
+        print(f"wrote {summary['bag']}: {summary['frames']} frames, {summary['images']} images, "
+              f"{summary['gt']} ground-truth maps, {summary['duration_s']:.3f} s")
+        return 0
+    if args.command == "info":
+        print(format_info(bag_info(args.bag), args.bag))
+        return 0
+    if args.command == "evaluate":
+        if args.threads:
+            import torch
+
+            torch.set_num_threads(args.threads)
+        report = evaluate_bag(args.bag, args.checkpoint, args.rig, args.out, args.write_bag, args.images,
+                              args.slop, args.image_topics, not args.no_camera_info, args.device, args.storage,
+                              show_progress=not args.quiet)
+        for note in report.notes:
+            print(f"note: {note}", file=sys.stderr)
+        if report.table:
+            print(report.table)
+        print(report.summary())
+        if report.pictures:
+            print(f"pictures in {Path(args.out)}" + (f", metrics in {Path(args.out) / 'metrics.json'}" if report.metrics else ""))
+        if args.write_bag:
+            print(f"wrote {args.write_bag}")
+        if report.sets == 0:
+            print("omni_bag: error: no complete image set could be estimated", file=sys.stderr)
+            return 1
+        return 0
+    raise AssertionError(args.command)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

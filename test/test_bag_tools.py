@@ -1,0 +1,251 @@
+"""omni_bag (freeomnimvs_ros/ros/bag_tools.py): record a tiny dataset, read it back, evaluate, write depth."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from rosbags.rosbag2 import Reader, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from freeomnimvs_ros.core.checkpoint import save_checkpoint
+from freeomnimvs_ros.core.config import ErpConfig, ModelConfig
+from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset, write_config, write_sample
+from freeomnimvs_ros.core.geometry import default_rig_path, load_rig
+from freeomnimvs_ros.core.geometry.camera import EquidistantCamera
+from freeomnimvs_ros.core.model import FreeOmniMVS
+from freeomnimvs_ros.ros import bag_tools
+from freeomnimvs_ros.ros.bag_tools import (
+    BagToolError,
+    array_to_bag_image,
+    bag_image_to_array,
+    bag_info,
+    camera_info_msg,
+    evaluate_bag,
+    main,
+    record_dataset,
+)
+from freeomnimvs_ros.ros.image_conversion import ImageConversionError
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[1]
+TS = get_typestore(Stores.ROS2_JAZZY)
+NS = 1_000_000_000
+TINY = ModelConfig(
+    preset="cpu", input_height=48, input_width=50, erp=ErpConfig(8, 32, 45.0), num_invdepth=8,
+    feature_channels=8, encoder_width=8, encoder_dilations=(1,), hidden_channels=8, context_channels=8,
+    iterations=2, corr_levels=1, corr_radius=1,
+)
+
+
+@pytest.fixture(autouse=True)
+def _sweep_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path_factory.getbasetemp() / "cache"))
+
+
+def _gt(i: int) -> np.ndarray:
+    gt = np.full((320, 640), 1 / (3.0 + i), np.float32)
+    gt[:100] = 0.0  # sky, reaching into the evaluated +-45 deg band (rows 80..239)
+    gt[200:210, 100:110] = 5e-4  # a rendering hole candidate (inverse depth < 1e-3)
+    return gt
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bag_ds") / "tiny"
+    rig = load_rig(default_rig_path()).scaled(48, 50)
+    write_config(root, rig, 1, 3)
+    rng = np.random.default_rng(0)
+    for i in range(1, 4):
+        write_sample(root, i, [rng.integers(0, 255, (48, 50), dtype=np.uint8) for _ in range(4)], _gt(i))
+    return root
+
+
+@pytest.fixture(scope="module")
+def recorded(dataset, tmp_path_factory):
+    bag = tmp_path_factory.mktemp("bags") / "tiny_bag"
+    summary = record_dataset(dataset, bag, rate=5.0, show_progress=False)
+    assert summary["frames"] == 3 and summary["images"] == 12 and summary["gt"] == 3
+    return bag
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    save_checkpoint(path, FreeOmniMVS(TINY))
+    return path
+
+
+def _read_all(bag: Path) -> dict[str, list[tuple[int, object]]]:
+    out: dict[str, list[tuple[int, object]]] = {}
+    with Reader(bag) as reader:
+        for conn, t, raw in reader.messages():
+            out.setdefault(conn.topic, []).append((t, TS.deserialize_cdr(raw, conn.msgtype)))
+    return out
+
+
+def test_record_round_trip_images_stamps_camera_info_gt(dataset, recorded):
+    ds = OmniMVSDataset(dataset)
+    msgs = _read_all(recorded)
+    expected_topics = {f"/omni/cam{v}/{kind}" for v in range(1, 5) for kind in ("image_raw", "camera_info")}
+    assert set(msgs) == expected_topics | {"/omni/depth_gt"}
+    stamps = [1 * NS + k * NS // 5 for k in range(3)]  # start 1 s, 5 Hz
+    for v in range(4):
+        images = msgs[f"/omni/cam{v + 1}/image_raw"]
+        assert [t for t, _ in images] == stamps
+        for k, (t, msg) in enumerate(images):
+            assert msg.header.stamp.sec * NS + msg.header.stamp.nanosec == t
+            assert msg.header.frame_id == f"cam{v + 1}" and msg.encoding == "mono8"
+            assert (msg.height, msg.width, msg.step) == (48, 50, 50)
+            assert msg.data.tobytes() == ds.load_images(k + 1)[v].tobytes()  # bit-identical pixels
+            np.testing.assert_array_equal(bag_image_to_array(msg), ds.load_images(k + 1)[v])
+        infos = msgs[f"/omni/cam{v + 1}/camera_info"]
+        assert [t for t, _ in infos] == stamps
+        info = infos[0][1]
+        # the packaged rig is ocam: informational size only, the node ignores the model
+        assert (info.height, info.width, info.distortion_model) == (48, 50, "ocam")
+        assert len(info.d) == 0 and not np.any(info.k)
+    gts = msgs["/omni/depth_gt"]
+    assert [t for t, _ in gts] == stamps
+    for k, (_, msg) in enumerate(gts):
+        assert (msg.encoding, msg.height, msg.width, msg.header.frame_id) == ("32FC1", 320, 640, "omni_rig")
+        depth = bag_image_to_array(msg)
+        gt = _gt(k + 1)
+        assert np.all(np.isposinf(depth[:100]))  # sky: +inf (REP 118)
+        np.testing.assert_allclose(depth[150], 3.0 + k + 1, rtol=1e-6)
+        np.testing.assert_allclose(bag_tools.depth_to_invdepth(depth), gt, rtol=1e-6)  # holes survive
+    info = bag_info(recorded)
+    assert info["topics"]["/omni/cam1/image_raw"]["count"] == 3 and info["rig_embedded"]
+    assert math.isclose(info["duration_s"], 0.4, abs_tol=1e-6) and info["messages"] == 27
+
+
+def test_equidistant_camera_info_and_image_encodings():
+    cam = EquidistantCamera(20.0, 21.0, 24.5, 23.5, [0.1, -0.01, 0.002, -0.0003], (48, 50), 200.0)
+    info = camera_info_msg(cam, 5 * NS + 7, "cam2")
+    assert info.distortion_model == "equidistant" and (info.height, info.width) == (48, 50)
+    np.testing.assert_allclose(info.k, [20, 0, 24.5, 0, 21, 23.5, 0, 0, 1])
+    np.testing.assert_allclose(info.d, [0.1, -0.01, 0.002, -0.0003])
+    np.testing.assert_allclose(info.p, [20, 0, 24.5, 0, 0, 21, 23.5, 0, 0, 0, 1, 0])
+    # CameraInfo -> camera model, as the node reads it, gives the same camera back
+    from freeomnimvs_ros.ros.camera_info import camera_from_info
+
+    back = camera_from_info(TS.deserialize_cdr(TS.serialize_cdr(info, bag_tools.INFO_TYPE), bag_tools.INFO_TYPE), cam)
+    assert back.to_dict() == cam.to_dict()
+    rgb = np.arange(4 * 5 * 3, dtype=np.uint8).reshape(4, 5, 3)
+    msg = array_to_bag_image(rgb, NS, "cam1")
+    assert msg.encoding == "rgb8" and msg.step == 15 and msg.data.tobytes() == rgb.tobytes()
+    np.testing.assert_array_equal(bag_image_to_array(msg), rgb)
+    grey16 = np.arange(20, dtype=np.uint16).reshape(4, 5) * 1000
+    msg16 = TS.deserialize_cdr(TS.serialize_cdr(array_to_bag_image(grey16, NS, "c"), bag_tools.IMAGE_TYPE),
+                               bag_tools.IMAGE_TYPE)
+    assert msg16.encoding == "mono16"
+    np.testing.assert_array_equal(bag_image_to_array(msg16), grey16)
+    bad = array_to_bag_image(rgb, NS, "cam1")
+    bad.encoding = "yuv422"
+    with pytest.raises(ImageConversionError, match="unsupported image encoding 'yuv422'"):
+        bag_image_to_array(bad)
+    with pytest.raises(BagToolError, match="no image encoding"):
+        array_to_bag_image(np.zeros((3, 3), np.int64), NS, "x")
+
+
+def test_evaluate_metrics_pictures_and_depth_bag(dataset, recorded, checkpoint, tmp_path, capsys):
+    out_bag = tmp_path / "pred_bag"
+    rc = main(["evaluate", str(recorded), "--checkpoint", str(checkpoint), "--out", str(tmp_path / "eval"),
+               "--write-bag", str(out_bag), "--quiet"])
+    assert rc == 0
+    stdout = capsys.readouterr().out
+    assert "| dataset |" in stdout and "| tiny_bag |" in stdout and "3 image sets estimated" in stdout
+    row = next(line for line in stdout.splitlines() if line.startswith("| tiny_bag |"))
+    assert row.rstrip(" |").endswith("3.00")  # the frames column: n_frames = 3
+    metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())["results"]
+    assert metrics["n_frames"] == 3 and metrics["n_valid"] > 0 and math.isfinite(metrics["mae"])
+    pictures = sorted((tmp_path / "eval").glob("depth_*.png"))
+    assert len(pictures) == 3 and all(p.stat().st_size > 500 for p in pictures)
+    msgs = _read_all(out_bag)
+    assert set(msgs) == {"/omni/depth", "/omni/confidence"}
+    stamps = [1 * NS + k * NS // 5 for k in range(3)]
+    assert [t for t, _ in msgs["/omni/depth"]] == stamps
+    for t, msg in msgs["/omni/depth"]:
+        assert msg.header.stamp.sec * NS + msg.header.stamp.nanosec == t
+        assert (msg.encoding, msg.height, msg.width, msg.header.frame_id) == ("32FC1", 8, 32, "omni_rig")
+        depth = bag_image_to_array(msg)
+        assert np.all((depth > 0) | np.isnan(depth)) and not np.any(np.isneginf(depth))
+    # the same metrics as omni_evaluate on the dataset the bag was recorded from
+    from freeomnimvs_ros.core.evaluate import evaluate_dataset
+    from freeomnimvs_ros.core.inference import DepthEstimator
+
+    direct = evaluate_dataset(DepthEstimator(checkpoint=checkpoint, device="cpu"), str(dataset), None,
+                              None, show_progress=False)
+    assert metrics["n_sky"] > 0
+    for key in ("mae", "rmse", "bad1", "sky_phantom", "n_valid", "n_sky"):
+        assert metrics[key] == pytest.approx(direct[key], rel=1e-4, abs=1e-6), key
+
+
+def test_evaluate_skips_and_counts_bad_messages(dataset, checkpoint, tmp_path):
+    """A corrupt image kills only its set; unknown encodings and stamps are counted, not fatal."""
+    ds = OmniMVSDataset(dataset)
+    bag = tmp_path / "bad_bag"
+    with Writer(bag, version=8) as writer:
+        conns = [writer.add_connection(f"/omni/cam{v}/image_raw", bag_tools.IMAGE_TYPE, typestore=TS) for v in range(1, 5)]
+        for k in range(3):
+            stamp = NS + k * NS // 10
+            for v, image in enumerate(ds.load_images(k + 1)):
+                msg = array_to_bag_image(image, stamp, f"cam{v + 1}")
+                if k == 1 and v == 2:
+                    msg.encoding = "yuv422"
+                writer.write(conns[v], stamp, TS.serialize_cdr(msg, bag_tools.IMAGE_TYPE))
+        writer.write(conns[0], NS + 5 * NS, b"\x00\x01garbage")
+    report = evaluate_bag(bag, str(checkpoint), rig_path=str(dataset / "config.yaml"), out_dir=tmp_path / "o",
+                          images=1, show_progress=False)
+    assert report.sets == 2 and report.metrics is None and report.table is None
+    assert report.bad_messages == {"/omni/cam3/image_raw": 1, "/omni/cam1/image_raw": 1}
+    assert report.dropped_unmatched == 3  # the other three images of the broken set
+    assert len(report.pictures) == 1
+    assert any("yuv422" in note for note in report.notes)
+
+
+def test_user_errors_are_clear(dataset, recorded, checkpoint, tmp_path, capsys):
+    # a bag without image topics
+    empty = tmp_path / "no_images"
+    with Writer(empty, version=8) as writer:
+        conn = writer.add_connection("/chatter", "std_msgs/msg/String", typestore=TS)
+        writer.write(conn, NS, TS.serialize_cdr(TS.types["std_msgs/msg/String"](data="hi"), "std_msgs/msg/String"))
+    assert main(["evaluate", str(empty), "--checkpoint", str(checkpoint), "--out", str(tmp_path / "o")]) == 2
+    assert "no camera image topics" in capsys.readouterr().err
+    # wrong number of cameras vs the rig
+    rc = main(["evaluate", str(recorded), "--checkpoint", str(checkpoint), "--out", str(tmp_path / "o"),
+               "--image-topics", "/omni/cam1/image_raw", "/omni/cam2/image_raw", "/omni/cam3/image_raw"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "3 camera image topics" in err and "4 cameras" in err and "Traceback" not in err
+    # missing bag / existing output / not a dataset
+    assert main(["info", str(tmp_path / "nope")]) == 2
+    assert "bag not found" in capsys.readouterr().err
+    assert main(["record-dataset", str(dataset), str(recorded)]) == 2
+    assert "exists already" in capsys.readouterr().err
+    assert main(["record-dataset", str(tmp_path), str(tmp_path / "x")]) == 2
+    assert "not an OmniMVS dataset" in capsys.readouterr().err
+    assert main(["info", str(recorded)]) == 0
+    assert "/omni/depth_gt" in capsys.readouterr().out
+
+
+def test_record_frames_limit_mcap_and_cli_help(dataset, tmp_path):
+    bag = tmp_path / "two"
+    assert main(["record-dataset", str(dataset), str(bag), "--frames", "2", "--rate", "20", "--storage", "mcap",
+                 "--quiet"]) == 0
+    info = bag_info(bag)
+    assert info["topics"]["/omni/cam4/image_raw"]["count"] == 2 and math.isclose(info["duration_s"], 0.05, abs_tol=1e-6)
+    proc = subprocess.run([sys.executable, "-c", "import sys; from freeomnimvs_ros.ros.bag_tools import main; "
+                           "sys.argv[0] = 'omni_bag'; main(['--help'])"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 0 and "record-dataset" in proc.stdout
+    heavy = subprocess.run([sys.executable, "-c", "import sys, freeomnimvs_ros.ros.bag_tools; "
+                            "print(sorted(m for m in ('torch', 'rclpy', 'cv2') if m in sys.modules))"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert heavy.stdout.strip() == "[]"
