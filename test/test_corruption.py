@@ -174,3 +174,23 @@ def test_corrupt_dataset_writes_occ_copy_sharing_gt(tmp_path):
             assert not np.array_equal(got, clean)
     with pytest.raises(ValueError, match="source itself"):
         corrupt_dataset(src, src)
+
+
+def test_corruption_cli_writes_the_split(tmp_path, capsys):
+    from freeomnimvs_ros.core.data.corruption import main
+    from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset, write_config, write_sample, write_splits
+    from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig
+
+    src, dst = tmp_path / "ds", tmp_path / "ds-occ"
+    write_config(src, load_rig(default_rig_path()).scaled(24, 25), 1, 4)
+    for k in range(1, 5):
+        write_sample(src, k, [_textured(24, 25, seed=k + v) for v in range(4)], np.full((320, 640), 0.25, np.float32))
+    write_splits(src, {"train": [1, 2], "test": [3, 4]})
+    assert main([str(src), str(dst), "--split", "test", "--seed", "3"]) == 0
+    assert "wrote 2 occluded frames" in capsys.readouterr().out
+    occ = OmniMVSDataset(dst, split="test")
+    assert occ.indices == [3, 4] and occ.has_gt
+    assert not (dst / "cam1" / "00001.png").exists()
+    expected = corrupt_images(OmniMVSDataset(src, indices=[3]).load_images(3), 3, seed=3)
+    for got, want in zip(occ.load_images(3), expected):
+        np.testing.assert_array_equal(got, want)

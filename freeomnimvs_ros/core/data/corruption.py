@@ -177,3 +177,28 @@ def corrupt_dataset(
         if src_gt.exists():
             _link_or_copy(src_gt, gt_path(dst, index, dataset.gt_width))
     return list(dataset.indices)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m freeomnimvs_ros.core.data.corruption SRC DST [--split test] [--seed 0]``."""
+    import argparse
+
+    from .omnimvs import OmniMVSDataset
+
+    parser = argparse.ArgumentParser(
+        prog="python -m freeomnimvs_ros.core.data.corruption",
+        description="Write the occlusion-augmented copy (DESIGN.md section 6) of an OmniMVS-format dataset.",
+    )
+    parser.add_argument("src", help="dataset folder, e.g. sunny")
+    parser.add_argument("dst", help="output folder, e.g. sunny-occ")
+    parser.add_argument("--split", default=None, help="only this split's frames (default: all frames)")
+    parser.add_argument("--seed", type=int, default=0, help="corruption seed (same seed -> same occlusions)")
+    args = parser.parse_args(argv)
+    indices = OmniMVSDataset(args.src, split=args.split).indices if args.split else None
+    written = corrupt_dataset(args.src, args.dst, indices=indices, seed=args.seed)
+    print(f"wrote {len(written)} occluded frames to {args.dst}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
