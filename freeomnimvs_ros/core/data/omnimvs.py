@@ -27,7 +27,7 @@ import numpy as np
 import tifffile
 import yaml
 
-from ..geometry.rig import RigCalibration, rig_from_dict, save_rig
+from ..geometry.rig import RigCalibration, load_rig, save_rig
 
 __all__ = [
     "DEFAULT_IMG_FMT",
@@ -405,11 +405,7 @@ class OmniMVSDataset:
         config_path = self.root / CONFIG_FILE
         if not config_path.is_file():
             raise FileNotFoundError(f"dataset config not found: {config_path}")
-        try:
-            config = yaml.safe_load(config_path.read_text())
-        except yaml.YAMLError as exc:
-            raise DatasetError(f"{config_path}: invalid YAML ({exc})") from None
-        self.rig: RigCalibration = rig_from_dict(config, source=str(config_path))
+        self.rig: RigCalibration = load_rig(config_path)
         if gt_width < 2 or gt_width % 2:
             raise ValueError(f"gt_width must be even and >= 2, got {gt_width}")
         latitude_rows(gt_width // 2, phi_max_deg)  # validates phi_max_deg
