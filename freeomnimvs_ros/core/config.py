@@ -243,7 +243,7 @@ class TrainConfig:
     checkpoint_every: int = 200  # steps
     # augmentation: photometric jitter, the DESIGN.md section 6 occlusions, a dropped camera
     photometric_jitter: float = 0.15
-    occlusion_prob: float = 0.3
+    occlusion_prob: float = 0.5  # share of samples given the section 6 protocol (which corrupts ~30 % of their images)
     view_dropout_prob: float = 0.1
     mixed_precision: bool = True  # bf16 autocast on CUDA only
     device: str = "auto"

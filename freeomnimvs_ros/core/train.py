@@ -45,7 +45,7 @@ def seed_everything(seed: int) -> None:
 def augment(sample: ModelSample, cfg: TrainConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Photometric jitter, DESIGN.md section 6 occlusions and a dropped camera -> (V,1,H,W) float, present (V,)."""
     images = list(sample.images_u8)
-    if cfg.occlusion_prob > 0 and rng.random() < 0.5:  # half the batches see the corruption protocol
+    if rng.random() < cfg.occlusion_prob:
         images = corrupt_images(images, int(rng.integers(1 << 30)), seed=int(rng.integers(1 << 30)))
     stack = np.stack(images).astype(np.float32) / 255.0
     if cfg.photometric_jitter > 0:
