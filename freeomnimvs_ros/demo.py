@@ -74,6 +74,17 @@ def _print_sweep(estimator: "DepthEstimator", seconds: float) -> None:
     print(f"  sweep key {sweep.key}; model + sweep table ready in {seconds:.2f} s")
 
 
+def _ready_estimator(rig: Any, estimator_kwargs: dict[str, Any], device: Any, threads: int | None) -> "DepthEstimator":
+    """Load the model and the sweep table for ``rig`` and print their summaries."""
+    from freeomnimvs_ros.core.inference import DepthEstimator
+
+    start = time.perf_counter()
+    estimator = DepthEstimator(rig=rig, **estimator_kwargs)
+    _print_sweep(estimator, time.perf_counter() - start)
+    _print_model(estimator, device, threads)
+    return estimator
+
+
 def _print_model(estimator: "DepthEstimator", device: Any, threads: int | None) -> None:
     cfg = estimator.model_cfg
     print(f"model: preset {cfg.preset}, input {cfg.input_height}x{cfg.input_width}, "
@@ -142,7 +153,6 @@ def _run_synthetic(args: argparse.Namespace, estimator_kwargs: dict[str, Any], d
     from freeomnimvs_ros.core.data.samples import erp_targets
     from freeomnimvs_ros.core.data.synth import SynthRenderer
     from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig
-    from freeomnimvs_ros.core.inference import DepthEstimator
     from freeomnimvs_ros.core.metrics import format_table
 
     rig_path = args.rig or default_rig_path()
@@ -153,10 +163,7 @@ def _run_synthetic(args: argparse.Namespace, estimator_kwargs: dict[str, Any], d
     frame = renderer.render(args.seed, SYNTH_INDEX)
     print(f"synthetic frame: scene {args.scene}, seed {args.seed}, frame {SYNTH_INDEX}, "
           f"{SYNTH_SIZE[0]}x{SYNTH_SIZE[1]} fisheyes (rig scaled), rendered in {time.perf_counter() - start:.1f} s")
-    start = time.perf_counter()
-    estimator = DepthEstimator(rig=renderer.rig, **estimator_kwargs)
-    _print_sweep(estimator, time.perf_counter() - start)
-    _print_model(estimator, device, threads)
+    estimator = _ready_estimator(renderer.rig, estimator_kwargs, device, threads)
     result = _timed_estimate(estimator, list(frame.images))
     targets = erp_targets(frame.invdepth, estimator.erp, renderer.rig.min_depth)
     panels, metrics = _gt_panels(result, targets, renderer.rig.min_depth)
@@ -174,7 +181,6 @@ def _run_dataset(args: argparse.Namespace, estimator_kwargs: dict[str, Any], dev
 
     from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset
     from freeomnimvs_ros.core.data.samples import erp_targets
-    from freeomnimvs_ros.core.inference import DepthEstimator
     from freeomnimvs_ros.core.metrics import MetricAccumulator, format_table
 
     dataset = OmniMVSDataset(args.data)
@@ -182,10 +188,7 @@ def _run_dataset(args: argparse.Namespace, estimator_kwargs: dict[str, Any], dev
     frames = dataset.indices[: max(1, args.frames)]
     print(f"dataset: {dataset.root} ({len(dataset)} frames, ground truth: {'yes' if dataset.has_gt else 'no'}), "
           f"running {len(frames)}")
-    start = time.perf_counter()
-    estimator = DepthEstimator(rig=dataset.rig, **estimator_kwargs)
-    _print_sweep(estimator, time.perf_counter() - start)
-    _print_model(estimator, device, threads)
+    estimator = _ready_estimator(dataset.rig, estimator_kwargs, device, threads)
     min_depth = dataset.rig.min_depth
     acc = MetricAccumulator(min_depth=min_depth) if dataset.has_gt else None
     out = Path(args.out)
