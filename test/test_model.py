@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from freeomnimvs_ros.core.config import ConfigError, ErpConfig, ModelConfig, model_preset
-from freeomnimvs_ros.core.model import FreeOmniMVS, ModelOutput, sequence_loss
+from freeomnimvs_ros.core.model import FreeOmniMVS, ModelOutput, sequence_loss, volume_loss
 
 torch.set_num_threads(1)
 
@@ -193,6 +193,47 @@ def test_sequence_loss_values():
     expect = 0.9 * (1.0 + 2.0) / 2 + 1.0 * (0.0 + 1.0) / 2
     assert abs(float(sequence_loss(preds, gt, valid, gamma=0.9)) - expect) < 1e-6
     assert float(sequence_loss(preds, gt, torch.zeros_like(valid))) == 0.0
+
+
+def _peaked_volume(peak: torch.Tensor, num: int) -> torch.Tensor:
+    """Cosine-like (B, D', h', w') volume: 1 at hypothesis ``peak`` (B, h', w'), falling to -1 away from it."""
+    d = torch.arange(num, dtype=torch.float32)[None, :, None, None]
+    return (1.0 - 0.5 * (d - peak[:, None].float()).abs()).clamp(-1, 1)
+
+
+def test_volume_loss_prefers_a_volume_peaked_at_the_truth():
+    b, dsw, hs, ws, num_out = 1, 8, 2, 3, 15  # output index j = 2 * sweep index (D - 1 = 2 (D' - 1))
+    gt_sweep = torch.tensor([[[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]])
+    gt_out = (gt_sweep * 2).repeat_interleave(2, 1).repeat_interleave(2, 2)  # (1, 4, 6) at ERP resolution
+    mask = torch.ones_like(gt_out, dtype=torch.bool)
+    ok = torch.ones(b, dsw, hs, ws, dtype=torch.bool)
+    right = volume_loss(_peaked_volume(gt_sweep, dsw), ok, gt_out, mask, num_out)
+    wrong = volume_loss(_peaked_volume((gt_sweep + 3) % dsw, dsw), ok, gt_out, mask, num_out)
+    assert float(right) < float(wrong) - 1.0
+    # halfway between two hypotheses the two-hot target favours neither side
+    half = (gt_out + 1.0).clamp(max=num_out - 1)
+    lo = volume_loss(_peaked_volume(gt_sweep, dsw), ok, half, mask, num_out)
+    hi = volume_loss(_peaked_volume((gt_sweep + 1).clamp(max=dsw - 1), dsw), ok, half, mask, num_out)
+    assert abs(float(lo) - float(hi)) < 0.05
+
+
+def test_volume_loss_masks_and_stays_finite():
+    dsw, num_out = 6, 11
+    cost = torch.randn(1, dsw, 2, 2, requires_grad=True)
+    ok = torch.ones(1, dsw, 2, 2, dtype=torch.bool)
+    ok[0, :, 0, 0] = False  # a pixel no pair sees: excluded, and no NaN from its empty softmax
+    ok[0, 3:, 1, 1] = False  # target voxel invalid: excluded
+    gt = torch.full((1, 4, 4), 8.0)  # sweep index 4 (output 8)
+    mask = torch.ones_like(gt, dtype=torch.bool)
+    mask[0, 2, 0] = False  # one ERP pixel of the 2x2 block of sweep pixel (1, 0): whole block excluded
+    loss = volume_loss(cost, ok, gt, mask, num_out)
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(cost.grad).all()
+    touched = cost.grad.abs().sum(dim=1)[0] > 0
+    assert touched.tolist() == [[False, True], [False, False]]  # only sweep pixel (0, 1) counts
+    # nothing valid: 0, still attached
+    zero = volume_loss(cost, ok, gt, torch.zeros_like(mask), num_out)
+    assert float(zero.detach()) == 0.0 and zero.requires_grad
 
 
 def test_index_scaling_half_to_full_resolution():

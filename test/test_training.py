@@ -82,6 +82,28 @@ def test_train_resume_checkpoint_log_and_curve(tiny_dataset, tmp_path):
     assert model.cfg == TINY and payload["format"] == 1
 
 
+def test_new_run_from_init_weights_with_volume_loss(tiny_dataset, tmp_path):
+    """--init-weights starts step 0 from given weights and their config; --volume-loss is logged and trained."""
+    base_cfg = dataclasses.replace(TINY, feature_channels=6)  # differs from the config given below
+    base = FreeOmniMVS(base_cfg)
+    save_checkpoint(tmp_path / "base.pt", base)
+    cfg = TrainConfig(datasets=(str(tiny_dataset),), split=None, out_dir=str(tmp_path / "run"), epochs=1,
+                      batch_size=2, checkpoint_every=1, device="cpu", init_weights=str(tmp_path / "base.pt"),
+                      volume_loss_weight=1.0, max_lr=1e-3)
+    final = train(cfg, TINY, show_progress=False)
+    rows = list(csv.DictReader((tmp_path / "run" / "log.csv").open()))
+    assert [int(r["step"]) for r in rows] == [1, 2]
+    assert all(math.isfinite(float(r["volume_loss"])) and float(r["volume_loss"]) > 0 for r in rows)
+    model, _ = load_model(final)
+    assert model.cfg == base_cfg  # the init checkpoint's architecture, not the one passed in
+    moved = [not torch.equal(a, b) for a, b in zip(model.encoder.parameters(), base.encoder.parameters())]
+    assert any(moved)  # trained from there ...
+    drift = max((a - b).abs().max().item() for a, b in zip(model.parameters(), base.parameters()))
+    assert drift < 0.05  # ... by two small steps, not re-initialised
+    with pytest.raises(ValueError, match="volume_loss"):
+        TrainConfig(volume_loss_weight=-1.0)
+
+
 def test_training_reduces_loss_on_a_fixed_batch():
     """Sanity of the loss/gradient path: a few AdamW steps on one batch lower the sequence loss."""
     from freeomnimvs_ros.core.geometry import build_sweep_grid

@@ -247,10 +247,16 @@ class TrainConfig:
     view_dropout_prob: float = 0.1
     mixed_precision: bool = True  # bf16 autocast on CUDA only
     device: str = "auto"
+    # auxiliary cross-entropy on the consistency volume (0 = the sequence loss alone)
+    volume_loss_weight: float = 0.0
+    volume_loss_temperature: float = 0.1  # softmax temperature over the cosine consistency
+    init_weights: str | None = None  # start a new run (fresh optimiser and schedule) from these weights
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.epochs < 1:
             raise ConfigError("train: batch_size and epochs must be >= 1")
+        if self.volume_loss_weight < 0 or self.volume_loss_temperature <= 0:
+            raise ConfigError("train: volume_loss_weight must be >= 0 and volume_loss_temperature > 0")
         if not 0 <= self.view_dropout_prob <= 1 or not 0 <= self.occlusion_prob <= 1:
             raise ConfigError("train: probabilities must be in [0, 1]")
 

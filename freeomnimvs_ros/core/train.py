@@ -1,7 +1,9 @@
 """Train FreeOmniMVS on OmniMVS-format datasets (``omni_train``).
 
 AdamW + OneCycle (max lr 5e-4) on the gamma = 0.9 sequence loss (DESIGN.md section 3),
-resumable from ``<out>/last.pt``, logging to ``<out>/log.csv`` with a loss-curve PNG.
+optionally plus an auxiliary cross-entropy on the consistency volume (``--volume-loss``),
+resumable from ``<out>/last.pt`` or started from other weights (``--init-weights``),
+logging to ``<out>/log.csv`` with a loss-curve PNG.
 """
 
 from __future__ import annotations
@@ -30,10 +32,10 @@ from .data.omnimvs import OmniMVSDataset
 from .data.samples import ModelSample, ModelSampleSet
 from .geometry.sweep import load_or_build_sweep_grid
 from .inference import resolve_device
-from .model import FreeOmniMVS, sequence_loss
+from .model import FreeOmniMVS, sequence_loss, volume_loss
 
 _LOG = logging.getLogger("freeomnimvs_ros.train")
-LOG_FIELDS = ["step", "epoch", "loss", "mae_last", "lr", "seconds"]
+LOG_FIELDS = ["step", "epoch", "loss", "mae_last", "lr", "seconds", "volume_loss"]
 
 
 def seed_everything(seed: int) -> None:
@@ -104,7 +106,7 @@ def plot_loss_curve(log_path: Path, png_path: Path) -> None:
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
     ax[0].plot(steps, loss, alpha=0.3, label="loss")
     ax[0].plot(steps[k - 1 :], smooth, label=f"loss (mean of {k})")
-    ax[0].set_xlabel("step"), ax[0].set_ylabel("sequence loss"), ax[0].set_yscale("log"), ax[0].legend()
+    ax[0].set_xlabel("step"), ax[0].set_ylabel("training loss"), ax[0].set_yscale("log"), ax[0].legend()
     ax[1].plot(steps[k - 1 :], np.convolve(mae, np.ones(k) / k, mode="valid"))
     ax[1].set_xlabel("step"), ax[1].set_ylabel("train MAE, last iteration (model bins)")
     fig.tight_layout()
@@ -126,6 +128,12 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
             _LOG.warning("resuming with the checkpoint's model config, not the one given")
         model_cfg = model.cfg
         print(f"resuming from {last_path} at step {state['step']}")
+    elif train_cfg.init_weights:
+        model, _ = load_model(train_cfg.init_weights)
+        if to_dict(model.cfg) != to_dict(model_cfg):
+            _LOG.warning("starting from %s with its model config, not the one given", train_cfg.init_weights)
+        model_cfg = model.cfg
+        print(f"new run from the weights of {train_cfg.init_weights}")
     else:
         model = FreeOmniMVS(model_cfg)
     model.to(device).train()
@@ -198,6 +206,11 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
                 output = model(images, grid, grid_valid, view_present=present)
             predictions = [p.float() for p in output.index_predictions]
             loss = sequence_loss(predictions, gt, mask, gamma=train_cfg.gamma)
+            vol_loss = None
+            if train_cfg.volume_loss_weight > 0:
+                vol_loss = volume_loss(output.consistency, output.voxel_valid, gt, mask, model_cfg.num_invdepth,
+                                       train_cfg.volume_loss_temperature)
+                loss = loss + train_cfg.volume_loss_weight * vol_loss
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
@@ -210,6 +223,7 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
                 "step": step, "epoch": step // steps_per_epoch, "loss": f"{loss.item():.5f}",
                 "mae_last": f"{mae.item():.4f}", "lr": f"{scheduler.get_last_lr()[0]:.3e}",
                 "seconds": f"{time.time() - start:.1f}",
+                "volume_loss": "" if vol_loss is None else f"{vol_loss.item():.4f}",
             })
             progress.update(1)
             progress.set_postfix(loss=f"{loss.item():.3f}", mae=f"{mae.item():.2f}")
@@ -244,6 +258,10 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--checkpoint-every", type=int, default=TrainConfig.checkpoint_every)
     p.add_argument("--no-resume", action="store_true", help="start afresh even if <out>/last.pt exists")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--volume-loss", type=float, default=TrainConfig.volume_loss_weight,
+                   help="weight of the auxiliary cross-entropy on the consistency volume (0: off)")
+    p.add_argument("--init-weights", default=None,
+                   help="checkpoint whose weights (and model config) start a new run; fresh optimiser/schedule")
     return p.parse_args(argv)
 
 
@@ -264,6 +282,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         datasets=tuple(args.data), split=None if args.split == "all" else args.split, out_dir=args.out,
         epochs=args.epochs, max_steps=args.max_steps, batch_size=args.batch_size, max_lr=args.lr, seed=args.seed,
         device=args.device, checkpoint_every=args.checkpoint_every,
+        volume_loss_weight=args.volume_loss, init_weights=args.init_weights,
     )
     final = train(train_cfg, model_cfg, resume=not args.no_resume)
     print(f"final checkpoint: {final}")

@@ -166,3 +166,44 @@ def sequence_loss(
         err = torch.where(valid_mask, err, torch.zeros_like(err))  # gt may be NaN/inf outside the mask
         loss = loss + gamma ** (m - 1 - i) * err.sum() / n
     return loss
+
+
+
+def volume_loss(
+    consistency: torch.Tensor, voxel_valid: torch.Tensor, gt_index: torch.Tensor, valid_mask: torch.Tensor,
+    num_invdepth: int, temperature: float = 0.1,
+) -> torch.Tensor:
+    """Auxiliary cross-entropy that makes the consistency volume peak at the true depth.
+
+    The sequence loss alone only asks the updater to land on the truth, so the
+    volume it reads may stay flat (its winner-take-all far off) while the
+    updater leans on priors; supervising the volume directly, as stereo
+    networks do for their initial geometry volume, trains discriminative features.
+
+    consistency, voxel_valid: (B, D', h', w') at sweep resolution; gt_index, valid_mask:
+    (B, h, w) in the output index domain (num_invdepth hypotheses) at ERP resolution,
+    h = f h'. Target: two-hot over the neighbouring sweep hypotheses. Only pixels whose
+    f x f ERP block is all valid and whose two target voxels are valid count; with none
+    the loss is 0 (attached to the graph).
+    """
+    b, dsw, hs, ws = consistency.shape
+    mask = valid_mask.to(consistency.dtype)[:, None]  # (B, 1, h, w)
+    gt = torch.where(valid_mask, gt_index, torch.zeros_like(gt_index))[:, None]
+    factor = gt.shape[-2] // hs
+    if factor > 1:
+        msum = F.avg_pool2d(mask, factor)
+        gt = F.avg_pool2d(gt * mask, factor) / msum.clamp_min(1e-6)
+        mask = (msum > 1 - 1e-6).to(consistency.dtype)
+    gt_sweep = (gt[:, 0] * (dsw - 1) / (num_invdepth - 1)).clamp(0, dsw - 1)  # (B, h', w')
+    lo = gt_sweep.floor().long().clamp(max=dsw - 2)
+    w_hi = (gt_sweep - lo.to(gt_sweep.dtype)).unsqueeze(1)  # (B, 1, h', w')
+    logits = (consistency.float() / temperature).masked_fill(~voxel_valid, float("-inf"))
+    # a pixel no camera pair sees has no valid voxel: zero logits keep its softmax (and gradient) finite
+    logits = torch.where(voxel_valid.any(dim=1, keepdim=True), logits, torch.zeros_like(logits))
+    log_p = torch.log_softmax(logits, dim=1)
+    lp_lo = log_p.gather(1, lo.unsqueeze(1))
+    lp_hi = log_p.gather(1, (lo + 1).unsqueeze(1))
+    ok = (mask > 0) & voxel_valid.gather(1, lo.unsqueeze(1)) & voxel_valid.gather(1, (lo + 1).unsqueeze(1))
+    nll = -((1 - w_hi) * lp_lo + w_hi * lp_hi)
+    nll = torch.where(ok, nll, torch.zeros_like(nll))
+    return nll.sum() / ok.sum().clamp_min(1)

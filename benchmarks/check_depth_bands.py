@@ -1,0 +1,76 @@
+"""Where a checkpoint's error comes from: per ground-truth depth band, network vs volume.
+
+    python benchmarks/check_depth_bands.py --data /work/data_synth/synth_things [--checkpoint PATH] [--max-frames 30]
+
+For the valid pixels of each band of true depth (192-bin index domain, so
+index 96 is 1 m for min depth 0.5 m) it prints the share of pixels, the
+network's MAE, signed bias (+ = predicted nearer) and >3 share, and the same
+for the winner-take-all of the fused consistency volume alone (argmax over
+the sweep hypotheses, nearest-upsampled to the ERP grid). A volume whose
+winner-take-all is far off means the updater has little matching signal to
+refine and leans on priors; training with ``omni_train --volume-loss`` aims at that.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
+
+from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset  # noqa: E402
+from freeomnimvs_ros.core.data.samples import ModelSampleSet, prepare_images  # noqa: E402
+from freeomnimvs_ros.core.inference import DepthEstimator  # noqa: E402
+from freeomnimvs_ros.core.metrics import NUM_BINS, invdepth_to_index  # noqa: E402
+
+BANDS = [(0, 12), (12, 24), (24, 48), (48, 96), (96, 192)]  # 192-bin index, min depth 0.5 m: inf-8 m, 8-4, 4-2, 2-1, 1-0.5 m
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", default="default")
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--max-frames", type=int, default=30)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    est = DepthEstimator(checkpoint=args.checkpoint, device="cpu")
+    dataset = OmniMVSDataset(args.data, split=args.split)
+    samples = ModelSampleSet(dataset, est.model_cfg)
+    est.set_rig(dataset.rig)
+    cfg, min_depth = est.model_cfg, dataset.rig.min_depth
+    grid, grid_valid = est._sweep_tensors
+    net_err, wta_err, gt_all = [], [], []
+    for i in range(min(args.max_frames, len(samples))):
+        sample = samples.load(i)
+        batch, present = prepare_images(list(sample.images_u8), cfg)
+        with torch.no_grad():
+            out = est.model(torch.from_numpy(batch)[None], grid, grid_valid,
+                            view_present=torch.from_numpy(present)[None])
+        cost = out.consistency[0].masked_fill(~out.voxel_valid[0], -float("inf"))  # (D', h', w')
+        wta_sweep = cost.argmax(dim=0).float().repeat_interleave(2, 0).repeat_interleave(2, 1).numpy()
+        wta_bins = wta_sweep * (NUM_BINS - 1) / (cost.shape[0] - 1)
+        pred_invdepth = est.hypotheses.index_to_invdepth(out.index_predictions[-1][0]).clamp_min(0).numpy()
+        gt = invdepth_to_index(sample.invdepth, min_depth)
+        m = sample.eval_valid
+        net_err.append((invdepth_to_index(pred_invdepth, min_depth) - gt)[m])
+        wta_err.append((wta_bins - gt)[m])
+        gt_all.append(gt[m])
+    net, wta, gt = map(np.concatenate, (net_err, wta_err, gt_all))
+    print(f"{Path(args.data).name} split={args.split} frames={len(net_err)} checkpoint={args.checkpoint}")
+    print(f"{'GT band (bins)':>15} {'share':>6} | {'MAE':>6} {'bias':>6} {'>3 %':>6} | {'WTA MAE':>7} {'WTA >3 %':>8}")
+    for lo, hi in BANDS + [(0, NUM_BINS)]:
+        k = (gt >= lo) & (gt < hi) if hi < NUM_BINS else (gt >= lo)
+        if not k.any():
+            continue
+        print(f"{f'[{lo}, {hi})':>15} {k.mean():6.3f} | {np.abs(net[k]).mean():6.2f} {net[k].mean():6.2f} "
+              f"{100 * (np.abs(net[k]) > 3).mean():6.1f} | {np.abs(wta[k]).mean():7.2f} {100 * (np.abs(wta[k]) > 3).mean():8.1f}")
+
+
+if __name__ == "__main__":
+    main()
