@@ -4,17 +4,18 @@
 #   scripts/make_synth_splits.sh [ROOT]        (or SYNTH_ROOT=... ; default /work/data_synth)
 #
 # Writes, at 384x400 fisheye / 320x640 GT through the packaged Sunny rig:
-#   ROOT/synth_things      train 1-1600, test 2001-2100 (splits.yaml)   seed 0
+#   ROOT/synth_things      train 1-1600, val 1801-1850, test 2001-2100 (splits.yaml)   seed 0
 #   ROOT/synth_things-occ  the test frames, occluded (DESIGN.md section 6)
 #   ROOT/synth_indoor      test 1-50                                    seed 1
 #   ROOT/synth_indoor-occ
 #   ROOT/synth_outdoor     test 1-50                                    seed 2
 #   ROOT/synth_outdoor-occ
 #   ROOT/synth_mixed       train 1-600 (MIXED_TRAIN; none if 0)           seed 3
-# About 2400 frames: ~17 min at the measured 140 frames/min on one core (~25 min under load; the
+# The val split picks between training runs, so the test split stays unseen until the end.
+# About 2450 frames: ~17 min at the measured 140 frames/min on one core (~25 min under load; the
 # shipped weights were trained on exactly these sets). Re-running resumes (complete frames are skipped).
 # Env: PYTHON (default /work/venv/bin/python), SIZE ("384 400"), THINGS_TRAIN (1600),
-#      THINGS_TEST (100), THINGS_TEST_START (2001), INDOOR_TEST (50), OUTDOOR_TEST (50), MIXED_TRAIN (600).
+#      THINGS_TEST (100), THINGS_TEST_START (2001), THINGS_VAL (50), THINGS_VAL_START (1801), INDOOR_TEST (50), OUTDOOR_TEST (50), MIXED_TRAIN (600).
 set -euo pipefail
 
 ROOT="${1:-${SYNTH_ROOT:-/work/data_synth}}"
@@ -23,6 +24,8 @@ SIZE="${SIZE:-384 400}"
 THINGS_TRAIN="${THINGS_TRAIN:-1600}"
 THINGS_TEST_START="${THINGS_TEST_START:-2001}"
 THINGS_TEST="${THINGS_TEST:-100}"
+THINGS_VAL_START="${THINGS_VAL_START:-1801}"
+THINGS_VAL="${THINGS_VAL:-50}"
 INDOOR_TEST="${INDOOR_TEST:-50}"
 OUTDOOR_TEST="${OUTDOOR_TEST:-50}"
 MIXED_TRAIN="${MIXED_TRAIN:-600}"
@@ -35,6 +38,8 @@ synth --scene things --seed 0 --frames "$THINGS_TRAIN" --start-index 1 --split-n
       --out "$ROOT/synth_things" --preview
 synth --scene things --seed 0 --frames "$THINGS_TEST" --start-index "$THINGS_TEST_START" --split-name test \
       --out "$ROOT/synth_things" --occlusion
+synth --scene things --seed 0 --frames "$THINGS_VAL" --start-index "$THINGS_VAL_START" --split-name val \
+      --out "$ROOT/synth_things"
 synth --scene indoor --seed 1 --frames "$INDOOR_TEST" --split-name test --out "$ROOT/synth_indoor" --occlusion --preview
 synth --scene outdoor --seed 2 --frames "$OUTDOOR_TEST" --split-name test --out "$ROOT/synth_outdoor" --occlusion --preview
 if [ "$MIXED_TRAIN" -gt 0 ]; then
