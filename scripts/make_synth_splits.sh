@@ -14,12 +14,16 @@
 # The val split picks between training runs, so the test split stays unseen until the end.
 # About 2450 frames: ~17 min at the measured 140 frames/min on one core (~25 min under load; the
 # shipped weights were trained on exactly these sets). Re-running resumes (complete frames are skipped).
-# Env: PYTHON (default /work/venv/bin/python), SIZE ("384 400"), THINGS_TRAIN (1600),
+# JOBS=N renders with N worker processes (--workers N, one thread each; 0 = every available CPU):
+# byte-identical output, speed-up about linear in free cores (expected ~17 min / JOBS plus a few
+# seconds of worker start-up per call, e.g. JOBS=16 on a 16-core box: ~1-2 min).
+# Env: PYTHON (default /work/venv/bin/python), JOBS (1), SIZE ("384 400"), THINGS_TRAIN (1600),
 #      THINGS_TEST (100), THINGS_TEST_START (2001), THINGS_VAL (50), THINGS_VAL_START (1801), INDOOR_TEST (50), OUTDOOR_TEST (50), MIXED_TRAIN (600).
 set -euo pipefail
 
 ROOT="${1:-${SYNTH_ROOT:-/work/data_synth}}"
 PYTHON="${PYTHON:-/work/venv/bin/python}"
+JOBS="${JOBS:-1}"
 SIZE="${SIZE:-384 400}"
 THINGS_TRAIN="${THINGS_TRAIN:-1600}"
 THINGS_TEST_START="${THINGS_TEST_START:-2001}"
@@ -31,8 +35,8 @@ OUTDOOR_TEST="${OUTDOOR_TEST:-50}"
 MIXED_TRAIN="${MIXED_TRAIN:-600}"
 
 cd "$(dirname "$0")/.."
-export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1  # one core
-synth() { "$PYTHON" -m freeomnimvs_ros.core.data.synth.cli --size $SIZE --resume "$@"; }
+export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1  # one thread per process
+synth() { "$PYTHON" -m freeomnimvs_ros.core.data.synth.cli --size $SIZE --resume --workers "$JOBS" "$@"; }
 
 synth --scene things --seed 0 --frames "$THINGS_TRAIN" --start-index 1 --split-name train \
       --out "$ROOT/synth_things" --preview

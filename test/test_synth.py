@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import multiprocessing
 from pathlib import Path
 
 import cv2
@@ -18,6 +19,7 @@ from freeomnimvs_ros.core.data.synth.raycast import cast
 from freeomnimvs_ros.core.data.synth.render import SynthRenderer
 from freeomnimvs_ros.core.data.synth.scene import random_scene
 from freeomnimvs_ros.core.data.synth.textures import make_bank
+from freeomnimvs_ros.core.data.synth.writer import FrameRenderError, generate, resolve_workers
 from freeomnimvs_ros.core.geometry import default_rig_path, erp_rays, load_rig, rig_from_dict
 
 H, W = 96, 100  # fisheye images in tests
@@ -222,3 +224,51 @@ def test_rgb_images(sunny_rig):
     assert img.shape == (H, W, 3) and img.dtype == np.uint8
     valid = img.sum(-1) > 0
     assert np.abs(img[valid][:, 0].astype(int) - img[valid][:, 2]).mean() > 2  # really coloured
+
+
+# ------------------------------------------------------------------ parallel rendering (--workers)
+
+
+def _files(root: Path) -> dict[Path, bytes]:
+    return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_parallel_render_is_byte_identical_and_resumes(tmp_path, capsys):
+    serial, par = tmp_path / "serial", tmp_path / "par"
+    common = ("--frames", "4", "--gt-size", "80", "160", "--split-name", "train", "--occlusion", "--preview")
+    _run_cli(serial, *common)
+    _run_cli(par, *common, "--workers", "2")
+    assert "2 workers" in capsys.readouterr().out
+    for a, b in [(serial, par), (Path(f"{serial}-occ"), Path(f"{par}-occ"))]:
+        files = _files(b)
+        assert {Path("config.yaml"), Path("splits.yaml"), Path("cam4/00004.png")} <= set(files)
+        assert _files(a) == files  # images, GT, config.yaml, splits.yaml, preview.png
+    assert len(_files(par)) == 4 * 5 + 3
+    # resume: only the two incomplete frames are rendered again, to the same bytes
+    before = _files(par)
+    (par / "cam2" / "00002.png").unlink()
+    (par / "omnidepth_gt_160" / "00004.tiff").unlink()  # GT is written last
+    _run_cli(par, *common[:5], "--resume", "--workers", "2")
+    out = capsys.readouterr().out
+    assert "rendered 2 frames" in out and "2 workers" in out
+    assert _files(par) == before
+
+
+class _FailingRenderer(SynthRenderer):
+    """Fails on frame 3; at module level so that spawned workers can import it."""
+
+    def render(self, seed: int, index: int):
+        if index == 3:
+            raise ValueError("injected failure")
+        return super().render(seed, index)
+
+
+def test_worker_failure_names_the_frame(tmp_path, sunny_rig):
+    r = _FailingRenderer(sunny_rig, _renderer(sunny_rig).cfg)
+    with pytest.raises(FrameRenderError, match=r"frame 3 failed(.|\n)*injected failure") as err:
+        generate(r, tmp_path, seed=0, indices=[1, 2, 3, 4], workers=2)
+    assert err.value.index == 3
+    assert not multiprocessing.active_children()  # the pool was shut down and joined
+    assert resolve_workers(0) >= 1 and resolve_workers(3) == 3
+    with pytest.raises(ValueError):
+        resolve_workers(-1)

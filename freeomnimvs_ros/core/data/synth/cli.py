@@ -1,7 +1,10 @@
 """Command line: render a synthetic OmniMVS-format dataset.
 
 python -m freeomnimvs_ros.core.data.synth.cli --scene things --frames 100 --seed 0 \
-    --size 384 400 --out /work/data_synth/synth_things [--occlusion] [--preview] [--resume]
+    --size 384 400 --out /work/data_synth/synth_things [--occlusion] [--preview] [--resume] [--workers N]
+
+--workers N renders in N processes (0: one per available CPU) with files byte-identical to
+the default --workers 1 (in-process): each frame depends only on (seed, index).
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from ...config import SynthConfig
 from ...geometry import default_rig_path, load_rig
 from .preview import write_preview
 from .render import SynthRenderer
-from .writer import generate
+from .writer import generate, resolve_workers
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -39,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--supersample", type=int, default=None, help="s x s rays per pixel (default from SynthConfig)")
     p.add_argument("--gt-size", type=int, nargs=2, metavar=("H", "W"), default=None, help="GT ERP size (h = w/2)")
     p.add_argument("--no-noise", action="store_true", help="no sensor noise, vignetting or exposure jitter")
+    p.add_argument("--workers", type=int, default=1,
+                   help="render processes, one thread each (default 1: in-process; 0: one per available CPU)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -58,6 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.frames < 1:
         raise SystemExit("--frames must be >= 1")
+    if args.workers < 0:
+        raise SystemExit("--workers must be >= 0 (0: one per available CPU)")
+    workers = resolve_workers(args.workers)
     cfg = config_from_args(args)
     rig = load_rig(args.rig or default_rig_path())
     renderer = SynthRenderer(rig, cfg)
@@ -72,10 +80,12 @@ def main(argv: list[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     done = generate(renderer, args.out, args.seed, indices, resume=args.resume, split_name=args.split_name,
-                    progress=progress)
+                    progress=progress, workers=workers)
     elapsed = time.perf_counter() - t0
     if done:
-        print(f"rendered {len(done)} frames in {elapsed:.1f} s ({60 * len(done) / elapsed:.1f} frames/min) -> {args.out}")
+        procs = f", {min(workers, len(done))} workers" if workers > 1 and len(done) > 1 else ""
+        print(f"rendered {len(done)} frames in {elapsed:.1f} s ({60 * len(done) / elapsed:.1f} frames/min{procs})"
+              f" -> {args.out}")
     else:
         print(f"nothing to render: all {len(indices)} frames exist in {args.out}")
     if args.occlusion:

@@ -1,19 +1,41 @@
-"""Write rendered frames as an OmniMVS-format dataset folder (config, images, GT, splits)."""
+"""Write rendered frames as an OmniMVS-format dataset folder (config, images, GT, splits).
+
+Frames depend only on ``(seed, index)``, so :func:`generate` can render them in a pool of
+worker processes (``workers``) with byte-identical output; the parent alone writes
+config.yaml and splits.yaml, the workers only their frames' files.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import itertools
+import multiprocessing
 import os
+import sys
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
+from typing import Callable, Iterable, Iterator, Sequence
 
 import yaml
 
+from ...config import SynthConfig
 from ...geometry import RigCalibration
 from ..omnimvs import DEFAULT_IMG_FMT, gt_path, write_config, write_sample, write_splits
 from .render import SynthRenderer
 
 SPLITS_FILE = "splits.yaml"
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+class FrameRenderError(RuntimeError):
+    """Frame ``index`` failed in a worker process (the first unfinished frame when a worker died)."""
+
+    def __init__(self, index: int, message: str) -> None:
+        super().__init__(message)
+        self.index = index
 
 
 def dataset_rig(renderer: SynthRenderer) -> RigCalibration:
@@ -27,6 +49,15 @@ def frame_complete(root: Path, index: int, num_views: int, gt_width: int, img_fm
     """All images and the GT (written last) of frame ``index`` exist."""
     files = [root / (img_fmt % (v + 1, index)) for v in range(num_views)] + [gt_path(root, index, gt_width)]
     return all(f.is_file() and f.stat().st_size > 0 for f in files)
+
+
+def resolve_workers(workers: int) -> int:
+    """``workers`` processes; 0 = every CPU this process may run on (its affinity mask)."""
+    if workers < 0:
+        raise ValueError(f"workers must be >= 0, got {workers}")
+    if workers == 0:
+        return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return workers
 
 
 def _merged_range(root: Path, start: int, end: int) -> tuple[int, int]:
@@ -47,6 +78,97 @@ def _record_split(root: Path, name: str, indices: Sequence[int]) -> None:
     write_splits(root, table)
 
 
+def _write_frame(renderer: SynthRenderer, root: Path, seed: int, index: int) -> None:
+    frame = renderer.render(seed, index)
+    write_sample(root, index, frame.images, frame.invdepth)
+
+
+def _render_serial(renderer: SynthRenderer, root: Path, seed: int, todo: Sequence[int]) -> Iterator[int]:
+    for index in todo:
+        _write_frame(renderer, root, seed, index)
+        yield index
+
+
+# ------------------------------------------------------------------ worker processes
+
+_worker: tuple[SynthRenderer, Path, int] | None = None  # per worker process: renderer, root, seed
+
+
+def _worker_init(cls: type[SynthRenderer], rig: RigCalibration, cfg: SynthConfig, root: str, seed: int) -> None:
+    """Build this worker's renderer once; one thread per worker so N workers load N cores."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    if "torch" in sys.modules:  # imported by the geometry package; its intra-op pool is idle here anyway
+        sys.modules["torch"].set_num_threads(1)
+    global _worker
+    _worker = (cls(rig, cfg), Path(root), seed)
+
+
+def _worker_frame(index: int) -> str | None:
+    """Render and write one frame; the traceback text on failure (always picklable, unlike
+    some exceptions), None on success."""
+    assert _worker is not None, "worker not initialised"
+    renderer, root, seed = _worker
+    try:
+        _write_frame(renderer, root, seed, index)
+    except Exception:
+        return traceback.format_exc()
+    return None
+
+
+@contextlib.contextmanager
+def _single_threaded_children() -> Iterator[None]:
+    """Children inherit OMP/BLAS thread counts of 1: spawned workers read them when they import
+    numpy, before any initializer could run. The parent's own (loaded) libraries are unaffected."""
+    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+    os.environ.update(dict.fromkeys(_THREAD_VARS, "1"))
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _render_parallel(
+    renderer: SynthRenderer, root: Path, seed: int, todo: Sequence[int], workers: int
+) -> Iterator[int]:
+    """Yield frame indices as workers finish them (completion order); raise FrameRenderError on
+    the first failure, after cancelling the queued frames and joining the workers."""
+    # spawn, not fork: the parent has torch (and OpenMP/cv2 thread pools) loaded, which a forked
+    # child may inherit in a locked state. A ProcessPoolExecutor rather than multiprocessing.Pool
+    # because a worker that dies (OOM kill, segfault) breaks the executor instead of hanging it.
+    with _single_threaded_children():
+        pool = ProcessPoolExecutor(
+            max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
+            initializer=_worker_init, initargs=(type(renderer), renderer.rig, renderer.cfg, str(root), int(seed)),
+        )
+        try:  # workers spawn on demand during submit, so all of them inherit the environment above
+            futures = {pool.submit(_worker_frame, index): index for index in todo}
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+    try:
+        for future in as_completed(futures):
+            index = futures[future]
+            try:
+                error = future.result()
+            except BrokenProcessPool as e:  # no traceback tells which frame killed it: list the candidates
+                lost = sorted(i for f, i in futures.items()
+                              if not (f.done() and not f.cancelled() and f.exception() is None))
+                shown = ", ".join(map(str, lost[:8])) + (", ..." if len(lost) > 8 else "")
+                raise FrameRenderError(lost[0], f"a synth worker process died abruptly or failed to start "
+                                                f"(killed, out of memory?) with frames {shown} unfinished") from e
+            if error is not None:
+                raise FrameRenderError(index, f"synth frame {index} failed in a worker process:\n{error}")
+            yield index
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def generate(
     renderer: SynthRenderer,
     out: str | os.PathLike[str],
@@ -55,8 +177,16 @@ def generate(
     resume: bool = False,
     split_name: str | None = None,
     progress: Callable[[Iterable[int]], Iterable[int]] = lambda it: it,
+    workers: int = 1,
 ) -> list[int]:
-    """Render and write frames ``indices``; returns the indices rendered now (skipped ones excluded)."""
+    """Render and write frames ``indices``; returns the indices rendered now (skipped ones excluded).
+
+    ``workers`` > 1 renders in that many spawned processes (0: one per available CPU), each
+    building its own ``type(renderer)(renderer.rig, renderer.cfg)``; the files are
+    byte-identical to ``workers=1`` (in-process). ``progress`` wraps the stream of finished
+    indices: skipped (``resume``) frames first, then frames as they complete.
+    """
+    workers = resolve_workers(workers)
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
     start, end = _merged_range(root, min(indices), max(indices))
@@ -64,11 +194,13 @@ def generate(
                  scene=renderer.cfg.scene, seed=int(seed))
     if split_name:
         _record_split(root, split_name, indices)
-    done = []
-    for index in progress(indices):
-        if resume and frame_complete(root, index, renderer.rig.num_views, renderer.cfg.gt_width):
-            continue
-        frame = renderer.render(seed, index)
-        write_sample(root, index, frame.images, frame.invdepth)
-        done.append(index)
-    return done
+    views, gt_width = renderer.rig.num_views, renderer.cfg.gt_width
+    skipped = {i for i in indices if resume and frame_complete(root, i, views, gt_width)}
+    todo = [i for i in indices if i not in skipped]
+    if workers > 1 and len(todo) > 1:
+        rendered = _render_parallel(renderer, root, seed, todo, workers)
+    else:
+        rendered = _render_serial(renderer, root, seed, todo)
+    for _ in progress(itertools.chain(sorted(skipped), rendered)):
+        pass
+    return todo
