@@ -172,6 +172,11 @@ def test_corrupt_dataset_writes_occ_copy_sharing_gt(tmp_path):
         for got, want, clean in zip(b.images, expected, a.images):
             np.testing.assert_array_equal(got, want)
             assert not np.array_equal(got, clean)
+    # a GT folder of another width (e.g. --gt-size 80 160) is shared too, not only omnidepth_gt_640
+    write_sample(src, 2, [_textured(h, w, seed=20 + v) for v in range(4)], np.full((80, 160), 0.5, np.float32))
+    assert gt_path(src, 2, 160).is_file()
+    corrupt_dataset(src, tmp_path / "narrow-occ", indices=[2], seed=1, config=ALWAYS)
+    assert gt_path(tmp_path / "narrow-occ", 2, 160).is_file() and gt_path(tmp_path / "narrow-occ", 2).is_file()
     with pytest.raises(ValueError, match="source itself"):
         corrupt_dataset(src, src)
 

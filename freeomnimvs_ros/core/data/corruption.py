@@ -168,14 +168,18 @@ def corrupt_dataset(
     for entry in src.iterdir():
         if entry.is_file():
             shutil.copy2(entry, dst / entry.name)
+    # every GT width the source has (omnidepth_gt_640, _320, ...), not only the reader's default
+    gt_widths = sorted(int(d.name.rsplit("_", 1)[1]) for d in src.glob("omnidepth_gt_*")
+                       if d.is_dir() and d.name.rsplit("_", 1)[1].isdigit())
     for index in dataset.indices:
         images = dataset.load_images(index)
         corrupted = corrupt_images(images, index, seed, config)
         for view, image in enumerate(corrupted):
             write_image(dst / dataset.image_path(view, index).relative_to(src), image)
-        src_gt = gt_path(src, index, dataset.gt_width)
-        if src_gt.exists():
-            _link_or_copy(src_gt, gt_path(dst, index, dataset.gt_width))
+        for width in gt_widths:
+            src_gt = gt_path(src, index, width)
+            if src_gt.exists():
+                _link_or_copy(src_gt, gt_path(dst, index, width))
     return list(dataset.indices)
 
 
