@@ -9,6 +9,8 @@ Subcommands (usage: ``docs/bag_tools.md``):
   section 5 metrics when the bag has ``/omni/depth_gt``; colour-map pictures;
   optionally ``--write-bag`` with the predicted ``/omni/depth``.
 * ``info BAG``: topics, message counts, duration.
+* ``play BAG``: publish the bag with rclpy at the recorded rate (``bag_play.py``;
+  the only subcommand that needs rclpy, imported when it runs).
 
 Conventions of the bags written here
 ------------------------------------
@@ -716,6 +718,18 @@ def _parser() -> argparse.ArgumentParser:
 
     i = sub.add_parser("info", help="topics, message counts and duration of a bag")
     i.add_argument("bag")
+
+    pl = sub.add_parser("play", help="publish a bag with rclpy at the recorded rate (for installs without ros2 bag)")
+    pl.add_argument("bag")
+    pl.add_argument("--rate", type=float, default=1.0,
+                    help="playback speed factor: log-time gaps are divided by it (default 1; inf: no waiting)")
+    pl.add_argument("--as-fast-as-possible", action="store_true", help="publish without waiting (same as --rate inf)")
+    pl.add_argument("--topics", nargs="+", default=None, metavar="TOPIC", help="play only these topics (default: all)")
+    pl.add_argument("--loop", action="store_true", help="start over at the end, until Ctrl-C")
+    pl.add_argument("--start-delay", type=float, default=1.0, metavar="S",
+                    help="seconds to wait after creating the publishers, for discovery (default 1)")
+    pl.add_argument("--clock", action="store_true", help="also publish rosgraph_msgs/Clock on /clock from the log time")
+    pl.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
 
@@ -754,6 +768,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "info":
         print(format_info(bag_info(args.bag), args.bag))
         return 0
+    if args.command == "play":
+        return _run_play(args)
     if args.command == "evaluate":
         if args.threads:
             import torch
@@ -778,5 +794,20 @@ def _run(args: argparse.Namespace) -> int:
     raise AssertionError(args.command)
 
 
+def _run_play(args: argparse.Namespace) -> int:
+    import math
+
+    from .bag_play import play_bag  # imports rclpy when it plays: the other subcommands stay rclpy-free
+
+    stats = play_bag(args.bag, rate=math.inf if args.as_fast_as_possible else args.rate, topics=args.topics,
+                     loop=args.loop, start_delay=args.start_delay, clock=args.clock, show_progress=not args.quiet)
+    print(stats.summary())
+    return 130 if stats.interrupted else 0  # 128 + SIGINT, as main() answers Ctrl-C elsewhere
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    # run the package's copy of this module: under ``python -m`` this file is ``__main__``, and the
+    # BagToolError that bag_play.py raises (imported from the package module) would not be ours
+    from freeomnimvs_ros.ros.bag_tools import main as _package_main
+
+    sys.exit(_package_main())

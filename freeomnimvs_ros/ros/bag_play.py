@@ -1,0 +1,281 @@
+"""``omni_bag play``: publish a rosbag2 with rclpy, for installs without ``ros2 bag play``.
+
+The bag is read with ``rosbags`` (as the rest of ``omni_bag``) and every
+message's recorded CDR bytes are handed to ``Publisher.publish`` unchanged, so
+playback is byte-exact and needs no message conversion; rclpy is only used for
+the publishers. Usage and semantics: ``docs/bag_tools.md`` (section ``play``).
+
+rclpy is imported inside :func:`play_bag`, after the bag has been opened, so a
+missing bag is reported as such even where rclpy is not installed.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Sequence
+
+from .bag_tools import BagToolError, _open_reader
+
+if TYPE_CHECKING:
+    from rclpy.context import Context
+
+__all__ = ["CLOCK_TOPIC", "PlayStats", "QOS_DEPTH", "message_class", "play_bag"]
+
+CLOCK_TOPIC = "/clock"
+CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
+QOS_DEPTH = 10  # reliable, keep-last 10, volatile: the QoS of every publisher
+NODE_NAME = "omni_bag_player"
+_NS = 1_000_000_000
+ACK_TIMEOUT = 2.0  # s; at the end, how long reliable subscribers get to acknowledge the last messages
+
+
+@dataclass
+class PlayStats:
+    """What :func:`play_bag` did."""
+
+    published: int = 0  # bag messages published (all passes; /clock not counted)
+    per_topic: dict[str, int] = field(default_factory=dict)
+    skipped: dict[str, str] = field(default_factory=dict)  # topic -> message type that could not be imported
+    passes: int = 0  # complete passes over the bag
+    duration_s: float = 0.0  # wall time from the first to the last publish
+    interrupted: bool = False  # stopped by Ctrl-C or the ``stop`` event
+
+    def summary(self) -> str:
+        state = ", interrupted" if self.interrupted else ""
+        loops = f", {self.passes} complete passes" if self.passes > 1 else ""
+        return (f"published {self.published} messages on {len(self.per_topic)} topics "
+                f"in {self.duration_s:.3f} s{loops}{state}")
+
+
+def message_class(msgtype: str) -> type | None:
+    """The Python class of a ROS 2 message type name ("pkg/msg/Name"), or None if it cannot be imported."""
+    parts = msgtype.split("/")
+    if len(parts) != 3 or parts[1] != "msg" or not all(parts):
+        return None
+    pkg, _, name = parts
+    try:
+        cls = getattr(importlib.import_module(f"{pkg}.msg"), name)
+    except (ImportError, AttributeError):
+        return None
+    # rosidl-generated classes carry their type support hook; anything else is no message
+    return cls if hasattr(type(cls), "__import_type_support__") else None
+
+
+def _import_rclpy() -> Any:
+    try:
+        import rclpy
+    except ImportError as exc:
+        raise BagToolError(
+            f"omni_bag play needs rclpy (a ROS 2 Jazzy install or its PyPI wheels): {exc}") from exc
+    return rclpy
+
+
+def _check_rate(rate: float) -> None:
+    if math.isnan(rate) or rate <= 0:
+        raise BagToolError(f"--rate must be > 0 (inf: as fast as possible), got {rate}")
+
+
+def _select_connections(reader: Any, topics: Sequence[str] | None) -> list[Any]:
+    """The bag's connections on ``topics`` (all if None); an unknown topic is a user error."""
+    conns = list(reader.connections)
+    if topics is None:
+        return conns
+    known = sorted({c.topic for c in conns})
+    unknown = [t for t in topics if t not in known]
+    if unknown:
+        raise BagToolError(f"topic(s) not in the bag: {', '.join(unknown)}; the bag has: {', '.join(known) or 'none'}")
+    wanted = set(topics)
+    return [c for c in conns if c.topic in wanted]
+
+
+def _wait_until(deadline: float, stop: threading.Event) -> bool:
+    """Sleep until ``time.monotonic() >= deadline``; False if ``stop`` is set first."""
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return not stop.is_set()
+        if stop.wait(left):  # wakes at once when set; loops on an early timeout
+            return False
+
+
+def _stderr_warning(text: str) -> None:
+    print(f"omni_bag: warning: {text}", file=sys.stderr)
+
+
+def play_bag(
+    bag: str | Path,
+    rate: float = 1.0,
+    topics: Sequence[str] | None = None,
+    loop: bool = False,
+    start_delay: float = 1.0,
+    clock: bool = False,
+    context: Context | None = None,
+    show_progress: bool = False,
+    stop: threading.Event | None = None,
+    warn: Callable[[str], None] = _stderr_warning,
+) -> PlayStats:
+    """Publish the messages of ``bag`` in log-time order; returns what was published.
+
+    Message k is published ``(t_k - t_0) / rate`` seconds (monotonic clock)
+    after the first of its pass; ``rate=math.inf`` publishes without waiting.
+    ``context``: an initialised rclpy context to use (left running); None:
+    a private one (``ROS_DOMAIN_ID`` etc. from the environment), shut down at
+    the end. Ctrl-C (KeyboardInterrupt) or setting ``stop`` ends the playback
+    cleanly with ``interrupted`` set; ``warn`` receives the skipped-type warnings.
+    """
+    _check_rate(rate)
+    if not (math.isfinite(start_delay) and start_delay >= 0):
+        raise BagToolError(f"--start-delay must be >= 0 seconds, got {start_delay}")
+    stop = stop if stop is not None else threading.Event()
+    reader = _open_reader(bag)
+    try:
+        conns = _select_connections(reader, topics)
+        if clock and any(c.topic == CLOCK_TOPIC for c in conns):
+            raise BagToolError(f"the bag has its own {CLOCK_TOPIC} topic; play it without --clock")
+        rclpy = _import_rclpy()
+        own_context = context is None
+        if own_context:
+            from rclpy.context import Context as _Context
+
+            # a non-default context: rclpy installs no signal handlers, so Ctrl-C stays a KeyboardInterrupt
+            context = _Context()
+            rclpy.init(context=context)
+        try:
+            node = rclpy.create_node(NODE_NAME, context=context, start_parameter_services=False)
+            try:
+                return _play(node, reader, conns, rate, loop, start_delay, clock, show_progress, stop, warn)
+            finally:
+                node.destroy_node()
+        finally:
+            if own_context:
+                context.try_shutdown()
+    finally:
+        reader.close()
+
+
+def _publishers(node: Any, conns: Sequence[Any], warn: Callable[[str], None],
+                stats: PlayStats) -> dict[int, Any]:
+    """Connection id -> publisher; connections of a type that cannot be imported are skipped (warned once)."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.VOLATILE)
+    by_key: dict[tuple[str, str], Any] = {}  # several connections may share a topic and type
+    pubs: dict[int, Any] = {}
+    for conn in conns:
+        key = (conn.topic, conn.msgtype)
+        if key not in by_key:
+            cls = message_class(conn.msgtype)
+            if cls is None:
+                warn(f"skipping {conn.topic}: message type {conn.msgtype} cannot be imported "
+                     "(install its ROS 2 message package)")
+                stats.skipped[conn.topic] = conn.msgtype
+                by_key[key] = None
+            else:
+                by_key[key] = node.create_publisher(cls, conn.topic, qos)
+        if by_key[key] is not None:
+            pubs[conn.id] = by_key[key]
+    return pubs
+
+
+def _clock_publisher(node: Any, enabled: bool) -> tuple[Any, Any] | None:
+    """(publisher, Clock class) for ``--clock``, or None when not asked for."""
+    if not enabled:
+        return None
+    cls = message_class(CLOCK_TYPE)
+    if cls is None:
+        raise BagToolError(f"--clock needs the rosgraph_msgs package ({CLOCK_TYPE} cannot be imported)")
+    return node.create_publisher(cls, CLOCK_TOPIC, QOS_DEPTH), cls
+
+
+def _play(node: Any, reader: Any, conns: Sequence[Any], rate: float, loop: bool, start_delay: float,
+          clock: bool, show_progress: bool, stop: threading.Event, warn: Callable[[str], None]) -> PlayStats:
+    """Create the publishers, wait ``start_delay``, then play one pass (or loop) and wait for the acks."""
+    from tqdm import tqdm
+
+    stats = PlayStats()
+    pubs = _publishers(node, conns, warn, stats)
+    if not pubs:
+        raise BagToolError("no topic left to play (every selected topic has a message type that cannot be imported)")
+    clock_pub = _clock_publisher(node, clock)
+    playable = [c for c in conns if c.id in pubs]
+    total = sum(c.msgcount for c in playable)
+    span = _Span()
+    try:
+        if not _wait_until(time.monotonic() + start_delay, stop):  # let subscribers discover the publishers
+            stats.interrupted = True
+            return stats
+        while True:
+            # a looping play keeps one bar on screen instead of one line per pass
+            with tqdm(total=total, unit="msg", desc="play", leave=not loop, disable=not show_progress) as bar:
+                if not _play_pass(reader, playable, pubs, clock_pub, rate, stop, stats, span, bar.update):
+                    stats.interrupted = True
+                    return stats
+            stats.passes += 1
+            if not loop or total == 0:
+                break
+        # destroying a publisher drops what its reliable subscribers have not acknowledged yet
+        _wait_for_acks(list(pubs.values()) + ([clock_pub[0]] if clock_pub else []), ACK_TIMEOUT)
+        return stats
+    except KeyboardInterrupt:
+        stats.interrupted = True
+        return stats
+    finally:
+        stats.duration_s = span.seconds()
+
+
+@dataclass
+class _Span:
+    """Wall-clock (monotonic) times of the first and the last publish."""
+
+    first: float | None = None
+    last: float | None = None
+
+    def mark(self) -> None:
+        self.last = time.monotonic()
+        if self.first is None:
+            self.first = self.last
+
+    def seconds(self) -> float:
+        return self.last - self.first if self.first is not None else 0.0
+
+
+def _play_pass(reader: Any, playable: Sequence[Any], pubs: dict[int, Any], clock_pub: tuple[Any, Any] | None,
+               rate: float, stop: threading.Event, stats: PlayStats, span: _Span,
+               progress: Callable[[int], Any]) -> bool:
+    """Publish the bag once, paced by its log times; False if stopped before the end."""
+    wall0 = log0 = last_clock = None
+    for conn, log_ns, raw in reader.messages(playable):
+        if wall0 is None:
+            wall0, log0 = time.monotonic(), log_ns
+        # deadlines relative to the pass start: sleep overshoot does not accumulate
+        if not _wait_until(wall0 + (log_ns - log0) / _NS / rate, stop):
+            return False
+        if clock_pub is not None and log_ns != last_clock:
+            pub, cls = clock_pub
+            msg = cls()
+            msg.clock.sec, msg.clock.nanosec = divmod(log_ns, _NS)
+            pub.publish(msg)
+            last_clock = log_ns
+        pubs[conn.id].publish(bytes(raw))  # the recorded CDR, unchanged
+        span.mark()
+        stats.published += 1
+        stats.per_topic[conn.topic] = stats.per_topic.get(conn.topic, 0) + 1
+        progress(1)
+    return True
+
+
+def _wait_for_acks(publishers: Sequence[Any], timeout: float) -> None:
+    """Wait, at most ``timeout`` seconds in all, until every publisher's messages are acknowledged."""
+    from rclpy.duration import Duration
+
+    deadline = time.monotonic() + timeout
+    for pub in {id(p): p for p in publishers}.values():  # publishers are shared between connections
+        left = max(0.0, deadline - time.monotonic())
+        pub.wait_for_all_acked(Duration(nanoseconds=round(left * _NS)))

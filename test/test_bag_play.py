@@ -1,0 +1,303 @@
+"""omni_bag play (freeomnimvs_ros/ros/bag_play.py): real rclpy/DDS in-process, bounded waits.
+
+A tiny OmniMVS dataset is recorded with ``record_dataset`` (3 frames at 5 Hz:
+0.4 s of log time, 27 messages) and played to a listener node that runs in its
+own rclpy context (its own DDS participant, as a separate process would be) on
+a private domain id.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.context import Context  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rosbags.rosbag2 import Reader, Writer  # noqa: E402
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
+from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
+from std_msgs.msg import String  # noqa: E402
+
+from freeomnimvs_ros.core.data.omnimvs import write_config, write_sample  # noqa: E402
+from freeomnimvs_ros.core.geometry import default_rig_path, load_rig  # noqa: E402
+from freeomnimvs_ros.ros.bag_play import PlayStats, play_bag  # noqa: E402
+from freeomnimvs_ros.ros.bag_tools import BagToolError, main, record_dataset  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+DOMAIN = 79  # test_depth_node.py uses 77 and 78; passed to rclpy.init, so the environment cannot change it
+TS = get_typestore(Stores.ROS2_JAZZY)
+NS = 1_000_000_000
+IMAGES = [f"/omni/cam{v}/image_raw" for v in range(1, 5)]
+INFOS = [f"/omni/cam{v}/camera_info" for v in range(1, 5)]
+GT = "/omni/depth_gt"
+WAIT = 20.0  # generous: a loaded 2-core machine
+DELAY = 1.0  # start delay for discovery between the two participants
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("play_ds") / "tiny"
+    rig = load_rig(default_rig_path()).scaled(48, 50)
+    write_config(root, rig, 1, 3)
+    rng = np.random.default_rng(1)
+    for i in range(1, 4):
+        gt = np.full((320, 640), 1 / (2.0 + i), np.float32)  # a 800 kB message: fragmented by DDS
+        write_sample(root, i, [rng.integers(0, 255, (48, 50), dtype=np.uint8) for _ in range(4)], gt)
+    out = tmp_path_factory.mktemp("play_bags") / "tiny_bag"
+    record_dataset(root, out, rate=5.0, show_progress=False)
+    return out
+
+
+def _bag_messages(path: Path) -> dict[str, list[tuple[int, bytes]]]:
+    """topic -> [(log time, raw CDR)] as rosbags reads them."""
+    out: dict[str, list[tuple[int, bytes]]] = {}
+    with Reader(path) as reader:
+        for conn, t, raw in reader.messages():
+            out.setdefault(conn.topic, []).append((t, bytes(raw)))
+    return out
+
+
+class Listener:
+    """Raw (serialized) subscriptions on every topic, typed ones on the images, camera infos and /clock."""
+
+    def __init__(self, context: Context) -> None:
+        self.node = rclpy.create_node("bag_play_listener", context=context)
+        self.lock = threading.Lock()
+        self.raw: dict[str, list[bytes]] = {}
+        self.typed: dict[str, list] = {}
+        self.raw_topics: set[str] = set()
+        for topic in IMAGES + [GT]:
+            self._subscribe(Image, topic)
+        for topic in INFOS:
+            self._subscribe(CameraInfo, topic)
+        self._subscribe(String, "/chatter")
+        self.node.create_subscription(Clock, "/clock", self._add(self.typed, "/clock"), 10)
+
+    def _subscribe(self, msg_type, topic: str) -> None:
+        self.node.create_subscription(msg_type, topic, self._add(self.raw, topic), 10, raw=True)
+        self.raw_topics.add(topic)
+        self.node.create_subscription(msg_type, topic, self._add(self.typed, topic), 10)
+
+    def _add(self, table: dict, topic: str):
+        def callback(msg) -> None:
+            with self.lock:
+                table.setdefault(topic, []).append(msg)
+        return callback
+
+    def reset(self, quiet: float = 0.3, timeout: float = 5.0) -> None:
+        """Forget everything, once nothing has arrived for ``quiet`` s (late messages of a previous play)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                before = sum(map(len, self.raw.values())) + sum(map(len, self.typed.values()))
+            time.sleep(quiet)
+            with self.lock:
+                if sum(map(len, self.raw.values())) + sum(map(len, self.typed.values())) == before:
+                    break
+        with self.lock:
+            self.raw.clear()
+            self.typed.clear()
+
+    def wait_until(self, predicate, timeout: float = WAIT) -> bool:
+        """True once ``predicate()`` (called under the lock) holds, False after ``timeout`` s."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                if predicate():
+                    return True
+            time.sleep(0.02)
+        return False
+
+    def wait_for(self, counts: dict[str, int], timeout: float = WAIT) -> bool:
+        """True once every topic has at least its count of typed (and, where subscribed, raw) messages."""
+        return self.wait_until(lambda: all(
+            len(self.typed.get(t, [])) >= n and (t not in self.raw_topics or len(self.raw.get(t, [])) >= n)
+            for t, n in counts.items()), timeout)
+
+
+@pytest.fixture(scope="module")
+def ros():
+    """(player context, listener) on domain DOMAIN; the listener spins in a thread.
+
+    A keeper node holds the player context's DDS participant for the whole module (the
+    participant goes with the context's last node), and the fixture waits until the listener
+    has discovered it: each play then only needs endpoint discovery within its start delay.
+    """
+    player_ctx, listener_ctx = Context(), Context()
+    rclpy.init(context=player_ctx, domain_id=DOMAIN)
+    rclpy.init(context=listener_ctx, domain_id=DOMAIN)
+    keeper = rclpy.create_node("bag_play_keeper", context=player_ctx)
+    keeper.create_publisher(String, "/bag_play_probe", 1)
+    listener = Listener(listener_ctx)
+    executor = SingleThreadedExecutor(context=listener_ctx)
+    executor.add_node(listener.node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + WAIT
+    while listener.node.count_publishers("/bag_play_probe") < 1 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    try:
+        assert listener.node.count_publishers("/bag_play_probe") == 1, "the two participants never discovered each other"
+        yield player_ctx, listener
+    finally:
+        executor.shutdown(timeout_sec=5)
+        listener.node.destroy_node()
+        keeper.destroy_node()
+        rclpy.shutdown(context=listener_ctx)
+        rclpy.shutdown(context=player_ctx)
+        thread.join(5)
+
+
+def test_play_all_topics_byte_exact_in_order_with_clock(bag, ros):
+    player_ctx, listener = ros
+    listener.reset()
+    recorded = _bag_messages(bag)
+    assert set(recorded) == set(IMAGES + INFOS + [GT]) and all(len(m) == 3 for m in recorded.values())
+    stats = play_bag(bag, rate=50.0, context=player_ctx, start_delay=DELAY, clock=True)
+    assert isinstance(stats, PlayStats) and not stats.interrupted and stats.passes == 1
+    assert stats.published == 27 and stats.per_topic == {t: 3 for t in recorded} and not stats.skipped
+    assert listener.wait_for({t: 3 for t in recorded} | {"/clock": 3}), f"missing messages: {listener.raw.keys()}"
+    time.sleep(0.5)  # anything extra (a duplicate) would arrive by now
+    with listener.lock:
+        raw = {t: list(m) for t, m in listener.raw.items()}
+        typed = {t: list(m) for t, m in listener.typed.items()}
+    for topic, messages in recorded.items():
+        # every message once, in recording order, with the very bytes of the bag
+        assert raw[topic] == [data for _, data in messages], topic
+        assert [m.header.stamp.sec * NS + m.header.stamp.nanosec for m in typed[topic]] == [t for t, _ in messages]
+    stamps = [NS + k * NS // 5 for k in range(3)]
+    for v, topic in enumerate(IMAGES):
+        for msg, (_, data) in zip(typed[topic], recorded[topic]):
+            expected = TS.deserialize_cdr(data, "sensor_msgs/msg/Image")
+            assert (msg.height, msg.width, msg.encoding, msg.step) == (48, 50, "mono8", 50)
+            assert msg.header.frame_id == f"cam{v + 1}"
+            assert bytes(msg.data) == expected.data.tobytes()
+    for v, topic in enumerate(INFOS):
+        for msg in typed[topic]:
+            assert (msg.height, msg.width, msg.distortion_model, msg.header.frame_id) == (48, 50, "ocam", f"cam{v + 1}")
+    gt = np.frombuffer(bytes(typed[GT][0].data), np.float32).reshape(320, 640)
+    np.testing.assert_allclose(gt, 3.0, rtol=1e-6)
+    # /clock: one message per distinct log time, before that time's messages
+    assert [c.clock.sec * NS + c.clock.nanosec for c in typed["/clock"]] == stamps
+
+
+def test_topic_subset_and_unknown_topic(bag, ros):
+    player_ctx, listener = ros
+    listener.reset()
+    subset = ["/omni/cam2/image_raw", "/omni/cam2/camera_info"]
+    stats = play_bag(bag, rate=float("inf"), topics=subset, context=player_ctx, start_delay=DELAY)
+    assert stats.per_topic == {t: 3 for t in subset} and stats.published == 6
+    assert listener.wait_for({t: 3 for t in subset}), {t: len(m) for t, m in listener.raw.items()}
+    time.sleep(0.5)
+    with listener.lock:
+        assert set(listener.raw) == set(subset) and all(len(m) == 3 for m in listener.raw.values())
+    with pytest.raises(BagToolError, match=r"not in the bag: /omni/cam9/image_raw; the bag has: .*/omni/cam1/image_raw"):
+        play_bag(bag, topics=["/omni/cam1/image_raw", "/omni/cam9/image_raw"], context=player_ctx, start_delay=0)
+    with pytest.raises(BagToolError, match="--rate must be > 0"):
+        play_bag(bag, rate=0.0, context=player_ctx)
+
+
+def test_rate_is_honoured(bag, ros):
+    player_ctx, _ = ros
+    t0 = time.monotonic()
+    at_1 = play_bag(bag, rate=1.0, context=player_ctx, start_delay=0)
+    assert time.monotonic() - t0 >= 0.38 and at_1.duration_s >= 0.38  # 0.4 s of log time
+    at_2 = play_bag(bag, rate=2.0, topics=[GT], context=player_ctx, start_delay=0)
+    assert at_2.duration_s >= 0.19 and at_2.published == 3
+
+
+def test_loop_until_stopped(bag, ros):
+    player_ctx, listener = ros
+    listener.reset()
+    stop = threading.Event()
+    result: list[PlayStats] = []
+    worker = threading.Thread(target=lambda: result.append(play_bag(
+        bag, rate=4.0, topics=[IMAGES[0]], loop=True, context=player_ctx, start_delay=DELAY, stop=stop)))
+    worker.start()
+    try:
+        assert listener.wait_for({IMAGES[0]: 10})  # three passes of 3, and one more
+    finally:
+        stop.set()
+        worker.join(WAIT)
+    assert not worker.is_alive() and result[0].interrupted and result[0].passes >= 2
+    with listener.lock:
+        stamps = [m.header.stamp.sec * NS + m.header.stamp.nanosec for m in listener.typed[IMAGES[0]]]
+    start = stamps.index(NS)  # in case something of an earlier test was still in flight
+    assert stamps[start:start + 7] == [NS + k * NS // 5 for k in (0, 1, 2, 0, 1, 2, 0)]  # each pass starts over
+
+
+def test_unimportable_type_is_skipped_with_a_warning(tmp_path, ros):
+    player_ctx, listener = ros
+    listener.reset()
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    ts.register(get_types_from_msg("int32 x", "no_such_msgs/msg/Thing"))
+    path = tmp_path / "mixed_bag"
+    with Writer(path, version=8) as writer:
+        chatter = writer.add_connection("/chatter", "std_msgs/msg/String", typestore=ts)
+        weird = writer.add_connection("/weird", "no_such_msgs/msg/Thing", typestore=ts)
+        writer.write(chatter, NS, ts.serialize_cdr(ts.types["std_msgs/msg/String"](data="hi"), "std_msgs/msg/String"))
+        writer.write(weird, NS + 1, ts.serialize_cdr(ts.types["no_such_msgs/msg/Thing"](x=3), "no_such_msgs/msg/Thing"))
+    warnings: list[str] = []
+    stats = play_bag(path, rate=float("inf"), context=player_ctx, start_delay=DELAY, warn=warnings.append)
+    assert stats.skipped == {"/weird": "no_such_msgs/msg/Thing"} and stats.per_topic == {"/chatter": 1}
+    assert len(warnings) == 1 and "/weird" in warnings[0] and "no_such_msgs/msg/Thing" in warnings[0]
+    assert listener.wait_for({"/chatter": 1})
+    assert listener.typed["/chatter"][0].data == "hi"
+    with pytest.raises(BagToolError, match="no topic left to play"):
+        play_bag(path, topics=["/weird"], context=player_ctx, start_delay=0, warn=warnings.append)
+
+
+def test_cli_errors_help_and_own_context(bag, tmp_path, capsys, monkeypatch):
+    missing = tmp_path / "no_such_bag"
+    assert main(["play", str(missing)]) == 2
+    err = capsys.readouterr().err
+    assert f"bag not found: {missing}" in err and "Traceback" not in err
+    assert main(["play", str(bag), "--topics", "/nope"]) == 2
+    assert "/omni/cam4/image_raw" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main(["play", "--help"])
+    assert exit_info.value.code == 0 and "--as-fast-as-possible" in capsys.readouterr().out
+    # the CLI's own context (domain from the environment), initialised and shut down by play_bag
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(DOMAIN))
+    assert main(["play", str(bag), "--as-fast-as-possible", "--start-delay", "0", "--quiet"]) == 0
+    assert "published 27 messages on 9 topics" in capsys.readouterr().out
+
+
+def test_ctrl_c_stops_a_looping_cli_cleanly(tmp_path, ros):
+    """A separate process (python -m ...bag_tools play --loop), stopped with SIGINT once it is heard."""
+    _, listener = ros
+    path = tmp_path / "cli_bag"
+    with Writer(path, version=8) as writer:  # data no other test sends: what is heard comes from this process
+        conn = writer.add_connection("/chatter", "std_msgs/msg/String", typestore=TS)
+        for k in range(3):
+            writer.write(conn, NS + k * NS // 10,
+                         TS.serialize_cdr(TS.types["std_msgs/msg/String"](data=f"cli {k}"), "std_msgs/msg/String"))
+    listener.reset()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "ROS_DOMAIN_ID": str(DOMAIN), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "freeomnimvs_ros.ros.bag_tools", "play", str(path), "--loop",
+                             "--quiet", "--start-delay", "0"], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        heard = listener.wait_until(lambda: any(m.data.startswith("cli") for m in listener.typed.get("/chatter", [])),
+                                    timeout=30)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=WAIT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert heard, err
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert "published" in out and "interrupted" in out
