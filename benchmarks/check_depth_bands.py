@@ -2,8 +2,8 @@
 
     python benchmarks/check_depth_bands.py --data /work/data_synth/synth_things [--checkpoint PATH] [--max-frames 30]
 
-For the valid pixels of each band of true depth (192-bin index domain, so
-index 96 is 1 m for min depth 0.5 m) it prints the share of pixels, the
+For the valid pixels of each band of true depth (192-bin index domain; the
+band's depths in metres follow from the rig's minimum depth and are printed) it prints the share of pixels, the
 network's MAE, signed bias (+ = predicted nearer) and >3 share, and the same
 for the winner-take-all of the fused consistency volume alone (argmax over
 the sweep hypotheses, nearest-upsampled to the ERP grid). A volume whose
@@ -27,7 +27,7 @@ from freeomnimvs_ros.core.data.samples import ModelSampleSet, prepare_images  # 
 from freeomnimvs_ros.core.inference import DepthEstimator  # noqa: E402
 from freeomnimvs_ros.core.metrics import NUM_BINS, invdepth_to_index  # noqa: E402
 
-BANDS = [(0, 12), (12, 24), (24, 48), (48, 96), (96, 192)]  # 192-bin index, min depth 0.5 m: inf-8 m, 8-4, 4-2, 2-1, 1-0.5 m
+BANDS = [(0, 12), (12, 24), (24, 48), (48, 96), (96, 192)]  # 192-bin index bands, each halving the depth
 
 
 def main() -> None:
@@ -63,12 +63,15 @@ def main() -> None:
         gt_all.append(gt[m])
     net, wta, gt = map(np.concatenate, (net_err, wta_err, gt_all))
     print(f"{Path(args.data).name} split={args.split} frames={len(net_err)} checkpoint={args.checkpoint}")
-    print(f"{'GT band (bins)':>15} {'share':>6} | {'MAE':>6} {'bias':>6} {'>3 %':>6} | {'WTA MAE':>7} {'WTA >3 %':>8}")
+    def metres(index: int) -> str:  # index i is at depth min_depth * (N - 1) / i
+        return "inf" if index == 0 else f"{min_depth * (NUM_BINS - 1) / index:.1f}"
+
+    print(f"{'GT band (bins)':>15} {'depth (m)':>12} {'share':>6} | {'MAE':>6} {'bias':>6} {'>3 %':>6} | {'WTA MAE':>7} {'WTA >3 %':>8}")
     for lo, hi in BANDS + [(0, NUM_BINS)]:
         k = (gt >= lo) & (gt < hi) if hi < NUM_BINS else (gt >= lo)
         if not k.any():
             continue
-        print(f"{f'[{lo}, {hi})':>15} {k.mean():6.3f} | {np.abs(net[k]).mean():6.2f} {net[k].mean():6.2f} "
+        print(f"{f'[{lo}, {hi})':>15} {metres(lo) + '-' + metres(hi):>12} {k.mean():6.3f} | {np.abs(net[k]).mean():6.2f} {net[k].mean():6.2f} "
               f"{100 * (np.abs(net[k]) > 3).mean():6.1f} | {np.abs(wta[k]).mean():7.2f} {100 * (np.abs(wta[k]) > 3).mean():8.1f}")
 
 
