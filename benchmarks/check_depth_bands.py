@@ -23,11 +23,16 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
 
 from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset  # noqa: E402
-from freeomnimvs_ros.core.data.samples import ModelSampleSet, prepare_images  # noqa: E402
+from freeomnimvs_ros.core.data.samples import ModelSampleSet  # noqa: E402
 from freeomnimvs_ros.core.inference import DepthEstimator  # noqa: E402
 from freeomnimvs_ros.core.metrics import NUM_BINS, invdepth_to_index  # noqa: E402
 
 BANDS = [(0, 12), (12, 24), (24, 48), (48, 96), (96, 192)]  # 192-bin index bands, each halving the depth
+
+
+def band_metres(index: int, min_depth: float) -> str:
+    """Depth of 192-bin index ``index``: min_depth * (N - 1) / index ("inf" at 0)."""
+    return "inf" if index == 0 else f"{min_depth * (NUM_BINS - 1) / index:.1f}"
 
 
 def main() -> None:
@@ -43,15 +48,11 @@ def main() -> None:
     dataset = OmniMVSDataset(args.data, split=args.split)
     samples = ModelSampleSet(dataset, est.model_cfg)
     est.set_rig(dataset.rig)
-    cfg, min_depth = est.model_cfg, dataset.rig.min_depth
-    grid, grid_valid = est._sweep_tensors
+    min_depth = dataset.rig.min_depth
     net_err, wta_err, gt_all = [], [], []
     for i in range(min(args.max_frames, len(samples))):
         sample = samples.load(i)
-        batch, present = prepare_images(list(sample.images_u8), cfg)
-        with torch.no_grad():
-            out = est.model(torch.from_numpy(batch)[None], grid, grid_valid,
-                            view_present=torch.from_numpy(present)[None])
+        out = est.model_output(list(sample.images_u8))
         cost = out.consistency[0].masked_fill(~out.voxel_valid[0], -float("inf"))  # (D', h', w')
         wta_sweep = cost.argmax(dim=0).float().repeat_interleave(2, 0).repeat_interleave(2, 1).numpy()
         wta_bins = wta_sweep * (NUM_BINS - 1) / (cost.shape[0] - 1)
@@ -63,15 +64,12 @@ def main() -> None:
         gt_all.append(gt[m])
     net, wta, gt = map(np.concatenate, (net_err, wta_err, gt_all))
     print(f"{Path(args.data).name} split={args.split} frames={len(net_err)} checkpoint={args.checkpoint}")
-    def metres(index: int) -> str:  # index i is at depth min_depth * (N - 1) / i
-        return "inf" if index == 0 else f"{min_depth * (NUM_BINS - 1) / index:.1f}"
-
     print(f"{'GT band (bins)':>15} {'depth (m)':>12} {'share':>6} | {'MAE':>6} {'bias':>6} {'>3 %':>6} | {'WTA MAE':>7} {'WTA >3 %':>8}")
     for lo, hi in BANDS + [(0, NUM_BINS)]:
         k = (gt >= lo) & (gt < hi) if hi < NUM_BINS else (gt >= lo)
         if not k.any():
             continue
-        print(f"{f'[{lo}, {hi})':>15} {metres(lo) + '-' + metres(hi):>12} {k.mean():6.3f} | {np.abs(net[k]).mean():6.2f} {net[k].mean():6.2f} "
+        print(f"{f'[{lo}, {hi})':>15} {band_metres(lo, min_depth) + '-' + band_metres(hi, min_depth):>12} {k.mean():6.3f} | {np.abs(net[k]).mean():6.2f} {net[k].mean():6.2f} "
               f"{100 * (np.abs(net[k]) > 3).mean():6.1f} | {np.abs(wta[k]).mean():7.2f} {100 * (np.abs(wta[k]) > 3).mean():8.1f}")
 
 

@@ -162,6 +162,13 @@ def test_estimator_outputs_and_missing_camera(tmp_path):
         est.estimate([images[0], None, None, None])
     with pytest.raises(ValueError, match="expected 4 images"):
         est.estimate(images[:3])
+    # the raw output behind estimate(): same last prediction, plus the sweep-resolution volume
+    raw = est.model_output([images[0], None, images[2], images[3]])
+    invdepth = est.hypotheses.index_to_invdepth(raw.index_predictions[-1][0]).clamp_min(0).numpy()
+    np.testing.assert_allclose(invdepth, degraded.invdepth, rtol=1e-5, atol=1e-6)
+    assert raw.consistency.shape == (1, TINY.num_invdepth // 2, 4, 16)
+    with pytest.raises(ValueError, match="at least 2"):
+        est.model_output([images[0], None, None, None])
 
 
 def test_evaluate_cli_writes_metrics_and_pictures(tiny_dataset, tmp_path):

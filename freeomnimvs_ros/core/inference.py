@@ -19,7 +19,7 @@ from .data.samples import prepare_images
 from .geometry.erp import InvDepthHypotheses
 from .geometry.rig import RigCalibration, default_rig_path, load_rig
 from .geometry.sweep import SweepGrid, load_or_build_sweep_grid
-from .model import FreeOmniMVS
+from .model import FreeOmniMVS, ModelOutput
 
 __all__ = ["DepthEstimator", "DepthResult", "prepare_images", "resolve_device"]
 _LOG = logging.getLogger(__name__)
@@ -119,13 +119,18 @@ class DepthEstimator:
         self.hypotheses = InvDepthHypotheses(cfg.num_invdepth, rig.min_depth)
 
     @torch.no_grad()
-    def estimate(
-        self,
-        images: Sequence[np.ndarray | None],
-        iterations: int | None = None,
-        topk: int | None | str = "keep",
-    ) -> DepthResult:
-        """Depth from one image per rig camera (None = camera absent; at least 2 must be present)."""
+    def model_output(
+        self, images: Sequence[np.ndarray | None], iterations: int | None = None, topk: int | None | str = "keep",
+    ) -> ModelOutput:
+        """The raw network output for one image per camera (batch of 1), consistency volume
+        included: for diagnostics; :meth:`estimate` is the depth API."""
+        return self._forward(images, iterations, topk)[0]
+
+    def _forward(
+        self, images: Sequence[np.ndarray | None], iterations: int | None, topk: int | None | str,
+    ) -> tuple[ModelOutput, np.ndarray, float]:
+        """Validated, prepared forward pass: (output, views present, perf_counter at the start of the
+        timed part: after image preparation, before the tensors go to the device)."""
         if len(images) != self.rig.num_views:
             raise ValueError(f"expected {self.rig.num_views} images (one per rig camera), got {len(images)}")
         self.configure(topk=topk)
@@ -140,6 +145,17 @@ class DepthEstimator:
                                   and self.device.type == "cuda")
         with autocast:
             out = self.model(batch, grid, valid, view_present=present, iters=iterations)
+        return out, present_np, start
+
+    @torch.no_grad()
+    def estimate(
+        self,
+        images: Sequence[np.ndarray | None],
+        iterations: int | None = None,
+        topk: int | None | str = "keep",
+    ) -> DepthResult:
+        """Depth from one image per rig camera (None = camera absent; at least 2 must be present)."""
+        out, present_np, start = self._forward(images, iterations, topk)
         index = out.index_predictions[-1][0].float()
         confidence = out.confidence[0].float().clamp(0, 1)
         invdepth = self.hypotheses.index_to_invdepth(index).clamp_min(0)

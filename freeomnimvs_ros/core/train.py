@@ -122,18 +122,18 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
     device = resolve_device(train_cfg.device)
     last_path = out / "last.pt"
     state: dict[str, Any] = {}
-    if resume and last_path.is_file():
-        model, state = load_model(last_path)
+    resuming = resume and last_path.is_file()
+    source = last_path if resuming else train_cfg.init_weights  # weights to start from, if any
+    if source:
+        model, payload = load_model(source)
         if to_dict(model.cfg) != to_dict(model_cfg):
-            _LOG.warning("resuming with the checkpoint's model config, not the one given")
+            _LOG.warning("using the model config of %s, not the one given", source)
         model_cfg = model.cfg
-        print(f"resuming from {last_path} at step {state['step']}")
-    elif train_cfg.init_weights:
-        model, _ = load_model(train_cfg.init_weights)
-        if to_dict(model.cfg) != to_dict(model_cfg):
-            _LOG.warning("starting from %s with its model config, not the one given", train_cfg.init_weights)
-        model_cfg = model.cfg
-        print(f"new run from the weights of {train_cfg.init_weights}")
+        if resuming:  # optimiser, schedule and step too; --init-weights starts a new run at step 0
+            state = payload
+            print(f"resuming from {last_path} at step {state['step']}")
+        else:
+            print(f"new run from the weights of {source}")
     else:
         model = FreeOmniMVS(model_cfg)
     model.to(device).train()

@@ -157,7 +157,7 @@ def corrupt_dataset(
     Returns the indices written. Only those frames exist in the copy, so read
     it back with the same ``indices`` or a split covering them.
     """
-    from .omnimvs import OmniMVSDataset, gt_path, write_image  # local: avoid an import cycle
+    from .omnimvs import OmniMVSDataset, gt_path, gt_widths, write_image  # local: avoid an import cycle
 
     src = Path(src_root)
     dst = Path(dst_root)
@@ -168,15 +168,13 @@ def corrupt_dataset(
     for entry in src.iterdir():
         if entry.is_file():
             shutil.copy2(entry, dst / entry.name)
-    # every GT width the source has (omnidepth_gt_640, _320, ...), not only the reader's default
-    gt_widths = sorted(int(d.name.rsplit("_", 1)[1]) for d in src.glob("omnidepth_gt_*")
-                       if d.is_dir() and d.name.rsplit("_", 1)[1].isdigit())
+    widths = gt_widths(src)  # every GT width the source has (640, 320, ...), not only the reader's default
     for index in dataset.indices:
         images = dataset.load_images(index)
         corrupted = corrupt_images(images, index, seed, config)
         for view, image in enumerate(corrupted):
             write_image(dst / dataset.image_path(view, index).relative_to(src), image)
-        for width in gt_widths:
+        for width in widths:
             src_gt = gt_path(src, index, width)
             if src_gt.exists():
                 _link_or_copy(src_gt, gt_path(dst, index, width))

@@ -43,6 +43,7 @@ __all__ = [
     "hole_mask",
     "gt_masks",
     "gt_path",
+    "gt_widths",
     "read_gt",
     "write_gt",
     "read_image",
@@ -151,6 +152,13 @@ def gt_masks(invdepth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def gt_path(root: str | os.PathLike[str], index: int, gt_width: int = 640) -> Path:
     """``root/omnidepth_gt_<gt_width>/<index:05d>.tiff``."""
     return Path(root) / (GT_DIR_FMT % gt_width) / (GT_FILE_FMT % index)
+
+
+def gt_widths(root: str | os.PathLike[str]) -> list[int]:
+    """Widths of the ``omnidepth_gt_<w>`` folders under ``root``, ascending."""
+    prefix = GT_DIR_FMT.split("%", 1)[0]
+    return sorted(int(d.name[len(prefix):]) for d in Path(root).glob(prefix + "*")
+                  if d.is_dir() and d.name[len(prefix):].isdigit())
 
 
 def read_gt(path: str | os.PathLike[str]) -> np.ndarray:

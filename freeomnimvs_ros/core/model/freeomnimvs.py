@@ -168,7 +168,6 @@ def sequence_loss(
     return loss
 
 
-
 def volume_loss(
     consistency: torch.Tensor, voxel_valid: torch.Tensor, gt_index: torch.Tensor, valid_mask: torch.Tensor,
     num_invdepth: int, temperature: float = 0.1,
@@ -186,7 +185,7 @@ def volume_loss(
     f x f ERP block is all valid and whose two target voxels are valid count; with none
     the loss is 0 (attached to the graph).
     """
-    b, dsw, hs, ws = consistency.shape
+    dsw, hs = consistency.shape[1:3]
     mask = valid_mask.to(consistency.dtype)[:, None]  # (B, 1, h, w)
     gt = torch.where(valid_mask, gt_index, torch.zeros_like(gt_index))[:, None]
     factor = gt.shape[-2] // hs

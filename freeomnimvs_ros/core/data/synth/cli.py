@@ -63,9 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.frames < 1:
         raise SystemExit("--frames must be >= 1")
-    if args.workers < 0:
-        raise SystemExit("--workers must be >= 0 (0: one per available CPU)")
-    workers = resolve_workers(args.workers)
+    try:
+        workers = resolve_workers(args.workers)
+    except ValueError as exc:
+        raise SystemExit(f"--workers: {exc} (0: one per available CPU)") from None
     cfg = config_from_args(args)
     rig = load_rig(args.rig or default_rig_path())
     renderer = SynthRenderer(rig, cfg)
