@@ -147,6 +147,48 @@ def test_checkpoint_safe_load_and_config_mismatch(tmp_path):
         load_model(tmp_path / "missing.pt")
 
 
+def test_grow_checkpoint_preserves_the_function_and_trains_the_new_inputs(tmp_path, capsys):
+    """Adding a correlation level: old weights in the leading input channels, zeros in the new
+    ones, so the grown model predicts exactly what the old one did; the new ones get gradients."""
+    from freeomnimvs_ros.core.checkpoint import _main as checkpoint_cli
+    from freeomnimvs_ros.core.checkpoint import grow_checkpoint, transfer_weights
+    from freeomnimvs_ros.core.geometry import build_sweep_grid
+
+    torch.manual_seed(0)
+    small = FreeOmniMVS(TINY).eval()
+    save_checkpoint(tmp_path / "small.pt", small)
+    grown_model, grown = grow_checkpoint(tmp_path / "small.pt", tmp_path / "grown.pt", corr_levels=2)
+    assert grown == ["update.encoder.corr.0.weight"] and grown_model.cfg.corr_levels == 2
+    model, payload = load_model(tmp_path / "grown.pt")
+    assert payload["grown_tensors"] == grown
+    w = model.update.encoder.corr[0].weight  # (out, levels * (2r + 1), 1, 1)
+    assert w.shape[1] == 6 and torch.count_nonzero(w[:, 3:]) == 0
+    assert torch.equal(w[:, :3], small.update.encoder.corr[0].weight)
+
+    rig = load_rig(default_rig_path())
+    sweep = build_sweep_grid(rig, TINY.sweep_erp, TINY.sweep_num_invdepth)
+    grid, valid = torch.from_numpy(sweep.grid), torch.from_numpy(sweep.valid)
+    images = torch.rand(1, 4, 1, 48, 50)
+    with torch.no_grad():
+        before = small(images, grid, valid).index_predictions[-1]
+        after = model.eval()(images, grid, valid).index_predictions[-1]
+    assert torch.allclose(before, after, atol=1e-6)
+    model.train()
+    out = model(images, grid, valid)
+    out.index_predictions[-1].mean().backward()
+    assert model.update.encoder.corr[0].weight.grad[:, 3:].abs().sum() > 0  # the new level is trainable
+
+    with pytest.raises(CheckpointError, match="cannot grow"):  # other dims than input channels
+        transfer_weights(FreeOmniMVS(dataclasses.replace(TINY, hidden_channels=12)), small.state_dict())
+    with pytest.raises(CheckpointError, match="missing"):
+        transfer_weights(FreeOmniMVS(dataclasses.replace(TINY, fusion="romni")), small.state_dict())
+    assert checkpoint_cli([str(tmp_path / "small.pt"), str(tmp_path / "cli.pt"), "--set", "corr_levels=2"]) == 0
+    assert "update.encoder.corr.0.weight" in capsys.readouterr().out
+    assert load_model(tmp_path / "cli.pt")[0].cfg.corr_levels == 2
+    assert checkpoint_cli([str(tmp_path / "small.pt"), str(tmp_path / "x.pt"), "--set", "corr_levels=0"]) == 2
+    assert "corr_levels" in capsys.readouterr().err
+
+
 def test_estimator_outputs_and_missing_camera(tmp_path):
     est = DepthEstimator(TINY, checkpoint=None, device="cpu", cache_dir=tmp_path)
     images = [np.random.default_rng(v).integers(0, 255, (768, 800), dtype=np.uint8) for v in range(4)]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -80,3 +81,91 @@ def load_model(path: str | os.PathLike[str], **overrides: Any) -> tuple[FreeOmni
     except RuntimeError as exc:  # missing/unexpected keys or shape mismatches
         raise CheckpointError(f"{path}: weights do not match the model built from its config: {exc}") from None
     return model, payload
+
+
+def transfer_weights(model: FreeOmniMVS, state_dict: dict[str, torch.Tensor]) -> list[str]:
+    """Copy ``state_dict`` into ``model``, whose architecture may have grown input channels.
+
+    A tensor of the same shape is copied. A weight that is wider only along dim 1 (a
+    conv's input channels, e.g. the correlation encoder after adding pyramid levels,
+    whose new channels are appended last) gets the old values in its leading channels
+    and zeros in the new ones, so the grown model computes exactly what the old one did
+    and training starts from there. Returns the names of the grown tensors; anything
+    else that does not fit is a :class:`CheckpointError`.
+    """
+    target = model.state_dict()
+    missing, unexpected = sorted(set(target) - set(state_dict)), sorted(set(state_dict) - set(target))
+    if missing or unexpected:
+        raise CheckpointError(f"weights do not fit the model: missing {missing}, unexpected {unexpected}")
+    grown, merged = [], {}
+    for name, new in target.items():
+        old = state_dict[name]
+        if old.shape == new.shape:
+            merged[name] = old
+            continue
+        if old.dim() < 2 or old.dim() != new.dim() or old.shape[0] != new.shape[0] \
+                or old.shape[2:] != new.shape[2:] or old.shape[1] > new.shape[1]:
+            raise CheckpointError(
+                f"{name}: cannot grow {tuple(old.shape)} into {tuple(new.shape)} "
+                "(only more input channels, dim 1, are supported)"
+            )
+        wide = torch.zeros_like(new)
+        wide[:, : old.shape[1]] = old
+        merged[name] = wide
+        grown.append(name)
+    model.load_state_dict(merged, strict=True)
+    return grown
+
+
+def grow_checkpoint(
+    src: str | os.PathLike[str], dst: str | os.PathLike[str], **overrides: Any
+) -> tuple[FreeOmniMVS, list[str]]:
+    """Write ``dst``: the weights of ``src`` in the architecture of its config with ``overrides``.
+
+    The start of a fine-tune with a larger model (``omni_train --init-weights dst``);
+    see :func:`transfer_weights` for what may change. Returns the model and the grown tensors.
+    """
+    payload = read_checkpoint(src)
+    try:
+        cfg = model_config_from_dict({**payload["model_config"], **overrides})
+    except (ConfigError, TypeError) as exc:
+        raise CheckpointError(f"{src}: cannot apply {overrides}: {exc}") from None
+    model = FreeOmniMVS(cfg)
+    grown = transfer_weights(model, payload["state_dict"])
+    save_checkpoint(dst, model, {"grown_from": str(src), "grown_tensors": grown})
+    return model, grown
+
+
+def _main(argv: list[str] | None = None) -> int:
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(
+        prog="python -m freeomnimvs_ros.core.checkpoint",
+        description="Grow a checkpoint into a larger architecture, function-preserving (new inputs zero).",
+    )
+    p.add_argument("src")
+    p.add_argument("dst")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="model config change, value in JSON (e.g. corr_levels=4); repeatable")
+    args = p.parse_args(argv)
+    overrides: dict[str, Any] = {}
+    for item in args.overrides:
+        key, sep, value = item.partition("=")
+        if not sep:
+            p.error(f"--set needs KEY=VALUE, got {item!r}")
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key] = value
+    try:
+        _, grown = grow_checkpoint(args.src, args.dst, **overrides)
+    except CheckpointError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.dst}; grown tensors: {', '.join(grown) or 'none'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())
