@@ -1,6 +1,7 @@
 """Where a checkpoint's error comes from: per ground-truth depth band, network vs volume.
 
     python benchmarks/check_depth_bands.py --data /work/data_synth/synth_things [--checkpoint PATH] [--max-frames 30]
+        [--bands 0,12,24,48,96,192]
 
 For the valid pixels of each band of true depth (192-bin index domain; the
 band's depths in metres follow from the rig's minimum depth and are printed) it prints the share of pixels, the
@@ -9,6 +10,8 @@ for the winner-take-all of the fused consistency volume alone (argmax over
 the sweep hypotheses, nearest-upsampled to the ERP grid). A volume whose
 winner-take-all is far off means the updater has little matching signal to
 refine and leans on priors; training with ``omni_train --volume-loss`` aims at that.
+Last, the depth-domain AbsRel and how much of it the pixels placed over 3x too far
+(relative error > 2, often at infinity, clipped to the metrics' maximum depth) carry.
 """
 
 from __future__ import annotations
@@ -25,9 +28,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a sourc
 from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset  # noqa: E402
 from freeomnimvs_ros.core.data.samples import ModelSampleSet  # noqa: E402
 from freeomnimvs_ros.core.inference import DepthEstimator  # noqa: E402
-from freeomnimvs_ros.core.metrics import NUM_BINS, invdepth_to_index  # noqa: E402
+from freeomnimvs_ros.core.metrics import MAX_EVAL_DEPTH, NUM_BINS, invdepth_to_index  # noqa: E402
 
-BANDS = [(0, 12), (12, 24), (24, 48), (48, 96), (96, 192)]  # 192-bin index bands, each halving the depth
+DEFAULT_BANDS = "0,12,24,48,96,192"  # 192-bin index band edges, each band halving the depth
+
+
+def parse_bands(text: str) -> list[tuple[int, int]]:
+    edges = [int(e) for e in text.split(",")]
+    if len(edges) < 2 or edges != sorted(set(edges)) or edges[0] < 0 or edges[-1] > NUM_BINS:
+        raise argparse.ArgumentTypeError(f"--bands: increasing edges in [0, {NUM_BINS}], got {text!r}")
+    return list(zip(edges[:-1], edges[1:]))
 
 
 def band_metres(index: int, min_depth: float) -> str:
@@ -42,6 +52,8 @@ def main() -> None:
     ap.add_argument("--split", default="test")
     ap.add_argument("--max-frames", type=int, default=30)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--bands", type=parse_bands, default=parse_bands(DEFAULT_BANDS),
+                    help=f"comma-separated 192-bin band edges (default {DEFAULT_BANDS})")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     est = DepthEstimator(checkpoint=args.checkpoint, device="cpu")
@@ -49,7 +61,7 @@ def main() -> None:
     samples = ModelSampleSet(dataset, est.model_cfg)
     est.set_rig(dataset.rig)
     min_depth = dataset.rig.min_depth
-    net_err, wta_err, gt_all = [], [], []
+    net_err, wta_err, gt_all, rel_err = [], [], [], []
     for i in range(min(args.max_frames, len(samples))):
         sample = samples.load(i)
         out = est.model_output(list(sample.images_u8))
@@ -62,15 +74,20 @@ def main() -> None:
         net_err.append((invdepth_to_index(pred_invdepth, min_depth) - gt)[m])
         wta_err.append((wta_bins - gt)[m])
         gt_all.append(gt[m])
-    net, wta, gt = map(np.concatenate, (net_err, wta_err, gt_all))
+        pred_depth = np.minimum(1.0 / np.maximum(pred_invdepth[m], 1e-12), MAX_EVAL_DEPTH)
+        rel_err.append(np.abs(pred_depth - 1.0 / sample.invdepth[m]) * sample.invdepth[m])
+    net, wta, gt, rel = map(np.concatenate, (net_err, wta_err, gt_all, rel_err))
     print(f"{Path(args.data).name} split={args.split} frames={len(net_err)} checkpoint={args.checkpoint}")
     print(f"{'GT band (bins)':>15} {'depth (m)':>12} {'share':>6} | {'MAE':>6} {'bias':>6} {'>3 %':>6} | {'WTA MAE':>7} {'WTA >3 %':>8}")
-    for lo, hi in BANDS + [(0, NUM_BINS)]:
+    for lo, hi in args.bands + [(0, NUM_BINS)]:
         k = (gt >= lo) & (gt < hi) if hi < NUM_BINS else (gt >= lo)
         if not k.any():
             continue
         print(f"{f'[{lo}, {hi})':>15} {band_metres(lo, min_depth) + '-' + band_metres(hi, min_depth):>12} {k.mean():6.3f} | {np.abs(net[k]).mean():6.2f} {net[k].mean():6.2f} "
               f"{100 * (np.abs(net[k]) > 3).mean():6.1f} | {np.abs(wta[k]).mean():7.2f} {100 * (np.abs(wta[k]) > 3).mean():8.1f}")
+    gross = rel > 2  # predicted over 3x too far
+    print(f"AbsRel {rel.mean():.3f}: {100 * gross.mean():.2f} % of the pixels, placed over 3x too far, carry "
+          f"{100 * rel[gross].sum() / max(rel.sum(), 1e-12):.0f} % of it; AbsRel of the others {rel[~gross].mean():.3f}")
 
 
 if __name__ == "__main__":
