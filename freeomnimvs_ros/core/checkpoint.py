@@ -117,6 +117,12 @@ def transfer_weights(model: FreeOmniMVS, state_dict: dict[str, torch.Tensor]) ->
     return grown
 
 
+# Options whose extra weight inputs are appended after the old ones (new pyramid levels are
+# concatenated last), so zero-filled growth keeps the function. Any other shape change
+# (e.g. corr_radius re-centres every window) would silently re-order channels.
+APPENDING_OPTIONS = ("corr_levels",)
+
+
 def grow_checkpoint(
     src: str | os.PathLike[str], dst: str | os.PathLike[str], **overrides: Any
 ) -> tuple[FreeOmniMVS, list[str]]:
@@ -126,12 +132,22 @@ def grow_checkpoint(
     see :func:`transfer_weights` for what may change. Returns the model and the grown tensors.
     """
     payload = read_checkpoint(src)
+    others = {k: v for k, v in overrides.items() if k not in APPENDING_OPTIONS}
     try:
+        same_shapes = FreeOmniMVS(model_config_from_dict({**payload["model_config"], **others}))
         cfg = model_config_from_dict({**payload["model_config"], **overrides})
     except (ConfigError, TypeError) as exc:
         raise CheckpointError(f"{src}: cannot apply {overrides}: {exc}") from None
+    try:  # the other options must leave every weight's shape as it is
+        if transfer_weights(same_shapes, payload["state_dict"]):
+            raise CheckpointError("weight shapes change")
+    except CheckpointError as exc:
+        raise CheckpointError(
+            f"{src}: {sorted(others)} would change weight shapes; only {list(APPENDING_OPTIONS)} can grow a "
+            f"checkpoint ({exc})"
+        ) from None
     model = FreeOmniMVS(cfg)
-    grown = transfer_weights(model, payload["state_dict"])
+    grown = transfer_weights(model, same_shapes.state_dict())
     save_checkpoint(dst, model, {"grown_from": str(src), "grown_tensors": grown})
     return model, grown
 
