@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a sourc
 from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset  # noqa: E402
 from freeomnimvs_ros.core.data.samples import ModelSampleSet  # noqa: E402
 from freeomnimvs_ros.core.inference import DepthEstimator  # noqa: E402
-from freeomnimvs_ros.core.metrics import MAX_EVAL_DEPTH, NUM_BINS, invdepth_to_index  # noqa: E402
+from freeomnimvs_ros.core.metrics import NUM_BINS, clipped_depth, invdepth_to_index  # noqa: E402
 
 DEFAULT_BANDS = "0,12,24,48,96,192"  # 192-bin index band edges, each band halving the depth
 
@@ -74,8 +74,8 @@ def main() -> None:
         net_err.append((invdepth_to_index(pred_invdepth, min_depth) - gt)[m])
         wta_err.append((wta_bins - gt)[m])
         gt_all.append(gt[m])
-        pred_depth = np.minimum(1.0 / np.maximum(pred_invdepth[m], 1e-12), MAX_EVAL_DEPTH)
-        rel_err.append(np.abs(pred_depth - 1.0 / sample.invdepth[m]) * sample.invdepth[m])
+        gt_invdepth = sample.invdepth[m].astype(np.float64)
+        rel_err.append(np.abs(clipped_depth(pred_invdepth[m]) - 1.0 / gt_invdepth) * gt_invdepth)
     net, wta, gt, rel = map(np.concatenate, (net_err, wta_err, gt_all, rel_err))
     print(f"{Path(args.data).name} split={args.split} frames={len(net_err)} checkpoint={args.checkpoint}")
     print(f"{'GT band (bins)':>15} {'depth (m)':>12} {'share':>6} | {'MAE':>6} {'bias':>6} {'>3 %':>6} | {'WTA MAE':>7} {'WTA >3 %':>8}")

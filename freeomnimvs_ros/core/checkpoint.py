@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
 import sys
 from importlib import resources
@@ -138,14 +140,13 @@ def grow_checkpoint(
         cfg = model_config_from_dict({**payload["model_config"], **overrides})
     except (ConfigError, TypeError) as exc:
         raise CheckpointError(f"{src}: cannot apply {overrides}: {exc}") from None
+    refusal = f"{src}: {sorted(others)} would change weight shapes; only {list(APPENDING_OPTIONS)} can grow a checkpoint"
     try:  # the other options must leave every weight's shape as it is
-        if transfer_weights(same_shapes, payload["state_dict"]):
-            raise CheckpointError("weight shapes change")
+        regrown = transfer_weights(same_shapes, payload["state_dict"])
     except CheckpointError as exc:
-        raise CheckpointError(
-            f"{src}: {sorted(others)} would change weight shapes; only {list(APPENDING_OPTIONS)} can grow a "
-            f"checkpoint ({exc})"
-        ) from None
+        raise CheckpointError(f"{refusal} ({exc})") from None
+    if regrown:
+        raise CheckpointError(f"{refusal} ({', '.join(regrown)})")
     model = FreeOmniMVS(cfg)
     grown = transfer_weights(model, same_shapes.state_dict())
     save_checkpoint(dst, model, {"grown_from": str(src), "grown_tensors": grown})
@@ -153,9 +154,6 @@ def grow_checkpoint(
 
 
 def _main(argv: list[str] | None = None) -> int:
-    import argparse
-    import json
-
     p = argparse.ArgumentParser(
         prog="python -m freeomnimvs_ros.core.checkpoint",
         description="Grow a checkpoint into a larger architecture, function-preserving (new inputs zero).",

@@ -33,6 +33,7 @@ import numpy as np
 __all__ = [
     "METRIC_NAMES",
     "MetricAccumulator",
+    "clipped_depth",
     "depth_metrics",
     "format_table",
     "invdepth_to_index",
@@ -61,6 +62,11 @@ def invdepth_to_index(invdepth: np.ndarray, min_depth: float, num_bins: int = NU
         raise ValueError(f"num_bins must be >= 2, got {num_bins}")
     step = (1.0 / min_depth) / (num_bins - 1)
     return np.asarray(invdepth, dtype=np.float64) / step
+
+
+def clipped_depth(invdepth: np.ndarray, max_eval_depth: float = MAX_EVAL_DEPTH) -> np.ndarray:
+    """Depth in metres for AbsRel / delta: inverse depth 0 (infinity) becomes ``max_eval_depth``."""
+    return 1.0 / np.maximum(np.asarray(invdepth, dtype=np.float64), 1.0 / max_eval_depth)
 
 
 def _as_array(x: Any, name: str, dtype: Any) -> np.ndarray:
@@ -146,7 +152,7 @@ def _sums(
     sums.bad5 = int(np.count_nonzero(err > 5.0))
     sums.abs_err = float(err.sum())
     sums.sq_err = float(np.square(err).sum())
-    pred_depth = 1.0 / np.maximum(p, 1.0 / max_eval_depth)
+    pred_depth = clipped_depth(p, max_eval_depth)
     gt_depth = 1.0 / g
     sums.absrel = float((np.abs(pred_depth - gt_depth) / gt_depth).sum())
     sums.delta125 = int(np.count_nonzero(np.maximum(pred_depth / gt_depth, gt_depth / pred_depth) < 1.25))
