@@ -11,6 +11,7 @@ from freeomnimvs_ros.core.metrics import (
     METRIC_NAMES,
     MetricAccumulator,
     depth_metrics,
+    erp_window_range,
     format_table,
     invdepth_to_index,
 )
@@ -133,3 +134,18 @@ def test_format_table():
     assert lines[1] == "|---|---|---|---|"
     assert lines[2] == "| omnithings | 1.32 | 4.10 | 20.00 |"
     assert lines[3] == "| sunny | - | 2.67 | - |" or lines[3] == "| sunny | - | 2.68 | - |"
+
+
+def test_erp_window_range_wraps_in_longitude_and_skips_unknown_pixels():
+    index = np.zeros((4, 8))
+    index[1, 0] = 10.0  # a step at column 0: its window reaches column 7 across the seam
+    known = np.ones((4, 8), bool)
+    rng = erp_window_range(index, known)
+    assert rng[1, 7] == 10.0 and rng[0, 1] == 10.0 and rng[2, 7] == 10.0
+    assert rng[1, 2] == 0.0 and rng[3, 0] == 0.0  # two columns / rows away: flat
+    unknown = known.copy()
+    unknown[1, 0] = False  # the step is not ground truth (a hole): no edge around it
+    assert erp_window_range(index, unknown).max() == 0.0
+    assert erp_window_range(index, np.zeros_like(known)).max() == 0.0
+    with pytest.raises(ValueError, match="odd"):
+        erp_window_range(index, known, size=2)

@@ -59,6 +59,25 @@ def test_contract_shapes_ranges_train_and_eval():
     assert out.consistency.abs().max() <= 1.0 + 1e-6
 
 
+def test_coarse_index_is_what_the_convex_upsampling_mixes():
+    """Each output pixel lies within the range of its 3x3 coarse window (wrapping in longitude)."""
+    cfg = tiny_cfg()
+    model = make(cfg).eval()
+    images, grid, valid = inputs(cfg, batch=2)
+    with torch.no_grad():
+        out = model(images, grid, valid)
+    coarse = out.coarse_index
+    assert coarse.shape == (2, cfg.sweep_erp.height, cfg.sweep_erp.width)
+    padded = torch.nn.functional.pad(torch.cat([coarse[..., -1:], coarse, coarse[..., :1]], -1)[:, None],
+                                     (0, 0, 1, 1), mode="replicate")[:, 0]
+    lo = -torch.nn.functional.max_pool2d(-padded[:, None], 3, stride=1)[:, 0]
+    hi = torch.nn.functional.max_pool2d(padded[:, None], 3, stride=1)[:, 0]
+    up = lambda x: x.repeat_interleave(2, 1).repeat_interleave(2, 2)  # noqa: E731
+    final = out.index_predictions[-1]
+    assert (final >= up(lo) - 1e-4).all() and (final <= up(hi) + 1e-4).all()
+    assert (hi - lo).max() > 1e-3  # a non-flat coarse map, so the bound is a real check
+
+
 def test_view_permutation_invariance_eval():
     cfg = tiny_cfg()
     model = make(cfg).eval()

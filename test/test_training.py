@@ -14,7 +14,7 @@ import torch
 from freeomnimvs_ros.core.checkpoint import CheckpointError, load_model, read_checkpoint, save_checkpoint
 from freeomnimvs_ros.core.config import ErpConfig, ModelConfig, TrainConfig
 from freeomnimvs_ros.core.data.omnimvs import write_config, write_sample
-from freeomnimvs_ros.core.data.samples import erp_targets, prepare_images
+from freeomnimvs_ros.core.data.samples import erp_nearest_lookup, erp_targets, gt_erp, prepare_images
 from freeomnimvs_ros.core.geometry import default_rig_path, erp_lonlat, load_rig
 from freeomnimvs_ros.core.inference import DepthEstimator
 from freeomnimvs_ros.core.model import FreeOmniMVS
@@ -53,6 +53,21 @@ def test_erp_targets_follow_latitude_and_masks():
     assert targets.eval_valid.all() and not targets.sky.any()  # the +-45 deg band misses the sky cap
     near = erp_targets(np.full((320, 640), 3.0, np.float32), erp, min_depth=0.5)  # nearer than min depth
     assert not near.train_mask.any()
+
+
+def test_erp_nearest_lookup_identity_and_seam():
+    erp = ErpConfig(16, 64, 45.0)
+    rows, cols = erp_nearest_lookup(erp, erp)
+    np.testing.assert_array_equal(rows, np.arange(16)[:, None].repeat(64, 1))
+    np.testing.assert_array_equal(cols, np.arange(64)[None].repeat(16, 0))
+    src, dst = ErpConfig(8, 32, 45.0), ErpConfig(20, 80, 45.0)
+    rows, cols = erp_nearest_lookup(src, dst)
+    (theta_s, phi_s), (theta_d, phi_d) = erp_lonlat(src), erp_lonlat(dst)
+    dtheta = np.angle(np.exp(1j * (theta_s[rows, cols] - theta_d)))  # wrapped across the seam
+    assert np.abs(dtheta).max() <= math.pi / 32 + 1e-9  # half a source column
+    assert np.abs(phi_s[rows, cols] - phi_d).max() <= math.radians(45.0) / 7 + 1e-9  # half a source row
+    assert len(np.unique(cols)) == 32 and len(np.unique(rows)) == 8
+    assert gt_erp(np.zeros((320, 640)), 45.0) == ErpConfig(160, 640, 45.0)
 
 
 def test_prepare_images_resizes_and_marks_absent():
@@ -227,3 +242,16 @@ def test_evaluate_cli_writes_metrics_and_pictures(tiny_dataset, tmp_path):
     metrics = results[tiny_dataset.name]
     assert metrics["n_frames"] == 4 and metrics["n_valid"] > 0 and 0 <= metrics["bad1"] <= 100
     assert len(list((tmp_path / "ev" / "images").glob("*.png"))) == 1
+
+
+def test_evaluate_on_the_gt_grid_counts_gt_pixels_and_agrees_with_the_model_grid(tiny_dataset):
+    from freeomnimvs_ros.core.evaluate import evaluate_dataset
+
+    est = DepthEstimator(TINY, load_rig(default_rig_path()).scaled(48, 50), checkpoint=None, device="cpu")
+    on_model = evaluate_dataset(est, str(tiny_dataset), None, None, show_progress=False)
+    on_gt = evaluate_dataset(est, str(tiny_dataset), None, None, show_progress=False, grid="gt")
+    assert on_model["n_valid"] == 4 * 8 * 32 and on_gt["n_valid"] == 4 * 160 * 640
+    # a constant GT: each model pixel covers about the same number of GT pixels, so the MAE barely moves
+    assert on_gt["mae"] == pytest.approx(on_model["mae"], rel=0.05)
+    with pytest.raises(ValueError, match="grid"):
+        evaluate_dataset(est, str(tiny_dataset), None, None, show_progress=False, grid="full")

@@ -2,8 +2,12 @@
 
 Prints the DESIGN.md section 5 table per dataset, writes ``metrics.json`` /
 ``metrics.csv`` and colour-mapped prediction / error ERP images of a few frames.
-Ground truth is resampled (nearest) onto the model's ERP grid; errors are in the
-192-bin index domain of each dataset's rig minimum depth.
+Errors are in the 192-bin index domain of each dataset's rig minimum depth.
+``--grid model`` (default) resamples the ground truth (nearest) onto the model's
+ERP grid; ``--grid gt`` evaluates on the ground truth's own grid in the model's
+latitude band (160 x 640 for a 640-wide GT at +-45 deg, the published protocol)
+with the prediction resampled (nearest) onto it, so that models of different
+ERP sizes are compared on the same pixels.
 """
 
 from __future__ import annotations
@@ -22,30 +26,42 @@ from tqdm import tqdm
 
 from .checkpoint import default_checkpoint_path
 from .data.omnimvs import OmniMVSDataset
-from .data.samples import ModelSampleSet
+from .data.samples import ModelSampleSet, erp_nearest_lookup, erp_targets, gt_erp
 from .inference import DepthEstimator
 from .metrics import METRIC_NAMES, MetricAccumulator, format_table, invdepth_to_index
 from .visualize import colorize_error, colorize_invdepth, frame_panel  # noqa: F401  (re-exported)
 
 
+EVAL_GRIDS = ("model", "gt")
+
+
 def evaluate_dataset(
     estimator: DepthEstimator, root: str, split: str | None, out_dir: Path | None, num_images: int = 3,
-    max_frames: int | None = None, show_progress: bool = True,
+    max_frames: int | None = None, show_progress: bool = True, grid: str = "model",
 ) -> dict[str, float]:
+    """Metrics of ``estimator`` on one dataset; ``grid``: the evaluation grid (module docstring)."""
+    if grid not in EVAL_GRIDS:
+        raise ValueError(f"grid must be one of {EVAL_GRIDS}, got {grid!r}")
     dataset = OmniMVSDataset(root, split=split)
     samples = ModelSampleSet(dataset, estimator.model_cfg)
     estimator.set_rig(dataset.rig)
-    acc = MetricAccumulator(min_depth=dataset.rig.min_depth)
+    min_depth = dataset.rig.min_depth
+    acc = MetricAccumulator(min_depth=min_depth)
     n = len(samples) if max_frames is None else min(max_frames, len(samples))
     for i in tqdm(range(n), desc=f"eval {Path(root).name}", disable=not show_progress):
         sample = samples.load(i)
         result = estimator.estimate(list(sample.images_u8))
-        acc.update(result.invdepth, sample.invdepth, sample.eval_valid, sample.sky)
+        pred, gt, valid, sky = result.invdepth, sample.invdepth, sample.eval_valid, sample.sky
+        if grid == "gt":
+            gt_full = dataset.load_gt_full(sample.frame)
+            eval_erp = gt_erp(gt_full, estimator.erp.phi_max_deg)
+            targets = erp_targets(gt_full, eval_erp, min_depth)
+            rows, cols = erp_nearest_lookup(estimator.erp, eval_erp)
+            pred, gt, valid, sky = pred[rows, cols], targets.invdepth, targets.eval_valid, targets.sky
+        acc.update(pred, gt, valid, sky)
         if out_dir is not None and i < num_images:
-            min_depth = dataset.rig.min_depth
-            err = np.abs(invdepth_to_index(result.invdepth, min_depth) - invdepth_to_index(sample.invdepth, min_depth))
-            panel = frame_panel(sample.images_u8, result.invdepth, sample.invdepth,
-                                colorize_error(err, sample.eval_valid), 1.0 / min_depth)
+            err = np.abs(invdepth_to_index(pred, min_depth) - invdepth_to_index(gt, min_depth))
+            panel = frame_panel(sample.images_u8, pred, gt, colorize_error(err, valid), 1.0 / min_depth)
             out_dir.mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(out_dir / f"{Path(root).name}_{sample.frame:05d}.png"), panel)
     return acc.result()
@@ -63,6 +79,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--topk", default="keep", help="override top-k (1|2|3|none)")
     p.add_argument("--device", default="auto")
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--grid", choices=EVAL_GRIDS, default="model",
+                   help="evaluation grid: the model's ERP (default) or the GT's own (published protocol)")
     return p.parse_args(argv)
 
 
@@ -77,11 +95,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows: dict[str, dict[str, float]] = {}
     for root in args.data:
         rows[Path(root).name] = evaluate_dataset(
-            estimator, root, None if args.split == "all" else args.split, out / "images", args.images, args.max_frames
+            estimator, root, None if args.split == "all" else args.split, out / "images", args.images, args.max_frames,
+            grid=args.grid,
         )
     print(format_table(rows))
     out.mkdir(parents=True, exist_ok=True)
-    meta: dict[str, Any] = {"checkpoint": str(checkpoint), "split": args.split, "model": estimator.model_cfg.preset}
+    meta: dict[str, Any] = {
+        "checkpoint": str(checkpoint), "split": args.split, "model": estimator.model_cfg.preset, "grid": args.grid,
+    }
     (out / "metrics.json").write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
     with (out / "metrics.csv").open("w", newline="") as f:
         cols = [*METRIC_NAMES, "n_valid", "n_sky", "n_frames"]

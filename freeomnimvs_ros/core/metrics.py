@@ -69,6 +69,33 @@ def clipped_depth(invdepth: np.ndarray, max_eval_depth: float = MAX_EVAL_DEPTH) 
     return 1.0 / np.maximum(np.asarray(invdepth, dtype=np.float64), 1.0 / max_eval_depth)
 
 
+def erp_window_range(index: np.ndarray, known: np.ndarray, size: int = 3) -> np.ndarray:
+    """Max minus min of ``index`` over each pixel's ``size`` x ``size`` ERP window.
+
+    The window wraps in longitude (the ERP seam) and is cut at the poles; pixels
+    where ``known`` is False are left out of every window (0 where none is known).
+    """
+    index = np.asarray(index, dtype=np.float64)
+    known = np.asarray(known, dtype=bool)
+    if index.ndim != 2 or index.shape != known.shape:
+        raise ValueError(f"index and known must be equal 2D shapes, got {index.shape} and {known.shape}")
+    if size < 1 or size % 2 == 0:
+        raise ValueError(f"size must be odd and >= 1, got {size}")
+    r = size // 2
+    h = index.shape[0]
+    hi = np.full(index.shape, -np.inf)
+    lo = np.full(index.shape, np.inf)
+    for dy in range(-r, r + 1):
+        rows = slice(max(dy, 0), h + min(dy, 0))  # source rows of the shift; out-of-image rows stay out
+        dst = slice(max(-dy, 0), h - max(dy, 0))
+        for dx in range(-r, r + 1):
+            val = np.roll(index[rows], -dx, axis=1)
+            ok = np.roll(known[rows], -dx, axis=1)
+            hi[dst] = np.where(ok, np.maximum(hi[dst], val), hi[dst])
+            lo[dst] = np.where(ok, np.minimum(lo[dst], val), lo[dst])
+    return np.where(np.isfinite(hi), hi - lo, 0.0)
+
+
 def _as_array(x: Any, name: str, dtype: Any) -> np.ndarray:
     if hasattr(x, "detach"):  # torch tensor, without importing torch
         x = x.detach().cpu().numpy()

@@ -63,13 +63,27 @@ class ErpTargets:
     sky: np.ndarray  # bool: inverse depth 0, not a hole
 
 
+def erp_nearest_lookup(src: ErpConfig, dst: ErpConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column in ``src`` nearest to every ``dst`` pixel centre: two int64 (h_dst, w_dst)
+    arrays (columns wrap in longitude, rows are clipped at the latitude limits)."""
+    coords = erp_resample_coords(src, dst)
+    cols = np.round(coords[..., 0]).astype(np.int64) % src.width
+    rows = np.clip(np.round(coords[..., 1]), 0, src.height - 1).astype(np.int64)
+    return rows, cols
+
+
+def gt_erp(gt_full: np.ndarray, phi_max_deg: float) -> ErpConfig:
+    """The GT file's own grid, cut to the latitude band +-``phi_max_deg`` (160 x 640 for +-45 deg
+    of a 320 x 640 GT): the grid the published evaluation uses."""
+    rows = max(2, int(round(gt_full.shape[0] * phi_max_deg / GT_PHI_MAX_DEG)))
+    return ErpConfig(rows, gt_full.shape[1], phi_max_deg)
+
+
 def erp_targets(gt_full: np.ndarray, erp: ErpConfig, min_depth: float) -> ErpTargets:
     """Nearest-neighbour resampling of a +-90 deg GT map (masks computed on the full map)."""
     valid_full, sky_full, _ = gt_masks(gt_full)
     src = ErpConfig(gt_full.shape[0], gt_full.shape[1], GT_PHI_MAX_DEG)
-    coords = erp_resample_coords(src, erp)
-    map_x, map_y = np.round(coords[..., 0]) % src.width, np.clip(np.round(coords[..., 1]), 0, src.height - 1)
-    ix, iy = map_x.astype(np.int64), map_y.astype(np.int64)
+    iy, ix = erp_nearest_lookup(src, erp)
     invdepth = gt_full[iy, ix].astype(np.float32)
     valid = valid_full[iy, ix]
     sky = sky_full[iy, ix]

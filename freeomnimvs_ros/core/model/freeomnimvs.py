@@ -35,12 +35,15 @@ class ModelOutput:
         cameras see the point), convex-upsampled like the index.
     consistency: (B, D', h', w') fused consistency volume (sweep resolution).
     voxel_valid: (B, D', h', w') bool, at least one valid pair (romni: ref and tgt side).
+    coarse_index: (B, h', w') the last iteration's index before convex upsampling, in the
+        output index domain at sweep resolution (diagnostics: what the upsampling mixes).
     """
 
     index_predictions: list[torch.Tensor]
     confidence: torch.Tensor
     consistency: torch.Tensor
     voxel_valid: torch.Tensor
+    coarse_index: torch.Tensor
 
 
 class FreeOmniMVS(nn.Module):
@@ -146,7 +149,7 @@ class FreeOmniMVS(nn.Module):
             ok_at = sample_depth(voxel_valid.unsqueeze(1).to(cost.dtype), d)[:, 0]
             conf = torch.sigmoid(c_at) if cfg.fusion == "romni" else (c_at + 1.0) / 2.0
             conf = convex_upsample((conf * ok_at).clamp(0, 1), mask.detach(), 2)[:, 0].clamp(0, 1)
-        return ModelOutput(preds, conf, cost, voxel_valid)
+        return ModelOutput(preds, conf, cost, voxel_valid, (d * scale)[:, 0].detach())
 
 
 def sequence_loss(
