@@ -23,8 +23,8 @@ class ConfigError(ValueError):
 class ErpConfig:
     """Equirectangular output grid (DESIGN.md section 2)."""
 
-    height: int = 64
-    width: int = 256
+    height: int = 80
+    width: int = 320
     phi_max_deg: float = 45.0  # latitude range is +-phi_max
 
     def __post_init__(self) -> None:
@@ -59,8 +59,8 @@ class ModelConfig:
     """FreeOmniMVS network options. Presets: :func:`model_preset`."""
 
     preset: str = "cpu"
-    input_height: int = 192  # fisheye images are resized to this before the encoder
-    input_width: int = 200
+    input_height: int = 240  # fisheye images are resized to this before the encoder
+    input_width: int = 250
     erp: ErpConfig = field(default_factory=ErpConfig)
     num_invdepth: int = 48  # output hypotheses (sweep uses num_invdepth // 2)
     feature_channels: int = 16  # C
@@ -128,9 +128,9 @@ def model_preset(name: str, **overrides: Any) -> ModelConfig:
             corr_levels=4,
             corr_radius=4,
         ),
-        # cpu = the ModelConfig defaults: 192x200 input, ERP 64x256, 48 hypotheses (24 swept),
+        # cpu = the ModelConfig defaults: 240x250 input, ERP 80x320, 48 hypotheses (24 swept),
         # C=16, 5 iterations, 3 correlation levels; one inference forward (batch 1, 4 views)
-        # measured ~0.29 s with 1 thread (benchmarks/bench_model.py).
+        # measured ~0.42 s with both threads of the 2-core CPU (benchmarks/bench_model.py).
         "cpu": dict(),
     }
     if name not in presets:
