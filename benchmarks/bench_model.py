@@ -1,6 +1,7 @@
 """Latency of one FreeOmniMVS forward pass (inference, batch 1) on the CPU.
 
     python benchmarks/bench_model.py --preset cpu [--threads N] [--runs 10] [--views 4]
+        [--input HxW] [--erp HxW] [--iterations N]
 
 Uses a random sweep grid (latency does not depend on the geometry) and
 prints the median/min/max wall-clock latency over ``--runs`` timed runs after
@@ -20,7 +21,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
 
-from freeomnimvs_ros.core.config import model_preset
+from freeomnimvs_ros.core.config import ErpConfig, model_preset
 from freeomnimvs_ros.core.model import FreeOmniMVS
 
 
@@ -33,10 +34,19 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=4)
     ap.add_argument("--fusion", default=None, help="override cfg.fusion (vct|mean|romni)")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--input", type=_size, default=None, help="override the input size, HxW (e.g. 192x200)")
+    ap.add_argument("--erp", type=_size, default=None, help="override the output ERP size, HxW (e.g. 64x256)")
+    ap.add_argument("--iterations", type=int, default=None, help="override the recurrent iterations")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    overrides = {"fusion": args.fusion} if args.fusion else {}
+    overrides: dict[str, object] = {"fusion": args.fusion} if args.fusion else {}
+    if args.input:
+        overrides.update(input_height=args.input[0], input_width=args.input[1])
+    if args.erp:
+        overrides["erp"] = ErpConfig(args.erp[0], args.erp[1], model_preset(args.preset).erp.phi_max_deg)
+    if args.iterations:
+        overrides["iterations"] = args.iterations
     cfg = model_preset(args.preset, **overrides)
     dev = torch.device(args.device)
     model = FreeOmniMVS(cfg).to(dev).eval()
@@ -73,6 +83,14 @@ def main() -> None:
     # CPU time of this process: a load-independent check when other jobs share the cores
     print(f"cpu time per forward: median {statistics.median(cpu) * 1000:.1f} ms "
           f"(summed over threads); load average {_loadavg()}")
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW, e.g. 64x256, got {text!r}") from None
+    return h, w
 
 
 def _loadavg() -> str:
