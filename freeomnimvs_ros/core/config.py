@@ -130,7 +130,7 @@ def model_preset(name: str, **overrides: Any) -> ModelConfig:
         ),
         # cpu = the ModelConfig defaults: 240x250 input, ERP 80x320, 48 hypotheses (24 swept),
         # C=16, 5 iterations, 3 correlation levels; one inference forward (batch 1, 4 views)
-        # measured ~0.42 s with both threads of the 2-core CPU (benchmarks/bench_model.py).
+        # measured 0.32-0.35 s with both threads of the 2-core CPU, 0.49 s with one (benchmarks/bench_model.py).
         "cpu": dict(),
     }
     if name not in presets:
