@@ -21,13 +21,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
 
-from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset  # noqa: E402
-from freeomnimvs_ros.core.data.samples import ModelSampleSet  # noqa: E402
-from freeomnimvs_ros.core.inference import DepthEstimator  # noqa: E402
+from _diagnostics import diagnostic_parser, open_diagnostic  # noqa: E402
 from freeomnimvs_ros.core.metrics import NUM_BINS, clipped_depth, invdepth_to_index  # noqa: E402
 
 DEFAULT_BANDS = "0,12,24,48,96,192"  # 192-bin index band edges, each band halving the depth
@@ -46,21 +43,11 @@ def band_metres(index: int, min_depth: float) -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", default="default")
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--split", default="test")
-    ap.add_argument("--max-frames", type=int, default=30)
-    ap.add_argument("--threads", type=int, default=2)
+    ap = diagnostic_parser(__doc__, max_frames=30)
     ap.add_argument("--bands", type=parse_bands, default=parse_bands(DEFAULT_BANDS),
                     help=f"comma-separated 192-bin band edges (default {DEFAULT_BANDS})")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    est = DepthEstimator(checkpoint=args.checkpoint, device="cpu")
-    dataset = OmniMVSDataset(args.data, split=args.split)
-    samples = ModelSampleSet(dataset, est.model_cfg)
-    est.set_rig(dataset.rig)
-    min_depth = dataset.rig.min_depth
+    est, samples, min_depth = open_diagnostic(args)
     net_err, wta_err, gt_all, rel_err = [], [], [], []
     for i in range(min(args.max_frames, len(samples))):
         sample = samples.load(i)

@@ -23,19 +23,15 @@ Then two bounds that depend on resolution rather than on training:
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
 
-from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset  # noqa: E402
-from freeomnimvs_ros.core.data.samples import ModelSampleSet  # noqa: E402
-from freeomnimvs_ros.core.inference import DepthEstimator  # noqa: E402
+from _diagnostics import diagnostic_parser, open_diagnostic  # noqa: E402
 from freeomnimvs_ros.core.metrics import NUM_BINS, erp_window_range, invdepth_to_index  # noqa: E402
 from freeomnimvs_ros.core.visualize import colorize_error, colorize_invdepth, labelled  # noqa: E402
 
@@ -70,22 +66,12 @@ def summary(err: np.ndarray) -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", default="default")
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--split", default="test")
-    ap.add_argument("--max-frames", type=int, default=30)
-    ap.add_argument("--threads", type=int, default=2)
+    ap = diagnostic_parser(__doc__, max_frames=30)
     ap.add_argument("--edge-ratio", type=float, default=1.25,
                     help="jump of (index + 1) within a 3x3 GT window that makes an edge pixel")
     ap.add_argument("--out", default=None, help="PNG of the first frame: GT, prediction, error, edge mask")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    est = DepthEstimator(checkpoint=args.checkpoint, device="cpu")
-    dataset = OmniMVSDataset(args.data, split=args.split)
-    samples = ModelSampleSet(dataset, est.model_cfg)
-    est.set_rig(dataset.rig)
-    min_depth = dataset.rig.min_depth
+    est, samples, min_depth = open_diagnostic(args)
     to_bins = (NUM_BINS - 1) / (est.model_cfg.num_invdepth - 1)  # model index -> 192-bin index
     net, edge, floor, window = [], [], [], []
     for i in range(min(args.max_frames, len(samples))):

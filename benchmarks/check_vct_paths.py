@@ -13,7 +13,6 @@ well with the other.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -21,19 +20,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
 
+from _diagnostics import diagnostic_parser  # noqa: E402
 from freeomnimvs_ros.core.evaluate import evaluate_dataset  # noqa: E402
 from freeomnimvs_ros.core.inference import DepthEstimator  # noqa: E402
 from freeomnimvs_ros.core.metrics import format_table  # noqa: E402
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", default="default")
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--split", default="test")
-    ap.add_argument("--max-frames", type=int, default=50)
-    ap.add_argument("--threads", type=int, default=2)
-    args = ap.parse_args()
+    args = diagnostic_parser(__doc__, max_frames=50).parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     est = DepthEstimator(checkpoint=args.checkpoint, device="cpu")
