@@ -48,6 +48,7 @@ def evaluate_dataset(
     min_depth = dataset.rig.min_depth
     acc = MetricAccumulator(min_depth=min_depth)
     n = len(samples) if max_frames is None else min(max_frames, len(samples))
+    pred_lookup: tuple[np.ndarray, np.ndarray] | None = None  # --grid gt: model pixel of each GT pixel
     for i in tqdm(range(n), desc=f"eval {Path(root).name}", disable=not show_progress):
         sample = samples.load(i)
         result = estimator.estimate(list(sample.images_u8))
@@ -56,7 +57,9 @@ def evaluate_dataset(
             gt_full = dataset.load_gt_full(sample.frame)
             eval_erp = gt_erp(gt_full, estimator.erp.phi_max_deg)
             targets = erp_targets(gt_full, eval_erp, min_depth)
-            rows, cols = erp_nearest_lookup(estimator.erp, eval_erp)
+            if pred_lookup is None or pred_lookup[0].shape != (eval_erp.height, eval_erp.width):
+                pred_lookup = erp_nearest_lookup(estimator.erp, eval_erp)
+            rows, cols = pred_lookup
             pred, gt, valid, sky = pred[rows, cols], targets.invdepth, targets.eval_valid, targets.sky
         acc.update(pred, gt, valid, sky)
         if out_dir is not None and i < num_images:
