@@ -119,6 +119,21 @@ def test_new_run_from_init_weights_with_volume_loss(tiny_dataset, tmp_path):
         TrainConfig(volume_loss_weight=-1.0)
 
 
+def test_train_cli_passes_augmentation_shares_and_refuses_bad_ones(monkeypatch, tmp_path):
+    """--occlusion-prob / --view-dropout reach TrainConfig; a share outside [0, 1] is refused by name."""
+    import freeomnimvs_ros.core.train as train_module
+
+    seen: list[TrainConfig] = []
+    monkeypatch.setattr(train_module, "train", lambda cfg, model_cfg, resume: seen.append(cfg) or tmp_path / "f.pt")
+    base = ["--data", str(tmp_path), "--out", str(tmp_path / "run")]
+    assert train_module.main(base + ["--occlusion-prob", "0.25", "--view-dropout", "0"]) == 0
+    assert (seen[0].occlusion_prob, seen[0].view_dropout_prob) == (0.25, 0.0)
+    assert train_module.main(base) == 0
+    assert (seen[1].occlusion_prob, seen[1].view_dropout_prob) == (TrainConfig.occlusion_prob, TrainConfig.view_dropout_prob)
+    with pytest.raises(ValueError, match="occlusion_prob"):
+        train_module.main(base + ["--occlusion-prob", "1.5"])
+
+
 def test_training_reduces_loss_on_a_fixed_batch():
     """Sanity of the loss/gradient path: a few AdamW steps on one batch lower the sequence loss."""
     from freeomnimvs_ros.core.geometry import build_sweep_grid

@@ -257,8 +257,9 @@ class TrainConfig:
             raise ConfigError("train: batch_size and epochs must be >= 1")
         if self.volume_loss_weight < 0 or self.volume_loss_temperature <= 0:
             raise ConfigError("train: volume_loss_weight must be >= 0 and volume_loss_temperature > 0")
-        if not 0 <= self.view_dropout_prob <= 1 or not 0 <= self.occlusion_prob <= 1:
-            raise ConfigError("train: probabilities must be in [0, 1]")
+        for name in ("occlusion_prob", "view_dropout_prob"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(f"train: {name} must be in [0, 1], got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)

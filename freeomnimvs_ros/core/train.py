@@ -260,6 +260,10 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--volume-loss", type=float, default=TrainConfig.volume_loss_weight,
                    help="weight of the auxiliary cross-entropy on the consistency volume (0: off)")
+    p.add_argument("--occlusion-prob", type=float, default=TrainConfig.occlusion_prob,
+                   help="share of samples given the DESIGN.md section 6 corruption (one view occluded/blurred/dead)")
+    p.add_argument("--view-dropout", type=float, default=TrainConfig.view_dropout_prob,
+                   help="share of samples with one camera marked absent")
     p.add_argument("--init-weights", default=None,
                    help="checkpoint whose weights (and model config) start a new run; fresh optimiser/schedule")
     return p.parse_args(argv)
@@ -283,6 +287,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         epochs=args.epochs, max_steps=args.max_steps, batch_size=args.batch_size, max_lr=args.lr, seed=args.seed,
         device=args.device, checkpoint_every=args.checkpoint_every,
         volume_loss_weight=args.volume_loss, init_weights=args.init_weights,
+        occlusion_prob=args.occlusion_prob, view_dropout_prob=args.view_dropout,
     )
     final = train(train_cfg, model_cfg, resume=not args.no_resume)
     print(f"final checkpoint: {final}")
