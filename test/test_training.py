@@ -222,6 +222,38 @@ def test_grow_checkpoint_preserves_the_function_and_trains_the_new_inputs(tmp_pa
     assert "corr_levels" in capsys.readouterr().err
 
 
+def test_average_checkpoints_is_the_mean_and_refuses_other_architectures(tmp_path, capsys):
+    """--average: every float tensor is the mean of the sources; another config is refused by field."""
+    from freeomnimvs_ros.core.checkpoint import _main as checkpoint_cli
+    from freeomnimvs_ros.core.checkpoint import average_checkpoints
+
+    torch.manual_seed(0)
+    a, b = FreeOmniMVS(TINY), FreeOmniMVS(TINY)
+    save_checkpoint(tmp_path / "a.pt", a)
+    save_checkpoint(tmp_path / "b.pt", b)
+    soup = average_checkpoints([tmp_path / "a.pt", tmp_path / "b.pt"], tmp_path / "soup.pt")
+    model, payload = load_model(tmp_path / "soup.pt")
+    assert payload["averaged_from"] == [str(tmp_path / "a.pt"), str(tmp_path / "b.pt")]
+    for name, tensor in model.state_dict().items():
+        assert torch.allclose(tensor, (a.state_dict()[name] + b.state_dict()[name]) / 2, atol=1e-7), name
+        assert torch.equal(tensor, soup.state_dict()[name])
+    assert not torch.equal(model.encoder.stem[0].weight, a.encoder.stem[0].weight)
+    # the soup of a model with itself is that model
+    average_checkpoints([tmp_path / "a.pt", tmp_path / "a.pt"], tmp_path / "aa.pt")
+    assert all(torch.equal(t, a.state_dict()[n]) for n, t in load_model(tmp_path / "aa.pt")[0].state_dict().items())
+
+    save_checkpoint(tmp_path / "wide.pt", FreeOmniMVS(dataclasses.replace(TINY, hidden_channels=12)))
+    with pytest.raises(CheckpointError, match=r"differs .* in \['hidden_channels'\]"):
+        average_checkpoints([tmp_path / "a.pt", tmp_path / "wide.pt"], tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="at least 2"):
+        average_checkpoints([tmp_path / "a.pt"], tmp_path / "bad.pt")
+    assert checkpoint_cli([str(tmp_path / "a.pt"), str(tmp_path / "cli.pt"), "--average", str(tmp_path / "b.pt")]) == 0
+    assert "mean of 2 checkpoints" in capsys.readouterr().out
+    assert checkpoint_cli([str(tmp_path / "a.pt"), str(tmp_path / "x.pt"), "--average", str(tmp_path / "wide.pt")]) == 2
+    assert "hidden_channels" in capsys.readouterr().err
+    assert not (tmp_path / "bad.pt").exists() and not (tmp_path / "x.pt").exists()
+
+
 def test_estimator_outputs_and_missing_camera(tmp_path):
     est = DepthEstimator(TINY, checkpoint=None, device="cpu", cache_dir=tmp_path)
     images = [np.random.default_rng(v).integers(0, 255, (768, 800), dtype=np.uint8) for v in range(4)]

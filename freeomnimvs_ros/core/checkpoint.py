@@ -153,16 +153,60 @@ def grow_checkpoint(
     return model, grown
 
 
+def average_checkpoints(sources: list[str | os.PathLike[str]], dst: str | os.PathLike[str]) -> FreeOmniMVS:
+    """Write ``dst``: the element-wise mean of the weights of ``sources`` (a "model soup").
+
+    Meant for fine-tunes of one common start (same architecture, nearby in weight space),
+    whose average often generalises better than either and costs nothing at inference.
+    Every source must have the same model config; integer tensors must agree exactly.
+    """
+    if len(sources) < 2:
+        raise CheckpointError(f"averaging needs at least 2 checkpoints, got {len(sources)}")
+    payloads = [read_checkpoint(path) for path in sources]
+    first_cfg = payloads[0]["model_config"]
+    for path, payload in zip(sources[1:], payloads[1:]):
+        differing = sorted(k for k in set(first_cfg) | set(payload["model_config"])
+                           if first_cfg.get(k) != payload["model_config"].get(k))
+        if differing:
+            raise CheckpointError(f"{path}: model config differs from {sources[0]} in {differing}; cannot average")
+    model, _ = load_model(sources[0])
+    averaged: dict[str, torch.Tensor] = {}
+    for name, first in payloads[0]["state_dict"].items():
+        tensors = [p["state_dict"][name] for p in payloads]
+        if first.is_floating_point():
+            averaged[name] = torch.stack([t.to(torch.float64) for t in tensors]).mean(0).to(first.dtype)
+        elif all(torch.equal(first, t) for t in tensors[1:]):
+            averaged[name] = first
+        else:
+            raise CheckpointError(f"{name}: non-float tensor differs between the checkpoints; cannot average")
+    model.load_state_dict(averaged, strict=True)
+    save_checkpoint(dst, model, {"averaged_from": [str(path) for path in sources]})
+    return model
+
+
 def _main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m freeomnimvs_ros.core.checkpoint",
-        description="Grow a checkpoint into a larger architecture, function-preserving (new inputs zero).",
+        description="Grow a checkpoint into a larger architecture, function-preserving (new inputs zero), "
+        "or average the weights of several checkpoints (--average).",
     )
     p.add_argument("src")
     p.add_argument("dst")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="model config change, value in JSON (e.g. corr_levels=4); repeatable")
+    p.add_argument("--average", dest="others", action="append", default=[], metavar="CKPT",
+                   help="write DST as the mean of SRC and CKPT's weights (same config); repeatable")
     args = p.parse_args(argv)
+    if args.others:
+        if args.overrides:
+            p.error("--average and --set do not combine: average first, then grow the result")
+        try:
+            average_checkpoints([args.src, *args.others], args.dst)
+        except CheckpointError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(f"wrote {args.dst}: the mean of {1 + len(args.others)} checkpoints")
+        return 0
     overrides: dict[str, Any] = {}
     for item in args.overrides:
         key, sep, value = item.partition("=")
