@@ -261,7 +261,7 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--volume-loss", type=float, default=TrainConfig.volume_loss_weight,
                    help="weight of the auxiliary cross-entropy on the consistency volume (0: off)")
     p.add_argument("--occlusion-prob", type=float, default=TrainConfig.occlusion_prob,
-                   help="share of samples given the DESIGN.md section 6 corruption (one view occluded/blurred/dead)")
+                   help="share of samples corrupted by the DESIGN.md section 6 protocol (noise and blur circles)")
     p.add_argument("--view-dropout", type=float, default=TrainConfig.view_dropout_prob,
                    help="share of samples with one camera marked absent")
     p.add_argument("--init-weights", default=None,
