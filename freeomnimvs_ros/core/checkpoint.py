@@ -162,21 +162,21 @@ def average_checkpoints(sources: list[str | os.PathLike[str]], dst: str | os.Pat
     """
     if len(sources) < 2:
         raise CheckpointError(f"averaging needs at least 2 checkpoints, got {len(sources)}")
-    payloads = [read_checkpoint(path) for path in sources]
-    first_cfg = payloads[0]["model_config"]
+    model, first = load_model(sources[0])  # the model to fill, and a check that the first one loads
+    payloads = [first, *(read_checkpoint(path) for path in sources[1:])]
+    first_cfg = first["model_config"]
     for path, payload in zip(sources[1:], payloads[1:]):
         differing = sorted(k for k in set(first_cfg) | set(payload["model_config"])
                            if first_cfg.get(k) != payload["model_config"].get(k))
         if differing:
             raise CheckpointError(f"{path}: model config differs from {sources[0]} in {differing}; cannot average")
-    model, _ = load_model(sources[0])
     averaged: dict[str, torch.Tensor] = {}
-    for name, first in payloads[0]["state_dict"].items():
+    for name, lead in first["state_dict"].items():
         tensors = [p["state_dict"][name] for p in payloads]
-        if first.is_floating_point():
-            averaged[name] = torch.stack([t.to(torch.float64) for t in tensors]).mean(0).to(first.dtype)
-        elif all(torch.equal(first, t) for t in tensors[1:]):
-            averaged[name] = first
+        if lead.is_floating_point():
+            averaged[name] = torch.stack([t.to(torch.float64) for t in tensors]).mean(0).to(lead.dtype)
+        elif all(torch.equal(lead, t) for t in tensors[1:]):
+            averaged[name] = lead
         else:
             raise CheckpointError(f"{name}: non-float tensor differs between the checkpoints; cannot average")
     model.load_state_dict(averaged, strict=True)
