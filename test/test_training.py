@@ -291,6 +291,18 @@ def test_evaluate_cli_writes_metrics_and_pictures(tiny_dataset, tmp_path):
     assert len(list((tmp_path / "ev" / "images").glob("*.png"))) == 1
 
 
+def test_evaluate_on_the_gt_grid_reads_each_gt_map_once(tiny_dataset, monkeypatch):
+    from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset
+    from freeomnimvs_ros.core.evaluate import evaluate_dataset
+
+    reads: list[int] = []
+    real_load = OmniMVSDataset.load_gt_full
+    monkeypatch.setattr(OmniMVSDataset, "load_gt_full", lambda self, i: reads.append(i) or real_load(self, i))
+    est = DepthEstimator(TINY, load_rig(default_rig_path()).scaled(48, 50), checkpoint=None, device="cpu")
+    evaluate_dataset(est, str(tiny_dataset), None, None, show_progress=False, grid="gt")
+    assert sorted(reads) == [1, 2, 3, 4]
+
+
 def test_evaluate_on_the_gt_grid_counts_gt_pixels_and_agrees_with_the_model_grid(tiny_dataset):
     from freeomnimvs_ros.core.evaluate import evaluate_dataset
 

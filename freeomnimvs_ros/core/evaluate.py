@@ -50,11 +50,10 @@ def evaluate_dataset(
     n = len(samples) if max_frames is None else min(max_frames, len(samples))
     pred_lookup: tuple[np.ndarray, np.ndarray] | None = None  # --grid gt: model pixel of each GT pixel
     for i in tqdm(range(n), desc=f"eval {Path(root).name}", disable=not show_progress):
-        sample = samples.load(i)
+        sample, gt_full = samples.load_with_gt_full(i)
         result = estimator.estimate(list(sample.images_u8))
         pred, gt, valid, sky = result.invdepth, sample.invdepth, sample.eval_valid, sample.sky
         if grid == "gt":
-            gt_full = dataset.load_gt_full(sample.frame)
             eval_erp = gt_erp(gt_full, estimator.erp.phi_max_deg)
             targets = erp_targets(gt_full, eval_erp, min_depth)
             if pred_lookup is None or pred_lookup[0].shape != (eval_erp.height, eval_erp.width):

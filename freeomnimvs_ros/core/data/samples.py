@@ -128,6 +128,10 @@ class ModelSampleSet:
     def load(self, i: int) -> ModelSample:
         if self._cache is not None and i in self._cache:
             return self._cache[i]
+        return self.load_with_gt_full(i)[0]
+
+    def load_with_gt_full(self, i: int) -> tuple[ModelSample, np.ndarray]:
+        """Sample ``i`` and its uncropped GT map, read from disk once (the cache keeps only the sample)."""
         frame = self.dataset.indices[i]
         images, _ = prepare_images(self.dataset.load_images(frame), self.cfg)
         gt_full = self.dataset.load_gt_full(frame)
@@ -143,4 +147,4 @@ class ModelSampleSet:
         )
         if self._cache is not None:
             self._cache[i] = sample
-        return sample
+        return sample, gt_full
