@@ -1,7 +1,11 @@
 """Latency of one FreeOmniMVS forward pass (inference, batch 1) on the CPU.
 
     python benchmarks/bench_model.py --preset cpu [--threads N] [--runs 10] [--views 4]
-        [--input HxW] [--erp HxW] [--iterations N]
+        [--input HxW] [--erp HxW] [--iterations N] [--train-step [--batch 2]]
+
+``--train-step`` times one training step instead: forward in training mode,
+sequence loss + volume loss and backward, at batch ``--batch`` (what
+``omni_train`` does per step, minus data loading and the optimiser update).
 
 Uses a random sweep grid (latency does not depend on the geometry) and
 prints the median/min/max wall-clock latency over ``--runs`` timed runs after
@@ -22,7 +26,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
 
 from freeomnimvs_ros.core.config import ErpConfig, model_preset
-from freeomnimvs_ros.core.model import FreeOmniMVS
+from freeomnimvs_ros.core.model import FreeOmniMVS, sequence_loss, volume_loss
 
 
 def main() -> None:
@@ -37,6 +41,8 @@ def main() -> None:
     ap.add_argument("--input", type=_size, default=None, help="override the input size, HxW (e.g. 192x200)")
     ap.add_argument("--erp", type=_size, default=None, help="override the output ERP size, HxW (e.g. 64x256)")
     ap.add_argument("--iterations", type=int, default=None, help="override the recurrent iterations")
+    ap.add_argument("--train-step", action="store_true", help="time a training step (forward + losses + backward)")
+    ap.add_argument("--batch", type=int, default=2, help="batch size of --train-step (inference: always 1)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -49,11 +55,14 @@ def main() -> None:
         overrides["iterations"] = args.iterations
     cfg = model_preset(args.preset, **overrides)
     dev = torch.device(args.device)
-    model = FreeOmniMVS(cfg).to(dev).eval()
+    model = FreeOmniMVS(cfg).to(dev).train(args.train_step)
     gen = torch.Generator().manual_seed(0)
     v, d = args.views, cfg.sweep_num_invdepth
     h, w = cfg.sweep_erp.height, cfg.sweep_erp.width
-    images = torch.rand(1, v, cfg.in_channels, cfg.input_height, cfg.input_width, generator=gen).to(dev)
+    batch = args.batch if args.train_step else 1
+    images = torch.rand(batch, v, cfg.in_channels, cfg.input_height, cfg.input_width, generator=gen).to(dev)
+    gt_index = (torch.rand(batch, cfg.erp.height, cfg.erp.width, generator=gen) * (cfg.num_invdepth - 1)).to(dev)
+    gt_mask = torch.ones_like(gt_index, dtype=torch.bool)
     grid = (torch.rand(v, d, h, w, 2, generator=gen) * 2 - 1).to(dev)
     valid = (torch.rand(v, d, h, w, generator=gen) < 0.7).to(dev)
 
@@ -61,8 +70,15 @@ def main() -> None:
         if dev.type == "cuda":
             torch.cuda.synchronize()
         t0, c0 = time.perf_counter(), time.process_time()
-        with torch.inference_mode():
-            model(images, grid, valid)
+        if args.train_step:
+            out = model(images, grid, valid)
+            loss = sequence_loss(out.index_predictions, gt_index, gt_mask) + volume_loss(
+                out.consistency, out.voxel_valid, gt_index, gt_mask, cfg.num_invdepth)
+            loss.backward()
+            model.zero_grad(set_to_none=True)
+        else:
+            with torch.inference_mode():
+                model(images, grid, valid)
         if dev.type == "cuda":
             torch.cuda.synchronize()
         return time.perf_counter() - t0, time.process_time() - c0
@@ -74,6 +90,7 @@ def main() -> None:
     cpu = [r[1] for r in runs]
     n_params = sum(p.numel() for p in model.parameters())
     print(
+        f"{'training step, batch ' + str(batch) if args.train_step else 'inference, batch 1'}: "
         f"preset={args.preset} fusion={cfg.fusion} threads={torch.get_num_threads()} device={dev} "
         f"views={v} input={cfg.input_height}x{cfg.input_width} erp={cfg.erp.height}x{cfg.erp.width} "
         f"D={cfg.num_invdepth} (sweep {d}) C={cfg.feature_channels} iters={cfg.iterations} params={n_params}"
@@ -81,7 +98,7 @@ def main() -> None:
     print(f"median {statistics.median(times) * 1000:.1f} ms  min {min(times) * 1000:.1f} ms  "
           f"max {max(times) * 1000:.1f} ms over {len(times)} runs (wall clock)")
     # CPU time of this process: a load-independent check when other jobs share the cores
-    print(f"cpu time per forward: median {statistics.median(cpu) * 1000:.1f} ms "
+    print(f"cpu time per {'step' if args.train_step else 'forward'}: median {statistics.median(cpu) * 1000:.1f} ms "
           f"(summed over threads); load average {_loadavg()}")
 
 

@@ -35,6 +35,31 @@ def test_pair_index_and_cosine():
     assert corr.abs().max() <= 1.0
 
 
+def test_pair_correlation_gradient_is_the_cosine_gradient():
+    """The hand-written backward matches finite differences and autograd through cosine_similarity."""
+    g = torch.Generator().manual_seed(3)
+    f = torch.randn(2, 3, 5, 2, 2, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    valid = torch.ones(2, 3, 2, 2, 3, dtype=torch.bool)
+    torch.autograd.gradcheck(lambda x: pair_correlation(x, valid)[0], (f,))
+
+    # zero feature vectors (out-of-view voxels) and norms under eps (clamped) included:
+    # the same gradient as autograd through the formula
+    f = torch.randn(2, 4, 6, 3, 2, 5, generator=g, dtype=torch.float64)
+    valid = torch.rand(2, 4, 3, 2, 5, generator=g, dtype=torch.float64) > 0.3
+    f = f * valid.unsqueeze(2)
+    f[0, 1, :, 0] *= 1e-8
+    f.requires_grad_(True)
+    f_ref = f.detach().clone().requires_grad_(True)
+    weights = torch.randn(2, 6, 3, 2, 5, generator=g, dtype=torch.float64)
+    (pair_correlation(f, valid)[0] * weights).sum().backward()
+    inv_norm = (f_ref * f_ref).sum(dim=2).clamp_min(1e-12).rsqrt()
+    ref = torch.stack([(f_ref[:, i] * f_ref[:, j]).sum(dim=1) * inv_norm[:, i] * inv_norm[:, j]
+                       * (valid[:, i] & valid[:, j]) for i, j in pair_index(4).tolist()], dim=1)
+    (ref * weights).sum().backward()
+    assert f.grad.abs().max() > 0.1
+    torch.testing.assert_close(f.grad, f_ref.grad, atol=1e-9, rtol=1e-7)
+
+
 @pytest.mark.parametrize("topk", [3, None])
 def test_view_permutation_invariance(topk):
     g = torch.Generator().manual_seed(1)

@@ -32,6 +32,46 @@ def pair_index(num_views: int, device: torch.device | None = None) -> torch.Tens
     return torch.tensor([first, second], dtype=torch.long, device=device).t()
 
 
+class _PairCosine(torch.autograd.Function):
+    """Cosine over channels of every view pair, with a hand-written backward.
+
+    Autograd through the Gram/pair indexing materialises a full-size zero gradient per
+    pair and a channels-last copy; this backward accumulates each view's gradient from
+    its own pairs directly (d cos(a, b) / d a = (b^ - cos a^) / |a|), about 5x faster
+    on CPU for the sweep volume. Norms below ``eps`` are clamped (treated as constant),
+    exactly as autograd would differentiate ``clamp_min``.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, pairs: tuple[tuple[int, int], ...], eps: float) -> torch.Tensor:
+        # x: (B, V, C, N) -> cosine (B, Vp, N)
+        sumsq = (x * x).sum(dim=2)  # (B, V, N)
+        inv_norm = sumsq.clamp_min(eps * eps).rsqrt()
+        x_hat = x * inv_norm.unsqueeze(2)  # (B, V, C, N)
+        cos = torch.stack([torch.linalg.vecdot(x_hat[:, i], x_hat[:, j], dim=1) for i, j in pairs], dim=1)
+        ctx.pairs = pairs
+        ctx.save_for_backward(x_hat, inv_norm, sumsq > eps * eps, cos)
+        return cos
+
+    @staticmethod
+    def backward(ctx, grad_cos: torch.Tensor):
+        x_hat, inv_norm, unclamped, cos = ctx.saved_tensors
+        v = x_hat.shape[1]
+        along = [x_hat.new_zeros(x_hat.shape[0], *x_hat.shape[2:]) for _ in range(v)]  # sum_p g_p b^ per view
+        radial = [inv_norm.new_zeros(inv_norm.shape[0], inv_norm.shape[2]) for _ in range(v)]  # sum_p g_p cos_p
+        for p, (i, j) in enumerate(ctx.pairs):
+            g = grad_cos[:, p]  # (B, N)
+            along[i].addcmul_(x_hat[:, j], g.unsqueeze(1))
+            along[j].addcmul_(x_hat[:, i], g.unsqueeze(1))
+            gc = g * cos[:, p]
+            radial[i] += gc
+            radial[j] += gc
+        grad = torch.stack(along, dim=1)  # (B, V, C, N)
+        radial_bvn = torch.stack(radial, dim=1) * unclamped  # clamped norms are constants
+        grad = (grad - x_hat * radial_bvn.unsqueeze(2)) * inv_norm.unsqueeze(2)
+        return grad, None, None
+
+
 def pair_correlation(
     feats: torch.Tensor, valid: torch.Tensor, eps: float = 1e-6
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -43,14 +83,9 @@ def pair_correlation(
     """
     b, v, c = feats.shape[:3]
     pairs = pair_index(v, feats.device)
-    # Per-voxel Gram matrix of the V feature vectors, one batched matmul (channels-last copy):
-    # far cheaper on CPU than materialising both members of every pair.
-    x = feats.reshape(b, v, c, -1).permute(0, 3, 1, 2).contiguous()  # (B, N, V, C)
-    gram = torch.matmul(x, x.transpose(-1, -2))  # (B, N, V, V)
-    inv_norm = gram.diagonal(dim1=-2, dim2=-1).clamp_min(eps * eps).rsqrt()  # (B, N, V)
-    i, j = pairs[:, 0], pairs[:, 1]
-    corr = (gram[..., i, j] * inv_norm[..., i] * inv_norm[..., j]).transpose(1, 2)  # (B, Vp, N)
     pair_valid = valid[:, pairs[:, 0]] & valid[:, pairs[:, 1]]
+    first, second = _pairs(v)
+    corr = _PairCosine.apply(feats.reshape(b, v, c, -1), tuple(zip(first, second)), eps)  # (B, Vp, N)
     corr = corr.reshape(pair_valid.shape).clamp(-1.0, 1.0)
     return corr * pair_valid.to(corr.dtype), pair_valid
 
