@@ -35,10 +35,11 @@ def pair_index(num_views: int, device: torch.device | None = None) -> torch.Tens
 class _PairCosine(torch.autograd.Function):
     """Cosine over channels of every view pair, with a hand-written backward.
 
-    Autograd through the Gram/pair indexing materialises a full-size zero gradient per
-    pair and a channels-last copy; this backward accumulates each view's gradient from
-    its own pairs directly (d cos(a, b) / d a = (b^ - cos a^) / |a|), about 5x faster
-    on CPU for the sweep volume. Norms below ``eps`` are clamped (treated as constant),
+    Plain autograd through per-pair indexing (or a per-voxel Gram matrix) materialises a
+    full-size zero gradient per pair or a channels-last copy; this backward accumulates each
+    view's gradient from its own pairs directly (d cos(a, b) / d a = (b^ - cos a^) / |a|):
+    forward + backward of the sweep volume about 2x faster on CPU. Norms below ``eps`` are
+    clamped (treated as constant),
     exactly as autograd would differentiate ``clamp_min``.
     """
 
