@@ -39,8 +39,7 @@ class _PairCosine(torch.autograd.Function):
     full-size zero gradient per pair or a channels-last copy; this backward accumulates each
     view's gradient from its own pairs directly (d cos(a, b) / d a = (b^ - cos a^) / |a|):
     forward + backward of the sweep volume about 2x faster on CPU. Norms below ``eps`` are
-    clamped (treated as constant),
-    exactly as autograd would differentiate ``clamp_min``.
+    clamped and treated as constants, exactly as autograd differentiates ``clamp_min``.
     """
 
     @staticmethod
