@@ -292,3 +292,34 @@ def test_cuda_matches_cpu():
         gpu = model.cuda()(images.cuda(), grid.cuda(), valid.cuda())
     torch.testing.assert_close(gpu.index_predictions[-1].cpu(), ref.index_predictions[-1], atol=1e-2, rtol=0)
     torch.testing.assert_close(gpu.confidence.cpu(), ref.confidence, atol=1e-3, rtol=0)
+
+
+def test_sweep_features_zero_out_of_view_and_absent_views_exactly_like_masking():
+    """Moving out-of-view samples off the image gives the masked volume and gradient, no mask pass."""
+    import torch.nn.functional as F
+
+    from freeomnimvs_ros.core.model.extractor import sweep_features
+
+    g = torch.Generator().manual_seed(5)
+    b, v, c, hf, wf, d, h, w = 2, 3, 4, 6, 7, 3, 4, 5
+    feats = torch.randn(b, v, c, hf, wf, generator=g, dtype=torch.float64, requires_grad=True)
+    grid = torch.rand(v, d, h, w, 2, generator=g, dtype=torch.float64) * 2.4 - 1.2  # some just off the image
+    grid_valid = torch.rand(v, d, h, w, generator=g) > 0.4
+    grid_valid[0, 0, 0, 0] = True
+    grid[0, 0, 0, 0] = torch.tensor([1.05, 0.0])  # in view but half a pixel past the border: partial sample
+    present = torch.tensor([[True, True, True], [True, False, True]])
+    out = sweep_features(feats, grid, grid_valid, present)
+
+    feats_ref = feats.detach().clone().requires_grad_(True)
+    src = feats_ref.transpose(0, 1).reshape(v, b * c, hf, wf)
+    ref = F.grid_sample(src, grid.reshape(v, d * h, w, 2), mode="bilinear", padding_mode="zeros",
+                        align_corners=False).view(v, b, c, d, h, w).transpose(0, 1)
+    mask = grid_valid.unsqueeze(0) & present[:, :, None, None, None]
+    ref = ref * mask.unsqueeze(2)
+    torch.testing.assert_close(out, ref, atol=1e-12, rtol=0)
+    assert out[1, 1].abs().max() == 0 and out[0, 0, :, 0, 0, 0].abs().max() > 0
+    weights = torch.randn(out.shape, generator=g, dtype=torch.float64)
+    (out * weights).sum().backward()
+    (ref * weights).sum().backward()
+    torch.testing.assert_close(feats.grad, feats_ref.grad, atol=1e-12, rtol=0)
+    assert feats.grad[1, 1].abs().max() == 0

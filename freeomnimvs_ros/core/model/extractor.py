@@ -52,20 +52,24 @@ class FisheyeEncoder(nn.Module):
 
 
 def sweep_features(
-    feats: torch.Tensor, grid: torch.Tensor, valid: torch.Tensor
+    feats: torch.Tensor, grid: torch.Tensor, grid_valid: torch.Tensor, view_present: torch.Tensor | None = None
 ) -> torch.Tensor:
     """Sample per-view feature maps onto the spherical sweep volume.
 
     feats: (B, V, C, Hf, Wf); grid: (V, D, h, w, 2) normalised (x=col, y=row),
-    align_corners=False; valid: (B, V, D, h, w) bool (FOV and camera presence).
-    Returns (B, V, C, D, h, w); voxels that are not valid are exactly zero.
+    align_corners=False; grid_valid: (V, D, h, w) bool (in the camera's field of view);
+    view_present: (B, V) bool or None (all present).
+    Returns (B, V, C, D, h, w); voxels outside the field of view or of an absent view are exactly zero.
     """
     b, v, c, hf, wf = feats.shape
     _, d, h, w, _ = grid.shape
+    if view_present is not None:  # zero the small feature maps, not the large volume
+        feats = feats * view_present.to(feats.dtype)[:, :, None, None, None]
+    # Out-of-view samples are moved far off the image, where zero padding returns exactly 0:
+    # cheaper than masking the (B, V, C, D, h, w) volume and its gradient.
+    grid = grid.to(feats.dtype).masked_fill(~grid_valid.to(torch.bool).unsqueeze(-1), 4.0)
     src = feats.transpose(0, 1).reshape(v, b * c, hf, wf)  # views as the batch of grid_sample
     out = F.grid_sample(
-        src, grid.reshape(v, d * h, w, 2).to(src.dtype),
-        mode="bilinear", padding_mode="zeros", align_corners=False,
+        src, grid.reshape(v, d * h, w, 2), mode="bilinear", padding_mode="zeros", align_corners=False,
     )  # (V, B*C, D*h, w)
-    out = out.view(v, b, c, d, h, w).transpose(0, 1)  # (B, V, C, D, h, w)
-    return out * valid.unsqueeze(2).to(out.dtype)
+    return out.view(v, b, c, d, h, w).transpose(0, 1)  # (B, V, C, D, h, w)

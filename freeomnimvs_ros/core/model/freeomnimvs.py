@@ -101,10 +101,12 @@ class FreeOmniMVS(nn.Module):
             x = F.interpolate(x, size=(cfg.input_height, cfg.input_width), mode="bilinear", align_corners=False)
         feats = self.encoder(x)
         feats = feats.view(b, v, *feats.shape[1:])  # (B, V, C, Hf, Wf)
-        valid = sweep_valid.to(dev, torch.bool).unsqueeze(0).expand(b, -1, -1, -1, -1)
+        grid_valid = sweep_valid.to(dev, torch.bool)
+        valid = grid_valid.unsqueeze(0).expand(b, -1, -1, -1, -1)
         if view_present is not None:
-            valid = valid & view_present.to(dev, torch.bool)[:, :, None, None, None]
-        swept = sweep_features(feats, sweep_grid.to(dev), valid)  # (B, V, C, D', h', w')
+            view_present = view_present.to(dev, torch.bool)
+            valid = valid & view_present[:, :, None, None, None]
+        swept = sweep_features(feats, sweep_grid.to(dev), grid_valid, view_present)  # (B, V, C, D', h', w')
 
         # Stage 2: consistency volume + context volume
         if cfg.fusion == "romni":
