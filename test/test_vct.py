@@ -36,7 +36,7 @@ def test_pair_index_and_cosine():
 
 
 def test_pair_correlation_gradient_is_the_cosine_gradient():
-    """The hand-written backward matches finite differences and autograd through cosine_similarity."""
+    """The hand-written backward matches finite differences and autograd through the cosine formula."""
     g = torch.Generator().manual_seed(3)
     f = torch.randn(2, 3, 5, 2, 2, 3, generator=g, dtype=torch.float64, requires_grad=True)
     valid = torch.ones(2, 3, 2, 2, 3, dtype=torch.bool)

@@ -20,14 +20,15 @@ from .layers import sample_depth
 
 @functools.lru_cache(maxsize=32)
 def _pairs(num_views: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """First and second members of the C(V, 2) pairs (i < j), lexicographic."""
+    if num_views < 2:
+        raise ValueError(f"need at least 2 views for pair correlation, got {num_views}")
     first, second = zip(*[(i, j) for i in range(num_views) for j in range(i + 1, num_views)])
     return first, second
 
 
 def pair_index(num_views: int, device: torch.device | None = None) -> torch.Tensor:
     """All C(V, 2) unordered view pairs (i < j), lexicographic: (Vp, 2) long."""
-    if num_views < 2:
-        raise ValueError(f"need at least 2 views for pair correlation, got {num_views}")
     first, second = _pairs(num_views)
     return torch.tensor([first, second], dtype=torch.long, device=device).t()
 
@@ -82,9 +83,8 @@ def pair_correlation(
     pair_valid (B, Vp, D, H, W) bool (both views valid).
     """
     b, v, c = feats.shape[:3]
-    pairs = pair_index(v, feats.device)
-    pair_valid = valid[:, pairs[:, 0]] & valid[:, pairs[:, 1]]
     first, second = _pairs(v)
+    pair_valid = valid[:, list(first)] & valid[:, list(second)]
     corr = _PairCosine.apply(feats.reshape(b, v, c, -1), tuple(zip(first, second)), eps)  # (B, Vp, N)
     corr = corr.reshape(pair_valid.shape).clamp(-1.0, 1.0)
     return corr * pair_valid.to(corr.dtype), pair_valid
