@@ -343,6 +343,29 @@ def test_dropped_camera_degraded_and_recovery(ros, scene):
     assert harness.error_logs("camera 4 (/omni/cam4/image_raw) is back", level=Log.INFO)
 
 
+def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene, monkeypatch):
+    """After a total outage, a camera whose messages arrive late gets camera_timeout to show up."""
+    node, harness, _ = ros
+    assert harness.wait_for(lambda: not any(h.alive for h in node.health), timeout=5)
+    matched_views = []
+    submit = node._submit
+
+    def record(matched):
+        matched_views.append([item is not None for item in matched.items])
+        submit(matched)
+
+    monkeypatch.setattr(node, "_submit", record)
+    lag = 3  # camera 3's messages arrive 3 sets (0.3 s) late: a load spike on a small machine
+    stamps = []
+    for tick in range(15):
+        stamps.append(harness.publish_set(scene.images, cams=(0, 1)))
+        if tick >= lag:
+            harness.publish_set(scene.images, cams=(2,), stamp=stamps[tick - lag])
+        time.sleep(0.1)
+    assert harness.wait_for(lambda: len(matched_views) >= 3, timeout=WAIT)
+    assert all(views == [True, True, True, False] for views in matched_views), matched_views
+
+
 def test_black_camera_is_dropped_and_taken_back(ros, scene):
     node, harness, _ = ros
     black = [img if i != 1 else np.zeros_like(img) for i, img in enumerate(scene.images)]

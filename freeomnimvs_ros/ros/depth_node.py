@@ -68,7 +68,6 @@ READ_ONLY_PARAMETERS = {
 CHECKPOINT_NONE = "none"
 _ERROR_THROTTLE_S = 5.0
 _WARN_THROTTLE_S = 10.0
-_REJOIN_GRACE_S = 0.1  # s: see DepthNode._camera_state_changed
 
 
 class StartupError(RuntimeError):
@@ -349,7 +348,7 @@ class DepthNode(Node):
             for i, health in enumerate(self.health):
                 if health.check_timeout(now):
                     self._camera_state_changed(i)
-            if now - self._last_return > _REJOIN_GRACE_S:
+            if now - self._last_return > self.cfg.camera_timeout:  # see _camera_state_changed
                 self._set_active([h.usable for h in self.health])
 
     # ---------------------------------------------------- view-set state
@@ -359,9 +358,11 @@ class DepthNode(Node):
 
         A returning camera joins at once. A corrupt one leaves at once. Silent
         cameras leave in :meth:`_check_liveness`, and not within
-        ``_REJOIN_GRACE_S`` of a return: when every camera was silent and the
-        streams come back, the rest of the first set is only milliseconds
-        behind, and it must not be cut down to the cameras heard first.
+        ``camera_timeout`` of a return: when every camera was silent and the
+        streams come back, the cameras not heard yet get the same
+        ``camera_timeout`` to show up as a running camera gets before it is
+        dropped, so a loaded machine that delivers the rest of the first set
+        late does not cut it down to the cameras heard first.
         """
         health = self.health[i]
         topic = self.cfg.image_topics[i]
