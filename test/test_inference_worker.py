@@ -1,7 +1,6 @@
 """LatestWorker (ros/inference_worker.py): newest item wins, bounded, survives errors."""
 
 import threading
-import time
 
 from freeomnimvs_ros.ros.inference_worker import LatestWorker
 
@@ -66,13 +65,15 @@ def test_poke_runs_prepare_without_item():
 
 
 def test_stop_discards_pending_and_joins():
-    gate = threading.Event()
+    gate, started = threading.Event(), threading.Event()
     done = []
-    w = LatestWorker(lambda item: (gate.wait(5), done.append(item)))
+    w = LatestWorker(lambda item: (started.set(), gate.wait(5), done.append(item)))
     w.submit(1)
-    time.sleep(0.05)
+    assert started.wait(5)  # 1 is in progress (no sleep: a loaded machine may start it late)
     w.submit(2)
-    gate.set()
+    release = threading.Timer(0.2, gate.set)  # 1 finishes while stop() is already joining
+    release.start()
     assert w.stop(5)
-    assert not w.alive and 2 not in done
+    release.join()
+    assert not w.alive and done == [1]
     assert not w.submit(3)
