@@ -175,6 +175,7 @@ def test_colcon_layout_has_ament_index_share_and_config(colcon_install):
     configs = sorted(p.name for p in (ROOT / "config").glob("*.yaml"))
     assert configs, "the checkout has no config/*.yaml to install"
     assert sorted(p.name for p in (share / "config").glob("*.yaml")) == configs
+    assert (share / "launch" / "depth_node.launch.py").is_file()  # ros2 launch freeomnimvs_ros depth_node.launch.py
     # every installed file is recorded (colcon uses the record to uninstall) and
     # lies inside the prefix
     recorded = [Path(line) for line in record.read_text().splitlines() if line]
