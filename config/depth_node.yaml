@@ -6,6 +6,7 @@
   ros__parameters:
     # inputs, one entry per rig camera in rig order
     image_topics: ["/omni/cam1/image_raw", "/omni/cam2/image_raw", "/omni/cam3/image_raw", "/omni/cam4/image_raw"]
+    image_transport: "raw"         # raw (sensor_msgs/Image) | compressed (CompressedImage on <topic>/compressed)
     camera_info_topics: ["/omni/cam1/camera_info", "/omni/cam2/camera_info", "/omni/cam3/camera_info", "/omni/cam4/camera_info"]
     reliability: "best_effort"     # best_effort | reliable
     qos_depth: 5

@@ -7,6 +7,7 @@ iteration, 1 torch thread) serves every scenario; a synthetic scene from
 
 from __future__ import annotations
 
+import array
 import dataclasses
 import math
 import os
@@ -32,7 +33,7 @@ from rcl_interfaces.msg import Log  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2  # noqa: E402
 
 from freeomnimvs_ros.core.config import NodeConfig, SynthConfig, to_dict  # noqa: E402
 from freeomnimvs_ros.core.data.samples import erp_targets  # noqa: E402
@@ -42,7 +43,7 @@ from freeomnimvs_ros.core.geometry.erp import erp_rays  # noqa: E402
 from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig  # noqa: E402
 from freeomnimvs_ros.ros.depth_io import image_to_depth  # noqa: E402
 from freeomnimvs_ros.ros.depth_node import READ_ONLY_PARAMETERS, DepthNode  # noqa: E402
-from freeomnimvs_ros.ros.image_conversion import array_to_image  # noqa: E402
+from freeomnimvs_ros.ros.image_conversion import array_to_compressed, array_to_image  # noqa: E402
 from freeomnimvs_ros.ros.pointcloud import unpack_pointcloud2  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -249,6 +250,69 @@ def test_shipped_weights_depth_close_to_truth(ros, scene, tmp_path):
         truth = 1.0 / targets.invdepth[valid]
         ratio = np.maximum(depth[valid] / truth, truth / depth[valid])
         assert np.mean(ratio < 1.25) > 0.6, f"only {np.mean(ratio < 1.25):.0%} of pixels within 1.25x"
+    finally:
+        executor.shutdown(timeout_sec=5)
+        node.destroy_node()
+        tester.destroy_node()
+        thread.join(5)
+
+
+def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):
+    """image_transport: compressed subscribes to <topic>/compressed and decodes JPEG/PNG."""
+    _, harness, cache = ros
+    topics = [f"/ccheck/cam{i}/image_raw" for i in range(1, 5)]
+    overrides = {"image_topics": topics, "image_transport": "compressed", "checkpoint": "none", "iterations": 1,
+                 "torch_threads": 1, "sweep_cache_dir": str(cache), "use_camera_info": False}
+    node = DepthNode(
+        "depth_node_compressed", parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
+        cli_args=["--ros-args", "-r", "/omni/depth:=/ccheck/depth", "-r", "/omni/points:=/ccheck/points",
+                  "-r", "/diagnostics:=/ccheck/diagnostics"],
+    )
+    assert [s.topic_name for s in node._image_subs] == [t + "/compressed" for t in topics]
+    tester = rclpy.create_node("compressed_tester")
+    got = []
+    tester.create_subscription(Image, "/ccheck/depth", got.append, 10)
+    pubs = [tester.create_publisher(CompressedImage, t + "/compressed", 10) for t in topics]
+    executor = MultiThreadedExecutor(num_threads=2)
+    executor.add_node(node)
+    executor.add_node(tester)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+
+    def publish(stamp, codec, bad=None):
+        for i, pub in enumerate(pubs):
+            img = scene.images[i].copy()
+            img[0, 0] = stamp % 256  # never bit-identical (frozen check)
+            msg = array_to_compressed(img, codec)
+            if i == bad:
+                msg.data = array.array("B", b"\x89PNG garbage")
+            msg.header.stamp.sec = stamp
+            pub.publish(msg)
+
+    def answered(stamp, codec):
+        deadline = time.monotonic() + 3 * WAIT
+        k = 0
+        while time.monotonic() < deadline:
+            k += 1
+            publish(stamp + k, codec)
+            end = time.monotonic() + 2.0
+            while time.monotonic() < end:
+                if any(m.header.stamp.sec > stamp for m in got):
+                    return True
+                time.sleep(0.05)
+        return False
+
+    try:
+        time.sleep(0.5)
+        assert answered(600, "png"), "no depth from PNG CompressedImage input"
+        assert node.last_views_used == [True] * 4
+        assert answered(700, "jpeg"), "no depth from JPEG CompressedImage input"
+        bad_before = node.dropped_bad_input
+        publish(800, "png", bad=0)
+        problem = harness.wait_for(lambda: harness.error_logs("cannot decode"), timeout=5)
+        assert problem and topics[0] + "/compressed" in problem[-1].msg
+        assert node.dropped_bad_input == bad_before + 1
+        assert answered(900, "png")  # and it goes on
     finally:
         executor.shutdown(timeout_sec=5)
         node.destroy_node()

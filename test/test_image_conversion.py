@@ -1,4 +1,4 @@
-"""sensor_msgs/Image <-> numpy: round trips, padding, endianness, errors, zero-copy."""
+"""sensor_msgs/Image (and CompressedImage) <-> numpy: round trips, padding, endianness, errors, zero-copy."""
 
 from __future__ import annotations
 
@@ -14,7 +14,9 @@ from freeomnimvs_ros.ros.depth_io import depth_to_image, image_to_depth
 from freeomnimvs_ros.ros.image_conversion import (
     ENCODINGS,
     ImageConversionError,
+    array_to_compressed,
     array_to_image,
+    compressed_to_array,
     image_to_array,
     image_to_gray,
     to_gray,
@@ -214,3 +216,62 @@ def test_depth_image_32fc1_and_16uc1() -> None:
         depth_to_image(d, encoding="mono8")
     with pytest.raises(ImageConversionError):
         depth_to_image(np.zeros((2, 2), np.uint16))
+
+
+# ------------------------------------------------------------ CompressedImage
+
+
+@pytest.mark.parametrize("kind", ["mono8", "mono16", "rgb"])
+def test_compressed_png_round_trip_is_lossless(kind: str) -> None:
+    rng = np.random.default_rng(3)
+    if kind == "mono8":
+        a = rng.integers(0, 256, (7, 9), dtype=np.uint8)
+    elif kind == "mono16":
+        a = rng.integers(0, 65536, (7, 9), dtype=np.uint16)
+    else:
+        a = rng.integers(0, 256, (7, 9, 3), dtype=np.uint8)
+        a[0, 0] = (255, 0, 0)  # pure red: catches a BGR/RGB swap
+    msg = array_to_compressed(a, "png")
+    assert msg.format.endswith("png compressed " + msg.format.split(";")[0])
+    out = compressed_to_array(msg.format, msg.data)
+    assert out.dtype == a.dtype and out.shape == a.shape
+    np.testing.assert_array_equal(out, a)
+    if kind == "rgb":
+        assert tuple(out[0, 0]) == (255, 0, 0)
+
+
+def test_compressed_jpeg_decodes_close_and_in_rgb_order() -> None:
+    a = np.zeros((16, 16, 3), dtype=np.uint8)
+    a[..., 0] = 200  # red
+    a[..., 2] = 30
+    msg = array_to_compressed(a, "jpeg", jpeg_quality=95)
+    assert msg.format == "bgr8; jpeg compressed bgr8"
+    out = compressed_to_array(msg.format, bytes(msg.data))  # bytes, as well as array('B')
+    assert out.shape == (16, 16, 3)
+    assert np.abs(out.astype(int) - a.astype(int)).max() <= 4
+    grey = compressed_to_array("mono8; jpeg compressed mono8", array_to_compressed(a[..., 0], "jpeg").data)
+    assert grey.shape == (16, 16) and abs(int(grey.mean()) - 200) <= 2
+
+
+@pytest.mark.parametrize(
+    ("fmt", "data", "words"),
+    [
+        ("jpeg", b"", ["empty data", "/cam1"]),
+        ("jpeg", b"\xff\xd8 not really a jpeg", ["cannot decode", "not a JPEG or PNG", "/cam1"]),
+        ("16UC1; compressedDepth png", b"\x00" * 20, ["compressedDepth", "/cam1"]),
+    ],
+)
+def test_bad_compressed_payloads_raise_named_errors(fmt: str, data: bytes, words: list[str]) -> None:
+    with pytest.raises(ImageConversionError) as err:
+        compressed_to_array(fmt, data, topic="/cam1")
+    for word in words:
+        assert word in str(err.value)
+
+
+def test_array_to_compressed_rejects_what_it_cannot_encode() -> None:
+    with pytest.raises(ImageConversionError, match="png or jpeg"):
+        array_to_compressed(np.zeros((4, 4), np.uint8), "webp")
+    with pytest.raises(ImageConversionError, match="use png"):
+        array_to_compressed(np.zeros((4, 4), np.uint16), "jpeg")
+    with pytest.raises(ImageConversionError, match="needs"):
+        array_to_compressed(np.zeros((4, 4), np.float32), "png")

@@ -316,6 +316,9 @@ class NodeConfig:
     image_topics: tuple[str, ...] = _param(
         tuple(f"/omni/cam{i}/image_raw" for i in _RIG_CAMERAS),
         "sensor_msgs/Image topic of each rig camera, in rig order (one entry per camera)")
+    image_transport: str = _param(
+        "raw", "raw: sensor_msgs/Image on image_topics; compressed: sensor_msgs/CompressedImage (JPEG/PNG, "
+        "as image_transport's 'compressed' plugin publishes it) on '<image topic>/compressed'")
     camera_info_topics: tuple[str, ...] = _param(
         tuple(f"/omni/cam{i}/camera_info" for i in _RIG_CAMERAS),
         "sensor_msgs/CameraInfo topic of each rig camera, in rig order (used when use_camera_info)")
@@ -373,6 +376,8 @@ class NodeConfig:
             raise ConfigError(
                 f"image_topics ({len(self.image_topics)}) and camera_info_topics "
                 f"({len(self.camera_info_topics)}) must have one entry per rig camera")
+        if self.image_transport not in ("raw", "compressed"):
+            raise ConfigError(f"image_transport must be raw|compressed, got {self.image_transport!r}")
         if self.reliability not in ("best_effort", "reliable"):
             raise ConfigError(f"reliability must be best_effort|reliable, got {self.reliability!r}")
         if self.precision not in ("fp32", "fp16", "bf16"):
@@ -405,6 +410,13 @@ class NodeConfig:
     @property
     def num_cameras(self) -> int:
         return len(self.image_topics)
+
+    @property
+    def input_topics(self) -> tuple[str, ...]:
+        """The topics actually subscribed: ``image_topics``, with ``/compressed`` for that transport."""
+        if self.image_transport == "compressed":
+            return tuple(f"{t.rstrip('/')}/compressed" for t in self.image_topics)
+        return self.image_topics
 
     def sync_config(self) -> SyncConfig:
         return SyncConfig(slop_s=self.sync_slop, queue_size=self.sync_queue_size)

@@ -35,7 +35,7 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header
 
 from freeomnimvs_ros.core.config import ConfigError, NodeConfig, model_preset
@@ -49,7 +49,7 @@ from freeomnimvs_ros.ros.camera_info import (
     info_key,
 )
 from freeomnimvs_ros.ros.depth_io import depth_to_image
-from freeomnimvs_ros.ros.image_conversion import ImageConversionError, image_to_array
+from freeomnimvs_ros.ros.image_conversion import ImageConversionError, compressed_to_array, image_to_array
 from freeomnimvs_ros.ros.inference_worker import LatestWorker
 from freeomnimvs_ros.ros.pointcloud import erp_depth_to_pointcloud2
 from freeomnimvs_ros.ros.sync import ApproximateTimeSync, MatchedSet, SyncError, stamp_to_ns
@@ -197,9 +197,10 @@ class DepthNode(Node):
         )
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         self.worker = LatestWorker(self._process, prepare=self._apply_calibration, on_error=self._on_worker_error)
+        image_type = CompressedImage if cfg.image_transport == "compressed" else Image
         self._image_subs = [
-            self.create_subscription(Image, topic, lambda msg, i=i: self._on_image(i, msg), input_qos)
-            for i, topic in enumerate(cfg.image_topics)
+            self.create_subscription(image_type, topic, lambda msg, i=i: self._on_image(i, msg), input_qos)
+            for i, topic in enumerate(cfg.input_topics)
         ]
         self._info_subs = (
             [
@@ -212,7 +213,7 @@ class DepthNode(Node):
         self._liveness_timer = self.create_timer(min(0.1, cfg.camera_timeout / 4), self._check_liveness)
         self._diagnostics_timer = self.create_timer(cfg.diagnostics_period, self._publish_diagnostics)
         self.get_logger().info(
-            f"ready: {n} cameras {list(cfg.image_topics)}, model {self.estimator.model_cfg.preset} on "
+            f"ready: {n} cameras {list(cfg.input_topics)} ({cfg.image_transport}), model {self.estimator.model_cfg.preset} on "
             f"{self.estimator.device}, checkpoint {self.estimator.checkpoint or 'none (UNTRAINED, testing only)'}, "
             f"ERP {erp.height}x{erp.width} +-{erp.phi_max_deg:g} deg -> {DEPTH_TOPIC}, {POINTS_TOPIC}"
         )
@@ -279,10 +280,10 @@ class DepthNode(Node):
 
     # --------------------------------------------------------- callbacks
 
-    def _on_image(self, i: int, msg: Image) -> None:
+    def _on_image(self, i: int, msg: Image | CompressedImage) -> None:
         arrival = time.monotonic()
         t0 = time.perf_counter()
-        topic = self.cfg.image_topics[i]
+        topic = self.cfg.input_topics[i]
         with self._lock:
             health = self.health[i]
             if health.on_message(arrival):
@@ -293,7 +294,10 @@ class DepthNode(Node):
                 if stamp_ns == 0:
                     raise SyncError("stamp is 0 (unset)")
                 stage = "image"
-                image = image_to_array(msg, topic=topic)
+                if isinstance(msg, CompressedImage):
+                    image = compressed_to_array(msg.format, msg.data, topic=topic)
+                else:
+                    image = image_to_array(msg, topic=topic)
                 stage = "size"
                 check_image_size(image.shape[0], image.shape[1], *self._calib_hw[i])
             except (ImageConversionError, CameraInfoError, SyncError, ValueError, TypeError) as exc:
@@ -365,7 +369,7 @@ class DepthNode(Node):
         late does not cut it down to the cameras heard first.
         """
         health = self.health[i]
-        topic = self.cfg.image_topics[i]
+        topic = self.cfg.input_topics[i]
         if health.usable:
             self.get_logger().info(f"camera {i + 1} ({topic}) is back in the view set")
             self._last_return = time.monotonic()
@@ -490,11 +494,11 @@ class DepthNode(Node):
                 status = DiagnosticStatus(
                     level=DiagnosticStatus.OK if h.usable else DiagnosticStatus.WARN,
                     name=f"{name}: camera {i + 1}",
-                    hardware_id=self.cfg.image_topics[i],
+                    hardware_id=self.cfg.input_topics[i],
                     message="ok" if h.usable else h.reason or "not usable",
                 )
                 status.values = [
-                    _kv("topic", self.cfg.image_topics[i]),
+                    _kv("topic", self.cfg.input_topics[i]),
                     _kv("rate_hz", h.rate_hz(now)),
                     _kv("alive", h.alive),
                     _kv("usable", h.usable),

@@ -1,4 +1,4 @@
-"""``sensor_msgs/Image`` <-> numpy, without cv_bridge.
+"""``sensor_msgs/Image`` (and ``CompressedImage``) <-> numpy, without cv_bridge.
 
 Conventions
 -----------
@@ -22,6 +22,10 @@ Conventions
   in host byte order (``is_bigendian = 0`` on little-endian hosts), with one
   copy of the pixels into ``msg.data``.
 
+* :func:`compressed_to_array` decodes a ``sensor_msgs/CompressedImage``
+  (JPEG/PNG, as image_transport's ``compressed`` plugin publishes it) to the
+  same layouts (a decoded, owned array); :func:`array_to_compressed` encodes.
+
 Bad input raises :class:`ImageConversionError` (a ``ValueError``) whose
 message names the problem (encoding, size, step, data length) and the
 topic when one is given.
@@ -38,13 +42,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:  # rclpy messages are imported lazily: raw_to_array serves rosbags messages too
-    from sensor_msgs.msg import Image
+    from sensor_msgs.msg import CompressedImage, Image
     from std_msgs.msg import Header
 
 __all__ = [
     "ENCODINGS",
     "ImageConversionError",
+    "array_to_compressed",
     "array_to_image",
+    "compressed_to_array",
     "image_to_array",
     "image_to_gray",
     "raw_to_array",
@@ -226,6 +232,82 @@ def array_to_image(
     msg.is_bigendian = int(_HOST_BIG_ENDIAN and enc.dtype.itemsize > 1)
     msg.step = width * enc.bytes_per_pixel
     msg.data = _as_byte_array(a)
+    return msg
+
+
+def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.ndarray:
+    """Decode a ``sensor_msgs/CompressedImage`` payload (JPEG or PNG), same layout as :func:`image_to_array`.
+
+    Grey images come out as ``(H, W)`` ``uint8`` (or ``uint16`` for 16-bit PNG),
+    colour as ``(H, W, 3)`` ``uint8`` **RGB** (alpha dropped). ``fmt`` is the
+    message's ``format`` (image_transport writes e.g. ``"bgr8; jpeg compressed
+    bgr8"``); the codec is recognised from the data itself. ``compressedDepth``
+    payloads (a depth image with its own header) are refused: they are not
+    camera images.
+    """
+    if "compresseddepth" in str(fmt).lower():
+        raise ImageConversionError(
+            f"{_where(topic)}format {fmt!r} is a compressedDepth image, not a camera image"
+        )
+    try:
+        buf = np.frombuffer(data, dtype=np.uint8)  # array('B') (rclpy), bytes, ndarray (rosbags): no copy
+    except TypeError:
+        buf = np.asarray(data, dtype=np.uint8).reshape(-1)
+    if buf.size == 0:
+        raise ImageConversionError(f"{_where(topic)}empty data in a CompressedImage (format {fmt!r})")
+    import cv2
+
+    decoded = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    if decoded is None:
+        raise ImageConversionError(
+            f"{_where(topic)}cannot decode {buf.size} bytes of CompressedImage data (format {fmt!r}): "
+            "not a JPEG or PNG image"
+        )
+    if decoded.dtype not in (np.uint8, np.uint16):
+        raise ImageConversionError(f"{_where(topic)}decoded image has unsupported dtype {decoded.dtype}")
+    if decoded.ndim == 3 and decoded.shape[2] == 1:
+        decoded = decoded[:, :, 0]
+    if decoded.ndim == 3:  # OpenCV decodes colour as BGR(A)
+        if decoded.dtype != np.uint8:
+            raise ImageConversionError(f"{_where(topic)}16-bit colour images are not supported")
+        decoded = np.ascontiguousarray(decoded[:, :, 2::-1])
+    return decoded
+
+
+def array_to_compressed(
+    array_: np.ndarray, codec: str = "png", header: Header | None = None, *, jpeg_quality: int = 95
+) -> CompressedImage:
+    """Encode ``(H, W)`` grey or ``(H, W, 3)`` RGB ``uint8`` (grey ``uint16`` for PNG) as a ``CompressedImage``.
+
+    The inverse of :func:`compressed_to_array`, with image_transport's
+    ``format`` convention (``"mono8; png compressed mono8"``). ``codec`` is
+    ``png`` (lossless) or ``jpeg``.
+    """
+    if codec not in ("png", "jpeg"):
+        raise ImageConversionError(f"codec must be png or jpeg, got {codec!r}")
+    a = np.asarray(array_)
+    if a.ndim == 2 and a.dtype in (np.uint8, np.uint16):
+        encoding = "mono8" if a.dtype == np.uint8 else "mono16"
+        if codec == "jpeg" and a.dtype != np.uint8:
+            raise ImageConversionError("jpeg needs 8-bit images; use png for uint16")
+        pixels = a
+    elif a.ndim == 3 and a.shape[2] == 3 and a.dtype == np.uint8:
+        encoding, pixels = "bgr8", a[:, :, ::-1]  # OpenCV encodes BGR
+    else:
+        raise ImageConversionError(f"array_to_compressed needs (H, W) uint8/uint16 or (H, W, 3) uint8, got {a.shape} {a.dtype}")
+    import cv2
+
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if codec == "jpeg" else []
+    ok, encoded = cv2.imencode(".png" if codec == "png" else ".jpg", np.ascontiguousarray(pixels), params)
+    if not ok:
+        raise ImageConversionError(f"OpenCV could not encode a {a.shape} {a.dtype} image as {codec}")
+    from sensor_msgs.msg import CompressedImage
+
+    msg = CompressedImage()
+    if header is not None:
+        msg.header = header
+    msg.format = f"{encoding}; {codec} compressed {encoding}"
+    msg.data = _as_byte_array(encoded)
     return msg
 
 
