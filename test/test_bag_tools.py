@@ -188,6 +188,33 @@ def test_evaluate_metrics_pictures_and_depth_bag(dataset, recorded, checkpoint, 
         assert metrics[key] == pytest.approx(direct[key], rel=1e-4, abs=1e-6), key
 
 
+def test_compressed_bags_record_and_evaluate_like_raw_ones(dataset, recorded, checkpoint, tmp_path):
+    """--compress png writes CompressedImage on <camera>/image_raw/compressed, losslessly: evaluate
+    gives the raw bag's metrics; jpeg is lossy but evaluates too."""
+    ds = OmniMVSDataset(dataset)
+    png_bag = tmp_path / "png_bag"
+    assert main(["record-dataset", str(dataset), str(png_bag), "--rate", "5", "--compress", "png", "--quiet"]) == 0
+    msgs = _read_all(png_bag)
+    assert set(msgs) == {f"/omni/cam{v}/{kind}" for v in range(1, 5)
+                         for kind in ("image_raw/compressed", "camera_info")} | {"/omni/depth_gt"}
+    for v in range(4):
+        for k, (_, msg) in enumerate(msgs[f"/omni/cam{v + 1}/image_raw/compressed"]):
+            assert msg.format == "mono8; png compressed mono8"
+            np.testing.assert_array_equal(bag_image_to_array(msg), ds.load_images(k + 1)[v])
+    raw = evaluate_bag(recorded, str(checkpoint), out_dir=tmp_path / "raw", images=0, show_progress=False)
+    png = evaluate_bag(png_bag, str(checkpoint), out_dir=tmp_path / "png", images=0, show_progress=False)
+    assert png.sets == raw.sets == 3 and not png.bad_messages
+    for key in ("mae", "rmse", "bad1", "n_valid"):
+        assert png.metrics[key] == raw.metrics[key], key
+    jpeg_bag = tmp_path / "jpeg_bag"
+    record_dataset(dataset, jpeg_bag, rate=5.0, show_progress=False, compress="jpeg")
+    jpeg = evaluate_bag(jpeg_bag, str(checkpoint), out_dir=tmp_path / "jpeg", images=0, show_progress=False,
+                        image_topics=[f"/omni/cam{v}/image_raw/compressed" for v in range(1, 5)])
+    assert jpeg.sets == 3 and math.isfinite(jpeg.metrics["mae"])
+    with pytest.raises(BagToolError, match="png or jpeg"):
+        record_dataset(dataset, tmp_path / "x", show_progress=False, compress="webp")
+
+
 def test_evaluate_skips_and_counts_bad_messages(dataset, checkpoint, tmp_path):
     """A corrupt image kills only its set; unknown encodings and stamps are counted, not fatal."""
     ds = OmniMVSDataset(dataset)

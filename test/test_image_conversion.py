@@ -273,5 +273,5 @@ def test_array_to_compressed_rejects_what_it_cannot_encode() -> None:
         array_to_compressed(np.zeros((4, 4), np.uint8), "webp")
     with pytest.raises(ImageConversionError, match="use png"):
         array_to_compressed(np.zeros((4, 4), np.uint16), "jpeg")
-    with pytest.raises(ImageConversionError, match="needs"):
+    with pytest.raises(ImageConversionError, match="compressed images need"):
         array_to_compressed(np.zeros((4, 4), np.float32), "png")

@@ -20,6 +20,9 @@ Conventions of the bags written here
   the same stamp.
 * ``/omni/camN/image_raw``: ``mono8`` / ``mono16`` / ``rgb8`` exactly as the PNG
   is stored (compact rows, host byte order), ``frame_id`` ``camN``.
+* With ``--compress png|jpeg`` the images are ``sensor_msgs/CompressedImage``
+  on ``/omni/camN/image_raw/compressed`` instead (image_transport's naming and
+  ``format`` string; PNG is lossless). ``evaluate`` reads either kind.
 * ``/omni/camN/camera_info``: one per image, same stamp. Equidistant cameras:
   ``distortion_model`` ``equidistant``, ``K``, ``D = [k1..k4]``, ``R = I``,
   ``P = [K | 0]``. Ocam cameras (which CameraInfo cannot express): width and
@@ -55,6 +58,8 @@ __all__ = [
 ]
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
+COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
+CAMERA_TYPES = (IMAGE_TYPE, COMPRESSED_TYPE)
 INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 GT_TOPIC = "/omni/depth_gt"
 DEPTH_TOPIC = "/omni/depth"
@@ -149,10 +154,23 @@ def array_to_bag_image(array: Any, stamp_ns: int, frame_id: str, encoding: str |
     )
 
 
-def bag_image_to_array(msg: Any, topic: str | None = None, copy: bool = False):
-    """A ``rosbags`` Image -> numpy, with the node's checks (``image_conversion.raw_to_array``)."""
-    from .image_conversion import raw_to_array
+def array_to_bag_compressed(array: Any, stamp_ns: int, frame_id: str, codec: str = "png"):
+    """numpy -> a ``rosbags`` ``sensor_msgs/CompressedImage`` (``png`` lossless or ``jpeg``)."""
+    from .image_conversion import ImageConversionError, encode_compressed
 
+    try:
+        fmt, data = encode_compressed(array, codec)
+    except ImageConversionError as exc:
+        raise BagToolError(str(exc)) from None
+    return typestore().types[COMPRESSED_TYPE](header=_header(stamp_ns, frame_id), format=fmt, data=data)
+
+
+def bag_image_to_array(msg: Any, topic: str | None = None, copy: bool = False):
+    """A ``rosbags`` Image or CompressedImage -> numpy, with the node's checks (``image_conversion``)."""
+    from .image_conversion import compressed_to_array, raw_to_array
+
+    if getattr(msg, "__msgtype__", None) == COMPRESSED_TYPE:
+        return compressed_to_array(msg.format, msg.data, topic=topic)  # decoded: always an owned array
     return raw_to_array(msg.encoding, msg.height, msg.width, msg.step, msg.is_bigendian, msg.data,
                         topic=topic, copy=copy)
 
@@ -265,8 +283,13 @@ def record_dataset(
     storage: str = "sqlite3",
     start: float = 1.0,
     show_progress: bool = True,
+    compress: str | None = None,
 ) -> dict[str, Any]:
-    """Write an OmniMVS dataset as a rosbag2 (see the module docstring). Returns a summary."""
+    """Write an OmniMVS dataset as a rosbag2 (see the module docstring). Returns a summary.
+
+    ``compress`` (``png`` | ``jpeg``): the camera images go to ``/omni/camN/image_raw/compressed``
+    as ``sensor_msgs/CompressedImage`` instead (the node's ``image_transport: compressed``).
+    """
     import math
 
     from tqdm import tqdm
@@ -279,6 +302,8 @@ def record_dataset(
         raise BagToolError(f"--start must be > 0 seconds (a zero stamp means 'unset'), got {start}")
     if frames is not None and frames < 1:
         raise BagToolError(f"--frames must be >= 1, got {frames}")
+    if compress not in (None, "png", "jpeg"):
+        raise BagToolError(f"--compress must be png or jpeg, got {compress!r}")
     root = Path(dataset_dir)
     if not (root / "config.yaml").is_file():
         raise BagToolError(f"{root} is not an OmniMVS dataset (no config.yaml)")
@@ -294,7 +319,9 @@ def record_dataset(
     start_ns, period_ns = round(start * _NS), _NS / rate
     counts = {"frames": 0, "images": 0, "gt": 0}
     with writer:
-        img_conns = [writer.add_connection(image_topic(v), IMAGE_TYPE, typestore=ts) for v in range(rig.num_views)]
+        img_type = COMPRESSED_TYPE if compress else IMAGE_TYPE
+        img_conns = [writer.add_connection(image_topic(v) + ("/compressed" if compress else ""), img_type, typestore=ts)
+                     for v in range(rig.num_views)]
         info_conns = [writer.add_connection(info_topic(v), INFO_TYPE, typestore=ts) for v in range(rig.num_views)]
         gt_conn = writer.add_connection(GT_TOPIC, IMAGE_TYPE, typestore=ts) if dataset.has_gt else None
         for k, index in enumerate(tqdm(indices, desc=f"record {root.name}", disable=not show_progress)):
@@ -302,8 +329,11 @@ def record_dataset(
             images = dataset.load_images(index)
             for v, (image, cam) in enumerate(zip(images, rig.cameras)):
                 frame_id = f"cam{v + 1}"
-                msg = array_to_bag_image(image, stamp, frame_id)
-                writer.write(img_conns[v], stamp, ts.serialize_cdr(msg, IMAGE_TYPE))
+                if compress:
+                    msg = array_to_bag_compressed(image, stamp, frame_id, compress)
+                else:
+                    msg = array_to_bag_image(image, stamp, frame_id)
+                writer.write(img_conns[v], stamp, ts.serialize_cdr(msg, img_type))
                 info = camera_info_msg(cam.camera, stamp, frame_id)
                 writer.write(info_conns[v], stamp, ts.serialize_cdr(info, INFO_TYPE))
                 counts["images"] += 1
@@ -404,15 +434,21 @@ def _choose_image_topics(reader: Any, image_topics: Sequence[str] | None) -> lis
         missing = [t for t in image_topics if t not in available]
         if missing:
             raise BagToolError(f"image topics not in the bag: {', '.join(missing)} (bag topics: {', '.join(sorted(available))})")
-        wrong = [t for t in image_topics if available[t] != IMAGE_TYPE]
+        wrong = [t for t in image_topics if available[t] not in CAMERA_TYPES]
         if wrong:
-            raise BagToolError(f"not sensor_msgs/Image topics: {', '.join(f'{t} ({available[t]})' for t in wrong)}")
+            raise BagToolError(
+                f"not sensor_msgs/Image or CompressedImage topics: {', '.join(f'{t} ({available[t]})' for t in wrong)}")
         return list(image_topics)
-    topics = sorted((t for t, m in available.items() if m == IMAGE_TYPE and t not in (GT_TOPIC, DEPTH_TOPIC, CONFIDENCE_TOPIC)),
-                    key=_natural_key)
+    # raw images when the bag has them, else compressed ones (a bag may hold both for the same camera)
+    for msgtype in CAMERA_TYPES:
+        topics = sorted((t for t, m in available.items() if m == msgtype and t not in (GT_TOPIC, DEPTH_TOPIC, CONFIDENCE_TOPIC)),
+                        key=_natural_key)
+        if topics:
+            break
     if not topics:
         listed = ", ".join(f"{t} ({m})" for t, m in sorted(available.items())) or "none"
-        raise BagToolError(f"the bag has no camera image topics (sensor_msgs/Image other than {GT_TOPIC}); topics: {listed}")
+        raise BagToolError(f"the bag has no camera image topics (sensor_msgs/Image other than {GT_TOPIC}, or "
+                           f"CompressedImage); topics: {listed}")
     return topics
 
 
@@ -528,7 +564,8 @@ def evaluate_bag(
         if use_camera_info:
             info_conns = {}
             for i, t in enumerate(topics):
-                name = t.rsplit("/", 1)[0] + "/camera_info"
+                base = t.removesuffix("/compressed")  # <camera>/image_raw/compressed -> <camera>/camera_info
+                name = base.rsplit("/", 1)[0] + "/camera_info"
                 if name in conns and conns[name].msgtype == INFO_TYPE:
                     info_conns[conns[name].id] = (i, name)
             done: set[int] = set()
@@ -699,6 +736,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--frames", type=int, default=None, help="record only the first N frames of the split")
     r.add_argument("--start", type=float, default=1.0, help="stamp of the first frame, seconds (default 1; 0 is 'unset')")
     r.add_argument("--storage", default="sqlite3", choices=("sqlite3", "mcap"))
+    r.add_argument("--compress", default=None, choices=("png", "jpeg"),
+                   help="write the camera images as CompressedImage on /omni/camN/image_raw/compressed")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
     e = sub.add_parser("evaluate", help="replay a bag through the estimator; metrics if it has /omni/depth_gt")
@@ -709,7 +748,7 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--images", type=int, default=3, help="number of sets rendered as pictures (default 3)")
     e.add_argument("--write-bag", default=None, metavar="OUT_BAG", help="also write /omni/depth (+ /omni/confidence) here")
     e.add_argument("--storage", default="sqlite3", choices=("sqlite3", "mcap"), help="storage of --write-bag")
-    e.add_argument("--image-topics", nargs="+", default=None, help="camera topics in rig order (default: all Image topics)")
+    e.add_argument("--image-topics", nargs="+", default=None, help="camera topics in rig order (default: all Image topics, else all CompressedImage topics)")
     e.add_argument("--slop", type=float, default=0.01, help="approximate-time sync slop, seconds (default 0.01)")
     e.add_argument("--no-camera-info", action="store_true", help="ignore equidistant CameraInfo (use the rig YAML only)")
     e.add_argument("--device", default="cpu", help="auto|cpu|cuda[:N] (default cpu)")
@@ -761,7 +800,7 @@ def _is_user_error(exc: BaseException) -> bool:
 def _run(args: argparse.Namespace) -> int:
     if args.command == "record-dataset":
         summary = record_dataset(args.dataset_dir, args.out_bag, args.split, args.rate, args.frames,
-                                 args.storage, args.start, show_progress=not args.quiet)
+                                 args.storage, args.start, show_progress=not args.quiet, compress=args.compress)
         print(f"wrote {summary['bag']}: {summary['frames']} frames, {summary['images']} images, "
               f"{summary['gt']} ground-truth maps, {summary['duration_s']:.3f} s")
         return 0

@@ -24,7 +24,7 @@ Conventions
 
 * :func:`compressed_to_array` decodes a ``sensor_msgs/CompressedImage``
   (JPEG/PNG, as image_transport's ``compressed`` plugin publishes it) to the
-  same layouts (a decoded, owned array); :func:`array_to_compressed` encodes.
+  same layouts (a decoded, owned array); :func:`encode_compressed` / :func:`array_to_compressed` encode.
 
 Bad input raises :class:`ImageConversionError` (a ``ValueError``) whose
 message names the problem (encoding, size, step, data length) and the
@@ -51,6 +51,7 @@ __all__ = [
     "array_to_compressed",
     "array_to_image",
     "compressed_to_array",
+    "encode_compressed",
     "image_to_array",
     "image_to_gray",
     "raw_to_array",
@@ -274,14 +275,12 @@ def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.
     return decoded
 
 
-def array_to_compressed(
-    array_: np.ndarray, codec: str = "png", header: Header | None = None, *, jpeg_quality: int = 95
-) -> CompressedImage:
-    """Encode ``(H, W)`` grey or ``(H, W, 3)`` RGB ``uint8`` (grey ``uint16`` for PNG) as a ``CompressedImage``.
+def encode_compressed(array_: np.ndarray, codec: str = "png", *, jpeg_quality: int = 95) -> tuple[str, np.ndarray]:
+    """Encode ``(H, W)`` grey or ``(H, W, 3)`` RGB ``uint8`` (grey ``uint16`` for PNG) as JPEG/PNG.
 
-    The inverse of :func:`compressed_to_array`, with image_transport's
-    ``format`` convention (``"mono8; png compressed mono8"``). ``codec`` is
-    ``png`` (lossless) or ``jpeg``.
+    Returns ``(format, data)``: image_transport's ``format`` string (e.g.
+    ``"mono8; png compressed mono8"``) and the encoded bytes as ``uint8``.
+    ``codec`` is ``png`` (lossless) or ``jpeg``. The inverse of :func:`compressed_to_array`.
     """
     if codec not in ("png", "jpeg"):
         raise ImageConversionError(f"codec must be png or jpeg, got {codec!r}")
@@ -294,20 +293,29 @@ def array_to_compressed(
     elif a.ndim == 3 and a.shape[2] == 3 and a.dtype == np.uint8:
         encoding, pixels = "bgr8", a[:, :, ::-1]  # OpenCV encodes BGR
     else:
-        raise ImageConversionError(f"array_to_compressed needs (H, W) uint8/uint16 or (H, W, 3) uint8, got {a.shape} {a.dtype}")
+        raise ImageConversionError(
+            f"compressed images need (H, W) uint8/uint16 or (H, W, 3) uint8, got {a.shape} {a.dtype}")
     import cv2
 
     params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if codec == "jpeg" else []
     ok, encoded = cv2.imencode(".png" if codec == "png" else ".jpg", np.ascontiguousarray(pixels), params)
     if not ok:
         raise ImageConversionError(f"OpenCV could not encode a {a.shape} {a.dtype} image as {codec}")
+    return f"{encoding}; {codec} compressed {encoding}", encoded.reshape(-1)
+
+
+def array_to_compressed(
+    array_: np.ndarray, codec: str = "png", header: Header | None = None, *, jpeg_quality: int = 95
+) -> CompressedImage:
+    """A ``sensor_msgs/CompressedImage`` of ``array_`` (see :func:`encode_compressed`)."""
+    fmt, data = encode_compressed(array_, codec, jpeg_quality=jpeg_quality)
     from sensor_msgs.msg import CompressedImage
 
     msg = CompressedImage()
     if header is not None:
         msg.header = header
-    msg.format = f"{encoding}; {codec} compressed {encoding}"
-    msg.data = _as_byte_array(encoded)
+    msg.format = fmt
+    msg.data = _as_byte_array(data)
     return msg
 
 
