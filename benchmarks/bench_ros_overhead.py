@@ -1,4 +1,4 @@
-"""Cost of the ROS-side pieces: image conversion, depth Image, PointCloud2, sync.
+"""Cost of the ROS-side pieces: image conversion and decoding, depth Image, PointCloud2, sync.
 
 Run: ``/work/venv/bin/python benchmarks/bench_ros_overhead.py [--runs N]``.
 Prints the median (and p90) wall time in milliseconds over N runs; no rclpy
@@ -21,7 +21,13 @@ from sensor_msgs.msg import Image
 
 from freeomnimvs_ros.core.config import ErpConfig, model_preset
 from freeomnimvs_ros.ros.depth_io import depth_to_image
-from freeomnimvs_ros.ros.image_conversion import array_to_image, image_to_array, image_to_gray
+from freeomnimvs_ros.ros.image_conversion import (
+    array_to_image,
+    compressed_to_array,
+    encode_compressed,
+    image_to_array,
+    image_to_gray,
+)
 from freeomnimvs_ros.ros.pointcloud import erp_depth_to_pointcloud2, erp_depth_to_points
 from freeomnimvs_ros.ros.sync import ApproximateTimeSync
 
@@ -77,6 +83,18 @@ def main() -> None:
     bench("4x image_to_gray bgr8 768x800", lambda: [image_to_gray(m) for m in bgr_msgs])
     bench("4x array_to_image mono8 384x400", lambda: [array_to_image(mono, "mono8") for _ in range(4)])
     bench("4x array_to_image rgb8 768x800", lambda: [array_to_image(rgb, "rgb8") for _ in range(4)])
+
+    # CompressedImage input (image_transport: compressed): decoding is the cost. Smooth,
+    # camera-like content (blurred noise); white noise would not compress at all.
+    import cv2
+
+    for label, image in (("mono8", mono), ("rgb8", rgb)):
+        big = cv2.resize(image, (800, 768)) if image.shape[:2] != (768, 800) else image
+        smooth = cv2.GaussianBlur(big, (0, 0), 2.0)
+        for codec in ("jpeg", "png"):
+            fmt, data = encode_compressed(smooth, codec)
+            bench(f"4x compressed_to_array {codec} {label} 768x800 ({data.size // 1024} KiB)",
+                  lambda fmt=fmt, data=data: [compressed_to_array(fmt, data) for _ in range(4)])
 
     # How to fill msg.data (rclpy 7.1.6 stores array('B')), 768x800x3 bytes.
     plain, checked = Image(), Image(check_fields=True)
