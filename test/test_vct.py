@@ -150,44 +150,6 @@ def test_all_masked_voxel_is_zero_invalid_no_nan(training):
     assert (c.grad[:, :, 0] == 0).all()
 
 
-def test_vct_softmax_backward_is_the_autograd_gradient():
-    """The no-top-k VCT (training path) has its own backward: it matches finite differences and
-    autograd through the formula, for the pair correlations and tau, with masked pairs, a voxel
-    without any valid pair and Gumbel noise."""
-    g = torch.Generator().manual_seed(5)
-    shape = (2, 6, 3, 2, 4)
-    corr = torch.rand(shape, generator=g, dtype=torch.float64) * 2 - 1
-    m = torch.rand(shape, generator=g) < 0.6
-    m[0, :, 0, 0, 0] = False  # no valid pair
-    m[1, :, 1, 1, 1] = False
-    m[1, 2, 1, 1, 1] = True  # a single valid pair
-    tau = torch.tensor(0.3, dtype=torch.float64, requires_grad=True)
-    seed = 11
-
-    def fused(x, t, path_weights=False):
-        out = vct_fuse(x, m, t, None, training=True, generator=torch.Generator().manual_seed(seed),
-                       return_weights=path_weights)
-        return out[0]
-
-    x = corr.clone().requires_grad_(True)
-    torch.autograd.gradcheck(fused, (x, tau))
-    # the same values and gradients as plain autograd (return_weights takes the autograd path)
-    weights = torch.randn(2, 3, 2, 4, generator=g, dtype=torch.float64)
-    grads = []
-    for path_weights in (False, True):
-        x = corr.clone().requires_grad_(True)
-        t = tau.detach().clone().requires_grad_(True)
-        value = fused(x, t, path_weights)
-        (value * weights).sum().backward()
-        grads.append((value.detach(), x.grad, t.grad))
-    (v_new, gx_new, gt_new), (v_ref, gx_ref, gt_ref) = grads
-    torch.testing.assert_close(v_new, v_ref, atol=1e-12, rtol=0)
-    assert gx_ref.abs().max() > 0.1 and gt_ref.abs() > 1e-3
-    torch.testing.assert_close(gx_new, gx_ref, atol=1e-10, rtol=1e-8)
-    torch.testing.assert_close(gt_new, gt_ref, atol=1e-10, rtol=1e-8)
-    assert (gx_new[~m] == 0).all() and v_new[0, 0, 0, 0] == 0
-
-
 def test_training_and_inference_agree_in_expectation():
     """Gumbel-softmax (training) relaxes sampling from softmax(S / tau); top-k (inference) truncates
     the same distribution. On average they must be close, much closer than the plain mean."""

@@ -94,57 +94,7 @@ def sample_gumbel(shape: torch.Size, like: torch.Tensor, generator: torch.Genera
     """Standard Gumbel(0, 1) noise of ``shape`` on ``like``'s device/dtype."""
     u = torch.rand(shape, generator=generator, device=like.device, dtype=like.dtype)
     tiny = torch.finfo(like.dtype).tiny
-    return u.clamp_(tiny, 1.0 - 1e-7).log_().neg_().log_().neg_()  # -log(-log u), in place: Vp^2 per voxel
-
-
-class _VctSoftmaxFuse(torch.autograd.Function):
-    """VCT without hard top-k (training, or ``topk=None``) as one node with a hand-written backward.
-
-    Autograd through the (B, Vp, Vp, N) attention keeps several full-size intermediates and
-    walks them about ten times in backward. S is rank one (S_ij = c_i c_j / sqrt(Vp)), so
-    every backward term reduces to per-pair sums: with g_i the gradient of the refined pair
-    i, r_i = sum_j A_ij c_j and q_i = sum_j A_ij c_j^2, the logit gradient
-    A_ij g_i (c_j - r_i) contracts to g_i (q_i - r_i^2) along rows and to
-    c_j sum_i A_ij g_i c_i - sum_i A_ij g_i c_i r_i along columns. Only A is stored.
-    """
-
-    @staticmethod
-    @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
-    def forward(ctx, c: torch.Tensor, m: torch.Tensor, tau: torch.Tensor, noise: torch.Tensor | None):
-        # c, m: (B, Vp, N), c = 0 where ~m; tau: 0-d; noise: (B, Vp, Vp, N) Gumbel or None
-        k = 1.0 / (math.sqrt(c.shape[1]) * tau)  # S / tau = k c_i c_j
-        logits = c.unsqueeze(2) * (c * k).unsqueeze(1)  # (B, Vp_i, Vp_j, N)
-        if noise is not None:
-            logits += noise
-        # masked columns excluded; a voxel without valid pairs keeps all (c = 0 there: no NaN)
-        keep = m | ~m.any(dim=1, keepdim=True)
-        attn = torch.softmax(logits.masked_fill_(~keep.unsqueeze(1), float("-inf")), dim=2)
-        del logits
-        r = torch.linalg.vecdot(attn, c.unsqueeze(1), dim=2)  # (B, Vp, N): c~ before the row mask
-        count = m.sum(dim=1).clamp(min=1).to(c.dtype)
-        fused = (r * m).sum(dim=1) / count
-        if any(ctx.needs_input_grad):
-            q = torch.linalg.vecdot(attn, (c * c).unsqueeze(1), dim=2)
-            ctx.save_for_backward(attn, c, m, r, q, count, tau, k)
-        return fused
-
-    @staticmethod
-    @torch.amp.custom_bwd(device_type="cuda")
-    def backward(ctx, grad_fused: torch.Tensor):
-        attn, c, m, r, q, count, tau, k = ctx.saved_tensors
-        g = (grad_fused / count).unsqueeze(1) * m  # (B, Vp, N): gradient of each refined pair
-        row = g * (q - r * r)  # sum_j dlogit_ij c_j
-        gc = g * c
-        gcr = gc * r
-        direct, col_gc, col_gcr = torch.zeros_like(c), torch.zeros_like(c), torch.zeros_like(c)
-        for i in range(c.shape[1]):  # sums over rows i of A_ij x_i: Vp small passes, no (Vp, Vp) temporaries
-            a_i = attn[:, i]  # (B, Vp_j, N)
-            direct.addcmul_(a_i, g[:, i:i + 1])
-            col_gc.addcmul_(a_i, gc[:, i:i + 1])
-            col_gcr.addcmul_(a_i, gcr[:, i:i + 1])
-        grad_c = direct + (row + c * col_gc - col_gcr) * k
-        grad_tau = -(c * row).sum() * k / tau if ctx.needs_input_grad[2] else None
-        return grad_c, None, grad_tau, None
+    return -torch.log(-torch.log(u.clamp(tiny, 1.0 - 1e-7)))
 
 
 def vct_fuse(
@@ -178,13 +128,6 @@ def vct_fuse(
     m = pair_valid
     c = torch.where(m, pair_corr, 0.0)  # (B, Vp, D, H, W), masked pairs -> 0
     tau_t = torch.as_tensor(tau, dtype=c.dtype, device=c.device)
-    hard_topk = not training and topk is not None and topk < vp
-    if not hard_topk and not return_weights:
-        noise = sample_gumbel((c.shape[0], vp, *c.shape[1:]), c, generator) if training and gumbel else None
-        fused = _VctSoftmaxFuse.apply(
-            c.flatten(2), m.flatten(2), tau_t, None if noise is None else noise.flatten(3)
-        ).view(c.shape[0], *c.shape[2:])
-        return fused, m.any(dim=1), None
     # Layout (B, Vp_i, Vp_j, D, H, W): dim 1 = row i (the pair refined), dim 2 = column j (attended).
     # Pair dims lead so that the softmax over j is vectorised over voxels (a last-dim softmax of
     # size Vp is ~8x slower on CPU).
@@ -192,7 +135,7 @@ def vct_fuse(
     if training and gumbel:
         logits = logits + sample_gumbel(logits.shape, logits, generator)
     any_valid = m.any(dim=1, keepdim=True)  # (B, 1, D, H, W): >= 1 valid pair at the voxel
-    if hard_topk:
+    if not training and topk is not None and topk < vp:
         # Row i of S is c_i * c: its k largest entries are the k largest valid c_j when
         # c_i > 0 and the k smallest when c_i < 0, so top-k is taken on c (Vp) once per voxel.
         neg_inf = float("-inf")
