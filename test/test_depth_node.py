@@ -8,6 +8,7 @@ iteration, 1 torch thread) serves every scenario; a synthetic scene from
 from __future__ import annotations
 
 import array
+import contextlib
 import dataclasses
 import math
 import os
@@ -178,6 +179,23 @@ def _answer(harness, images, cams=(0, 1, 2, 3), timeout=WAIT, period=0.5):
     raise AssertionError(f"no depth for any of the stamps {stamps} within {timeout} s")
 
 
+@contextlib.contextmanager
+def _spinning(*nodes):
+    """Spin extra nodes (a second DepthNode and its tester) on their own executor; destroy them after."""
+    executor = MultiThreadedExecutor(num_threads=2)
+    for node in nodes:
+        executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        executor.shutdown(timeout_sec=5)
+        for node in nodes:
+            node.destroy_node()
+        thread.join(5)
+
+
 def test_depth_points_confidence_of_one_set(ros, scene):
     node, harness, _ = ros
     erp = node.estimator.erp
@@ -224,12 +242,7 @@ def test_shipped_weights_depth_close_to_truth(ros, scene, tmp_path):
     got = []
     tester.create_subscription(Image, "/wcheck/depth", got.append, 10)
     pubs = [tester.create_publisher(Image, t, 10) for t in topics]
-    executor = MultiThreadedExecutor(num_threads=2)
-    executor.add_node(node)
-    executor.add_node(tester)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
-    try:
+    with _spinning(node, tester):
         time.sleep(0.5)
         deadline = time.monotonic() + 3 * WAIT
         k = 0
@@ -250,11 +263,6 @@ def test_shipped_weights_depth_close_to_truth(ros, scene, tmp_path):
         truth = 1.0 / targets.invdepth[valid]
         ratio = np.maximum(depth[valid] / truth, truth / depth[valid])
         assert np.mean(ratio < 1.25) > 0.6, f"only {np.mean(ratio < 1.25):.0%} of pixels within 1.25x"
-    finally:
-        executor.shutdown(timeout_sec=5)
-        node.destroy_node()
-        tester.destroy_node()
-        thread.join(5)
 
 
 def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):
@@ -273,11 +281,6 @@ def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):
     got = []
     tester.create_subscription(Image, "/ccheck/depth", got.append, 10)
     pubs = [tester.create_publisher(CompressedImage, t + "/compressed", 10) for t in topics]
-    executor = MultiThreadedExecutor(num_threads=2)
-    executor.add_node(node)
-    executor.add_node(tester)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
 
     def publish(stamp, codec, bad=None):
         for i, pub in enumerate(pubs):
@@ -302,7 +305,7 @@ def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):
                 time.sleep(0.05)
         return False
 
-    try:
+    with _spinning(node, tester):
         time.sleep(0.5)
         assert answered(600, "png"), "no depth from PNG CompressedImage input"
         assert node.last_views_used == [True] * 4
@@ -313,11 +316,6 @@ def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):
         assert problem and topics[0] + "/compressed" in problem[-1].msg
         assert node.dropped_bad_input == bad_before + 1
         assert answered(900, "png")  # and it goes on
-    finally:
-        executor.shutdown(timeout_sec=5)
-        node.destroy_node()
-        tester.destroy_node()
-        thread.join(5)
 
 
 def test_stamps_beyond_slop_give_no_output(ros, scene):
