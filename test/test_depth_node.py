@@ -405,10 +405,23 @@ def test_dropped_camera_degraded_and_recovery(ros, scene):
     assert harness.error_logs("camera 4 (/omni/cam4/image_raw) is back", level=Log.INFO)
 
 
-def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene, monkeypatch):
-    """After a total outage, a camera whose messages arrive late gets camera_timeout to show up."""
-    node, harness, _ = ros
-    assert harness.wait_for(lambda: not any(h.alive for h in node.health), timeout=5)
+def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene):
+    """After a total outage, a camera whose messages arrive late gets camera_timeout to show up.
+
+    A node of its own with a 2 s timeout: camera 3 is 0.3 s late, far inside it (the old fixed
+    0.1 s grace cut it), and a loaded machine that stalls this test's publishing for a second
+    cannot time the running cameras out mid-test. Camera 4 stays silent, so the sets wait for it
+    until the grace ends: the stream runs past that.
+    """
+    _, harness, cache = ros
+    topics = [f"/lcheck/cam{i}/image_raw" for i in range(1, 5)]
+    overrides = {"image_topics": topics, "checkpoint": "none", "iterations": 1, "torch_threads": 1,
+                 "sweep_cache_dir": str(cache), "use_camera_info": False, "camera_timeout": 2.0}
+    node = DepthNode(
+        "depth_node_late", parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
+        cli_args=["--ros-args", "-r", "/omni/depth:=/lcheck/depth", "-r", "/omni/points:=/lcheck/points",
+                  "-r", "/diagnostics:=/lcheck/diagnostics"],
+    )
     matched_views = []
     submit = node._submit
 
@@ -416,16 +429,25 @@ def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene,
         matched_views.append([item is not None for item in matched.items])
         submit(matched)
 
-    monkeypatch.setattr(node, "_submit", record)
-    lag = 3  # camera 3's messages arrive 3 sets (0.3 s) late: a load spike on a small machine
-    stamps = []
-    for tick in range(15):
-        stamps.append(harness.publish_set(scene.images, cams=(0, 1)))
-        if tick >= lag:
-            harness.publish_set(scene.images, cams=(2,), stamp=stamps[tick - lag])
-        time.sleep(0.1)
-    assert harness.wait_for(lambda: len(matched_views) >= 3, timeout=WAIT)
-    assert all(views == [True, True, True, False] for views in matched_views), matched_views
+    node._submit = record
+    tester = rclpy.create_node("late_tester")
+    pubs = [tester.create_publisher(Image, t, 10) for t in topics]
+
+    def publish(cam, stamp):
+        pubs[cam].publish(harness.image_msg(scene.images[cam], stamp))
+
+    with _spinning(node, tester):
+        assert harness.wait_for(lambda: not any(h.alive for h in node.health), timeout=2.0 + WAIT)
+        lag = 3  # camera 3's messages arrive 3 sets (0.3 s) late: a load spike on a small machine
+        stamps = [2000 + tick for tick in range(40)]  # 4 s: past the 2 s grace
+        for tick, stamp in enumerate(stamps):
+            publish(0, stamp)
+            publish(1, stamp)
+            if tick >= lag:
+                publish(2, stamps[tick - lag])
+            time.sleep(0.1)
+        assert harness.wait_for(lambda: len(matched_views) >= 3, timeout=WAIT)
+        assert all(views == [True, True, True, False] for views in matched_views), matched_views
 
 
 def test_black_camera_is_dropped_and_taken_back(ros, scene):
