@@ -54,6 +54,7 @@ H, W = 192, 200
 TOPICS = [f"/omni/cam{i}/image_raw" for i in range(1, 5)]
 INFO_TOPICS = [f"/omni/cam{i}/camera_info" for i in range(1, 5)]
 WAIT = 20.0  # generous upper bound for one inference on a loaded 2-core machine
+CAMERA_TIMEOUT = 1.0  # the shared node's; a loaded CI machine stalled publishing up to 1.2 s, the tests retry past that
 
 
 class Harness:
@@ -146,7 +147,7 @@ def ros(tmp_path_factory):
     cache = tmp_path_factory.mktemp("sweep")
     overrides = {
         "checkpoint": "none", "iterations": 1, "torch_threads": 1, "sweep_cache_dir": str(cache),
-        "camera_timeout": 0.5, "corrupt_frames": 2, "publish_confidence": True, "diagnostics_period": 0.3,
+        "camera_timeout": CAMERA_TIMEOUT, "corrupt_frames": 2, "publish_confidence": True, "diagnostics_period": 0.3,
     }
     node = DepthNode(parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
     harness = Harness()
@@ -388,7 +389,7 @@ def test_dropped_camera_degraded_and_recovery(ros, scene):
     node, harness, _ = ros
     t0 = time.monotonic()
     stamp, _ = _answer(harness, scene.images, cams=(0, 1, 2), timeout=WAIT, period=0.25)
-    assert time.monotonic() - t0 < 0.5 + WAIT
+    assert time.monotonic() - t0 < CAMERA_TIMEOUT + WAIT
     assert node.last_views_used == [True, True, True, False]
     assert _usable_in_diagnostics(harness, 3, usable=False)
     status = harness.camera_status(3)
