@@ -31,8 +31,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
 
-from _diagnostics import diagnostic_parser, open_diagnostic  # noqa: E402
-from freeomnimvs_ros.core.metrics import NUM_BINS, erp_window_range, invdepth_to_index  # noqa: E402
+from _diagnostics import depth_edges, diagnostic_parser, open_diagnostic  # noqa: E402
+from freeomnimvs_ros.core.metrics import NUM_BINS, invdepth_to_index  # noqa: E402
 from freeomnimvs_ros.core.visualize import colorize_error, colorize_invdepth, labelled  # noqa: E402
 
 
@@ -79,9 +79,7 @@ def main() -> None:
         out = est.model_output(list(sample.images_u8))
         pred_invdepth = est.hypotheses.index_to_invdepth(out.index_predictions[-1][0]).clamp_min(0).numpy()
         pred = invdepth_to_index(pred_invdepth, min_depth)
-        known = sample.eval_valid | sample.sky  # sky is index 0: a real edge against an object
-        gt = np.where(known, invdepth_to_index(sample.invdepth, min_depth), 0.0)
-        is_edge = erp_window_range(np.log1p(gt), known) > np.log(args.edge_ratio)
+        gt, is_edge = depth_edges(sample.invdepth, sample.eval_valid, sample.sky, min_depth, args.edge_ratio)
         m = sample.eval_valid
         coarse = out.coarse_index[0].numpy() * to_bins
         net.append((pred - gt)[m])
