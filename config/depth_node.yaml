@@ -35,6 +35,7 @@
     # outputs
     min_confidence: 0.0            # depth below this confidence -> NaN (0 = off)
     publish_confidence: false
+    publish_depth_colormap: false  # bgr8 view of the depth on /omni/depth_colormap
     cloud_stride: 1
     cloud_max_range: 0.0           # metres, 0 = no limit
     cloud_organized: true

@@ -140,6 +140,18 @@ def test_missing_default_weights_fails_with_a_hint(tmp_path, monkeypatch, capsys
     assert "absent.pt" in capsys.readouterr().err
 
 
+def test_colorize_depth_maps_inverse_depth_sky_far_no_estimate_black():
+    min_depth = 0.5
+    depth = np.array([[0.5, 1.0, 4.0, np.inf, np.nan]], dtype=np.float32)
+    img = visualize.colorize_depth(depth, min_depth)
+    assert img.shape == (1, 5, 3) and img.dtype == np.uint8
+    expected = visualize.colorize_invdepth(np.array([[2.0, 1.0, 0.25, 0.0, 0.0]]), 2.0)
+    np.testing.assert_array_equal(img[:, :4], expected[:, :4])  # min_depth = the warm end, sky = the far end
+    assert (img[0, 4] == 0).all() and img[0, 3].any()  # no estimate is black, unlike the sky
+    with pytest.raises(ValueError, match="min_depth"):
+        visualize.colorize_depth(depth, 0.0)
+
+
 def test_contact_sheet_keeps_rgb_colours_and_stacks_panels():
     red_rgb = np.zeros((40, 50, 3), np.uint8)
     red_rgb[..., 0] = 255

@@ -42,9 +42,10 @@ from freeomnimvs_ros.core.data.synth.render import SynthRenderer  # noqa: E402
 from freeomnimvs_ros.core.geometry.camera import EquidistantCamera  # noqa: E402
 from freeomnimvs_ros.core.geometry.erp import erp_rays  # noqa: E402
 from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig  # noqa: E402
+from freeomnimvs_ros.core.visualize import colorize_depth  # noqa: E402
 from freeomnimvs_ros.ros.depth_io import image_to_depth  # noqa: E402
 from freeomnimvs_ros.ros.depth_node import READ_ONLY_PARAMETERS, DepthNode  # noqa: E402
-from freeomnimvs_ros.ros.image_conversion import array_to_compressed, array_to_image  # noqa: E402
+from freeomnimvs_ros.ros.image_conversion import array_to_compressed, array_to_image, image_to_array  # noqa: E402
 from freeomnimvs_ros.ros.pointcloud import unpack_pointcloud2  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,6 +67,7 @@ class Harness:
         self.depth: list[Image] = []
         self.points: list[PointCloud2] = []
         self.confidence: list[Image] = []
+        self.colormap: list[Image] = []
         self.diagnostics: list[DiagnosticArray] = []
         self.logs: list[Log] = []
         self.pubs = [self.node.create_publisher(Image, t, 10) for t in TOPICS]
@@ -73,6 +75,7 @@ class Harness:
         self.node.create_subscription(Image, f"{prefix}/depth", self._add(self.depth), 10)
         self.node.create_subscription(PointCloud2, f"{prefix}/points", self._add(self.points), 10)
         self.node.create_subscription(Image, f"{prefix}/confidence", self._add(self.confidence), 10)
+        self.node.create_subscription(Image, f"{prefix}/depth_colormap", self._add(self.colormap), 10)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._add(self.diagnostics), 10)
         rosout_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -148,6 +151,7 @@ def ros(tmp_path_factory):
     overrides = {
         "checkpoint": "none", "iterations": 1, "torch_threads": 1, "sweep_cache_dir": str(cache),
         "camera_timeout": CAMERA_TIMEOUT, "corrupt_frames": 2, "publish_confidence": True, "diagnostics_period": 0.3,
+        "publish_depth_colormap": True,
     }
     node = DepthNode(parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
     harness = Harness()
@@ -206,7 +210,8 @@ def test_depth_points_confidence_of_one_set(ros, scene):
     assert depth_msg.header.stamp.nanosec == 0
     cloud = harness.wait_for(lambda: next((m for m in harness.points if m.header.stamp.sec == stamp), None), 5)
     conf = harness.wait_for(lambda: next((m for m in harness.confidence if m.header.stamp.sec == stamp), None), 5)
-    assert cloud is not None and conf is not None
+    colormap = harness.wait_for(lambda: next((m for m in harness.colormap if m.header.stamp.sec == stamp), None), 5)
+    assert cloud is not None and conf is not None and colormap is not None
     assert cloud.header.frame_id == "omni_rig"
     assert [(f.name, f.offset, f.datatype, f.count) for f in cloud.fields] == [
         ("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1), ("intensity", 12, 7, 1)]
@@ -226,22 +231,26 @@ def test_depth_points_confidence_of_one_set(ros, scene):
     confidence = image_to_depth(conf)
     np.testing.assert_array_equal(pts["intensity"], confidence)
     assert ((confidence >= 0) & (confidence <= 1)).all()
+    assert (colormap.height, colormap.width, colormap.encoding) == (erp.height, erp.width, "bgr8")
     assert node.last_views_used == [True] * 4
 
 
 @pytest.mark.skipif(not WEIGHTS.is_file(), reason=f"shipped weights {WEIGHTS.name} not present")
 def test_shipped_weights_depth_close_to_truth(ros, scene, tmp_path):
-    _, _, cache = ros
+    _, harness, cache = ros
     topics = [f"/wcheck/cam{i}/image_raw" for i in range(1, 5)]
     node = DepthNode(
         "depth_node_weights",
         parameter_overrides=[Parameter("image_topics", value=topics), Parameter("torch_threads", value=1),
-                             Parameter("sweep_cache_dir", value=str(cache)), Parameter("use_camera_info", value=False)],
-        cli_args=["--ros-args", "-r", "/omni/depth:=/wcheck/depth", "-r", "/omni/points:=/wcheck/points"],
+                             Parameter("sweep_cache_dir", value=str(cache)), Parameter("use_camera_info", value=False),
+                             Parameter("publish_depth_colormap", value=True)],
+        cli_args=["--ros-args", "-r", "/omni/depth:=/wcheck/depth", "-r", "/omni/points:=/wcheck/points",
+                  "-r", "/omni/depth_colormap:=/wcheck/depth_colormap"],
     )
     tester = rclpy.create_node("weights_tester")
-    got = []
+    got, colormaps = [], []
     tester.create_subscription(Image, "/wcheck/depth", got.append, 10)
+    tester.create_subscription(Image, "/wcheck/depth_colormap", colormaps.append, 10)
     pubs = [tester.create_publisher(Image, t, 10) for t in topics]
     with _spinning(node, tester):
         time.sleep(0.5)
@@ -264,6 +273,10 @@ def test_shipped_weights_depth_close_to_truth(ros, scene, tmp_path):
         truth = 1.0 / targets.invdepth[valid]
         ratio = np.maximum(depth[valid] / truth, truth / depth[valid])
         assert np.mean(ratio < 1.25) > 0.6, f"only {np.mean(ratio < 1.25):.0%} of pixels within 1.25x"
+        # /omni/depth_colormap: the very depth of the same set, colour-mapped
+        colormap = harness.wait_for(lambda: next((m for m in colormaps if m.header.stamp == got[0].header.stamp), None), 5)
+        assert colormap is not None and colormap.encoding == "bgr8"
+        np.testing.assert_array_equal(image_to_array(colormap), colorize_depth(depth, node.estimator.rig.min_depth))
 
 
 def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):

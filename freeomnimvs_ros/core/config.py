@@ -360,6 +360,9 @@ class NodeConfig:
     min_confidence: float = _param(
         0.0, "depth pixels with confidence below this are published as NaN (no estimate); 0 = off")
     publish_confidence: bool = _param(False, "also publish the confidence map (32FC1, [0, 1]) on /omni/confidence")
+    publish_depth_colormap: bool = _param(
+        False, "also publish a colour-mapped view of the depth on /omni/depth_colormap (bgr8 for "
+        "rqt_image_view/RViz: inverse depth, near = warm, far and sky = dark blue, no estimate = black)")
     cloud_stride: int = _param(PointCloudConfig.stride, "point cloud uses ERP pixels [::stride, ::stride]")
     cloud_max_range: float = _param(0.0, "point cloud: points farther than this (m) are invalid; 0 = no limit")
     cloud_organized: bool = _param(

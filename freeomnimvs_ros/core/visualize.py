@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 __all__ = [
-    "colorize_invdepth", "colorize_error", "colorize_confidence", "frame_panel",
+    "colorize_invdepth", "colorize_depth", "colorize_error", "colorize_confidence", "frame_panel",
     "colorbar", "depth_ticks", "labelled", "contact_sheet",
 ]
 
@@ -19,6 +19,19 @@ def colorize_invdepth(invdepth: np.ndarray, max_invdepth: float) -> np.ndarray:
     """Inverse depth -> BGR uint8 colour map (near = warm, far/sky = dark)."""
     scaled = np.clip(np.nan_to_num(invdepth) / max_invdepth, 0, 1)
     return cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+
+
+def colorize_depth(depth_m: np.ndarray, min_depth: float) -> np.ndarray:
+    """Depth in metres -> BGR uint8 colour map of its inverse (``colorize_invdepth`` scaled to
+    1 / ``min_depth``): +inf (sky) is the far end of the map, NaN (no estimate) is black."""
+    depth_m = np.asarray(depth_m)
+    if not min_depth > 0:
+        raise ValueError(f"min_depth must be > 0, got {min_depth}")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        invdepth = np.where(depth_m > 0, 1.0 / depth_m, np.nan)
+    img = colorize_invdepth(invdepth, 1.0 / min_depth)
+    img[np.isnan(invdepth)] = 0
+    return img
 
 
 def colorize_error(error_bins: np.ndarray, valid: np.ndarray, max_error: float = 10.0) -> np.ndarray:

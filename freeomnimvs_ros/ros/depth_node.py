@@ -49,16 +49,21 @@ from freeomnimvs_ros.ros.camera_info import (
     info_key,
 )
 from freeomnimvs_ros.ros.depth_io import depth_to_image
-from freeomnimvs_ros.ros.image_conversion import ImageConversionError, compressed_to_array, image_to_array
+from freeomnimvs_ros.ros.image_conversion import (
+    ImageConversionError, array_to_image, compressed_to_array, image_to_array,
+)
 from freeomnimvs_ros.ros.inference_worker import LatestWorker
 from freeomnimvs_ros.ros.pointcloud import erp_depth_to_pointcloud2
 from freeomnimvs_ros.ros.sync import ApproximateTimeSync, MatchedSet, SyncError, stamp_to_ns
 
-__all__ = ["DEPTH_TOPIC", "DepthNode", "POINTS_TOPIC", "CONFIDENCE_TOPIC", "StartupError", "main"]
+__all__ = [
+    "DEPTH_TOPIC", "DepthNode", "POINTS_TOPIC", "CONFIDENCE_TOPIC", "DEPTH_COLORMAP_TOPIC", "StartupError", "main",
+]
 
 DEPTH_TOPIC = "/omni/depth"
 POINTS_TOPIC = "/omni/points"
 CONFIDENCE_TOPIC = "/omni/confidence"
+DEPTH_COLORMAP_TOPIC = "/omni/depth_colormap"
 DIAGNOSTICS_TOPIC = "/diagnostics"
 READ_ONLY_PARAMETERS = {
     "erp_height": "ERP output height in pixels (read-only: set by the model)",
@@ -194,6 +199,9 @@ class DepthNode(Node):
         self.points_pub = self.create_publisher(PointCloud2, POINTS_TOPIC, output_qos)
         self.confidence_pub = (
             self.create_publisher(Image, CONFIDENCE_TOPIC, output_qos) if cfg.publish_confidence else None
+        )
+        self.colormap_pub = (
+            self.create_publisher(Image, DEPTH_COLORMAP_TOPIC, output_qos) if cfg.publish_depth_colormap else None
         )
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         self.worker = LatestWorker(self._process, prepare=self._apply_calibration, on_error=self._on_worker_error)
@@ -455,11 +463,17 @@ class DepthNode(Node):
             max_range=self._pc.max_range, organized=self._pc.organized,
         )
         conf_msg = depth_to_image(result.confidence, header) if self.confidence_pub is not None else None
+        colormap_msg = (
+            array_to_image(_colorize_depth(depth, self.estimator.rig.min_depth), "bgr8", header)
+            if self.colormap_pub is not None else None
+        )
         t2 = time.perf_counter()
         self.depth_pub.publish(depth_msg)
         self.points_pub.publish(cloud_msg)
         if conf_msg is not None:
             self.confidence_pub.publish(conf_msg)
+        if colormap_msg is not None:
+            self.colormap_pub.publish(colormap_msg)
         t3 = time.perf_counter()
         end = time.monotonic()
         last_arrival = max(f.arrival for f in job.frames if f is not None)
@@ -588,6 +602,14 @@ def usage() -> str:
         lines.append(f"  {f.name} = {value!r}: {f.metadata['description']}")
     lines += ["", "read-only:"] + [f"  {k}: {v}" for k, v in READ_ONLY_PARAMETERS.items()]
     return "\n".join(lines)
+
+
+def _colorize_depth(depth_m: np.ndarray, min_depth: float) -> np.ndarray:
+    """``core.visualize.colorize_depth``, imported on first use: only a node that publishes the
+    colour map loads OpenCV."""
+    from freeomnimvs_ros.core.visualize import colorize_depth
+
+    return colorize_depth(depth_m, min_depth)
 
 
 def main(args: list[str] | None = None) -> int:
