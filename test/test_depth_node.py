@@ -201,6 +201,19 @@ def _spinning(*nodes):
         thread.join(5)
 
 
+
+def _side_node(name: str, prefix: str, cache, **params) -> tuple[DepthNode, list[str]]:
+    """A second DepthNode on its own topics: cameras under ``prefix``, every output remapped there
+    (so the shared harness hears nothing of it). Returns (node, camera image topics)."""
+    topics = [f"{prefix}/cam{i}/image_raw" for i in range(1, 5)]
+    params = {"image_topics": topics, "torch_threads": 1, "sweep_cache_dir": str(cache), "use_camera_info": False,
+              **params}
+    remaps = [arg for out in ("/omni/depth", "/omni/points", "/omni/depth_colormap", "/diagnostics")
+              for arg in ("-r", f"{out}:={prefix}/{out.rsplit('/', 1)[-1]}")]
+    node = DepthNode(name, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()],
+                     cli_args=["--ros-args", *remaps])
+    return node, topics
+
 def test_depth_points_confidence_of_one_set(ros, scene):
     node, harness, _ = ros
     erp = node.estimator.erp
@@ -238,15 +251,7 @@ def test_depth_points_confidence_of_one_set(ros, scene):
 @pytest.mark.skipif(not WEIGHTS.is_file(), reason=f"shipped weights {WEIGHTS.name} not present")
 def test_shipped_weights_depth_close_to_truth(ros, scene, tmp_path):
     _, harness, cache = ros
-    topics = [f"/wcheck/cam{i}/image_raw" for i in range(1, 5)]
-    node = DepthNode(
-        "depth_node_weights",
-        parameter_overrides=[Parameter("image_topics", value=topics), Parameter("torch_threads", value=1),
-                             Parameter("sweep_cache_dir", value=str(cache)), Parameter("use_camera_info", value=False),
-                             Parameter("publish_depth_colormap", value=True)],
-        cli_args=["--ros-args", "-r", "/omni/depth:=/wcheck/depth", "-r", "/omni/points:=/wcheck/points",
-                  "-r", "/omni/depth_colormap:=/wcheck/depth_colormap"],
-    )
+    node, topics = _side_node("depth_node_weights", "/wcheck", cache, publish_depth_colormap=True)
     tester = rclpy.create_node("weights_tester")
     got, colormaps = [], []
     tester.create_subscription(Image, "/wcheck/depth", got.append, 10)
@@ -282,14 +287,8 @@ def test_shipped_weights_depth_close_to_truth(ros, scene, tmp_path):
 def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):
     """image_transport: compressed subscribes to <topic>/compressed and decodes JPEG/PNG."""
     _, harness, cache = ros
-    topics = [f"/ccheck/cam{i}/image_raw" for i in range(1, 5)]
-    overrides = {"image_topics": topics, "image_transport": "compressed", "checkpoint": "none", "iterations": 1,
-                 "torch_threads": 1, "sweep_cache_dir": str(cache), "use_camera_info": False}
-    node = DepthNode(
-        "depth_node_compressed", parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
-        cli_args=["--ros-args", "-r", "/omni/depth:=/ccheck/depth", "-r", "/omni/points:=/ccheck/points",
-                  "-r", "/diagnostics:=/ccheck/diagnostics"],
-    )
+    node, topics = _side_node("depth_node_compressed", "/ccheck", cache, image_transport="compressed",
+                              checkpoint="none", iterations=1)
     assert [s.topic_name for s in node._image_subs] == [t + "/compressed" for t in topics]
     tester = rclpy.create_node("compressed_tester")
     got = []
@@ -428,14 +427,8 @@ def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene)
     until the grace ends: the stream runs past that.
     """
     _, harness, cache = ros
-    topics = [f"/lcheck/cam{i}/image_raw" for i in range(1, 5)]
-    overrides = {"image_topics": topics, "checkpoint": "none", "iterations": 1, "torch_threads": 1,
-                 "sweep_cache_dir": str(cache), "use_camera_info": False, "camera_timeout": 2.0}
-    node = DepthNode(
-        "depth_node_late", parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
-        cli_args=["--ros-args", "-r", "/omni/depth:=/lcheck/depth", "-r", "/omni/points:=/lcheck/points",
-                  "-r", "/diagnostics:=/lcheck/diagnostics"],
-    )
+    node, topics = _side_node("depth_node_late", "/lcheck", cache, checkpoint="none", iterations=1,
+                              camera_timeout=2.0)
     matched_views = []
     submit = node._submit
 
