@@ -201,7 +201,6 @@ def _spinning(*nodes):
         thread.join(5)
 
 
-
 def _side_node(name: str, prefix: str, cache, **params) -> tuple[DepthNode, list[str]]:
     """A second DepthNode on its own topics: cameras under ``prefix``, every output remapped there
     (so the shared harness hears nothing of it). Returns (node, camera image topics)."""
@@ -213,6 +212,7 @@ def _side_node(name: str, prefix: str, cache, **params) -> tuple[DepthNode, list
     node = DepthNode(name, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()],
                      cli_args=["--ros-args", *remaps])
     return node, topics
+
 
 def test_depth_points_confidence_of_one_set(ros, scene):
     node, harness, _ = ros
