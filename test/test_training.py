@@ -119,8 +119,34 @@ def test_new_run_from_init_weights_with_volume_loss(tiny_dataset, tmp_path):
         TrainConfig(volume_loss_weight=-1.0)
 
 
+def test_iterations_override_trains_and_saves_that_many_iterations(tiny_dataset, tmp_path, monkeypatch):
+    """TrainConfig.iterations sets the unrolled iterations, also over --init-weights' config."""
+    import freeomnimvs_ros.core.train as train_module
+
+    lengths: list[int] = []
+    real_loss = train_module.sequence_loss
+
+    def counting_loss(preds, *args, **kwargs):
+        lengths.append(len(preds))
+        return real_loss(preds, *args, **kwargs)
+
+    monkeypatch.setattr(train_module, "sequence_loss", counting_loss)
+    save_checkpoint(tmp_path / "base.pt", FreeOmniMVS(TINY))  # TINY: 2 iterations
+    cfg = TrainConfig(datasets=(str(tiny_dataset),), split=None, out_dir=str(tmp_path / "run"), epochs=1,
+                      batch_size=2, checkpoint_every=1, device="cpu", init_weights=str(tmp_path / "base.pt"),
+                      iterations=3)
+    model, _ = load_model(train(cfg, TINY, show_progress=False))
+    assert lengths == [3, 3] and model.cfg == dataclasses.replace(TINY, iterations=3)
+    lengths.clear()
+    plain = dataclasses.replace(cfg, out_dir=str(tmp_path / "plain"), init_weights=None, iterations=None)
+    train(plain, TINY, show_progress=False)
+    assert lengths == [2, 2]  # no override: the model config's own
+    with pytest.raises(ValueError, match="iterations"):
+        TrainConfig(iterations=0)
+
+
 def test_train_cli_passes_augmentation_shares_and_refuses_bad_ones(monkeypatch, tmp_path):
-    """--occlusion-prob / --view-dropout reach TrainConfig; a share outside [0, 1] is refused by name."""
+    """--occlusion-prob / --view-dropout / --iterations reach TrainConfig; a share outside [0, 1] is refused by name."""
     import freeomnimvs_ros.core.train as train_module
 
     seen: list[TrainConfig] = []
@@ -130,6 +156,8 @@ def test_train_cli_passes_augmentation_shares_and_refuses_bad_ones(monkeypatch, 
     assert (seen[0].occlusion_prob, seen[0].view_dropout_prob) == (0.25, 0.0)
     assert train_module.main(base) == 0
     assert (seen[1].occlusion_prob, seen[1].view_dropout_prob) == (TrainConfig.occlusion_prob, TrainConfig.view_dropout_prob)
+    assert train_module.main(base + ["--iterations", "8"]) == 0 and seen[2].iterations == 8
+    assert seen[1].iterations is None
     with pytest.raises(ValueError, match="occlusion_prob"):
         train_module.main(base + ["--occlusion-prob", "1.5"])
 

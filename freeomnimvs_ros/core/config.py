@@ -251,6 +251,9 @@ class TrainConfig:
     volume_loss_weight: float = 0.0
     volume_loss_temperature: float = 0.1  # softmax temperature over the cosine consistency
     init_weights: str | None = None  # start a new run (fresh optimiser and schedule) from these weights
+    # recurrent iterations to train with (None: the model config's). Iterations need no new
+    # weights, so unlike other model options this also applies to --init-weights and resume.
+    iterations: int | None = None
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.epochs < 1:
@@ -260,6 +263,8 @@ class TrainConfig:
         for name in ("occlusion_prob", "view_dropout_prob"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"train: {name} must be in [0, 1], got {getattr(self, name)}")
+        if self.iterations is not None and self.iterations < 1:
+            raise ConfigError(f"train: iterations must be >= 1, got {self.iterations}")
 
 
 @dataclass(frozen=True)

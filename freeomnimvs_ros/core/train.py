@@ -136,6 +136,9 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
             print(f"new run from the weights of {source}")
     else:
         model = FreeOmniMVS(model_cfg)
+    if train_cfg.iterations is not None and train_cfg.iterations != model.cfg.iterations:
+        print(f"training with {train_cfg.iterations} recurrent iterations (the model config has {model.cfg.iterations})")
+        model.cfg = model_cfg = dataclasses.replace(model.cfg, iterations=train_cfg.iterations)
     model.to(device).train()
 
     sets = build_sample_sets(train_cfg.datasets, train_cfg.split, model_cfg, train_cfg.cache_in_memory)
@@ -266,6 +269,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                    help="share of samples with one camera marked absent")
     p.add_argument("--init-weights", default=None,
                    help="checkpoint whose weights (and model config) start a new run; fresh optimiser/schedule")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="recurrent iterations to train with (default: the model's); also overrides --init-weights' config")
     return p.parse_args(argv)
 
 
@@ -287,7 +292,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         epochs=args.epochs, max_steps=args.max_steps, batch_size=args.batch_size, max_lr=args.lr, seed=args.seed,
         device=args.device, checkpoint_every=args.checkpoint_every,
         volume_loss_weight=args.volume_loss, init_weights=args.init_weights,
-        occlusion_prob=args.occlusion_prob, view_dropout_prob=args.view_dropout,
+        occlusion_prob=args.occlusion_prob, view_dropout_prob=args.view_dropout, iterations=args.iterations,
     )
     final = train(train_cfg, model_cfg, resume=not args.no_resume)
     print(f"final checkpoint: {final}")
