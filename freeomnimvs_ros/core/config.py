@@ -68,7 +68,7 @@ class ModelConfig:
     encoder_dilations: tuple[int, ...] = (1, 2, 4)  # one residual block per entry
     hidden_channels: int = 32  # GRU hidden state
     context_channels: int = 32
-    iterations: int = 5
+    iterations: int = 8  # recurrent updates: 5 for runs 1-12 of the shipped weights, 8 since run 13
     corr_levels: int = 3  # level l pools 2^l sweep bins; window of 2 r + 1 bins per level
     corr_radius: int = 2
     fusion: FusionKind = "vct"
