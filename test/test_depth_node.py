@@ -72,11 +72,13 @@ class Harness:
         self.logs: list[Log] = []
         self.pubs = [self.node.create_publisher(Image, t, 10) for t in TOPICS]
         self.info_pubs = [self.node.create_publisher(CameraInfo, t, 10) for t in INFO_TOPICS]
-        self.node.create_subscription(Image, f"{prefix}/depth", self._add(self.depth), 10)
-        self.node.create_subscription(PointCloud2, f"{prefix}/points", self._add(self.points), 10)
-        self.node.create_subscription(Image, f"{prefix}/confidence", self._add(self.confidence), 10)
-        self.node.create_subscription(Image, f"{prefix}/depth_colormap", self._add(self.colormap), 10)
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._add(self.diagnostics), 10)
+        self.outputs = [  # the node's outputs (discovery waits for each of them)
+            self.node.create_subscription(Image, f"{prefix}/depth", self._add(self.depth), 10),
+            self.node.create_subscription(PointCloud2, f"{prefix}/points", self._add(self.points), 10),
+            self.node.create_subscription(Image, f"{prefix}/confidence", self._add(self.confidence), 10),
+            self.node.create_subscription(Image, f"{prefix}/depth_colormap", self._add(self.colormap), 10),
+            self.node.create_subscription(DiagnosticArray, "/diagnostics", self._add(self.diagnostics), 10),
+        ]
         rosout_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.node.create_subscription(Log, "/rosout", self._add(self.logs), rosout_qos)
@@ -135,6 +137,24 @@ class Harness:
         return next(s for s in self.diagnostics[-1].status if s.name.endswith(f"camera {index + 1}"))
 
 
+def _wait_connected(publishers, subscriptions, timeout: float = WAIT) -> None:
+    """Wait until every publisher has a subscriber and every subscription a publisher.
+
+    A fixed sleep is not enough: on a loaded machine endpoint discovery has taken over 1 s, and a
+    message published before its reader is matched is lost (volatile QoS), so the node saw some
+    cameras of the first set and not the others.
+    """
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if all(p.get_subscription_count() > 0 for p in publishers) and all(
+                s.get_publisher_count() > 0 for s in subscriptions):
+            return
+        time.sleep(0.02)
+    unmatched = [p.topic_name for p in publishers if not p.get_subscription_count()]
+    unmatched += [s.topic_name for s in subscriptions if not s.get_publisher_count()]
+    raise AssertionError(f"discovery incomplete after {timeout} s: {unmatched}")
+
+
 @pytest.fixture(scope="module")
 def scene():
     rig = load_rig(default_rig_path())
@@ -160,7 +180,7 @@ def ros(tmp_path_factory):
     executor.add_node(harness.node)
     thread = threading.Thread(target=executor.spin, daemon=True)
     thread.start()
-    time.sleep(0.5)  # discovery
+    _wait_connected(harness.pubs, harness.outputs)
     try:
         yield node, harness, cache
     finally:
@@ -254,11 +274,11 @@ def test_shipped_weights_depth_close_to_truth(ros, scene, tmp_path):
     node, topics = _side_node("depth_node_weights", "/wcheck", cache, publish_depth_colormap=True)
     tester = rclpy.create_node("weights_tester")
     got, colormaps = [], []
-    tester.create_subscription(Image, "/wcheck/depth", got.append, 10)
-    tester.create_subscription(Image, "/wcheck/depth_colormap", colormaps.append, 10)
+    subs = [tester.create_subscription(Image, "/wcheck/depth", got.append, 10),
+            tester.create_subscription(Image, "/wcheck/depth_colormap", colormaps.append, 10)]
     pubs = [tester.create_publisher(Image, t, 10) for t in topics]
     with _spinning(node, tester):
-        time.sleep(0.5)
+        _wait_connected(pubs, subs)
         deadline = time.monotonic() + 3 * WAIT
         k = 0
         while not got and time.monotonic() < deadline:
@@ -292,7 +312,7 @@ def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):
     assert [s.topic_name for s in node._image_subs] == [t + "/compressed" for t in topics]
     tester = rclpy.create_node("compressed_tester")
     got = []
-    tester.create_subscription(Image, "/ccheck/depth", got.append, 10)
+    subs = [tester.create_subscription(Image, "/ccheck/depth", got.append, 10)]
     pubs = [tester.create_publisher(CompressedImage, t + "/compressed", 10) for t in topics]
 
     def publish(stamp, codec, bad=None):
@@ -319,7 +339,7 @@ def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):
         return False
 
     with _spinning(node, tester):
-        time.sleep(0.5)
+        _wait_connected(pubs, subs)
         assert answered(600, "png"), "no depth from PNG CompressedImage input"
         assert node.last_views_used == [True] * 4
         assert answered(700, "jpeg"), "no depth from JPEG CompressedImage input"
@@ -333,6 +353,9 @@ def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):
 
 def test_stamps_beyond_slop_give_no_output(ros, scene):
     node, harness, _ = ros
+    # Earlier tests leave this node's cameras silent; a matching set first brings all four back, so
+    # the sets below meet a running rig and not one that is still re-forming its view set.
+    _answer(harness, scene.images)
     unmatched_before = sum(node.sync.dropped_unmatched)
     stamps = []
     for _ in range(3):
@@ -341,11 +364,11 @@ def test_stamps_beyond_slop_give_no_output(ros, scene):
         for i in range(4):  # 0.1 s apart, slop 0.01 s
             harness.pubs[i].publish(harness.image_msg(scene.images[i], base, nanosec=100_000_000 * i))
         time.sleep(0.15)
-    time.sleep(1.5)
-    with harness.lock:
+    # Waits, not fixed sleeps: a loaded CI machine once delivered these sets after a 1.5 s sleep had ended.
+    assert harness.wait_for(lambda: sum(node.sync.dropped_unmatched) > unmatched_before, timeout=WAIT)
+    _answer(harness, scene.images)  # it still answers a matching set, and answers in order, so ...
+    with harness.lock:  # ... a depth image for the unmatched stamps would have come before this one
         assert not [m for m in harness.depth if m.header.stamp.sec in stamps]
-    assert sum(node.sync.dropped_unmatched) > unmatched_before
-    _answer(harness, scene.images)  # and it still answers a matching set
 
 
 def test_bad_input_is_logged_dropped_and_survived(ros, scene):
@@ -421,14 +444,15 @@ def test_dropped_camera_degraded_and_recovery(ros, scene):
 def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene):
     """After a total outage, a camera whose messages arrive late gets camera_timeout to show up.
 
-    A node of its own with a 2 s timeout: camera 3 is 0.3 s late, far inside it (the old fixed
-    0.1 s grace cut it), and a loaded machine that stalls this test's publishing for a second
-    cannot time the running cameras out mid-test. Camera 4 stays silent, so the sets wait for it
+    A node of its own with a 3 s timeout: camera 3 is 0.3 s late, far inside it (the old fixed
+    0.1 s grace cut it), and a loaded machine that stalls this test's publishing or the node's
+    callbacks for a second or two cannot time the running cameras out mid-test (a 2 s timeout
+    once did: a stall of the node let its liveness timer run before camera 3's queued message). Camera 4 stays silent, so the sets wait for it
     until the grace ends: the stream runs past that.
     """
     _, harness, cache = ros
     node, topics = _side_node("depth_node_late", "/lcheck", cache, checkpoint="none", iterations=1,
-                              camera_timeout=2.0)
+                              camera_timeout=3.0)
     matched_views = []
     submit = node._submit
 
@@ -444,9 +468,10 @@ def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene)
         pubs[cam].publish(harness.image_msg(scene.images[cam], stamp))
 
     with _spinning(node, tester):
-        assert harness.wait_for(lambda: not any(h.alive for h in node.health), timeout=2.0 + WAIT)
+        _wait_connected(pubs, [])
+        assert harness.wait_for(lambda: not any(h.alive for h in node.health), timeout=3.0 + WAIT)
         lag = 3  # camera 3's messages arrive 3 sets (0.3 s) late: a load spike on a small machine
-        stamps = [2000 + tick for tick in range(40)]  # 4 s: past the 2 s grace
+        stamps = [2000 + tick for tick in range(50)]  # 5 s: past the 3 s grace
         for tick, stamp in enumerate(stamps):
             publish(0, stamp)
             publish(1, stamp)
