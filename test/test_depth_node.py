@@ -447,8 +447,8 @@ def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene)
     A node of its own with a 3 s timeout: camera 3 is 0.3 s late, far inside it (the old fixed
     0.1 s grace cut it), and a loaded machine that stalls this test's publishing or the node's
     callbacks for a second or two cannot time the running cameras out mid-test (a 2 s timeout
-    once did: a stall of the node let its liveness timer run before camera 3's queued message). Camera 4 stays silent, so the sets wait for it
-    until the grace ends: the stream runs past that.
+    once did: a stall of the node let its liveness timer run before camera 3's queued message).
+    Camera 4 stays silent, so the sets wait for it until the grace ends: the stream runs past that.
     """
     _, harness, cache = ros
     node, topics = _side_node("depth_node_late", "/lcheck", cache, checkpoint="none", iterations=1,
