@@ -68,7 +68,7 @@ class ModelConfig:
     encoder_dilations: tuple[int, ...] = (1, 2, 4)  # one residual block per entry
     hidden_channels: int = 32  # GRU hidden state
     context_channels: int = 32
-    iterations: int = 8  # recurrent updates: 5 for runs 1-12 of the shipped weights, 8 since run 13
+    iterations: int = 12  # recurrent updates: 5 for runs 1-12 of the shipped weights, 8 in run 13, 12 since run 14
     corr_levels: int = 3  # level l pools 2^l sweep bins; window of 2 r + 1 bins per level
     corr_radius: int = 2
     fusion: FusionKind = "vct"
@@ -129,8 +129,8 @@ def model_preset(name: str, **overrides: Any) -> ModelConfig:
             corr_radius=4,
         ),
         # cpu = the ModelConfig defaults: 240x250 input, ERP 80x320, 48 hypotheses (24 swept),
-        # C=16, 5 iterations, 3 correlation levels; one inference forward (batch 1, 4 views)
-        # measured 0.32-0.35 s with both threads of the 2-core CPU, 0.49 s with one (benchmarks/bench_model.py).
+        # C=16, 12 iterations, 3 correlation levels; one inference forward (batch 1, 4 views)
+        # measured about 0.37 s with both threads of the 2-core CPU (benchmarks/bench_model.py; README).
         "cpu": dict(),
     }
     if name not in presets:
