@@ -137,22 +137,19 @@ class Harness:
         return next(s for s in self.diagnostics[-1].status if s.name.endswith(f"camera {index + 1}"))
 
 
-def _wait_connected(publishers, subscriptions, timeout: float = WAIT) -> None:
+def _wait_connected(harness: Harness, publishers, subscriptions, timeout: float = WAIT) -> None:
     """Wait until every publisher has a subscriber and every subscription a publisher.
 
     A fixed sleep is not enough: on a loaded machine endpoint discovery has taken over 1 s, and a
     message published before its reader is matched is lost (volatile QoS), so the node saw some
     cameras of the first set and not the others.
     """
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if all(p.get_subscription_count() > 0 for p in publishers) and all(
-                s.get_publisher_count() > 0 for s in subscriptions):
-            return
-        time.sleep(0.02)
-    unmatched = [p.topic_name for p in publishers if not p.get_subscription_count()]
-    unmatched += [s.topic_name for s in subscriptions if not s.get_publisher_count()]
-    raise AssertionError(f"discovery incomplete after {timeout} s: {unmatched}")
+    def unmatched() -> list[str]:
+        return [p.topic_name for p in publishers if not p.get_subscription_count()] + [
+            s.topic_name for s in subscriptions if not s.get_publisher_count()]
+
+    if not harness.wait_for(lambda: not unmatched(), timeout=timeout):
+        raise AssertionError(f"discovery incomplete after {timeout} s: {unmatched()}")
 
 
 @pytest.fixture(scope="module")
@@ -180,7 +177,7 @@ def ros(tmp_path_factory):
     executor.add_node(harness.node)
     thread = threading.Thread(target=executor.spin, daemon=True)
     thread.start()
-    _wait_connected(harness.pubs, harness.outputs)
+    _wait_connected(harness, harness.pubs, harness.outputs)
     try:
         yield node, harness, cache
     finally:
@@ -278,7 +275,7 @@ def test_shipped_weights_depth_close_to_truth(ros, scene, tmp_path):
             tester.create_subscription(Image, "/wcheck/depth_colormap", colormaps.append, 10)]
     pubs = [tester.create_publisher(Image, t, 10) for t in topics]
     with _spinning(node, tester):
-        _wait_connected(pubs, subs)
+        _wait_connected(harness, pubs, subs)
         deadline = time.monotonic() + 3 * WAIT
         k = 0
         while not got and time.monotonic() < deadline:
@@ -339,7 +336,7 @@ def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):
         return False
 
     with _spinning(node, tester):
-        _wait_connected(pubs, subs)
+        _wait_connected(harness, pubs, subs)
         assert answered(600, "png"), "no depth from PNG CompressedImage input"
         assert node.last_views_used == [True] * 4
         assert answered(700, "jpeg"), "no depth from JPEG CompressedImage input"
@@ -451,8 +448,9 @@ def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene)
     Camera 4 stays silent, so the sets wait for it until the grace ends: the stream runs past that.
     """
     _, harness, cache = ros
+    camera_timeout = 3.0
     node, topics = _side_node("depth_node_late", "/lcheck", cache, checkpoint="none", iterations=1,
-                              camera_timeout=3.0)
+                              camera_timeout=camera_timeout)
     matched_views = []
     submit = node._submit
 
@@ -468,8 +466,8 @@ def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene)
         pubs[cam].publish(harness.image_msg(scene.images[cam], stamp))
 
     with _spinning(node, tester):
-        _wait_connected(pubs, [])
-        assert harness.wait_for(lambda: not any(h.alive for h in node.health), timeout=3.0 + WAIT)
+        _wait_connected(harness, pubs, [])
+        assert harness.wait_for(lambda: not any(h.alive for h in node.health), timeout=camera_timeout + WAIT)
         lag = 3  # camera 3's messages arrive 3 sets (0.3 s) late: a load spike on a small machine
         stamps = [2000 + tick for tick in range(50)]  # 5 s: past the 3 s grace
         for tick, stamp in enumerate(stamps):
