@@ -18,6 +18,14 @@ Then two bounds that depend on resolution rather than on training:
   values its convex upsampling mixes (``ModelOutput.coarse_index``). What a
   perfect choice of upsampling weights would give with this network's coarse map.
 
+And two rules that pick one window value instead of mixing nine, to show whether
+the network's own upsampling weights already know the right side of an edge:
+
+- *largest weight*: each pixel takes the window value its convex weights favour
+  most (``ModelOutput.upsample_logits``);
+- *largest weight where the window spans > N bins* (``--pick-spread``, default 8):
+  the same on windows that straddle a jump, the convex mix elsewhere.
+
 ``--out`` writes a picture of the first frame: GT, prediction, error and edge mask.
 """
 
@@ -46,19 +54,31 @@ def block_median_upsampled(index: np.ndarray) -> np.ndarray:
 def best_of_window(coarse: np.ndarray, target: np.ndarray) -> np.ndarray:
     """Per fine pixel, the value of its 3x3 coarse window (wrapping in longitude, replicated at the
     poles, as in ``convex_upsample``) closest to ``target``: coarse (h', w'), target (2h', 2w')."""
+    values = window_values(coarse).repeat(2, 1).repeat(2, 2)  # (9, 2h', 2w')
+    closest = np.abs(values - target).argmin(axis=0)
+    return np.take_along_axis(values, closest[None], axis=0)[0]
+
+
+def window_values(coarse: np.ndarray) -> np.ndarray:
+    """The 9 values of every pixel's 3x3 coarse window, in ``convex_upsample``'s order (row-major,
+    wrapping in longitude, replicated at the poles): (h', w') -> (9, h', w')."""
     padded = np.concatenate([coarse[:, -1:], coarse, coarse[:, :1]], axis=1)
     padded = np.concatenate([padded[:1], padded, padded[-1:]], axis=0)
     h, w = coarse.shape
-    best = np.full(target.shape, np.inf)
-    out = np.zeros(target.shape)
-    for dy in range(3):
-        for dx in range(3):
-            cand = padded[dy : dy + h, dx : dx + w].repeat(2, 0).repeat(2, 1)
-            err = np.abs(cand - target)
-            closer = err < best
-            best = np.where(closer, err, best)
-            out = np.where(closer, cand, out)
-    return out
+    return np.stack([padded[dy : dy + h, dx : dx + w] for dy in range(3) for dx in range(3)])
+
+
+def largest_weight_pick(coarse: np.ndarray, logits: np.ndarray, convex: np.ndarray, min_spread: float = 0.0) -> np.ndarray:
+    """Per fine pixel, the window value with the largest upsampling weight, where the window spans
+    more than ``min_spread``; ``convex`` (the network's mix, (2h', 2w')) elsewhere.
+    coarse (h', w'), logits (9 * 4, h', w') as ``convex_upsample`` reads them."""
+    h, w = coarse.shape
+    values = window_values(coarse)  # (9, h', w')
+    best_k = logits.reshape(9, 2, 2, h, w).argmax(axis=0)  # (fy, fx, h', w')
+    picked = np.take_along_axis(values[:, None, None], best_k[None], axis=0)[0]  # (2, 2, h', w')
+    picked = picked.transpose(2, 0, 3, 1).reshape(2 * h, 2 * w)
+    spread = (values.max(0) - values.min(0)).repeat(2, 0).repeat(2, 1)
+    return np.where(spread > min_spread, picked, convex)
 
 
 def summary(err: np.ndarray) -> str:
@@ -69,11 +89,13 @@ def main() -> None:
     ap = diagnostic_parser(__doc__, max_frames=30)
     ap.add_argument("--edge-ratio", type=float, default=1.25,
                     help="jump of (index + 1) within a 3x3 GT window that makes an edge pixel")
+    ap.add_argument("--pick-spread", type=float, default=8.0,
+                    help="192-bin span of a coarse window above which the 'largest weight' rule picks")
     ap.add_argument("--out", default=None, help="PNG of the first frame: GT, prediction, error, edge mask")
     args = ap.parse_args()
     est, samples, min_depth = open_diagnostic(args)
     to_bins = (NUM_BINS - 1) / (est.model_cfg.num_invdepth - 1)  # model index -> 192-bin index
-    net, edge, floor, window = [], [], [], []
+    net, edge, floor, window, pick_all, pick_edges = [], [], [], [], [], []
     for i in range(min(args.max_frames, len(samples))):
         sample = samples.load(i)
         out = est.model_output(list(sample.images_u8))
@@ -86,6 +108,9 @@ def main() -> None:
         edge.append(is_edge[m])
         floor.append((block_median_upsampled(gt) - gt)[m])
         window.append((best_of_window(coarse, gt) - gt)[m])
+        logits = out.upsample_logits[0].numpy()
+        pick_all.append((largest_weight_pick(coarse, logits, pred) - gt)[m])
+        pick_edges.append((largest_weight_pick(coarse, logits, pred, args.pick_spread) - gt)[m])
         if args.out and i == 0:
             max_inv = 1.0 / min_depth
             err_img = colorize_error(np.abs(pred - gt), m)
@@ -98,7 +123,8 @@ def main() -> None:
                 labelled(scale(edge_img), f"edge pixels (3x3 GT jump > {args.edge_ratio:g}x)"),
             ], 0)
             cv2.imwrite(args.out, sheet)
-    net_e, is_edge_all, floor_e, window_e = map(np.concatenate, (net, edge, floor, window))
+    net_e, is_edge_all, floor_e, window_e, pick_all_e, pick_edges_e = map(
+        np.concatenate, (net, edge, floor, window, pick_all, pick_edges))
     abs_e = np.abs(net_e)
     print(f"{Path(args.data).name} split={args.split} frames={len(net)} checkpoint={args.checkpoint} "
           f"grid={est.erp.height}x{est.erp.width}")
@@ -108,6 +134,8 @@ def main() -> None:
     print(f"network, surface pixels         {summary(net_e[~is_edge_all])}")
     print(f"perfect sweep-resolution map    {summary(floor_e)}")
     print(f"best of the convex window       {summary(window_e)}")
+    print(f"largest weight, every pixel     {summary(pick_all_e)}")
+    print(f"largest weight, span > {args.pick_spread:g} bins  {summary(pick_edges_e)}")
     if args.out:
         print(f"wrote {args.out}")
 

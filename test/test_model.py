@@ -9,6 +9,7 @@ import torch
 
 from freeomnimvs_ros.core.config import ConfigError, ErpConfig, ModelConfig, model_preset
 from freeomnimvs_ros.core.model import FreeOmniMVS, ModelOutput, sequence_loss, volume_loss
+from freeomnimvs_ros.core.model.layers import convex_upsample
 
 torch.set_num_threads(1)
 
@@ -76,6 +77,20 @@ def test_coarse_index_is_what_the_convex_upsampling_mixes():
     final = out.index_predictions[-1]
     assert (final >= up(lo) - 1e-4).all() and (final <= up(hi) + 1e-4).all()
     assert (hi - lo).max() > 1e-3  # a non-flat coarse map, so the bound is a real check
+
+
+def test_upsample_logits_rebuild_the_final_prediction():
+    """coarse_index convex-upsampled with upsample_logits is the last prediction, and the logits
+    are not uniform (so they carry the mix, not a constant)."""
+    cfg = tiny_cfg()
+    model = make(cfg).eval()
+    images, grid, valid = inputs(cfg, batch=2)
+    with torch.no_grad():
+        out = model(images, grid, valid)
+    assert out.upsample_logits.shape == (2, 9 * 4, cfg.sweep_erp.height, cfg.sweep_erp.width)
+    rebuilt = convex_upsample(out.coarse_index[:, None], out.upsample_logits, 2)[:, 0]
+    torch.testing.assert_close(rebuilt.clamp(0, cfg.num_invdepth - 1), out.index_predictions[-1], atol=1e-4, rtol=0)
+    assert out.upsample_logits.std(dim=1).max() > 1e-3
 
 
 def test_view_permutation_invariance_eval():

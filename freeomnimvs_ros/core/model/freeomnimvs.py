@@ -37,6 +37,8 @@ class ModelOutput:
     voxel_valid: (B, D', h', w') bool, at least one valid pair (romni: ref and tgt side).
     coarse_index: (B, h', w') the last iteration's index before convex upsampling, in the
         output index domain at sweep resolution (diagnostics: what the upsampling mixes).
+    upsample_logits: (B, 9 * 4, h', w') the last iteration's convex-upsampling logits, laid
+        out as ``convex_upsample`` reads them (diagnostics: how the mix weighs the window).
     """
 
     index_predictions: list[torch.Tensor]
@@ -44,6 +46,7 @@ class ModelOutput:
     consistency: torch.Tensor
     voxel_valid: torch.Tensor
     coarse_index: torch.Tensor
+    upsample_logits: torch.Tensor
 
 
 class FreeOmniMVS(nn.Module):
@@ -151,7 +154,7 @@ class FreeOmniMVS(nn.Module):
             ok_at = sample_depth(voxel_valid.unsqueeze(1).to(cost.dtype), d)[:, 0]
             conf = torch.sigmoid(c_at) if cfg.fusion == "romni" else (c_at + 1.0) / 2.0
             conf = convex_upsample((conf * ok_at).clamp(0, 1), mask.detach(), 2)[:, 0].clamp(0, 1)
-        return ModelOutput(preds, conf, cost, voxel_valid, (d * scale)[:, 0].detach())
+        return ModelOutput(preds, conf, cost, voxel_valid, (d * scale)[:, 0].detach(), mask.detach())
 
 
 def sequence_loss(
