@@ -51,14 +51,6 @@ def block_median_upsampled(index: np.ndarray) -> np.ndarray:
     return np.median(blocks, axis=-1).repeat(2, 0).repeat(2, 1)
 
 
-def best_of_window(coarse: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Per fine pixel, the value of its 3x3 coarse window (wrapping in longitude, replicated at the
-    poles, as in ``convex_upsample``) closest to ``target``: coarse (h', w'), target (2h', 2w')."""
-    values = window_values(coarse).repeat(2, 1).repeat(2, 2)  # (9, 2h', 2w')
-    closest = np.abs(values - target).argmin(axis=0)
-    return np.take_along_axis(values, closest[None], axis=0)[0]
-
-
 def window_values(coarse: np.ndarray) -> np.ndarray:
     """The 9 values of every pixel's 3x3 coarse window, in ``convex_upsample``'s order (row-major,
     wrapping in longitude, replicated at the poles): (h', w') -> (9, h', w')."""
@@ -66,6 +58,14 @@ def window_values(coarse: np.ndarray) -> np.ndarray:
     padded = np.concatenate([padded[:1], padded, padded[-1:]], axis=0)
     h, w = coarse.shape
     return np.stack([padded[dy : dy + h, dx : dx + w] for dy in range(3) for dx in range(3)])
+
+
+def best_of_window(coarse: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Per fine pixel, the value of its 3x3 coarse window (wrapping in longitude, replicated at the
+    poles, as in ``convex_upsample``) closest to ``target``: coarse (h', w'), target (2h', 2w')."""
+    values = window_values(coarse).repeat(2, 1).repeat(2, 2)  # (9, 2h', 2w')
+    closest = np.abs(values - target).argmin(axis=0)
+    return np.take_along_axis(values, closest[None], axis=0)[0]
 
 
 def largest_weight_pick(coarse: np.ndarray, logits: np.ndarray, convex: np.ndarray, min_spread: float = 0.0) -> np.ndarray:

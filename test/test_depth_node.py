@@ -420,8 +420,8 @@ def _usable_in_diagnostics(harness, index, usable):
 def test_dropped_camera_degraded_and_recovery(ros, scene):
     node, harness, _ = ros
     # Retried like the return below: a stall of a loaded machine that holds one running camera's
-    # callbacks past CAMERA_TIMEOUT drops it for a set or two (seen in CI as [T, T, F, F] and
-    # [F, T, T, F]), which is the timeout doing its job, not what this test is about.
+    # callbacks past CAMERA_TIMEOUT drops it for a set or two (seen in fresh-clone runs as
+    # [T, T, F, F] and [F, T, T, F]), which is the timeout doing its job, not what this test is about.
     deadline = time.monotonic() + WAIT
     _answer(harness, scene.images, cams=(0, 1, 2), timeout=WAIT, period=0.25)
     while node.last_views_used != [True, True, True, False] and time.monotonic() < deadline:
