@@ -68,17 +68,17 @@ def best_of_window(coarse: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.take_along_axis(values, closest[None], axis=0)[0]
 
 
-def largest_weight_pick(coarse: np.ndarray, logits: np.ndarray, convex: np.ndarray, min_spread: float = 0.0) -> np.ndarray:
-    """Per fine pixel, the window value with the largest upsampling weight, where the window spans
-    more than ``min_spread``; ``convex`` (the network's mix, (2h', 2w')) elsewhere.
-    coarse (h', w'), logits (9 * 4, h', w') as ``convex_upsample`` reads them."""
+def largest_weight_pick(coarse: np.ndarray, logits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per fine pixel, the window value with the largest upsampling weight, and the span (max - min)
+    of that window: coarse (h', w'), logits (9 * 4, h', w') as ``convex_upsample`` reads them ->
+    two (2h', 2w') maps."""
     h, w = coarse.shape
     values = window_values(coarse)  # (9, h', w')
     best_k = logits.reshape(9, 2, 2, h, w).argmax(axis=0)  # (fy, fx, h', w')
     picked = np.take_along_axis(values[:, None, None], best_k[None], axis=0)[0]  # (2, 2, h', w')
     picked = picked.transpose(2, 0, 3, 1).reshape(2 * h, 2 * w)
     spread = (values.max(0) - values.min(0)).repeat(2, 0).repeat(2, 1)
-    return np.where(spread > min_spread, picked, convex)
+    return picked, spread
 
 
 def summary(err: np.ndarray) -> str:
@@ -108,9 +108,9 @@ def main() -> None:
         edge.append(is_edge[m])
         floor.append((block_median_upsampled(gt) - gt)[m])
         window.append((best_of_window(coarse, gt) - gt)[m])
-        logits = out.upsample_logits[0].numpy()
-        pick_all.append((largest_weight_pick(coarse, logits, pred) - gt)[m])
-        pick_edges.append((largest_weight_pick(coarse, logits, pred, args.pick_spread) - gt)[m])
+        picked, spread = largest_weight_pick(coarse, out.upsample_logits[0].numpy())
+        pick_all.append((picked - gt)[m])
+        pick_edges.append((np.where(spread > args.pick_spread, picked, pred) - gt)[m])
         if args.out and i == 0:
             max_inv = 1.0 / min_depth
             err_img = colorize_error(np.abs(pred - gt), m)

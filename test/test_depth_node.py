@@ -201,6 +201,15 @@ def _answer(harness, images, cams=(0, 1, 2, 3), timeout=WAIT, period=0.5):
     raise AssertionError(f"no depth for any of the stamps {stamps} within {timeout} s")
 
 
+def _answer_until_views(node, harness, images, views, cams=(0, 1, 2, 3)) -> None:
+    """Publish sets of ``cams`` until an answered one used ``views`` (at least one set, at most WAIT
+    of retries): a loaded machine can time a running camera out for a set or two. The caller asserts."""
+    deadline = time.monotonic() + WAIT
+    _answer(harness, images, cams, timeout=WAIT, period=0.25)
+    while node.last_views_used != views and time.monotonic() < deadline:
+        _answer(harness, images, cams, timeout=WAIT, period=0.25)
+
+
 @contextlib.contextmanager
 def _spinning(*nodes):
     """Spin extra nodes (a second DepthNode and its tester) on their own executor; destroy them after."""
@@ -419,13 +428,9 @@ def _usable_in_diagnostics(harness, index, usable):
 
 def test_dropped_camera_degraded_and_recovery(ros, scene):
     node, harness, _ = ros
-    # Retried like the return below: a stall of a loaded machine that holds one running camera's
-    # callbacks past CAMERA_TIMEOUT drops it for a set or two (seen in fresh-clone runs as
-    # [T, T, F, F] and [F, T, T, F]), which is the timeout doing its job, not what this test is about.
-    deadline = time.monotonic() + WAIT
-    _answer(harness, scene.images, cams=(0, 1, 2), timeout=WAIT, period=0.25)
-    while node.last_views_used != [True, True, True, False] and time.monotonic() < deadline:
-        _answer(harness, scene.images, cams=(0, 1, 2), timeout=WAIT, period=0.25)
+    # Retried: a stall that holds one running camera's callbacks past CAMERA_TIMEOUT drops it for a
+    # set or two (seen in fresh-clone runs as [T, T, F, F] and [F, T, T, F]), the timeout doing its job.
+    _answer_until_views(node, harness, scene.images, [True, True, True, False], cams=(0, 1, 2))
     assert node.last_views_used == [True, True, True, False]
     assert _usable_in_diagnostics(harness, 3, usable=False)
     status = harness.camera_status(3)
@@ -434,9 +439,7 @@ def test_dropped_camera_degraded_and_recovery(ros, scene):
     assert inference.level == DiagnosticStatus.WARN and {kv.key: kv.value for kv in inference.values}["cameras_alive"] == "3/4"
     assert harness.error_logs("camera 4 (/omni/cam4/image_raw) dropped", level=Log.WARN)
     # camera 4 returns
-    deadline = time.monotonic() + WAIT
-    while node.last_views_used != [True] * 4 and time.monotonic() < deadline:
-        _answer(harness, scene.images, timeout=WAIT, period=0.25)
+    _answer_until_views(node, harness, scene.images, [True] * 4)
     assert node.last_views_used == [True] * 4
     assert _usable_in_diagnostics(harness, 3, usable=True)
     assert harness.error_logs("camera 4 (/omni/cam4/image_raw) is back", level=Log.INFO)
@@ -493,9 +496,7 @@ def test_black_camera_is_dropped_and_taken_back(ros, scene):
     assert node.last_views_used == [True, False, True, True]
     assert not node.health[1].usable and "black" in node.health[1].reason
     assert _usable_in_diagnostics(harness, 1, usable=False)
-    deadline = time.monotonic() + WAIT
-    while node.last_views_used != [True] * 4 and time.monotonic() < deadline:
-        _answer(harness, scene.images, timeout=WAIT, period=0.25)
+    _answer_until_views(node, harness, scene.images, [True] * 4)
     assert node.last_views_used == [True] * 4 and node.health[1].usable
 
 
