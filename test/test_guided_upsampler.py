@@ -18,8 +18,10 @@ from freeomnimvs_ros.core.data.synth.textures import make_bank
 from freeomnimvs_ros.core.geometry import build_sweep_grid, default_rig_path, erp_rays, load_rig
 from freeomnimvs_ros.core.geometry.erp import InvDepthHypotheses
 from freeomnimvs_ros.core.model import FreeOmniMVS, sequence_loss
+from freeomnimvs_ros.core.model.corr import pair_correlation
+from freeomnimvs_ros.core.model.layers import coarse_windows, convex_upsample
 from freeomnimvs_ros.core.model.upsample import (
-    candidate_camera_coords, candidate_scores, fine_to_coarse_units, sweep_table,
+    candidate_camera_coords, fine_to_coarse_units, sweep_table, to_coarse, to_fine,
 )
 from freeomnimvs_ros.core.train import select_trainable
 
@@ -33,7 +35,7 @@ def tiny_guided(**kw) -> ModelConfig:
     base = dict(
         input_height=24, input_width=28, erp=ErpConfig(8, 32, 45.0), num_invdepth=8, feature_channels=8,
         encoder_width=8, encoder_dilations=(1, 2), hidden_channels=16, context_channels=16, iterations=2,
-        corr_levels=2, corr_radius=1, upsampler="guided", guide_channels=4, guide_min_span=0.0,
+        corr_levels=2, corr_radius=1, upsampler="guided", guide_channels=4,
     )
     return ModelConfig(**{**base, **kw})
 
@@ -101,28 +103,24 @@ def test_true_depth_scores_higher_than_a_wrong_one(rig):
     scores = {}
     for name, idx in (("true", true_idx), ("wrong", wrong_idx)):
         coords, valid = candidate_camera_coords(table, rows, cols, idx)
-        scores[name] = candidate_scores(patches, coords, valid)[0]
+        sampled = F.grid_sample(patches, coords.unsqueeze(1), align_corners=False)[:, :, 0]  # (V, 25, P)
+        corr, pair_valid = pair_correlation(sampled[None, :, :, None, :, None], valid[None, :, None, :, None])
+        scores[name] = corr.sum(dim=1).flatten() / pair_valid.sum(dim=1).flatten().clamp_min(1)
         seen = valid.sum(dim=0) >= 2
     margin = (scores["true"] - scores["wrong"])[seen]
     assert seen.float().mean() > 0.5
     assert margin.median() > 0.2 and (margin > 0).float().mean() > 0.75, (margin.median(), (margin > 0).float().mean())
 
 
-def test_candidate_scores_mean_and_max_over_valid_pairs():
-    """Three views: two agree, one is the negative. Mean over the three pairs, max = the agreeing
-    pair; invalidating the odd view leaves one pair, no valid pair gives zeros."""
-    feats = torch.zeros(3, 2, 4, 4)
-    feats[:, 0] = torch.tensor([1.0, 1.0, -1.0])[:, None, None]
-    coords = torch.zeros(3, 5, 2)  # the image centre
-    valid = torch.ones(3, 5, dtype=torch.bool)
-    mean, best = candidate_scores(feats, coords, valid)
-    assert torch.allclose(mean, torch.full((5,), -1.0 / 3)) and torch.allclose(best, torch.ones(5))
-    valid[2] = False
-    mean, best = candidate_scores(feats, coords, valid)
-    assert torch.allclose(mean, torch.ones(5)) and torch.allclose(best, torch.ones(5))
-    valid[1] = False
-    mean, best = candidate_scores(feats, coords, valid)
-    assert torch.equal(mean, torch.zeros(5)) and torch.equal(best, torch.zeros(5))
+def test_fine_layout_is_the_one_convex_upsampling_reads():
+    """to_fine puts each fine pixel's 9 logits where convex_upsample applies them; to_coarse inverts it."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 1, 5, 8, generator=g)
+    mask = torch.randn(2, 9 * 4, 5, 8, generator=g)
+    weights = torch.softmax(to_fine(mask, 2), dim=1)  # (2, 9, 10, 16)
+    values = coarse_windows(x)[:, 0].repeat_interleave(2, dim=2).repeat_interleave(2, dim=3)
+    torch.testing.assert_close((weights * values).sum(dim=1, keepdim=True), convex_upsample(x, mask, 2))
+    assert torch.equal(to_coarse(to_fine(mask, 2), 2), mask)
 
 
 def _inputs(cfg: ModelConfig, batch: int = 2, seed: int = 0):
@@ -172,7 +170,7 @@ def test_growing_the_guide_keeps_the_function_and_the_guide_trains(tmp_path):
 
 
 def test_guided_model_properties():
-    """View order does not matter, an absent camera is a removed one, flat windows are untouched."""
+    """With a guide that acts, view order does not matter and an absent camera is a removed one."""
     cfg = tiny_guided()
     torch.manual_seed(1)
     model = FreeOmniMVS(cfg).eval()
@@ -193,15 +191,11 @@ def test_guided_model_properties():
         plain = convex.eval()(images, grid, valid).index_predictions[-1]
     assert torch.allclose(out, out_perm, atol=1e-4)
     assert torch.allclose(absent, removed, atol=2e-3)  # the tolerance of the convex model's own test
-    assert not torch.allclose(out, plain, atol=1e-3)  # the guide changed something ...
-    model.guide.min_span = float("inf")
-    with torch.no_grad():
-        untouched = model(images, grid, valid).index_predictions[-1]
-    assert torch.allclose(untouched, plain, atol=1e-6)  # ... and nothing when no window qualifies
+    assert not torch.allclose(out, plain, atol=1e-3)  # the guide acts
 
 
 def test_guided_config_validation():
     with pytest.raises(ConfigError, match="upsampler"):
         tiny_guided(upsampler="bicubic")
-    with pytest.raises(ConfigError, match="guide_min_span"):
-        tiny_guided(guide_min_span=-1.0)
+    with pytest.raises(ConfigError, match="guide_channels"):
+        tiny_guided(guide_channels=0)

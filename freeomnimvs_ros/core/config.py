@@ -82,7 +82,6 @@ class ModelConfig:
     # iteration, by full-resolution photo-consistency of each window value (model/upsample.py)
     upsampler: UpsamplerKind = "convex"
     guide_channels: int = 8  # full-resolution guide features (upsampler: guided)
-    guide_min_span: float = 1.0  # sweep bins: only windows spanning more are re-weighed (guided)
     in_channels: int = 1  # grayscale input
 
     def __post_init__(self) -> None:
@@ -90,11 +89,8 @@ class ModelConfig:
             raise ConfigError(f"model.fusion must be vct|mean|romni, got {self.fusion!r}")
         if self.upsampler not in ("convex", "guided"):
             raise ConfigError(f"model.upsampler must be convex|guided, got {self.upsampler!r}")
-        if self.guide_channels < 1 or self.guide_min_span < 0:
-            raise ConfigError(
-                f"model.guide_channels must be >= 1 and guide_min_span >= 0, got "
-                f"{self.guide_channels}, {self.guide_min_span}"
-            )
+        if self.guide_channels < 1:
+            raise ConfigError(f"model.guide_channels must be >= 1, got {self.guide_channels}")
         if self.topk is not None and self.topk < 1:
             raise ConfigError(f"model.topk must be >= 1 or none, got {self.topk}")
         if self.iterations < 1:

@@ -74,7 +74,7 @@ class FreeOmniMVS(nn.Module):
         corr_ch = cfg.corr_levels * (2 * cfg.corr_radius + 1)
         self.update = UpdateBlock(corr_ch, c, cfg.context_channels, cfg.hidden_channels, factor=2)
         if cfg.upsampler == "guided":
-            self.guide = GuidedUpsampler(cfg.in_channels, cfg.guide_channels, min_span=cfg.guide_min_span)
+            self.guide = GuidedUpsampler(cfg.in_channels, cfg.guide_channels)
 
     @property
     def tau(self) -> torch.Tensor:

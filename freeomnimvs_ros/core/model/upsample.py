@@ -1,19 +1,17 @@
-"""Image-guided upsampling: re-weigh the convex window with full-resolution photo-consistency.
+"""Image-guided upsampling: re-weigh the convex window with full-resolution image cues.
 
 The convex upsampler (``layers.convex_upsample``) mixes a 3x3 window of the coarse
 index map with weights predicted from the coarse hidden state. At a depth edge the
-window holds both the near and the far value, and the coarse state cannot tell
-which side a fine pixel lies on: edges carry most of the error (check_edges.py).
-The full-resolution images can. For every fine pixel of a window that spans more
-than ``min_span`` sweep bins, and for every value in it ("candidate"), this module
-projects the pixel's ray at the candidate's depth into every camera, samples a small
-full-resolution feature map there and scores the candidate by the cosine of every
-view pair (mean and max over the valid pairs, so one occluded view cannot veto the
-right candidate). A per-pixel MLP turns the scores into corrections of the window
-logits. Flat windows, most of the image, are left alone: whatever the weights, the
-mix of nine equal values is that value. The MLP's last layer starts at zero, so a
-model grown with this module computes exactly what it did before
-(``checkpoint.grow_checkpoint``).
+window holds both the near and the far value, and the coarse state cannot tell which
+side a fine pixel lies on: edges carry most of the error (check_edges.py). This module
+looks at the images at full ERP resolution: it projects every fine pixel's ray, at the
+depth the convex mix gives it, into every camera and samples a small full-resolution
+feature map there. The mean over the cameras is the scene as seen from the rig centre
+(its edges show where a depth edge should be); the spread over the cameras and their
+pair cosine say where that depth is wrong (ghosting). A small ERP conv head with some
+spatial context reads these with the window's values and weights and corrects the
+window logits. Its last layer starts at zero, so a model grown with it computes exactly
+what it did before (``checkpoint.grow_checkpoint``). Everything is view-symmetric.
 """
 
 from __future__ import annotations
@@ -23,7 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .corr import pair_correlation
-from .layers import circular_pad_width, coarse_windows
+from .layers import ErpConv2d, circular_pad_width, coarse_windows
 
 WINDOW = 9  # candidates per fine pixel: the 3x3 coarse window of convex upsampling
 
@@ -73,42 +71,38 @@ def candidate_camera_coords(
     return out[..., :2].masked_fill(~valid[..., None], 4.0), valid  # 4: grid_sample's zero padding
 
 
-def candidate_scores(
-    feats: torch.Tensor, coords: torch.Tensor, valid: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Photo-consistency of P candidate points of one sample: feats (V, C, H, W); coords (V, P, 2)
-    and valid (V, P) from :func:`candidate_camera_coords`. Returns the mean and the max over
-    the valid view pairs of the features' cosine, each (P,), 0 where no pair is valid."""
-    v, c = feats.shape[:2]
-    sampled = F.grid_sample(
-        feats, coords.unsqueeze(1), mode="bilinear", padding_mode="zeros", align_corners=False
-    )[:, :, 0]  # (V, C, P)
-    corr, pair_valid = pair_correlation(sampled.view(1, v, c, -1, 1, 1), valid.view(1, v, -1, 1, 1))
-    corr, pair_valid = corr.view(corr.shape[1], -1), pair_valid.view(pair_valid.shape[1], -1)  # (Vp, P)
-    n_pairs = pair_valid.sum(dim=0)
-    mean = corr.sum(dim=0) / n_pairs.clamp_min(1)
-    best = corr.masked_fill(~pair_valid, -1.0).amax(dim=0) * (n_pairs > 0)
-    return mean, best
+def to_fine(x: torch.Tensor, factor: int) -> torch.Tensor:
+    """Convex-mask layout (B, K * f * f, h, w) -> one map per fine pixel (B, K, f h, f w)."""
+    b, _, h, w = x.shape
+    x = x.view(b, -1, factor, factor, h, w)
+    return x.permute(0, 1, 4, 2, 5, 3).reshape(b, -1, factor * h, factor * w)
+
+
+def to_coarse(x: torch.Tensor, factor: int) -> torch.Tensor:
+    """Inverse of :func:`to_fine`: (B, K, f h, f w) -> (B, K * f * f, h, w)."""
+    b, k, fh, fw = x.shape
+    x = x.view(b, k, fh // factor, factor, fw // factor, factor)
+    return x.permute(0, 1, 3, 5, 2, 4).reshape(b, k * factor * factor, fh // factor, fw // factor)
 
 
 class GuidedUpsampler(nn.Module):
-    """Corrections of the convex-upsampling logits from candidate photo-consistency."""
+    """Corrections of the convex-upsampling logits from the images at the upsampled depth."""
 
-    def __init__(
-        self, in_channels: int, guide_channels: int = 8, hidden: int = 32, min_span: float = 1.0
-    ) -> None:
+    def __init__(self, in_channels: int, guide_channels: int = 8, hidden: int = 24) -> None:
         super().__init__()
-        self.min_span = min_span
         # at full input resolution, so the guide sees the edges the stride-2 encoder blurs
         self.encoder = nn.Sequential(
             nn.Conv2d(in_channels, guide_channels, 3, padding=1), nn.ReLU(inplace=True),
             nn.Conv2d(guide_channels, guide_channels, 3, padding=1),
         )
-        # per candidate: mean and max pair cosine, offset from the convex mix, convex weight
+        # inputs: view mean and variance of the guide features, mean pair cosine, and per window
+        # value its offset from the convex mix and its convex weight
+        cin = 2 * guide_channels + 1 + 2 * WINDOW
         self.head = nn.Sequential(
-            nn.Linear(4 * WINDOW, hidden), nn.ReLU(inplace=True),
-            nn.Linear(hidden, hidden), nn.ReLU(inplace=True),
-            nn.Linear(hidden, WINDOW),
+            ErpConv2d(cin, hidden, 3), nn.ReLU(inplace=True),
+            ErpConv2d(hidden, hidden, 3, dilation=2), nn.ReLU(inplace=True),
+            ErpConv2d(hidden, hidden, 3, dilation=4), nn.ReLU(inplace=True),
+            nn.Conv2d(hidden, WINDOW, 1),
         )
         nn.init.zeros_(self.head[-1].weight)
         nn.init.zeros_(self.head[-1].bias)
@@ -128,40 +122,36 @@ class GuidedUpsampler(nn.Module):
         corrected logits, same shape and layout as ``mask``."""
         b, v = images.shape[:2]
         _, _, h, w = index.shape
-        windows = coarse_windows(index.detach())[:, 0]  # (B, 9, h, w): the values the mix chooses from
-        active = (windows.amax(dim=1) - windows.amin(dim=1)) > self.min_span  # (B, h, w)
-        if not bool(active.any()):
-            return mask
-        bi, ri, ci = active.nonzero(as_tuple=True)  # N active coarse pixels
-        logits = mask.view(b, WINDOW, factor, factor, h, w).permute(0, 4, 5, 1, 2, 3)  # (B, h, w, 9, f, f)
-        logits_n = logits[bi, ri, ci]  # (N, 9, f, f)
-        cand_n = windows.permute(0, 2, 3, 1)[bi, ri, ci]  # (N, 9)
-        sub = torch.arange(factor, device=mask.device, dtype=index.dtype)
-        rows, cols = fine_to_coarse_units(  # (N, 1, f, 1), (N, 1, 1, f): the fine pixels of each
-            ri.to(index.dtype)[:, None, None, None] * factor + sub[None, None, :, None],
-            ci.to(index.dtype)[:, None, None, None] * factor + sub[None, None, None, :], h, factor,
-        )
-        shape = (cand_n.shape[0], WINDOW, factor, factor)
-        rows, cols = rows.expand(shape), cols.expand(shape)
-        cands = cand_n[:, :, None, None].expand(shape)  # (N, 9, f, f): each sub-pixel tests all 9
+        fh, fw = factor * h, factor * w
+        logits = to_fine(mask, factor)  # (B, 9, fh, fw)
+        weights = torch.softmax(logits, dim=1)
+        values = coarse_windows(index.detach())[:, 0]  # (B, 9, h, w)
+        values = values.repeat_interleave(factor, dim=2).repeat_interleave(factor, dim=3)  # (B, 9, fh, fw)
+        mix = (weights.detach() * values).sum(dim=1, keepdim=True)  # (B, 1, fh, fw): the convex result
 
+        rows, cols = fine_to_coarse_units(
+            torch.arange(fh, device=mask.device, dtype=index.dtype)[:, None].expand(fh, fw),
+            torch.arange(fw, device=mask.device, dtype=index.dtype)[None, :].expand(fh, fw), h, factor,
+        )
         coords, valid = candidate_camera_coords(
-            sweep_table(sweep_grid, sweep_valid, index.dtype), rows.reshape(-1), cols.reshape(-1),
-            cands.reshape(-1),
-        )  # (V, P, 2), (V, P), P = N * 9 * f * f
+            sweep_table(sweep_grid, sweep_valid, index.dtype),
+            rows.reshape(1, -1).expand(b, -1).reshape(-1), cols.reshape(1, -1).expand(b, -1).reshape(-1),
+            mix.reshape(-1),
+        )  # (V, B*fh*fw, 2), (V, B*fh*fw)
+        valid = valid.view(v, b, -1).transpose(0, 1)  # (B, V, P)
         if view_present is not None:
-            valid = valid & view_present.to(torch.bool).t()[:, bi].repeat_interleave(
-                WINDOW * factor * factor, dim=1)
-        feats = self.encoder(images.flatten(0, 1)).view(b, v, -1, *images.shape[-2:])  # (B, V, Cg, H, W)
-        # nonzero() sorts by sample, so each sample's points are one contiguous run; B is small
-        per_sample = (torch.bincount(bi, minlength=b) * (WINDOW * factor * factor)).tolist()
-        scores = [candidate_scores(feats[k], c, ok) for k, (c, ok) in enumerate(
-            zip(coords.split(per_sample, dim=1), valid.split(per_sample, dim=1))) if per_sample[k]]
-        mean_corr = torch.cat([m for m, _ in scores]).view(shape)  # (N, 9, f, f)
-        max_corr = torch.cat([x for _, x in scores]).view(shape)
-        weights = torch.softmax(logits_n, dim=1)  # (N, 9, f, f)
-        offset = cands - (weights * cands).sum(dim=1, keepdim=True)
-        features = torch.cat([mean_corr, max_corr, offset, weights.detach()], dim=1)  # (N, 36, f, f)
-        correction_n = self.head(features.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)  # (N, 9, f, f)
-        correction = torch.zeros_like(logits).index_put((bi, ri, ci), correction_n)
-        return (logits + correction).permute(0, 3, 4, 5, 1, 2).reshape(mask.shape)
+            valid = valid & view_present.to(torch.bool)[:, :, None]
+        feats = self.encoder(images.flatten(0, 1))  # (B*V, Cg, H, W)
+        cg = feats.shape[1]
+        sampled = F.grid_sample(
+            feats, coords.view(v, b, -1, 2).transpose(0, 1).reshape(b * v, 1, -1, 2), mode="bilinear",
+            padding_mode="zeros", align_corners=False,
+        ).view(b, v, cg, fh, fw)
+        ok = valid.view(b, v, 1, fh, fw).to(sampled.dtype)
+        n_views = ok.sum(dim=1).clamp_min(1)  # (B, 1, fh, fw)
+        mean = (sampled * ok).sum(dim=1) / n_views  # (B, Cg, fh, fw)
+        var = (((sampled - mean[:, None]) ** 2) * ok).sum(dim=1) / n_views
+        corr, pair_valid = pair_correlation(sampled.unsqueeze(3), valid.view(b, v, 1, fh, fw))  # (B, Vp, 1, fh, fw)
+        consistency = corr.sum(dim=1) / pair_valid.sum(dim=1).clamp_min(1)  # (B, 1, fh, fw)
+        cues = torch.cat([mean, var, consistency, values - mix, weights.detach()], dim=1)
+        return to_coarse(logits + self.head(cues), factor)
