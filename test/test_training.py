@@ -236,7 +236,7 @@ def test_grow_checkpoint_preserves_the_function_and_trains_the_new_inputs(tmp_pa
     out.index_predictions[-1].mean().backward()
     assert model.update.encoder.corr[0].weight.grad[:, 3:].abs().sum() > 0  # the new level is trainable
 
-    with pytest.raises(CheckpointError, match="only \\['corr_levels', 'upsampler'\\] can grow"):  # would re-centre windows
+    with pytest.raises(CheckpointError, match="only \\['corr_levels'\\] can grow"):  # would re-centre windows
         grow_checkpoint(tmp_path / "small.pt", tmp_path / "bad.pt", corr_levels=2, corr_radius=2)
     assert grow_checkpoint(tmp_path / "small.pt", tmp_path / "it.pt", corr_levels=2, iterations=4)[0].cfg.iterations == 4
     with pytest.raises(CheckpointError, match="cannot grow"):  # other dims than input channels

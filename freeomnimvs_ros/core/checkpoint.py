@@ -85,31 +85,22 @@ def load_model(path: str | os.PathLike[str], **overrides: Any) -> tuple[FreeOmni
     return model, payload
 
 
-def transfer_weights(
-    model: FreeOmniMVS, state_dict: dict[str, torch.Tensor], new_modules: tuple[str, ...] = ()
-) -> list[str]:
+def transfer_weights(model: FreeOmniMVS, state_dict: dict[str, torch.Tensor]) -> list[str]:
     """Copy ``state_dict`` into ``model``, whose architecture may have grown input channels.
 
     A tensor of the same shape is copied. A weight that is wider only along dim 1 (a
     conv's input channels, e.g. the correlation encoder after adding pyramid levels,
     whose new channels are appended last) gets the old values in its leading channels
     and zeros in the new ones, so the grown model computes exactly what the old one did
-    and training starts from there. Tensors of the submodules named in ``new_modules``
-    that ``state_dict`` lacks keep their initialisation (a module added by an option, built
-    to start as a no-op). Returns the names of the grown tensors; anything else that does
-    not fit is a :class:`CheckpointError`.
+    and training starts from there. Returns the names of the grown tensors; anything
+    else that does not fit is a :class:`CheckpointError`.
     """
     target = model.state_dict()
-    fresh = {name for name in set(target) - set(state_dict) if name.split(".")[0] in new_modules}
-    missing = sorted(set(target) - set(state_dict) - fresh)
-    unexpected = sorted(set(state_dict) - set(target))
+    missing, unexpected = sorted(set(target) - set(state_dict)), sorted(set(state_dict) - set(target))
     if missing or unexpected:
         raise CheckpointError(f"weights do not fit the model: missing {missing}, unexpected {unexpected}")
     grown, merged = [], {}
     for name, new in target.items():
-        if name in fresh:
-            merged[name] = new
-            continue
         old = state_dict[name]
         if old.shape == new.shape:
             merged[name] = old
@@ -132,9 +123,6 @@ def transfer_weights(
 # concatenated last), so zero-filled growth keeps the function. Any other shape change
 # (e.g. corr_radius re-centres every window) would silently re-order channels.
 APPENDING_OPTIONS = ("corr_levels",)
-# Options that add a submodule (option -> module name) whose output starts at zero, so the
-# grown model also computes what the old one did: upsampler=guided adds ``guide``.
-ADDING_OPTIONS = {"upsampler": "guide"}
 
 
 def grow_checkpoint(
@@ -146,14 +134,13 @@ def grow_checkpoint(
     see :func:`transfer_weights` for what may change. Returns the model and the grown tensors.
     """
     payload = read_checkpoint(src)
-    growing = (*APPENDING_OPTIONS, *ADDING_OPTIONS)
-    others = {k: v for k, v in overrides.items() if k not in growing}
+    others = {k: v for k, v in overrides.items() if k not in APPENDING_OPTIONS}
     try:
         same_shapes = FreeOmniMVS(model_config_from_dict({**payload["model_config"], **others}))
         cfg = model_config_from_dict({**payload["model_config"], **overrides})
     except (ConfigError, TypeError) as exc:
         raise CheckpointError(f"{src}: cannot apply {overrides}: {exc}") from None
-    refusal = f"{src}: {sorted(others)} would change weight shapes; only {list(growing)} can grow a checkpoint"
+    refusal = f"{src}: {sorted(others)} would change weight shapes; only {list(APPENDING_OPTIONS)} can grow a checkpoint"
     try:  # the other options must leave every weight's shape as it is
         regrown = transfer_weights(same_shapes, payload["state_dict"])
     except CheckpointError as exc:
@@ -161,7 +148,7 @@ def grow_checkpoint(
     if regrown:
         raise CheckpointError(f"{refusal} ({', '.join(regrown)})")
     model = FreeOmniMVS(cfg)
-    grown = transfer_weights(model, same_shapes.state_dict(), tuple(ADDING_OPTIONS.values()))
+    grown = transfer_weights(model, same_shapes.state_dict())
     save_checkpoint(dst, model, {"grown_from": str(src), "grown_tensors": grown})
     return model, grown
 

@@ -52,7 +52,6 @@ class HypothesisConfig:
 
 
 FusionKind = Literal["vct", "mean", "romni"]
-UpsamplerKind = Literal["convex", "guided"]
 
 
 @dataclass(frozen=True)
@@ -78,19 +77,11 @@ class ModelConfig:
     learn_tau: bool = True
     gumbel_train: bool = True
     context_fuser: bool = True
-    # convex: RAFT's mask from the coarse hidden state; guided: that mask corrected, on the last
-    # iteration, by full-resolution photo-consistency of each window value (model/upsample.py)
-    upsampler: UpsamplerKind = "convex"
-    guide_channels: int = 8  # full-resolution guide features (upsampler: guided)
     in_channels: int = 1  # grayscale input
 
     def __post_init__(self) -> None:
         if self.fusion not in ("vct", "mean", "romni"):
             raise ConfigError(f"model.fusion must be vct|mean|romni, got {self.fusion!r}")
-        if self.upsampler not in ("convex", "guided"):
-            raise ConfigError(f"model.upsampler must be convex|guided, got {self.upsampler!r}")
-        if self.guide_channels < 1:
-            raise ConfigError(f"model.guide_channels must be >= 1, got {self.guide_channels}")
         if self.topk is not None and self.topk < 1:
             raise ConfigError(f"model.topk must be >= 1 or none, got {self.topk}")
         if self.iterations < 1:
@@ -263,12 +254,8 @@ class TrainConfig:
     # recurrent iterations to train with (None: the model config's). Iterations need no new
     # weights, so unlike other model options this also applies to --init-weights and resume.
     iterations: int | None = None
-    # parameter-name prefixes to train (e.g. "guide." after growing upsampler=guided); every
-    # other parameter stays frozen. Empty: train everything.
-    train_only: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "train_only", tuple(str(p) for p in self.train_only))
         if self.batch_size < 1 or self.epochs < 1:
             raise ConfigError("train: batch_size and epochs must be >= 1")
         if self.volume_loss_weight < 0 or self.volume_loss_temperature <= 0:

@@ -114,27 +114,6 @@ def plot_loss_curve(log_path: Path, png_path: Path) -> None:
     plt.close(fig)
 
 
-def select_trainable(model: torch.nn.Module, prefixes: Sequence[str]) -> list[torch.nn.Parameter]:
-    """Freeze every parameter whose name starts with none of ``prefixes`` (none given: train all).
-
-    Frozen parameters record no autograd graph, so training a small added module on top
-    of fixed weights costs little more than inference. Returns the trainable parameters.
-    """
-    if not prefixes:
-        return list(model.parameters())
-    chosen = []
-    for name, param in model.named_parameters():
-        param.requires_grad_(any(name.startswith(p) for p in prefixes))
-        if param.requires_grad:
-            chosen.append(param)
-    if not chosen:
-        names = sorted({n.split(".")[0] for n, _ in model.named_parameters()})
-        raise ValueError(f"--train-only {list(prefixes)} matches no parameter; top-level modules: {names}")
-    print(f"training {sum(p.numel() for p in chosen)} of {sum(p.numel() for p in model.parameters())} "
-          f"parameters ({', '.join(prefixes)}); the rest frozen")
-    return chosen
-
-
 def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, show_progress: bool = True) -> Path:
     """Run (or resume) a training job; returns the path of the final checkpoint."""
     out = Path(train_cfg.out_dir)
@@ -161,7 +140,6 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
         print(f"training with {train_cfg.iterations} recurrent iterations (the model config has {model.cfg.iterations})")
         model.cfg = model_cfg = dataclasses.replace(model.cfg, iterations=train_cfg.iterations)
     model.to(device).train()
-    trainable = select_trainable(model, train_cfg.train_only)
 
     sets = build_sample_sets(train_cfg.datasets, train_cfg.split, model_cfg, train_cfg.cache_in_memory)
     items = [(si, i) for si, s in enumerate(sets) for i in range(len(s))]
@@ -175,7 +153,7 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
     total_steps = steps_per_epoch * train_cfg.epochs
     if train_cfg.max_steps is not None:
         total_steps = min(total_steps, train_cfg.max_steps)
-    optimizer = torch.optim.AdamW(trainable, lr=train_cfg.max_lr, weight_decay=train_cfg.weight_decay)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg.max_lr, weight_decay=train_cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
         optimizer, train_cfg.max_lr, total_steps=total_steps + 1, pct_start=0.05, anneal_strategy="linear"
     )
@@ -238,7 +216,7 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
                 loss = loss + train_cfg.volume_loss_weight * vol_loss
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(trainable, train_cfg.grad_clip)
+            torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
             optimizer.step()
             scheduler.step()
             step += 1
@@ -274,7 +252,6 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--fusion", choices=["vct", "mean", "romni"], help="override the preset's fusion")
     p.add_argument("--topk", help="override top-k (1|2|3|none)")
     p.add_argument("--no-context-fuser", action="store_true", help="plain mean context instead of the fuser")
-    p.add_argument("--upsampler", choices=["convex", "guided"], help="override the preset's upsampler")
     p.add_argument("--epochs", type=int, default=TrainConfig.epochs)
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
@@ -294,8 +271,6 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                    help="checkpoint whose weights (and model config) start a new run; fresh optimiser/schedule")
     p.add_argument("--iterations", type=int, default=None,
                    help="recurrent iterations to train with (default: the model's); also overrides --init-weights' config")
-    p.add_argument("--train-only", nargs="+", default=[], metavar="PREFIX",
-                   help="train only parameters whose names start with these (e.g. guide.); freeze the rest")
     return p.parse_args(argv)
 
 
@@ -311,8 +286,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         overrides["topk"] = None if args.topk == "none" else int(args.topk)
     if args.no_context_fuser:
         overrides["context_fuser"] = False
-    if args.upsampler:
-        overrides["upsampler"] = args.upsampler
     model_cfg = model_preset(args.preset, **overrides)
     train_cfg = TrainConfig(
         datasets=tuple(args.data), split=None if args.split == "all" else args.split, out_dir=args.out,
@@ -320,7 +293,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         device=args.device, checkpoint_every=args.checkpoint_every,
         volume_loss_weight=args.volume_loss, init_weights=args.init_weights,
         occlusion_prob=args.occlusion_prob, view_dropout_prob=args.view_dropout, iterations=args.iterations,
-        train_only=tuple(args.train_only),
     )
     final = train(train_cfg, model_cfg, resume=not args.no_resume)
     print(f"final checkpoint: {final}")

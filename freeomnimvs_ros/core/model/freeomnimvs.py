@@ -21,7 +21,6 @@ from .corr import CorrPyramid, RomniFusion, mean_fuse, pair_correlation, vct_fus
 from .extractor import FisheyeEncoder, sweep_features
 from .layers import convex_upsample, sample_depth, straight_through_clamp
 from .update import UpdateBlock
-from .upsample import GuidedUpsampler
 
 
 @dataclass
@@ -38,9 +37,8 @@ class ModelOutput:
     voxel_valid: (B, D', h', w') bool, at least one valid pair (romni: ref and tgt side).
     coarse_index: (B, h', w') the last iteration's index before convex upsampling, in the
         output index domain at sweep resolution (diagnostics: what the upsampling mixes).
-    upsample_logits: (B, 9 * 4, h', w') the last iteration's convex-upsampling logits (with the
-        guided correction when ``upsampler: guided``), laid out as ``convex_upsample`` reads
-        them (diagnostics: how the mix weighs the window).
+    upsample_logits: (B, 9 * 4, h', w') the last iteration's convex-upsampling logits, laid
+        out as ``convex_upsample`` reads them (diagnostics: how the mix weighs the window).
     """
 
     index_predictions: list[torch.Tensor]
@@ -73,8 +71,6 @@ class FreeOmniMVS(nn.Module):
         self.hidden_init = nn.Conv2d(c + cfg.context_channels, cfg.hidden_channels, 1)
         corr_ch = cfg.corr_levels * (2 * cfg.corr_radius + 1)
         self.update = UpdateBlock(corr_ch, c, cfg.context_channels, cfg.hidden_channels, factor=2)
-        if cfg.upsampler == "guided":
-            self.guide = GuidedUpsampler(cfg.in_channels, cfg.guide_channels)
 
     @property
     def tau(self) -> torch.Tensor:
@@ -148,9 +144,6 @@ class FreeOmniMVS(nn.Module):
                 h, gates, ctx2d, pyramid.lookup(d), d, sample_depth(ctx_vol, d)[:, :, 0], need_mask
             )
             d = straight_through_clamp(d + delta, 0.0, dsw - 1.0)
-            if it == iters - 1 and cfg.upsampler == "guided":  # the last step only: what inference returns
-                mask = self.guide(x.view(b, v, *x.shape[1:]), d, mask, sweep_grid.to(dev), grid_valid,
-                                  view_present)
             if need_mask:
                 up = convex_upsample(d * scale, mask, 2)[:, 0]
                 preds.append(straight_through_clamp(up, 0.0, cfg.num_invdepth - 1.0))

@@ -63,15 +63,6 @@ def sample_depth(volume: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
     return (gathered * weight.unsqueeze(1)).view(b, c, 2, k, h, w).sum(dim=2)
 
 
-def coarse_windows(x: torch.Tensor) -> torch.Tensor:
-    """The 3x3 window around every pixel, row-major, wrapping in longitude and
-    replicating in latitude: (B, C, h, w) -> (B, C, 9, h, w). The order of the 9 is the
-    one ``convex_upsample``'s mask logits use."""
-    b, c, h, w = x.shape
-    padded = F.pad(circular_pad_width(x, 1), (0, 0, 1, 1), mode="replicate")
-    return F.unfold(padded, kernel_size=3).view(b, c, 9, h, w)
-
-
 def convex_upsample(x: torch.Tensor, mask: torch.Tensor, factor: int = 2) -> torch.Tensor:
     """Convex upsampling (RAFT): each fine pixel is a softmax-weighted mix of a 3x3 coarse window.
 
@@ -81,7 +72,9 @@ def convex_upsample(x: torch.Tensor, mask: torch.Tensor, factor: int = 2) -> tor
     """
     b, c, h, w = x.shape
     weights = torch.softmax(mask.view(b, 1, 9, factor, factor, h, w), dim=2)
-    windows = coarse_windows(x).view(b, c, 9, 1, 1, h, w)
+    padded = F.pad(circular_pad_width(x, 1), (0, 0, 1, 1), mode="replicate")
+    windows = F.unfold(padded, kernel_size=3)  # (B, C*9, h*w)
+    windows = windows.view(b, c, 9, 1, 1, h, w)
     up = (weights * windows).sum(dim=2)  # (B, C, f, f, h, w)
     return up.permute(0, 1, 4, 2, 5, 3).reshape(b, c, factor * h, factor * w)
 
