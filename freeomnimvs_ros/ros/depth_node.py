@@ -268,8 +268,10 @@ class DepthNode(Node):
                 cache_dir=cfg.sweep_cache_dir or None,
             )
         except CheckpointError as exc:
+            # the packaged file can be missing (an install without package data) or stale (weights
+            # from another version of the code): the error says which, the hint what to do
             hint = (
-                " (the packaged weights freeomnimvs_ros/weights/freeomnimvs_cpu.pt are not installed; "
+                " ('default' is the packaged freeomnimvs_ros/weights/freeomnimvs_cpu.pt; "
                 "pass checkpoint:=<file.pt>, or checkpoint:=none for an untrained test network)"
                 if cfg.checkpoint == "default" else ""
             )
