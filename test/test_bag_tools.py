@@ -276,3 +276,27 @@ def test_record_frames_limit_mcap_and_cli_help(dataset, tmp_path):
                             "print(sorted(m for m in ('torch', 'rclpy', 'cv2') if m in sys.modules))"],
                            cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert heavy.stdout.strip() == "[]"
+
+
+def test_omni_evaluate_warns_about_ground_truth_nearer_than_the_sweep(dataset, checkpoint, tmp_path, capsys):
+    """GT nearer than the rig's min depth lies outside the 192-bin range: evaluate names those frames."""
+    from freeomnimvs_ros.core.evaluate import evaluate_dataset
+    from freeomnimvs_ros.core.inference import DepthEstimator
+
+    estimator = DepthEstimator(checkpoint=checkpoint, device="cpu")
+    clean = evaluate_dataset(estimator, str(dataset), None, None, show_progress=False)
+    assert clean["n_too_near_frames"] == 0 and "warning" not in capsys.readouterr().err
+
+    near = tmp_path / "near"
+    rig = OmniMVSDataset(dataset).rig
+    write_config(near, rig, 1, 3)
+    rng = np.random.default_rng(0)
+    for i in range(1, 4):
+        gt = _gt(i)
+        if i == 2:
+            gt[120:200] = 2.0 / rig.min_depth  # half the min depth, inside the evaluated band
+        write_sample(near, i, [rng.integers(0, 255, (48, 50), dtype=np.uint8) for _ in range(4)], gt)
+    result = evaluate_dataset(estimator, str(near), None, None, show_progress=False)
+    err = capsys.readouterr().err
+    assert result["n_too_near_frames"] == 1
+    assert "1 of 3 frames" in err and "(frames 2)" in err and f"min depth {rig.min_depth:g} m" in err

@@ -28,7 +28,7 @@ from .checkpoint import default_checkpoint_path
 from .data.omnimvs import OmniMVSDataset
 from .data.samples import ModelSampleSet, erp_nearest_lookup, erp_targets, gt_erp
 from .inference import DepthEstimator
-from .metrics import METRIC_NAMES, MetricAccumulator, format_table, invdepth_to_index
+from .metrics import METRIC_NAMES, NUM_BINS, MetricAccumulator, format_table, invdepth_to_index
 from .visualize import colorize_error, colorize_invdepth, frame_panel  # noqa: F401  (re-exported)
 
 
@@ -49,6 +49,7 @@ def evaluate_dataset(
     acc = MetricAccumulator(min_depth=min_depth)
     n = len(samples) if max_frames is None else min(max_frames, len(samples))
     pred_lookup: tuple[np.ndarray, np.ndarray] | None = None  # --grid gt: model pixel of each GT pixel
+    too_near_frames: list[int] = []  # frames with valid GT nearer than the sweep's nearest hypothesis
     for i in tqdm(range(n), desc=f"eval {Path(root).name}", disable=not show_progress):
         sample, gt_full = samples.load_with_gt_full(i)
         result = estimator.estimate(list(sample.images_u8))
@@ -61,12 +62,21 @@ def evaluate_dataset(
             rows, cols = pred_lookup
             pred, gt, valid, sky = pred[rows, cols], targets.invdepth, targets.eval_valid, targets.sky
         acc.update(pred, gt, valid, sky)
+        if np.any(valid & (gt > (1.0 + 1e-4) / min_depth)):
+            too_near_frames.append(sample.frame)
         if out_dir is not None and i < num_images:
             err = np.abs(invdepth_to_index(pred, min_depth) - invdepth_to_index(gt, min_depth))
             panel = frame_panel(sample.images_u8, pred, gt, colorize_error(err, valid), 1.0 / min_depth)
             out_dir.mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(out_dir / f"{Path(root).name}_{sample.frame:05d}.png"), panel)
-    return acc.result()
+    if too_near_frames:
+        # Such ground truth lies beyond the 192-bin index range (index > 191): its errors are
+        # unbounded and can dominate MAE/RMSE, so a user should know before comparing numbers.
+        listed = ", ".join(str(f) for f in too_near_frames[:10]) + (", ..." if len(too_near_frames) > 10 else "")
+        print(f"warning: {Path(root).name}: {len(too_near_frames)} of {n} frames have ground truth nearer than "
+              f"the rig's min depth {min_depth:g} m, outside the sweep (frames {listed}); their index errors can "
+              f"exceed the {NUM_BINS}-bin range", file=sys.stderr)
+    return {**acc.result(), "n_too_near_frames": float(len(too_near_frames))}
 
 
 def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
@@ -107,7 +117,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     (out / "metrics.json").write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
     with (out / "metrics.csv").open("w", newline="") as f:
-        cols = [*METRIC_NAMES, "n_valid", "n_sky", "n_frames"]
+        cols = [*METRIC_NAMES, "n_valid", "n_sky", "n_frames", "n_too_near_frames"]
         writer = csv.writer(f)
         writer.writerow(["dataset", *cols])
         for name, metrics in rows.items():
