@@ -278,8 +278,9 @@ def test_record_frames_limit_mcap_and_cli_help(dataset, tmp_path):
     assert heavy.stdout.strip() == "[]"
 
 
-def test_omni_evaluate_warns_about_ground_truth_nearer_than_the_sweep(dataset, checkpoint, tmp_path, capsys):
-    """GT nearer than the rig's min depth lies outside the 192-bin range: evaluate names those frames."""
+def test_evaluate_flags_ground_truth_nearer_than_the_sweep(dataset, recorded, checkpoint, tmp_path, capsys):
+    """GT nearer than the rig's min depth lies outside the 192-bin range: omni_evaluate names those
+    frames, omni_bag evaluate counts them."""
     from freeomnimvs_ros.core.evaluate import evaluate_dataset
     from freeomnimvs_ros.core.inference import DepthEstimator
 
@@ -300,3 +301,11 @@ def test_omni_evaluate_warns_about_ground_truth_nearer_than_the_sweep(dataset, c
     err = capsys.readouterr().err
     assert result["n_too_near_frames"] == 1
     assert "1 of 3 frames" in err and "(frames 2)" in err and f"min depth {rig.min_depth:g} m" in err
+
+    clean_report = evaluate_bag(recorded, str(checkpoint), out_dir=tmp_path / "clean", images=0, show_progress=False)
+    assert clean_report.gt_too_near == 0 and "nearer" not in clean_report.summary()
+    near_bag = tmp_path / "near_bag"
+    record_dataset(near, near_bag, rate=5.0, show_progress=False)
+    report = evaluate_bag(near_bag, str(checkpoint), out_dir=tmp_path / "near_eval", images=0, show_progress=False)
+    assert report.gt_too_near == 1 and report.metrics["n_too_near_frames"] == 1
+    assert "1 frame with ground truth nearer than the rig's min depth" in report.summary()

@@ -28,7 +28,7 @@ from .checkpoint import default_checkpoint_path
 from .data.omnimvs import OmniMVSDataset
 from .data.samples import ModelSampleSet, erp_nearest_lookup, erp_targets, gt_erp
 from .inference import DepthEstimator
-from .metrics import METRIC_NAMES, NUM_BINS, MetricAccumulator, format_table, invdepth_to_index
+from .metrics import METRIC_NAMES, NUM_BINS, MetricAccumulator, format_table, invdepth_to_index, nearer_than_sweep
 from .visualize import colorize_error, colorize_invdepth, frame_panel  # noqa: F401  (re-exported)
 
 
@@ -62,7 +62,7 @@ def evaluate_dataset(
             rows, cols = pred_lookup
             pred, gt, valid, sky = pred[rows, cols], targets.invdepth, targets.eval_valid, targets.sky
         acc.update(pred, gt, valid, sky)
-        if np.any(valid & (gt > (1.0 + 1e-4) / min_depth)):
+        if nearer_than_sweep(gt, valid, min_depth):
             too_near_frames.append(sample.frame)
         if out_dir is not None and i < num_images:
             err = np.abs(invdepth_to_index(pred, min_depth) - invdepth_to_index(gt, min_depth))

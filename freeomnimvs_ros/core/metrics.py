@@ -54,6 +54,12 @@ METRIC_NAMES: tuple[str, ...] = (
 )
 
 
+def nearer_than_sweep(gt_invdepth: Any, valid: Any, min_depth: float) -> bool:
+    """Whether any valid ground-truth pixel is nearer than ``min_depth``: outside the sweep, its
+    index lies beyond the last bin and its error is unbounded."""
+    return bool(np.any(np.asarray(valid, bool) & (np.asarray(gt_invdepth) > (1.0 + 1e-4) / min_depth)))
+
+
 def invdepth_to_index(invdepth: np.ndarray, min_depth: float, num_bins: int = NUM_BINS) -> np.ndarray:
     """Inverse depth (1/m) -> continuous index of the ``num_bins`` discretisation."""
     if not min_depth > 0:

@@ -399,6 +399,7 @@ class EvalReport:
     dropped_unmatched: int = 0  # images that found no complete set
     gt_unmatched: int = 0  # GT messages without an estimated set within the slop
     sets_without_gt: int = 0
+    gt_too_near: int = 0  # frames whose GT is nearer than the rig's min depth (outside the sweep)
     written: int = 0  # /omni/depth messages in --write-bag
     notes: list[str] = field(default_factory=list)
 
@@ -417,6 +418,9 @@ class EvalReport:
                 parts.append(f"{self.sets_without_gt} sets without ground truth")
             if self.gt_unmatched:
                 parts.append(f"{self.gt_unmatched} GT messages without a set")
+            if self.gt_too_near:
+                parts.append(f"{self.gt_too_near} frame{'s' if self.gt_too_near != 1 else ''} with ground truth nearer than the rig's min depth "
+                             f"(outside the sweep: their index errors can exceed the 192-bin range)")
         if self.written:
             parts.append(f"{self.written} depth maps written")
         return "; ".join(parts)
@@ -526,7 +530,7 @@ def evaluate_bag(
     from ..core.data.samples import erp_targets
     from ..core.evaluate import colorize_error
     from ..core.inference import DepthEstimator
-    from ..core.metrics import MetricAccumulator, format_table, invdepth_to_index
+    from ..core.metrics import MetricAccumulator, format_table, invdepth_to_index, nearer_than_sweep
     from .camera_info import CameraInfoError, camera_from_info, check_image_size
     from .image_conversion import ImageConversionError
     from .sync import ApproximateTimeSync
@@ -618,6 +622,8 @@ def evaluate_bag(
             if gt_full is not None:
                 targets = erp_targets(gt_full, estimator.erp, rig.min_depth)
                 acc.update(entry["invdepth"], targets.invdepth, targets.eval_valid, targets.sky)
+                if nearer_than_sweep(targets.invdepth, targets.eval_valid, rig.min_depth):
+                    report.gt_too_near += 1
                 gt_inv = targets.invdepth
                 if entry["picture"] is not None:
                     err = np.abs(invdepth_to_index(entry["invdepth"], rig.min_depth) - invdepth_to_index(gt_inv, rig.min_depth))
@@ -712,7 +718,7 @@ def evaluate_bag(
             writer.close()
 
     if acc is not None:
-        report.metrics = acc.result()
+        report.metrics = {**acc.result(), "n_too_near_frames": float(report.gt_too_near)}
         report.table = format_table({bag.name: report.metrics}, columns=(
             "bad1", "bad3", "bad5", "mae", "rmse", "absrel", "delta125", "sky_phantom", "n_frames"))
         (out_dir / "metrics.json").write_text(json.dumps(
