@@ -37,6 +37,7 @@ __all__ = [
     "depth_metrics",
     "format_table",
     "invdepth_to_index",
+    "nearer_than_sweep",
 ]
 
 NUM_BINS = 192

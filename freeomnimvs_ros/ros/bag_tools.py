@@ -419,8 +419,9 @@ class EvalReport:
             if self.gt_unmatched:
                 parts.append(f"{self.gt_unmatched} GT messages without a set")
             if self.gt_too_near:
-                parts.append(f"{self.gt_too_near} frame{'s' if self.gt_too_near != 1 else ''} with ground truth nearer than the rig's min depth "
-                             f"(outside the sweep: their index errors can exceed the 192-bin range)")
+                frames = "frame" if self.gt_too_near == 1 else "frames"
+                parts.append(f"{self.gt_too_near} {frames} with ground truth nearer than the rig's min depth "
+                             f"(outside the sweep: their index errors are unbounded)")
         if self.written:
             parts.append(f"{self.written} depth maps written")
         return "; ".join(parts)
