@@ -124,6 +124,21 @@ def test_scene_keeps_the_free_ball_and_gt_range(sunny_rig, kind):
             assert 10 <= len(scene.primitives) - 1 <= 40
 
 
+@pytest.mark.parametrize("kind", ["things", "indoor", "outdoor", "mixed"])
+def test_many_scenes_keep_the_free_ball(sunny_rig, kind):
+    """Scene generation only, over many frame seeds: rare layouts (a long, yawed box enclosure
+    shifted off-centre) must not bring any surface inside the free ball either."""
+    r = _renderer(sunny_rig, scene=kind)
+    near = []
+    for index in range(1, 301):
+        rng = np.random.default_rng(np.random.SeedSequence([0, index]))
+        scene = random_scene(rng, r.cfg, r.free, r.num_textures)
+        closest = min(p.distance_from(np.zeros(3)) for p in scene.primitives)
+        if closest < r.free - 1e-9:
+            near.append((index, round(closest, 3)))
+    assert not near, f"{kind}: surfaces inside the free ball ({r.free:.2f} m) in frames {near}"
+
+
 # ------------------------------------------------------------------ cross-camera consistency
 
 

@@ -130,9 +130,11 @@ def things_scene(rng: np.random.Generator, cfg: SynthConfig, free: float, pal: _
         prims.append(Primitive(Kind.SPHERE, offset, np.eye(3), np.array([radius, 0, 0]), inside=True))
     else:
         half = np.exp(rng.uniform(math.log(max(6.0, free + 2)), math.log(max(50.0, free + 6)), 3))
-        offset = rng.uniform(-0.4, 0.4, 3) * (half - free)
+        shift_box = rng.uniform(-0.4, 0.4, 3) * (half - free)  # per box axis: each wall stays >= free away
         rot = rotation_y(rng.uniform(0, 2 * np.pi))
-        prims.append(Primitive(Kind.BOX, offset, rot, half, inside=True))
+        # The shift is along the box's own axes, so it turns with the box (a world-axis shift of a long,
+        # yawed box can cross its short half-width and bring a wall to the rig).
+        prims.append(Primitive(Kind.BOX, rot @ shift_box, rot, half, inside=True))
     prims[0].material = pal.material(scale_m=rng.uniform(2.0, 10.0), low_contrast_prob=0.05)
     count = int(rng.integers(cfg.min_objects, cfg.max_objects + 1))
     prims += [_random_object(rng, pal, free, far) for _ in range(count)]
