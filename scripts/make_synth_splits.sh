@@ -4,7 +4,7 @@
 #   scripts/make_synth_splits.sh [ROOT]        (or SYNTH_ROOT=... ; default /work/data_synth)
 #
 # Writes, at 384x400 fisheye / 320x640 GT through the packaged Sunny rig:
-#   ROOT/synth_things      train 1-1600, val 1801-1850, test 2001-2100 (splits.yaml)   seed 0
+#   ROOT/synth_things      train 1-1600, val 1801-1950, test 2001-2100 (splits.yaml)   seed 0
 #   ROOT/synth_things-occ  the test frames, occluded (DESIGN.md section 6)
 #   ROOT/synth_indoor      test 1-50                                    seed 1
 #   ROOT/synth_indoor-occ
@@ -12,13 +12,13 @@
 #   ROOT/synth_outdoor-occ
 #   ROOT/synth_mixed       train 1-600 (MIXED_TRAIN; none if 0)           seed 3
 # The val split picks between training runs, so the test split stays unseen until the end.
-# About 2450 frames: ~17 min at the measured 140 frames/min on one core (~25 min under load; the
+# About 2550 frames: ~17 min at the measured 140 frames/min on one core (~25 min under load; the
 # shipped weights were trained on exactly these sets). Re-running resumes (complete frames are skipped).
 # JOBS=N renders with N worker processes (--workers N, one thread each; 0 = every available CPU):
 # byte-identical output, speed-up about linear in free cores (expected ~17 min / JOBS plus a few
 # seconds of worker start-up per call, e.g. JOBS=16 on a 16-core box: ~1-2 min).
 # Env: PYTHON (default /work/venv/bin/python), JOBS (1), SIZE ("384 400"), THINGS_TRAIN (1600),
-#      THINGS_TEST (100), THINGS_TEST_START (2001), THINGS_VAL (50), THINGS_VAL_START (1801), INDOOR_TEST (50), OUTDOOR_TEST (50), MIXED_TRAIN (600).
+#      THINGS_TEST (100), THINGS_TEST_START (2001), THINGS_VAL (150), THINGS_VAL_START (1801), INDOOR_TEST (50), OUTDOOR_TEST (50), MIXED_TRAIN (600).
 set -euo pipefail
 
 ROOT="${1:-${SYNTH_ROOT:-/work/data_synth}}"
@@ -29,7 +29,7 @@ THINGS_TRAIN="${THINGS_TRAIN:-1600}"
 THINGS_TEST_START="${THINGS_TEST_START:-2001}"
 THINGS_TEST="${THINGS_TEST:-100}"
 THINGS_VAL_START="${THINGS_VAL_START:-1801}"
-THINGS_VAL="${THINGS_VAL:-50}"
+THINGS_VAL="${THINGS_VAL:-150}"
 INDOOR_TEST="${INDOOR_TEST:-50}"
 OUTDOOR_TEST="${OUTDOOR_TEST:-50}"
 MIXED_TRAIN="${MIXED_TRAIN:-600}"
