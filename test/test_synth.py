@@ -17,7 +17,7 @@ from freeomnimvs_ros.core.data.synth import cli
 from freeomnimvs_ros.core.data.synth.primitives import Kind, Material, Primitive, Scene
 from freeomnimvs_ros.core.data.synth.raycast import cast
 from freeomnimvs_ros.core.data.synth.render import SynthRenderer
-from freeomnimvs_ros.core.data.synth.scene import random_scene
+from freeomnimvs_ros.core.data.synth.scene import _contains_origin, random_scene
 from freeomnimvs_ros.core.data.synth.textures import make_bank
 from freeomnimvs_ros.core.data.synth.writer import FrameRenderError, generate, resolve_workers
 from freeomnimvs_ros.core.geometry import default_rig_path, erp_rays, load_rig, rig_from_dict
@@ -127,16 +127,23 @@ def test_scene_keeps_the_free_ball_and_gt_range(sunny_rig, kind):
 @pytest.mark.parametrize("kind", ["things", "indoor", "outdoor", "mixed"])
 def test_many_scenes_keep_the_free_ball(sunny_rig, kind):
     """Scene generation only, over many frame seeds: rare layouts (a long, yawed box enclosure
-    shifted off-centre) must not bring any surface inside the free ball either."""
+    shifted off-centre) must not bring any surface inside the free ball, nor leave the rig
+    outside its enclosure."""
     r = _renderer(sunny_rig, scene=kind)
-    near = []
+    near, outside = [], []
     for index in range(1, 301):
         rng = np.random.default_rng(np.random.SeedSequence([0, index]))
         scene = random_scene(rng, r.cfg, r.free, r.num_textures)
         closest = min(p.distance_from(np.zeros(3)) for p in scene.primitives)
         if closest < r.free - 1e-9:
             near.append((index, round(closest, 3)))
-    assert not near, f"{kind}: surfaces inside the free ball ({r.free:.2f} m) in frames {near}"
+        # the things enclosure comes first (indoor annexes are rendered from inside, seen through doors)
+        if scene.name == "things" and not _contains_origin(scene.primitives[0]):
+            outside.append(index)
+    assert not near and not outside, (
+        f"{kind}: surfaces inside the free ball ({r.free:.2f} m) in frames {near}; "
+        f"the rig outside the enclosure in frames {outside}"
+    )
 
 
 # ------------------------------------------------------------------ cross-camera consistency
