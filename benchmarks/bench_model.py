@@ -1,11 +1,13 @@
 """Latency of one FreeOmniMVS forward pass (inference, batch 1) on the CPU.
 
     python benchmarks/bench_model.py --preset cpu [--threads N] [--runs 10] [--views 4]
-        [--input HxW] [--erp HxW] [--iterations N] [--train-step [--batch 2]]
+        [--input HxW] [--erp HxW] [--iterations N] [--precision auto|fp32|bf16|fp16] [--train-step [--batch 2]]
 
 ``--train-step`` times one training step instead: forward in training mode,
 sequence loss + volume loss and backward, at batch ``--batch`` (what
 ``omni_train`` does per step, minus data loading and the optimiser update).
+``--precision``: as the node's parameter (``auto``: bf16 autocast where the hardware
+runs it natively, e.g. a CPU with AMX; the line printed says which ran).
 
 Uses a random sweep grid (latency does not depend on the geometry) and
 prints the median/min/max wall-clock latency over ``--runs`` timed runs after
@@ -25,8 +27,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
 
-from freeomnimvs_ros.core.config import ErpConfig, model_preset
+from freeomnimvs_ros.core.config import PRECISIONS, ErpConfig, model_preset
 from freeomnimvs_ros.core.model import FreeOmniMVS, sequence_loss, volume_loss
+from freeomnimvs_ros.core.precision import autocast, resolve_precision
 
 
 def main() -> None:
@@ -43,6 +46,8 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=None, help="override the recurrent iterations")
     ap.add_argument("--train-step", action="store_true", help="time a training step (forward + losses + backward)")
     ap.add_argument("--batch", type=int, default=2, help="batch size of --train-step (inference: always 1)")
+    ap.add_argument("--precision", choices=PRECISIONS, default="auto",
+                    help="auto (the node's default): bf16 where the hardware runs it natively, else fp32")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -66,10 +71,19 @@ def main() -> None:
     grid = (torch.rand(v, d, h, w, 2, generator=gen) * 2 - 1).to(dev)
     valid = (torch.rand(v, d, h, w, generator=gen) < 0.7).to(dev)
 
+    precision = resolve_precision(args.precision, dev)
+
     def once() -> tuple[float, float]:
         if dev.type == "cuda":
             torch.cuda.synchronize()
         t0, c0 = time.perf_counter(), time.process_time()
+        with autocast(dev, precision):
+            step()
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        return time.perf_counter() - t0, time.process_time() - c0
+
+    def step() -> None:
         if args.train_step:
             out = model(images, grid, valid)
             loss = sequence_loss(out.index_predictions, gt_index, gt_mask) + volume_loss(
@@ -79,9 +93,6 @@ def main() -> None:
         else:
             with torch.inference_mode():
                 model(images, grid, valid)
-        if dev.type == "cuda":
-            torch.cuda.synchronize()
-        return time.perf_counter() - t0, time.process_time() - c0
 
     for _ in range(args.warmup):
         once()
@@ -93,7 +104,8 @@ def main() -> None:
         f"{'training step, batch ' + str(batch) if args.train_step else 'inference, batch 1'}: "
         f"preset={args.preset} fusion={cfg.fusion} threads={torch.get_num_threads()} device={dev} "
         f"views={v} input={cfg.input_height}x{cfg.input_width} erp={cfg.erp.height}x{cfg.erp.width} "
-        f"D={cfg.num_invdepth} (sweep {d}) C={cfg.feature_channels} iters={cfg.iterations} params={n_params}"
+        f"D={cfg.num_invdepth} (sweep {d}) C={cfg.feature_channels} iters={cfg.iterations} params={n_params} "
+        f"precision={precision}"
     )
     print(f"median {statistics.median(times) * 1000:.1f} ms  min {min(times) * 1000:.1f} ms  "
           f"max {max(times) * 1000:.1f} ms over {len(times)} runs (wall clock)")

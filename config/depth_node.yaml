@@ -18,7 +18,7 @@
     checkpoint: "default"          # default | /path/to/weights.pt | none (untrained, testing only)
     model_preset: "cpu"            # only with checkpoint none
     device: "auto"                 # auto | cpu | cuda | cuda:N
-    precision: "fp32"              # fp32 | fp16 | bf16 (CUDA)
+    precision: "auto"              # auto (bf16 where native: CUDA, AMX / AVX512-BF16 CPUs) | fp32 | bf16 | fp16 (CUDA)
     iterations: 0                  # 0 = checkpoint's value
     topk: -1                       # -1 = checkpoint's value, 0 = no top-k
     torch_threads: 0               # 0 = torch default

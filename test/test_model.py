@@ -270,6 +270,19 @@ def test_volume_loss_masks_and_stays_finite():
     assert float(zero.detach()) == 0.0 and zero.requires_grad
 
 
+def test_volume_loss_of_a_bf16_volume_matches_fp32():
+    """Under CPU/CUDA bf16 autocast the volume arrives in bf16: the loss must still count every pixel."""
+    dsw, num_out = 6, 11
+    cost = torch.randn(2, dsw, 2, 3, generator=torch.Generator().manual_seed(0)).tanh()
+    ok = torch.ones_like(cost, dtype=torch.bool)
+    gt = torch.rand(2, 4, 6, generator=torch.Generator().manual_seed(1)) * (num_out - 1)
+    mask = torch.ones_like(gt, dtype=torch.bool)
+    ref = volume_loss(cost.bfloat16().float(), ok, gt, mask, num_out)
+    low = volume_loss(cost.bfloat16(), ok, gt, mask, num_out)
+    assert float(ref) > 0.5
+    torch.testing.assert_close(low.float(), ref, atol=1e-4, rtol=1e-4)
+
+
 def test_index_scaling_half_to_full_resolution():
     """Sweep index i -> output index i (D-1)/(D'-1): the last sweep hypothesis is the last output bin."""
     cfg = tiny_cfg(iterations=1)

@@ -119,6 +119,27 @@ def test_new_run_from_init_weights_with_volume_loss(tiny_dataset, tmp_path):
         TrainConfig(volume_loss_weight=-1.0)
 
 
+@pytest.mark.parametrize("native", [True, False])
+def test_mixed_precision_trains_in_bf16_only_where_native(tiny_dataset, tmp_path, monkeypatch, capsys, native):
+    """mixed_precision autocasts to bf16 where the device runs it natively; the weights stay fp32."""
+    import freeomnimvs_ros.core.train as train_module
+
+    monkeypatch.setattr(train_module, "native_bf16", lambda device: native)
+    autocasts: list[bool] = []
+    real_forward = FreeOmniMVS.forward
+    monkeypatch.setattr(FreeOmniMVS, "forward", lambda self, *a, **k: autocasts.append(
+        torch.is_autocast_enabled("cpu")) or real_forward(self, *a, **k))
+    cfg = TrainConfig(datasets=(str(tiny_dataset),), split=None, out_dir=str(tmp_path / "run"), epochs=1,
+                      batch_size=2, checkpoint_every=1, device="cpu", volume_loss_weight=1.0)
+    final = train(cfg, TINY, show_progress=False)
+    assert f"training in {'bf16' if native else 'fp32'} on cpu" in capsys.readouterr().out
+    assert autocasts == [native, native]
+    rows = list(csv.DictReader((tmp_path / "run" / "log.csv").open()))
+    assert all(math.isfinite(float(r["loss"])) and math.isfinite(float(r["volume_loss"])) for r in rows)
+    model, _ = load_model(final)
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+
+
 def test_iterations_override_trains_and_saves_that_many_iterations(tiny_dataset, tmp_path, monkeypatch):
     """TrainConfig.iterations sets the unrolled iterations, also over --init-weights' config."""
     import freeomnimvs_ros.core.train as train_module

@@ -52,6 +52,7 @@ class HypothesisConfig:
 
 
 FusionKind = Literal["vct", "mean", "romni"]
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")  # inference precision names (core/precision.py)
 
 
 @dataclass(frozen=True)
@@ -245,7 +246,7 @@ class TrainConfig:
     photometric_jitter: float = 0.15
     occlusion_prob: float = 0.5  # share of samples given the section 6 protocol (which corrupts ~30 % of their images)
     view_dropout_prob: float = 0.1
-    mixed_precision: bool = True  # bf16 autocast on CUDA only
+    mixed_precision: bool = True  # bf16 autocast where native: CUDA, CPUs with AMX / AVX512-BF16
     device: str = "auto"
     # auxiliary cross-entropy on the consistency volume (0 = the sequence loss alone)
     volume_loss_weight: float = 0.0
@@ -341,7 +342,9 @@ class NodeConfig:
         ".pt path, or 'none' = untrained random network (testing only, the depth is meaningless)")
     model_preset: str = _param("cpu", "network size preset (cpu|paper); only used with checkpoint 'none'")
     device: str = _param("auto", "inference device: auto|cpu|cuda|cuda:N")
-    precision: str = _param("fp32", "inference precision: fp32|fp16|bf16 (fp16/bf16 on CUDA only)")
+    precision: str = _param(
+        "auto", "inference precision: auto = bf16 where the hardware runs it natively (CUDA, CPUs with "
+        "AMX / AVX512-BF16), else fp32 | fp32 | bf16 | fp16 (CUDA only)")
     iterations: int = _param(0, "recurrent refinement iterations; 0 = the checkpoint's value")
     topk: int = _param(-1, "VCT top-k pairs per voxel; -1 = the checkpoint's value, 0 = no top-k")
     torch_threads: int = _param(0, "torch CPU threads (torch.set_num_threads); 0 = torch's default")
@@ -388,8 +391,8 @@ class NodeConfig:
             raise ConfigError(f"image_transport must be raw|compressed, got {self.image_transport!r}")
         if self.reliability not in ("best_effort", "reliable"):
             raise ConfigError(f"reliability must be best_effort|reliable, got {self.reliability!r}")
-        if self.precision not in ("fp32", "fp16", "bf16"):
-            raise ConfigError(f"precision must be fp32|fp16|bf16, got {self.precision!r}")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"precision must be {'|'.join(PRECISIONS)}, got {self.precision!r}")
         if self.device != "auto" and self.device != "cpu" and not self.device.startswith("cuda"):
             raise ConfigError(f"device must be auto|cpu|cuda[:N], got {self.device!r}")
         if not self.checkpoint:

@@ -25,6 +25,7 @@ import torch
 from tqdm import tqdm
 
 from .checkpoint import default_checkpoint_path
+from .config import PRECISIONS
 from .data.omnimvs import OmniMVSDataset
 from .data.samples import ModelSampleSet, erp_nearest_lookup, erp_targets, gt_erp
 from .inference import DepthEstimator
@@ -90,6 +91,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--iterations", type=int, default=None, help="override the recurrent iterations")
     p.add_argument("--topk", default="keep", help="override top-k (1|2|3|none)")
     p.add_argument("--device", default="auto")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto",
+                   help="auto: bf16 where the hardware runs it natively (as the node does), else fp32")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--grid", choices=EVAL_GRIDS, default="model",
                    help="evaluation grid: the model's ERP (default) or the GT's own (published protocol)")
@@ -101,7 +104,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     checkpoint = default_checkpoint_path() if args.checkpoint == "default" else args.checkpoint
-    estimator = DepthEstimator(checkpoint=checkpoint, device=args.device)
+    estimator = DepthEstimator(checkpoint=checkpoint, device=args.device, precision=args.precision)
     estimator.configure(iterations=args.iterations, topk=args.topk)
     out = Path(args.out)
     rows: dict[str, dict[str, float]] = {}
@@ -114,6 +117,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     meta: dict[str, Any] = {
         "checkpoint": str(checkpoint), "split": args.split, "model": estimator.model_cfg.preset, "grid": args.grid,
+        "precision": estimator.precision,
     }
     (out / "metrics.json").write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
     with (out / "metrics.csv").open("w", newline="") as f:

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import logging
 import math
 import os
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -20,10 +19,9 @@ from .geometry.erp import InvDepthHypotheses
 from .geometry.rig import RigCalibration, default_rig_path, load_rig
 from .geometry.sweep import SweepGrid, load_or_build_sweep_grid
 from .model import FreeOmniMVS, ModelOutput
+from .precision import Precision, autocast, resolve_precision
 
 __all__ = ["DepthEstimator", "DepthResult", "prepare_images", "resolve_device"]
-_LOG = logging.getLogger(__name__)
-_PRECISIONS = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
 
 
 def resolve_device(device: str) -> torch.device:
@@ -61,16 +59,11 @@ class DepthEstimator:
         rig: RigCalibration | None = None,
         checkpoint: str | os.PathLike[str] | None = "default",
         device: str = "auto",
-        precision: Literal["fp32", "fp16", "bf16"] = "fp32",
+        precision: Precision = "auto",
         cache_dir: str | os.PathLike[str] | None = None,
     ) -> None:
         self.device = resolve_device(device)
-        if precision not in _PRECISIONS:
-            raise ValueError(f"precision must be one of {sorted(_PRECISIONS)}, got {precision!r}")
-        if precision != "fp32" and self.device.type != "cuda":
-            _LOG.warning("precision %s is only used on CUDA; running fp32 on %s", precision, self.device)
-            precision = "fp32"
-        self.precision = precision
+        self.precision = resolve_precision(precision, self.device)  # auto -> bf16 where native, else fp32
         if checkpoint == "default":
             checkpoint = default_checkpoint_path()
         if checkpoint is None:
@@ -141,9 +134,7 @@ class DepthEstimator:
         batch = torch.from_numpy(batch_np)[None].to(self.device)
         present = torch.from_numpy(present_np)[None].to(self.device)
         grid, valid = self._sweep_tensors
-        autocast = torch.autocast("cuda", dtype=_PRECISIONS[self.precision], enabled=self.precision != "fp32"
-                                  and self.device.type == "cuda")
-        with autocast:
+        with autocast(self.device, self.precision):
             out = self.model(batch, grid, valid, view_present=present, iters=iterations)
         return out, present_np, start
 

@@ -33,6 +33,7 @@ from .data.samples import ModelSample, ModelSampleSet
 from .geometry.sweep import load_or_build_sweep_grid
 from .inference import resolve_device
 from .model import FreeOmniMVS, sequence_loss, volume_loss
+from .precision import autocast, native_bf16
 
 _LOG = logging.getLogger("freeomnimvs_ros.train")
 LOG_FIELDS = ["step", "epoch", "loss", "mae_last", "lr", "seconds", "volume_loss"]
@@ -181,7 +182,8 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
         json.dumps({"model": to_dict(model_cfg), "train": to_dict(train_cfg), "command": sys.argv}, indent=2, default=str)
     )
 
-    use_amp = train_cfg.mixed_precision and device.type == "cuda"
+    precision = "bf16" if train_cfg.mixed_precision and native_bf16(device) else "fp32"
+    print(f"training in {precision} on {device}")
     rng = np.random.default_rng([train_cfg.seed, step])
     start = time.time()
     progress = tqdm(total=total_steps, initial=step, desc="train", disable=not show_progress, dynamic_ncols=True)
@@ -205,7 +207,7 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
             present = batch["present"].to(device)
             gt = batch["gt_index"].to(device)
             mask = batch["mask"].to(device)
-            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
+            with autocast(device, precision):
                 output = model(images, grid, grid_valid, view_present=present)
             predictions = [p.float() for p in output.index_predictions]
             loss = sequence_loss(predictions, gt, mask, gamma=train_cfg.gamma)
@@ -271,6 +273,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                    help="checkpoint whose weights (and model config) start a new run; fresh optimiser/schedule")
     p.add_argument("--iterations", type=int, default=None,
                    help="recurrent iterations to train with (default: the model's); also overrides --init-weights' config")
+    p.add_argument("--no-mixed-precision", action="store_true",
+                   help="train in fp32 even where bf16 autocast is native (CUDA, CPUs with AMX / AVX512-BF16)")
     return p.parse_args(argv)
 
 
@@ -293,6 +297,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         device=args.device, checkpoint_every=args.checkpoint_every,
         volume_loss_weight=args.volume_loss, init_weights=args.init_weights,
         occlusion_prob=args.occlusion_prob, view_dropout_prob=args.view_dropout, iterations=args.iterations,
+        mixed_precision=not args.no_mixed_precision,
     )
     final = train(train_cfg, model_cfg, resume=not args.no_resume)
     print(f"final checkpoint: {final}")

@@ -222,7 +222,7 @@ class DepthNode(Node):
         self._diagnostics_timer = self.create_timer(cfg.diagnostics_period, self._publish_diagnostics)
         self.get_logger().info(
             f"ready: {n} cameras {list(cfg.input_topics)} ({cfg.image_transport}), model {self.estimator.model_cfg.preset} on "
-            f"{self.estimator.device}, checkpoint {self.estimator.checkpoint or 'none (UNTRAINED, testing only)'}, "
+            f"{self.estimator.device} ({self.estimator.precision}), checkpoint {self.estimator.checkpoint or 'none (UNTRAINED, testing only)'}, "
             f"ERP {erp.height}x{erp.width} +-{erp.phi_max_deg:g} deg -> {DEPTH_TOPIC}, {POINTS_TOPIC}"
         )
 
@@ -564,6 +564,7 @@ class DepthNode(Node):
             _kv("latency_end_to_end_ms", mean_ms("end_to_end_s")),
             _kv("inference_errors", worker.errors if worker else 0),
             _kv("device", self.estimator.device),
+            _kv("precision", self.estimator.precision),
             _kv("checkpoint", self.estimator.checkpoint or "none (untrained)"),
         ]
         msg = DiagnosticArray()

@@ -132,7 +132,8 @@ class FreeOmniMVS(nn.Module):
         )[:, :, 0]  # (B, 2C, h', w')
         gates, ctx2d = self.context_net(pooled)
         pyramid = CorrPyramid(cost, cfg.corr_levels, cfg.corr_radius)
-        d = cost.new_zeros(b, 1, *cost.shape[-2:])  # d0 = 0 (sweep index)
+        # d0 = 0 (sweep index); fp32 under autocast too: bf16 would round an index near 20 to 1/8 bin
+        d = torch.zeros(b, 1, *cost.shape[-2:], device=cost.device, dtype=torch.float32)
         h = torch.tanh(self.hidden_init(torch.cat([sample_depth(ctx_vol, d)[:, :, 0], ctx2d], dim=1)))
         scale = (cfg.num_invdepth - 1) / (dsw - 1)  # sweep index -> output index
         preds: list[torch.Tensor] = []
@@ -194,8 +195,10 @@ def volume_loss(
     the loss is 0 (attached to the graph).
     """
     dsw, hs = consistency.shape[1:3]
-    mask = valid_mask.to(consistency.dtype)[:, None]  # (B, 1, h, w)
-    gt = torch.where(valid_mask, gt_index, torch.zeros_like(gt_index))[:, None]
+    # fp32 whatever the autocast dtype: in bf16 the "all of the block valid" test below (> 1 - 1e-6)
+    # rounds its threshold to 1 and would drop every pixel
+    mask = valid_mask.float()[:, None]  # (B, 1, h, w)
+    gt = torch.where(valid_mask, gt_index, torch.zeros_like(gt_index)).float()[:, None]
     factor = gt.shape[-2] // hs
     if factor > 1:
         msum = F.avg_pool2d(mask, factor)
