@@ -1,6 +1,6 @@
 """depth_node latency: ROS-side overhead per frame vs the network, and end-to-end latency.
 
-Run: ``/work/venv/bin/python benchmarks/bench_node_latency.py [--frames N] [--size HxW] [--threads T]``.
+Run: ``python benchmarks/bench_node_latency.py [--frames N] [--size HxW] [--threads T] [--precision auto|fp32|bf16]``.
 
 Starts the real node in-process (rclpy, MultiThreadedExecutor, localhost-only
 discovery on a private domain) with the ``cpu`` preset (the packaged weights
@@ -58,6 +58,7 @@ def main() -> int:
     parser.add_argument("--size", default="384x400", help="fisheye image size HxW (Sunny: 768x800)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--cloud-stride", type=int, default=1)
+    parser.add_argument("--precision", default="auto", help="the node's precision parameter (auto|fp32|bf16)")
     args = parser.parse_args()
     h, w = (int(v) for v in args.size.lower().split("x"))
     torch.set_num_threads(args.threads)
@@ -69,6 +70,7 @@ def main() -> int:
     rclpy.init()
     node = DepthNode(parameter_overrides=[
         Parameter("checkpoint", value=checkpoint), Parameter("torch_threads", value=args.threads),
+        Parameter("precision", value=args.precision),
         Parameter("publish_confidence", value=True), Parameter("cloud_stride", value=args.cloud_stride),
         Parameter("camera_timeout", value=30.0),
     ])
@@ -136,7 +138,7 @@ def main() -> int:
     cfg = node.estimator.model_cfg
     print(f"depth_node latency, {len(timings)} sets, images {h}x{w} mono8, model {cfg.preset} "
           f"(input {cfg.input_height}x{cfg.input_width}, ERP {cfg.erp.height}x{cfg.erp.width}, "
-          f"{cfg.iterations} it), checkpoint {checkpoint}, torch threads {args.threads}, "
+          f"{cfg.iterations} it, {node.estimator.precision}), checkpoint {checkpoint}, torch threads {args.threads}, "
           f"cloud stride {args.cloud_stride}")
     print(f"{'stage':48s} {'median ms':>10s} {'p90 ms':>9s}")
     for name, values in rows:
