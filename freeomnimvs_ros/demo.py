@@ -29,7 +29,7 @@ SYNTH_SCENE = "outdoor"
 SYNTH_SEED = 2
 SYNTH_INDEX = 1
 SYNTH_SIZE = (384, 400)
-SHEET_WIDTH = 960  # contact sheet: ERP 80x320 enlarged 3x; keeps the PNG of a colour frame < 500 KB
+SHEET_WIDTH = 960  # contact sheet: ERP 96x384 enlarged 2.5x; keeps the PNG of a colour frame < 500 KB
 
 
 def _parser() -> argparse.ArgumentParser:

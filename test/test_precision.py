@@ -59,8 +59,10 @@ def test_bf16_autocast_runs_the_convolutions_in_bf16_close_to_fp32():
             low = model(images, grid, valid)
     hook.remove()
     assert seen == [torch.float32, torch.bfloat16]
-    # the depth state stays fp32: bf16 would round an index near 20 to 1/8 bin
+    # the depth state stays fp32 (bf16 would round an index near 20 to 1/8 bin), and the diagnostics
+    # that numpy reads (coarse index, upsampling logits) come out fp32 too
     assert low.index_predictions[-1].dtype == low.coarse_index.dtype == low.confidence.dtype == torch.float32
+    assert low.upsample_logits.dtype == torch.float32
     ref_idx, low_idx = ref.index_predictions[-1], low.index_predictions[-1].float()
     assert torch.isfinite(low_idx).all() and low_idx.min() >= 0 and low_idx.max() <= TINY.num_invdepth - 1
     assert (low_idx - ref_idx).abs().mean() < 0.05 * TINY.num_invdepth  # bf16 rounding, not another answer

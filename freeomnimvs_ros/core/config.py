@@ -23,8 +23,8 @@ class ConfigError(ValueError):
 class ErpConfig:
     """Equirectangular output grid (DESIGN.md section 2)."""
 
-    height: int = 80
-    width: int = 320
+    height: int = 96
+    width: int = 384
     phi_max_deg: float = 45.0  # latitude range is +-phi_max
 
     def __post_init__(self) -> None:
@@ -129,9 +129,10 @@ def model_preset(name: str, **overrides: Any) -> ModelConfig:
             corr_levels=4,
             corr_radius=4,
         ),
-        # cpu = the ModelConfig defaults: 240x250 input, ERP 80x320, 48 hypotheses (24 swept),
+        # cpu = the ModelConfig defaults: 240x250 input, ERP 96x384, 48 hypotheses (24 swept),
         # C=16, 12 iterations, 3 correlation levels; one inference forward (batch 1, 4 views)
-        # measured about 0.37 s with both threads of the 2-core CPU (benchmarks/bench_model.py; README).
+        # in bf16 (precision auto on this AMX CPU) measured about 0.37 s with both threads of the
+        # 2-core CPU, about 0.5 s in fp32 (benchmarks/bench_model.py; README).
         "cpu": dict(),
     }
     if name not in presets:

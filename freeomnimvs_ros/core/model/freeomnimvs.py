@@ -155,7 +155,7 @@ class FreeOmniMVS(nn.Module):
             ok_at = sample_depth(voxel_valid.unsqueeze(1).to(cost.dtype), d)[:, 0]
             conf = torch.sigmoid(c_at) if cfg.fusion == "romni" else (c_at + 1.0) / 2.0
             conf = convex_upsample((conf * ok_at).clamp(0, 1), mask.detach(), 2)[:, 0].clamp(0, 1)
-        return ModelOutput(preds, conf, cost, voxel_valid, (d * scale)[:, 0].detach(), mask.detach())
+        return ModelOutput(preds, conf, cost, voxel_valid, (d * scale)[:, 0].detach(), mask.detach().float())
 
 
 def sequence_loss(
