@@ -131,7 +131,7 @@ def model_preset(name: str, **overrides: Any) -> ModelConfig:
         ),
         # cpu = the ModelConfig defaults: 240x250 input, ERP 96x384, 48 hypotheses (24 swept),
         # C=16, 12 iterations, 3 correlation levels; one inference forward (batch 1, 4 views)
-        # in bf16 (precision auto on this AMX CPU) measured about 0.37 s with both threads of the
+        # in bf16 (precision auto on this AMX CPU) measured about 0.39 s with both threads of the
         # 2-core CPU, about 0.5 s in fp32 (benchmarks/bench_model.py; README).
         "cpu": dict(),
     }
