@@ -4,7 +4,7 @@ bf16 autocast runs the convolutions and matrix products in bfloat16 (parameters 
 fp32). On a CUDA GPU with bf16 support, or a CPU with AMX or AVX512-BF16 instructions
 (Intel Sapphire Rapids and later, AMD Zen 4 and later), the development CPU ran this
 network's inference 1.2-1.3x and its training steps about 1.5x faster, at a cost of about
-0.01 bins of MAE (README, "Precision"). On a CPU without them bf16 is emulated and slower
+0.01 bins of MAE (README, "Precision"). On a CPU without them bf16 is emulated and expected to be slower
 than fp32, which is why ``auto`` checks.
 """
 
