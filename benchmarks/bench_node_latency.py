@@ -38,7 +38,7 @@ from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import Image  # noqa: E402
 
-from freeomnimvs_ros.core.config import SynthConfig  # noqa: E402
+from freeomnimvs_ros.core.config import PRECISIONS, SynthConfig  # noqa: E402
 from freeomnimvs_ros.core.data.synth.render import SynthRenderer  # noqa: E402
 from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig  # noqa: E402
 from freeomnimvs_ros.ros.depth_node import DepthNode  # noqa: E402
@@ -58,7 +58,7 @@ def main() -> int:
     parser.add_argument("--size", default="384x400", help="fisheye image size HxW (Sunny: 768x800)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--cloud-stride", type=int, default=1)
-    parser.add_argument("--precision", default="auto", help="the node's precision parameter (auto|fp32|bf16)")
+    parser.add_argument("--precision", choices=PRECISIONS, default="auto", help="the node's precision parameter")
     args = parser.parse_args()
     h, w = (int(v) for v in args.size.lower().split("x"))
     torch.set_num_threads(args.threads)

@@ -122,9 +122,9 @@ def test_new_run_from_init_weights_with_volume_loss(tiny_dataset, tmp_path):
 @pytest.mark.parametrize("native", [True, False])
 def test_mixed_precision_trains_in_bf16_only_where_native(tiny_dataset, tmp_path, monkeypatch, capsys, native):
     """mixed_precision autocasts to bf16 where the device runs it natively; the weights stay fp32."""
-    import freeomnimvs_ros.core.train as train_module
+    import freeomnimvs_ros.core.precision as precision_module
 
-    monkeypatch.setattr(train_module, "native_bf16", lambda device: native)
+    monkeypatch.setattr(precision_module, "native_bf16", lambda device: native)
     autocasts: list[bool] = []
     real_forward = FreeOmniMVS.forward
     monkeypatch.setattr(FreeOmniMVS, "forward", lambda self, *a, **k: autocasts.append(

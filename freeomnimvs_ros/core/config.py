@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal, Mapping, TypeVar
+from typing import Any, Literal, Mapping, TypeVar, get_args
 
 T = TypeVar("T")
 
@@ -52,7 +52,8 @@ class HypothesisConfig:
 
 
 FusionKind = Literal["vct", "mean", "romni"]
-PRECISIONS = ("auto", "fp32", "bf16", "fp16")  # inference precision names (core/precision.py)
+Precision = Literal["auto", "fp32", "bf16", "fp16"]  # inference precision (core/precision.py)
+PRECISIONS: tuple[str, ...] = get_args(Precision)
 
 
 @dataclass(frozen=True)

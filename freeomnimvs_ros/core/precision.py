@@ -12,15 +12,14 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from typing import ContextManager, Literal
+from typing import ContextManager
 
 import torch
 
-from .config import PRECISIONS
+from .config import PRECISIONS, Precision
 
 _LOG = logging.getLogger(__name__)
 
-Precision = Literal["auto", "fp32", "bf16", "fp16"]  # one of PRECISIONS
 _DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 
 

@@ -33,7 +33,7 @@ from .data.samples import ModelSample, ModelSampleSet
 from .geometry.sweep import load_or_build_sweep_grid
 from .inference import resolve_device
 from .model import FreeOmniMVS, sequence_loss, volume_loss
-from .precision import autocast, native_bf16
+from .precision import autocast, resolve_precision
 
 _LOG = logging.getLogger("freeomnimvs_ros.train")
 LOG_FIELDS = ["step", "epoch", "loss", "mae_last", "lr", "seconds", "volume_loss"]
@@ -182,7 +182,7 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
         json.dumps({"model": to_dict(model_cfg), "train": to_dict(train_cfg), "command": sys.argv}, indent=2, default=str)
     )
 
-    precision = "bf16" if train_cfg.mixed_precision and native_bf16(device) else "fp32"
+    precision = resolve_precision("auto" if train_cfg.mixed_precision else "fp32", device)
     print(f"training in {precision} on {device}")
     rng = np.random.default_rng([train_cfg.seed, step])
     start = time.time()
