@@ -201,13 +201,15 @@ def _answer(harness, images, cams=(0, 1, 2, 3), timeout=WAIT, period=0.5):
     raise AssertionError(f"no depth for any of the stamps {stamps} within {timeout} s")
 
 
-def _answer_until_views(node, harness, images, views, cams=(0, 1, 2, 3)) -> None:
+def _answer_until_views(node, harness, images, views, cams=(0, 1, 2, 3)):
     """Publish sets of ``cams`` until an answered one used ``views`` (at least one set, at most WAIT
-    of retries): a loaded machine can time a running camera out for a set or two. The caller asserts."""
+    of retries): a loaded machine can time a running camera out for a set or two. Returns the last
+    answer's (stamp, msg); the caller asserts on ``node.last_views_used``."""
     deadline = time.monotonic() + WAIT
-    _answer(harness, images, cams, timeout=WAIT, period=0.25)
+    stamp, msg = _answer(harness, images, cams, timeout=WAIT, period=0.25)
     while node.last_views_used != views and time.monotonic() < deadline:
-        _answer(harness, images, cams, timeout=WAIT, period=0.25)
+        stamp, msg = _answer(harness, images, cams, timeout=WAIT, period=0.25)
+    return stamp, msg
 
 
 @contextlib.contextmanager
@@ -243,7 +245,12 @@ def _side_node(name: str, prefix: str, cache, **params) -> tuple[DepthNode, list
 def test_depth_points_confidence_of_one_set(ros, scene):
     node, harness, _ = ros
     erp = node.estimator.erp
-    stamp, depth_msg = _answer(harness, scene.images)
+    # The first sets after startup: on a loaded machine (CI) a stall held cameras 3-4 past the
+    # timeout and the set came out of cameras 1-2 alone. Retry until one used all four; the node
+    # records a set's views before publishing it, so they are known when its depth arrives.
+    stamp, depth_msg = _answer_until_views(node, harness, scene.images, [True] * 4)
+    assert node.last_views_used == [True] * 4
+    assert node.last_output_stamp_ns >= stamp * 10**9
     assert depth_msg.header.frame_id == "omni_rig"
     assert (depth_msg.height, depth_msg.width, depth_msg.encoding) == (erp.height, erp.width, "32FC1")
     assert depth_msg.header.stamp.nanosec == 0
@@ -271,7 +278,6 @@ def test_depth_points_confidence_of_one_set(ros, scene):
     np.testing.assert_array_equal(pts["intensity"], confidence)
     assert ((confidence >= 0) & (confidence <= 1)).all()
     assert (colormap.height, colormap.width, colormap.encoding) == (erp.height, erp.width, "bgr8")
-    assert node.last_views_used == [True] * 4
 
 
 @pytest.mark.skipif(not WEIGHTS.is_file(), reason=f"shipped weights {WEIGHTS.name} not present")

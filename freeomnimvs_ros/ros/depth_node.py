@@ -470,6 +470,9 @@ class DepthNode(Node):
             if self.colormap_pub is not None else None
         )
         t2 = time.perf_counter()
+        with self._lock:  # before publishing: whoever has received this set's depth sees its views
+            self.last_views_used = list(result.views_used)
+            self.last_output_stamp_ns = job.stamp_ns
         self.depth_pub.publish(depth_msg)
         self.points_pub.publish(cloud_msg)
         if conf_msg is not None:
@@ -481,8 +484,6 @@ class DepthNode(Node):
         last_arrival = max(f.arrival for f in job.frames if f is not None)
         with self._lock:
             self.published += 1
-            self.last_views_used = list(result.views_used)
-            self.last_output_stamp_ns = job.stamp_ns
             self.timings.append({
                 "callbacks_s": sum(f.callback_s for f in job.frames if f is not None),
                 "queue_wait_s": start - job.submitted,
