@@ -202,12 +202,13 @@ def _answer(harness, images, cams=(0, 1, 2, 3), timeout=WAIT, period=0.5):
 
 
 def _answer_until_views(node, harness, images, views, cams=(0, 1, 2, 3)):
-    """Publish sets of ``cams`` until an answered one used ``views`` (at least one set, at most WAIT
-    of retries): a loaded machine can time a running camera out for a set or two. Returns the last
-    answer's (stamp, msg); the caller asserts on ``node.last_views_used``."""
+    """Publish sets of ``cams`` until an answer was made from ``views`` (at least one set, at most
+    WAIT of retries): a loaded machine can time a running camera out for a set or two. Returns that
+    answer's (stamp, msg), or the last one's if none was; the caller asserts on ``node.views_used_at``
+    for the returned stamp, which names the views of that very set, not of a later one."""
     deadline = time.monotonic() + WAIT
     stamp, msg = _answer(harness, images, cams, timeout=WAIT, period=0.25)
-    while node.last_views_used != views and time.monotonic() < deadline:
+    while node.views_used_at(stamp * 10**9) != views and time.monotonic() < deadline:
         stamp, msg = _answer(harness, images, cams, timeout=WAIT, period=0.25)
     return stamp, msg
 
@@ -249,7 +250,8 @@ def test_depth_points_confidence_of_one_set(ros, scene):
     # timeout and the set came out of cameras 1-2 alone. Retry until one used all four; the node
     # records a set's views before publishing it, so they are known when its depth arrives.
     stamp, depth_msg = _answer_until_views(node, harness, scene.images, [True] * 4)
-    assert node.last_views_used == [True] * 4
+    assert node.views_used_at(stamp * 10**9) == [True] * 4
+    assert node.views_used_at(1) is None  # never published
     assert node.last_output_stamp_ns >= stamp * 10**9
     assert depth_msg.header.frame_id == "omni_rig"
     assert (depth_msg.height, depth_msg.width, depth_msg.encoding) == (erp.height, erp.width, "32FC1")
@@ -436,8 +438,8 @@ def test_dropped_camera_degraded_and_recovery(ros, scene):
     node, harness, _ = ros
     # Retried: a stall that holds one running camera's callbacks past CAMERA_TIMEOUT drops it for a
     # set or two (seen in fresh-clone runs as [T, T, F, F] and [F, T, T, F]), the timeout doing its job.
-    _answer_until_views(node, harness, scene.images, [True, True, True, False], cams=(0, 1, 2))
-    assert node.last_views_used == [True, True, True, False]
+    stamp, _ = _answer_until_views(node, harness, scene.images, [True, True, True, False], cams=(0, 1, 2))
+    assert node.views_used_at(stamp * 10**9) == [True, True, True, False]
     assert _usable_in_diagnostics(harness, 3, usable=False)
     status = harness.camera_status(3)
     assert "no message" in status.message
@@ -445,8 +447,8 @@ def test_dropped_camera_degraded_and_recovery(ros, scene):
     assert inference.level == DiagnosticStatus.WARN and {kv.key: kv.value for kv in inference.values}["cameras_alive"] == "3/4"
     assert harness.error_logs("camera 4 (/omni/cam4/image_raw) dropped", level=Log.WARN)
     # camera 4 returns
-    _answer_until_views(node, harness, scene.images, [True] * 4)
-    assert node.last_views_used == [True] * 4
+    stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
+    assert node.views_used_at(stamp * 10**9) == [True] * 4
     assert _usable_in_diagnostics(harness, 3, usable=True)
     assert harness.error_logs("camera 4 (/omni/cam4/image_raw) is back", level=Log.INFO)
 
@@ -496,14 +498,12 @@ def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene)
 def test_black_camera_is_dropped_and_taken_back(ros, scene):
     node, harness, _ = ros
     black = [img if i != 1 else np.zeros_like(img) for i, img in enumerate(scene.images)]
-    deadline = time.monotonic() + WAIT
-    while node.last_views_used != [True, False, True, True] and time.monotonic() < deadline:
-        _answer(harness, black, timeout=WAIT, period=0.25)
-    assert node.last_views_used == [True, False, True, True]
+    stamp, _ = _answer_until_views(node, harness, black, [True, False, True, True])
+    assert node.views_used_at(stamp * 10**9) == [True, False, True, True]
     assert not node.health[1].usable and "black" in node.health[1].reason
     assert _usable_in_diagnostics(harness, 1, usable=False)
-    _answer_until_views(node, harness, scene.images, [True] * 4)
-    assert node.last_views_used == [True] * 4 and node.health[1].usable
+    stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
+    assert node.views_used_at(stamp * 10**9) == [True] * 4 and node.health[1].usable
 
 
 def _equidistant_info(width, height, model="equidistant"):

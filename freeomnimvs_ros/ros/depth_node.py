@@ -73,6 +73,7 @@ READ_ONLY_PARAMETERS = {
 CHECKPOINT_NONE = "none"
 _ERROR_THROTTLE_S = 5.0
 _WARN_THROTTLE_S = 10.0
+_VIEWS_BY_STAMP_KEPT = 64  # published sets whose views views_used_at() can still tell
 
 
 class StartupError(RuntimeError):
@@ -180,6 +181,9 @@ class DepthNode(Node):
         self.published = 0
         self.last_views_used: list[bool] = []
         self.last_output_stamp_ns: int | None = None
+        # stamp (ns) -> views used, for the last few published sets: whoever holds a depth message
+        # can ask which cameras made it even after later sets were published
+        self._views_by_stamp: collections.OrderedDict[int, list[bool]] = collections.OrderedDict()
         self.timings: collections.deque[dict[str, float]] = collections.deque(maxlen=200)
         self.calibration_rebuilds = 0
         self._last_return = 0.0
@@ -473,6 +477,9 @@ class DepthNode(Node):
         with self._lock:  # before publishing: whoever has received this set's depth sees its views
             self.last_views_used = list(result.views_used)
             self.last_output_stamp_ns = job.stamp_ns
+            self._views_by_stamp[job.stamp_ns] = list(result.views_used)
+            while len(self._views_by_stamp) > _VIEWS_BY_STAMP_KEPT:
+                self._views_by_stamp.popitem(last=False)
         self.depth_pub.publish(depth_msg)
         self.points_pub.publish(cloud_msg)
         if conf_msg is not None:
@@ -493,6 +500,13 @@ class DepthNode(Node):
                 "publish_s": t3 - t2,
                 "end_to_end_s": end - last_arrival,
             })
+
+    def views_used_at(self, stamp_ns: int) -> list[bool] | None:
+        """Which cameras made the set published with stamp ``stamp_ns`` (None: not among the last
+        few published)."""
+        with self._lock:
+            views = self._views_by_stamp.get(stamp_ns)
+        return None if views is None else list(views)
 
     def _on_worker_error(self, exc: BaseException) -> None:
         if self._throttle(("worker", type(exc).__name__), _ERROR_THROTTLE_S):
