@@ -285,7 +285,9 @@ def test_ctrl_c_stops_a_looping_cli_cleanly(tmp_path, ros):
             writer.write(conn, NS + k * NS // 10,
                          TS.serialize_cdr(TS.types["std_msgs/msg/String"](data=f"cli {k}"), "std_msgs/msg/String"))
     listener.reset()
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "ROS_DOMAIN_ID": str(DOMAIN), "OMP_NUM_THREADS": "1"}
+    # PYTHONFAULTHANDLER: should it not stop, SIGABRT makes it print every thread's stack
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "ROS_DOMAIN_ID": str(DOMAIN), "OMP_NUM_THREADS": "1",
+           "PYTHONFAULTHANDLER": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "freeomnimvs_ros.ros.bag_tools", "play", str(path), "--loop",
                              "--quiet", "--start-delay", "0"], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -293,7 +295,12 @@ def test_ctrl_c_stops_a_looping_cli_cleanly(tmp_path, ros):
         heard = listener.wait_until(lambda: any(m.data.startswith("cli") for m in listener.typed.get("/chatter", [])),
                                     timeout=30)
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=WAIT)
+        try:
+            out, err = proc.communicate(timeout=WAIT)
+        except subprocess.TimeoutExpired:  # seen once, under a training job's load: say where it hung
+            proc.send_signal(signal.SIGABRT)
+            _, err = proc.communicate(timeout=WAIT)
+            pytest.fail(f"play --loop still running {WAIT:.0f} s after SIGINT; its threads' stacks:\n{err}")
     finally:
         if proc.poll() is None:
             proc.kill()
