@@ -179,10 +179,8 @@ class DepthNode(Node):
         self.dropped_bad_input = 0
         self.dropped_too_few_cameras = 0
         self.published = 0
-        self.last_views_used: list[bool] = []
-        self.last_output_stamp_ns: int | None = None
-        # stamp (ns) -> views used, for the last few published sets: whoever holds a depth message
-        # can ask which cameras made it even after later sets were published
+        # stamp (ns) -> views used, for the last few published sets in publishing order: whoever
+        # holds a depth message can ask which cameras made it even after later sets were published
         self._views_by_stamp: collections.OrderedDict[int, list[bool]] = collections.OrderedDict()
         self.timings: collections.deque[dict[str, float]] = collections.deque(maxlen=200)
         self.calibration_rebuilds = 0
@@ -475,9 +473,8 @@ class DepthNode(Node):
         )
         t2 = time.perf_counter()
         with self._lock:  # before publishing: whoever has received this set's depth sees its views
-            self.last_views_used = list(result.views_used)
-            self.last_output_stamp_ns = job.stamp_ns
             self._views_by_stamp[job.stamp_ns] = list(result.views_used)
+            self._views_by_stamp.move_to_end(job.stamp_ns)  # a replayed stamp counts as the latest
             while len(self._views_by_stamp) > _VIEWS_BY_STAMP_KEPT:
                 self._views_by_stamp.popitem(last=False)
         self.depth_pub.publish(depth_msg)
@@ -500,6 +497,18 @@ class DepthNode(Node):
                 "publish_s": t3 - t2,
                 "end_to_end_s": end - last_arrival,
             })
+
+    @property
+    def last_output_stamp_ns(self) -> int | None:
+        """Stamp (ns) of the last published set; None before the first."""
+        with self._lock:
+            return next(reversed(self._views_by_stamp), None)
+
+    @property
+    def last_views_used(self) -> list[bool]:
+        """Which cameras made the last published set; [] before the first."""
+        with self._lock:
+            return list(next(reversed(self._views_by_stamp.values()), []))
 
     def views_used_at(self, stamp_ns: int) -> list[bool] | None:
         """Which cameras made the set published with stamp ``stamp_ns`` (None: not among the last
