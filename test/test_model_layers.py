@@ -1,11 +1,14 @@
-"""Model building blocks: seam-free ERP conv, depth sampling, correlation pyramid, convex upsampling."""
+"""Model building blocks: seam-free ERP conv, depth sampling, correlation pyramid, convex upsampling,
+and the voxel-wise products that replace full-size temporaries."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from freeomnimvs_ros.core.model import CorrPyramid, ErpConv2d, convex_upsample, sample_depth
 from freeomnimvs_ros.core.model.context import ErpContextNet, ViewSymmetricFuser
+from freeomnimvs_ros.core.model.layers import pointwise_mlp, sum_of_products
 from freeomnimvs_ros.core.model.update import UpdateBlock
 
 torch.set_num_threads(1)
@@ -104,3 +107,50 @@ def test_view_symmetric_fuser_masks_and_is_symmetric():
     assert torch.isfinite(out).all() and (out[~ok.unsqueeze(1).expand_as(out)] == 0).all()
     mean, _ = ViewSymmetricFuser(6, learned=False)(f, torch.ones_like(valid))
     torch.testing.assert_close(mean, f.mean(dim=1))
+
+
+@pytest.mark.parametrize("a_shape,b_shape,dim", [
+    ((2, 4, 5, 7), (2, 4, 5, 7), 2),  # sum of squares over channels
+    ((2, 4, 1, 7), (2, 4, 5, 7), 1),  # per-view weights broadcast over channels, summed over views
+    ((3, 5, 6), (3, 5, 6), 1),
+])
+def test_sum_of_products_equals_one_shot_sum_with_gradients(a_shape, b_shape, dim):
+    torch.manual_seed(2)
+    a = torch.randn(a_shape, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(b_shape, dtype=torch.float64, requires_grad=True)
+    out = sum_of_products(a, b, dim)
+    ref = (a * b).sum(dim)
+    torch.testing.assert_close(out, ref)
+    g = torch.randn_like(ref)
+    grads = torch.autograd.grad(out, (a, b), g)
+    ref_grads = torch.autograd.grad(ref, (a, b), g)
+    for got, want in zip(grads, ref_grads):
+        torch.testing.assert_close(got, want)
+
+
+def test_sum_of_products_rejects_mismatched_summed_dim():
+    with pytest.raises(ValueError, match="dim 1"):
+        sum_of_products(torch.ones(2, 3, 4), torch.ones(2, 1, 4), 1)
+
+
+@pytest.mark.parametrize("conv", [torch.nn.Conv2d, torch.nn.Conv3d])
+def test_pointwise_mlp_matches_the_convs_on_the_grid(conv):
+    torch.manual_seed(3)
+    mlp = torch.nn.Sequential(conv(6, 3, 1), torch.nn.ReLU(inplace=True), conv(3, 2, 1, bias=False)).double()
+    grid = (2, 6, 4, 5) if conv is torch.nn.Conv2d else (2, 6, 3, 4, 5)
+    x = torch.randn(grid, dtype=torch.float64, requires_grad=True)
+    out = pointwise_mlp(mlp, x.flatten(2))
+    ref = mlp(x)
+    torch.testing.assert_close(out.view(ref.shape), ref)
+    out.sum().backward()
+    got = [x.grad] + [p.grad for p in mlp.parameters()]
+    x.grad = None
+    mlp.zero_grad()
+    ref.sum().backward()
+    for g, want in zip(got, [x.grad] + [p.grad for p in mlp.parameters()]):
+        torch.testing.assert_close(g, want)
+
+
+def test_pointwise_mlp_rejects_spatial_kernels():
+    with pytest.raises(ValueError, match="1x1"):
+        pointwise_mlp(torch.nn.Sequential(torch.nn.Conv2d(2, 2, 3)), torch.ones(1, 2, 9))

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import ErpConv2d
+from .layers import ErpConv2d, pointwise_mlp, sum_of_products
 
 
 class ViewSymmetricFuser(nn.Module):
@@ -22,7 +22,7 @@ class ViewSymmetricFuser(nn.Module):
         self.learned = learned
         if learned:
             hidden = max(channels // 2, 4)
-            self.score = nn.Sequential(  # 1x1 convs on (B*V, C, D*H, W): a per-voxel MLP
+            self.score = nn.Sequential(  # 1x1 convs: a per-voxel MLP, run by pointwise_mlp
                 nn.Conv2d(channels, hidden, 1), nn.ReLU(inplace=True), nn.Conv2d(hidden, 1, 1)
             )
 
@@ -31,13 +31,13 @@ class ViewSymmetricFuser(nn.Module):
         b, v, c, d, h, w = feats.shape
         any_valid = valid.any(dim=1)
         if self.learned:
-            logits = self.score(feats.reshape(b * v, c, d * h, w)).view(b, v, d, h, w)
+            logits = pointwise_mlp(self.score, feats.reshape(b * v, c, d * h * w)).view(b, v, d, h, w)
             logits = logits.masked_fill(~valid, float("-inf"))
             logits = torch.where(any_valid.unsqueeze(1), logits, torch.zeros_like(logits))
             weights = torch.softmax(logits, dim=1) * valid
         else:
             weights = valid.to(feats.dtype) / valid.sum(dim=1, keepdim=True).clamp(min=1)
-        return (weights.unsqueeze(2) * feats).sum(dim=1), any_valid
+        return sum_of_products(weights.unsqueeze(2), feats, dim=1), any_valid
 
 
 class ErpContextNet(nn.Module):

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import sample_depth
+from .layers import pointwise_mlp, sample_depth, sum_of_products
 
 
 @functools.lru_cache(maxsize=32)
@@ -45,18 +45,21 @@ class _PairCosine(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, pairs: tuple[tuple[int, int], ...], eps: float) -> torch.Tensor:
-        # x: (B, V, C, N) -> cosine (B, Vp, N)
-        sumsq = (x * x).sum(dim=2)  # (B, V, N)
+        # x: (B, V, C, N) -> cosine (B, Vp, N). Dot products of the raw features, scaled by the
+        # norms afterwards: no normalised (B, V, C, N) copy (the backward builds it).
+        sumsq = sum_of_products(x, x, dim=2)  # (B, V, N)
         inv_norm = sumsq.clamp_min(eps * eps).rsqrt()
-        x_hat = x * inv_norm.unsqueeze(2)  # (B, V, C, N)
-        cos = torch.stack([torch.linalg.vecdot(x_hat[:, i], x_hat[:, j], dim=1) for i, j in pairs], dim=1)
+        first, second = (list(m) for m in zip(*pairs))
+        dots = torch.stack([sum_of_products(x[:, i], x[:, j], dim=1) for i, j in pairs], dim=1)  # (B, Vp, N)
+        cos = dots * inv_norm[:, first] * inv_norm[:, second]
         ctx.pairs = pairs
-        ctx.save_for_backward(x_hat, inv_norm, sumsq > eps * eps, cos)
+        ctx.save_for_backward(x, inv_norm, sumsq > eps * eps, cos)
         return cos
 
     @staticmethod
     def backward(ctx, grad_cos: torch.Tensor):
-        x_hat, inv_norm, unclamped, cos = ctx.saved_tensors
+        x, inv_norm, unclamped, cos = ctx.saved_tensors
+        x_hat = x * inv_norm.unsqueeze(2)  # (B, V, C, N)
         v = x_hat.shape[1]
         along = [x_hat.new_zeros(x_hat.shape[0], *x_hat.shape[2:]) for _ in range(v)]  # sum_p g_p b^ per view
         radial = [inv_norm.new_zeros(inv_norm.shape[0], inv_norm.shape[2]) for _ in range(v)]  # sum_p g_p cos_p
@@ -183,7 +186,8 @@ class RomniFusion(nn.Module):
 
     @staticmethod
     def _mix(mlp: nn.Module, fa: torch.Tensor, fb: torch.Tensor, va: torch.Tensor, vb: torch.Tensor):
-        logits = mlp(torch.cat([fa, fb], dim=1))  # (B, 2, D, H, W)
+        b, c2, d, h, w = fa.shape[0], 2 * fa.shape[1], *fa.shape[2:]
+        logits = pointwise_mlp(mlp, torch.cat([fa, fb], dim=1).view(b, c2, -1)).view(b, 2, d, h, w)
         m = torch.stack([va, vb], dim=1)
         logits = logits.masked_fill(~m, float("-inf"))
         any_valid = m.any(dim=1, keepdim=True)

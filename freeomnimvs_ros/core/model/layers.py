@@ -45,6 +45,45 @@ class ErpConv2d(nn.Conv2d):
         return super().forward(circular_pad_width(x, self._pad_w))
 
 
+def sum_of_products(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
+    """``(a * b).sum(dim)`` (broadcasting), accumulated one slice of ``dim`` at a time.
+
+    The one-shot form materialises the full-size product first; for the (B, V, C, D*h*w) sweep
+    volume that temporary is tens of MB, and on CPU writing it (faulting in fresh pages) costs
+    several times the arithmetic. The accumulation keeps one output-sized buffer. Differentiable:
+    ``unbind`` hands each slice's gradient back in one stack.
+    """
+    if a.shape[dim] != b.shape[dim]:
+        raise ValueError(f"sum_of_products: dim {dim} has size {a.shape[dim]} in a and {b.shape[dim]} in b")
+    a_slices, b_slices = a.unbind(dim), b.unbind(dim)
+    out = a_slices[0] * b_slices[0]
+    for a_k, b_k in zip(a_slices[1:], b_slices[1:]):
+        out = out.addcmul_(a_k, b_k)
+    return out
+
+
+def pointwise_mlp(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """Run a stack of 1x1 (or 1x1x1) convs and activations on flattened voxels: (N, Cin, P) -> (N, Cout, P).
+
+    Each conv is applied as a batched matrix product with its own weight and bias, so the result is
+    that of the convs on the grid (to float rounding) and checkpoints are unchanged. The reason:
+    on CPU, oneDNN runs a 1x1 conv with few channels over a large grid through layout reorders; the
+    view fuser's two 1x1 convs on the (4, 16, 221184) sweep volume took about 300 ms of a 1.1 s forward
+    pass on an AVX512 CPU without AMX (``benchmarks/bench_sweep_ops.py`` times both forms).
+    """
+    for layer in layers:
+        if isinstance(layer, (nn.Conv2d, nn.Conv3d)):
+            if any(k != 1 for k in layer.kernel_size) or layer.groups != 1:
+                raise ValueError(f"pointwise_mlp needs 1x1 convs without groups, got {layer}")
+            weight = layer.weight.flatten(1)  # (Cout, Cin)
+            x = torch.bmm(weight.unsqueeze(0).expand(x.shape[0], -1, -1).to(x.dtype), x)
+            if layer.bias is not None:  # in place: the product is fresh, and bmm's backward does not read it
+                x = x.add_(layer.bias.to(x.dtype)[:, None])
+        else:
+            x = layer(x)
+    return x
+
+
 def sample_depth(volume: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
     """Linear interpolation of ``volume`` (B, C, D, H, W) along depth at ``d`` (B, K, H, W).
 

@@ -1,0 +1,96 @@
+"""The sweep-volume operations of the forward pass, as the model runs them and in their one-shot form.
+
+    python benchmarks/bench_sweep_ops.py [--preset cpu] [--threads 2] [--runs 10] [--views 4]
+
+On the preset's sweep volume (B = 1, V views, C channels, D' x h' x w' voxels) it times, per
+operation, the median wall clock of the model's form against the textbook form it replaced,
+and checks that both give the same result:
+
+* the view fuser's per-voxel MLP: ``pointwise_mlp`` (batched matrix products) vs the two
+  ``nn.Conv2d`` 1x1 convs it holds the weights of;
+* the weighted sum over views and the pair dot products: ``sum_of_products`` (one slice at a
+  time into one buffer) vs ``(a * b).sum(dim)`` (a full-size product first).
+
+The one-shot forms are bound by memory traffic and fresh-page faults rather than arithmetic,
+which is why the gap depends on the CPU and on the allocator (see ``--help`` of
+``bench_model.py`` and README, "Latency").
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
+
+from freeomnimvs_ros.core.config import model_preset
+from freeomnimvs_ros.core.model.context import ViewSymmetricFuser
+from freeomnimvs_ros.core.model.layers import pointwise_mlp, sum_of_products
+
+
+def _median_ms(fn: Callable[[], torch.Tensor], runs: int) -> tuple[float, torch.Tensor]:
+    out = fn()  # warm-up
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1000, out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's default)")
+    ap.add_argument("--runs", type=int, default=10)
+    ap.add_argument("--views", type=int, default=4)
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = model_preset(args.preset)
+    b, v, c = 1, args.views, cfg.feature_channels
+    d, h, w = cfg.sweep_num_invdepth, cfg.sweep_erp.height, cfg.sweep_erp.width
+    gen = torch.Generator().manual_seed(0)
+    swept = torch.randn(b, v, c, d * h * w, generator=gen)  # (B, V, C, N)
+    weights = torch.rand(b, v, 1, d * h * w, generator=gen)  # (B, V, 1, N)
+    score = ViewSymmetricFuser(c).score.eval()
+    print(f"sweep volume (B, V, C, N) = {tuple(swept.shape)} ({swept.numel() * 4 / 2**20:.0f} MiB fp32), "
+          f"threads={torch.get_num_threads()}")
+
+    cases = {
+        "view fuser MLP (2 x 1x1 conv)": (
+            lambda: pointwise_mlp(score, swept.view(b * v, c, -1)),
+            lambda: score(swept.view(b * v, c, d * h, w)).flatten(2),
+        ),
+        "weighted sum over views": (
+            lambda: sum_of_products(weights, swept, dim=1),
+            lambda: (weights * swept).sum(dim=1),
+        ),
+        "squared norms over channels": (
+            lambda: sum_of_products(swept, swept, dim=2),
+            lambda: (swept * swept).sum(dim=2),
+        ),
+        "dot products of the view pairs": (
+            lambda: torch.stack([sum_of_products(swept[:, i], swept[:, j], dim=1)
+                                 for i in range(v) for j in range(i + 1, v)], dim=1),
+            lambda: torch.stack([torch.linalg.vecdot(swept[:, i], swept[:, j], dim=1)
+                                 for i in range(v) for j in range(i + 1, v)], dim=1),
+        ),
+    }
+    print(f"{'operation':34s} {'model form':>11s} {'one-shot':>10s} {'speed-up':>9s}  max |diff|")
+    with torch.inference_mode():
+        for name, (model_form, one_shot) in cases.items():
+            t_model, out_model = _median_ms(model_form, args.runs)
+            t_ref, out_ref = _median_ms(one_shot, args.runs)
+            diff = (out_model - out_ref).abs().max().item()
+            print(f"{name:34s} {t_model:9.1f} ms {t_ref:7.1f} ms {t_ref / t_model:8.1f}x  {diff:.1e}")
+
+
+if __name__ == "__main__":
+    main()
