@@ -2,6 +2,7 @@
 
     python benchmarks/bench_model.py --preset cpu [--threads N] [--runs 10] [--views 4]
         [--input HxW] [--erp HxW] [--iterations N] [--precision auto|fp32|bf16|fp16] [--train-step [--batch 2]]
+        [--no-malloc-tuning]
 
 ``--train-step`` times one training step instead: forward in training mode,
 sequence loss + volume loss and backward, at batch ``--batch`` (what
@@ -27,6 +28,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
 
+from freeomnimvs_ros.core.allocator import keep_large_blocks
 from freeomnimvs_ros.core.config import PRECISIONS, ErpConfig, model_preset
 from freeomnimvs_ros.core.model import FreeOmniMVS, sequence_loss, volume_loss
 from freeomnimvs_ros.core.precision import autocast, resolve_precision
@@ -48,7 +50,11 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=2, help="batch size of --train-step (inference: always 1)")
     ap.add_argument("--precision", choices=PRECISIONS, default="auto",
                     help="auto (the node's default): bf16 where the hardware runs it natively, else fp32")
+    ap.add_argument("--no-malloc-tuning", action="store_true",
+                    help="leave glibc malloc as it is (the node, omni_evaluate and omni_train keep freed large "
+                         "blocks in the heap, freeomnimvs_ros.core.allocator)")
     args = ap.parse_args()
+    allocator = None if args.no_malloc_tuning else keep_large_blocks()
     if args.threads:
         torch.set_num_threads(args.threads)
     overrides: dict[str, object] = {"fusion": args.fusion} if args.fusion else {}
@@ -107,6 +113,7 @@ def main() -> None:
         f"D={cfg.num_invdepth} (sweep {d}) C={cfg.feature_channels} iters={cfg.iterations} params={n_params} "
         f"precision={precision}"
     )
+    print(f"allocator: {allocator or 'unchanged'}")
     print(f"median {statistics.median(times) * 1000:.1f} ms  min {min(times) * 1000:.1f} ms  "
           f"max {max(times) * 1000:.1f} ms over {len(times)} runs (wall clock)")
     # CPU time of this process: a load-independent check when other jobs share the cores

@@ -224,6 +224,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # Imported after argument parsing so that --help needs neither numpy nor torch.
     import torch
 
+    from freeomnimvs_ros.core.allocator import keep_large_blocks
     from freeomnimvs_ros.core.checkpoint import CheckpointError, default_checkpoint_path
     from freeomnimvs_ros.core.inference import resolve_device
 
@@ -231,6 +232,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     threads = args.threads if args.threads is not None else (1 if device.type == "cpu" else None)
     if threads:
         torch.set_num_threads(threads)
+    keep_large_blocks()
     checkpoint: str | Path = args.checkpoint
     try:
         if checkpoint == "default":

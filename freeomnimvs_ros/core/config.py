@@ -350,6 +350,10 @@ class NodeConfig:
     iterations: int = _param(0, "recurrent refinement iterations; 0 = the checkpoint's value")
     topk: int = _param(-1, "VCT top-k pairs per voxel; -1 = the checkpoint's value, 0 = no top-k")
     torch_threads: int = _param(0, "torch CPU threads (torch.set_num_threads); 0 = torch's default")
+    malloc_tuning: bool = _param(
+        True, "keep freed large tensors in the process heap (glibc mallopt: mmap threshold 32 MiB, trim "
+        "threshold 1 GiB) instead of faulting their pages in again every frame: a faster CPU forward pass "
+        "for some resident memory; false leaves the allocator as it is; no effect without glibc")
     sweep_cache_dir: str = _param(
         "", "directory of the on-disk sweep-table cache; empty: $XDG_CACHE_HOME/freeomnimvs_ros/sweep")
     sync_slop: float = _param(

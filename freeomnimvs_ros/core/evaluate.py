@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .allocator import keep_large_blocks
 from .checkpoint import default_checkpoint_path
 from .config import PRECISIONS
 from .data.omnimvs import OmniMVSDataset
@@ -103,6 +104,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    keep_large_blocks()
     checkpoint = default_checkpoint_path() if args.checkpoint == "default" else args.checkpoint
     estimator = DepthEstimator(checkpoint=checkpoint, device=args.device, precision=args.precision)
     estimator.configure(iterations=args.iterations, topk=args.topk)

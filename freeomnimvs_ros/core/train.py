@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .allocator import keep_large_blocks
 from .checkpoint import load_model, read_checkpoint, save_checkpoint
 from .config import ModelConfig, TrainConfig, model_preset, to_dict
 from .data.corruption import corrupt_images
@@ -283,6 +284,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.threads:
         torch.set_num_threads(args.threads)
+    keep_large_blocks()
     overrides: dict[str, Any] = {}
     if args.fusion:
         overrides["fusion"] = args.fusion

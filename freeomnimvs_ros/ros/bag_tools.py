@@ -817,10 +817,13 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "play":
         return _run_play(args)
     if args.command == "evaluate":
+        from ..core.allocator import keep_large_blocks
+
         if args.threads:
             import torch
 
             torch.set_num_threads(args.threads)
+        keep_large_blocks()
         report = evaluate_bag(args.bag, args.checkpoint, args.rig, args.out, args.write_bag, args.images,
                               args.slop, args.image_topics, not args.no_camera_info, args.device, args.storage,
                               show_progress=not args.quiet)

@@ -38,6 +38,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header
 
+from freeomnimvs_ros.core.allocator import keep_large_blocks
 from freeomnimvs_ros.core.config import ConfigError, NodeConfig, model_preset
 from freeomnimvs_ros.core.geometry.rig import RigCalibration, default_rig_path, load_rig
 from freeomnimvs_ros.ros.camera_health import CameraHealth, FrameVerdict, HealthThresholds
@@ -153,6 +154,7 @@ class DepthNode(Node):
             import torch
 
             torch.set_num_threads(cfg.torch_threads)
+        self.allocator = keep_large_blocks() if cfg.malloc_tuning else None
         self.base_rig = self._load_rig(cfg)
         self.estimator = self._load_estimator(cfg, self.base_rig)
         erp = self.estimator.erp
@@ -225,7 +227,8 @@ class DepthNode(Node):
         self.get_logger().info(
             f"ready: {n} cameras {list(cfg.input_topics)} ({cfg.image_transport}), model {self.estimator.model_cfg.preset} on "
             f"{self.estimator.device} ({self.estimator.precision}), checkpoint {self.estimator.checkpoint or 'none (UNTRAINED, testing only)'}, "
-            f"ERP {erp.height}x{erp.width} +-{erp.phi_max_deg:g} deg -> {DEPTH_TOPIC}, {POINTS_TOPIC}"
+            f"ERP {erp.height}x{erp.width} +-{erp.phi_max_deg:g} deg -> {DEPTH_TOPIC}, {POINTS_TOPIC}; "
+            f"allocator: {self.allocator or 'unchanged'}"
         )
 
     def _declare_parameters(self) -> NodeConfig:

@@ -1,0 +1,56 @@
+"""Allocator settings for the network's large CPU tensors (glibc's malloc).
+
+A forward pass allocates and frees sweep-volume tensors of tens of MB. By default glibc returns
+such blocks to the kernel as soon as they are freed (anything over its 128 KiB .. 32 MiB dynamic
+mmap threshold, and heap tops over 128 KiB), so every pass faults the same memory in afresh:
+on the 2-core AVX512 development CPU that was about 12 % of the fp32 forward pass
+(``benchmarks/bench_model.py --no-malloc-tuning`` against the default). :func:`keep_large_blocks`
+raises both thresholds, so freed blocks stay in the process heap and are reused. The cost is
+resident memory: the process keeps up to ``trim_threshold_mib`` of freed heap instead of
+returning it.
+
+Only glibc has these knobs (``mallopt``); elsewhere (macOS, musl) nothing changes. Setting
+either threshold by hand also switches off glibc's own adjustment of the mmap threshold, which is
+why both are set together: a trim threshold alone leaves every block over 128 KiB to mmap and
+makes the forward pass about 2x slower.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import platform
+import sys
+
+_LOG = logging.getLogger(__name__)
+
+_M_TRIM_THRESHOLD = -1  # glibc malloc.h
+_M_MMAP_THRESHOLD = -3
+MMAP_THRESHOLD_MAX = 32 * 2**20  # glibc's upper bound for M_MMAP_THRESHOLD on 64-bit
+DEFAULT_TRIM_THRESHOLD_MIB = 1024
+
+
+def keep_large_blocks(trim_threshold_mib: int = DEFAULT_TRIM_THRESHOLD_MIB) -> str | None:
+    """Keep freed large blocks in the process heap (glibc); a line saying what was set, or None.
+
+    Blocks up to 32 MiB (glibc's maximum mmap threshold on 64-bit) come from the heap, and the heap
+    is trimmed back to the kernel only when more than ``trim_threshold_mib`` MiB are free at its top.
+    Returns None, changing nothing, where the C library is not glibc or ``mallopt`` refuses.
+    Process-wide and idempotent.
+    """
+    if trim_threshold_mib < 1:
+        raise ValueError(f"trim_threshold_mib must be >= 1, got {trim_threshold_mib}")
+    if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
+        return None
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return None
+    mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
+    mallopt.restype = ctypes.c_int
+    trim = min(trim_threshold_mib * 2**20, 2**31 - 1)  # an int in C
+    if not (mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_MAX) and mallopt(_M_TRIM_THRESHOLD, trim)):
+        _LOG.warning("glibc mallopt refused the allocator settings; the allocator is unchanged")
+        return None
+    return (f"glibc malloc: mmap threshold {MMAP_THRESHOLD_MAX // 2**20} MiB, trim threshold "
+            f"{trim // 2**20} MiB (freed tensors stay in the heap)")
