@@ -189,3 +189,22 @@ def test_mean_fuse_matches_masked_mean():
         expect = c[0, sel, idx[0], idx[1], idx[2]].mean() if sel.any() else torch.tensor(0.0)
         assert math.isclose(float(fused[0, idx[0], idx[1], idx[2]]), float(expect), abs_tol=1e-6)
         assert bool(ok[0, idx[0], idx[1], idx[2]]) == bool(sel.any())
+
+
+@pytest.mark.parametrize("vp", [6, 15])
+@pytest.mark.parametrize("topk", [1, 2, 3, None])
+def test_inference_path_equals_the_full_attention_matrix(vp, topk):
+    """The model's inference VCT (k kept values per row) is the (Vp, Vp) attention of return_weights."""
+    g = torch.Generator().manual_seed(vp + (topk or 0))
+    c = torch.rand(2, vp, 3, 4, 50, generator=g) * 2 - 1
+    c[:, :2, 0, 0, :5] = 0.25  # ties
+    c[:, 1, 1, 0, :5] = 0.0  # an exact zero on a valid pair
+    m = torch.rand(c.shape, generator=g) < 0.7
+    m[:, :, 0, 1, :10] = False  # voxels without a valid pair
+    m[:, 1:, 0, 2, :10] = False  # one valid pair only: fewer than k
+    fast, ok_fast, w_none = vct_fuse(c, m, 0.1, topk, training=False)
+    full, ok_full, w = vct_fuse(c, m, 0.1, topk, training=False, return_weights=True)
+    assert w_none is None and w is not None
+    assert torch.equal(ok_fast, ok_full) and bool(ok_fast.logical_not().any())
+    torch.testing.assert_close(fast, full, atol=1e-6, rtol=1e-5)
+    assert torch.isfinite(fast).all() and (fast[~ok_fast] == 0).all()

@@ -131,6 +131,10 @@ def vct_fuse(
     m = pair_valid
     c = torch.where(m, pair_corr, 0.0)  # (B, Vp, D, H, W), masked pairs -> 0
     tau_t = torch.as_tensor(tau, dtype=c.dtype, device=c.device)
+    if not training and not return_weights:
+        k = vp if topk is None else min(topk, vp)
+        fused, count = _vct_inference(c, m, 1.0 / (math.sqrt(vp) * tau_t), k)
+        return fused, count > 0, None
     # Layout (B, Vp_i, Vp_j, D, H, W): dim 1 = row i (the pair refined), dim 2 = column j (attended).
     # Pair dims lead so that the softmax over j is vectorised over voxels (a last-dim softmax of
     # size Vp is ~8x slower on CPU).
@@ -157,6 +161,35 @@ def vct_fuse(
     fused = refined.sum(dim=1) / count.clamp(min=1).to(c.dtype)
     weights = attn * (m.unsqueeze(2) & m.unsqueeze(1)) if return_weights else None
     return fused, count > 0, weights
+
+
+def _vct_inference(
+    c: torch.Tensor, m: torch.Tensor, scale: torch.Tensor, k: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The inference VCT of :func:`vct_fuse` from the k kept values per row, without the (Vp, Vp) matrix.
+
+    Row i keeps the k largest valid c_j when c_i >= 0 and the k smallest when c_i < 0 (see
+    vct_fuse), so every row attends to one of two candidate sets of k values per voxel, which
+    ``topk`` returns directly: the attention is (B, Vp, k, D, H, W) instead of (B, Vp, Vp, D, H, W),
+    and no index mask is scattered. Which of tied pairs is kept does not matter: only values enter.
+    c: (B, Vp, D, H, W) with invalid pairs 0; m: their validity. Returns fused (B, D, H, W) and the
+    valid-pair count.
+    """
+    neg_inf = float("-inf")
+    largest = c.masked_fill(~m, neg_inf).topk(k, dim=1).values  # (B, k, D, H, W), -inf past the valid ones
+    smallest = (-c).masked_fill(~m, neg_inf).topk(k, dim=1).values.neg()  # +inf past the valid ones
+    kept = torch.where((c >= 0).unsqueeze(2), largest.unsqueeze(1), smallest.unsqueeze(1))  # (B, Vp, k, ...)
+    kept_valid = kept.isfinite()
+    any_valid = m.any(dim=1, keepdim=True)
+    kept = torch.where(kept_valid, kept, 0.0)
+    # A voxel without valid pairs keeps its (zero) candidates instead of an all -inf row: no NaN; it
+    # is dropped below anyway. Rows of invalid pairs (c_i = 0) get finite logits and are dropped too.
+    logits = (c * scale).unsqueeze(2) * kept
+    logits = logits.masked_fill(~(kept_valid | ~any_valid.unsqueeze(2)), neg_inf)
+    attn = torch.softmax(logits, dim=2)
+    refined = sum_of_products(attn, kept, dim=2) * m  # c~_i = sum_j A_ij c_j, invalid rows -> 0
+    count = m.sum(dim=1)
+    return refined.sum(dim=1) / count.clamp(min=1).to(c.dtype), count
 
 
 def mean_fuse(pair_corr: torch.Tensor, pair_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
