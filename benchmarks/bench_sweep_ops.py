@@ -12,8 +12,8 @@ and checks that both give the same result:
   time into one buffer) vs ``(a * b).sum(dim)`` (a full-size product first).
 
 The one-shot forms are bound by memory traffic and fresh-page faults rather than arithmetic,
-which is why the gap depends on the CPU and on the allocator (see ``--help`` of
-``bench_model.py`` and README, "Latency").
+which is why the gap depends on the CPU and on the allocator (``bench_model.py
+--no-malloc-tuning``; README, "On a CPU without AMX").
 """
 
 from __future__ import annotations
