@@ -8,7 +8,7 @@ import torch
 
 from freeomnimvs_ros.core.model import CorrPyramid, ErpConv2d, convex_upsample, sample_depth
 from freeomnimvs_ros.core.model.context import ErpContextNet, ViewSymmetricFuser
-from freeomnimvs_ros.core.model.layers import pointwise_mlp, sum_of_products
+from freeomnimvs_ros.core.model.layers import erp_convs_on_one_input, pointwise_mlp, sum_of_products
 from freeomnimvs_ros.core.model.update import UpdateBlock
 
 torch.set_num_threads(1)
@@ -154,3 +154,24 @@ def test_pointwise_mlp_matches_the_convs_on_the_grid(conv):
 def test_pointwise_mlp_rejects_spatial_kernels():
     with pytest.raises(ValueError, match="1x1"):
         pointwise_mlp(torch.nn.Sequential(torch.nn.Conv2d(2, 2, 3)), torch.ones(1, 2, 9))
+
+
+def test_erp_convs_on_one_input_equal_each_conv_with_gradients():
+    torch.manual_seed(4)
+    convs = [ErpConv2d(5, 3, 3).double(), ErpConv2d(5, 4, 3).double()]
+    x = torch.randn(2, 5, 6, 16, dtype=torch.float64, requires_grad=True)
+    outs = erp_convs_on_one_input(convs, x)
+    refs = [conv(x) for conv in convs]
+    for out, ref in zip(outs, refs):
+        torch.testing.assert_close(out, ref)
+    g = [torch.randn_like(r) for r in refs]
+    params = [x] + [p for conv in convs for p in conv.parameters()]
+    got = torch.autograd.grad(outs, params, g)
+    want = torch.autograd.grad(refs, params, g)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b)
+
+
+def test_erp_convs_on_one_input_rejects_different_geometry():
+    with pytest.raises(ValueError, match="does not match"):
+        erp_convs_on_one_input([ErpConv2d(5, 3, 3), ErpConv2d(5, 3, 3, dilation=2)], torch.ones(1, 5, 4, 8))

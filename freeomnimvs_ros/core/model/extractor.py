@@ -20,9 +20,9 @@ class ResidualBlock(nn.Module):
         self.norm2 = nn.InstanceNorm2d(channels, affine=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (N, C, H, W) -> (N, C, H, W)
-        y = F.relu(self.norm1(self.conv1(x)))
+        y = F.relu(self.norm1(self.conv1(x)), inplace=True)  # in place: fresh tensors, not saved for backward
         y = self.norm2(self.conv2(y))
-        return F.relu(x + y)
+        return (x + y).relu_()
 
 
 class FisheyeEncoder(nn.Module):

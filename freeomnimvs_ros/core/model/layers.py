@@ -7,6 +7,8 @@ section 7, "the ERP seam").
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -43,6 +45,25 @@ class ErpConv2d(nn.Conv2d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, Cin, H, W) -> (B, Cout, H/s, W/s)
         return super().forward(circular_pad_width(x, self._pad_w))
+
+
+def erp_convs_on_one_input(convs: Sequence[ErpConv2d], x: torch.Tensor) -> list[torch.Tensor]:
+    """``[conv(x) for conv in convs]`` as one convolution: one wrap-around pad, weights stacked.
+
+    The convs must share kernel, stride, dilation and input channels (the ConvGRU's update and
+    reset gates). One conv with their output channels together runs faster on CPU than each alone,
+    and the input is padded once; the weights stay the convs' own (checkpoints are unchanged).
+    """
+    first = convs[0]
+    geometry = (first.in_channels, first.kernel_size, first.stride, first.padding, first.dilation, first.groups)
+    for conv in convs[1:]:
+        if (conv.in_channels, conv.kernel_size, conv.stride, conv.padding, conv.dilation, conv.groups) != geometry:
+            raise ValueError(f"erp_convs_on_one_input: {conv} does not match {first}")
+    weight = torch.cat([conv.weight for conv in convs])
+    bias = None if first.bias is None else torch.cat([conv.bias for conv in convs])
+    out = F.conv2d(circular_pad_width(x, first._pad_w), weight, bias, first.stride, first.padding, first.dilation,
+                   first.groups)
+    return list(out.split([conv.out_channels for conv in convs], dim=1))
 
 
 def sum_of_products(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:

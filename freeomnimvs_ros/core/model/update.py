@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import ErpConv2d
+from .layers import ErpConv2d, erp_convs_on_one_input
 
 
 class ConvGRU(nn.Module):
@@ -22,8 +22,9 @@ class ConvGRU(nn.Module):
         self, h: torch.Tensor, x: torch.Tensor, cz: torch.Tensor, cr: torch.Tensor, cq: torch.Tensor
     ) -> torch.Tensor:  # h (B, hidden, H, W), x (B, inputs, H, W)
         hx = torch.cat([h, x], dim=1)
-        z = torch.sigmoid(self.convz(hx) + cz)
-        r = torch.sigmoid(self.convr(hx) + cr)
+        z, r = erp_convs_on_one_input((self.convz, self.convr), hx)  # one conv: faster on CPU than two
+        z = torch.sigmoid(z + cz)
+        r = torch.sigmoid(r + cr)
         q = torch.tanh(self.convq(torch.cat([r * h, x], dim=1)) + cq)
         return (1 - z) * h + z * q
 
