@@ -12,6 +12,7 @@ import contextlib
 import dataclasses
 import math
 import os
+import platform
 import subprocess
 import sys
 import threading
@@ -444,7 +445,10 @@ def test_dropped_camera_degraded_and_recovery(ros, scene):
     status = harness.camera_status(3)
     assert "no message" in status.message
     inference = next(s for s in harness.diagnostics[-1].status if s.name.endswith("inference"))
-    assert inference.level == DiagnosticStatus.WARN and {kv.key: kv.value for kv in inference.values}["cameras_alive"] == "3/4"
+    values = {kv.key: kv.value for kv in inference.values}
+    assert inference.level == DiagnosticStatus.WARN and values["cameras_alive"] == "3/4"
+    # malloc_tuning defaults to true: on glibc the node says what it set
+    assert values["allocator"].startswith("glibc malloc") == (platform.libc_ver()[0] == "glibc")
     assert harness.error_logs("camera 4 (/omni/cam4/image_raw) dropped", level=Log.WARN)
     # camera 4 returns
     stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)

@@ -4,7 +4,8 @@ A forward pass allocates and frees sweep-volume tensors of tens of MB. By defaul
 such blocks to the kernel as soon as they are freed (anything over its 128 KiB .. 32 MiB dynamic
 mmap threshold, and heap tops over 128 KiB), so every pass faults the same memory in afresh:
 on a 2-core AVX512 CPU without AMX that was 8-22 % of the fp32 forward pass in 8 of 9
-interleaved pairs (``benchmarks/bench_model.py --no-malloc-tuning`` against the default). :func:`keep_large_blocks`
+interleaved pairs while the model still wrote more full-size temporaries, 1-7 % since
+(``benchmarks/bench_model.py --no-malloc-tuning`` against the default). :func:`keep_large_blocks`
 raises both thresholds, so freed blocks stay in the process heap and are reused. The cost is
 resident memory: the process keeps up to ``trim_threshold_mib`` of freed heap instead of
 returning it.

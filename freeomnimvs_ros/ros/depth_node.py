@@ -592,6 +592,7 @@ class DepthNode(Node):
             _kv("inference_errors", worker.errors if worker else 0),
             _kv("device", self.estimator.device),
             _kv("precision", self.estimator.precision),
+            _kv("allocator", self.allocator or "unchanged"),
             _kv("checkpoint", self.estimator.checkpoint or "none (untrained)"),
         ]
         msg = DiagnosticArray()
