@@ -61,18 +61,27 @@ class _PairCosine(torch.autograd.Function):
         x, inv_norm, unclamped, cos = ctx.saved_tensors
         x_hat = x * inv_norm.unsqueeze(2)  # (B, V, C, N)
         v = x_hat.shape[1]
-        along = [x_hat.new_zeros(x_hat.shape[0], *x_hat.shape[2:]) for _ in range(v)]  # sum_p g_p b^ per view
+        # Each view's gradient is accumulated in place in its slice of one output tensor (no
+        # zero-filled or stacked full-size copies): sum_p g_p b^, then minus a^ sum_p g_p cos_p, over |a|.
+        grad = torch.empty_like(x)
+        started = [False] * v
         radial = [inv_norm.new_zeros(inv_norm.shape[0], inv_norm.shape[2]) for _ in range(v)]  # sum_p g_p cos_p
         for p, (i, j) in enumerate(ctx.pairs):
-            g = grad_cos[:, p]  # (B, N)
-            along[i].addcmul_(x_hat[:, j], g.unsqueeze(1))
-            along[j].addcmul_(x_hat[:, i], g.unsqueeze(1))
-            gc = g * cos[:, p]
+            g = grad_cos[:, p].unsqueeze(1)  # (B, 1, N)
+            for view, other in ((i, j), (j, i)):
+                if started[view]:
+                    grad[:, view].addcmul_(x_hat[:, other], g)
+                else:
+                    torch.mul(x_hat[:, other], g, out=grad[:, view])
+                    started[view] = True
+            gc = grad_cos[:, p] * cos[:, p]
             radial[i] += gc
             radial[j] += gc
-        grad = torch.stack(along, dim=1)  # (B, V, C, N)
-        radial_bvn = torch.stack(radial, dim=1) * unclamped  # clamped norms are constants
-        grad = (grad - x_hat * radial_bvn.unsqueeze(2)) * inv_norm.unsqueeze(2)
+        for view in range(v):
+            if not started[view]:  # a view in no pair gets no gradient
+                grad[:, view].zero_()
+            radial_bn = (radial[view] * unclamped[:, view]).unsqueeze(1)  # clamped norms are constants
+            grad[:, view].addcmul_(x_hat[:, view], radial_bn, value=-1.0).mul_(inv_norm[:, view].unsqueeze(1))
         return grad, None, None
 
 
