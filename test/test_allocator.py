@@ -3,14 +3,10 @@
 from __future__ import annotations
 
 import ctypes
-import platform
-import sys
 
 import pytest
 
-from freeomnimvs_ros.core.allocator import MMAP_THRESHOLD_MAX, keep_large_blocks
-
-GLIBC = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
+from freeomnimvs_ros.core.allocator import MMAP_THRESHOLD_MAX, has_glibc_malloc, keep_large_blocks
 
 
 class _MallInfo2(ctypes.Structure):
@@ -22,7 +18,7 @@ def _mmapped_bytes(libc: ctypes.CDLL) -> int:
     return libc.mallinfo2().hblkhd
 
 
-@pytest.mark.skipif(not GLIBC, reason="glibc only")
+@pytest.mark.skipif(not has_glibc_malloc(), reason="glibc only")
 def test_blocks_under_the_threshold_come_from_the_heap_and_larger_ones_from_mmap():
     libc = ctypes.CDLL(None)
     if not hasattr(libc, "mallinfo2"):

@@ -12,7 +12,6 @@ import contextlib
 import dataclasses
 import math
 import os
-import platform
 import subprocess
 import sys
 import threading
@@ -37,6 +36,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2  # noqa: E402
 
+from freeomnimvs_ros.core.allocator import has_glibc_malloc  # noqa: E402
 from freeomnimvs_ros.core.config import NodeConfig, SynthConfig, to_dict  # noqa: E402
 from freeomnimvs_ros.core.data.samples import erp_targets  # noqa: E402
 from freeomnimvs_ros.core.data.synth.render import SynthRenderer  # noqa: E402
@@ -448,7 +448,7 @@ def test_dropped_camera_degraded_and_recovery(ros, scene):
     values = {kv.key: kv.value for kv in inference.values}
     assert inference.level == DiagnosticStatus.WARN and values["cameras_alive"] == "3/4"
     # malloc_tuning defaults to true: on glibc the node says what it set
-    assert values["allocator"].startswith("glibc malloc") == (platform.libc_ver()[0] == "glibc")
+    assert values["allocator"].startswith("glibc malloc") == has_glibc_malloc()
     assert harness.error_logs("camera 4 (/omni/cam4/image_raw) dropped", level=Log.WARN)
     # camera 4 returns
     stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)

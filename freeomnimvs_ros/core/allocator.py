@@ -31,6 +31,11 @@ MMAP_THRESHOLD_MAX = 32 * 2**20  # glibc's upper bound for M_MMAP_THRESHOLD on 6
 DEFAULT_TRIM_THRESHOLD_MIB = 1024
 
 
+def has_glibc_malloc() -> bool:
+    """True where the C library is glibc (Linux), the one whose ``mallopt`` :func:`keep_large_blocks` sets."""
+    return sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
+
+
 def keep_large_blocks(trim_threshold_mib: int = DEFAULT_TRIM_THRESHOLD_MIB) -> str | None:
     """Keep freed large blocks in the process heap (glibc); a line saying what was set, or None.
 
@@ -41,7 +46,7 @@ def keep_large_blocks(trim_threshold_mib: int = DEFAULT_TRIM_THRESHOLD_MIB) -> s
     """
     if trim_threshold_mib < 1:
         raise ValueError(f"trim_threshold_mib must be >= 1, got {trim_threshold_mib}")
-    if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
+    if not has_glibc_malloc():
         return None
     try:
         mallopt = ctypes.CDLL(None).mallopt
