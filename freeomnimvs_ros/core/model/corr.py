@@ -49,9 +49,8 @@ class _PairCosine(torch.autograd.Function):
         # norms afterwards: no normalised (B, V, C, N) copy (the backward builds it).
         sumsq = sum_of_products(x, x, dim=2)  # (B, V, N)
         inv_norm = sumsq.clamp_min(eps * eps).rsqrt()
-        first, second = (list(m) for m in zip(*pairs))
-        dots = torch.stack([sum_of_products(x[:, i], x[:, j], dim=1) for i, j in pairs], dim=1)  # (B, Vp, N)
-        cos = dots * inv_norm[:, first] * inv_norm[:, second]
+        cos = torch.stack([sum_of_products(x[:, i], x[:, j], dim=1) * inv_norm[:, i] * inv_norm[:, j]
+                           for i, j in pairs], dim=1)  # (B, Vp, N)
         ctx.pairs = pairs
         ctx.save_for_backward(x, inv_norm, sumsq > eps * eps, cos)
         return cos
@@ -228,8 +227,7 @@ class RomniFusion(nn.Module):
 
     @staticmethod
     def _mix(mlp: nn.Module, fa: torch.Tensor, fb: torch.Tensor, va: torch.Tensor, vb: torch.Tensor):
-        b, c2, d, h, w = fa.shape[0], 2 * fa.shape[1], *fa.shape[2:]
-        logits = pointwise_mlp(mlp, torch.cat([fa, fb], dim=1).view(b, c2, -1)).view(b, 2, d, h, w)
+        logits = pointwise_mlp(mlp, torch.cat([fa, fb], dim=1).flatten(2)).view(fa.shape[0], 2, *fa.shape[2:])
         m = torch.stack([va, vb], dim=1)
         logits = logits.masked_fill(~m, float("-inf"))
         any_valid = m.any(dim=1, keepdim=True)

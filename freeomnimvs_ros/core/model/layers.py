@@ -54,10 +54,12 @@ def erp_convs_on_one_input(convs: Sequence[ErpConv2d], x: torch.Tensor) -> list[
     reset gates). One conv with their output channels together runs faster on CPU than each alone,
     and the input is padded once; the weights stay the convs' own (checkpoints are unchanged).
     """
+    def geometry(conv: ErpConv2d) -> tuple:
+        return conv.in_channels, conv.kernel_size, conv.stride, conv.padding, conv.dilation, conv.groups
+
     first = convs[0]
-    geometry = (first.in_channels, first.kernel_size, first.stride, first.padding, first.dilation, first.groups)
     for conv in convs[1:]:
-        if (conv.in_channels, conv.kernel_size, conv.stride, conv.padding, conv.dilation, conv.groups) != geometry:
+        if geometry(conv) != geometry(first):
             raise ValueError(f"erp_convs_on_one_input: {conv} does not match {first}")
     weight = torch.cat([conv.weight for conv in convs])
     bias = None if first.bias is None else torch.cat([conv.bias for conv in convs])
