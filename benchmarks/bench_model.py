@@ -2,11 +2,13 @@
 
     python benchmarks/bench_model.py --preset cpu [--threads N] [--runs 10] [--views 4]
         [--input HxW] [--erp HxW] [--iterations N] [--precision auto|fp32|bf16|fp16] [--train-step [--batch 2]]
-        [--no-malloc-tuning]
+        [--no-malloc-tuning] [--profile [N]]
 
 ``--train-step`` times one training step instead: forward in training mode,
 sequence loss + volume loss and backward, at batch ``--batch`` (what
 ``omni_train`` does per step, minus data loading and the optimiser update).
+``--profile N`` adds a table of the N operators that take the most CPU time (torch.profiler,
+self time over three extra passes), to see where a CPU spends the forward pass.
 ``--precision``: as the node's parameter (``auto``: bf16 autocast where the hardware
 runs it natively, e.g. a CPU with AMX; the line printed says which ran).
 
@@ -53,6 +55,8 @@ def main() -> None:
     ap.add_argument("--no-malloc-tuning", action="store_true",
                     help="leave glibc malloc as it is (the node, omni_evaluate and omni_train keep freed large "
                          "blocks in the heap, freeomnimvs_ros.core.allocator)")
+    ap.add_argument("--profile", type=int, nargs="?", const=15, default=0, metavar="N",
+                    help="also print the N operators with the most CPU self time (default 15)")
     args = ap.parse_args()
     allocator = None if args.no_malloc_tuning else keep_large_blocks()
     if args.threads:
@@ -119,6 +123,24 @@ def main() -> None:
     # CPU time of this process: a load-independent check when other jobs share the cores
     print(f"cpu time per {'step' if args.train_step else 'forward'}: median {statistics.median(cpu) * 1000:.1f} ms "
           f"(summed over threads); load average {_loadavg()}")
+    if args.profile:
+        _print_profile(once, args.profile)
+
+
+def _print_profile(once, top: int, passes: int = 3) -> None:
+    """Operators by CPU self time over ``passes`` extra passes (the timed runs above stay unprofiled)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(passes):
+            once()
+    print(f"\nper pass, {passes} profiled passes (the profiler itself adds some overhead):")
+    events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    total = sum(e.self_cpu_time_total for e in events) or 1.0
+    print(f"{'operator':<40} {'self ms':>9} {'share':>7} {'calls':>7}")
+    for e in events[:top]:
+        print(f"{e.key[:40]:<40} {e.self_cpu_time_total / 1000 / passes:9.1f} "
+              f"{100 * e.self_cpu_time_total / total:6.1f}% {e.count // passes:7d}")
 
 
 def _size(text: str) -> tuple[int, int]:

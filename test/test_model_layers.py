@@ -8,7 +8,10 @@ import torch
 
 from freeomnimvs_ros.core.model import CorrPyramid, ErpConv2d, convex_upsample, sample_depth
 from freeomnimvs_ros.core.model.context import ErpContextNet, ViewSymmetricFuser
-from freeomnimvs_ros.core.model.layers import erp_convs_on_one_input, pointwise_mlp, sum_of_products
+from freeomnimvs_ros.core.model.corr import _k_largest
+from freeomnimvs_ros.core.model.layers import (
+    Conv1x1, InstanceNorm, circular_pad_width, erp_convs_on_one_input, pointwise_mlp, sum_of_products,
+)
 from freeomnimvs_ros.core.model.update import UpdateBlock
 
 torch.set_num_threads(1)
@@ -175,3 +178,65 @@ def test_erp_convs_on_one_input_equal_each_conv_with_gradients():
 def test_erp_convs_on_one_input_rejects_different_geometry():
     with pytest.raises(ValueError, match="does not match"):
         erp_convs_on_one_input([ErpConv2d(5, 3, 3), ErpConv2d(5, 3, 3, dilation=2)], torch.ones(1, 5, 4, 8))
+
+
+@pytest.mark.parametrize("cin,cout,kernel,dilation,bias", [
+    (32, 1, 3, 1, True), (5, 2, 3, 2, False), (4, 1, 1, 1, True), (3, 1, 5, 1, True),
+])
+def test_erp_conv_to_few_channels_by_taps_equals_the_conv_with_gradients(cin, cout, kernel, dilation, bias):
+    """The tap-map path (one product, shifted sums) is the circular-pad conv, values and gradients."""
+    torch.manual_seed(cin + cout + kernel)
+    conv = ErpConv2d(cin, cout, kernel, dilation=dilation, bias=bias).double()
+    x = torch.randn(2, cin, 7, 12, dtype=torch.float64, requires_grad=True)
+    by_taps = conv._forward_by_taps(x)
+    pad = dilation * (kernel - 1) // 2
+    by_conv = torch.nn.Conv2d.forward(conv, circular_pad_width(x, pad))
+    torch.testing.assert_close(by_taps, by_conv, atol=1e-12, rtol=0)
+    torch.testing.assert_close(conv(x), by_conv, atol=1e-12, rtol=0)  # forward() takes the tap path
+    g = torch.randn_like(by_conv)
+    params = [x, conv.weight] + ([conv.bias] if bias else [])
+    grads_taps = torch.autograd.grad(by_taps, params, g)
+    grads_conv = torch.autograd.grad(by_conv, params, g)
+    for a, b in zip(grads_taps, grads_conv):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+
+
+def test_conv1x1_is_the_1x1_conv_with_its_parameters_and_gradients():
+    torch.manual_seed(3)
+    fast = Conv1x1(15, 32).double()
+    conv = torch.nn.Conv2d(15, 32, 1).double()
+    conv.load_state_dict(fast.state_dict())  # same parameter names and shapes
+    x = torch.randn(2, 15, 5, 9, dtype=torch.float64, requires_grad=True)
+    torch.testing.assert_close(fast(x), conv(x), atol=1e-12, rtol=0)
+    g = torch.randn(2, 32, 5, 9, dtype=torch.float64)
+    for a, b in zip(torch.autograd.grad(fast(x), [x, fast.weight, fast.bias], g),
+                    torch.autograd.grad(conv(x), [x, conv.weight, conv.bias], g)):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    no_bias = Conv1x1(4, 3, bias=False)
+    torch.testing.assert_close(no_bias(x[:, :4].float()), torch.nn.functional.conv2d(x[:, :4].float(), no_bias.weight))
+
+
+def test_instance_norm_is_instance_norm2d_with_its_parameters_and_gradients():
+    torch.manual_seed(4)
+    reference = torch.nn.InstanceNorm2d(6, affine=True).double()
+    with torch.no_grad():
+        reference.weight.uniform_(0.5, 2.0)
+        reference.bias.normal_()
+    norm = InstanceNorm(6).double()
+    norm.load_state_dict(reference.state_dict())  # checkpoints of InstanceNorm2d load unchanged
+    x = torch.randn(3, 6, 5, 7, dtype=torch.float64, requires_grad=True) * 3 + 1
+    torch.testing.assert_close(norm(x), reference(x), atol=1e-10, rtol=0)
+    g = torch.randn(3, 6, 5, 7, dtype=torch.float64)
+    for a, b in zip(torch.autograd.grad(norm(x), [x, norm.weight, norm.bias], g),
+                    torch.autograd.grad(reference(x), [x, reference.weight, reference.bias], g)):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize("p,k", [(6, 1), (6, 3), (15, 3), (4, 4)])
+def test_k_largest_is_topk_values_in_order(p, k):
+    torch.manual_seed(p * 10 + k)
+    x = torch.randn(2, p, 3, 40)
+    x[:, :3, 0, :5] = 0.5  # ties
+    x[:, 1:, 1, :5] = -3.0  # out-of-set sentinels
+    top = torch.stack(_k_largest(x, k), dim=1)
+    assert torch.equal(top, x.topk(k, dim=1).values)

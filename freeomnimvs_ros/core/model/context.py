@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import ErpConv2d, pointwise_mlp, sum_of_products
+from .layers import Conv1x1, ErpConv2d, pointwise_mlp, sum_of_products
 
 
 class ViewSymmetricFuser(nn.Module):
@@ -56,7 +56,7 @@ class ErpContextNet(nn.Module):
             ErpConv2d(cc, cc, 3, stride=2), nn.ReLU(inplace=True), ErpConv2d(cc, cc, 3), nn.ReLU(inplace=True)
         )
         self.merge = ErpConv2d(2 * cc, cc, 3)
-        self.gates = nn.Conv2d(cc, 3 * hidden_channels, 1)
+        self.gates = Conv1x1(cc, 3 * hidden_channels)
         self.hidden_channels = hidden_channels
 
     def forward(self, x: torch.Tensor) -> tuple[tuple[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:

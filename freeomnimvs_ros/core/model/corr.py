@@ -177,27 +177,70 @@ def _vct_inference(
     """The inference VCT of :func:`vct_fuse` from the k kept values per row, without the (Vp, Vp) matrix.
 
     Row i keeps the k largest valid c_j when c_i >= 0 and the k smallest when c_i < 0 (see
-    vct_fuse), so every row attends to one of two candidate sets of k values per voxel, which
-    ``topk`` returns directly: the attention is (B, Vp, k, D, H, W) instead of (B, Vp, Vp, D, H, W),
-    and no index mask is scattered. Which of tied pairs is kept does not matter: only values enter.
+    vct_fuse), so every row attends to one of two candidate sets of k values per voxel, computed
+    once per voxel by :func:`_k_largest`; which of tied pairs is kept does not matter, only values
+    enter. The softmax over the candidates runs one candidate at a time on (B, Vp, D, H, W)
+    tensors, with float masks and finite out-of-set values: no (B, Vp, k, ...) stack, no -inf
+    logits and no ``torch.where`` (each of those full-volume passes cost several ms on CPU).
     c: (B, Vp, D, H, W) with invalid pairs 0; m: their validity. Returns fused (B, D, H, W) and the
-    valid-pair count.
+    valid-pair count (float).
     """
-    neg_inf = float("-inf")
-    largest = c.masked_fill(~m, neg_inf).topk(k, dim=1).values  # (B, k, D, H, W), -inf past the valid ones
-    smallest = (-c).masked_fill(~m, neg_inf).topk(k, dim=1).values.neg()  # +inf past the valid ones
-    kept = torch.where((c >= 0).unsqueeze(2), largest.unsqueeze(1), smallest.unsqueeze(1))  # (B, Vp, k, ...)
-    kept_valid = kept.isfinite()
-    any_valid = m.any(dim=1, keepdim=True)
-    kept = torch.where(kept_valid, kept, 0.0)
-    # A voxel without valid pairs keeps its (zero) candidates instead of an all -inf row: no NaN; it
-    # is dropped below anyway. Rows of invalid pairs (c_i = 0) get finite logits and are dropped too.
-    logits = (c * scale).unsqueeze(2) * kept
-    logits = logits.masked_fill(~(kept_valid | ~any_valid.unsqueeze(2)), neg_inf)
-    attn = torch.softmax(logits, dim=2)
-    refined = sum_of_products(attn, kept, dim=2) * m  # c~_i = sum_j A_ij c_j, invalid rows -> 0
-    count = m.sum(dim=1)
-    return refined.sum(dim=1) / count.clamp(min=1).to(c.dtype), count
+    vp = c.shape[1]
+    valid = m.to(c.dtype)
+    count = valid.sum(dim=1)  # (B, D, H, W)
+    # Logits l_ij = s c_i x_j with s > 0, so a row's largest logit is at its set's largest value
+    # x_0 when c_i >= 0 and at its smallest when c_i < 0. With diff_j = x_j - x_0 and
+    # e_j = exp(s c_i diff_j) <= 1: sum_j A_ij x_j = x_0 + sum_j e_j diff_j / sum_j e_j.
+    positive = (c >= 0).to(c.dtype)  # (B, Vp, D, H, W): 1 = the row attends to the largest values
+    row_scale = c * scale
+    # c is in [-1, 1] and 0 at invalid pairs, so an invalid pair enters the sorting at -3, below
+    # every valid value: sorted slot j is valid iff the voxel has more than j valid pairs.
+    out_of_set = (1.0 - valid) * 3.0
+    if k < vp:
+        largest = _k_largest(c - out_of_set, k)  # k x (B, D, H, W), descending
+        smallest = [x.neg() for x in _k_largest(-c - out_of_set, k)]  # ascending
+        x0 = _by_sign(smallest[0], largest[0], positive)
+        candidates = (
+            (_by_sign(smallest[j] - smallest[0], largest[j] - largest[0], positive), (count > j).to(c.dtype))
+            for j in range(1, k)
+        )
+        den = None  # slot 0 is x_0 itself: e_0 = 1
+    else:  # every valid pair is kept, in both sets
+        x0 = _by_sign(_k_largest(-c - out_of_set, 1)[0].neg(), _k_largest(c - out_of_set, 1)[0], positive)
+        candidates = ((c_j.unsqueeze(1) - x0, valid_j.unsqueeze(1)) for c_j, valid_j in zip(c.unbind(1), valid.unbind(1)))
+        den = torch.zeros_like(c)  # the pair at x_0 adds its e = 1 in the loop
+    acc = torch.zeros_like(c)
+    for diff, ok in candidates:
+        weight = (row_scale * diff).exp_().mul_(ok.unsqueeze(1) if ok.dim() < diff.dim() else ok)
+        den = weight + 1.0 if den is None else den.add_(weight)
+        acc.addcmul_(weight, diff)
+    if den is None:  # k == 1: the row keeps x_0 alone
+        den = torch.ones_like(c)
+    # den >= 1 at a valid voxel; 0 only in the all-pairs case where no pair is valid
+    refined = (x0 + acc / den.clamp_min_(1.0)) * valid  # c~_i = sum_j A_ij c_j, invalid rows -> 0
+    return refined.sum(dim=1) / count.clamp(min=1), count
+
+
+def _by_sign(when_negative: torch.Tensor, when_positive: torch.Tensor, positive: torch.Tensor) -> torch.Tensor:
+    """Per row, one of two per-voxel values: (B, D, H, W) twice and a 0/1 ``positive`` (B, Vp, D, H, W)."""
+    return torch.addcmul(when_negative.unsqueeze(1), positive, (when_positive - when_negative).unsqueeze(1))
+
+
+def _k_largest(x: torch.Tensor, k: int) -> list[torch.Tensor]:
+    """The k largest values along dim 1 of x (B, P, ...), as k tensors (B, ...) in descending order.
+
+    An insertion network of elementwise max / min (about 2 P k operations on (B, ...) slices):
+    ``torch.topk`` over a short dim 1 of a large volume walks it one voxel at a time and was
+    about 5x slower on CPU. Values only (ties are interchangeable).
+    """
+    slices = x.unbind(1)
+    top = [slices[0]]
+    for carry in slices[1:]:
+        for slot in range(len(top)):
+            top[slot], carry = torch.maximum(top[slot], carry), torch.minimum(top[slot], carry)
+        if len(top) < k:
+            top.append(carry)
+    return top
 
 
 def mean_fuse(pair_corr: torch.Tensor, pair_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -8,6 +8,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .layers import Conv1x1, InstanceNorm
+
 
 class ResidualBlock(nn.Module):
     """Two 3x3 convs (same dilation) with instance norm and an identity skip."""
@@ -16,8 +18,8 @@ class ResidualBlock(nn.Module):
         super().__init__()
         self.conv1 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation)
         self.conv2 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation)
-        self.norm1 = nn.InstanceNorm2d(channels, affine=True)
-        self.norm2 = nn.InstanceNorm2d(channels, affine=True)
+        self.norm1 = InstanceNorm(channels)
+        self.norm2 = InstanceNorm(channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (N, C, H, W) -> (N, C, H, W)
         y = F.relu(self.norm1(self.conv1(x)), inplace=True)  # in place: fresh tensors, not saved for backward
@@ -41,11 +43,11 @@ class FisheyeEncoder(nn.Module):
         super().__init__()
         self.stem = nn.Sequential(
             nn.Conv2d(in_channels, width, 3, stride=2, padding=1),
-            nn.InstanceNorm2d(width, affine=True),
+            InstanceNorm(width),
             nn.ReLU(inplace=True),
         )
         self.blocks = nn.Sequential(*[ResidualBlock(width, int(d)) for d in dilations])
-        self.head = nn.Conv2d(width, out_channels, 1)
+        self.head = Conv1x1(width, out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.blocks(self.stem(x)))

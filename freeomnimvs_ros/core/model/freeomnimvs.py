@@ -19,7 +19,7 @@ from ..config import ModelConfig
 from .context import ErpContextNet, ViewSymmetricFuser
 from .corr import CorrPyramid, RomniFusion, mean_fuse, pair_correlation, vct_fuse
 from .extractor import FisheyeEncoder, sweep_features
-from .layers import convex_upsample, sample_depth, straight_through_clamp
+from .layers import Conv1x1, convex_upsample, sample_depth, straight_through_clamp
 from .update import UpdateBlock
 
 
@@ -68,7 +68,7 @@ class FreeOmniMVS(nn.Module):
         if cfg.fusion != "romni":  # romni: context = reference feature
             self.fuser = ViewSymmetricFuser(c, learned=cfg.context_fuser)
         self.context_net = ErpContextNet(2 * c, cfg.context_channels, cfg.hidden_channels)
-        self.hidden_init = nn.Conv2d(c + cfg.context_channels, cfg.hidden_channels, 1)
+        self.hidden_init = Conv1x1(c + cfg.context_channels, cfg.hidden_channels)
         corr_ch = cfg.corr_levels * (2 * cfg.corr_radius + 1)
         self.update = UpdateBlock(corr_ch, c, cfg.context_channels, cfg.hidden_channels, factor=2)
 

@@ -44,7 +44,65 @@ class ErpConv2d(nn.Conv2d):
         self._pad_w = pad
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, Cin, H, W) -> (B, Cout, H/s, W/s)
+        if self.out_channels <= 2 and self.stride == (1, 1) and self.groups == 1:
+            return self._forward_by_taps(x)
         return super().forward(circular_pad_width(x, self._pad_w))
+
+    def _forward_by_taps(self, x: torch.Tensor) -> torch.Tensor:
+        """The conv as one matrix product for all kernel taps, then a shifted sum of the tap maps.
+
+        oneDNN runs a 3x3 conv to one output channel (the delta head) at a few GFLOP/s on CPU;
+        here the product is (taps * Cout, Cin) @ (Cin, H * W), and the shifts only move the
+        small tap maps. Same result as the conv to float rounding.
+        """
+        b, _, h, w = x.shape
+        kh, kw = self.kernel_size
+        dh, dw = self.dilation
+        cout = self.out_channels
+        weight = self.weight.permute(2, 3, 0, 1).reshape(kh * kw * cout, -1)  # (taps * Cout, Cin)
+        taps = torch.matmul(weight.to(x.dtype), x.flatten(2)).view(b, kh, kw, cout, h, w)
+        taps = circular_pad_width(taps.flatten(1, 3), self._pad_w).view(b, kh, kw, cout, h, w + 2 * self._pad_w)
+        out = x.new_zeros(b, cout, h, w) if self.bias is None else self.bias.to(x.dtype)[:, None, None].repeat(b, 1, h, w)
+        pad_h = self.padding[0]
+        for i in range(kh):
+            dy = i * dh - pad_h  # output row r reads input row r + dy (zero outside)
+            rows_out = slice(max(0, -dy), h - max(0, dy))
+            rows_in = slice(max(0, dy), h + min(0, dy))
+            for j in range(kw):
+                out[:, :, rows_out] += taps[:, i, j, :, rows_in, j * dw:j * dw + w]
+        return out
+
+
+class Conv1x1(nn.Conv2d):
+    """``nn.Conv2d`` with a 1x1 kernel, run as a matrix product over the pixels.
+
+    On CPU, oneDNN runs 1x1 convs with few channels on the small ERP grid 2-3x slower than the
+    product (the motion encoder's correlation conv runs every iteration). Same parameters and
+    result as the conv (to float rounding).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, bias: bool = True) -> None:
+        super().__init__(in_channels, out_channels, 1, bias=bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, Cin, H, W) -> (B, Cout, H, W)
+        b, _, h, w = x.shape
+        weight = self.weight.flatten(1).to(x.dtype)  # (Cout, Cin)
+        out = torch.matmul(weight, x.flatten(2))  # (B, Cout, H * W)
+        if self.bias is not None:  # in place: the product is fresh, and matmul's backward does not read it
+            out = out.add_(self.bias.to(x.dtype)[:, None])
+        return out.view(b, self.out_channels, h, w)
+
+
+class InstanceNorm(nn.GroupNorm):
+    """Instance norm with a learned scale and shift: GroupNorm with one group per channel.
+
+    The same statistics and parameters (``weight``, ``bias``) as ``nn.InstanceNorm2d(affine=True)``,
+    whose checkpoints load unchanged; GroupNorm's CPU kernel was about 3x faster on the encoder's
+    (4, 32, 120, 125) maps (InstanceNorm2d reshapes to a batch norm over N * C channels).
+    """
+
+    def __init__(self, channels: int, eps: float = 1e-5) -> None:
+        super().__init__(channels, channels, eps=eps, affine=True)
 
 
 def erp_convs_on_one_input(convs: Sequence[ErpConv2d], x: torch.Tensor) -> list[torch.Tensor]:

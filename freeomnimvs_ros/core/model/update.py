@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import ErpConv2d, erp_convs_on_one_input
+from .layers import Conv1x1, ErpConv2d, erp_convs_on_one_input
 
 
 class ConvGRU(nn.Module):
@@ -34,7 +34,7 @@ class MotionEncoder(nn.Module):
 
     def __init__(self, corr_channels: int, context_channels: int, out_channels: int) -> None:
         super().__init__()
-        self.corr = nn.Sequential(nn.Conv2d(corr_channels, out_channels, 1), nn.ReLU(inplace=True))
+        self.corr = nn.Sequential(Conv1x1(corr_channels, out_channels), nn.ReLU(inplace=True))
         self.disp = nn.Sequential(ErpConv2d(1, 16, 3), nn.ReLU(inplace=True))
         self.fuse = ErpConv2d(out_channels + 16 + context_channels, out_channels - 1, 3)
 
@@ -55,7 +55,7 @@ class UpdateBlock(nn.Module):
         self.gru = ConvGRU(hidden, motion + context_channels)
         self.delta = nn.Sequential(ErpConv2d(hidden, hidden, 3), nn.ReLU(inplace=True), ErpConv2d(hidden, 1, 3))
         self.mask = nn.Sequential(
-            ErpConv2d(hidden, hidden, 3), nn.ReLU(inplace=True), nn.Conv2d(hidden, 9 * factor * factor, 1)
+            ErpConv2d(hidden, hidden, 3), nn.ReLU(inplace=True), Conv1x1(hidden, 9 * factor * factor)
         )
 
     def forward(
