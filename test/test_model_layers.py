@@ -8,10 +8,11 @@ import torch
 
 from freeomnimvs_ros.core.model import CorrPyramid, ErpConv2d, convex_upsample, sample_depth
 from freeomnimvs_ros.core.model.context import ErpContextNet, ViewSymmetricFuser
-from freeomnimvs_ros.core.model.corr import _k_largest
+from freeomnimvs_ros.core.model.corr import _k_largest, _sample_window
 from freeomnimvs_ros.core.model.layers import (
-    Conv1x1, InstanceNorm, circular_pad_width, erp_convs_on_one_input, pointwise_mlp, sum_of_products,
+    Conv1x1, InstanceNorm, circular_pad_width, erp_cat, erp_convs_on_one_input, pointwise_mlp, sum_of_products,
 )
+from freeomnimvs_ros.core.model.update import ConvGRU
 from freeomnimvs_ros.core.model.update import UpdateBlock
 
 torch.set_num_threads(1)
@@ -77,6 +78,22 @@ def test_corr_pyramid_levels_and_window():
     expect = pooled[:, 1] * 0.75 + pooled[:, 2] * 0.25
     torch.testing.assert_close(out[:, 4], expect)
     assert at == 1.25
+
+
+@pytest.mark.parametrize("radius", [0, 2, 4])
+def test_pyramid_window_is_sample_depth_at_each_offset_with_gradients(radius):
+    """The shared-weight window equals sample_depth at centre + k, zeros past both ends included."""
+    torch.manual_seed(radius)
+    vol = torch.randn(2, 6, 3, 5, dtype=torch.float64, requires_grad=True)
+    centre = torch.rand(2, 1, 3, 5, dtype=torch.float64) * 9 - 2  # some windows hang over both ends
+    centre[0, 0, 0, :2] = torch.tensor([-0.0, 3.0])  # whole bins
+    offsets = torch.arange(-radius, radius + 1, dtype=torch.float64).view(1, -1, 1, 1)
+    expected = sample_depth(vol.unsqueeze(1), centre + offsets)[:, 0]
+    window = _sample_window(vol, centre, radius)
+    torch.testing.assert_close(window, expected, atol=1e-12, rtol=0)
+    g = torch.randn_like(window)
+    torch.testing.assert_close(torch.autograd.grad(window, vol, g)[0], torch.autograd.grad(expected, vol, g)[0],
+                               atol=1e-12, rtol=0)
 
 
 def test_convex_upsample_is_convex_and_seam_free():
@@ -240,3 +257,32 @@ def test_k_largest_is_topk_values_in_order(p, k):
     x[:, 1:, 1, :5] = -3.0  # out-of-set sentinels
     top = torch.stack(_k_largest(x, k), dim=1)
     assert torch.equal(top, x.topk(k, dim=1).values)
+
+
+@pytest.mark.parametrize("pad", [0, 1, 2])
+def test_erp_cat_is_the_padded_concatenation_with_gradients(pad):
+    torch.manual_seed(pad)
+    parts = [torch.randn(2, c, 3, 6, dtype=torch.float64, requires_grad=True) for c in (3, 1, 2)]
+    out = erp_cat(parts, pad)
+    expected = circular_pad_width(torch.cat(parts, dim=1), pad)
+    assert torch.equal(out, expected)
+    with torch.no_grad():  # the one-pass copy (what inference runs)
+        assert torch.equal(erp_cat(parts, pad), expected)
+    g = torch.randn_like(out)
+    for a, b in zip(torch.autograd.grad(out, parts, g), torch.autograd.grad(expected, parts, g)):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    mixed = erp_cat([parts[0].detach().float(), parts[1].detach()], pad)  # dtypes promote as in torch.cat
+    assert mixed.dtype == torch.float64
+
+
+def test_conv_gru_inference_path_reusing_its_input_equals_the_training_path():
+    torch.manual_seed(5)
+    gru = ConvGRU(hidden=4, inputs=5)
+    h = torch.randn(1, 4, 3, 8)
+    x = [torch.randn(1, 3, 3, 8), torch.randn(1, 2, 3, 8)]
+    gates = [torch.randn(1, 4, 3, 8) for _ in range(3)]
+    with torch.no_grad():
+        fast = gru(h, x, *gates)  # writes r * h into the gates' padded input
+    trained = gru(h, x, *gates)
+    assert trained.requires_grad
+    torch.testing.assert_close(fast, trained.detach(), atol=1e-6, rtol=0)

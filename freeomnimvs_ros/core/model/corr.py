@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import pointwise_mlp, sample_depth, sum_of_products
+from .layers import pointwise_mlp, sum_of_products
 
 
 @functools.lru_cache(maxsize=32)
@@ -316,12 +316,28 @@ class CorrPyramid:
         return self.levels * (2 * self.radius + 1)
 
     def lookup(self, d: torch.Tensor) -> torch.Tensor:
-        offsets = torch.arange(-self.radius, self.radius + 1, device=d.device, dtype=d.dtype).view(1, -1, 1, 1)
+        window = 2 * self.radius + 1
         out = []
         for lvl in range(self.levels):
             if lvl < len(self.volumes):
-                pos = (d + 0.5) / 2 ** lvl - 0.5 + offsets  # (B, 2r+1, H, W)
-                out.append(sample_depth(self.volumes[lvl], pos)[:, 0])
+                centre = (d + 0.5) / 2 ** lvl - 0.5  # (B, 1, H, W)
+                out.append(_sample_window(self.volumes[lvl][:, 0], centre, self.radius))
             else:  # depth too short for this level: constant zeros keep the channel count fixed
-                out.append(d.new_zeros(d.shape[0], offsets.shape[1], *d.shape[2:]))
+                out.append(d.new_zeros(d.shape[0], window, *d.shape[2:]))
         return torch.cat(out, dim=1)
+
+
+def _sample_window(volume: torch.Tensor, centre: torch.Tensor, radius: int) -> torch.Tensor:
+    """``sample_depth`` of volume (B, D, H, W) at centre + {-r..r}: (B, 2r+1, H, W), zeros outside.
+
+    The 2r + 1 positions are whole bins apart, so they share one interpolation weight and
+    2r + 2 neighbours: one gather of those, instead of two neighbours per position.
+    """
+    depth = volume.shape[1]
+    lower = torch.floor(centre)
+    frac = centre - lower  # (B, 1, H, W)
+    offsets = torch.arange(-radius, radius + 2, device=centre.device).view(1, -1, 1, 1)
+    idx = lower.long() + offsets  # (B, 2r+2, H, W)
+    inside = ((idx >= 0) & (idx < depth)).to(volume.dtype)
+    values = torch.gather(volume, 1, idx.clamp(0, depth - 1)) * inside
+    return values[:, :-1] * (1.0 - frac) + values[:, 1:] * frac

@@ -21,6 +21,33 @@ def circular_pad_width(x: torch.Tensor, pad: int) -> torch.Tensor:
     return torch.cat([x[..., -pad:], x, x[..., :pad]], dim=-1)
 
 
+def erp_cat(tensors: Sequence[torch.Tensor], pad: int) -> torch.Tensor:
+    """``circular_pad_width(torch.cat(tensors, dim=1), pad)`` written in one pass: (B, sum C, H, W + 2 pad).
+
+    Each input is copied once, straight into its channels of the padded result, wrap-around
+    columns included; concatenating and then padding writes every channel twice (on CPU the
+    updater's concatenations cost about as much as its smaller convs). When autograd records,
+    it concatenates and pads instead: the backward of copies into slices clones the whole
+    result's gradient once per copy, which made a training step slower.
+    """
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+        return circular_pad_width(torch.cat(list(tensors), dim=1), pad)
+    b, _, h, w = tensors[0].shape
+    dtype = tensors[0].dtype
+    for t in tensors[1:]:
+        dtype = torch.promote_types(dtype, t.dtype)
+    out = tensors[0].new_empty(b, sum(t.shape[1] for t in tensors), h, w + 2 * pad, dtype=dtype)
+    start = 0
+    for t in tensors:
+        channels = out[:, start:start + t.shape[1]]
+        channels[..., pad:pad + w].copy_(t)
+        if pad:
+            channels[..., :pad].copy_(t[..., -pad:])
+            channels[..., pad + w:].copy_(t[..., :pad])
+        start += t.shape[1]
+    return out
+
+
 class ErpConv2d(nn.Conv2d):
     """``nn.Conv2d`` with 'same' padding: circular in longitude, zero in latitude.
 
@@ -43,10 +70,19 @@ class ErpConv2d(nn.Conv2d):
         )
         self._pad_w = pad
 
+    @property
+    def pad_width(self) -> int:
+        """Columns wrapped around on each side (what :meth:`forward_padded` expects)."""
+        return self._pad_w
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, Cin, H, W) -> (B, Cout, H/s, W/s)
         if self.out_channels <= 2 and self.stride == (1, 1) and self.groups == 1:
             return self._forward_by_taps(x)
         return super().forward(circular_pad_width(x, self._pad_w))
+
+    def forward_padded(self, x_padded: torch.Tensor) -> torch.Tensor:
+        """The conv of an input already wrapped by ``pad_width`` columns (e.g. from :func:`erp_cat`)."""
+        return super().forward(x_padded)
 
     def _forward_by_taps(self, x: torch.Tensor) -> torch.Tensor:
         """The conv as one matrix product for all kernel taps, then a shifted sum of the tap maps.
@@ -60,17 +96,13 @@ class ErpConv2d(nn.Conv2d):
         dh, dw = self.dilation
         cout = self.out_channels
         weight = self.weight.permute(2, 3, 0, 1).reshape(kh * kw * cout, -1)  # (taps * Cout, Cin)
-        taps = torch.matmul(weight.to(x.dtype), x.flatten(2)).view(b, kh, kw, cout, h, w)
-        taps = circular_pad_width(taps.flatten(1, 3), self._pad_w).view(b, kh, kw, cout, h, w + 2 * self._pad_w)
-        out = x.new_zeros(b, cout, h, w) if self.bias is None else self.bias.to(x.dtype)[:, None, None].repeat(b, 1, h, w)
+        taps = torch.matmul(weight.to(x.dtype), x.flatten(2)).view(b, kh * kw * cout, h, w)
         pad_h = self.padding[0]
-        for i in range(kh):
-            dy = i * dh - pad_h  # output row r reads input row r + dy (zero outside)
-            rows_out = slice(max(0, -dy), h - max(0, dy))
-            rows_in = slice(max(0, dy), h + min(0, dy))
-            for j in range(kw):
-                out[:, :, rows_out] += taps[:, i, j, :, rows_in, j * dw:j * dw + w]
-        return out
+        taps = F.pad(circular_pad_width(taps, self._pad_w), (0, 0, pad_h, pad_h)).view(
+            b, kh, kw, cout, h + 2 * pad_h, w + 2 * self._pad_w)
+        # out-of-place sums of views: in-place adds into slices would make autograd clone per add
+        out = sum(taps[:, i, j, :, i * dh:i * dh + h, j * dw:j * dw + w] for i in range(kh) for j in range(kw))
+        return out if self.bias is None else out + self.bias.to(out.dtype)[:, None, None]
 
 
 class Conv1x1(nn.Conv2d):
@@ -105,12 +137,13 @@ class InstanceNorm(nn.GroupNorm):
         super().__init__(channels, channels, eps=eps, affine=True)
 
 
-def erp_convs_on_one_input(convs: Sequence[ErpConv2d], x: torch.Tensor) -> list[torch.Tensor]:
+def erp_convs_on_one_input(convs: Sequence[ErpConv2d], x: torch.Tensor, padded: bool = False) -> list[torch.Tensor]:
     """``[conv(x) for conv in convs]`` as one convolution: one wrap-around pad, weights stacked.
 
     The convs must share kernel, stride, dilation and input channels (the ConvGRU's update and
     reset gates). One conv with their output channels together runs faster on CPU than each alone,
     and the input is padded once; the weights stay the convs' own (checkpoints are unchanged).
+    ``padded``: x is already wrapped by the convs' ``pad_width`` columns.
     """
     def geometry(conv: ErpConv2d) -> tuple:
         return conv.in_channels, conv.kernel_size, conv.stride, conv.padding, conv.dilation, conv.groups
@@ -121,7 +154,7 @@ def erp_convs_on_one_input(convs: Sequence[ErpConv2d], x: torch.Tensor) -> list[
             raise ValueError(f"erp_convs_on_one_input: {conv} does not match {first}")
     weight = torch.cat([conv.weight for conv in convs])
     bias = None if first.bias is None else torch.cat([conv.bias for conv in convs])
-    out = F.conv2d(circular_pad_width(x, first._pad_w), weight, bias, first.stride, first.padding, first.dilation,
+    out = F.conv2d(x if padded else circular_pad_width(x, first._pad_w), weight, bias, first.stride, first.padding, first.dilation,
                    first.groups)
     return list(out.split([conv.out_channels for conv in convs], dim=1))
 

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import Conv1x1, ErpConv2d, erp_convs_on_one_input
+from .layers import Conv1x1, ErpConv2d, erp_cat, erp_convs_on_one_input
 
 
 class ConvGRU(nn.Module):
@@ -19,13 +21,24 @@ class ConvGRU(nn.Module):
         self.convq = ErpConv2d(hidden + inputs, hidden, 3)
 
     def forward(
-        self, h: torch.Tensor, x: torch.Tensor, cz: torch.Tensor, cr: torch.Tensor, cq: torch.Tensor
-    ) -> torch.Tensor:  # h (B, hidden, H, W), x (B, inputs, H, W)
-        hx = torch.cat([h, x], dim=1)
-        z, r = erp_convs_on_one_input((self.convz, self.convr), hx)  # one conv: faster on CPU than two
+        self, h: torch.Tensor, x: Sequence[torch.Tensor], cz: torch.Tensor, cr: torch.Tensor, cq: torch.Tensor
+    ) -> torch.Tensor:
+        """h (B, hidden, H, W); x: the input maps, concatenated along channels (B, inputs, H, W) in total."""
+        pad = self.convz.pad_width
+        hx = erp_cat([h, *x], pad)  # [h, x], wrapped in longitude once for both gate convs
+        z, r = erp_convs_on_one_input((self.convz, self.convr), hx, padded=True)  # one conv: faster on CPU
         z = torch.sigmoid(z + cz)
         r = torch.sigmoid(r + cr)
-        q = torch.tanh(self.convq(torch.cat([r * h, x], dim=1)) + cq)
+        if torch.is_grad_enabled():
+            rhx = erp_cat([r * h, *x], pad)
+        else:  # inference: overwrite the h channels of the gates' input, the x channels are the same
+            rhx, w = hx, h.shape[-1]
+            rh = rhx[:, : h.shape[1]]
+            torch.mul(r, h, out=rh[..., pad:pad + w])
+            if pad:
+                rh[..., :pad].copy_(rh[..., w:w + pad])
+                rh[..., pad + w:].copy_(rh[..., pad:2 * pad])
+        q = torch.tanh(self.convq.forward_padded(rhx) + cq)
         return (1 - z) * h + z * q
 
 
@@ -38,9 +51,11 @@ class MotionEncoder(nn.Module):
         self.disp = nn.Sequential(ErpConv2d(1, 16, 3), nn.ReLU(inplace=True))
         self.fuse = ErpConv2d(out_channels + 16 + context_channels, out_channels - 1, 3)
 
-    def forward(self, corr: torch.Tensor, d: torch.Tensor, ctx_at_d: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([self.corr(corr), self.disp(d), ctx_at_d], dim=1)
-        return torch.cat([F.relu(self.fuse(x)), d], dim=1)  # (B, out_channels, H, W)
+    def forward(self, corr: torch.Tensor, d: torch.Tensor, ctx_at_d: torch.Tensor) -> list[torch.Tensor]:
+        """The motion features as two maps, (B, out_channels - 1, H, W) and d (B, 1, H, W): the GRU
+        concatenates them with its other inputs in one pass."""
+        x = erp_cat([self.corr(corr), self.disp(d), ctx_at_d], self.fuse.pad_width)
+        return [F.relu(self.fuse.forward_padded(x)), d]
 
 
 class UpdateBlock(nn.Module):
@@ -69,7 +84,6 @@ class UpdateBlock(nn.Module):
         with_mask: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Returns new hidden (B, hidden, H, W), delta (B, 1, H, W) and mask logits (B, 9f^2, H, W) or None."""
-        x = torch.cat([self.encoder(corr, d, ctx_at_d), ctx2d], dim=1)
-        h = self.gru(h, x, *gates)
+        h = self.gru(h, [*self.encoder(corr, d, ctx_at_d), ctx2d], *gates)
         mask = 0.25 * self.mask(h) if with_mask else None  # 0.25: RAFT's gradient balancing
         return h, self.delta(h), mask
