@@ -1,6 +1,6 @@
-"""The sweep-volume operations of the forward pass, as the model runs them and in their one-shot form.
+"""Operations of the forward pass, as the model runs them and in their one-shot (textbook) form.
 
-    python benchmarks/bench_sweep_ops.py [--preset cpu] [--threads 2] [--runs 10] [--views 4]
+    python benchmarks/bench_sweep_ops.py [--preset cpu] [--threads 2] [--runs 10] [--views 4] [--no-malloc-tuning]
 
 On the preset's sweep volume (B = 1, V views, C channels, D' x h' x w' voxels) it times, per
 operation, the median wall clock of the model's form against the textbook form it replaced,
@@ -9,7 +9,13 @@ and checks that both give the same result:
 * the view fuser's per-voxel MLP: ``pointwise_mlp`` (batched matrix products) vs the two
   ``nn.Conv2d`` 1x1 convs it holds the weights of;
 * the weighted sum over views and the pair dot products: ``sum_of_products`` (one slice at a
-  time into one buffer) vs ``(a * b).sum(dim)`` (a full-size product first).
+  time into one buffer) vs ``(a * b).sum(dim)`` (a full-size product first);
+* the inference VCT (top-k candidates per voxel, slot by slot) vs the masked (Vp, Vp) attention
+  matrix of ``vct_fuse(..., return_weights=True)``;
+* on the encoder's and the updater's maps: ``InstanceNorm`` (GroupNorm's kernel) vs
+  ``nn.InstanceNorm2d``, ``Conv1x1`` vs a 1x1 ``nn.Conv2d``, the delta head's ``ErpConv2d`` to one
+  channel (one product of its taps) vs the padded conv, and ``erp_cat`` vs concatenating then
+  wrapping in longitude.
 
 The one-shot forms are bound by memory traffic and fresh-page faults rather than arithmetic,
 which is why the gap depends on the CPU and on the allocator (``bench_model.py
@@ -29,9 +35,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
 
+from freeomnimvs_ros.core.allocator import keep_large_blocks
 from freeomnimvs_ros.core.config import model_preset
 from freeomnimvs_ros.core.model.context import ViewSymmetricFuser
-from freeomnimvs_ros.core.model.layers import pointwise_mlp, sum_of_products
+from freeomnimvs_ros.core.model.corr import pair_index, vct_fuse
+from freeomnimvs_ros.core.model.layers import (
+    Conv1x1, ErpConv2d, InstanceNorm, circular_pad_width, erp_cat, pointwise_mlp, sum_of_products,
+)
 
 
 def _median_ms(fn: Callable[[], torch.Tensor], runs: int) -> tuple[float, torch.Tensor]:
@@ -50,7 +60,10 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's default)")
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--views", type=int, default=4)
+    ap.add_argument("--no-malloc-tuning", action="store_true", help="leave glibc malloc as it is (the model's "
+                    "entry points keep freed large blocks in the heap, freeomnimvs_ros.core.allocator)")
     args = ap.parse_args()
+    allocator = None if args.no_malloc_tuning else keep_large_blocks()
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = model_preset(args.preset)
@@ -61,7 +74,22 @@ def main() -> None:
     weights = torch.rand(b, v, 1, d * h * w, generator=gen)  # (B, V, 1, N)
     score = ViewSymmetricFuser(c).score.eval()
     print(f"sweep volume (B, V, C, N) = {tuple(swept.shape)} ({swept.numel() * 4 / 2**20:.0f} MiB fp32), "
-          f"threads={torch.get_num_threads()}")
+          f"threads={torch.get_num_threads()}, allocator: {allocator or 'unchanged'}")
+
+    pairs = pair_index(v)
+    view_valid = torch.rand(b, v, d * h * w, generator=gen) < 0.6
+    pair_valid = view_valid[:, pairs[:, 0]] & view_valid[:, pairs[:, 1]]  # (B, Vp, N)
+    pair_corr = (torch.rand(pair_valid.shape, generator=gen) * 2 - 1) * pair_valid
+    enc = torch.randn(4, cfg.encoder_width, cfg.input_height // 2, cfg.input_width // 2, generator=gen)
+    norm, norm_ref = InstanceNorm(cfg.encoder_width), torch.nn.InstanceNorm2d(cfg.encoder_width, affine=True)
+    hid = cfg.hidden_channels
+    corr_ch = cfg.corr_levels * (2 * cfg.corr_radius + 1)
+    lookups = torch.randn(b, corr_ch, h, w, generator=gen)
+    hidden = torch.randn(b, hid, h, w, generator=gen)
+    conv1x1 = Conv1x1(corr_ch, 32)
+    delta = ErpConv2d(hid, 1, 3)
+    gru_inputs = [hidden, torch.randn(b, 31, h, w, generator=gen), torch.randn(b, 1, h, w, generator=gen),
+                  torch.randn(b, cfg.context_channels, h, w, generator=gen)]
 
     cases = {
         "view fuser MLP (2 x 1x1 conv)": (
@@ -81,6 +109,23 @@ def main() -> None:
                                  for i in range(v) for j in range(i + 1, v)], dim=1),
             lambda: torch.stack([torch.linalg.vecdot(swept[:, i], swept[:, j], dim=1)
                                  for i in range(v) for j in range(i + 1, v)], dim=1),
+        ),
+        f"inference VCT, top-{cfg.topk}": (
+            lambda: vct_fuse(pair_corr, pair_valid, 0.1, cfg.topk)[0],
+            lambda: vct_fuse(pair_corr, pair_valid, 0.1, cfg.topk, return_weights=True)[0],
+        ),
+        "instance norm, encoder maps": (lambda: norm(enc), lambda: norm_ref(enc)),
+        "1x1 conv, motion encoder": (
+            lambda: conv1x1(lookups),
+            lambda: torch.nn.functional.conv2d(lookups, conv1x1.weight, conv1x1.bias),
+        ),
+        "3x3 conv to 1 channel, delta head": (
+            lambda: delta(hidden),
+            lambda: torch.nn.Conv2d.forward(delta, circular_pad_width(hidden, 1)),
+        ),
+        "padded concat, GRU input": (
+            lambda: erp_cat(gru_inputs, 1),
+            lambda: circular_pad_width(torch.cat(gru_inputs, dim=1), 1),
         ),
     }
     print(f"{'operation':34s} {'model form':>11s} {'one-shot':>10s} {'speed-up':>9s}  max |diff|")

@@ -96,7 +96,8 @@ class ErpConv2d(nn.Conv2d):
         dh, dw = self.dilation
         cout = self.out_channels
         weight = self.weight.permute(2, 3, 0, 1).reshape(kh * kw * cout, -1)  # (taps * Cout, Cin)
-        taps = torch.matmul(weight.to(x.dtype), x.flatten(2)).view(b, kh * kw * cout, h, w)
+        # bmm, not matmul: matmul of a weight that requires grad with a batch takes a slower path
+        taps = torch.bmm(weight.to(x.dtype).expand(b, -1, -1), x.flatten(2)).view(b, kh * kw * cout, h, w)
         pad_h = self.padding[0]
         taps = F.pad(circular_pad_width(taps, self._pad_w), (0, 0, pad_h, pad_h)).view(
             b, kh, kw, cout, h + 2 * pad_h, w + 2 * self._pad_w)
@@ -118,10 +119,13 @@ class Conv1x1(nn.Conv2d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, Cin, H, W) -> (B, Cout, H, W)
         b, _, h, w = x.shape
-        weight = self.weight.flatten(1).to(x.dtype)  # (Cout, Cin)
-        out = torch.matmul(weight, x.flatten(2))  # (B, Cout, H * W)
-        if self.bias is not None:  # in place: the product is fresh, and matmul's backward does not read it
-            out = out.add_(self.bias.to(x.dtype)[:, None])
+        # bmm / baddbmm, not matmul: matmul of a weight that requires grad with a batch of maps takes
+        # a path about 3x slower on CPU (measured in benchmarks/bench_sweep_ops.py)
+        weight = self.weight.flatten(1).to(x.dtype).expand(b, -1, -1)  # (B, Cout, Cin)
+        if self.bias is None:
+            out = torch.bmm(weight, x.flatten(2))
+        else:
+            out = torch.baddbmm(self.bias.to(x.dtype)[None, :, None], weight, x.flatten(2))  # (B, Cout, H * W)
         return out.view(b, self.out_channels, h, w)
 
 
