@@ -10,8 +10,9 @@ On a VM whose speed drifts by tens of percent within minutes, separate runs of
 change. Here each checkout's ``freeomnimvs_ros/core`` is imported as its own package, both
 networks get the same weights and inputs, and every round times one pass of OLD and then one of
 NEW, so both see the same machine state; the ratio NEW / OLD per round is what to read (median
-and quartiles). Both run the shipped weights (``--checkpoint``). Inference also prints the largest difference of the two outputs (the same
-network computed two ways should agree to float rounding).
+and quartiles). Both run the shipped weights (``--checkpoint``). Inference also prints the
+largest difference of the two outputs (the same network computed two ways should agree to
+float rounding).
 """
 
 from __future__ import annotations

@@ -207,11 +207,11 @@ def _vct_inference(
         den = None  # slot 0 is x_0 itself: e_0 = 1
     else:  # every valid pair is kept, in both sets
         x0 = _by_sign(_k_largest(-c - out_of_set, 1)[0].neg(), _k_largest(c - out_of_set, 1)[0], positive)
-        candidates = ((c_j.unsqueeze(1) - x0, valid_j.unsqueeze(1)) for c_j, valid_j in zip(c.unbind(1), valid.unbind(1)))
+        candidates = ((c_j.unsqueeze(1) - x0, valid_j) for c_j, valid_j in zip(c.unbind(1), valid.unbind(1)))
         den = torch.zeros_like(c)  # the pair at x_0 adds its e = 1 in the loop
     acc = torch.zeros_like(c)
-    for diff, ok in candidates:
-        weight = (row_scale * diff).exp_().mul_(ok.unsqueeze(1) if ok.dim() < diff.dim() else ok)
+    for diff, ok in candidates:  # diff (B, Vp, D, H, W), ok (B, D, H, W): is this candidate a valid pair
+        weight = (row_scale * diff).exp_().mul_(ok.unsqueeze(1))
         den = weight + 1.0 if den is None else den.add_(weight)
         acc.addcmul_(weight, diff)
     if den is None:  # k == 1: the row keeps x_0 alone

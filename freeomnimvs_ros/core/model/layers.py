@@ -158,8 +158,8 @@ def erp_convs_on_one_input(convs: Sequence[ErpConv2d], x: torch.Tensor, padded: 
             raise ValueError(f"erp_convs_on_one_input: {conv} does not match {first}")
     weight = torch.cat([conv.weight for conv in convs])
     bias = None if first.bias is None else torch.cat([conv.bias for conv in convs])
-    out = F.conv2d(x if padded else circular_pad_width(x, first._pad_w), weight, bias, first.stride, first.padding, first.dilation,
-                   first.groups)
+    x = x if padded else circular_pad_width(x, first._pad_w)
+    out = F.conv2d(x, weight, bias, first.stride, first.padding, first.dilation, first.groups)
     return list(out.split([conv.out_channels for conv in convs], dim=1))
 
 
