@@ -12,6 +12,8 @@ and checks that both give the same result:
   time into one buffer) vs ``(a * b).sum(dim)`` (a full-size product first);
 * the inference VCT (top-k candidates per voxel, slot by slot) vs the masked (Vp, Vp) attention
   matrix of ``vct_fuse(..., return_weights=True)``;
+* the fisheye encoder with its residual stack channels-last (as the model runs it) vs in the
+  standard layout;
 * on the encoder's and the updater's maps: ``InstanceNorm`` (GroupNorm's kernel) vs
   ``nn.InstanceNorm2d``, ``Conv1x1`` vs a 1x1 ``nn.Conv2d``, the delta head's ``ErpConv2d`` to one
   channel (one product of its taps) vs the padded conv, and ``erp_cat`` vs concatenating then
@@ -39,6 +41,7 @@ from freeomnimvs_ros.core.allocator import keep_large_blocks
 from freeomnimvs_ros.core.config import model_preset
 from freeomnimvs_ros.core.model.context import ViewSymmetricFuser
 from freeomnimvs_ros.core.model.corr import pair_index, vct_fuse
+from freeomnimvs_ros.core.model.extractor import FisheyeEncoder
 from freeomnimvs_ros.core.model.layers import (
     Conv1x1, ErpConv2d, InstanceNorm, circular_pad_width, erp_cat, pointwise_mlp, sum_of_products,
 )
@@ -81,6 +84,8 @@ def main() -> None:
     pair_valid = view_valid[:, pairs[:, 0]] & view_valid[:, pairs[:, 1]]  # (B, Vp, N)
     pair_corr = (torch.rand(pair_valid.shape, generator=gen) * 2 - 1) * pair_valid
     enc = torch.randn(4, cfg.encoder_width, cfg.input_height // 2, cfg.input_width // 2, generator=gen)
+    encoder = FisheyeEncoder(cfg.in_channels, c, cfg.encoder_width, cfg.encoder_dilations).eval()
+    fisheyes = torch.rand(v, cfg.in_channels, cfg.input_height, cfg.input_width, generator=gen) * 2 - 1
     norm, norm_ref = InstanceNorm(cfg.encoder_width), torch.nn.InstanceNorm2d(cfg.encoder_width, affine=True)
     hid = cfg.hidden_channels
     corr_ch = cfg.corr_levels * (2 * cfg.corr_radius + 1)
@@ -113,6 +118,9 @@ def main() -> None:
         f"inference VCT, top-{cfg.topk}": (
             lambda: vct_fuse(pair_corr, pair_valid, 0.1, cfg.topk)[0],
             lambda: vct_fuse(pair_corr, pair_valid, 0.1, cfg.topk, return_weights=True)[0],
+        ),
+        "fisheye encoder, channels-last": (
+            lambda: encoder(fisheyes), lambda: encoder.head(encoder.blocks(encoder.stem(fisheyes))),
         ),
         "instance norm, encoder maps": (lambda: norm(enc), lambda: norm_ref(enc)),
         "1x1 conv, motion encoder": (
