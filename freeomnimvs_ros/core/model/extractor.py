@@ -50,9 +50,9 @@ class FisheyeEncoder(nn.Module):
         self.head = Conv1x1(width, out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # The residual stack runs channels-last: oneDNN's 3x3 convs on these maps were about 25 %
-        # faster on CPU in that layout (the stem's 1-channel input has no layout to choose, and
-        # the 1x1 head returns a standard contiguous map).
+        # The residual stack runs channels-last: oneDNN's dilated 3x3 convs on these maps are faster
+        # on CPU in that layout (benchmarks/bench_sweep_ops.py). The stem's 1-channel input has no
+        # layout to choose, and the 1x1 head returns a standard contiguous map.
         return self.head(self.blocks(self.stem(x).contiguous(memory_format=torch.channels_last)))
 
 
