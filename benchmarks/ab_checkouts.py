@@ -27,6 +27,7 @@ from pathlib import Path
 from types import ModuleType
 
 import torch
+from _timing import add_malloc_tuning_option, tune_malloc
 
 
 def load_core(checkout: Path, name: str) -> ModuleType:
@@ -53,13 +54,12 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=2, help="batch of --train-step (inference: 1)")
     ap.add_argument("--checkpoint", type=Path, default=None,
                     help="weights for both (default: NEW's shipped freeomnimvs_ros/weights/freeomnimvs_cpu.pt)")
-    ap.add_argument("--no-malloc-tuning", action="store_true")
+    add_malloc_tuning_option(ap)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cores = {"old": load_core(args.old.resolve(), "ab_old_core"), "new": load_core(args.new.resolve(), "ab_new_core")}
     new_core = cores["new"]
-    if not args.no_malloc_tuning:
-        importlib.import_module(f"{new_core.__name__}.allocator").keep_large_blocks()
+    tune_malloc(args)  # process-wide: the same for both checkouts
     precision_mod = importlib.import_module(f"{new_core.__name__}.precision")
     device = torch.device("cpu")
     precision = precision_mod.resolve_precision(args.precision, device)

@@ -30,7 +30,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
 
-from freeomnimvs_ros.core.allocator import keep_large_blocks
+from _timing import add_malloc_tuning_option, tune_malloc  # noqa: E402
+
 from freeomnimvs_ros.core.config import PRECISIONS, ErpConfig, model_preset
 from freeomnimvs_ros.core.model import FreeOmniMVS, sequence_loss, volume_loss
 from freeomnimvs_ros.core.precision import autocast, resolve_precision
@@ -52,13 +53,11 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=2, help="batch size of --train-step (inference: always 1)")
     ap.add_argument("--precision", choices=PRECISIONS, default="auto",
                     help="auto (the node's default): bf16 where the hardware runs it natively, else fp32")
-    ap.add_argument("--no-malloc-tuning", action="store_true",
-                    help="leave glibc malloc as it is (the node, omni_evaluate and omni_train keep freed large "
-                         "blocks in the heap, freeomnimvs_ros.core.allocator)")
+    add_malloc_tuning_option(ap)
     ap.add_argument("--profile", type=int, nargs="?", const=15, default=0, metavar="N",
                     help="also print the N operators with the most CPU self time (default 15)")
     args = ap.parse_args()
-    allocator = None if args.no_malloc_tuning else keep_large_blocks()
+    allocator = tune_malloc(args)
     if args.threads:
         torch.set_num_threads(args.threads)
     overrides: dict[str, object] = {"fusion": args.fusion} if args.fusion else {}

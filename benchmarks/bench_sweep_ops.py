@@ -37,7 +37,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
 
-from freeomnimvs_ros.core.allocator import keep_large_blocks
+from _timing import add_malloc_tuning_option, tune_malloc  # noqa: E402
+
 from freeomnimvs_ros.core.config import model_preset
 from freeomnimvs_ros.core.model.context import ViewSymmetricFuser
 from freeomnimvs_ros.core.model.corr import pair_index, vct_fuse
@@ -63,10 +64,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's default)")
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--views", type=int, default=4)
-    ap.add_argument("--no-malloc-tuning", action="store_true", help="leave glibc malloc as it is (the model's "
-                    "entry points keep freed large blocks in the heap, freeomnimvs_ros.core.allocator)")
+    add_malloc_tuning_option(ap)
     args = ap.parse_args()
-    allocator = None if args.no_malloc_tuning else keep_large_blocks()
+    allocator = tune_malloc(args)
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = model_preset(args.preset)

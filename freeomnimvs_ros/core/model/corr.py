@@ -204,18 +204,16 @@ def _vct_inference(
             (_by_sign(smallest[j] - smallest[0], largest[j] - largest[0], positive), (count > j).to(c.dtype))
             for j in range(1, k)
         )
-        den = None  # slot 0 is x_0 itself: e_0 = 1
+        den = torch.ones_like(c)  # slot 0 is x_0 itself: e_0 = 1
     else:  # every valid pair is kept, in both sets
-        x0 = _by_sign(_k_largest(-c - out_of_set, 1)[0].neg(), _k_largest(c - out_of_set, 1)[0], positive)
+        x0 = _by_sign((-c - out_of_set).amax(dim=1).neg(), (c - out_of_set).amax(dim=1), positive)
         candidates = ((c_j.unsqueeze(1) - x0, valid_j) for c_j, valid_j in zip(c.unbind(1), valid.unbind(1)))
         den = torch.zeros_like(c)  # the pair at x_0 adds its e = 1 in the loop
     acc = torch.zeros_like(c)
     for diff, ok in candidates:  # diff (B, Vp, D, H, W), ok (B, D, H, W): is this candidate a valid pair
         weight = (row_scale * diff).exp_().mul_(ok.unsqueeze(1))
-        den = weight + 1.0 if den is None else den.add_(weight)
+        den.add_(weight)
         acc.addcmul_(weight, diff)
-    if den is None:  # k == 1: the row keeps x_0 alone
-        den = torch.ones_like(c)
     # den >= 1 at a valid voxel; 0 only in the all-pairs case where no pair is valid
     refined = (x0 + acc / den.clamp_min_(1.0)) * valid  # c~_i = sum_j A_ij c_j, invalid rows -> 0
     return refined.sum(dim=1) / count.clamp(min=1), count

@@ -24,8 +24,8 @@ def circular_pad_width(x: torch.Tensor, pad: int) -> torch.Tensor:
 def erp_cat(tensors: Sequence[torch.Tensor], pad: int) -> torch.Tensor:
     """``circular_pad_width(torch.cat(tensors, dim=1), pad)`` written in one pass: (B, sum C, H, W + 2 pad).
 
-    Each input is copied once, straight into its channels of the padded result, wrap-around
-    columns included; concatenating and then padding writes every channel twice (on CPU the
+    Each input is copied once into its channels of the padded result, and the wrap-around columns
+    are filled from those (:func:`wrap_in_place`); concatenating and then padding writes every channel twice (on CPU the
     updater's concatenations cost about as much as its smaller convs). When autograd records,
     it concatenates and pads instead: the backward of copies into slices clones the whole
     result's gradient once per copy, which made a training step slower.
@@ -39,13 +39,19 @@ def erp_cat(tensors: Sequence[torch.Tensor], pad: int) -> torch.Tensor:
     out = tensors[0].new_empty(b, sum(t.shape[1] for t in tensors), h, w + 2 * pad, dtype=dtype)
     start = 0
     for t in tensors:
-        channels = out[:, start:start + t.shape[1]]
-        channels[..., pad:pad + w].copy_(t)
-        if pad:
-            channels[..., :pad].copy_(t[..., -pad:])
-            channels[..., pad + w:].copy_(t[..., :pad])
+        out[:, start:start + t.shape[1], :, pad:pad + w].copy_(t)
         start += t.shape[1]
-    return out
+    return wrap_in_place(out, pad)
+
+
+def wrap_in_place(x_padded: torch.Tensor, pad: int) -> torch.Tensor:
+    """Fill the ``pad`` wrap-around columns on each side of x_padded (B, C, H, W + 2 pad) from its
+    interior, in place (no autograd: the wrap columns are overwritten). Returns x_padded."""
+    if pad:
+        w = x_padded.shape[-1] - 2 * pad
+        x_padded[..., :pad].copy_(x_padded[..., w:w + pad])
+        x_padded[..., pad + w:].copy_(x_padded[..., pad:2 * pad])
+    return x_padded
 
 
 class ErpConv2d(nn.Conv2d):
@@ -119,14 +125,20 @@ class Conv1x1(nn.Conv2d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, Cin, H, W) -> (B, Cout, H, W)
         b, _, h, w = x.shape
-        # bmm / baddbmm, not matmul: matmul of a weight that requires grad with a batch of maps takes
-        # a path about 3x slower on CPU (measured in benchmarks/bench_sweep_ops.py)
-        weight = self.weight.flatten(1).to(x.dtype).expand(b, -1, -1)  # (B, Cout, Cin)
-        if self.bias is None:
-            out = torch.bmm(weight, x.flatten(2))
-        else:
-            out = torch.baddbmm(self.bias.to(x.dtype)[None, :, None], weight, x.flatten(2))  # (B, Cout, H * W)
-        return out.view(b, self.out_channels, h, w)
+        return conv1x1_as_bmm(self, x.flatten(2)).view(b, self.out_channels, h, w)
+
+
+def conv1x1_as_bmm(conv: nn.Conv2d | nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
+    """A 1x1 (or 1x1x1) conv with its own weight and bias on flattened pixels: (N, Cin, P) -> (N, Cout, P).
+
+    One batched matrix product. bmm, not matmul: matmul of a weight that requires grad with a
+    batch takes a path about 3x slower on CPU (``benchmarks/bench_sweep_ops.py``).
+    """
+    weight = conv.weight.flatten(1).to(x.dtype).expand(x.shape[0], -1, -1)  # (N, Cout, Cin)
+    out = torch.bmm(weight, x)
+    if conv.bias is not None:  # in place: the product is fresh, and bmm's backward does not read it
+        out = out.add_(conv.bias.to(x.dtype)[:, None])
+    return out
 
 
 class InstanceNorm(nn.GroupNorm):
@@ -158,7 +170,7 @@ def erp_convs_on_one_input(convs: Sequence[ErpConv2d], x: torch.Tensor, padded: 
             raise ValueError(f"erp_convs_on_one_input: {conv} does not match {first}")
     weight = torch.cat([conv.weight for conv in convs])
     bias = None if first.bias is None else torch.cat([conv.bias for conv in convs])
-    x = x if padded else circular_pad_width(x, first._pad_w)
+    x = x if padded else circular_pad_width(x, first.pad_width)
     out = F.conv2d(x, weight, bias, first.stride, first.padding, first.dilation, first.groups)
     return list(out.split([conv.out_channels for conv in convs], dim=1))
 
@@ -193,10 +205,7 @@ def pointwise_mlp(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
         if isinstance(layer, (nn.Conv2d, nn.Conv3d)):
             if any(k != 1 for k in layer.kernel_size) or layer.groups != 1:
                 raise ValueError(f"pointwise_mlp needs 1x1 convs without groups, got {layer}")
-            weight = layer.weight.flatten(1)  # (Cout, Cin)
-            x = torch.bmm(weight.unsqueeze(0).expand(x.shape[0], -1, -1).to(x.dtype), x)
-            if layer.bias is not None:  # in place: the product is fresh, and bmm's backward does not read it
-                x = x.add_(layer.bias.to(x.dtype)[:, None])
+            x = conv1x1_as_bmm(layer, x)
         else:
             x = layer(x)
     return x

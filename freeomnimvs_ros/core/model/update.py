@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import Conv1x1, ErpConv2d, erp_cat, erp_convs_on_one_input
+from .layers import Conv1x1, ErpConv2d, erp_cat, erp_convs_on_one_input, wrap_in_place
 
 
 class ConvGRU(nn.Module):
@@ -32,12 +32,10 @@ class ConvGRU(nn.Module):
         if torch.is_grad_enabled():
             rhx = erp_cat([r * h, *x], pad)
         else:  # inference: overwrite the h channels of the gates' input, the x channels are the same
-            rhx, w = hx, h.shape[-1]
+            rhx = hx
             rh = rhx[:, : h.shape[1]]
-            torch.mul(r, h, out=rh[..., pad:pad + w])
-            if pad:
-                rh[..., :pad].copy_(rh[..., w:w + pad])
-                rh[..., pad + w:].copy_(rh[..., pad:2 * pad])
+            torch.mul(r, h, out=rh[..., pad:pad + h.shape[-1]])
+            wrap_in_place(rh, pad)
         q = torch.tanh(self.convq.forward_padded(rhx) + cq)
         return (1 - z) * h + z * q
 
