@@ -351,3 +351,16 @@ def test_sweep_features_zero_out_of_view_and_absent_views_exactly_like_masking()
     (ref * weights).sum().backward()
     torch.testing.assert_close(feats.grad, feats_ref.grad, atol=1e-12, rtol=0)
     assert feats.grad[1, 1].abs().max() == 0
+
+
+def test_inference_path_equals_the_autograd_path_in_eval():
+    """No-grad inference (channels-last buffers, in-place GRU) computes what the recorded path does."""
+    cfg = tiny_cfg(iterations=3)
+    model = make(cfg).eval()
+    images, grid, valid = inputs(cfg, batch=2)
+    with torch.no_grad():
+        fast = model(images, grid, valid)
+    recorded = model(images, grid, valid)
+    assert recorded.index_predictions[-1].requires_grad
+    torch.testing.assert_close(fast.index_predictions[-1], recorded.index_predictions[-1].detach(), atol=1e-4, rtol=0)
+    torch.testing.assert_close(fast.confidence, recorded.confidence, atol=1e-5, rtol=0)

@@ -40,8 +40,12 @@ def test_erp_blocks_commute_with_roll():
     torch.testing.assert_close(ctx2, ctx.roll(2, dims=-1), atol=1e-5, rtol=0)
     torch.testing.assert_close(cz2, cz.roll(2, dims=-1), atol=1e-5, rtol=0)
     block = UpdateBlock(corr_channels=6, volume_context=4, context_channels=8, hidden=8)
-    args = [torch.randn(1, 8, 4, 16), tuple(torch.randn(1, 8, 4, 16) for _ in range(3)), torch.randn(1, 8, 4, 16),
-            torch.randn(1, 6, 4, 16), torch.rand(1, 1, 4, 16), torch.randn(1, 4, 4, 16)]
+    gates, ctx2d = tuple(torch.randn(1, 8, 4, 16) for _ in range(3)), torch.randn(1, 8, 4, 16)
+    biases = block.step_biases(gates, ctx2d)
+    rolled_biases = block.step_biases(tuple(g.roll(3, dims=-1) for g in gates), ctx2d.roll(3, dims=-1))
+    for a, b in zip(rolled_biases, biases):
+        torch.testing.assert_close(a, b.roll(3, dims=-1), atol=1e-5, rtol=0)
+    args = [torch.randn(1, 8, 4, 16), biases, torch.randn(1, 6, 4, 16), torch.rand(1, 1, 4, 16), torch.randn(1, 4, 4, 16)]
     h, delta, mask = block(*args)
 
     def roll(t):
@@ -286,3 +290,54 @@ def test_conv_gru_inference_path_reusing_its_input_equals_the_training_path():
     trained = gru(h, x, *gates)
     assert trained.requires_grad
     torch.testing.assert_close(fast, trained.detach(), atol=1e-6, rtol=0)
+
+
+def test_conv_gru_with_its_constant_input_folded_into_the_biases_is_the_same_gru():
+    """fold_constant_input + the other inputs = all inputs each step: values and every gradient."""
+    torch.manual_seed(6)
+    gru = ConvGRU(hidden=4, inputs=7).double()
+    h = torch.randn(2, 4, 3, 8, dtype=torch.float64, requires_grad=True)
+    motion = torch.randn(2, 3, 3, 8, dtype=torch.float64, requires_grad=True)
+    ctx = torch.randn(2, 4, 3, 8, dtype=torch.float64, requires_grad=True)
+    gates = [torch.randn(2, 4, 3, 8, dtype=torch.float64, requires_grad=True) for _ in range(3)]
+    full = gru(h, [motion, ctx], *gates)
+    folded = gru(h, [motion], *gru.fold_constant_input(ctx, *gates))
+    torch.testing.assert_close(folded, full, atol=1e-12, rtol=0)
+    leaves = [h, motion, ctx, *gates, *gru.parameters()]
+    g = torch.randn_like(full)
+    for a, b in zip(torch.autograd.grad(folded, leaves, g), torch.autograd.grad(full, leaves, g)):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    with torch.no_grad():  # the inference path (in place, channels-last buffers)
+        fast = gru(h, [motion], *gru.fold_constant_input(ctx, *gates))
+    torch.testing.assert_close(fast, full.detach(), atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match="13 input channels.*convs take 11"):
+        gru(h, [motion, ctx, ctx[:, :2]], *gates)
+
+
+def test_one_by_one_products_in_channels_last_equal_the_convs_with_gradients():
+    """Conv1x1 and the tap conv read and write channels-last maps without a reorder, same values."""
+    torch.manual_seed(7)
+    cl = torch.channels_last
+    fast = Conv1x1(6, 5).double()
+    x = torch.randn(2, 6, 4, 9, dtype=torch.float64)
+    reference = torch.nn.functional.conv2d(x, fast.weight, fast.bias)
+    x_cl = x.contiguous(memory_format=cl).requires_grad_()
+    for out in (fast(x_cl), fast(x, channels_last=True)):
+        assert out.is_contiguous(memory_format=cl) and not out.is_contiguous()
+        torch.testing.assert_close(out, reference, atol=1e-12, rtol=0)
+    assert fast(x).is_contiguous()  # the standard layout stays standard
+    g = torch.randn_like(reference)
+    x_std = x.clone().requires_grad_()
+    for a, b in zip(torch.autograd.grad(fast(x_cl), [x_cl, fast.weight, fast.bias], g),
+                    torch.autograd.grad(fast(x_std), [x_std, fast.weight, fast.bias], g)):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    taps = ErpConv2d(6, 1, 3).double()
+    torch.testing.assert_close(taps._forward_by_taps(x_cl), taps._forward_by_taps(x), atol=1e-12, rtol=0)
+
+
+def test_erp_cat_at_inference_is_channels_last():
+    parts = [torch.randn(1, c, 3, 6) for c in (3, 2)]
+    with torch.no_grad():
+        out = erp_cat(parts, 1)
+    assert out.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(out, circular_pad_width(torch.cat(parts, dim=1), 1))

@@ -66,7 +66,7 @@ def test_bf16_autocast_runs_the_convolutions_in_bf16_close_to_fp32():
     ref_idx, low_idx = ref.index_predictions[-1], low.index_predictions[-1].float()
     assert torch.isfinite(low_idx).all() and low_idx.min() >= 0 and low_idx.max() <= TINY.num_invdepth - 1
     assert (low_idx - ref_idx).abs().mean() < 0.05 * TINY.num_invdepth  # bf16 rounding, not another answer
-    with autocast(CPU, "fp32"):
+    with torch.no_grad(), autocast(CPU, "fp32"):  # fp32 autocast is no autocast at all
         assert torch.equal(model(images, grid, valid).index_predictions[-1], ref_idx)
 
 

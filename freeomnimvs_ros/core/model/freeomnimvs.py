@@ -136,13 +136,19 @@ class FreeOmniMVS(nn.Module):
         d = torch.zeros(b, 1, *cost.shape[-2:], device=cost.device, dtype=torch.float32)
         h = torch.tanh(self.hidden_init(torch.cat([sample_depth(ctx_vol, d)[:, :, 0], ctx2d], dim=1)))
         scale = (cfg.num_invdepth - 1) / (dsw - 1)  # sweep index -> output index
+        biases = self.update.step_biases(gates, ctx2d)  # the GRU's convs of the constant context, once
+        if not torch.is_grad_enabled():
+            # channels-last: the updater's 3x3 convs run faster on CPU in that layout, and its
+            # padded concatenations (erp_cat) are allocated in it at inference
+            biases = tuple(b_.contiguous(memory_format=torch.channels_last) for b_ in biases)
+            h = h.contiguous(memory_format=torch.channels_last)
         preds: list[torch.Tensor] = []
         mask = None
         for it in range(iters):
             d = d.detach()  # RAFT: each step's gradient flows through its own delta and the hidden state
             need_mask = self.training or it == iters - 1
             h, delta, mask = self.update(
-                h, gates, ctx2d, pyramid.lookup(d), d, sample_depth(ctx_vol, d)[:, :, 0], need_mask
+                h, biases, pyramid.lookup(d), d, sample_depth(ctx_vol, d)[:, :, 0], need_mask
             )
             d = straight_through_clamp(d + delta, 0.0, dsw - 1.0)
             if need_mask:

@@ -26,9 +26,11 @@ def erp_cat(tensors: Sequence[torch.Tensor], pad: int) -> torch.Tensor:
 
     Each input is copied once into its channels of the padded result, and the wrap-around columns
     are filled from those (:func:`wrap_in_place`); concatenating and then padding writes every channel twice (on CPU the
-    updater's concatenations cost about as much as its smaller convs). When autograd records,
-    it concatenates and pads instead: the backward of copies into slices clones the whole
-    result's gradient once per copy, which made a training step slower.
+    updater's concatenations cost about as much as its smaller convs). The one-pass result is
+    channels-last: the updater's 3x3 convs run faster on CPU in that layout (about 0.8x the time on
+    its maps, ``benchmarks/bench_sweep_ops.py``). When autograd records, it concatenates and pads
+    instead, in the inputs' layout: the backward of copies into slices clones the whole result's
+    gradient once per copy, which made a training step slower.
     """
     if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
         return circular_pad_width(torch.cat(list(tensors), dim=1), pad)
@@ -36,7 +38,9 @@ def erp_cat(tensors: Sequence[torch.Tensor], pad: int) -> torch.Tensor:
     dtype = tensors[0].dtype
     for t in tensors[1:]:
         dtype = torch.promote_types(dtype, t.dtype)
-    out = tensors[0].new_empty(b, sum(t.shape[1] for t in tensors), h, w + 2 * pad, dtype=dtype)
+    out = torch.empty(
+        b, sum(t.shape[1] for t in tensors), h, w + 2 * pad, dtype=dtype, device=tensors[0].device,
+        memory_format=torch.channels_last)
     start = 0
     for t in tensors:
         out[:, start:start + t.shape[1], :, pad:pad + w].copy_(t)
@@ -86,9 +90,16 @@ class ErpConv2d(nn.Conv2d):
             return self._forward_by_taps(x)
         return super().forward(circular_pad_width(x, self._pad_w))
 
-    def forward_padded(self, x_padded: torch.Tensor) -> torch.Tensor:
-        """The conv of an input already wrapped by ``pad_width`` columns (e.g. from :func:`erp_cat`)."""
-        return super().forward(x_padded)
+    def forward_padded(self, x_padded: torch.Tensor, in_channels: int | None = None) -> torch.Tensor:
+        """The conv of an input already wrapped by ``pad_width`` columns (e.g. from :func:`erp_cat`).
+
+        ``in_channels``: x_padded holds only the first ``in_channels`` inputs, and the conv uses the
+        matching part of its weight (the rest's share is added by the caller, e.g. as a bias map).
+        """
+        if in_channels is None or in_channels == self.in_channels:
+            return super().forward(x_padded)
+        return F.conv2d(x_padded, self.weight[:, :in_channels], self.bias, self.stride, self.padding,
+                        self.dilation, self.groups)
 
     def _forward_by_taps(self, x: torch.Tensor) -> torch.Tensor:
         """The conv as one matrix product for all kernel taps, then a shifted sum of the tap maps.
@@ -101,9 +112,13 @@ class ErpConv2d(nn.Conv2d):
         kh, kw = self.kernel_size
         dh, dw = self.dilation
         cout = self.out_channels
-        weight = self.weight.permute(2, 3, 0, 1).reshape(kh * kw * cout, -1)  # (taps * Cout, Cin)
-        # bmm, not matmul: matmul of a weight that requires grad with a batch takes a slower path
-        taps = torch.bmm(weight.to(x.dtype).expand(b, -1, -1), x.flatten(2)).view(b, kh * kw * cout, h, w)
+        weight = self.weight.permute(2, 3, 0, 1).reshape(kh * kw * cout, -1).to(x.dtype)  # (taps * Cout, Cin)
+        pixels = channels_last_pixels(x)
+        if pixels is None:
+            # bmm, not matmul: matmul of a weight that requires grad with a batch takes a slower path
+            taps = torch.bmm(weight.expand(b, -1, -1), x.flatten(2)).view(b, kh * kw * cout, h, w)
+        else:  # (B, H*W, taps * Cout), returned as a channels-last (B, taps * Cout, H, W) map
+            taps = torch.bmm(pixels, weight.t().expand(b, -1, -1)).view(b, h, w, -1).permute(0, 3, 1, 2)
         pad_h = self.padding[0]
         taps = F.pad(circular_pad_width(taps, self._pad_w), (0, 0, pad_h, pad_h)).view(
             b, kh, kw, cout, h + 2 * pad_h, w + 2 * self._pad_w)
@@ -123,9 +138,29 @@ class Conv1x1(nn.Conv2d):
     def __init__(self, in_channels: int, out_channels: int, bias: bool = True) -> None:
         super().__init__(in_channels, out_channels, 1, bias=bias)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, Cin, H, W) -> (B, Cout, H, W)
+    def forward(self, x: torch.Tensor, channels_last: bool | None = None) -> torch.Tensor:
+        """(B, Cin, H, W) -> (B, Cout, H, W), in x's layout, or channels-last when ``channels_last``."""
         b, _, h, w = x.shape
-        return conv1x1_as_bmm(self, x.flatten(2)).view(b, self.out_channels, h, w)
+        pixels = channels_last_pixels(x)
+        if pixels is None and not channels_last:
+            return conv1x1_as_bmm(self, x.flatten(2)).view(b, self.out_channels, h, w)
+        if pixels is None:  # a transposed operand: BLAS reads it in place, no reorder either
+            pixels = x.flatten(2).transpose(1, 2)
+        # the product on (B, H*W, Cin) pixels writes the channels-last (B, H*W, Cout) map directly
+        weight = self.weight.flatten(1).t().to(x.dtype).expand(b, -1, -1)  # (B, Cin, Cout)
+        out = torch.bmm(pixels, weight)  # (B, H*W, Cout)
+        if self.bias is not None:
+            out = out.add_(self.bias.to(x.dtype))
+        return out.view(b, h, w, self.out_channels).permute(0, 3, 1, 2)
+
+
+def channels_last_pixels(x: torch.Tensor) -> torch.Tensor | None:
+    """A channels-last (B, C, H, W) map as its (B, H*W, C) pixel matrix (a view), or None when
+    x is in the standard layout (or neither): what the 1x1 products read without a reorder."""
+    if x.dim() != 4 or x.is_contiguous() or not x.is_contiguous(memory_format=torch.channels_last):
+        return None
+    b, c, h, w = x.shape
+    return x.permute(0, 2, 3, 1).reshape(b, h * w, c)
 
 
 def conv1x1_as_bmm(conv: nn.Conv2d | nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
@@ -153,13 +188,16 @@ class InstanceNorm(nn.GroupNorm):
         super().__init__(channels, channels, eps=eps, affine=True)
 
 
-def erp_convs_on_one_input(convs: Sequence[ErpConv2d], x: torch.Tensor, padded: bool = False) -> list[torch.Tensor]:
+def erp_convs_on_one_input(
+    convs: Sequence[ErpConv2d], x: torch.Tensor, padded: bool = False, in_channels: int | None = None,
+) -> list[torch.Tensor]:
     """``[conv(x) for conv in convs]`` as one convolution: one wrap-around pad, weights stacked.
 
     The convs must share kernel, stride, dilation and input channels (the ConvGRU's update and
     reset gates). One conv with their output channels together runs faster on CPU than each alone,
     and the input is padded once; the weights stay the convs' own (checkpoints are unchanged).
-    ``padded``: x is already wrapped by the convs' ``pad_width`` columns.
+    ``padded``: x is already wrapped by the convs' ``pad_width`` columns. ``in_channels``: x holds
+    only the convs' first inputs (as in :meth:`ErpConv2d.forward_padded`).
     """
     def geometry(conv: ErpConv2d) -> tuple:
         return conv.in_channels, conv.kernel_size, conv.stride, conv.padding, conv.dilation, conv.groups
@@ -168,7 +206,8 @@ def erp_convs_on_one_input(convs: Sequence[ErpConv2d], x: torch.Tensor, padded: 
     for conv in convs[1:]:
         if geometry(conv) != geometry(first):
             raise ValueError(f"erp_convs_on_one_input: {conv} does not match {first}")
-    weight = torch.cat([conv.weight for conv in convs])
+    n = first.in_channels if in_channels is None else in_channels
+    weight = torch.cat([conv.weight[:, :n] for conv in convs])
     bias = None if first.bias is None else torch.cat([conv.bias for conv in convs])
     x = x if padded else circular_pad_width(x, first.pad_width)
     out = F.conv2d(x, weight, bias, first.stride, first.padding, first.dilation, first.groups)
