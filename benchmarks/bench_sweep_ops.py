@@ -17,7 +17,10 @@ and checks that both give the same result:
 * on the encoder's and the updater's maps: ``InstanceNorm`` (GroupNorm's kernel) vs
   ``nn.InstanceNorm2d``, ``Conv1x1`` vs a 1x1 ``nn.Conv2d``, the delta head's ``ErpConv2d`` to one
   channel (one product of its taps) vs the padded conv, and ``erp_cat`` vs concatenating then
-  wrapping in longitude.
+  wrapping in longitude;
+* one ConvGRU step as the model runs it (the 2-D context folded into the gate biases before the
+  loop, channels-last maps, gates in place) vs the textbook step on all its inputs in the
+  standard layout.
 
 The one-shot forms are bound by memory traffic and fresh-page faults rather than arithmetic,
 which is why the gap depends on the CPU and on the allocator (``bench_model.py
@@ -46,6 +49,19 @@ from freeomnimvs_ros.core.model.extractor import FisheyeEncoder
 from freeomnimvs_ros.core.model.layers import (
     Conv1x1, ErpConv2d, InstanceNorm, circular_pad_width, erp_cat, pointwise_mlp, sum_of_products,
 )
+from freeomnimvs_ros.core.model.update import ConvGRU
+
+
+def gru_step_textbook(gru: ConvGRU, h: torch.Tensor, x: list[torch.Tensor], cz: torch.Tensor,
+                      cr: torch.Tensor, cq: torch.Tensor) -> torch.Tensor:
+    """The ConvGRU step written out: each gate a padded conv of [h, x] (all inputs, standard layout)."""
+    def conv(layer: ErpConv2d, inputs: list[torch.Tensor]) -> torch.Tensor:
+        return torch.nn.Conv2d.forward(layer, circular_pad_width(torch.cat(inputs, dim=1), 1))
+
+    z = torch.sigmoid(conv(gru.convz, [h, *x]) + cz)
+    r = torch.sigmoid(conv(gru.convr, [h, *x]) + cr)
+    q = torch.tanh(conv(gru.convq, [r * h, *x]) + cq)
+    return (1 - z) * h + z * q
 
 
 def _median_ms(fn: Callable[[], torch.Tensor], runs: int) -> tuple[float, torch.Tensor]:
@@ -95,6 +111,12 @@ def main() -> None:
     delta = ErpConv2d(hid, 1, 3)
     gru_inputs = [hidden, torch.randn(b, 31, h, w, generator=gen), torch.randn(b, 1, h, w, generator=gen),
                   torch.randn(b, cfg.context_channels, h, w, generator=gen)]
+    gru = ConvGRU(hid, 32 + cfg.context_channels).eval()
+    gates = [torch.randn(b, hid, h, w, generator=gen) for _ in range(3)]
+    cl = torch.channels_last
+    with torch.inference_mode():  # once per forward pass in the model, before the loop: not timed
+        biases_cl = [t.contiguous(memory_format=cl) for t in gru.fold_constant_input(gru_inputs[3], *gates)]
+    hidden_cl = hidden.contiguous(memory_format=cl)
 
     cases = {
         "view fuser MLP (2 x 1x1 conv)": (
@@ -124,7 +146,7 @@ def main() -> None:
         ),
         "instance norm, encoder maps": (lambda: norm(enc), lambda: norm_ref(enc)),
         "1x1 conv, motion encoder": (
-            lambda: conv1x1(lookups),
+            lambda: conv1x1(lookups, channels_last=True),
             lambda: torch.nn.functional.conv2d(lookups, conv1x1.weight, conv1x1.bias),
         ),
         "3x3 conv to 1 channel, delta head": (
@@ -134,6 +156,10 @@ def main() -> None:
         "padded concat, GRU input": (
             lambda: erp_cat(gru_inputs, 1),
             lambda: circular_pad_width(torch.cat(gru_inputs, dim=1), 1),
+        ),
+        "ConvGRU step, context folded": (
+            lambda: gru(hidden_cl, gru_inputs[1:3], *biases_cl),
+            lambda: gru_step_textbook(gru, hidden, gru_inputs[1:], *gates),
         ),
     }
     print(f"{'operation':34s} {'model form':>11s} {'one-shot':>10s} {'speed-up':>9s}  max |diff|")
