@@ -20,7 +20,9 @@ and checks that both give the same result:
   wrapping in longitude;
 * one ConvGRU step as the model runs it (the 2-D context folded into the gate biases before the
   loop, channels-last maps, gates in place) vs the textbook step on all its inputs in the
-  standard layout.
+  standard layout;
+* training, batch 2: the sweep's forward and backward with ``SweepBackward`` (the gradient by one
+  sparse product per view) vs ``grid_sample``'s own backward.
 
 The one-shot forms are bound by memory traffic and fresh-page faults rather than arithmetic,
 which is why the gap depends on the CPU and on the allocator (``bench_model.py
@@ -49,6 +51,7 @@ from freeomnimvs_ros.core.model.extractor import FisheyeEncoder
 from freeomnimvs_ros.core.model.layers import (
     Conv1x1, ErpConv2d, InstanceNorm, circular_pad_width, erp_cat, pointwise_mlp, sum_of_products,
 )
+from freeomnimvs_ros.core.model.extractor import SweepBackward, sweep_features
 from freeomnimvs_ros.core.model.update import ConvGRU
 
 
@@ -169,6 +172,22 @@ def main() -> None:
             t_ref, out_ref = _median_ms(one_shot, args.runs)
             diff = (out_model - out_ref).abs().max().item()
             print(f"{name:34s} {t_model:9.1f} ms {t_ref:7.1f} ms {t_ref / t_model:8.1f}x  {diff:.1e}")
+    # training (autograd on): the sweep of a batch of 2, forward + backward to the feature maps
+    hf, wf = cfg.input_height // 2, cfg.input_width // 2
+    maps = torch.randn(2, v, c, hf, wf, generator=gen, requires_grad=True)
+    grid = torch.rand(v, d, h, w, 2, generator=gen) * 2 - 1
+    grid_valid = torch.rand(v, d, h, w, generator=gen) < 0.6
+    grad_out = torch.randn(2, v, c, d, h, w, generator=gen)
+    backward = SweepBackward()
+    backward.matrices(grid, grid_valid, grid.masked_fill(~grid_valid.unsqueeze(-1), 4.0).view(v, d * h, w, 2),
+                      hf, wf, maps.dtype)  # built once per grid in training: not timed
+    t_model, out_model = _median_ms(
+        lambda: torch.autograd.grad(sweep_features(maps, grid, grid_valid, None, backward), maps, grad_out)[0],
+        args.runs)
+    t_ref, out_ref = _median_ms(
+        lambda: torch.autograd.grad(sweep_features(maps, grid, grid_valid), maps, grad_out)[0], args.runs)
+    diff = (out_model - out_ref).abs().max().item()
+    print(f"{'sweep fwd + bwd, batch 2':34s} {t_model:9.1f} ms {t_ref:7.1f} ms {t_ref / t_model:8.1f}x  {diff:.1e}")
 
 
 if __name__ == "__main__":

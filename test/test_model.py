@@ -353,6 +353,38 @@ def test_sweep_features_zero_out_of_view_and_absent_views_exactly_like_masking()
     assert feats.grad[1, 1].abs().max() == 0
 
 
+def test_sweep_backward_by_sparse_products_equals_grid_sample_backward():
+    """SweepBackward: the same forward, the gradient of grid_sample to float rounding; built once per grid."""
+    from freeomnimvs_ros.core.model.extractor import SweepBackward, sweep_features
+
+    g = torch.Generator().manual_seed(6)
+    b, v, c, hf, wf, d, h, w = 2, 3, 4, 6, 7, 3, 4, 5
+    grid = torch.rand(v, d, h, w, 2, generator=g, dtype=torch.float64) * 2.4 - 1.2  # some off the image
+    grid[0, 0, 0, :3] = torch.tensor([[1.05, 0.0], [-1.05, 0.3], [0.2, 1.04]], dtype=torch.float64)  # partial taps
+    grid_valid = torch.rand(v, d, h, w, generator=g) > 0.4
+    present = torch.tensor([[True, True, True], [True, False, True]])
+    cache = SweepBackward()
+    for step in range(3):
+        feats = torch.randn(b, v, c, hf, wf, generator=g, dtype=torch.float64, requires_grad=True)
+        out = sweep_features(feats, grid, grid_valid, present, cache)
+        ref = sweep_features(feats, grid, grid_valid, present)  # grid_sample's own backward
+        assert torch.equal(out, ref)
+        weights = torch.randn(out.shape, generator=g, dtype=torch.float64)
+        got, = torch.autograd.grad((out * weights).sum(), feats)
+        expected, = torch.autograd.grad((ref * weights).sum(), feats)
+        torch.testing.assert_close(got, expected, atol=1e-12, rtol=0)
+        assert got.abs().max() > 0 and got[1, 1].abs().max() == 0
+        matrices = cache._matrices
+        if step == 0:
+            first = matrices
+        elif step == 1:
+            assert matrices is first  # the same grid: not rebuilt
+            with torch.no_grad():
+                grid[1] *= 0.9  # modified in place: rebuilt for the next step
+        else:
+            assert matrices is not first
+
+
 def test_inference_path_equals_the_autograd_path_in_eval():
     """No-grad inference (channels-last buffers, in-place GRU) computes what the recorded path does."""
     cfg = tiny_cfg(iterations=3)

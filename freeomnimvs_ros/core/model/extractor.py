@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from typing import Sequence
 
 import torch
@@ -57,13 +58,18 @@ class FisheyeEncoder(nn.Module):
 
 
 def sweep_features(
-    feats: torch.Tensor, grid: torch.Tensor, grid_valid: torch.Tensor, view_present: torch.Tensor | None = None
+    feats: torch.Tensor,
+    grid: torch.Tensor,
+    grid_valid: torch.Tensor,
+    view_present: torch.Tensor | None = None,
+    backward: SweepBackward | None = None,
 ) -> torch.Tensor:
     """Sample per-view feature maps onto the spherical sweep volume.
 
     feats: (B, V, C, Hf, Wf); grid: (V, D, h, w, 2) normalised (x=col, y=row),
     align_corners=False; grid_valid: (V, D, h, w) bool (in the camera's field of view);
-    view_present: (B, V) bool or None (all present).
+    view_present: (B, V) bool or None (all present); backward: the model's
+    :class:`SweepBackward`, which computes the gradient w.r.t. feats on CPU (same values).
     Returns (B, V, C, D, h, w); voxels outside the field of view or of an absent view are exactly zero.
     """
     b, v, c, hf, wf = feats.shape
@@ -72,9 +78,92 @@ def sweep_features(
         feats = feats * view_present.to(feats.dtype)[:, :, None, None, None]
     # Out-of-view samples are moved far off the image, where zero padding returns exactly 0:
     # cheaper than masking the (B, V, C, D, h, w) volume and its gradient.
-    grid = grid.to(feats.dtype).masked_fill(~grid_valid.to(torch.bool).unsqueeze(-1), 4.0)
+    masked = grid.to(feats.dtype).masked_fill(~grid_valid.to(torch.bool).unsqueeze(-1), 4.0)
+    masked = masked.reshape(v, d * h, w, 2)
+    if (backward is not None and feats.requires_grad and torch.is_grad_enabled()
+            and feats.device.type == "cpu" and not grid.requires_grad):
+        transposed = backward.matrices(grid, grid_valid, masked, hf, wf, feats.dtype)
+        return _SweepSample.apply(feats, masked, transposed).view(b, v, c, d, h, w)
+    return _grid_sample_views(feats, masked).view(b, v, c, d, h, w)
+
+
+def _grid_sample_views(feats: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """feats (B, V, C, Hf, Wf) sampled at grid (V, M, w, 2): (B, V, C, M, w), a transposed view."""
+    b, v, c, hf, wf = feats.shape
     src = feats.transpose(0, 1).reshape(v, b * c, hf, wf)  # views as the batch of grid_sample
-    out = F.grid_sample(
-        src, grid.reshape(v, d * h, w, 2), mode="bilinear", padding_mode="zeros", align_corners=False,
-    )  # (V, B*C, D*h, w)
-    return out.view(v, b, c, d, h, w).transpose(0, 1)  # (B, V, C, D, h, w)
+    out = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return out.view(v, b, c, *grid.shape[1:3]).transpose(0, 1)
+
+
+class SweepBackward:
+    """The sweep's sampling as one sparse matrix per view, transposed: its backward on CPU.
+
+    For a fixed grid, bilinear sampling is linear in the features: view v's samples are
+    S_v (N x Hf*Wf) times its feature map, with four fixed weights per sample, and the gradient
+    w.r.t. the map is S_v^T times the output's gradient. ``grid_sample``'s CPU backward
+    scatters that sample by sample, about 0.9 s of a 5.4 s training step (batch 2, 2 cores);
+    one sparse product per view takes about 0.13 s (``benchmarks/bench_sweep_ops.py``). The
+    matrices are built once per grid (the sweep table is fixed for a rig) and kept here, on the
+    model that owns this object; CUDA keeps ``grid_sample``'s own backward.
+    """
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self._refs: tuple[torch.Tensor, torch.Tensor] | None = None  # the keyed tensors, kept alive: ids stay theirs
+        self._matrices: list[torch.Tensor] = []
+
+    def matrices(
+        self, grid: torch.Tensor, grid_valid: torch.Tensor, masked: torch.Tensor, hf: int, wf: int, dtype: torch.dtype
+    ) -> list[torch.Tensor]:
+        """S_v^T (Hf*Wf, N) in CSR for each view of ``masked`` (V, D*h, w, 2): the grid as
+        ``sweep_features`` samples it, out-of-view samples moved off the image. Rebuilt when
+        ``grid`` or ``grid_valid`` is another tensor or was modified, or the map size changes."""
+        dtype = torch.float64 if dtype == torch.float64 else torch.float32  # sparse products: no bf16
+        key = (id(grid), grid._version, id(grid_valid), grid_valid._version, hf, wf, dtype)
+        if key != self._key:
+            self._matrices = [_transposed_sampling(view_grid.to(dtype), hf, wf) for view_grid in masked]
+            self._key = key
+            self._refs = (grid, grid_valid)
+        return self._matrices
+
+
+def _transposed_sampling(grid: torch.Tensor, hf: int, wf: int) -> torch.Tensor:
+    """S^T (Hf*Wf, N) in CSR for one view's grid (..., 2): bilinear, zeros outside, align_corners=False,
+    with grid_sample's weights ((x0 + 1 - x) (y0 + 1 - y) for the top-left tap, and so on)."""
+    g = grid.reshape(-1, 2)
+    x = ((g[:, 0] + 1) * wf - 1) / 2  # pixel coordinates, as grid_sample unnormalises them
+    y = ((g[:, 1] + 1) * hf - 1) / 2
+    x0, y0 = torch.floor(x), torch.floor(y)
+    sample = torch.arange(g.shape[0], device=g.device)
+    rows, cols, values = [], [], []
+    for dy, wy in ((0, y0 + 1 - y), (1, y - y0)):
+        for dx, wx in ((0, x0 + 1 - x), (1, x - x0)):
+            xi, yi = x0 + dx, y0 + dy
+            keep = (xi >= 0) & (xi < wf) & (yi >= 0) & (yi < hf)
+            rows.append((yi * wf + xi)[keep].long())
+            cols.append(sample[keep])
+            values.append((wx * wy)[keep])
+    coo = torch.sparse_coo_tensor(torch.stack([torch.cat(rows), torch.cat(cols)]), torch.cat(values),
+                                  (hf * wf, g.shape[0]), check_invariants=True)  # once per grid: checked
+    with warnings.catch_warnings():  # "sparse CSR support is in beta": the two operations used here are tested
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        return coo.coalesce().to_sparse_csr()
+
+
+class _SweepSample(torch.autograd.Function):
+    """The sweep's ``grid_sample`` with a fixed grid; backward by S_v^T products per batch item and view."""
+
+    @staticmethod
+    def forward(ctx, feats: torch.Tensor, grid: torch.Tensor, transposed: list[torch.Tensor]) -> torch.Tensor:
+        ctx.transposed = transposed
+        ctx.feats_shape = feats.shape
+        return _grid_sample_views(feats, grid)  # (B, V, C, M, w)
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        b, v, c, hf, wf = ctx.feats_shape
+        # per (batch item, view): the (C, N) gradient is a view of the volume's (no transposing copy)
+        g = grad_out.to(ctx.transposed[0].dtype).reshape(b, v, c, -1)
+        grad = torch.stack([torch.stack([s_t @ g[i, k].t() for k, s_t in enumerate(ctx.transposed)])
+                            for i in range(b)])  # (B, V, Hf*Wf, C)
+        return grad.transpose(2, 3).reshape(b, v, c, hf, wf).to(grad_out.dtype), None, None
