@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from freeomnimvs_ros.core.model import mean_fuse, pair_correlation, pair_index, vct_fuse
+from freeomnimvs_ros.core.model.corr import sample_gumbel
 
 torch.set_num_threads(1)
 
@@ -178,6 +179,16 @@ def test_gumbel_generator_reproducible_and_tau_positive_effect():
     torch.testing.assert_close(a, b)
     # large tau, no top-k -> uniform attention -> fused equals the plain mean
     torch.testing.assert_close(vct_fuse(c, m, 1e4, None)[0], mean_fuse(c, m)[0], atol=1e-4, rtol=0)
+
+
+def test_sample_gumbel_is_the_textbook_transform_of_uniform_samples():
+    like = torch.zeros(1)
+    g = sample_gumbel((200_000,), like, torch.Generator().manual_seed(3))
+    u = torch.rand(200_000, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(g, -torch.log(-torch.log(u.clamp(torch.finfo(torch.float32).tiny, 1.0 - 1e-7))))
+    assert torch.isfinite(g).all()
+    assert abs(g.mean().item() - 0.5772) < 0.01  # Gumbel(0, 1): mean = Euler-Mascheroni constant
+    assert abs(g.var().item() - math.pi ** 2 / 6) < 0.03
 
 
 def test_mean_fuse_matches_masked_mean():

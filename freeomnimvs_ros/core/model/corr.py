@@ -105,7 +105,9 @@ def sample_gumbel(shape: torch.Size, like: torch.Tensor, generator: torch.Genera
     """Standard Gumbel(0, 1) noise of ``shape`` on ``like``'s device/dtype."""
     u = torch.rand(shape, generator=generator, device=like.device, dtype=like.dtype)
     tiny = torch.finfo(like.dtype).tiny
-    return -torch.log(-torch.log(u.clamp(tiny, 1.0 - 1e-7)))
+    # in place on the fresh sample: the same values as -log(-log(clamp(u))) without four temporaries
+    # of the (B, Vp, Vp, D, H, W) size (on CPU 0.36 instead of 0.54 s per training step at batch 2)
+    return u.clamp_(tiny, 1.0 - 1e-7).log_().neg_().log_().neg_()
 
 
 def vct_fuse(
