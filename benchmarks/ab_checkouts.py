@@ -59,7 +59,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     cores = {"old": load_core(args.old.resolve(), "ab_old_core"), "new": load_core(args.new.resolve(), "ab_new_core")}
     new_core = cores["new"]
-    tune_malloc(args)  # process-wide: the same for both checkouts
+    tune_malloc(args, training=args.train_step)  # process-wide: the same for both checkouts
     precision_mod = importlib.import_module(f"{new_core.__name__}.precision")
     device = torch.device("cpu")
     precision = precision_mod.resolve_precision(args.precision, device)

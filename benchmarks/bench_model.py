@@ -21,6 +21,7 @@ machine may be shared: compare CPU time with the wall clock).
 from __future__ import annotations
 
 import argparse
+import resource
 import statistics
 import sys
 import time
@@ -57,7 +58,7 @@ def main() -> None:
     ap.add_argument("--profile", type=int, nargs="?", const=15, default=0, metavar="N",
                     help="also print the N operators with the most CPU self time (default 15)")
     args = ap.parse_args()
-    allocator = tune_malloc(args)
+    allocator = tune_malloc(args, training=args.train_step)
     if args.threads:
         torch.set_num_threads(args.threads)
     overrides: dict[str, object] = {"fusion": args.fusion} if args.fusion else {}
@@ -82,15 +83,16 @@ def main() -> None:
 
     precision = resolve_precision(args.precision, dev)
 
-    def once() -> tuple[float, float]:
+    def once() -> tuple[float, float, int, float]:  # wall s, CPU s, minor page faults, system s
         if dev.type == "cuda":
             torch.cuda.synchronize()
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0, r0 = time.perf_counter(), time.process_time(), resource.getrusage(resource.RUSAGE_SELF)
         with autocast(dev, precision):
             step()
         if dev.type == "cuda":
             torch.cuda.synchronize()
-        return time.perf_counter() - t0, time.process_time() - c0
+        r1 = resource.getrusage(resource.RUSAGE_SELF)
+        return time.perf_counter() - t0, time.process_time() - c0, r1.ru_minflt - r0.ru_minflt, r1.ru_stime - r0.ru_stime
 
     def step() -> None:
         if args.train_step:
@@ -108,6 +110,7 @@ def main() -> None:
     runs = [once() for _ in range(args.runs)]
     times = [r[0] for r in runs]
     cpu = [r[1] for r in runs]
+    faults, system = [r[2] for r in runs], [r[3] for r in runs]
     n_params = sum(p.numel() for p in model.parameters())
     print(
         f"{'training step, batch ' + str(batch) if args.train_step else 'inference, batch 1'}: "
@@ -122,6 +125,9 @@ def main() -> None:
     # CPU time of this process: a load-independent check when other jobs share the cores
     print(f"cpu time per {'step' if args.train_step else 'forward'}: median {statistics.median(cpu) * 1000:.1f} ms "
           f"(summed over threads); load average {_loadavg()}")
+    # fresh memory faulted in (the allocator's share: --no-malloc-tuning), deterministic where time drifts
+    print(f"minor page faults per {'step' if args.train_step else 'forward'}: median {statistics.median(faults):.0f}, "
+          f"system time {statistics.median(system) * 1000:.1f} ms")
     if args.profile:
         _print_profile(once, args.profile)
 

@@ -27,6 +27,7 @@ _LOG = logging.getLogger(__name__)
 
 _M_TRIM_THRESHOLD = -1  # glibc malloc.h
 _M_MMAP_THRESHOLD = -3
+_M_MMAP_MAX = -4
 MMAP_THRESHOLD_MAX = 32 * 2**20  # glibc's upper bound for M_MMAP_THRESHOLD on 64-bit
 DEFAULT_TRIM_THRESHOLD_MIB = 1024
 
@@ -36,11 +37,16 @@ def has_glibc_malloc() -> bool:
     return sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
 
 
-def keep_large_blocks(trim_threshold_mib: int = DEFAULT_TRIM_THRESHOLD_MIB) -> str | None:
+def keep_large_blocks(trim_threshold_mib: int = DEFAULT_TRIM_THRESHOLD_MIB, heap_only: bool = False) -> str | None:
     """Keep freed large blocks in the process heap (glibc); a line saying what was set, or None.
 
     Blocks up to 32 MiB (glibc's maximum mmap threshold on 64-bit) come from the heap, and the heap
     is trimmed back to the kernel only when more than ``trim_threshold_mib`` MiB are free at its top.
+    ``heap_only`` (training): larger blocks come from the heap too (no mmap at all). A training step
+    at batch 2 allocates and frees many volumes and gradients over 32 MiB; each one mmapped afresh
+    cost about 10^5 page faults and 0.7 s of system time per step on a 2-core CPU, none with
+    ``heap_only`` (``benchmarks/bench_model.py --train-step`` prints the faults). Inference allocates
+    few such blocks, and there the setting only raised the faults a little, so the node leaves it off.
     Returns None, changing nothing, where the C library is not glibc or ``mallopt`` refuses.
     Process-wide and idempotent.
     """
@@ -58,5 +64,8 @@ def keep_large_blocks(trim_threshold_mib: int = DEFAULT_TRIM_THRESHOLD_MIB) -> s
     if not (mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_MAX) and mallopt(_M_TRIM_THRESHOLD, trim)):
         _LOG.warning("glibc mallopt refused the allocator settings; the allocator is unchanged")
         return None
-    return (f"glibc malloc: mmap threshold {MMAP_THRESHOLD_MAX // 2**20} MiB, trim threshold "
-            f"{trim // 2**20} MiB (freed tensors stay in the heap)")
+    if heap_only and not mallopt(_M_MMAP_MAX, 0):
+        _LOG.warning("glibc mallopt refused M_MMAP_MAX = 0; blocks over 32 MiB are still mmapped")
+        heap_only = False
+    mmap = "no mmap (every block from the heap)" if heap_only else f"mmap threshold {MMAP_THRESHOLD_MAX // 2**20} MiB"
+    return f"glibc malloc: {mmap}, trim threshold {trim // 2**20} MiB (freed tensors stay in the heap)"

@@ -284,7 +284,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.threads:
         torch.set_num_threads(args.threads)
-    keep_large_blocks()
+    keep_large_blocks(heap_only=True)  # the step's volumes over 32 MiB too: no page faults per step
     overrides: dict[str, Any] = {}
     if args.fusion:
         overrides["fusion"] = args.fusion
