@@ -101,10 +101,10 @@ class SweepBackward:
     For a fixed grid, bilinear sampling is linear in the features: view v's samples are
     S_v (N x Hf*Wf) times its feature map, with four fixed weights per sample, and the gradient
     w.r.t. the map is S_v^T times the output's gradient. ``grid_sample``'s CPU backward
-    scatters that sample by sample, about 0.9 s of a 5.4 s training step (batch 2, 2 cores);
-    one sparse product per view takes about 0.13 s (``benchmarks/bench_sweep_ops.py``). The
-    matrices are built once per grid (the sweep table is fixed for a rig) and kept here, on the
-    model that owns this object; CUDA keeps ``grid_sample``'s own backward.
+    scatters that sample by sample: the sweep's forward + backward at batch 2 took 1185 ms on a
+    2-core CPU, 366 ms with the sparse products (``benchmarks/bench_sweep_ops.py``). The
+    matrices are built once per grid (the sweep table is fixed for a rig; about 0.8 s) and kept
+    here, on the model that owns this object; CUDA keeps ``grid_sample``'s own backward.
     """
 
     def __init__(self) -> None:
@@ -156,14 +156,14 @@ class _SweepSample(torch.autograd.Function):
     @staticmethod
     def forward(ctx, feats: torch.Tensor, grid: torch.Tensor, transposed: list[torch.Tensor]) -> torch.Tensor:
         ctx.transposed = transposed
-        ctx.feats_shape = feats.shape
+        ctx.feats_shape, ctx.feats_dtype = feats.shape, feats.dtype
         return _grid_sample_views(feats, grid)  # (B, V, C, M, w)
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor):
         b, v, c, hf, wf = ctx.feats_shape
-        # per (batch item, view): the (C, N) gradient is a view of the volume's (no transposing copy)
+        # per (batch item, view): its (C, N) gradient is a view, not a reshaped copy of the volume's
         g = grad_out.to(ctx.transposed[0].dtype).reshape(b, v, c, -1)
         grad = torch.stack([torch.stack([s_t @ g[i, k].t() for k, s_t in enumerate(ctx.transposed)])
                             for i in range(b)])  # (B, V, Hf*Wf, C)
-        return grad.transpose(2, 3).reshape(b, v, c, hf, wf).to(grad_out.dtype), None, None
+        return grad.transpose(2, 3).reshape(b, v, c, hf, wf).to(ctx.feats_dtype), None, None
