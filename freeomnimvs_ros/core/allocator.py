@@ -48,7 +48,7 @@ def keep_large_blocks(trim_threshold_mib: int = DEFAULT_TRIM_THRESHOLD_MIB, heap
     ``heap_only`` (``benchmarks/bench_model.py --train-step`` prints the faults). Inference allocates
     few such blocks, and there the setting only raised the faults a little, so the node leaves it off.
     Returns None, changing nothing, where the C library is not glibc or ``mallopt`` refuses.
-    Process-wide and idempotent.
+    Process-wide and idempotent; a later call without ``heap_only`` does not bring mmap back.
     """
     if trim_threshold_mib < 1:
         raise ValueError(f"trim_threshold_mib must be >= 1, got {trim_threshold_mib}")
