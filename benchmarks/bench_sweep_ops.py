@@ -47,11 +47,10 @@ from _timing import add_malloc_tuning_option, tune_malloc  # noqa: E402
 from freeomnimvs_ros.core.config import model_preset
 from freeomnimvs_ros.core.model.context import ViewSymmetricFuser
 from freeomnimvs_ros.core.model.corr import pair_index, vct_fuse
-from freeomnimvs_ros.core.model.extractor import FisheyeEncoder
+from freeomnimvs_ros.core.model.extractor import FisheyeEncoder, SweepBackward, sweep_features
 from freeomnimvs_ros.core.model.layers import (
     Conv1x1, ErpConv2d, InstanceNorm, circular_pad_width, erp_cat, pointwise_mlp, sum_of_products,
 )
-from freeomnimvs_ros.core.model.extractor import SweepBackward, sweep_features
 from freeomnimvs_ros.core.model.update import ConvGRU
 
 
@@ -179,8 +178,7 @@ def main() -> None:
     grid_valid = torch.rand(v, d, h, w, generator=gen) < 0.6
     grad_out = torch.randn(2, v, c, d, h, w, generator=gen)
     backward = SweepBackward()
-    backward.matrices(grid, grid_valid, grid.masked_fill(~grid_valid.unsqueeze(-1), 4.0).view(v, d * h, w, 2),
-                      hf, wf, maps.dtype)  # built once per grid in training: not timed
+    sweep_features(maps, grid, grid_valid, None, backward)  # builds the matrices, once per grid in training: not timed
     t_model, out_model = _median_ms(
         lambda: torch.autograd.grad(sweep_features(maps, grid, grid_valid, None, backward), maps, grad_out)[0],
         args.runs)
