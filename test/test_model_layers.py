@@ -275,7 +275,9 @@ def test_erp_cat_is_the_padded_concatenation_with_gradients(pad):
     g = torch.randn_like(out)
     for a, b in zip(torch.autograd.grad(out, parts, g), torch.autograd.grad(expected, parts, g)):
         torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
-    mixed = erp_cat([parts[0].detach().float(), parts[1].detach()], pad)  # dtypes promote as in torch.cat
+    assert out.is_contiguous()  # training keeps the standard layout
+    with torch.no_grad():
+        mixed = erp_cat([parts[0].float(), parts[1]], pad)  # dtypes promote as in torch.cat
     assert mixed.dtype == torch.float64
 
 

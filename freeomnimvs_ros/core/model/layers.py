@@ -21,18 +21,28 @@ def circular_pad_width(x: torch.Tensor, pad: int) -> torch.Tensor:
     return torch.cat([x[..., -pad:], x, x[..., :pad]], dim=-1)
 
 
+def updater_channels_last() -> bool:
+    """Whether the updater's maps are kept channels-last: only when autograd is off (inference).
+
+    The one place that decides it (``erp_cat``, the model's loop and the motion encoder ask here).
+    On CPU the updater's 3x3 convs run faster in that layout (about 0.8x the time on its maps,
+    ``benchmarks/bench_sweep_ops.py``). In training it stays in the standard layout: there it
+    gained nothing (1.03x), and the backward of copies into slices of a preallocated result clones
+    the whole result's gradient once per copy.
+    """
+    return not torch.is_grad_enabled()
+
+
 def erp_cat(tensors: Sequence[torch.Tensor], pad: int) -> torch.Tensor:
     """``circular_pad_width(torch.cat(tensors, dim=1), pad)`` written in one pass: (B, sum C, H, W + 2 pad).
 
     Each input is copied once into its channels of the padded result, and the wrap-around columns
     are filled from those (:func:`wrap_in_place`); concatenating and then padding writes every channel twice (on CPU the
     updater's concatenations cost about as much as its smaller convs). The one-pass result is
-    channels-last: the updater's 3x3 convs run faster on CPU in that layout (about 0.8x the time on
-    its maps, ``benchmarks/bench_sweep_ops.py``). When autograd records, it concatenates and pads
-    instead, in the inputs' layout: the backward of copies into slices clones the whole result's
-    gradient once per copy, which made a training step slower.
+    channels-last (:func:`updater_channels_last`). When autograd is on, it concatenates and pads
+    instead, in the inputs' layout.
     """
-    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+    if not updater_channels_last():
         return circular_pad_width(torch.cat(list(tensors), dim=1), pad)
     b, _, h, w = tensors[0].shape
     dtype = tensors[0].dtype
