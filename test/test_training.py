@@ -15,6 +15,7 @@ from freeomnimvs_ros.core.checkpoint import CheckpointError, load_model, read_ch
 from freeomnimvs_ros.core.config import ErpConfig, ModelConfig, TrainConfig
 from freeomnimvs_ros.core.data.omnimvs import write_config, write_sample
 from freeomnimvs_ros.core.data.samples import erp_nearest_lookup, erp_targets, gt_erp, prepare_images
+from freeomnimvs_ros.core.ema import WeightEma
 from freeomnimvs_ros.core.geometry import default_rig_path, erp_lonlat, load_rig
 from freeomnimvs_ros.core.inference import DepthEstimator
 from freeomnimvs_ros.core.model import FreeOmniMVS
@@ -119,6 +120,56 @@ def test_new_run_from_init_weights_with_volume_loss(tiny_dataset, tmp_path):
         TrainConfig(volume_loss_weight=-1.0)
 
 
+def test_weight_ema_is_the_moving_average_and_round_trips():
+    net = torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.BatchNorm1d(2))  # float weights, an int counter
+    w = [torch.randn(2, 3) for _ in range(3)]
+    with torch.no_grad():
+        net[0].weight.copy_(w[0])
+    ema = WeightEma(net, 0.75)
+    for k in (1, 2):
+        with torch.no_grad():
+            net[0].weight.copy_(w[k])
+            net[1].num_batches_tracked += 5
+        ema.update(net)
+    expected = 0.75 ** 2 * w[0] + 0.75 * 0.25 * w[1] + 0.25 * w[2]
+    torch.testing.assert_close(ema.average["0.weight"], expected)
+    assert int(ema.average["1.num_batches_tracked"]) == 10  # copied, not averaged
+    other = WeightEma(net, 0.5, start_step=7)
+    other.load_state_dict(ema.state_dict())
+    assert other.start_step == 0 and torch.equal(other.average["0.weight"], ema.average["0.weight"])
+    ema.copy_to(net)
+    assert torch.equal(net[0].weight, ema.average["0.weight"])
+    with pytest.raises(ValueError, match="does not fit"):
+        WeightEma(torch.nn.Linear(3, 4), 0.5).load_state_dict(ema.state_dict())
+    for bad in (0.0, 1.0):
+        with pytest.raises(ValueError, match="decay"):
+            WeightEma(net, bad)
+    with pytest.raises(ValueError, match="ema_decay"):
+        TrainConfig(ema_decay=1.0)
+
+
+@pytest.mark.parametrize("first_decay", [0.5, 0.0])
+def test_train_writes_the_weight_average_and_resumes_it(tiny_dataset, tmp_path, first_decay):
+    """final_ema.pt is the average of the run's weights; a resume continues the saved average, or starts
+    one at its step when the checkpoint has none (a run that adds --ema-decay on resume)."""
+    cfg = TrainConfig(datasets=(str(tiny_dataset),), split=None, out_dir=str(tmp_path / "run"), epochs=2,
+                      max_steps=3, batch_size=2, checkpoint_every=1, device="cpu", ema_decay=first_decay, max_lr=1e-3)
+    train(cfg, TINY, show_progress=False)  # 3 of the 4 steps, as if it had been stopped there
+    at_3 = read_checkpoint(tmp_path / "run" / "last.pt")
+    assert ("ema" in at_3) == (first_decay > 0) and (tmp_path / "run" / "final_ema.pt").is_file() == (first_decay > 0)
+    start = at_3["ema"]["average"] if first_decay else at_3["state_dict"]
+    final = train(dataclasses.replace(cfg, max_steps=None, ema_decay=0.5), TINY, show_progress=False)  # step 4
+    weights_4 = read_checkpoint(final)["state_dict"]
+    averaged = read_checkpoint(tmp_path / "run" / "final_ema.pt")
+    assert averaged["ema_start_step"] == (0 if first_decay else 3) and averaged["step"] == 4
+    for name, value in averaged["state_dict"].items():
+        if value.is_floating_point():
+            torch.testing.assert_close(value, 0.5 * start[name] + 0.5 * weights_4[name])
+    assert any(not torch.equal(averaged["state_dict"][k], weights_4[k]) for k in weights_4)
+    model, _ = load_model(tmp_path / "run" / "final_ema.pt")  # a model checkpoint like final.pt
+    assert model.cfg == TINY
+
+
 @pytest.mark.parametrize("native", [True, False])
 def test_mixed_precision_trains_in_bf16_only_where_native(tiny_dataset, tmp_path, monkeypatch, capsys, native):
     """mixed_precision autocasts to bf16 where the device runs it natively; the weights stay fp32."""
@@ -178,7 +229,8 @@ def test_train_cli_passes_augmentation_shares_and_refuses_bad_ones(monkeypatch, 
     assert train_module.main(base) == 0
     assert (seen[1].occlusion_prob, seen[1].view_dropout_prob) == (TrainConfig.occlusion_prob, TrainConfig.view_dropout_prob)
     assert train_module.main(base + ["--iterations", "8"]) == 0 and seen[2].iterations == 8
-    assert seen[1].iterations is None
+    assert seen[1].iterations is None and seen[1].ema_decay == 0.0
+    assert train_module.main(base + ["--ema-decay", "0.999"]) == 0 and seen[3].ema_decay == 0.999
     with pytest.raises(ValueError, match="occlusion_prob"):
         train_module.main(base + ["--occlusion-prob", "1.5"])
 

@@ -257,6 +257,8 @@ class TrainConfig:
     # recurrent iterations to train with (None: the model config's). Iterations need no new
     # weights, so unlike other model options this also applies to --init-weights and resume.
     iterations: int | None = None
+    # per-step decay of a moving average of the weights, saved as final_ema.pt (0 = off)
+    ema_decay: float = 0.0
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.epochs < 1:
@@ -268,6 +270,8 @@ class TrainConfig:
                 raise ConfigError(f"train: {name} must be in [0, 1], got {getattr(self, name)}")
         if self.iterations is not None and self.iterations < 1:
             raise ConfigError(f"train: iterations must be >= 1, got {self.iterations}")
+        if not 0 <= self.ema_decay < 1:
+            raise ConfigError(f"train: ema_decay must be in [0, 1), got {self.ema_decay}")
 
 
 @dataclass(frozen=True)

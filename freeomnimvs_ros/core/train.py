@@ -3,7 +3,8 @@
 AdamW + OneCycle (max lr 5e-4) on the gamma = 0.9 sequence loss (DESIGN.md section 3),
 optionally plus an auxiliary cross-entropy on the consistency volume (``--volume-loss``),
 resumable from ``<out>/last.pt`` or started from other weights (``--init-weights``),
-logging to ``<out>/log.csv`` with a loss-curve PNG.
+logging to ``<out>/log.csv`` with a loss-curve PNG; optionally keeping a moving average of
+the weights (``--ema-decay``), written as ``<out>/final_ema.pt`` beside ``<out>/final.pt``.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from .config import ModelConfig, TrainConfig, model_preset, to_dict
 from .data.corruption import corrupt_images
 from .data.omnimvs import OmniMVSDataset
 from .data.samples import ModelSample, ModelSampleSet
+from .ema import WeightEma
 from .geometry.sweep import load_or_build_sweep_grid
 from .inference import resolve_device
 from .model import FreeOmniMVS, sequence_loss, volume_loss
@@ -171,6 +173,18 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
                 for _ in range(min(step, total_steps)):
                     scheduler.step()
 
+    ema = None
+    if train_cfg.ema_decay > 0:
+        ema = WeightEma(model, train_cfg.ema_decay, start_step=step)
+        if state.get("ema"):
+            ema.load_state_dict(state["ema"])
+            if float(state["ema"]["decay"]) != ema.decay:
+                print(f"EMA decay {ema.decay} from here (the checkpoint's average used {state['ema']['decay']})")
+        elif step:
+            print(f"EMA of the weights starts at step {step} (the checkpoint has none)")
+    elif state.get("ema"):
+        print("the checkpoint's EMA of the weights is not continued (--ema-decay 0): no final_ema.pt")
+
     log_path = out / "log.csv"
     new_log = not log_path.is_file() or step == 0
     if not new_log:
@@ -194,6 +208,7 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
             "step": step, "total_steps": total_steps, "optimizer": optimizer.state_dict(),
             "scheduler": scheduler.state_dict(),
             "train_config": json.loads(json.dumps(to_dict(train_cfg), default=str)),
+            **({"ema": ema.state_dict()} if ema is not None else {}),
         })
 
     while step < total_steps:
@@ -222,6 +237,8 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
             torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
             optimizer.step()
             scheduler.step()
+            if ema is not None:
+                ema.update(model)
             step += 1
             with torch.no_grad():
                 mae = ((predictions[-1] - gt).abs() * mask).sum() / mask.sum().clamp_min(1)
@@ -242,6 +259,11 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
     checkpoint(last_path)
     final = out / "final.pt"
     save_checkpoint(final, model, {"step": step})  # weights + config only: what gets shipped
+    if ema is not None:
+        averaged = FreeOmniMVS(model.cfg)  # not a deepcopy: the model holds its sweep's sparse matrices
+        ema.copy_to(averaged)
+        save_checkpoint(out / "final_ema.pt", averaged,
+                        {"step": step, "ema_decay": ema.decay, "ema_start_step": ema.start_step})
     plot_loss_curve(log_path, out / "loss_curve.png")
     return final
 
@@ -274,6 +296,9 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                    help="checkpoint whose weights (and model config) start a new run; fresh optimiser/schedule")
     p.add_argument("--iterations", type=int, default=None,
                    help="recurrent iterations to train with (default: the model's); also overrides --init-weights' config")
+    p.add_argument("--ema-decay", type=float, default=TrainConfig.ema_decay,
+                   help="also keep an exponential moving average of the weights with this decay per step "
+                        "(e.g. 0.999), written as <out>/final_ema.pt; 0: off")
     p.add_argument("--no-mixed-precision", action="store_true",
                    help="train in fp32 even where bf16 autocast is native (CUDA, CPUs with AMX / AVX512-BF16)")
     return p.parse_args(argv)
@@ -299,7 +324,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         device=args.device, checkpoint_every=args.checkpoint_every,
         volume_loss_weight=args.volume_loss, init_weights=args.init_weights,
         occlusion_prob=args.occlusion_prob, view_dropout_prob=args.view_dropout, iterations=args.iterations,
-        mixed_precision=not args.no_mixed_precision,
+        mixed_precision=not args.no_mixed_precision, ema_decay=args.ema_decay,
     )
     final = train(train_cfg, model_cfg, resume=not args.no_resume)
     print(f"final checkpoint: {final}")
