@@ -181,6 +181,30 @@ def test_gumbel_generator_reproducible_and_tau_positive_effect():
     torch.testing.assert_close(vct_fuse(c, m, 1e4, None)[0], mean_fuse(c, m)[0], atol=1e-4, rtol=0)
 
 
+def test_training_noise_is_drawn_for_valid_rows_and_columns_only():
+    """The Gumbel-softmax of the training path, by hand: S / tau plus Gumbel noise at every entry with a
+    valid row and a valid column (the only ones that reach the result), drawn in their memory order."""
+    torch.manual_seed(11)
+    c = torch.rand(2, 6, 3, 4, 5) * 2 - 1
+    m = torch.rand(2, 6, 3, 4, 5) < 0.5
+    m[0, :, 0, 0, 0] = False  # a voxel without valid pairs
+    tau = 0.2
+    _, _, attn = vct_fuse(c, m, tau, 3, training=True, generator=torch.Generator().manual_seed(5), return_weights=True)
+    need = m.unsqueeze(2) & m.unsqueeze(1)
+    draws = torch.Generator().manual_seed(5)
+    noise = torch.zeros(need.shape)
+    noise[need] = sample_gumbel((int(need.sum()),), noise, draws)
+    cm = torch.where(m, c, 0.0)
+    logits = cm.unsqueeze(2) * cm.unsqueeze(1) / (math.sqrt(6) * tau) + noise
+    logits = logits.masked_fill(~m.unsqueeze(1), float("-inf"))
+    expected = torch.softmax(logits, dim=2).nan_to_num(0.0) * need
+    torch.testing.assert_close(attn, expected)
+    # no more draws than those: the generators are at the same state afterwards
+    after = torch.Generator().manual_seed(5)
+    vct_fuse(c, m, tau, 3, training=True, generator=after)
+    assert torch.equal(torch.rand(4, generator=after), torch.rand(4, generator=draws))
+
+
 def test_sample_gumbel_is_the_textbook_transform_of_uniform_samples():
     like = torch.zeros(1)
     g = sample_gumbel((200_000,), like, torch.Generator().manual_seed(3))

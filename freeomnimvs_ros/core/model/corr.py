@@ -150,7 +150,15 @@ def vct_fuse(
     # size Vp is ~8x slower on CPU).
     logits = c.unsqueeze(2) * (c.unsqueeze(1) / (math.sqrt(vp) * tau_t))  # S / tau
     if training and gumbel:
-        logits = logits + sample_gumbel(logits.shape, logits, generator)
+        # Noise only where it can reach the result: a valid row i (rows of invalid pairs are
+        # dropped) and a valid column j (masked columns are -inf). The same Gumbel-softmax, for a
+        # fraction of the draws: at most 3 of the 6 pairs of a 4-camera rig are valid at a voxel,
+        # so about 1 in 10 of the (Vp, Vp) entries.
+        # Added in place by flat index: logits is the product's fresh result, which its backward
+        # does not read (a zero-filled noise volume and an add would be two more passes over it).
+        where = (m.unsqueeze(2) & m.unsqueeze(1)).view(-1).nonzero().squeeze(1)  # of (B, Vp_i, Vp_j, D, H, W)
+        logits = logits.contiguous()  # (already is: the flat index assumes it)
+        logits.view(-1).index_add_(0, where, sample_gumbel((where.numel(),), logits, generator))
     any_valid = m.any(dim=1, keepdim=True)  # (B, 1, D, H, W): >= 1 valid pair at the voxel
     if not training and topk is not None and topk < vp:
         # Row i of S is c_i * c: its k largest entries are the k largest valid c_j when
