@@ -7,6 +7,7 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from freeomnimvs_ros.core.model import mean_fuse, pair_correlation, pair_index, vct_fuse
 from freeomnimvs_ros.core.model.corr import sample_gumbel
@@ -203,6 +204,32 @@ def test_training_noise_is_drawn_for_valid_rows_and_columns_only():
     after = torch.Generator().manual_seed(5)
     vct_fuse(c, m, tau, 3, training=True, generator=after)
     assert torch.equal(torch.rand(4, generator=after), torch.rand(4, generator=draws))
+
+
+@pytest.mark.parametrize("gumbel", [True, False])
+def test_training_path_backward_equals_autograd(gumbel):
+    """The training VCT's hand-written backward against autograd through the full attention
+    (the ``return_weights`` path), same noise: values and gradients w.r.t. the pair correlations
+    and tau, in float64, with invalid pairs and a voxel without any."""
+    torch.manual_seed(12)
+    corr = (torch.rand(2, 6, 3, 4, 5, dtype=torch.float64) * 2 - 1).requires_grad_()
+    m = torch.rand(2, 6, 3, 4, 5) < 0.6
+    m[1, :, 2, 3, 4] = False
+    raw = torch.tensor(-2.0, dtype=torch.float64, requires_grad=True)
+    g_out = torch.randn(2, 3, 4, 5, dtype=torch.float64)
+    results = []
+    for weights in (False, True):
+        fused, ok, _ = vct_fuse(corr, m, F.softplus(raw), 3, training=True, gumbel=gumbel,
+                                generator=torch.Generator().manual_seed(9), return_weights=weights)
+        results.append((fused, ok, *torch.autograd.grad(fused, (corr, raw), g_out)))
+    (fast, ok_fast, dc_fast, dt_fast), (ref, ok_ref, dc_ref, dt_ref) = results
+    torch.testing.assert_close(fast, ref, atol=1e-12, rtol=0)
+    assert torch.equal(ok_fast, ok_ref)
+    torch.testing.assert_close(dc_fast, dc_ref, atol=1e-10, rtol=0)
+    torch.testing.assert_close(dt_fast, dt_ref, atol=1e-10, rtol=1e-9)
+    assert dt_ref.abs() > 1e-6 and (dc_ref != 0).any()  # both gradients are exercised
+    assert torch.autograd.gradcheck(  # and against finite differences, without the noise
+        lambda c, t: vct_fuse(c, m, t, 3, training=True, gumbel=False)[0], (corr, F.softplus(raw).detach().requires_grad_()))
 
 
 def test_sample_gumbel_is_the_textbook_transform_of_uniform_samples():

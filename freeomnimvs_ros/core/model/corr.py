@@ -145,20 +145,15 @@ def vct_fuse(
         k = vp if topk is None else min(topk, vp)
         fused, count = _vct_inference(c, m, 1.0 / (math.sqrt(vp) * tau_t), k)
         return fused, count > 0, None
+    if training and not return_weights:  # the same as below, with a hand-written backward
+        return _VctTraining.apply(c, m, tau_t, generator, gumbel), m.any(dim=1), None
     # Layout (B, Vp_i, Vp_j, D, H, W): dim 1 = row i (the pair refined), dim 2 = column j (attended).
     # Pair dims lead so that the softmax over j is vectorised over voxels (a last-dim softmax of
     # size Vp is ~8x slower on CPU).
     logits = c.unsqueeze(2) * (c.unsqueeze(1) / (math.sqrt(vp) * tau_t))  # S / tau
     if training and gumbel:
-        # Noise only where it can reach the result: a valid row i (rows of invalid pairs are
-        # dropped) and a valid column j (masked columns are -inf). The same Gumbel-softmax, for a
-        # fraction of the draws: at most 3 of the 6 pairs of a 4-camera rig are valid at a voxel,
-        # so about 1 in 10 of the (Vp, Vp) entries.
-        # Added in place by flat index: logits is the product's fresh result, which its backward
-        # does not read (a zero-filled noise volume and an add would be two more passes over it).
-        where = (m.unsqueeze(2) & m.unsqueeze(1)).view(-1).nonzero().squeeze(1)  # of (B, Vp_i, Vp_j, D, H, W)
-        logits = logits.contiguous()  # (already is: the flat index assumes it)
-        logits.view(-1).index_add_(0, where, sample_gumbel((where.numel(),), logits, generator))
+        # in place: logits is the product's fresh result, and the product's backward reads its factors
+        logits = _add_gumbel_noise_(logits.contiguous(), m, generator)
     any_valid = m.any(dim=1, keepdim=True)  # (B, 1, D, H, W): >= 1 valid pair at the voxel
     if not training and topk is not None and topk < vp:
         # Row i of S is c_i * c: its k largest entries are the k largest valid c_j when
@@ -179,6 +174,73 @@ def vct_fuse(
     fused = refined.sum(dim=1) / count.clamp(min=1).to(c.dtype)
     weights = attn * (m.unsqueeze(2) & m.unsqueeze(1)) if return_weights else None
     return fused, count > 0, weights
+
+
+def _add_gumbel_noise_(logits: torch.Tensor, m: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """Add Gumbel(0, 1) noise in place to the contiguous (B, Vp_i, Vp_j, D, H, W) ``logits``, at the
+    entries whose row i and column j are valid pairs (``m``, (B, Vp, D, H, W)); returns ``logits``.
+
+    Only those reach the result: rows of invalid pairs are dropped and masked columns are -inf.
+    So the Gumbel-softmax is the same for a fraction of the draws: at most 3 of the 6 pairs of a
+    4-camera rig are valid at a voxel, about 1 in 12 of the entries. Added by flat index: a
+    zero-filled noise volume and an add would be two more passes over the full size.
+    """
+    where = (m.unsqueeze(2) & m.unsqueeze(1)).view(-1).nonzero().squeeze(1)
+    logits.view(-1).index_add_(0, where, sample_gumbel((where.numel(),), logits, generator))
+    return logits
+
+
+class _VctTraining(torch.autograd.Function):
+    """The training VCT of :func:`vct_fuse` (no top-k; Gumbel noise if asked) with a hand-written backward.
+
+    Autograd through the (B, Vp, Vp, D, H, W) attention keeps several intermediates of that size
+    and walks them about ten times backwards. Here only the attention A is kept, and the backward
+    reads it four times, by the closed forms. With s = 1 / (sqrt(Vp) tau), logits
+    l_ij = s c_i c_j (+ G_ij), r_i = sum_j A_ij c_j and g_i the gradient reaching r_i
+    (g_fused / count at a valid row, 0 at an invalid one):
+
+        dL/dl_ij = A_ij g_i (c_j - r_i)
+        dL/dc_j  = sum_i A_ij g_i + s (R_j + K_j),   dL/dtau = -(s / tau) sum_i c_i R_i
+        R_i = sum_j dL/dl_ij c_j = g_i (sum_j A_ij c_j^2 - r_i^2)
+        K_j = sum_i dL/dl_ij c_i = c_j sum_i A_ij g_i c_i - sum_i A_ij g_i c_i r_i
+
+    c: (B, Vp, D, H, W), 0 at invalid pairs; m: their validity; tau: a 0-dim tensor.
+    """
+
+    @staticmethod
+    def forward(ctx, c: torch.Tensor, m: torch.Tensor, tau: torch.Tensor,
+                generator: torch.Generator | None, gumbel: bool) -> torch.Tensor:
+        vp = c.shape[1]
+        scale = 1.0 / (math.sqrt(vp) * tau)
+        logits = c.unsqueeze(2) * (c.unsqueeze(1) * scale)  # (B, Vp_i, Vp_j, D, H, W)
+        if gumbel:
+            _add_gumbel_noise_(logits, m, generator)
+        # as in vct_fuse: masked columns out, but a voxel without valid pairs keeps all (no NaN)
+        drop = ~(m | ~m.any(dim=1, keepdim=True)).unsqueeze(1)
+        attn = torch.softmax(logits.masked_fill_(drop, float("-inf")), dim=2)
+        r = sum_of_products(attn, c.unsqueeze(1), dim=2)  # (B, Vp, D, H, W): sum_j A_ij c_j, every row
+        valid = m.to(c.dtype)
+        count = valid.sum(dim=1).clamp_(min=1)
+        ctx.save_for_backward(c, valid, tau, attn, r, count)
+        return sum_of_products(r, valid, dim=1) / count
+
+    @staticmethod
+    def backward(ctx, grad_fused: torch.Tensor):
+        c, valid, tau, attn, r, count = ctx.saved_tensors
+        scale = 1.0 / (math.sqrt(c.shape[1]) * tau)
+        g = (grad_fused / count).unsqueeze(1) * valid  # (B, Vp, D, H, W): g_i
+        gc = g * c
+        rows = g * (sum_of_products(attn, (c * c).unsqueeze(1), dim=2) - r * r)  # R_i
+        # column sums: sum over i (dim 1) of A_ij times a per-row factor
+        col_g = sum_of_products(attn, g.unsqueeze(2), dim=1)
+        col_gc = sum_of_products(attn, gc.unsqueeze(2), dim=1)
+        col_gcr = sum_of_products(attn, (gc * r).unsqueeze(2), dim=1)
+        grad_c = col_g + scale * (rows + c * col_gc - col_gcr)
+        grad_tau = None
+        if ctx.needs_input_grad[2]:
+            total = torch.sum(c * rows, dtype=torch.promote_types(c.dtype, torch.float32))  # not in bf16
+            grad_tau = (-(scale / tau) * total).to(tau.dtype)
+        return grad_c, None, grad_tau, None, None
 
 
 def _vct_inference(
