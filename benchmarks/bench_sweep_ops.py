@@ -22,7 +22,8 @@ and checks that both give the same result:
   loop, channels-last maps, gates in place) vs the textbook step on all its inputs in the
   standard layout;
 * training, batch 2: the sweep's forward and backward with ``SweepBackward`` (the gradient by one
-  sparse product per view) vs ``grid_sample``'s own backward.
+  sparse product per view) vs ``grid_sample``'s own backward; the training VCT's forward and
+  backward (Gumbel noise, the hand-written backward) vs autograd through the full attention.
 
 The one-shot forms are bound by memory traffic and fresh-page faults rather than arithmetic,
 which is why the gap depends on the CPU and on the allocator (``bench_model.py
@@ -186,6 +187,21 @@ def main() -> None:
         lambda: torch.autograd.grad(sweep_features(maps, grid, grid_valid), maps, grad_out)[0], args.runs)
     diff = (out_model - out_ref).abs().max().item()
     print(f"{'sweep fwd + bwd, batch 2':34s} {t_model:9.1f} ms {t_ref:7.1f} ms {t_ref / t_model:8.1f}x  {diff:.1e}")
+    # the training VCT, batch 2, same noise for both forms (one generator seed per call)
+    corr2 = pair_corr.expand(2, -1, -1).reshape(2, -1, d, h, w).clone().requires_grad_()
+    valid2 = pair_valid.expand(2, -1, -1).reshape(2, -1, d, h, w)
+    tau = torch.tensor(0.1, requires_grad=True)
+    grad_fused = torch.randn(2, d, h, w, generator=gen)
+
+    def vct_train(full_attention: bool) -> torch.Tensor:
+        fused = vct_fuse(corr2, valid2, tau, cfg.topk, training=True, return_weights=full_attention,
+                         generator=torch.Generator().manual_seed(1))[0]
+        return torch.autograd.grad(fused, corr2, grad_fused)[0]
+
+    t_model, out_model = _median_ms(lambda: vct_train(False), args.runs)
+    t_ref, out_ref = _median_ms(lambda: vct_train(True), args.runs)
+    diff = (out_model - out_ref).abs().max().item()
+    print(f"{'training VCT fwd + bwd, batch 2':34s} {t_model:9.1f} ms {t_ref:7.1f} ms {t_ref / t_model:8.1f}x  {diff:.1e}")
 
 
 if __name__ == "__main__":
