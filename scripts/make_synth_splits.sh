@@ -13,7 +13,7 @@
 #   ROOT/synth_mixed       train 1-600 (MIXED_TRAIN; none if 0)           seed 3
 # The val split picks between training runs, so the test split stays unseen until the end.
 # About 2550 frames: ~17 min at the measured 140 frames/min on one core (~25 min under load; the
-# shipped weights' last runs, 19 and 21-25, trained on these sets; runs 1-18 on those of commit a655bc8, before
+# shipped weights' last runs, 19 and 21-27, trained on these sets; runs 1-18 on those of commit a655bc8, before
 # the things enclosure fix). Re-running resumes (complete frames are skipped).
 # JOBS=N renders with N worker processes (--workers N, one thread each; 0 = every available CPU):
 # byte-identical output, speed-up about linear in free cores (expected ~17 min / JOBS plus a few
