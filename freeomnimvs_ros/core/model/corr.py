@@ -212,7 +212,7 @@ class _VctTraining(torch.autograd.Function):
                 generator: torch.Generator | None, gumbel: bool) -> torch.Tensor:
         vp = c.shape[1]
         scale = 1.0 / (math.sqrt(vp) * tau)
-        logits = c.unsqueeze(2) * (c.unsqueeze(1) * scale)  # (B, Vp_i, Vp_j, D, H, W)
+        logits = (c.unsqueeze(2) * (c.unsqueeze(1) * scale)).contiguous()  # (B, Vp_i, Vp_j, D, H, W)
         if gumbel:
             _add_gumbel_noise_(logits, m, generator)
         # as in vct_fuse: masked columns out, but a voxel without valid pairs keeps all (no NaN)
