@@ -141,20 +141,13 @@ def vct_fuse(
     m = pair_valid
     c = torch.where(m, pair_corr, 0.0)  # (B, Vp, D, H, W), masked pairs -> 0
     tau_t = torch.as_tensor(tau, dtype=c.dtype, device=c.device)
+    scale = 1.0 / (math.sqrt(vp) * tau_t)  # s: logits S / tau = s c_i c_j
     if not training and not return_weights:
         k = vp if topk is None else min(topk, vp)
-        fused, count = _vct_inference(c, m, 1.0 / (math.sqrt(vp) * tau_t), k)
+        fused, count = _vct_inference(c, m, scale, k)
         return fused, count > 0, None
     if training and not return_weights:  # the same as below, with a hand-written backward
         return _VctTraining.apply(c, m, tau_t, generator, gumbel), m.any(dim=1), None
-    # Layout (B, Vp_i, Vp_j, D, H, W): dim 1 = row i (the pair refined), dim 2 = column j (attended).
-    # Pair dims lead so that the softmax over j is vectorised over voxels (a last-dim softmax of
-    # size Vp is ~8x slower on CPU).
-    logits = c.unsqueeze(2) * (c.unsqueeze(1) / (math.sqrt(vp) * tau_t))  # S / tau
-    if training and gumbel:
-        # in place: logits is the product's fresh result, and the product's backward reads its factors
-        logits = _add_gumbel_noise_(logits.contiguous(), m, generator)
-    any_valid = m.any(dim=1, keepdim=True)  # (B, 1, D, H, W): >= 1 valid pair at the voxel
     if not training and topk is not None and topk < vp:
         # Row i of S is c_i * c: its k largest entries are the k largest valid c_j when
         # c_i > 0 and the k smallest when c_i < 0, so top-k is taken on c (Vp) once per voxel.
@@ -164,16 +157,40 @@ def vct_fuse(
         keep = torch.where((c >= 0).unsqueeze(2), hi.unsqueeze(1), lo.unsqueeze(1)) & m.unsqueeze(1)
     else:
         keep = m.unsqueeze(1)  # (B, 1, Vp_j, D, H, W)
-    # Every row of a voxel with a valid pair keeps >= 1 column (rows of invalid pairs have c_i = 0,
-    # so finite logits, and are dropped below). A voxel without valid pairs keeps all columns
-    # (all c = 0 there) instead of an all -inf row: no NaN, and its result is 0 anyway.
-    keep = keep | ~any_valid.unsqueeze(1)
-    attn = torch.softmax(logits.masked_fill(~keep, float("-inf")), dim=2)  # A: (B, Vp, Vp, D, H, W)
+    attn = _pair_attention(c, m, scale, keep, generator, gumbel=training and gumbel)  # (B, Vp, Vp, D, H, W)
     refined = torch.linalg.vecdot(attn, c.unsqueeze(1), dim=2) * m  # c~ = A c, invalid rows -> 0
     count = m.sum(dim=1)
     fused = refined.sum(dim=1) / count.clamp(min=1).to(c.dtype)
     weights = attn * (m.unsqueeze(2) & m.unsqueeze(1)) if return_weights else None
     return fused, count > 0, weights
+
+
+def _pair_attention(
+    c: torch.Tensor,
+    m: torch.Tensor,
+    scale: torch.Tensor,
+    keep: torch.Tensor,
+    generator: torch.Generator | None,
+    gumbel: bool,
+) -> torch.Tensor:
+    """The VCT attention A = softmax_j(s c_i c_j (+ G_ij)) over the kept columns, for both VCT paths.
+
+    c: (B, Vp, D, H, W), 0 at invalid pairs; m: their validity; scale s = 1 / (sqrt(Vp) tau);
+    keep: the columns each row may attend to, (B, 1 or Vp_i, Vp_j, D, H, W) bool; ``gumbel``:
+    add Gumbel(0, 1) noise to the logits. Returns A (B, Vp_i, Vp_j, D, H, W).
+    """
+    # Layout (B, Vp_i, Vp_j, D, H, W): dim 1 = row i (the pair refined), dim 2 = column j (attended).
+    # Pair dims lead so that the softmax over j is vectorised over voxels (a last-dim softmax of
+    # size Vp is ~8x slower on CPU).
+    logits = (c.unsqueeze(2) * (c.unsqueeze(1) * scale)).contiguous()
+    if gumbel:
+        # in place: logits is the product's fresh result, and the product's backward reads its factors
+        _add_gumbel_noise_(logits, m, generator)
+    # Every row of a voxel with a valid pair keeps >= 1 column (rows of invalid pairs have c_i = 0,
+    # so finite logits, and the callers drop them). A voxel without valid pairs keeps all columns
+    # (all c = 0 there) instead of an all -inf row: no NaN, and its result is 0 anyway.
+    drop = ~(keep | ~m.any(dim=1, keepdim=True).unsqueeze(1))
+    return torch.softmax(logits.masked_fill_(drop, float("-inf")), dim=2)
 
 
 def _add_gumbel_noise_(logits: torch.Tensor, m: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
@@ -212,12 +229,7 @@ class _VctTraining(torch.autograd.Function):
                 generator: torch.Generator | None, gumbel: bool) -> torch.Tensor:
         vp = c.shape[1]
         scale = 1.0 / (math.sqrt(vp) * tau)
-        logits = (c.unsqueeze(2) * (c.unsqueeze(1) * scale)).contiguous()  # (B, Vp_i, Vp_j, D, H, W)
-        if gumbel:
-            _add_gumbel_noise_(logits, m, generator)
-        # as in vct_fuse: masked columns out, but a voxel without valid pairs keeps all (no NaN)
-        drop = ~(m | ~m.any(dim=1, keepdim=True)).unsqueeze(1)
-        attn = torch.softmax(logits.masked_fill_(drop, float("-inf")), dim=2)
+        attn = _pair_attention(c, m, scale, m.unsqueeze(1), generator, gumbel)  # (B, Vp_i, Vp_j, D, H, W)
         r = sum_of_products(attn, c.unsqueeze(1), dim=2)  # (B, Vp, D, H, W): sum_j A_ij c_j, every row
         valid = m.to(c.dtype)
         count = valid.sum(dim=1).clamp_(min=1)
