@@ -23,7 +23,7 @@
     topk: -1                       # -1 = checkpoint's value, 0 = no top-k
     torch_threads: 0               # 0 = torch default
     malloc_tuning: true            # keep freed large tensors in the heap (glibc): faster CPU forward pass
-    sweep_cache_dir: ""            # "" = $XDG_CACHE_HOME/freeomnimvs_ros/sweep
+    sweep_cache_dir: ""            # "" = $FREEOMNIMVS_CACHE, else $XDG_CACHE_HOME (~/.cache)/freeomnimvs_ros/sweep
     # synchronisation
     sync_slop: 0.01                # seconds
     sync_queue_size: 10

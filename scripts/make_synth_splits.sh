@@ -18,12 +18,13 @@
 # JOBS=N renders with N worker processes (--workers N, one thread each; 0 = every available CPU):
 # byte-identical output, speed-up about linear in free cores (expected ~17 min / JOBS plus a few
 # seconds of worker start-up per call, e.g. JOBS=16 on a 16-core box: ~1-2 min).
-# Env: PYTHON (default /work/venv/bin/python), JOBS (1), SIZE ("384 400"), THINGS_TRAIN (1600),
+# Env: PYTHON (default: the checkout's .venv/bin/python, as .ci/run creates it), JOBS (1), SIZE ("384 400"), THINGS_TRAIN (1600),
 #      THINGS_TEST (100), THINGS_TEST_START (2001), THINGS_VAL (150), THINGS_VAL_START (1801), INDOOR_TEST (50), OUTDOOR_TEST (50), MIXED_TRAIN (600).
 set -euo pipefail
 
-ROOT="${1:-${SYNTH_ROOT:-/work/data_synth}}"
-PYTHON="${PYTHON:-/work/venv/bin/python}"
+here="$(cd "$(dirname "$0")/.." && pwd)"
+ROOT="$(realpath -m "${1:-${SYNTH_ROOT:-/work/data_synth}}")"  # before the cd below: relative to the caller
+PYTHON="${PYTHON:-$here/.venv/bin/python}"
 JOBS="${JOBS:-1}"
 SIZE="${SIZE:-384 400}"
 THINGS_TRAIN="${THINGS_TRAIN:-1600}"
@@ -35,7 +36,7 @@ INDOOR_TEST="${INDOOR_TEST:-50}"
 OUTDOOR_TEST="${OUTDOOR_TEST:-50}"
 MIXED_TRAIN="${MIXED_TRAIN:-600}"
 
-cd "$(dirname "$0")/.."
+cd "$here"
 export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1  # one thread per process
 synth() { "$PYTHON" -m freeomnimvs_ros.core.data.synth.cli --size $SIZE --resume --workers "$JOBS" "$@"; }
 

@@ -359,7 +359,8 @@ class NodeConfig:
         "threshold 1 GiB) instead of faulting their pages in again every frame: a faster CPU forward pass "
         "for some resident memory; false leaves the allocator as it is; no effect without glibc")
     sweep_cache_dir: str = _param(
-        "", "directory of the on-disk sweep-table cache; empty: $XDG_CACHE_HOME/freeomnimvs_ros/sweep")
+        "", "directory of the on-disk sweep-table cache; empty: $FREEOMNIMVS_CACHE if set, "
+        "else $XDG_CACHE_HOME/freeomnimvs_ros/sweep (XDG_CACHE_HOME defaults to ~/.cache)")
     sync_slop: float = _param(
         SyncConfig.slop_s, "approximate-time sync: max newest - oldest stamp of a set, seconds")
     sync_queue_size: int = _param(SyncConfig.queue_size, "approximate-time sync: queued messages per camera")
