@@ -93,7 +93,8 @@ def test_pixels_outside_circles_unchanged(channels, dtype):
 
 def test_noise_perturbs_and_clips_to_dtype_range():
     image = np.full((40, 40), 250, np.uint8)  # near the top: additive noise must clip, not wrap
-    cfg = CorruptionConfig(probability=1.0, kinds=("noise",), min_radius_frac=0.3, max_radius_frac=0.3)
+    cfg = CorruptionConfig(probability=1.0, kinds=("noise",), min_count=1, max_count=1,  # one pass of noise
+                           min_radius_frac=0.3, max_radius_frac=0.3)
     out, occ = corrupt_image(image, 2, 0, config=cfg)
     inside = np.zeros(image.shape, bool)
     for o in occ:
@@ -102,7 +103,10 @@ def test_noise_perturbs_and_clips_to_dtype_range():
     changed = out[inside]
     assert np.count_nonzero(changed != 250) > 0.5 * changed.size
     assert changed.min() < 200  # downward perturbation present
-    assert changed.max() <= 255
+    # 250 + U(-127.5, 127.5): clipping puts about 48 % at exactly 255 and nothing below 122;
+    # wrapping would turn that half into 0..121 instead
+    assert changed.min() >= 122
+    assert np.mean(changed == 255) > 0.4
 
 
 def test_blur_actually_blurs():

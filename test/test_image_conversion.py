@@ -232,7 +232,8 @@ def test_compressed_png_round_trip_is_lossless(kind: str) -> None:
         a = rng.integers(0, 256, (7, 9, 3), dtype=np.uint8)
         a[0, 0] = (255, 0, 0)  # pure red: catches a BGR/RGB swap
     msg = array_to_compressed(a, "png")
-    assert msg.format.endswith("png compressed " + msg.format.split(";")[0])
+    encoding = {"mono8": "mono8", "mono16": "mono16", "rgb": "bgr8"}[kind]  # OpenCV decodes colour as BGR
+    assert msg.format == f"{encoding}; png compressed {encoding}"
     out = compressed_to_array(msg.format, msg.data)
     assert out.dtype == a.dtype and out.shape == a.shape
     np.testing.assert_array_equal(out, a)

@@ -222,7 +222,7 @@ def test_cli_is_byte_deterministic_loads_and_resumes(tmp_path, capsys):
     assert len(OmniMVSDataset(occ, split="test")) == 2
     changed = [not np.array_equal(x, y) for s1, s2 in zip(ds, OmniMVSDataset(occ, split="test"))
                for x, y in zip(s1.images, s2.images)]
-    assert len(changed) == 8
+    assert len(changed) == 8 and any(changed)
     # resume skips complete frames and re-renders a missing one identically
     missing = a / "cam3" / "00002.png"
     before = missing.read_bytes()
