@@ -237,7 +237,7 @@ def _side_node(name: str, prefix: str, cache, **params) -> tuple[DepthNode, list
     topics = [f"{prefix}/cam{i}/image_raw" for i in range(1, 5)]
     params = {"image_topics": topics, "torch_threads": 1, "sweep_cache_dir": str(cache), "use_camera_info": False,
               **params}
-    remaps = [arg for out in ("/omni/depth", "/omni/points", "/omni/depth_colormap", "/diagnostics")
+    remaps = [arg for out in ("/omni/depth", "/omni/points", "/omni/confidence", "/omni/depth_colormap", "/diagnostics")
               for arg in ("-r", f"{out}:={prefix}/{out.rsplit('/', 1)[-1]}")]
     node = DepthNode(name, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()],
                      cli_args=["--ros-args", *remaps])
@@ -417,13 +417,14 @@ def test_bad_input_is_logged_dropped_and_survived(ros, scene):
         found = harness.wait_for(lambda p=problem: harness.error_logs(p), timeout=5)
         assert found, f"no error log for {problem!r}"
         assert TOPICS[0] in found[-1].msg
-    time.sleep(0.5)
-    with harness.lock:
-        assert not [m for m in harness.depth if m.header.stamp.sec in stamps]
     assert node.dropped_bad_input - before == len(cases)
     assert node.health[0].dropped_bad >= len(cases)
     assert node.worker.alive
     _answer(harness, scene.images)  # the next good set is answered
+    # checked after that answer: the worker takes sets in order, so a set built from a bad frame
+    # (e.g. the other three cameras) would have been published or superseded by now
+    with harness.lock:
+        assert not [m for m in harness.depth if m.header.stamp.sec in stamps]
     del good
 
 
@@ -508,6 +509,112 @@ def test_black_camera_is_dropped_and_taken_back(ros, scene):
     assert _usable_in_diagnostics(harness, 1, usable=False)
     stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
     assert node.views_used_at(stamp * 10**9) == [True] * 4 and node.health[1].usable
+
+
+def _inference_status(harness):
+    if not harness.diagnostics:
+        return None
+    return next(s for s in harness.diagnostics[-1].status if s.name.endswith("inference"))
+
+
+def test_fewer_than_two_usable_cameras_give_no_depth_and_an_error_then_recover(ros, scene):
+    node, harness, _ = ros
+    one_good = [img if i == 0 else np.zeros_like(img) for i, img in enumerate(scene.images)]
+    deadline = time.monotonic() + WAIT
+    while any(h.usable for h in node.health[1:]) and time.monotonic() < deadline:
+        harness.publish_set(one_good)  # cameras 2-4 go black: dropped after corrupt_frames frames
+        time.sleep(0.1)
+    assert not any(h.usable for h in node.health[1:])  # (camera 1 too, if a stall timed it out)
+    stamps = []
+    for _ in range(5):  # sets of one usable camera: nothing to estimate from
+        stamps.append(harness.publish_set(one_good))
+        time.sleep(0.1)
+
+    def error_shown():
+        status = _inference_status(harness)
+        return status is not None and status.level == DiagnosticStatus.ERROR and status
+    inference = harness.wait_for(error_shown, timeout=5)
+    assert inference, "no ERROR in /diagnostics with one usable camera"
+    values = {kv.key: kv.value for kv in inference.values}
+    n_usable = values["cameras_alive"].split("/")[0]
+    assert n_usable in ("0", "1") and inference.message == f"{n_usable} usable camera(s): no depth"
+    # the cameras come back; the worker takes sets in order, so once a new set is answered,
+    # none of the one-camera sets can still come out
+    stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
+    assert node.views_used_at(stamp * 10**9) == [True] * 4
+    with harness.lock:
+        assert not [m for m in harness.depth if m.header.stamp.sec in stamps]
+    assert harness.wait_for(lambda: _inference_status(harness).level == DiagnosticStatus.OK, timeout=5)
+
+
+def test_failed_inference_is_logged_counted_and_survived(ros, scene):
+    node, harness, _ = ros
+    _answer(harness, scene.images)  # settled: every camera usable
+    errors = node.worker.errors
+    estimate = node.estimator.estimate
+    calls = []
+
+    def fails_once(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError("injected failure")
+        return estimate(*args, **kwargs)
+
+    node.estimator.estimate = fails_once
+    try:
+        stamp, _ = _answer(harness, scene.images)  # the failed set is dropped, a later one is answered
+    finally:
+        node.estimator.estimate = estimate
+    assert node.worker.errors == errors + 1 and node.worker.alive
+    assert harness.wait_for(lambda: harness.error_logs("inference failed, set dropped: RuntimeError: injected failure"),
+                            timeout=5)
+    def counted():
+        status = _inference_status(harness)
+        values = {} if status is None else {kv.key: kv.value for kv in status.values}
+        return values.get("inference_errors") == str(errors + 1)
+    assert harness.wait_for(counted, timeout=5), "inference_errors in /diagnostics did not count the failure"
+
+
+def test_min_confidence_publishes_nan_below_it(ros, scene):
+    """``min_confidence``: depth (and its points) NaN exactly where the confidence is below it.
+
+    The untrained network's confidence has no known spread, so the side node's estimator returns
+    its real depth with a confidence ramp over the rows: half the pixels fall below 0.5."""
+    _, harness, cache = ros
+    node, topics = _side_node("depth_node_minconf", "/mcheck", cache, checkpoint="none", iterations=1,
+                              min_confidence=0.5, publish_confidence=True)
+    estimate = node.estimator.estimate
+
+    def ramp_confidence(*args, **kwargs):
+        result = estimate(*args, **kwargs)
+        h, w = result.confidence.shape
+        ramp = np.repeat(np.linspace(0.0, 1.0, h, dtype=np.float32)[:, None], w, axis=1)
+        return dataclasses.replace(result, confidence=ramp)
+
+    node.estimator.estimate = ramp_confidence
+    tester = rclpy.create_node("minconf_tester")
+    pubs = [tester.create_publisher(Image, t, 10) for t in topics]
+    got = {"depth": [], "points": [], "confidence": []}
+    subs = [tester.create_subscription(kind, f"/mcheck/{name}", got[name].append, 10)
+            for name, kind in (("depth", Image), ("points", PointCloud2), ("confidence", Image))]
+    with _spinning(node, tester):
+        _wait_connected(harness, pubs, subs)
+        deadline = time.monotonic() + WAIT
+        while not (got["depth"] and got["points"] and got["confidence"]) and time.monotonic() < deadline:
+            stamp = harness.next_stamp()
+            for cam, pub in enumerate(pubs):
+                pub.publish(harness.image_msg(scene.images[cam], stamp))
+            time.sleep(0.5)
+        assert got["depth"] and got["points"] and got["confidence"], "the side node published nothing"
+        depth_msg = got["depth"][0]
+        cloud = next(m for m in got["points"] if m.header.stamp == depth_msg.header.stamp)
+        conf_msg = next(m for m in got["confidence"] if m.header.stamp == depth_msg.header.stamp)
+    depth, confidence = image_to_depth(depth_msg), image_to_depth(conf_msg)
+    low = confidence < 0.5
+    assert 0.3 < low.mean() < 0.7
+    np.testing.assert_array_equal(np.isnan(depth), low)  # NaN exactly below min_confidence
+    pts = unpack_pointcloud2(cloud)
+    assert np.isnan(pts["x"][low]).all() and not np.isnan(pts["x"][~low & np.isfinite(depth)]).any()
 
 
 def _equidistant_info(width, height, model="equidistant"):
