@@ -379,6 +379,26 @@ def test_estimator_outputs_and_missing_camera(tmp_path):
         est.model_output([images[0], None, None, None])
 
 
+def test_estimator_call_options_apply_to_that_call_only(tmp_path):
+    torch.manual_seed(0)
+    est = DepthEstimator(TINY, checkpoint=None, device="cpu", cache_dir=tmp_path)
+    images = [np.random.default_rng(v).integers(0, 255, (768, 800), dtype=np.uint8) for v in range(4)]
+    default = est.model_output(images)
+    one_iteration = est.model_output(images, iterations=1)
+    top1 = est.model_output(images, topk=1)
+    assert est.model.cfg.topk == TINY.topk and est.model.cfg.iterations == TINY.iterations
+    # each option took effect in its call: another prediction, another consistency volume
+    assert torch.equal(one_iteration.consistency, default.consistency)
+    assert not torch.equal(one_iteration.index_predictions[-1], default.index_predictions[-1])
+    assert not torch.equal(top1.consistency, default.consistency)
+    again = est.model_output(images)  # and not after it
+    assert torch.equal(again.consistency, default.consistency)
+    assert torch.equal(again.index_predictions[-1], default.index_predictions[-1])
+    est.configure(topk=1)  # the lasting change
+    assert est.model.cfg.topk == 1
+    assert torch.equal(est.model_output(images).consistency, top1.consistency)
+
+
 def test_evaluate_cli_writes_metrics_and_pictures(tiny_dataset, tmp_path):
     from freeomnimvs_ros.core.evaluate import main
 

@@ -126,7 +126,6 @@ class DepthEstimator:
         timed part: after image preparation, before the tensors go to the device)."""
         if len(images) != self.rig.num_views:
             raise ValueError(f"expected {self.rig.num_views} images (one per rig camera), got {len(images)}")
-        self.configure(topk=topk)
         batch_np, present_np = prepare_images(images, self.model_cfg)
         if present_np.sum() < 2:
             raise ValueError(f"need at least 2 cameras, got {int(present_np.sum())}")
@@ -134,8 +133,13 @@ class DepthEstimator:
         batch = torch.from_numpy(batch_np)[None].to(self.device)
         present = torch.from_numpy(present_np)[None].to(self.device)
         grid, valid = self._sweep_tensors
-        with autocast(self.device, self.precision):
-            out = self.model(batch, grid, valid, view_present=present, iters=iterations)
+        cfg = self.model.cfg
+        self.configure(topk=topk)  # for this call only, as ``iterations``: configure() is the lasting change
+        try:
+            with autocast(self.device, self.precision):
+                out = self.model(batch, grid, valid, view_present=present, iters=iterations)
+        finally:
+            self.model.cfg = cfg
         return out, present_np, start
 
     @torch.no_grad()
@@ -145,7 +149,10 @@ class DepthEstimator:
         iterations: int | None = None,
         topk: int | None | str = "keep",
     ) -> DepthResult:
-        """Depth from one image per rig camera (None = camera absent; at least 2 must be present)."""
+        """Depth from one image per rig camera (None = camera absent; at least 2 must be present).
+
+        ``iterations`` and ``topk`` override the configured ones for this call only (None and
+        ``"keep"``: the configured ones); :meth:`configure` changes them for every later call."""
         out, present_np, start = self._forward(images, iterations, topk)
         index = out.index_predictions[-1][0].float()
         confidence = out.confidence[0].float().clamp(0, 1)
