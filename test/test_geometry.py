@@ -213,6 +213,54 @@ def test_sweep_cache_hit_and_rebuild_on_change(tmp_path, monkeypatch):
     assert len(calls) == 2
 
 
+@pytest.mark.parametrize("damage", ["truncated", "foreign", "empty"])
+def test_unreadable_sweep_cache_is_rebuilt(tmp_path, damage, caplog):
+    rig = load_rig(default_rig_path())
+    erp = ErpConfig(8, 16, 45.0)
+    good = load_or_build_sweep_grid(rig, erp, 4, cache_dir=tmp_path)
+    path = tmp_path / f"sweep_{good.key}.npz"
+    payload = {"truncated": path.read_bytes()[:200],  # a zip cut short (an interrupted copy)
+               "foreign": _npz_bytes(tmp_path, other=np.zeros(3)),  # a readable npz without our arrays
+               "empty": b""}[damage]
+    path.write_bytes(payload)
+    with caplog.at_level("WARNING"):
+        again = load_or_build_sweep_grid(rig, erp, 4, cache_dir=tmp_path)
+    assert "ignoring unreadable sweep cache" in caplog.text
+    assert np.array_equal(again.grid, good.grid) and np.array_equal(again.valid, good.valid)
+    with np.load(path) as data:  # and the cache file was written again
+        assert np.array_equal(data["grid"], good.grid)
+
+
+def _npz_bytes(tmp_path, **arrays) -> bytes:
+    other = tmp_path / "other.npz"
+    np.savez(other, **arrays)
+    return other.read_bytes()
+
+
+def test_unwritable_sweep_cache_only_warns(tmp_path, caplog):
+    rig = load_rig(default_rig_path())
+    erp = ErpConfig(8, 16, 45.0)
+    blocker = tmp_path / "not_a_directory"
+    blocker.write_text("")  # mkdir below it fails even for root, unlike a chmod
+    with caplog.at_level("WARNING"):
+        sweep = load_or_build_sweep_grid(rig, erp, 4, cache_dir=blocker / "sweep")
+    assert "cannot write sweep cache" in caplog.text
+    assert sweep.grid.shape == (4, 4, 8, 16, 2) and sweep.valid.any()
+
+
+def test_default_sweep_cache_dir_lookup_order(tmp_path, monkeypatch):
+    from freeomnimvs_ros.core.geometry.sweep import default_cache_dir
+
+    monkeypatch.delenv("FREEOMNIMVS_CACHE", raising=False)
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert default_cache_dir() == tmp_path / "home" / ".cache" / "freeomnimvs_ros" / "sweep"
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert default_cache_dir() == tmp_path / "xdg" / "freeomnimvs_ros" / "sweep"
+    monkeypatch.setenv("FREEOMNIMVS_CACHE", str(tmp_path / "mine"))
+    assert default_cache_dir() == tmp_path / "mine"
+
+
 # ------------------------------------------------------------ validation errors
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -87,7 +88,8 @@ def load_or_build_sweep_grid(
         try:
             with np.load(path) as data:
                 return SweepGrid(data["grid"], data["valid"], erp, hyps, key)
-        except (OSError, KeyError, ValueError) as exc:  # a truncated or foreign file: rebuild it
+        # a truncated (BadZipFile), empty (EOFError) or foreign file: rebuild it
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
             _LOG.warning("ignoring unreadable sweep cache %s (%s)", path, exc)
     sweep = build_sweep_grid(rig, erp, num_invdepth)
     try:
