@@ -627,9 +627,12 @@ def _equidistant_info(width, height, model="equidistant"):
 
 def test_camera_info(ros, scene):
     node, harness, _ = ros
+    _wait_connected(harness, harness.info_pubs, [])  # the fixture waits for the image topics only
+    _answer(harness, scene.images)  # images first: CameraInfo is checked against their size
     harness.info_pubs[2].publish(_equidistant_info(W, H, model="plumb_bob"))
     assert harness.wait_for(lambda: harness.error_logs("'plumb_bob' is not supported", level=Log.WARN), 5)
     assert harness.error_logs(INFO_TOPICS[2], level=Log.WARN)
+    camera3 = node.base_rig.cameras[2].camera.to_dict()
     # rejected: 4:3 CameraInfo for 200x192 images
     harness.info_pubs[1].publish(_equidistant_info(640, 480))
     assert harness.wait_for(lambda: harness.error_logs("CameraInfo rejected"), 5)
@@ -643,10 +646,17 @@ def test_camera_info(ros, scene):
     cam = node.estimator.rig.cameras[0].camera
     assert isinstance(cam, EquidistantCamera) and (cam.height, cam.width) == (H, W)
     assert cam.max_fov_deg == node.base_rig.cameras[0].camera.max_fov_deg
+    # halved to the images: f / 2 and, in pixel centres, the principal point of the W x H message
+    small = _equidistant_info(W, H)
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == pytest.approx((small.k[0], small.k[4], small.k[2], small.k[5]))
+    assert list(cam.k) == [0.0] * 4
     np.testing.assert_allclose(node.estimator.rig.cameras[0].rotation, node.base_rig.cameras[0].rotation)
+    assert node.estimator.rig.cameras[2].camera.to_dict() == camera3  # plumb_bob: the rig's intrinsics kept
     _answer(harness, scene.images)
     time.sleep(0.3)
     assert node.calibration_rebuilds == rebuilds + 1
+    intrinsics = {i: {kv.key: kv.value for kv in harness.camera_status(i).values}["intrinsics"] for i in range(4)}
+    assert intrinsics == {0: "camera_info", 1: "rig_calibration", 2: "rig_calibration", 3: "rig_calibration"}
 
 
 def test_parameters_match_nodeconfig_and_params_file(ros, tmp_path):
