@@ -32,6 +32,7 @@ from std_msgs.msg import String  # noqa: E402
 
 from freeomnimvs_ros.core.data.omnimvs import write_config, write_sample  # noqa: E402
 from freeomnimvs_ros.core.geometry import default_rig_path, load_rig  # noqa: E402
+from freeomnimvs_ros.ros import bag_play  # noqa: E402
 from freeomnimvs_ros.ros.bag_play import PlayStats, play_bag  # noqa: E402
 from freeomnimvs_ros.ros.bag_tools import BagToolError, main, record_dataset  # noqa: E402
 
@@ -209,13 +210,20 @@ def test_topic_subset_and_unknown_topic(bag, ros):
         play_bag(bag, rate=0.0, context=player_ctx)
 
 
-def test_rate_is_honoured(bag, ros):
+def test_rate_is_honoured(bag, ros, monkeypatch):
     player_ctx, _ = ros
     t0 = time.monotonic()
     at_1 = play_bag(bag, rate=1.0, context=player_ctx, start_delay=0)
     assert time.monotonic() - t0 >= 0.38 and at_1.duration_s >= 0.38  # 0.4 s of log time
+    # the schedule itself: a lower bound on the time alone would pass a player that ignores rate
+    deadlines = []
+    wait_until = bag_play._wait_until
+    monkeypatch.setattr(bag_play, "_wait_until", lambda deadline, stop: deadlines.append(deadline) or
+                        wait_until(deadline, stop))
     at_2 = play_bag(bag, rate=2.0, topics=[GT], context=player_ctx, start_delay=0)
     assert at_2.duration_s >= 0.19 and at_2.published == 3
+    pass_deadlines = deadlines[1:]  # after the start delay's wait: one per message
+    assert [d - pass_deadlines[0] for d in pass_deadlines] == pytest.approx([0.0, 0.1, 0.2], abs=1e-6)  # 0.2 s / 2
 
 
 def test_loop_until_stopped(bag, ros):
