@@ -1,0 +1,59 @@
+"""NodeConfig (core, no ROS): every out-of-range node parameter is refused with its name."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from freeomnimvs_ros.core.config import ConfigError, NodeConfig
+
+FOUR = [f"/c{i}/image_raw" for i in range(1, 5)]
+
+
+@pytest.mark.parametrize("field, value", [
+    ("qos_depth", 0),
+    ("iterations", -1),
+    ("topk", -2),
+    ("torch_threads", -1),
+    ("sync_queue_size", 0),
+    ("sync_slop", -0.01),
+    ("sync_slop", math.nan),
+    ("camera_timeout", 0.0),
+    ("camera_timeout", math.inf),
+    ("black_level", 1.0),
+    ("saturated_fraction", 0.0),
+    ("frozen_frames", 1),  # one frame cannot be "the same as the last ones"
+    ("corrupt_frames", 0),
+    ("min_confidence", 1.5),
+    ("min_confidence", math.nan),
+    ("cloud_stride", 0),
+    ("cloud_max_range", -1.0),
+    ("diagnostics_period", 0.0),
+])
+def test_out_of_range_parameter_is_named(field, value):
+    with pytest.raises(ConfigError, match=rf"out of range: {field}="):
+        NodeConfig(**{field: value})
+
+
+@pytest.mark.parametrize("changes, message", [
+    (dict(image_topics=[]), "image_topics must be a non-empty list"),
+    (dict(image_topics=["/a", ""]), "image_topics must be a non-empty list"),
+    (dict(image_topics=FOUR[:3]), r"image_topics \(3\) and camera_info_topics \(4\)"),
+    (dict(image_transport="theora"), "image_transport must be raw|compressed"),
+    (dict(reliability="sometimes"), "reliability must be best_effort|reliable"),
+    (dict(device="tpu"), r"device must be auto\|cpu\|cuda\[:N\]"),
+    (dict(checkpoint=""), "checkpoint must be 'default', 'none' or a path"),
+])
+def test_inconsistent_parameters_are_refused(changes, message):
+    with pytest.raises(ConfigError, match=message):
+        NodeConfig(**changes)
+
+
+def test_valid_edges_and_derived_topics():
+    cfg = NodeConfig(image_topics=FOUR, camera_info_topics=[t.replace("image_raw", "camera_info") for t in FOUR],
+                     image_transport="compressed", frozen_frames=0, topk=-1, min_confidence=1.0, device="cuda:1")
+    assert cfg.num_cameras == 4 and isinstance(cfg.image_topics, tuple)
+    assert cfg.input_topics == tuple(f"{t}/compressed" for t in FOUR)
+    six = [f"/c{i}/image_raw" for i in range(6)]  # a rig of six cameras: one CameraInfo topic each
+    assert NodeConfig(image_topics=six, camera_info_topics=[t + "_info" for t in six]).num_cameras == 6
