@@ -45,7 +45,7 @@ from freeomnimvs_ros.core.geometry.erp import erp_rays  # noqa: E402
 from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig  # noqa: E402
 from freeomnimvs_ros.core.visualize import colorize_depth  # noqa: E402
 from freeomnimvs_ros.ros.depth_io import image_to_depth  # noqa: E402
-from freeomnimvs_ros.ros.depth_node import READ_ONLY_PARAMETERS, DepthNode  # noqa: E402
+from freeomnimvs_ros.ros.depth_node import READ_ONLY_PARAMETERS, DepthNode, StartupError  # noqa: E402
 from freeomnimvs_ros.ros.image_conversion import array_to_compressed, array_to_image, image_to_array  # noqa: E402
 from freeomnimvs_ros.ros.pointcloud import unpack_pointcloud2  # noqa: E402
 
@@ -688,6 +688,19 @@ def test_parameters_match_nodeconfig_and_params_file(ros, tmp_path):
     )
     assert proc.returncode == 1, proc.stderr[-2000:]
     assert "cannot load checkpoint" in proc.stderr and "missing.pt" in proc.stderr
+
+
+@pytest.mark.parametrize("params, message", [
+    (dict(qos_depth=0), r"invalid parameter: depth_node: out of range: qos_depth=0"),
+    (dict(image_transport="theora"), r"invalid parameter: image_transport must be raw\|compressed"),
+    (dict(image_topics=[f"/s/c{i}" for i in range(3)], camera_info_topics=[f"/s/i{i}" for i in range(3)]),
+     r"rig calibration .*sunny_rig.yaml has 4 cameras but image_topics has 3 entries"),
+])
+def test_bad_parameters_are_a_startup_error_naming_them(ros, params, message):
+    _, _, cache = ros
+    overrides = {"checkpoint": "none", "sweep_cache_dir": str(cache), **params}
+    with pytest.raises(StartupError, match=message):
+        DepthNode("depth_node_bad_params", parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
 
 
 def test_params_file_loads_in_rclpy(ros):
