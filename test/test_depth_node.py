@@ -137,6 +137,11 @@ class Harness:
             return None
         return next(s for s in self.diagnostics[-1].status if s.name.endswith(f"camera {index + 1}"))
 
+    def inference_status(self):
+        if not self.diagnostics:
+            return None
+        return next(s for s in self.diagnostics[-1].status if s.name.endswith("inference"))
+
 
 def _wait_connected(harness: Harness, publishers, subscriptions, timeout: float = WAIT) -> None:
     """Wait until every publisher has a subscriber and every subscription a publisher.
@@ -445,7 +450,7 @@ def test_dropped_camera_degraded_and_recovery(ros, scene):
     assert _usable_in_diagnostics(harness, 3, usable=False)
     status = harness.camera_status(3)
     assert "no message" in status.message
-    inference = next(s for s in harness.diagnostics[-1].status if s.name.endswith("inference"))
+    inference = harness.inference_status()
     values = {kv.key: kv.value for kv in inference.values}
     assert inference.level == DiagnosticStatus.WARN and values["cameras_alive"] == "3/4"
     # malloc_tuning defaults to true: on glibc the node says what it set
@@ -511,12 +516,6 @@ def test_black_camera_is_dropped_and_taken_back(ros, scene):
     assert node.views_used_at(stamp * 10**9) == [True] * 4 and node.health[1].usable
 
 
-def _inference_status(harness):
-    if not harness.diagnostics:
-        return None
-    return next(s for s in harness.diagnostics[-1].status if s.name.endswith("inference"))
-
-
 def test_fewer_than_two_usable_cameras_give_no_depth_and_an_error_then_recover(ros, scene):
     node, harness, _ = ros
     one_good = [img if i == 0 else np.zeros_like(img) for i, img in enumerate(scene.images)]
@@ -531,7 +530,7 @@ def test_fewer_than_two_usable_cameras_give_no_depth_and_an_error_then_recover(r
         time.sleep(0.1)
 
     def error_shown():
-        status = _inference_status(harness)
+        status = harness.inference_status()
         return status is not None and status.level == DiagnosticStatus.ERROR and status
     inference = harness.wait_for(error_shown, timeout=5)
     assert inference, "no ERROR in /diagnostics with one usable camera"
@@ -544,7 +543,7 @@ def test_fewer_than_two_usable_cameras_give_no_depth_and_an_error_then_recover(r
     assert node.views_used_at(stamp * 10**9) == [True] * 4
     with harness.lock:
         assert not [m for m in harness.depth if m.header.stamp.sec in stamps]
-    assert harness.wait_for(lambda: _inference_status(harness).level == DiagnosticStatus.OK, timeout=5)
+    assert harness.wait_for(lambda: harness.inference_status().level == DiagnosticStatus.OK, timeout=5)
 
 
 def test_failed_inference_is_logged_counted_and_survived(ros, scene):
@@ -569,7 +568,7 @@ def test_failed_inference_is_logged_counted_and_survived(ros, scene):
     assert harness.wait_for(lambda: harness.error_logs("inference failed, set dropped: RuntimeError: injected failure"),
                             timeout=5)
     def counted():
-        status = _inference_status(harness)
+        status = harness.inference_status()
         values = {} if status is None else {kv.key: kv.value for kv in status.values}
         return values.get("inference_errors") == str(errors + 1)
     assert harness.wait_for(counted, timeout=5), "inference_errors in /diagnostics did not count the failure"
