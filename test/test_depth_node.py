@@ -98,21 +98,25 @@ class Harness:
         self.stamp += 1
         return self.stamp
 
-    def image_msg(self, image: np.ndarray, stamp_sec: int, nanosec: int = 0) -> Image:
+    def image_msg(self, image: np.ndarray, stamp_sec: int, nanosec: int = 0, vary: bool = True) -> Image:
+        """``image`` as a mono8 message; ``vary``: with two pixels changed, so that consecutive frames
+        are never bit-identical (the frozen check), as a real sensor's noise sees to."""
         img = image.copy()
-        self.counter += 1
-        img[0, 0] = self.counter % 256  # consecutive frames are never bit-identical (frozen check)
-        img[0, 1] = (self.counter // 256) % 256
+        if vary:
+            self.counter += 1
+            img[0, 0] = self.counter % 256
+            img[0, 1] = (self.counter // 256) % 256
         msg = array_to_image(img, "mono8")
         msg.header.stamp.sec = stamp_sec
         msg.header.stamp.nanosec = nanosec
         msg.header.frame_id = "cam"
         return msg
 
-    def publish_set(self, images, cams=(0, 1, 2, 3), stamp=None, replace=None) -> int:
+    def publish_set(self, images, cams=(0, 1, 2, 3), stamp=None, replace=None, frozen=()) -> int:
+        """One image per camera in ``cams`` at one stamp; ``frozen`` cameras send their image unchanged."""
         stamp = self.next_stamp() if stamp is None else stamp
         for i in cams:
-            msg = (replace or {}).get(i) or self.image_msg(images[i], stamp)
+            msg = (replace or {}).get(i) or self.image_msg(images[i], stamp, vary=i not in frozen)
             self.pubs[i].publish(msg)
         return stamp
 
@@ -132,15 +136,17 @@ class Harness:
     def error_logs(self, text: str, level: int = Log.ERROR):
         return [m for m in self.logs if m.level >= level and text in m.msg]
 
-    def camera_status(self, index: int):
+    def status(self, suffix: str):
+        """The node's latest ``/diagnostics`` status whose name ends with ``suffix`` (None before any)."""
         if not self.diagnostics:
             return None
-        return next(s for s in self.diagnostics[-1].status if s.name.endswith(f"camera {index + 1}"))
+        return next(s for s in self.diagnostics[-1].status if s.name.endswith(suffix))
+
+    def camera_status(self, index: int):
+        return self.status(f"camera {index + 1}")
 
     def inference_status(self):
-        if not self.diagnostics:
-            return None
-        return next(s for s in self.diagnostics[-1].status if s.name.endswith("inference"))
+        return self.status("inference")
 
 
 def _wait_connected(harness: Harness, publishers, subscriptions, timeout: float = WAIT) -> None:
@@ -194,12 +200,12 @@ def ros(tmp_path_factory):
         thread.join(5)
 
 
-def _answer(harness, images, cams=(0, 1, 2, 3), timeout=WAIT, period=0.5):
+def _answer(harness, images, cams=(0, 1, 2, 3), timeout=WAIT, period=0.5, frozen=()):
     """Publish sets (fresh stamps) until one of them comes back as depth; returns (stamp, msg)."""
     deadline = time.monotonic() + timeout
     stamps = []
     while time.monotonic() < deadline:
-        stamps.append(harness.publish_set(images, cams))
+        stamps.append(harness.publish_set(images, cams, frozen=frozen))
         got = harness.wait_for(lambda: next(
             (m for m in reversed(harness.depth) if m.header.stamp.sec in stamps), None), timeout=period)
         if got is not None:
@@ -207,15 +213,15 @@ def _answer(harness, images, cams=(0, 1, 2, 3), timeout=WAIT, period=0.5):
     raise AssertionError(f"no depth for any of the stamps {stamps} within {timeout} s")
 
 
-def _answer_until_views(node, harness, images, views, cams=(0, 1, 2, 3)):
+def _answer_until_views(node, harness, images, views, cams=(0, 1, 2, 3), frozen=()):
     """Publish sets of ``cams`` until an answer was made from ``views`` (at least one set, at most
     WAIT of retries): a loaded machine can time a running camera out for a set or two. Returns that
     answer's (stamp, msg), or the last one's if none was; the caller asserts on ``node.views_used_at``
     for the returned stamp, which names the views of that very set, not of a later one."""
     deadline = time.monotonic() + WAIT
-    stamp, msg = _answer(harness, images, cams, timeout=WAIT, period=0.25)
+    stamp, msg = _answer(harness, images, cams, timeout=WAIT, period=0.25, frozen=frozen)
     while node.views_used_at(stamp * 10**9) != views and time.monotonic() < deadline:
-        stamp, msg = _answer(harness, images, cams, timeout=WAIT, period=0.25)
+        stamp, msg = _answer(harness, images, cams, timeout=WAIT, period=0.25, frozen=frozen)
     return stamp, msg
 
 
@@ -390,6 +396,20 @@ def test_stamps_beyond_slop_give_no_output(ros, scene):
     with harness.lock:  # ... a depth image for the unmatched stamps would have come before this one
         assert not [m for m in harness.depth if m.header.stamp.sec in stamps]
 
+    # /diagnostics counts them: the sync status's total and the cameras' own counters
+    def counted():
+        sync, cameras = harness.status(": sync"), [harness.camera_status(i) for i in range(4)]
+        if sync is None:
+            return None
+        values = {kv.key: kv.value for kv in sync.values}
+        per_camera = [int({kv.key: kv.value for kv in c.values}["sync_dropped_unmatched"]) for c in cameras]
+        return int(values["dropped_unmatched"]) > unmatched_before and sum(per_camera) == int(
+            values["dropped_unmatched"]) and (values, per_camera)
+    shown = harness.wait_for(counted, timeout=5)
+    assert shown, "the unmatched sets are not counted in /diagnostics"
+    values, _ = shown
+    assert float(values["slop_s"]) == pytest.approx(node.cfg.sync_slop) and int(values["matched_sets"]) > 0
+
 
 def test_bad_input_is_logged_dropped_and_survived(ros, scene):
     node, harness, _ = ros
@@ -505,15 +525,38 @@ def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene)
         assert all(views == [True, True, True, False] for views in matched_views), matched_views
 
 
-def test_black_camera_is_dropped_and_taken_back(ros, scene):
+@pytest.mark.parametrize("verdict, level", [("black", 0), ("saturated", 255)])
+def test_black_or_saturated_camera_is_dropped_and_taken_back(ros, scene, verdict, level):
     node, harness, _ = ros
-    black = [img if i != 1 else np.zeros_like(img) for i, img in enumerate(scene.images)]
-    stamp, _ = _answer_until_views(node, harness, black, [True, False, True, True])
+    corrupt = [img if i != 1 else np.full_like(img, level) for i, img in enumerate(scene.images)]
+    stamp, _ = _answer_until_views(node, harness, corrupt, [True, False, True, True])
     assert node.views_used_at(stamp * 10**9) == [True, False, True, True]
-    assert not node.health[1].usable and "black" in node.health[1].reason
+    assert not node.health[1].usable and node.health[1].reason == f"corrupt images ({verdict})"
     assert _usable_in_diagnostics(harness, 1, usable=False)
+    assert harness.camera_status(1).message == f"corrupt images ({verdict})"
+    assert harness.error_logs(f"camera 2 ({TOPICS[1]}) dropped from the view set: corrupt images ({verdict})",
+                              level=Log.WARN)
     stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
     assert node.views_used_at(stamp * 10**9) == [True] * 4 and node.health[1].usable
+
+
+def test_frozen_camera_is_dropped_and_taken_back(ros, scene):
+    """A driver that repeats its last buffer: ``frozen_frames`` bit-identical frames drop the camera."""
+    node, harness, _ = ros
+    assert node.cfg.frozen_frames == 10  # the default: about ten sets of camera 3 unchanged
+    frozen_before = node.health[2].corrupt_verdicts["frozen"]
+    stamp, _ = _answer_until_views(node, harness, scene.images, [True, True, False, True], frozen=(2,))
+    assert node.views_used_at(stamp * 10**9) == [True, True, False, True]
+    assert not node.health[2].usable and node.health[2].reason == "corrupt images (frozen)"
+    assert node.health[2].corrupt_verdicts["frozen"] > frozen_before
+    assert _usable_in_diagnostics(harness, 2, usable=False)
+    values = {kv.key: kv.value for kv in harness.camera_status(2).values}
+    assert "'frozen'" in values["corrupt_frames"]
+    assert harness.error_logs(f"camera 3 ({TOPICS[2]}) dropped from the view set: corrupt images (frozen)",
+                              level=Log.WARN)
+    # the driver recovers: frames differ again, and corrupt_frames good ones take the camera back
+    stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
+    assert node.views_used_at(stamp * 10**9) == [True] * 4 and node.health[2].usable
 
 
 def test_fewer_than_two_usable_cameras_give_no_depth_and_an_error_then_recover(ros, scene):
@@ -574,6 +617,32 @@ def test_failed_inference_is_logged_counted_and_survived(ros, scene):
     assert harness.wait_for(counted, timeout=5), "inference_errors in /diagnostics did not count the failure"
 
 
+def _side_outputs(harness, node, topics, prefix, outputs, images):
+    """Spin a side node, publish sets of ``images`` to ``topics`` until it has published every one of ``outputs``
+    (names under ``prefix``: "depth", "points", "confidence") and return their messages of one stamp."""
+    kinds = {"depth": Image, "points": PointCloud2, "confidence": Image}
+    tester = rclpy.create_node(f"{node.get_name()}_tester")
+    pubs = [tester.create_publisher(Image, t, 10) for t in topics]
+    got = {name: [] for name in outputs}
+    subs = [tester.create_subscription(kinds[name], f"{prefix}/{name}", got[name].append, 10) for name in outputs]
+    with _spinning(node, tester):
+        _wait_connected(harness, pubs, subs)
+
+        def common_stamps():
+            stamps = [{m.header.stamp.sec for m in list(got[name])} for name in outputs]
+            return sorted(set.intersection(*stamps))
+
+        deadline = time.monotonic() + WAIT
+        while not common_stamps() and time.monotonic() < deadline:
+            stamp = harness.next_stamp()
+            for cam, pub in enumerate(pubs):
+                pub.publish(harness.image_msg(images[cam], stamp))
+            time.sleep(0.5)
+        stamps = common_stamps()
+        assert stamps, f"the side node did not publish {outputs} of one set: got {[len(v) for v in got.values()]}"
+        return {name: next(m for m in list(got[name]) if m.header.stamp.sec == stamps[0]) for name in outputs}
+
+
 def test_min_confidence_publishes_nan_below_it(ros, scene):
     """``min_confidence``: depth (and its points) NaN exactly where the confidence is below it.
 
@@ -591,29 +660,52 @@ def test_min_confidence_publishes_nan_below_it(ros, scene):
         return dataclasses.replace(result, confidence=ramp)
 
     node.estimator.estimate = ramp_confidence
-    tester = rclpy.create_node("minconf_tester")
-    pubs = [tester.create_publisher(Image, t, 10) for t in topics]
-    got = {"depth": [], "points": [], "confidence": []}
-    subs = [tester.create_subscription(kind, f"/mcheck/{name}", got[name].append, 10)
-            for name, kind in (("depth", Image), ("points", PointCloud2), ("confidence", Image))]
-    with _spinning(node, tester):
-        _wait_connected(harness, pubs, subs)
-        deadline = time.monotonic() + WAIT
-        while not (got["depth"] and got["points"] and got["confidence"]) and time.monotonic() < deadline:
-            stamp = harness.next_stamp()
-            for cam, pub in enumerate(pubs):
-                pub.publish(harness.image_msg(scene.images[cam], stamp))
-            time.sleep(0.5)
-        assert got["depth"] and got["points"] and got["confidence"], "the side node published nothing"
-        depth_msg = got["depth"][0]
-        cloud = next(m for m in got["points"] if m.header.stamp == depth_msg.header.stamp)
-        conf_msg = next(m for m in got["confidence"] if m.header.stamp == depth_msg.header.stamp)
-    depth, confidence = image_to_depth(depth_msg), image_to_depth(conf_msg)
+    got = _side_outputs(harness, node, topics, "/mcheck", ["depth", "points", "confidence"], scene.images)
+    depth, confidence = image_to_depth(got["depth"]), image_to_depth(got["confidence"])
     low = confidence < 0.5
     assert 0.3 < low.mean() < 0.7
     np.testing.assert_array_equal(np.isnan(depth), low)  # NaN exactly below min_confidence
-    pts = unpack_pointcloud2(cloud)
+    pts = unpack_pointcloud2(got["points"])
     assert np.isnan(pts["x"][low]).all() and not np.isnan(pts["x"][~low & np.isfinite(depth)]).any()
+
+
+def test_cloud_parameters_stride_max_range_unorganized(ros, scene):
+    """``cloud_stride``, ``cloud_max_range`` and ``cloud_organized: false`` shape /omni/points.
+
+    The side node's estimator returns a known depth (a ramp over the columns, 1-20 m, and a band of
+    +inf rows, the "infinitely far" sky): the cloud must hold exactly the points of the strided grid
+    that are finite and within range, each on its ERP ray, with its confidence as the intensity."""
+    _, harness, cache = ros
+    stride, max_range = 2, 8.0
+    node, topics = _side_node("depth_node_cloud", "/pcheck", cache, checkpoint="none", iterations=1,
+                              publish_confidence=True, cloud_stride=stride, cloud_max_range=max_range,
+                              cloud_organized=False)
+    estimate = node.estimator.estimate
+
+    def known_depth(*args, **kwargs):
+        result = estimate(*args, **kwargs)
+        h, w = result.depth.shape
+        depth = np.repeat(np.linspace(1.0, 20.0, w, dtype=np.float32)[None, :], h, axis=0)
+        depth[: h // 8] = np.inf
+        return dataclasses.replace(result, depth=depth, invdepth=1.0 / depth)
+
+    node.estimator.estimate = known_depth
+    got = _side_outputs(harness, node, topics, "/pcheck", ["depth", "points", "confidence"], scene.images)
+    depth, confidence = image_to_depth(got["depth"]), image_to_depth(got["confidence"])
+    assert np.isinf(depth).any() and (depth[np.isfinite(depth)] > max_range).any()  # the depth is published whole
+    cloud = got["points"]
+    keep = np.isfinite(depth) & (depth <= max_range)
+    keep_strided = keep[::stride, ::stride]
+    assert cloud.height == 1 and cloud.width == int(keep_strided.sum()) > 0 and cloud.is_dense
+    erp = node.estimator.erp
+    rays = erp_rays(erp)[::stride, ::stride][keep_strided]  # rig frame -> REP 103 (x fwd, y left, z up)
+    d = depth[::stride, ::stride][keep_strided]
+    expected = np.stack([rays[:, 2], -rays[:, 0], -rays[:, 1]], -1) * d[:, None]
+    pts = unpack_pointcloud2(cloud)
+    got_xyz = np.stack([pts["x"], pts["y"], pts["z"]], -1).reshape(-1, 3)
+    np.testing.assert_allclose(got_xyz, expected, rtol=1e-5, atol=1e-5)  # row-major order of the strided grid
+    assert (np.linalg.norm(got_xyz, axis=1) <= max_range * (1 + 1e-6)).all()
+    np.testing.assert_array_equal(pts["intensity"].reshape(-1), confidence[::stride, ::stride][keep_strided])
 
 
 def _equidistant_info(width, height, model="equidistant"):
