@@ -525,19 +525,29 @@ def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene)
         assert all(views == [True, True, True, False] for views in matched_views), matched_views
 
 
+def _corrupt_camera_dropped_and_taken_back(node, harness, scene, cam, verdict, images, frozen=()):
+    """Sets of ``images`` (``frozen`` cameras unchanged) until camera ``cam`` is out of the answers,
+    dropped for ``verdict`` in its state, /diagnostics and the log; then clean sets take it back."""
+    views = [i != cam for i in range(4)]
+    reason = f"corrupt images ({verdict})"
+    stamp, _ = _answer_until_views(node, harness, images, views, frozen=frozen)
+    assert node.views_used_at(stamp * 10**9) == views
+    assert not node.health[cam].usable and node.health[cam].reason == reason
+    assert _usable_in_diagnostics(harness, cam, usable=False)
+    status = harness.camera_status(cam)
+    assert status.message == reason
+    assert f"'{verdict}'" in {kv.key: kv.value for kv in status.values}["corrupt_frames"]
+    assert harness.error_logs(f"camera {cam + 1} ({TOPICS[cam]}) dropped from the view set: {reason}", level=Log.WARN)
+    # the camera recovers: corrupt_frames good frames take it back
+    stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
+    assert node.views_used_at(stamp * 10**9) == [True] * 4 and node.health[cam].usable
+
+
 @pytest.mark.parametrize("verdict, level", [("black", 0), ("saturated", 255)])
 def test_black_or_saturated_camera_is_dropped_and_taken_back(ros, scene, verdict, level):
     node, harness, _ = ros
     corrupt = [img if i != 1 else np.full_like(img, level) for i, img in enumerate(scene.images)]
-    stamp, _ = _answer_until_views(node, harness, corrupt, [True, False, True, True])
-    assert node.views_used_at(stamp * 10**9) == [True, False, True, True]
-    assert not node.health[1].usable and node.health[1].reason == f"corrupt images ({verdict})"
-    assert _usable_in_diagnostics(harness, 1, usable=False)
-    assert harness.camera_status(1).message == f"corrupt images ({verdict})"
-    assert harness.error_logs(f"camera 2 ({TOPICS[1]}) dropped from the view set: corrupt images ({verdict})",
-                              level=Log.WARN)
-    stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
-    assert node.views_used_at(stamp * 10**9) == [True] * 4 and node.health[1].usable
+    _corrupt_camera_dropped_and_taken_back(node, harness, scene, 1, verdict, corrupt)
 
 
 def test_frozen_camera_is_dropped_and_taken_back(ros, scene):
@@ -545,18 +555,8 @@ def test_frozen_camera_is_dropped_and_taken_back(ros, scene):
     node, harness, _ = ros
     assert node.cfg.frozen_frames == 10  # the default: about ten sets of camera 3 unchanged
     frozen_before = node.health[2].corrupt_verdicts["frozen"]
-    stamp, _ = _answer_until_views(node, harness, scene.images, [True, True, False, True], frozen=(2,))
-    assert node.views_used_at(stamp * 10**9) == [True, True, False, True]
-    assert not node.health[2].usable and node.health[2].reason == "corrupt images (frozen)"
+    _corrupt_camera_dropped_and_taken_back(node, harness, scene, 2, "frozen", scene.images, frozen=(2,))
     assert node.health[2].corrupt_verdicts["frozen"] > frozen_before
-    assert _usable_in_diagnostics(harness, 2, usable=False)
-    values = {kv.key: kv.value for kv in harness.camera_status(2).values}
-    assert "'frozen'" in values["corrupt_frames"]
-    assert harness.error_logs(f"camera 3 ({TOPICS[2]}) dropped from the view set: corrupt images (frozen)",
-                              level=Log.WARN)
-    # the driver recovers: frames differ again, and corrupt_frames good ones take the camera back
-    stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
-    assert node.views_used_at(stamp * 10**9) == [True] * 4 and node.health[2].usable
 
 
 def test_fewer_than_two_usable_cameras_give_no_depth_and_an_error_then_recover(ros, scene):
