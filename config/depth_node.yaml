@@ -27,6 +27,7 @@
     # synchronisation
     sync_slop: 0.01                # seconds
     sync_queue_size: 10
+    sync_jump_back: 1.0            # seconds back in a camera's stamps = its source restarted (bag loop); 0 = off
     # camera health / degraded mode
     camera_timeout: 0.5            # seconds without a message -> camera dropped
     black_level: 0.01              # mean < 1% of full scale -> black frame (0 = off)

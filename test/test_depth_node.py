@@ -411,6 +411,27 @@ def test_stamps_beyond_slop_give_no_output(ros, scene):
     assert float(values["slop_s"]) == pytest.approx(node.cfg.sync_slop) and int(values["matched_sets"]) > 0
 
 
+def test_stamps_jumping_back_restart_the_matching(ros, scene):
+    """A bag played again (or ``--loop``): the stamps jump back, and the depth goes on with them."""
+    node, harness, _ = ros
+    _answer(harness, scene.images)  # running, at the harness's stamps (over 1000 s)
+    jumps = sum(node.sync.jumps_back)
+    resume = harness.stamp
+    harness.stamp = 100  # the bag starts over
+    try:
+        stamp, _ = _answer(harness, scene.images)
+    finally:
+        harness.stamp = max(harness.stamp, resume)  # later tests go on forward
+    assert 100 < stamp < resume
+    assert sum(node.sync.jumps_back) > jumps
+    assert harness.wait_for(lambda: harness.error_logs("stamps jumped back to 10", level=Log.WARN), timeout=5)
+
+    def counted():
+        sync = harness.status(": sync")
+        return sync is not None and int({kv.key: kv.value for kv in sync.values}["jumps_back"]) > jumps
+    assert harness.wait_for(counted, timeout=5), "the jump is not counted in /diagnostics"
+
+
 def test_bad_input_is_logged_dropped_and_survived(ros, scene):
     node, harness, _ = ros
     before = node.dropped_bad_input

@@ -19,6 +19,8 @@ FOUR = [f"/c{i}/image_raw" for i in range(1, 5)]
     ("sync_queue_size", 0),
     ("sync_slop", -0.01),
     ("sync_slop", math.nan),
+    ("sync_jump_back", -1.0),
+    ("sync_jump_back", math.inf),
     ("camera_timeout", 0.0),
     ("camera_timeout", math.inf),
     ("black_level", 1.0),
@@ -44,6 +46,7 @@ def test_out_of_range_parameter_is_named(field, value):
     (dict(reliability="sometimes"), "reliability must be best_effort|reliable"),
     (dict(device="tpu"), r"device must be auto\|cpu\|cuda\[:N\]"),
     (dict(checkpoint=""), "checkpoint must be 'default', 'none' or a path"),
+    (dict(sync_jump_back=0.01, sync_slop=0.01), r"sync_jump_back \(0.01\) must be 0 \(off\) or larger than sync_slop"),
 ])
 def test_inconsistent_parameters_are_refused(changes, message):
     with pytest.raises(ConfigError, match=message):
@@ -52,7 +55,8 @@ def test_inconsistent_parameters_are_refused(changes, message):
 
 def test_valid_edges_and_derived_topics():
     cfg = NodeConfig(image_topics=FOUR, camera_info_topics=[t.replace("image_raw", "camera_info") for t in FOUR],
-                     image_transport="compressed", frozen_frames=0, topk=-1, min_confidence=1.0, device="cuda:1")
+                     image_transport="compressed", frozen_frames=0, topk=-1, min_confidence=1.0, device="cuda:1",
+                     sync_jump_back=0.0)
     assert cfg.num_cameras == 4 and isinstance(cfg.image_topics, tuple)
     assert cfg.input_topics == tuple(f"{t}/compressed" for t in FOUR)
     six = [f"/c{i}/image_raw" for i in range(6)]  # a rig of six cameras: one CameraInfo topic each

@@ -85,6 +85,41 @@ def test_out_of_order_arrivals_within_a_stream_and_across_streams() -> None:
     assert sync.dropped_unmatched == [1, 0] and sync.queued() == (0, 0)
 
 
+def _loop_twice(sync: ApproximateTimeSync, n_sets: int, lost: tuple[int, int] | None = None) -> list[MatchedSet]:
+    """A 4-camera bag at 10 Hz played twice in a row (``--loop``): the same stamps again after the
+    first pass. ``lost`` = (camera, set index) of the first pass that never arrives."""
+    events = [(cam, 100 + k / 10) for k in range(n_sets) for cam in range(4) if (cam, k) != lost]
+    return _feed(sync, events + [(cam, 100 + k / 10) for k in range(n_sets) for cam in range(4)])
+
+
+def test_stamps_jumping_back_restart_the_matching() -> None:
+    """A replayed or looped bag: every camera's stamps jump back by the bag's length."""
+    sync = ApproximateTimeSync(4, slop_s=0.005)
+    sets = _loop_twice(sync, 20)
+    stamps = [m.stamp_ns for m in sets]
+    assert len(sets) == 40 and stamps[20:] == stamps[:20]  # the second pass is matched like the first
+    assert sync.jumps_back == [1, 1, 1, 1] and sync.dropped_unmatched == [0] * 4
+    assert sync.stats()["jumps_back"] == [1, 1, 1, 1]
+    # a camera's frame lost just before the jump: the other three's last frames are still queued
+    sync = ApproximateTimeSync(4, slop_s=0.005)
+    sets = _loop_twice(sync, 20, lost=(3, 19))
+    assert len(sets) >= 19 + 18 and [m.stamp_ns for m in sets[-18:]] == stamps[-18:]
+    assert sync.jumps_back == [1, 1, 1, 1]
+    assert 4 * sync.matched + sum(sync.dropped_unmatched) + sum(sync.queued()) == 4 * 40 - 1  # all accounted
+
+
+def test_late_message_is_no_jump_and_jumps_can_be_turned_off() -> None:
+    sync = ApproximateTimeSync(2, slop_s=0.005, jump_back_s=1.0)
+    _feed(sync, [(0, 10.0), (1, 10.0), (0, 11.0), (1, 11.0)])
+    assert sync.add(0, 10.2, "late") is None  # 0.8 s back: within jump_back_s, late
+    assert sync.jumps_back == [0, 0] and sync.dropped_unmatched == [1, 0]
+    assert sync.add(0, 9.9, "restart") is None and sync.jumps_back == [1, 0]  # 1.1 s back: a restart
+    assert sync.queued() == (1, 0)
+    off = ApproximateTimeSync(2, slop_s=0.005, jump_back_s=0)
+    assert len(_feed(off, [(0, 10.0), (1, 10.0), (0, 1.0), (1, 1.0)])) == 1
+    assert off.jumps_back == [0, 0] and off.dropped_unmatched == [1, 1]  # the old rule: all late
+
+
 def test_queue_bound_and_overflow_counter() -> None:
     sync = ApproximateTimeSync(2, slop_s=0.001, queue_size=3)
     for k in range(1000):  # stream 1 is silent: stream 0 must not grow without bound
@@ -145,7 +180,8 @@ def test_stamp_forms_and_parameter_validation() -> None:
 
     assert stamp_to_ns(Time()) == stamp_to_ns((3, 250_000_000)) == stamp_to_ns(3.25) == 3_250_000_000
     assert stamp_to_ns(2) == 2_000_000_000
-    for bad in [dict(num_streams=0), dict(slop_s=-1), dict(slop_s=math.nan), dict(queue_size=0)]:
+    for bad in [dict(num_streams=0), dict(slop_s=-1), dict(slop_s=math.nan), dict(queue_size=0),
+                dict(jump_back_s=-1.0), dict(jump_back_s=math.nan)]:
         kwargs = dict(num_streams=2, slop_s=0.01, queue_size=3) | bad
         with pytest.raises(SyncError):
             ApproximateTimeSync(**kwargs)

@@ -280,12 +280,15 @@ class SyncConfig:
 
     slop_s: float = 0.01  # max newest - oldest stamp in a set; keep < half a frame period
     queue_size: int = 10  # per camera; the oldest message is dropped beyond it
+    jump_back_s: float = 1.0  # a stamp this much older than its camera's newest: the source restarted; 0 = off
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.slop_s) and self.slop_s >= 0):
             raise ConfigError(f"sync.slop_s must be finite and >= 0, got {self.slop_s}")
         if self.queue_size < 1:
             raise ConfigError(f"sync.queue_size must be >= 1, got {self.queue_size}")
+        if not (math.isfinite(self.jump_back_s) and self.jump_back_s >= 0):
+            raise ConfigError(f"sync.jump_back_s must be finite and >= 0, got {self.jump_back_s}")
 
 
 @dataclass(frozen=True)
@@ -364,6 +367,10 @@ class NodeConfig:
     sync_slop: float = _param(
         SyncConfig.slop_s, "approximate-time sync: max newest - oldest stamp of a set, seconds")
     sync_queue_size: int = _param(SyncConfig.queue_size, "approximate-time sync: queued messages per camera")
+    sync_jump_back: float = _param(
+        SyncConfig.jump_back_s, "a stamp this many seconds older than its camera's newest means the source "
+        "restarted (a bag played again or looped, a simulator reset): that camera's sync queue starts over "
+        "instead of dropping every message as late; 0 disables")
     camera_timeout: float = _param(
         0.5, "a camera silent for longer than this (s, wall clock) is dropped from the view set until it returns")
     black_level: float = _param(
@@ -415,6 +422,7 @@ class NodeConfig:
             "torch_threads": self.torch_threads >= 0,
             "sync_queue_size": self.sync_queue_size >= 1,
             "sync_slop": math.isfinite(self.sync_slop) and self.sync_slop >= 0,
+            "sync_jump_back": math.isfinite(self.sync_jump_back) and self.sync_jump_back >= 0,
             "camera_timeout": math.isfinite(self.camera_timeout) and self.camera_timeout > 0,
             "black_level": 0.0 <= self.black_level < 1.0,
             "saturated_fraction": 0.0 < self.saturated_fraction <= 1.0,
@@ -428,6 +436,9 @@ class NodeConfig:
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
             raise ConfigError("depth_node: out of range: " + ", ".join(f"{n}={getattr(self, n)!r}" for n in bad))
+        if 0 < self.sync_jump_back <= self.sync_slop:  # messages reordered within a set are not a restart
+            raise ConfigError(f"sync_jump_back ({self.sync_jump_back}) must be 0 (off) or larger than "
+                              f"sync_slop ({self.sync_slop})")
 
     @property
     def num_cameras(self) -> int:
@@ -441,7 +452,7 @@ class NodeConfig:
         return self.image_topics
 
     def sync_config(self) -> SyncConfig:
-        return SyncConfig(slop_s=self.sync_slop, queue_size=self.sync_queue_size)
+        return SyncConfig(slop_s=self.sync_slop, queue_size=self.sync_queue_size, jump_back_s=self.sync_jump_back)
 
     def pointcloud_config(self) -> PointCloudConfig:
         return PointCloudConfig(

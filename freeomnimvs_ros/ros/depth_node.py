@@ -172,7 +172,9 @@ class DepthNode(Node):
         self._throttle = _Throttle()
         thresholds = HealthThresholds(cfg.black_level, cfg.saturated_fraction, cfg.frozen_frames, cfg.corrupt_frames)
         self.health = [CameraHealth(thresholds, cfg.camera_timeout, now) for _ in range(n)]
-        self.sync: ApproximateTimeSync[_Frame] = ApproximateTimeSync(n, cfg.sync_slop, cfg.sync_queue_size)
+        sync_cfg = cfg.sync_config()
+        self.sync: ApproximateTimeSync[_Frame] = ApproximateTimeSync(
+            n, sync_cfg.slop_s, sync_cfg.queue_size, sync_cfg.jump_back_s)
         self._calib_hw = [(c.camera.height, c.camera.width) for c in self.base_rig.cameras]
         self._last_image_hw: list[tuple[int, int] | None] = [None] * n
         self._info_keys: list[tuple | None] = [None] * n
@@ -332,7 +334,12 @@ class DepthNode(Node):
                 return
             self._last_image_hw[i] = (int(image.shape[0]), int(image.shape[1]))
             frame = _Frame(image, stamp_ns, arrival)
+            jumps = self.sync.jumps_back[i]
             matched = self.sync.add(i, stamp_ns, frame)
+            if self.sync.jumps_back[i] != jumps and self._throttle((topic, "jump"), _WARN_THROTTLE_S):
+                self.get_logger().warn(
+                    f"{topic}: stamps jumped back to {stamp_ns * 1e-9:.3f} s (camera {i + 1}): its source "
+                    f"restarted (a bag played again or looped?); its sync queue starts over")
             frame.callback_s = time.perf_counter() - t0
             if matched is not None:
                 self._submit(matched)
@@ -566,6 +573,7 @@ class DepthNode(Node):
             _kv("dropped_queue_overflow", sum(sync["dropped_queue_overflow"])),
             _kv("dropped_superseded", sync["dropped_superseded"]),
             _kv("dropped_inactive", sum(sync["dropped_inactive"])),
+            _kv("jumps_back", sum(sync["jumps_back"])),
             _kv("dropped_stale_sets", worker.dropped_stale if worker else 0),
             _kv("dropped_bad_input", bad),
             _kv("dropped_too_few_cameras", too_few),

@@ -24,7 +24,16 @@ returns the **newest** one and counts the older ones in
 
 A message whose stamp is not newer than the last matched stamp of its
 stream arrives too late to be matched: it is dropped and counted in
-``dropped_unmatched``. Queues hold at most ``queue_size`` messages per
+``dropped_unmatched``.
+
+Stamps that jump back: a message more than ``jump_back_s`` older than the
+newest stamp its stream has queued is not late, its source restarted (a bag
+played again or looped, a simulator reset). That stream starts over: its
+queued messages are dropped (``dropped_unmatched``), its late-message
+horizon is forgotten, the message is queued and ``jumps_back[stream]``
+counts the event. Each stream starts over on its own first message after
+the jump, so only the sets being formed across the jump are lost.
+``jump_back_s = 0`` turns this off (every older message is then late). Queues hold at most ``queue_size`` messages per
 stream; on overflow the oldest is dropped (``dropped_queue_overflow``), so
 memory is bounded whatever the rates.
 
@@ -109,27 +118,33 @@ class MatchedSet(Generic[T]):
 class ApproximateTimeSync(Generic[T]):
     """Match messages of ``num_streams`` streams whose stamps lie within ``slop_s``."""
 
-    def __init__(self, num_streams: int, slop_s: float, queue_size: int = 10) -> None:
+    def __init__(self, num_streams: int, slop_s: float, queue_size: int = 10, jump_back_s: float = 1.0) -> None:
         if not isinstance(num_streams, int) or num_streams < 1:
             raise SyncError(f"num_streams must be a positive integer, got {num_streams!r}")
         if not (isinstance(slop_s, (int, float)) and math.isfinite(slop_s) and slop_s >= 0):
             raise SyncError(f"slop_s must be finite and >= 0, got {slop_s!r}")
         if not isinstance(queue_size, int) or queue_size < 1:
             raise SyncError(f"queue_size must be a positive integer, got {queue_size!r}")
+        if not (isinstance(jump_back_s, (int, float)) and math.isfinite(jump_back_s) and jump_back_s >= 0):
+            raise SyncError(f"jump_back_s must be finite and >= 0, got {jump_back_s!r}")
         self.num_streams = num_streams
         self.slop_s = float(slop_s)
         self.queue_size = queue_size
         self._slop_ns = round(slop_s * 1e9)
+        self.jump_back_s = float(jump_back_s)
+        self._jump_back_ns = round(jump_back_s * 1e9)
         # Per stream: parallel sorted lists of stamps and items (oldest first).
         self._stamps: list[list[int]] = [[] for _ in range(num_streams)]
         self._items: list[list[Any]] = [[] for _ in range(num_streams)]
         self._last_matched: list[int] = [-1] * num_streams
+        self._newest: list[int] = [-1] * num_streams  # newest stamp queued per stream (the jump-back reference)
         self._active: list[bool] = [True] * num_streams
         self.matched = 0
         self.dropped_unmatched = [0] * num_streams
         self.dropped_queue_overflow = [0] * num_streams
         self.dropped_inactive = [0] * num_streams
         self.dropped_superseded = 0
+        self.jumps_back = [0] * num_streams
 
     # ------------------------------------------------------------- public
 
@@ -168,6 +183,8 @@ class ApproximateTimeSync(Generic[T]):
         if not self._active[i]:
             self.dropped_inactive[i] += 1
             return None
+        if self._jump_back_ns and self._newest[i] - ns > self._jump_back_ns:
+            self._start_over(i)
         if ns <= self._last_matched[i]:
             self.dropped_unmatched[i] += 1  # too late: its stream already moved past it
             return None
@@ -175,6 +192,7 @@ class ApproximateTimeSync(Generic[T]):
         pos = bisect.bisect_right(stamps, ns)  # stable for equal stamps; handles reordering
         stamps.insert(pos, ns)
         items.insert(pos, item)
+        self._newest[i] = max(self._newest[i], ns)
         if len(stamps) > self.queue_size:
             del stamps[0], items[0]
             self.dropped_queue_overflow[i] += 1
@@ -190,6 +208,7 @@ class ApproximateTimeSync(Generic[T]):
             self._stamps[i].clear()
             self._items[i].clear()
             self._last_matched[i] = -1
+            self._newest[i] = -1
 
     def queued(self) -> tuple[int, ...]:
         """Number of messages waiting per stream."""
@@ -203,11 +222,21 @@ class ApproximateTimeSync(Generic[T]):
             "dropped_queue_overflow": list(self.dropped_queue_overflow),
             "dropped_inactive": list(self.dropped_inactive),
             "dropped_superseded": self.dropped_superseded,
+            "jumps_back": list(self.jumps_back),
             "queued": list(self.queued()),
             "active": list(self._active),
         }
 
     # ------------------------------------------------------------ private
+
+    def _start_over(self, i: int) -> None:
+        """Stream ``i``'s stamps jumped back: drop its queue and forget its horizon."""
+        self.jumps_back[i] += 1
+        self.dropped_unmatched[i] += len(self._stamps[i])
+        self._stamps[i].clear()
+        self._items[i].clear()
+        self._last_matched[i] = -1
+        self._newest[i] = -1
 
     def _match(self) -> MatchedSet[T] | None:
         active = [i for i in range(self.num_streams) if self._active[i]]
