@@ -432,6 +432,32 @@ def test_stamps_jumping_back_restart_the_matching(ros, scene):
     assert harness.wait_for(counted, timeout=5), "the jump is not counted in /diagnostics"
 
 
+def test_bayer_camera_is_demosaiced_and_used(ros, scene):
+    """A machine-vision driver's raw stream: camera 1 sends ``bayer_rggb8`` on image_raw."""
+    node, harness, _ = ros
+    bad_before = node.health[0].dropped_bad
+
+    def bayer_msg(stamp):
+        msg = harness.image_msg(scene.images[0], stamp)  # a grey scene: every colour site holds its grey
+        msg.encoding = "bayer_rggb8"
+        return msg
+
+    def answered_by_all_four():
+        return any(node.views_used_at(m.header.stamp.sec * 10**9) == [True] * 4
+                   for m in harness.depth if m.header.stamp.sec in stamps)
+
+    stamps = []
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline:
+        stamps.append(harness.next_stamp())
+        harness.publish_set(scene.images, stamp=stamps[-1], replace={0: bayer_msg(stamps[-1])})
+        if harness.wait_for(answered_by_all_four, timeout=0.5):  # (under the harness's lock)
+            break
+    else:
+        raise AssertionError("no depth from all four cameras with camera 1 in bayer_rggb8")
+    assert node.health[0].dropped_bad == bad_before and node.health[0].usable
+
+
 def test_bad_input_is_logged_dropped_and_survived(ros, scene):
     node, harness, _ = ros
     before = node.dropped_bad_input

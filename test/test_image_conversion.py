@@ -12,6 +12,7 @@ from std_msgs.msg import Header
 
 from freeomnimvs_ros.ros.depth_io import depth_to_image, image_to_depth
 from freeomnimvs_ros.ros.image_conversion import (
+    BAYER_ENCODINGS,
     ENCODINGS,
     ImageConversionError,
     array_to_compressed,
@@ -200,6 +201,53 @@ def test_to_gray() -> None:
     np.testing.assert_array_equal(image_to_gray(msg), gray)
     with pytest.raises(ImageConversionError):
         to_gray(np.zeros((2, 2, 2), np.uint8))
+
+
+def _smooth_rgb(h: int, w: int, dtype: type) -> np.ndarray:
+    """A smooth colour image whose channels differ (red across, blue down): a wrong Bayer pattern shows."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    unit = np.stack([0.1 + 0.8 * xx / w, np.full_like(xx, 0.5), 0.9 - 0.8 * yy / h], -1)
+    return np.round(unit * np.iinfo(dtype).max).astype(dtype)
+
+
+def _mosaic(rgb: np.ndarray, pattern: str) -> np.ndarray:
+    """A Bayer mosaic by the ROS definition: ``pattern`` is the top-left 2x2 block in row order."""
+    out = np.empty(rgb.shape[:2], rgb.dtype)
+    for (dy, dx), colour in zip([(0, 0), (0, 1), (1, 0), (1, 1)], pattern):
+        out[dy::2, dx::2] = rgb[dy::2, dx::2, "rgb".index(colour)]
+    return out
+
+
+@pytest.mark.parametrize("encoding", sorted(BAYER_ENCODINGS))
+def test_bayer_mosaic_is_demosaiced_to_gray(encoding: str) -> None:
+    """Each pattern against its ROS definition, 8 and 16 bit, padded rows, either byte order."""
+    pattern = encoding.split("_")[1][:4]
+    dtype = BAYER_ENCODINGS[encoding].dtype
+    rgb = _smooth_rgb(32, 40, dtype.type)
+    truth = to_gray(rgb).astype(np.float64)
+    scale = np.iinfo(dtype).max / 255.0
+    for bigendian in ((False, True) if dtype.itemsize > 1 else (False,)):
+        msg = _raw(encoding, _mosaic(rgb, pattern), 40 * dtype.itemsize + 6, bigendian=bigendian)
+        gray = image_to_array(msg)
+        assert gray.shape == (32, 40) and gray.dtype == dtype and gray.dtype.isnative
+        error = np.abs(gray.astype(np.float64) - truth)[2:-2, 2:-2] / scale  # in 8-bit grey levels
+        assert error.mean() < 0.6, (encoding, bigendian, error.mean())
+        np.testing.assert_array_equal(image_to_gray(msg), gray)
+    # the other patterns' reading of this mosaic is visibly wrong: the test tells them apart
+    for other in ("rggb", "bggr", "gbrg", "grbg"):
+        if other != pattern:
+            wrong = image_to_array(_raw(encoding.replace(pattern, other), _mosaic(rgb, pattern), 40 * dtype.itemsize,
+                                        bigendian=False))
+            assert (np.abs(wrong.astype(np.float64) - truth)[2:-2, 2:-2] / scale).mean() > 5
+
+
+def test_bayer_is_read_only_and_needs_2x2() -> None:
+    with pytest.raises(ImageConversionError, match="Bayer mosaics are read .* not written"):
+        array_to_image(np.zeros((4, 4), np.uint8), "bayer_rggb8")
+    with pytest.raises(ImageConversionError, match="needs at least 2x2"):
+        image_to_array(Image(height=1, width=4, encoding="bayer_grbg8", step=4, data=bytes(4)))
+    with pytest.raises(ImageConversionError, match="bayer_rggb16"):  # listed among the supported ones
+        image_to_array(Image(height=1, width=1, encoding="bayer_rggb12", step=2, data=bytes(2)))
 
 
 def test_depth_image_32fc1_and_16uc1() -> None:

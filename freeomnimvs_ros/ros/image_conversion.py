@@ -10,6 +10,12 @@ Conventions
   dropped; ``keep_alpha=True`` gives ``(H, W, 4)`` RGBA). Symmetrically,
   :func:`array_to_image` takes RGB(A) arrays and writes them in the channel
   order of the requested encoding.
+* **Bayer mosaics** (``bayer_rggb8``, ``bayer_bggr8``, ``bayer_gbrg8``,
+  ``bayer_grbg8`` and their 16-bit forms), as machine-vision camera drivers
+  publish on ``image_raw``, come out demosaiced to ``(H, W)`` grey of the same
+  dtype: OpenCV's Bayer-to-grey, BT.601 weights, what ``image_proc`` publishes
+  as ``image_mono``. They are read only (:func:`array_to_image` refuses them),
+  and the result is a decoded copy.
 * :func:`image_to_array` is zero-copy whenever it can be: the result is a
   (possibly strided, possibly read-write) view of ``msg.data``, also for
   padded rows (``step > width * bytes_per_pixel``), for ``bgr8`` (a view with
@@ -46,6 +52,7 @@ if TYPE_CHECKING:  # rclpy messages are imported lazily: raw_to_array serves ros
     from std_msgs.msg import Header
 
 __all__ = [
+    "BAYER_ENCODINGS",
     "ENCODINGS",
     "ImageConversionError",
     "array_to_compressed",
@@ -70,6 +77,7 @@ class _Encoding:
     dtype: np.dtype  # native-order element type
     channels: int
     order: str  # "gray" or a permutation of "rgb"/"rgba"
+    bayer_code: str | None = None  # a Bayer mosaic: the cv2 constant that demosaics it to grey
 
     @property
     def bytes_per_pixel(self) -> int:
@@ -87,7 +95,22 @@ ENCODINGS: dict[str, _Encoding] = {
     "rgba8": _Encoding(np.dtype(np.uint8), 4, "rgba"),
     "bgra8": _Encoding(np.dtype(np.uint8), 4, "bgra"),
 }
-"""Supported encodings (names as in ``sensor_msgs/image_encodings``)."""
+"""Supported encodings (names as in ``sensor_msgs/image_encodings``), read and written."""
+
+
+def _bayer(dtype: type, code: str) -> _Encoding:
+    return _Encoding(np.dtype(dtype), 1, "gray", code)
+
+
+# ROS names a Bayer pattern by its top-left 2x2 block in row order (rggb: R G / G B); OpenCV names
+# the same mosaic by the second row's second and third pixels, so ROS rggb is OpenCV's BayerBG.
+# (test_image_conversion checks each against a mosaic built from its ROS definition.)
+BAYER_ENCODINGS: dict[str, _Encoding] = {
+    f"bayer_{pattern}{bits}": _bayer(np.uint8 if bits == 8 else np.uint16, f"COLOR_Bayer{code}2GRAY")
+    for pattern, code in (("rggb", "BG"), ("bggr", "RG"), ("gbrg", "GR"), ("grbg", "GB"))
+    for bits in (8, 16)
+}
+"""Bayer mosaics: read only, demosaiced to grey."""
 
 # Index of R, G, B (and A) inside the stored pixel, per channel order.
 _RGB_INDEX = {"rgb": (0, 1, 2), "bgr": (2, 1, 0), "rgba": (0, 1, 2, 3), "bgra": (2, 1, 0, 3)}
@@ -98,19 +121,19 @@ def _where(topic: str | None) -> str:
 
 
 def _encoding(name: str, topic: str | None) -> _Encoding:
-    try:
-        return ENCODINGS[name]
-    except KeyError:
+    enc = ENCODINGS.get(name) or BAYER_ENCODINGS.get(name)
+    if enc is None:
         raise ImageConversionError(
             f"{_where(topic)}unsupported image encoding {name!r}; "
-            f"supported: {', '.join(ENCODINGS)}"
-        ) from None
+            f"supported: {', '.join([*ENCODINGS, *BAYER_ENCODINGS])}"
+        )
+    return enc
 
 
 def image_to_array(
     msg: Image, *, topic: str | None = None, copy: bool = False, keep_alpha: bool = False
 ) -> np.ndarray:
-    """Pixels of ``msg`` as numpy: ``(H, W)`` mono/depth, ``(H, W, 3)`` RGB.
+    """Pixels of ``msg`` as numpy: ``(H, W)`` mono/depth/demosaiced Bayer, ``(H, W, 3)`` RGB.
 
     Zero-copy view of ``msg.data`` where possible (see the module docstring);
     ``copy=True`` returns an owned C-contiguous array. ``keep_alpha=True``
@@ -167,6 +190,8 @@ def raw_to_array(
     # apart, the padding at the end of each row is simply never addressed.
     shape: tuple[int, ...] = (height, width, enc.channels)
     out = np.ndarray(shape, dtype=dtype, buffer=data, strides=(step, bpp, item))
+    if enc.bayer_code is not None:
+        return _demosaic_to_gray(out[:, :, 0], enc, f"{where}{encoding}")
     if enc.order == "gray":
         out = out[:, :, 0]
     else:
@@ -186,6 +211,16 @@ def raw_to_array(
     return out
 
 
+def _demosaic_to_gray(mosaic: np.ndarray, enc: _Encoding, what: str) -> np.ndarray:
+    """A Bayer mosaic view (any byte order, any row stride) -> owned native ``(H, W)`` grey."""
+    if min(mosaic.shape) < 2:
+        raise ImageConversionError(f"{what} image {mosaic.shape[1]}x{mosaic.shape[0]}: a Bayer mosaic "
+                                   "needs at least 2x2 pixels")
+    import cv2
+
+    return cv2.cvtColor(mosaic.astype(enc.dtype, order="C"), getattr(cv2, enc.bayer_code))
+
+
 def array_to_image(
     array_: np.ndarray,
     encoding: str,
@@ -202,6 +237,10 @@ def array_to_image(
     (``step = width * bpp``) and in host byte order.
     """
     enc = _encoding(encoding, None)
+    if enc.bayer_code is not None:
+        raise ImageConversionError(
+            f"encoding {encoding}: Bayer mosaics are read (demosaiced to grey), not written; "
+            "write mono8/mono16 or rgb8")
     a = np.asarray(array_)
     if a.dtype.newbyteorder("=") != enc.dtype:
         raise ImageConversionError(f"encoding {encoding} needs dtype {enc.dtype}, got {a.dtype}")
@@ -363,5 +402,6 @@ def to_gray(image: np.ndarray) -> np.ndarray:
 
 
 def image_to_gray(msg: Image, *, topic: str | None = None) -> np.ndarray:
-    """``(H, W)`` grayscale of any supported image (mono as is, colour via :func:`to_gray`)."""
+    """``(H, W)`` grayscale of any supported image (mono as is, colour via :func:`to_gray`, Bayer
+    demosaiced)."""
     return to_gray(image_to_array(msg, topic=topic))
