@@ -81,6 +81,11 @@ def main() -> None:
     bench("4x image_to_gray rgb8 768x800", lambda: [image_to_gray(m) for m in rgb_msgs])
     bench("4x image_to_gray rgb8 768x800 padded", lambda: [image_to_gray(m) for m in rgb_pad])
     bench("4x image_to_gray bgr8 768x800", lambda: [image_to_gray(m) for m in bgr_msgs])
+    bayer_msgs = [array_to_image(rgb[:, :, 1].copy(), "mono8") for _ in range(4)]
+    for m in bayer_msgs:  # a raw driver stream: the mosaic's bytes as they come
+        m.encoding = "bayer_rggb8"
+    bench("4x image_to_array bayer_rggb8 768x800 (demosaiced to grey)",
+          lambda: [image_to_array(m) for m in bayer_msgs])
     bench("4x array_to_image mono8 384x400", lambda: [array_to_image(mono, "mono8") for _ in range(4)])
     bench("4x array_to_image rgb8 768x800", lambda: [array_to_image(rgb, "rgb8") for _ in range(4)])
 
