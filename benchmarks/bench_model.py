@@ -2,13 +2,16 @@
 
     python benchmarks/bench_model.py --preset cpu [--threads N] [--runs 10] [--views 4]
         [--input HxW] [--erp HxW] [--iterations N] [--precision auto|fp32|bf16|fp16] [--train-step [--batch 2]]
-        [--no-malloc-tuning] [--profile [N]]
+        [--no-malloc-tuning] [--profile [N]] [--stages]
 
 ``--train-step`` times one training step instead: forward in training mode,
 sequence loss + volume loss and backward, at batch ``--batch`` (what
 ``omni_train`` does per step, minus data loading and the optimiser update).
 ``--profile N`` adds a table of the N operators that take the most CPU time (torch.profiler,
 self time over three extra passes), to see where a CPU spends the forward pass.
+``--stages`` adds the wall time of each stage of the forward pass (encoder, sweep, pair
+correlation, VCT, context fuser, updater steps, ...) over five extra passes, untouched by a
+profiler: the model's own stages, timed around their calls.
 ``--precision``: as the node's parameter (``auto``: bf16 autocast where the hardware
 runs it natively, e.g. a CPU with AMX; the line printed says which ran).
 
@@ -21,6 +24,7 @@ machine may be shared: compare CPU time with the wall clock).
 from __future__ import annotations
 
 import argparse
+import collections
 import resource
 import statistics
 import sys
@@ -57,6 +61,8 @@ def main() -> None:
     add_malloc_tuning_option(ap)
     ap.add_argument("--profile", type=int, nargs="?", const=15, default=0, metavar="N",
                     help="also print the N operators with the most CPU self time (default 15)")
+    ap.add_argument("--stages", action="store_true",
+                    help="also print the wall time of each stage of the forward pass (five extra passes)")
     args = ap.parse_args()
     allocator = tune_malloc(args, training=args.train_step)
     if args.threads:
@@ -130,6 +136,8 @@ def main() -> None:
           f"system time {statistics.median(system) * 1000:.1f} ms")
     if args.profile:
         _print_profile(once, args.profile)
+    if args.stages:
+        _print_stages(model, once)
 
 
 def _print_profile(once, top: int, passes: int = 3) -> None:
@@ -146,6 +154,63 @@ def _print_profile(once, top: int, passes: int = 3) -> None:
     for e in events[:top]:
         print(f"{e.key[:40]:<40} {e.self_cpu_time_total / 1000 / passes:9.1f} "
               f"{100 * e.self_cpu_time_total / total:6.1f}% {e.count // passes:7d}")
+
+
+def _print_stages(model: FreeOmniMVS, once, passes: int = 5) -> None:
+    """Wall time of each stage of the forward pass over ``passes`` extra passes (no profiler).
+
+    The stages are the model's submodules and the stage functions its forward calls, timed by
+    wrapping them for these passes only; what is left ("rest") is the forward's own glue.
+    """
+    import freeomnimvs_ros.core.model.freeomnimvs as fm
+
+    cuda = next(model.parameters()).is_cuda
+    totals: dict[str, float] = collections.defaultdict(float)
+    calls: collections.Counter[str] = collections.Counter()
+
+    def timed(name, fn):
+        def wrapper(*args, **kwargs):
+            if cuda:
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            out = fn(*args, **kwargs)
+            if cuda:
+                torch.cuda.synchronize()
+            totals[name] += time.perf_counter() - t0
+            calls[name] += 1
+            return out
+        return wrapper
+
+    functions = [(fm, n, n) for n in ("sweep_features", "pair_correlation", "vct_fuse", "mean_fuse",
+                                      "sample_depth", "convex_upsample")]
+    functions.append((fm.CorrPyramid, "lookup", "correlation pyramid lookup"))
+    modules = {"encoder": "encoder", "romni": "romni volumes", "fuser": "context fuser",
+               "context_net": "2-D context", "hidden_init": "hidden init", "update": "updater step (GRU, heads)"}
+    originals = [(owner, attr, getattr(owner, attr)) for owner, attr, _ in functions]
+    try:
+        for owner, attr, name in functions:
+            setattr(owner, attr, timed(name, getattr(owner, attr)))
+        for attr, name in modules.items():
+            if hasattr(model, attr):
+                module = getattr(model, attr)
+                module.forward = timed(name, module.forward)  # an instance attribute: removed below
+        whole = []
+        for _ in range(passes):
+            whole.append(once()[0])
+    finally:
+        for owner, attr, original in originals:
+            setattr(owner, attr, original)
+        for attr in modules:
+            if hasattr(model, attr):
+                vars(getattr(model, attr)).pop("forward", None)
+    per_pass = sum(whole) / passes
+    print(f"\nstages, mean over {passes} passes of {per_pass * 1000:.1f} ms:")
+    print(f"{'stage':<30} {'ms':>8} {'share':>7} {'calls':>6}")
+    for name, total in sorted(totals.items(), key=lambda kv: -kv[1]):
+        print(f"{name:<30} {total * 1000 / passes:8.1f} {100 * total / passes / per_pass:6.1f}% "
+              f"{calls[name] // passes:6d}")
+    rest = per_pass - sum(totals.values()) / passes
+    print(f"{'rest':<30} {rest * 1000:8.1f} {100 * rest / per_pass:6.1f}%")
 
 
 def _size(text: str) -> tuple[int, int]:
