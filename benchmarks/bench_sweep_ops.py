@@ -22,8 +22,10 @@ and checks that both give the same result:
   loop, channels-last maps, gates in place) vs the textbook step on all its inputs in the
   standard layout;
 * training, batch 2: the sweep's forward and backward with ``SweepBackward`` (the gradient by one
-  sparse product per view) vs ``grid_sample``'s own backward; the training VCT's forward and
-  backward (Gumbel noise, the hand-written backward) vs autograd through the full attention.
+  sparse product per view) vs ``grid_sample``'s own backward; the encoder's forward and backward
+  with its residual stack in the standard layout (as the model trains it) vs channels-last; the
+  training VCT's forward and backward (Gumbel noise, the hand-written backward) vs autograd
+  through the full attention.
 
 The one-shot forms are bound by memory traffic and fresh-page faults rather than arithmetic,
 which is why the gap depends on the CPU and on the allocator (``bench_model.py
@@ -187,6 +189,23 @@ def main() -> None:
         lambda: torch.autograd.grad(sweep_features(maps, grid, grid_valid), maps, grad_out)[0], args.runs)
     diff = (out_model - out_ref).abs().max().item()
     print(f"{'sweep fwd + bwd, batch 2':34s} {t_model:9.1f} ms {t_ref:7.1f} ms {t_ref / t_model:8.1f}x  {diff:.1e}")
+    # the encoder of a batch of 2 (2 V fisheyes), forward + backward: the gradient of its first conv
+    batch_fisheyes = torch.rand(2 * v, cfg.in_channels, cfg.input_height, cfg.input_width, generator=gen)
+    grad_maps = torch.randn(2 * v, c, hf, wf, generator=gen)
+    stem_weight = encoder.stem[0].weight
+
+    def encoder_grad(channels_last: bool) -> torch.Tensor:
+        if channels_last:  # the stack in the layout the model uses at inference
+            y = encoder.stem(batch_fisheyes).contiguous(memory_format=torch.channels_last)
+            out = encoder.head(encoder.blocks(y))
+        else:
+            out = encoder(batch_fisheyes)  # autograd on: the standard layout
+        return torch.autograd.grad(out, stem_weight, grad_maps)[0]
+
+    t_model, out_model = _median_ms(lambda: encoder_grad(False), args.runs)
+    t_ref, out_ref = _median_ms(lambda: encoder_grad(True), args.runs)
+    diff = ((out_model - out_ref).abs().max() / out_ref.abs().max()).item()  # relative: a sum over many pixels
+    print(f"{'encoder fwd + bwd, batch 2':34s} {t_model:9.1f} ms {t_ref:7.1f} ms {t_ref / t_model:8.1f}x  {diff:.1e}")
     # the training VCT, batch 2, same noise for both forms (one generator seed per call)
     corr2 = pair_corr.expand(2, -1, -1).reshape(2, -1, d, h, w).clone().requires_grad_()
     valid2 = pair_valid.expand(2, -1, -1).reshape(2, -1, d, h, w)

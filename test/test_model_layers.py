@@ -343,3 +343,32 @@ def test_erp_cat_at_inference_is_channels_last():
         out = erp_cat(parts, 1)
     assert out.is_contiguous(memory_format=torch.channels_last)
     assert torch.equal(out, circular_pad_width(torch.cat(parts, dim=1), 1))
+
+
+def test_encoder_training_gradients_match_float64():
+    """The encoder trains in the standard layout: its gradients agree with float64 to float rounding.
+
+    Its residual stack on channels-last maps (as it runs at inference) gave weight gradients off by
+    0.2 % of their largest entry on this single 192x200 fisheye (1 % on some at 240x250), against
+    3e-6 in the standard layout. Inference keeps the channels-last stack (same values).
+    """
+    import copy
+
+    from freeomnimvs_ros.core.model.extractor import FisheyeEncoder
+
+    torch.manual_seed(0)
+    encoder = FisheyeEncoder(1, 16)
+    images, grad_maps = torch.rand(1, 1, 192, 200), torch.randn(1, 16, 96, 100)
+    encoder64 = copy.deepcopy(encoder).double()
+    weights = [p for p in encoder.parameters() if p.dim() == 4]
+    maps = encoder(images)
+    assert maps.is_contiguous()  # autograd on: the standard layout
+    grads = torch.autograd.grad(maps, weights, grad_maps)
+    reference = torch.autograd.grad(encoder64(images.double()), [p for p in encoder64.parameters() if p.dim() == 4],
+                                    grad_maps.double())
+    for grad, ref in zip(grads, reference):
+        assert ((grad.double() - ref).abs().max() / ref.abs().max()).item() < 1e-4
+    with torch.no_grad():
+        inference = encoder(images)
+    assert inference.is_contiguous(memory_format=torch.channels_last) and not inference.is_contiguous()
+    torch.testing.assert_close(inference, encoder64(images.double()).float(), atol=1e-4, rtol=1e-4)

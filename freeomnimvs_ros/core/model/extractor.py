@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import Conv1x1, InstanceNorm
+from .layers import Conv1x1, InstanceNorm, channels_last_maps
 
 
 class ResidualBlock(nn.Module):
@@ -51,10 +51,14 @@ class FisheyeEncoder(nn.Module):
         self.head = Conv1x1(width, out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # The residual stack runs channels-last: oneDNN's dilated 3x3 convs on these maps are faster
-        # on CPU in that layout (benchmarks/bench_sweep_ops.py). The stem's 1-channel input has no
-        # layout to choose, and the 1x1 head returns a standard contiguous map.
-        return self.head(self.blocks(self.stem(x).contiguous(memory_format=torch.channels_last)))
+        # At inference the residual stack runs channels-last, where oneDNN's dilated 3x3 convs on
+        # these maps are faster on CPU; in training it stays in the standard layout, where GroupNorm's
+        # backward is much faster (:func:`channels_last_maps`). The stem's 1-channel input has no
+        # layout to choose.
+        y = self.stem(x)
+        if channels_last_maps():
+            y = y.contiguous(memory_format=torch.channels_last)
+        return self.head(self.blocks(y))
 
 
 def sweep_features(

@@ -19,7 +19,7 @@ from ..config import ModelConfig
 from .context import ErpContextNet, ViewSymmetricFuser
 from .corr import CorrPyramid, RomniFusion, mean_fuse, pair_correlation, vct_fuse
 from .extractor import FisheyeEncoder, SweepBackward, sweep_features
-from .layers import Conv1x1, convex_upsample, sample_depth, straight_through_clamp, updater_channels_last
+from .layers import Conv1x1, convex_upsample, sample_depth, straight_through_clamp, channels_last_maps
 from .update import UpdateBlock
 
 
@@ -139,7 +139,7 @@ class FreeOmniMVS(nn.Module):
         h = torch.tanh(self.hidden_init(torch.cat([sample_depth(ctx_vol, d)[:, :, 0], ctx2d], dim=1)))
         scale = (cfg.num_invdepth - 1) / (dsw - 1)  # sweep index -> output index
         biases = self.update.step_biases(gates, ctx2d)  # the GRU's convs of the constant context, once
-        if updater_channels_last():  # the layout erp_cat allocates the GRU's inputs in
+        if channels_last_maps():  # the layout erp_cat allocates the GRU's inputs in
             biases = tuple(b_.contiguous(memory_format=torch.channels_last) for b_ in biases)
             h = h.contiguous(memory_format=torch.channels_last)
         preds: list[torch.Tensor] = []

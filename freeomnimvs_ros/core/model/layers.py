@@ -21,14 +21,16 @@ def circular_pad_width(x: torch.Tensor, pad: int) -> torch.Tensor:
     return torch.cat([x[..., -pad:], x, x[..., :pad]], dim=-1)
 
 
-def updater_channels_last() -> bool:
-    """Whether the updater's maps are kept channels-last: only when autograd is off (inference).
+def channels_last_maps() -> bool:
+    """Whether the model keeps its CPU feature maps channels-last: only when autograd is off (inference).
 
-    The one place that decides it (``erp_cat``, the model's loop and the motion encoder ask here).
-    On CPU the updater's 3x3 convs run faster in that layout (about 0.8x the time on its maps,
-    ``benchmarks/bench_sweep_ops.py``). In training it stays in the standard layout: there it
-    gained nothing (1.03x), and the backward of copies into slices of a preallocated result clones
-    the whole result's gradient once per copy.
+    The one place that decides it, for the encoder's residual stack and the updater (``erp_cat``,
+    the model's loop and the motion encoder ask here). At inference oneDNN's 3x3 convs run faster
+    in that layout: the encoder's dilated convs in about 0.35x the time, the updater's in about
+    0.8x (``benchmarks/bench_sweep_ops.py``). In training both stay in the standard layout:
+    GroupNorm's backward is about 6x slower on channels-last maps, which cost the encoder more
+    than its convs gained, the updater gained nothing (1.03x), and the backward of copies into
+    slices of a preallocated result clones the whole result's gradient once per copy.
     """
     return not torch.is_grad_enabled()
 
@@ -39,10 +41,10 @@ def erp_cat(tensors: Sequence[torch.Tensor], pad: int) -> torch.Tensor:
     Each input is copied once into its channels of the padded result, and the wrap-around columns
     are filled from those (:func:`wrap_in_place`); concatenating and then padding writes every channel twice (on CPU the
     updater's concatenations cost about as much as its smaller convs). The one-pass result is
-    channels-last (:func:`updater_channels_last`). When autograd is on, it concatenates and pads
+    channels-last (:func:`channels_last_maps`). When autograd is on, it concatenates and pads
     instead, in the inputs' layout.
     """
-    if not updater_channels_last():
+    if not channels_last_maps():
         return circular_pad_width(torch.cat(list(tensors), dim=1), pad)
     b, _, h, w = tensors[0].shape
     dtype = tensors[0].dtype

@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .layers import (
-    Conv1x1, ErpConv2d, circular_pad_width, erp_cat, erp_convs_on_one_input, updater_channels_last, wrap_in_place,
+    Conv1x1, ErpConv2d, circular_pad_width, erp_cat, erp_convs_on_one_input, channels_last_maps, wrap_in_place,
 )
 
 
@@ -87,7 +87,7 @@ class MotionEncoder(nn.Module):
         concatenates them with its other inputs in one pass."""
         corr_conv, corr_relu = self.corr
         # at inference erp_cat's result is channels-last: the 1x1 product writes that layout directly
-        motion = corr_relu(corr_conv(corr, channels_last=updater_channels_last()))
+        motion = corr_relu(corr_conv(corr, channels_last=channels_last_maps()))
         x = erp_cat([motion, self.disp(d), ctx_at_d], self.fuse.pad_width)
         return [F.relu(self.fuse.forward_padded(x)), d]
 
