@@ -33,9 +33,11 @@ queued messages are dropped (``dropped_unmatched``), its late-message
 horizon is forgotten, the message is queued and ``jumps_back[stream]``
 counts the event. Each stream starts over on its own first message after
 the jump, so only the sets being formed across the jump are lost.
-``jump_back_s = 0`` turns this off (every older message is then late). Queues hold at most ``queue_size`` messages per
-stream; on overflow the oldest is dropped (``dropped_queue_overflow``), so
-memory is bounded whatever the rates.
+``jump_back_s = 0`` turns this off (every older message is then late).
+
+Queues hold at most ``queue_size`` messages per stream; on overflow the
+oldest is dropped (``dropped_queue_overflow``), so memory is bounded
+whatever the rates.
 
 Degraded mode: :meth:`set_active_streams` excludes streams (a dead camera).
 Matching then runs across the active streams only, the excluded slots of a
