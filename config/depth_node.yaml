@@ -35,6 +35,7 @@
     frozen_frames: 10              # identical consecutive frames -> frozen (0 = off)
     corrupt_frames: 3              # bad frames to drop / good frames to take back
     # outputs
+    max_output_rate: 0.0           # Hz, 0 = as fast as the network runs
     min_confidence: 0.0            # depth below this confidence -> NaN (0 = off)
     publish_confidence: false
     publish_depth_colormap: false  # bgr8 view of the depth on /omni/depth_colormap

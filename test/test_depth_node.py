@@ -755,6 +755,51 @@ def test_cloud_parameters_stride_max_range_unorganized(ros, scene):
     np.testing.assert_array_equal(pts["intensity"].reshape(-1), confidence[::stride, ::stride][keep_strided])
 
 
+def test_max_output_rate_caps_the_depth_rate(ros, scene):
+    """``max_output_rate: 2``: sets at about 10 Hz, depth at most every 0.5 s, always the newest set.
+
+    The side node's estimator answers at once (its first real result, again), so the network's own
+    time cannot be what spaces the outputs."""
+    _, harness, cache = ros
+    node, topics = _side_node("depth_node_rate", "/rcheck", cache, checkpoint="none", iterations=1,
+                              max_output_rate=2.0)
+    estimate, first = node.estimator.estimate, []
+
+    def instant(*args, **kwargs):
+        if not first:
+            first.append(estimate(*args, **kwargs))
+        return dataclasses.replace(first[0])
+
+    node.estimator.estimate = instant
+    tester = rclpy.create_node("rate_tester")
+    pubs = [tester.create_publisher(Image, t, 10) for t in topics]
+    arrivals = []  # (receive time, stamp)
+    sub = tester.create_subscription(Image, "/rcheck/depth",
+                                     lambda m: arrivals.append((time.monotonic(), m.header.stamp.sec)), 10)
+    with _spinning(node, tester):
+        _wait_connected(harness, pubs, [sub])
+        stamps = []
+        while not arrivals and len(stamps) < 100:  # the first (real) inference
+            stamps.append(harness.next_stamp())
+            for cam, pub in enumerate(pubs):
+                pub.publish(harness.image_msg(scene.images[cam], stamps[-1]))
+            time.sleep(0.1)
+        start = time.monotonic()
+        while time.monotonic() - start < 3.0:
+            stamps.append(harness.next_stamp())
+            for cam, pub in enumerate(pubs):
+                pub.publish(harness.image_msg(scene.images[cam], stamps[-1]))
+            time.sleep(0.1)
+        time.sleep(0.7)
+    sets_sent = len(stamps)
+    during = [t for t, _ in arrivals if t >= start]
+    assert arrivals and 3 <= len(during) <= 8, (len(during), sets_sent)  # 3 s at 2 Hz, not ~30 answers
+    # after the first (real, slow) answer: the starts are 0.5 s apart, and so are the outputs
+    gaps = [b - a for (a, _), (b, _) in zip(arrivals[1:], arrivals[2:])]
+    assert min(gaps) > 0.4, gaps
+    assert node.worker.dropped_stale > 0.5 * sets_sent  # the sets in between were replaced, not queued
+
+
 def _equidistant_info(width, height, model="equidistant"):
     info = CameraInfo(width=width, height=height, distortion_model=model)
     f = 0.48 * min(width, height) / math.radians(110)  # image circle of a 220-degree lens

@@ -77,3 +77,54 @@ def test_stop_discards_pending_and_joins():
     release.join()
     assert not w.alive and done == [1]
     assert not w.submit(3)
+
+
+def test_min_period_caps_the_rate_and_keeps_the_newest():
+    import time
+
+    starts, done = [], []
+
+    def process(item):
+        starts.append(time.monotonic())
+        done.append(item)
+
+    w = LatestWorker(process, min_period_s=0.25)
+    try:
+        t0 = time.monotonic()
+        k = 0
+        while time.monotonic() - t0 < 1.0:  # 100 Hz of submissions for 1 s
+            w.submit(k)
+            k += 1
+            time.sleep(0.01)
+        assert w.wait_idle(5)
+        gaps = [b - a for a, b in zip(starts, starts[1:])]
+        assert 3 <= len(done) <= 6 and min(gaps) >= 0.25 - 0.005, gaps  # 1 s at 4 Hz (+ the first)
+        assert done[-1] == k - 1  # the set processed after the last wait is the newest one
+        assert w.dropped_stale == k - len(done)
+    finally:
+        w.stop(5)
+
+
+def test_poke_is_not_held_back_by_the_rate_cap():
+    import time
+
+    calls = []
+    w = LatestWorker(lambda item: calls.append(("process", item)), prepare=lambda: calls.append("prepare"),
+                     min_period_s=5.0)
+    try:
+        w.submit(1)
+        assert w.wait_idle(2) and calls == ["prepare", ("process", 1)]
+        w.submit(2)  # waits for the period
+        time.sleep(0.1)
+        w.poke()
+        deadline = time.monotonic() + 2
+        while calls.count("prepare") < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert calls == ["prepare", ("process", 1), "prepare"]  # prepared now, item 2 still waits
+        assert w.busy
+    finally:
+        w.stop(5)
+    import pytest
+
+    with pytest.raises(ValueError, match="min_period_s"):
+        LatestWorker(lambda item: None, min_period_s=-1.0)

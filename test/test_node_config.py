@@ -27,6 +27,8 @@ FOUR = [f"/c{i}/image_raw" for i in range(1, 5)]
     ("saturated_fraction", 0.0),
     ("frozen_frames", 1),  # one frame cannot be "the same as the last ones"
     ("corrupt_frames", 0),
+    ("max_output_rate", -1.0),
+    ("max_output_rate", math.inf),
     ("min_confidence", 1.5),
     ("min_confidence", math.nan),
     ("cloud_stride", 0),

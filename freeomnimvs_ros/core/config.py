@@ -383,6 +383,8 @@ class NodeConfig:
     corrupt_frames: int = _param(
         3, "consecutive black/saturated frames before a camera is dropped, and consecutive good "
         "frames before it is taken back")
+    max_output_rate: float = _param(
+        0.0, "most depth outputs per second (0 = as fast as the network runs): a cap leaves CPU to other nodes; between outputs the newest set waits, older ones are dropped (dropped_stale_sets)")
     min_confidence: float = _param(
         0.0, "depth pixels with confidence below this are published as NaN (no estimate); 0 = off")
     publish_confidence: bool = _param(False, "also publish the confidence map (32FC1, [0, 1]) on /omni/confidence")
@@ -428,6 +430,7 @@ class NodeConfig:
             "saturated_fraction": 0.0 < self.saturated_fraction <= 1.0,
             "frozen_frames": self.frozen_frames >= 0 and self.frozen_frames != 1,
             "corrupt_frames": self.corrupt_frames >= 1,
+            "max_output_rate": math.isfinite(self.max_output_rate) and self.max_output_rate >= 0,
             "min_confidence": 0.0 <= self.min_confidence <= 1.0,
             "cloud_stride": self.cloud_stride >= 1,
             "cloud_max_range": self.cloud_max_range >= 0,

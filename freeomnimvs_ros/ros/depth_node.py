@@ -210,7 +210,9 @@ class DepthNode(Node):
             self.create_publisher(Image, DEPTH_COLORMAP_TOPIC, output_qos) if cfg.publish_depth_colormap else None
         )
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
-        self.worker = LatestWorker(self._process, prepare=self._apply_calibration, on_error=self._on_worker_error)
+        self.worker = LatestWorker(
+            self._process, prepare=self._apply_calibration, on_error=self._on_worker_error,
+            min_period_s=1.0 / cfg.max_output_rate if cfg.max_output_rate > 0 else 0.0)
         image_type = CompressedImage if cfg.image_transport == "compressed" else Image
         self._image_subs = [
             self.create_subscription(image_type, topic, lambda msg, i=i: self._on_image(i, msg), input_qos)

@@ -7,6 +7,11 @@ replaces it (the replaced one is counted in ``dropped_stale``), so the newest
 complete set wins and memory is bounded whatever the input rate (at most one
 item in progress plus one pending).
 
+``min_period_s`` caps the rate: an item is started no sooner than
+``min_period_s`` after the previous one started, and while it waits, newer
+submissions replace it as usual (counted in ``dropped_stale``), so the set
+processed at the end of the wait is still the newest one.
+
 :meth:`LatestWorker.poke` wakes the worker without an item, to run the
 ``prepare`` hook (the node applies calibration changes there, so the sweep
 table is rebuilt on this thread and never in a callback). Exceptions of
@@ -33,7 +38,12 @@ class LatestWorker(Generic[T]):
         prepare: Callable[[], None] | None = None,
         on_error: Callable[[BaseException], None] | None = None,
         name: str = "inference-worker",
+        min_period_s: float = 0.0,
     ) -> None:
+        if not (min_period_s >= 0 and min_period_s < float("inf")):
+            raise ValueError(f"min_period_s must be finite and >= 0, got {min_period_s!r}")
+        self.min_period_s = float(min_period_s)
+        self._next_start = 0.0  # monotonic time before which no item is started (the rate cap)
         self._process = process
         self._prepare = prepare
         self._on_error = on_error
@@ -109,17 +119,23 @@ class LatestWorker(Generic[T]):
     def _run(self) -> None:
         while True:
             with self._cond:
-                while not (self._stop or self._has_pending or self._poked):
-                    self._cond.wait()
-                if self._stop:
-                    return
-                item, has_item = self._pending, self._has_pending
-                self._pending, self._has_pending, self._poked = None, False, False
+                while True:
+                    if self._stop:
+                        return
+                    has_item = self._has_pending and time.monotonic() >= self._next_start
+                    if has_item or self._poked:  # a poke is not held back by the rate cap
+                        break
+                    self._cond.wait(self._next_start - time.monotonic() if self._has_pending else None)
+                item = self._pending if has_item else None
+                if has_item:
+                    self._pending, self._has_pending = None, False
+                self._poked = False
                 self._busy = True
             try:
                 if self._prepare is not None:
                     self._guarded(self._prepare)
                 if has_item:
+                    self._next_start = time.monotonic() + self.min_period_s
                     start = time.perf_counter()
                     ok = self._guarded(lambda: self._process(item))  # type: ignore[arg-type]
                     self.last_process_s = time.perf_counter() - start
