@@ -19,7 +19,7 @@ from ..config import ModelConfig
 from .context import ErpContextNet, ViewSymmetricFuser
 from .corr import CorrPyramid, RomniFusion, mean_fuse, pair_correlation, vct_fuse
 from .extractor import FisheyeEncoder, SweepBackward, sweep_features
-from .layers import Conv1x1, convex_upsample, sample_depth, straight_through_clamp, channels_last_maps
+from .layers import Conv1x1, channels_last_maps, convex_upsample, sample_depth, straight_through_clamp
 from .update import UpdateBlock
 
 

@@ -26,10 +26,11 @@ def channels_last_maps() -> bool:
 
     The one place that decides it, for the encoder's residual stack and the updater (``erp_cat``,
     the model's loop and the motion encoder ask here). At inference oneDNN's 3x3 convs run faster
-    in that layout: the encoder's dilated convs in about 0.35x the time, the updater's in about
+    in that layout: the encoder as a whole in about 0.85x the time, the updater's convs in about
     0.8x (``benchmarks/bench_sweep_ops.py``). In training both stay in the standard layout:
-    GroupNorm's backward is about 6x slower on channels-last maps, which cost the encoder more
-    than its convs gained, the updater gained nothing (1.03x), and the backward of copies into
+    GroupNorm's channels-last backward is about 6x slower and, at the encoder's map size, gave
+    weight gradients 0.2-1.5 % off float64 (the encoder's forward + backward: 0.71x the time in
+    the standard layout); the updater gained nothing (1.03x), and the backward of copies into
     slices of a preallocated result clones the whole result's gradient once per copy.
     """
     return not torch.is_grad_enabled()

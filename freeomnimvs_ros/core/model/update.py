@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .layers import (
-    Conv1x1, ErpConv2d, circular_pad_width, erp_cat, erp_convs_on_one_input, channels_last_maps, wrap_in_place,
+    Conv1x1, ErpConv2d, channels_last_maps, circular_pad_width, erp_cat, erp_convs_on_one_input, wrap_in_place,
 )
 
 
