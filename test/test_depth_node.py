@@ -776,6 +776,7 @@ def test_max_output_rate_caps_the_depth_rate(ros, scene):
     arrivals = []  # (receive time, stamp)
     sub = tester.create_subscription(Image, "/rcheck/depth",
                                      lambda m: arrivals.append((time.monotonic(), m.header.stamp.sec)), 10)
+    rate_shown = []
     with _spinning(node, tester):
         _wait_connected(harness, pubs, [sub])
         stamps = []
@@ -790,8 +791,13 @@ def test_max_output_rate_caps_the_depth_rate(ros, scene):
             for cam, pub in enumerate(pubs):
                 pub.publish(harness.image_msg(scene.images[cam], stamps[-1]))
             time.sleep(0.1)
+        inference = next(st for st in node.diagnostics().status if st.name.endswith("inference"))
+        rate_shown.append(float({kv.key: kv.value for kv in inference.values}["output_rate_hz"]))
         time.sleep(0.7)
     sets_sent = len(stamps)
+    # /diagnostics shows the rate published at (over 5 s: with the one answer that came at once
+    # after the slow first one, since the cap spaces the starts)
+    assert 1.5 <= rate_shown[0] <= 2.5, rate_shown
     during = [t for t, _ in arrivals if t >= start]
     assert arrivals and 3 <= len(during) <= 8, (len(during), sets_sent)  # 3 s at 2 Hz, not ~30 answers
     # after the first (real, slow) answer: the starts are 0.5 s apart, and so are the outputs

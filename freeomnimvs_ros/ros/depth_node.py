@@ -183,6 +183,7 @@ class DepthNode(Node):
         self.dropped_bad_input = 0
         self.dropped_too_few_cameras = 0
         self.published = 0
+        self._published_at: collections.deque[float] = collections.deque(maxlen=32)  # monotonic
         # stamp (ns) -> views used, for the last few published sets in publishing order: whoever
         # holds a depth message can ask which cameras made it even after later sets were published
         self._views_by_stamp: collections.OrderedDict[int, list[bool]] = collections.OrderedDict()
@@ -500,6 +501,7 @@ class DepthNode(Node):
         last_arrival = max(f.arrival for f in job.frames if f is not None)
         with self._lock:
             self.published += 1
+            self._published_at.append(end)
             self.timings.append({
                 "callbacks_s": sum(f.callback_s for f in job.frames if f is not None),
                 "queue_wait_s": start - job.submitted,
@@ -564,6 +566,7 @@ class DepthNode(Node):
             sync = self.sync.stats()
             timings = list(self.timings)[-20:]
             published = self.published
+            output_rate = _rate_hz(self._published_at, now)
             too_few = self.dropped_too_few_cameras
             bad = self.dropped_bad_input
         worker = self.worker
@@ -597,6 +600,7 @@ class DepthNode(Node):
         inference.values = [
             _kv("cameras_alive", f"{n_usable}/{len(usable)}"),
             _kv("published", published),
+            _kv("output_rate_hz", output_rate),
             _kv("latency_model_ms", mean_ms("model_s")),
             _kv("latency_end_to_end_ms", mean_ms("end_to_end_s")),
             _kv("inference_errors", worker.errors if worker else 0),
@@ -643,6 +647,14 @@ def usage() -> str:
         lines.append(f"  {f.name} = {value!r}: {f.metadata['description']}")
     lines += ["", "read-only:"] + [f"  {k}: {v}" for k, v in READ_ONLY_PARAMETERS.items()]
     return "\n".join(lines)
+
+
+def _rate_hz(times: Sequence[float], now: float, window_s: float = 5.0) -> float:
+    """Events per second over the last ``window_s`` seconds of ``times`` (monotonic, oldest first)."""
+    recent = [t for t in times if now - t <= window_s]
+    if len(recent) < 2:
+        return 0.0
+    return (len(recent) - 1) / (recent[-1] - recent[0]) if recent[-1] > recent[0] else 0.0
 
 
 def _colorize_depth(depth_m: np.ndarray, min_depth: float) -> np.ndarray:
