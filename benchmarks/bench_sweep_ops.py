@@ -21,7 +21,7 @@ and checks that both give the same result:
 * one ConvGRU step as the model runs it (the 2-D context folded into the gate biases before the
   loop, channels-last maps, gates in place) vs the textbook step on all its inputs in the
   standard layout;
-* training, batch 2: the sweep's forward and backward with ``SweepBackward`` (the gradient by one
+* training, batch 2: the sweep's forward and backward with ``SweepCache`` (the gradient by one
   sparse product per view) vs ``grid_sample``'s own backward; the encoder's forward and backward
   with its residual stack in the standard layout (as the model trains it) vs channels-last; the
   training VCT's forward and backward (Gumbel noise, the hand-written backward) vs autograd
@@ -50,7 +50,7 @@ from _timing import add_malloc_tuning_option, tune_malloc  # noqa: E402
 from freeomnimvs_ros.core.config import model_preset
 from freeomnimvs_ros.core.model.context import ViewSymmetricFuser
 from freeomnimvs_ros.core.model.corr import pair_index, vct_fuse
-from freeomnimvs_ros.core.model.extractor import FisheyeEncoder, SweepBackward, sweep_features
+from freeomnimvs_ros.core.model.extractor import FisheyeEncoder, SweepCache, sweep_features
 from freeomnimvs_ros.core.model.layers import (
     Conv1x1, ErpConv2d, InstanceNorm, circular_pad_width, erp_cat, pointwise_mlp, sum_of_products,
 )
@@ -180,7 +180,7 @@ def main() -> None:
     grid = torch.rand(v, d, h, w, 2, generator=gen) * 2 - 1
     grid_valid = torch.rand(v, d, h, w, generator=gen) < 0.6
     grad_out = torch.randn(2, v, c, d, h, w, generator=gen)
-    backward = SweepBackward()
+    backward = SweepCache()
     sweep_features(maps, grid, grid_valid, None, backward)  # builds the matrices, once per grid in training: not timed
     t_model, out_model = _median_ms(
         lambda: torch.autograd.grad(sweep_features(maps, grid, grid_valid, None, backward), maps, grad_out)[0],

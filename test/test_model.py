@@ -354,8 +354,8 @@ def test_sweep_features_zero_out_of_view_and_absent_views_exactly_like_masking()
 
 
 def test_sweep_backward_by_sparse_products_equals_grid_sample_backward():
-    """SweepBackward: the same forward, the gradient of grid_sample to float rounding; built once per grid."""
-    from freeomnimvs_ros.core.model.extractor import SweepBackward, sweep_features
+    """SweepCache: the same forward, the gradient of grid_sample to float rounding; built once per grid."""
+    from freeomnimvs_ros.core.model.extractor import SweepCache, sweep_features
 
     g = torch.Generator().manual_seed(6)
     b, v, c, hf, wf, d, h, w = 2, 3, 4, 6, 7, 3, 4, 5
@@ -363,7 +363,7 @@ def test_sweep_backward_by_sparse_products_equals_grid_sample_backward():
     grid[0, 0, 0, :3] = torch.tensor([[1.05, 0.0], [-1.05, 0.3], [0.2, 1.04]], dtype=torch.float64)  # partial taps
     grid_valid = torch.rand(v, d, h, w, generator=g) > 0.4
     present = torch.tensor([[True, True, True], [True, False, True]])
-    cache = SweepBackward()
+    cache = SweepCache()
     for step in range(3):
         feats = torch.randn(b, v, c, hf, wf, generator=g, dtype=torch.float64, requires_grad=True)
         out = sweep_features(feats, grid, grid_valid, present, cache)
@@ -383,6 +383,29 @@ def test_sweep_backward_by_sparse_products_equals_grid_sample_backward():
                 grid[1] *= 0.9  # modified in place: rebuilt for the next step
         else:
             assert matrices is not first
+
+
+def test_sweep_cache_keeps_the_masked_grid_until_the_grid_changes():
+    """The masked grid is built once per grid (every pass used to mask it again) and is exactly the
+    uncached one; inference through the cache equals inference without it."""
+    from freeomnimvs_ros.core.model.extractor import SweepCache, _masked_grid, sweep_features
+
+    g = torch.Generator().manual_seed(7)
+    v, d, h, w = 3, 4, 5, 6
+    grid = torch.rand(v, d, h, w, 2, generator=g) * 2.2 - 1.1
+    grid_valid = torch.rand(v, d, h, w, generator=g) > 0.3
+    cache = SweepCache()
+    first = cache.masked_grid(grid, grid_valid, torch.float32)
+    assert torch.equal(first, _masked_grid(grid, grid_valid, torch.float32)) and first.shape == (v, d * h, w, 2)
+    assert (first[~grid_valid.reshape(v, d * h, w)] == 4.0).all()  # out of view: off the image
+    assert cache.masked_grid(grid, grid_valid, torch.float32) is first  # not rebuilt
+    grid_valid[0, 0, 0, 0] = not bool(grid_valid[0, 0, 0, 0])  # modified in place: rebuilt
+    second = cache.masked_grid(grid, grid_valid, torch.float32)
+    assert second is not first and torch.equal(second, _masked_grid(grid, grid_valid, torch.float32))
+    assert cache.masked_grid(grid, grid_valid, torch.float64).dtype == torch.float64  # another dtype: rebuilt
+    feats = torch.randn(2, v, 4, 7, 8, generator=g)
+    with torch.inference_mode():
+        assert torch.equal(sweep_features(feats, grid, grid_valid, None, cache), sweep_features(feats, grid, grid_valid))
 
 
 def test_inference_path_equals_the_autograd_path_in_eval():

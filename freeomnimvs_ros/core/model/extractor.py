@@ -66,29 +66,37 @@ def sweep_features(
     grid: torch.Tensor,
     grid_valid: torch.Tensor,
     view_present: torch.Tensor | None = None,
-    backward: SweepBackward | None = None,
+    cache: SweepCache | None = None,
 ) -> torch.Tensor:
     """Sample per-view feature maps onto the spherical sweep volume.
 
     feats: (B, V, C, Hf, Wf); grid: (V, D, h, w, 2) normalised (x=col, y=row),
     align_corners=False; grid_valid: (V, D, h, w) bool (in the camera's field of view);
-    view_present: (B, V) bool or None (all present); backward: the model's
-    :class:`SweepBackward`, which computes the gradient w.r.t. feats on CPU (same values).
+    view_present: (B, V) bool or None (all present); cache: the model's :class:`SweepCache`,
+    which keeps the masked grid between passes and computes the gradient w.r.t. feats on CPU
+    (same values).
     Returns (B, V, C, D, h, w); voxels outside the field of view or of an absent view are exactly zero.
     """
     b, v, c, hf, wf = feats.shape
     _, d, h, w, _ = grid.shape
     if view_present is not None:  # zero the small feature maps, not the large volume
         feats = feats * view_present.to(feats.dtype)[:, :, None, None, None]
-    # Out-of-view samples are moved far off the image, where zero padding returns exactly 0:
-    # cheaper than masking the (B, V, C, D, h, w) volume and its gradient.
-    masked = grid.to(feats.dtype).masked_fill(~grid_valid.to(torch.bool).unsqueeze(-1), 4.0)
-    masked = masked.reshape(v, d * h, w, 2)
-    if (backward is not None and feats.requires_grad and torch.is_grad_enabled()
-            and feats.device.type == "cpu" and not grid.requires_grad):
-        transposed = backward.matrices(grid, grid_valid, masked, hf, wf, feats.dtype)
+    cached = cache is not None and not grid.requires_grad
+    masked = cache.masked_grid(grid, grid_valid, feats.dtype) if cached else _masked_grid(grid, grid_valid, feats.dtype)
+    if cached and feats.requires_grad and torch.is_grad_enabled() and feats.device.type == "cpu":
+        transposed = cache.matrices(grid, grid_valid, hf, wf, feats.dtype)
         return _SweepSample.apply(feats, masked, transposed).view(b, v, c, d, h, w)
     return _grid_sample_views(feats, masked).view(b, v, c, d, h, w)
+
+
+def _masked_grid(grid: torch.Tensor, grid_valid: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """(V, D, h, w, 2) grid -> (V, D*h, w, 2) in ``dtype``, out-of-view samples moved far off the image.
+
+    There zero padding returns exactly 0: cheaper than masking the (B, V, C, D, h, w) volume and
+    its gradient."""
+    v, d, h, w, _ = grid.shape
+    masked = grid.to(dtype).masked_fill(~grid_valid.to(torch.bool).unsqueeze(-1), 4.0)
+    return masked.reshape(v, d * h, w, 2)
 
 
 def _grid_sample_views(feats: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
@@ -99,35 +107,51 @@ def _grid_sample_views(feats: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     return out.view(v, b, c, *grid.shape[1:3]).transpose(0, 1)
 
 
-class SweepBackward:
-    """The sweep's sampling as one sparse matrix per view, transposed: its backward on CPU.
+class SweepCache:
+    """What the sweep of a fixed grid needs on every pass, built once and kept on the model.
 
-    For a fixed grid, bilinear sampling is linear in the features: view v's samples are
-    S_v (N x Hf*Wf) times its feature map, with four fixed weights per sample, and the gradient
-    w.r.t. the map is S_v^T times the output's gradient. ``grid_sample``'s CPU backward
-    scatters that sample by sample: the sweep's forward + backward at batch 2 took 1185 ms on a
-    2-core CPU, 366 ms with the sparse products (``benchmarks/bench_sweep_ops.py``). The
-    matrices are built once per grid (the sweep table is fixed for a rig; about 0.8 s) and kept
-    here, on the model that owns this object; CUDA keeps ``grid_sample``'s own backward.
+    * The grid with its out-of-view samples moved off the image (:meth:`masked_grid`), which
+      every pass samples at: masking it again took about 14 ms per pass on the 2-core CPU.
+    * On CPU in training, the sampling as one sparse matrix per view, transposed
+      (:meth:`matrices`): its backward. For a fixed grid, bilinear sampling is linear in the
+      features: view v's samples are S_v (N x Hf*Wf) times its feature map, with four fixed
+      weights per sample, and the gradient w.r.t. the map is S_v^T times the output's gradient.
+      ``grid_sample``'s CPU backward scatters that sample by sample: the sweep's forward +
+      backward at batch 2 took 1185 ms on a 2-core CPU, 366 ms with the sparse products
+      (``benchmarks/bench_sweep_ops.py``). The matrices take about 0.8 s to build; CUDA keeps
+      ``grid_sample``'s own backward.
+
+    The sweep table is fixed for a rig, so both are rebuilt only when ``grid`` or ``grid_valid``
+    is another tensor or was modified (or the dtype or map size changes). The keyed tensors are
+    kept alive, so their ids cannot be reused by other tensors.
     """
 
     def __init__(self) -> None:
+        self._grid_key: tuple | None = None
+        self._masked: torch.Tensor | None = None
         self._key: tuple | None = None
-        self._refs: tuple[torch.Tensor, torch.Tensor] | None = None  # the keyed tensors, kept alive: ids stay theirs
+        self._refs: tuple[torch.Tensor, torch.Tensor] | None = None  # the keyed tensors, kept alive
         self._matrices: list[torch.Tensor] = []
 
+    def masked_grid(self, grid: torch.Tensor, grid_valid: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """The (V, D*h, w, 2) grid as :func:`sweep_features` samples it, in ``dtype``."""
+        key = (id(grid), grid._version, id(grid_valid), grid_valid._version, dtype, grid.device)
+        if key != self._grid_key or self._masked is None:
+            self._masked = _masked_grid(grid, grid_valid, dtype)
+            self._grid_key = key
+            self._refs = (grid, grid_valid)
+        return self._masked
+
     def matrices(
-        self, grid: torch.Tensor, grid_valid: torch.Tensor, masked: torch.Tensor, hf: int, wf: int, dtype: torch.dtype
+        self, grid: torch.Tensor, grid_valid: torch.Tensor, hf: int, wf: int, dtype: torch.dtype
     ) -> list[torch.Tensor]:
-        """S_v^T (Hf*Wf, N) in CSR for each view of ``masked`` (V, D*h, w, 2): the grid as
-        ``sweep_features`` samples it, out-of-view samples moved off the image. Rebuilt when
-        ``grid`` or ``grid_valid`` is another tensor or was modified, or the map size changes."""
+        """S_v^T (Hf*Wf, N) in CSR for each view of the masked grid (feature maps Hf x Wf)."""
         dtype = torch.float64 if dtype == torch.float64 else torch.float32  # sparse products: no bf16
         key = (id(grid), grid._version, id(grid_valid), grid_valid._version, hf, wf, dtype)
         if key != self._key:
-            self._matrices = [_transposed_sampling(view_grid.to(dtype), hf, wf) for view_grid in masked]
+            masked = self.masked_grid(grid, grid_valid, dtype)
+            self._matrices = [_transposed_sampling(view_grid, hf, wf) for view_grid in masked]
             self._key = key
-            self._refs = (grid, grid_valid)
         return self._matrices
 
 

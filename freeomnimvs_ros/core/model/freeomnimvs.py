@@ -18,7 +18,7 @@ from torch import nn
 from ..config import ModelConfig
 from .context import ErpContextNet, ViewSymmetricFuser
 from .corr import CorrPyramid, RomniFusion, mean_fuse, pair_correlation, vct_fuse
-from .extractor import FisheyeEncoder, SweepBackward, sweep_features
+from .extractor import FisheyeEncoder, SweepCache, sweep_features
 from .layers import Conv1x1, channels_last_maps, convex_upsample, sample_depth, straight_through_clamp
 from .update import UpdateBlock
 
@@ -57,7 +57,7 @@ class FreeOmniMVS(nn.Module):
         self.cfg = cfg
         c = cfg.feature_channels
         self.encoder = FisheyeEncoder(cfg.in_channels, c, cfg.encoder_width, cfg.encoder_dilations)
-        self.sweep_backward = SweepBackward()  # the sweep's sampling matrices for training on CPU (no parameters)
+        self.sweep_cache = SweepCache()  # the sweep's masked grid and its CPU backward's matrices (no parameters)
         if cfg.fusion == "romni":
             self.romni = RomniFusion(c)
         if cfg.fusion == "vct":
@@ -111,7 +111,7 @@ class FreeOmniMVS(nn.Module):
             view_present = view_present.to(dev, torch.bool)
             valid = valid & view_present[:, :, None, None, None]
         swept = sweep_features(  # (B, V, C, D', h', w')
-            feats, sweep_grid.to(dev), grid_valid, view_present, self.sweep_backward)
+            feats, sweep_grid.to(dev), grid_valid, view_present, self.sweep_cache)
 
         # Stage 2: consistency volume + context volume
         if cfg.fusion == "romni":
