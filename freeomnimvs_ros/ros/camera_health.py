@@ -26,10 +26,11 @@ import collections
 import enum
 import zlib
 from dataclasses import dataclass
+from typing import Iterable
 
 import numpy as np
 
-__all__ = ["CameraHealth", "FrameVerdict", "HealthThresholds", "classify_image", "full_scale"]
+__all__ = ["CameraHealth", "FrameVerdict", "HealthThresholds", "classify_image", "full_scale", "rate_hz"]
 
 _SATURATION_LEVEL = 0.98
 _SUBSAMPLE = 4
@@ -58,6 +59,16 @@ class HealthThresholds:
             raise ValueError(f"frozen_frames must be 0 (off) or >= 2, got {self.frozen_frames}")
         if self.corrupt_frames < 1:
             raise ValueError(f"corrupt_frames must be >= 1, got {self.corrupt_frames}")
+
+
+def rate_hz(times: Iterable[float], now: float, window_s: float) -> float:
+    """Events per second over the last ``window_s`` seconds of ``times`` (monotonic), up to ``now``:
+    a stream that stops shows a falling rate, not its last one."""
+    recent = [t for t in times if now - t <= window_s]
+    if len(recent) < 2:
+        return 0.0
+    span = max(now - recent[0], recent[-1] - recent[0])
+    return (len(recent) - 1) / span if span > 0 else 0.0
 
 
 def full_scale(dtype: np.dtype) -> float:
@@ -163,10 +174,6 @@ class CameraHealth:
 
     def rate_hz(self, now: float, window_s: float = 2.0) -> float:
         """Input message rate over the last ``window_s`` seconds."""
-        recent = [t for t in self._arrivals if now - t <= window_s]
-        if len(recent) < 2:
-            return 0.0
-        span = max(now - recent[0], recent[-1] - recent[0])
-        return (len(recent) - 1) / span if span > 0 else 0.0
+        return rate_hz(self._arrivals, now, window_s)
 
     _corrupt_reason = ""

@@ -41,7 +41,7 @@ from std_msgs.msg import Header
 from freeomnimvs_ros.core.allocator import keep_large_blocks
 from freeomnimvs_ros.core.config import ConfigError, NodeConfig, model_preset
 from freeomnimvs_ros.core.geometry.rig import RigCalibration, default_rig_path, load_rig
-from freeomnimvs_ros.ros.camera_health import CameraHealth, FrameVerdict, HealthThresholds
+from freeomnimvs_ros.ros.camera_health import CameraHealth, FrameVerdict, HealthThresholds, rate_hz
 from freeomnimvs_ros.ros.camera_info import (
     CameraInfoError,
     UnsupportedModel,
@@ -566,7 +566,7 @@ class DepthNode(Node):
             sync = self.sync.stats()
             timings = list(self.timings)[-20:]
             published = self.published
-            output_rate = _rate_hz(self._published_at, now)
+            output_rate = rate_hz(self._published_at, now, window_s=5.0)
             too_few = self.dropped_too_few_cameras
             bad = self.dropped_bad_input
         worker = self.worker
@@ -647,14 +647,6 @@ def usage() -> str:
         lines.append(f"  {f.name} = {value!r}: {f.metadata['description']}")
     lines += ["", "read-only:"] + [f"  {k}: {v}" for k, v in READ_ONLY_PARAMETERS.items()]
     return "\n".join(lines)
-
-
-def _rate_hz(times: Sequence[float], now: float, window_s: float = 5.0) -> float:
-    """Events per second over the last ``window_s`` seconds of ``times`` (monotonic, oldest first)."""
-    recent = [t for t in times if now - t <= window_s]
-    if len(recent) < 2:
-        return 0.0
-    return (len(recent) - 1) / (recent[-1] - recent[0]) if recent[-1] > recent[0] else 0.0
 
 
 def _colorize_depth(depth_m: np.ndarray, min_depth: float) -> np.ndarray:

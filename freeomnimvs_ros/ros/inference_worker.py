@@ -21,6 +21,7 @@ keeps running.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from typing import Callable, Generic, TypeVar
@@ -40,7 +41,7 @@ class LatestWorker(Generic[T]):
         name: str = "inference-worker",
         min_period_s: float = 0.0,
     ) -> None:
-        if not (min_period_s >= 0 and min_period_s < float("inf")):
+        if not (math.isfinite(min_period_s) and min_period_s >= 0):
             raise ValueError(f"min_period_s must be finite and >= 0, got {min_period_s!r}")
         self.min_period_s = float(min_period_s)
         self._next_start = 0.0  # monotonic time before which no item is started (the rate cap)

@@ -207,10 +207,7 @@ class ApproximateTimeSync(Generic[T]):
     def reset(self) -> None:
         """Forget every queued message and the late-message horizon (counters are kept)."""
         for i in range(self.num_streams):
-            self._stamps[i].clear()
-            self._items[i].clear()
-            self._last_matched[i] = -1
-            self._newest[i] = -1
+            self._forget(i)
 
     def queued(self) -> tuple[int, ...]:
         """Number of messages waiting per stream."""
@@ -232,9 +229,13 @@ class ApproximateTimeSync(Generic[T]):
     # ------------------------------------------------------------ private
 
     def _start_over(self, i: int) -> None:
-        """Stream ``i``'s stamps jumped back: drop its queue and forget its horizon."""
+        """Stream ``i``'s stamps jumped back: drop its queue (counted) and forget its horizon."""
         self.jumps_back[i] += 1
         self.dropped_unmatched[i] += len(self._stamps[i])
+        self._forget(i)
+
+    def _forget(self, i: int) -> None:
+        """Empty stream ``i``'s queue and forget its late-message horizon (no counter changes)."""
         self._stamps[i].clear()
         self._items[i].clear()
         self._last_matched[i] = -1
