@@ -98,25 +98,30 @@ class Harness:
         self.stamp += 1
         return self.stamp
 
-    def image_msg(self, image: np.ndarray, stamp_sec: int, nanosec: int = 0, vary: bool = True) -> Image:
+    def image_msg(self, image: np.ndarray, stamp_sec: int, nanosec: int = 0, vary: bool = True,
+                  encoding: str = "mono8") -> Image:
         """``image`` as a mono8 message; ``vary``: with two pixels changed, so that consecutive frames
-        are never bit-identical (the frozen check), as a real sensor's noise sees to."""
+        are never bit-identical (the frozen check), as a real sensor's noise sees to. ``encoding``
+        relabels the mono8 bytes (a grey scene's Bayer mosaic has its grey at every colour site)."""
         img = image.copy()
         if vary:
             self.counter += 1
             img[0, 0] = self.counter % 256
             img[0, 1] = (self.counter // 256) % 256
         msg = array_to_image(img, "mono8")
+        msg.encoding = encoding
         msg.header.stamp.sec = stamp_sec
         msg.header.stamp.nanosec = nanosec
         msg.header.frame_id = "cam"
         return msg
 
-    def publish_set(self, images, cams=(0, 1, 2, 3), stamp=None, replace=None, frozen=()) -> int:
-        """One image per camera in ``cams`` at one stamp; ``frozen`` cameras send their image unchanged."""
+    def publish_set(self, images, cams=(0, 1, 2, 3), stamp=None, replace=None, frozen=(), encodings=None) -> int:
+        """One image per camera in ``cams`` at one stamp; ``frozen`` cameras send their image unchanged,
+        ``encodings`` relabels some cameras' mono8 bytes (camera -> encoding)."""
         stamp = self.next_stamp() if stamp is None else stamp
         for i in cams:
-            msg = (replace or {}).get(i) or self.image_msg(images[i], stamp, vary=i not in frozen)
+            msg = (replace or {}).get(i) or self.image_msg(
+                images[i], stamp, vary=i not in frozen, encoding=(encodings or {}).get(i, "mono8"))
             self.pubs[i].publish(msg)
         return stamp
 
@@ -200,12 +205,13 @@ def ros(tmp_path_factory):
         thread.join(5)
 
 
-def _answer(harness, images, cams=(0, 1, 2, 3), timeout=WAIT, period=0.5, frozen=()):
-    """Publish sets (fresh stamps) until one of them comes back as depth; returns (stamp, msg)."""
+def _answer(harness, images, cams=(0, 1, 2, 3), timeout=WAIT, period=0.5, **publish):
+    """Publish sets (fresh stamps; ``publish``: :meth:`Harness.publish_set` options) until one of them
+    comes back as depth; returns (stamp, msg)."""
     deadline = time.monotonic() + timeout
     stamps = []
     while time.monotonic() < deadline:
-        stamps.append(harness.publish_set(images, cams, frozen=frozen))
+        stamps.append(harness.publish_set(images, cams, **publish))
         got = harness.wait_for(lambda: next(
             (m for m in reversed(harness.depth) if m.header.stamp.sec in stamps), None), timeout=period)
         if got is not None:
@@ -213,15 +219,15 @@ def _answer(harness, images, cams=(0, 1, 2, 3), timeout=WAIT, period=0.5, frozen
     raise AssertionError(f"no depth for any of the stamps {stamps} within {timeout} s")
 
 
-def _answer_until_views(node, harness, images, views, cams=(0, 1, 2, 3), frozen=()):
+def _answer_until_views(node, harness, images, views, cams=(0, 1, 2, 3), **publish):
     """Publish sets of ``cams`` until an answer was made from ``views`` (at least one set, at most
     WAIT of retries): a loaded machine can time a running camera out for a set or two. Returns that
     answer's (stamp, msg), or the last one's if none was; the caller asserts on ``node.views_used_at``
     for the returned stamp, which names the views of that very set, not of a later one."""
     deadline = time.monotonic() + WAIT
-    stamp, msg = _answer(harness, images, cams, timeout=WAIT, period=0.25, frozen=frozen)
+    stamp, msg = _answer(harness, images, cams, timeout=WAIT, period=0.25, **publish)
     while node.views_used_at(stamp * 10**9) != views and time.monotonic() < deadline:
-        stamp, msg = _answer(harness, images, cams, timeout=WAIT, period=0.25, frozen=frozen)
+        stamp, msg = _answer(harness, images, cams, timeout=WAIT, period=0.25, **publish)
     return stamp, msg
 
 
@@ -436,25 +442,8 @@ def test_bayer_camera_is_demosaiced_and_used(ros, scene):
     """A machine-vision driver's raw stream: camera 1 sends ``bayer_rggb8`` on image_raw."""
     node, harness, _ = ros
     bad_before = node.health[0].dropped_bad
-
-    def bayer_msg(stamp):
-        msg = harness.image_msg(scene.images[0], stamp)  # a grey scene: every colour site holds its grey
-        msg.encoding = "bayer_rggb8"
-        return msg
-
-    def answered_by_all_four():
-        return any(node.views_used_at(m.header.stamp.sec * 10**9) == [True] * 4
-                   for m in harness.depth if m.header.stamp.sec in stamps)
-
-    stamps = []
-    deadline = time.monotonic() + WAIT
-    while time.monotonic() < deadline:
-        stamps.append(harness.next_stamp())
-        harness.publish_set(scene.images, stamp=stamps[-1], replace={0: bayer_msg(stamps[-1])})
-        if harness.wait_for(answered_by_all_four, timeout=0.5):  # (under the harness's lock)
-            break
-    else:
-        raise AssertionError("no depth from all four cameras with camera 1 in bayer_rggb8")
+    stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4, encodings={0: "bayer_rggb8"})
+    assert node.views_used_at(stamp * 10**9) == [True] * 4, "no depth from all four cameras, camera 1 in Bayer"
     assert node.health[0].dropped_bad == bad_before and node.health[0].usable
 
 
