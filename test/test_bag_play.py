@@ -154,11 +154,11 @@ def ros():
         yield player_ctx, listener
     finally:
         executor.shutdown(timeout_sec=5)
+        thread.join(5)  # out of its wait set before the listener's handles go
         listener.node.destroy_node()
         keeper.destroy_node()
         rclpy.shutdown(context=listener_ctx)
         rclpy.shutdown(context=player_ctx)
-        thread.join(5)
 
 
 def test_play_all_topics_byte_exact_in_order_with_clock(bag, ros):

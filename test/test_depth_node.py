@@ -199,10 +199,10 @@ def ros(tmp_path_factory):
         yield node, harness, cache
     finally:
         executor.shutdown(timeout_sec=5)
+        thread.join(5)  # the spin thread must be out of its wait set before the nodes' handles go
         node.destroy_node()
         harness.node.destroy_node()
         rclpy.shutdown()
-        thread.join(5)
 
 
 def _answer(harness, images, cams=(0, 1, 2, 3), timeout=WAIT, period=0.5, **publish):
@@ -243,9 +243,10 @@ def _spinning(*nodes):
         yield
     finally:
         executor.shutdown(timeout_sec=5)
+        # join first: a spin thread still building its wait set from a destroyed node raises InvalidHandle
+        thread.join(5)
         for node in nodes:
             node.destroy_node()
-        thread.join(5)
 
 
 def _side_node(name: str, prefix: str, cache, **params) -> tuple[DepthNode, list[str]]:
