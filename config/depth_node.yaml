@@ -32,7 +32,7 @@
     camera_timeout: 0.5            # seconds without a message -> camera dropped
     black_level: 0.01              # mean < 1% of full scale -> black frame (0 = off)
     saturated_fraction: 0.95       # share of lit pixels at >= 98% full scale -> saturated
-    frozen_frames: 10              # identical consecutive frames -> frozen (0 = off)
+    frozen_frames: 10              # identical consecutive frames -> frozen (0 = off; use 0 in a simulator without camera noise)
     corrupt_frames: 3              # bad frames to drop / good frames to take back
     # outputs
     max_output_rate: 0.0           # Hz, 0 = as fast as the network runs

@@ -72,6 +72,35 @@ def test_frozen_frames():
     assert all(off.on_frame(img) is FrameVerdict.OK for _ in range(20))
 
 
+def test_a_camera_sending_only_unusable_messages_leaves_and_usable_frames_take_it_back():
+    """Alive (messages arrive) but every one rejected before the frame check: without this state
+    the camera stays in the view set and no set is ever complete."""
+    h = CameraHealth(TH, timeout_s=0.5, now=0.0)
+    h.on_message(0.1)
+    assert not h.on_bad_input("size: 300x100 does not fit")  # one is tolerated (corrupt_frames = 2)
+    assert h.usable
+    h.on_frame(_fisheye(1))  # a usable frame in between starts the count again
+    assert not h.on_bad_input("size: 300x100 does not fit")
+    assert h.on_bad_input("size: 300x100 does not fit")  # the 2nd in a row: it changed
+    assert not h.usable and h.alive and h.bad_input
+    assert h.reason == "bad input (size: 300x100 does not fit)" and h.dropped_bad == 3
+    assert not h.on_bad_input("encoding: yuv422")  # already out: no second change
+    assert h.reason == "bad input (size: 300x100 does not fit)"  # the problem that took it out
+    h.on_frame(_fisheye(2))
+    assert not h.usable  # corrupt_frames usable frames take it back
+    h.on_frame(_fisheye(3))
+    assert h.usable and h.reason == ""
+    # a camera that times out keeps the timeout as its reason, and comes back into its bad-input state
+    h.on_bad_input("stamp: 0")
+    h.on_bad_input("stamp: 0")
+    assert h.check_timeout(2.0) and "no message" in h.reason
+    assert h.on_message(2.1) and not h.usable and h.reason == "bad input (stamp: 0)"
+    # the bad-input and corrupt states are separate: clearing one keeps the other
+    h.on_frame(np.zeros((96, 100), np.uint8))
+    h.on_frame(np.zeros((96, 100), np.uint8))  # 2 usable (but black) messages: bad input is over ...
+    assert not h.bad_input and h.corrupt and "black" in h.reason  # ... the camera is corrupt instead
+
+
 def test_timeout_and_rate():
     h = CameraHealth(TH, timeout_s=0.5, now=0.0)
     for k in range(11):

@@ -334,7 +334,9 @@ def test_shipped_weights_depth_close_to_truth(ros, scene, tmp_path):
         # /omni/depth_colormap: the very depth of the same set, colour-mapped
         colormap = harness.wait_for(lambda: next((m for m in colormaps if m.header.stamp == got[0].header.stamp), None), 5)
         assert colormap is not None and colormap.encoding == "bgr8"
-        np.testing.assert_array_equal(image_to_array(colormap), colorize_depth(depth, node.estimator.rig.min_depth))
+        # bgr8 on the wire: the bytes are OpenCV's BGR colour map (near = red: its R byte is the last)
+        wire = np.frombuffer(bytes(colormap.data), np.uint8).reshape(colormap.height, colormap.width, 3)
+        np.testing.assert_array_equal(wire, colorize_depth(depth, node.estimator.rig.min_depth))
 
 
 def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):
@@ -482,12 +484,35 @@ def test_bad_input_is_logged_dropped_and_survived(ros, scene):
     assert node.dropped_bad_input - before == len(cases)
     assert node.health[0].dropped_bad >= len(cases)
     assert node.worker.alive
+    # corrupt_frames (2) bad messages in a row took camera 1 out of the view set
+    assert harness.error_logs(f"camera 1 ({TOPICS[0]}) dropped from the view set: bad input (", level=Log.WARN)
     _answer(harness, scene.images)  # the next good set is answered
-    # checked after that answer: the worker takes sets in order, so a set built from a bad frame
-    # (e.g. the other three cameras) would have been published or superseded by now
+    # checked after that answer: the worker takes sets in order, so every set of those stamps is
+    # published or superseded by now; the other three cameras may answer them, a bad frame never does
     with harness.lock:
-        assert not [m for m in harness.depth if m.header.stamp.sec in stamps]
+        answered = [m.header.stamp.sec for m in harness.depth if m.header.stamp.sec in stamps]
+    assert all(node.views_used_at(s * 10**9) == [False, True, True, True] for s in answered), answered
     del good
+
+
+def test_camera_sending_only_unusable_images_is_dropped_and_taken_back(ros, scene):
+    """A driver switched to a size that does not fit the calibration: every message of camera 2 is
+    rejected. It is alive, but no set could ever be complete with it: it leaves the view set, the
+    other three give the depth, and it returns with usable images."""
+    node, harness, _ = ros
+    wrong = Image(height=100, width=300, encoding="mono8", step=300, data=bytes(300 * 100))
+    wrong.header.stamp.sec = 1  # valid; the size is what is wrong
+    views = [True, False, True, True]
+    stamp, _ = _answer_until_views(node, harness, scene.images, views, replace={1: wrong})
+    assert node.views_used_at(stamp * 10**9) == views
+    health = node.health[1]
+    assert health.alive and not health.usable and health.reason.startswith("bad input (size: ")
+    assert _usable_in_diagnostics(harness, 1, usable=False)
+    assert "does not fit the calibration size" in harness.camera_status(1).message
+    assert harness.error_logs(f"camera 2 ({TOPICS[1]}) dropped from the view set: bad input (size: ", level=Log.WARN)
+    stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
+    assert node.views_used_at(stamp * 10**9) == [True] * 4 and node.health[1].usable
+    assert _usable_in_diagnostics(harness, 1, usable=True)
 
 
 def _usable_in_diagnostics(harness, index, usable):
@@ -562,6 +587,23 @@ def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene)
         assert all(views == [True, True, True, False] for views in matched_views), matched_views
 
 
+def test_sim_time_without_clock_keeps_timeouts_and_diagnostics_going(ros):
+    """``use_sim_time`` with no /clock (a bag played without ``--clock``, a paused simulator): ROS
+    time stands still, yet silent cameras still time out and /diagnostics still comes."""
+    _, harness, cache = ros
+    node, _ = _side_node("depth_node_simtime", "/stcheck", cache, checkpoint="none", iterations=1,
+                         use_sim_time=True, camera_timeout=0.5, diagnostics_period=0.3)
+    tester = rclpy.create_node("simtime_tester")
+    diagnostics = []
+    sub = tester.create_subscription(DiagnosticArray, "/stcheck/diagnostics", diagnostics.append, 10)
+    with _spinning(node, tester):
+        _wait_connected(harness, [], [sub])
+        assert node.get_clock().now().nanoseconds == 0  # sim time, and no /clock on this test's domain
+        assert harness.wait_for(lambda: len(diagnostics) >= 3, timeout=WAIT), "no /diagnostics on sim time"
+        assert harness.wait_for(lambda: not any(h.alive for h in node.health), timeout=WAIT)
+        assert all("no message" in h.reason for h in node.health)
+
+
 def _corrupt_camera_dropped_and_taken_back(node, harness, scene, cam, verdict, images, frozen=()):
     """Sets of ``images`` (``frozen`` cameras unchanged) until camera ``cam`` is out of the answers,
     dropped for ``verdict`` in its state, /diagnostics and the log; then clean sets take it back."""
@@ -594,6 +636,9 @@ def test_frozen_camera_is_dropped_and_taken_back(ros, scene):
     frozen_before = node.health[2].corrupt_verdicts["frozen"]
     _corrupt_camera_dropped_and_taken_back(node, harness, scene, 2, "frozen", scene.images, frozen=(2,))
     assert node.health[2].corrupt_verdicts["frozen"] > frozen_before
+    # the warning says where else such frames come from, and how to turn the check off
+    assert harness.error_logs(f"{TOPICS[2]}: frozen image (camera 3): bit-identical frames", level=Log.WARN)
+    assert harness.error_logs("simulated camera without noise (frozen_frames: 0 turns the check off)", level=Log.WARN)
 
 
 def test_fewer_than_two_usable_cameras_give_no_depth_and_an_error_then_recover(ros, scene):
@@ -836,6 +881,58 @@ def test_camera_info(ros, scene):
     assert node.calibration_rebuilds == rebuilds + 1
     intrinsics = {i: {kv.key: kv.value for kv in harness.camera_status(i).values}["intrinsics"] for i in range(4)}
     assert intrinsics == {0: "camera_info", 1: "rig_calibration", 2: "rig_calibration", 3: "rig_calibration"}
+    # a sweep table that cannot be built (out of memory) keeps the calibration in use, and the same
+    # CameraInfo is applied when it comes again
+    set_rig, rig_before = node.estimator.set_rig, node.estimator.rig
+
+    def fails(rig):
+        raise MemoryError("injected")
+
+    node.estimator.set_rig = fails
+    try:
+        harness.info_pubs[3].publish(_equidistant_info(W, H))
+        assert harness.wait_for(lambda: harness.error_logs("not applied, the calibration in use stays: its sweep "
+                                                           "table failed (MemoryError: injected)"), 10)
+    finally:
+        node.estimator.set_rig = set_rig
+    assert node.estimator.rig is rig_before and 3 not in node._info_cameras
+    harness.info_pubs[3].publish(_equidistant_info(W, H))
+    assert harness.wait_for(lambda: node.calibration_rebuilds == rebuilds + 2, 10)
+    assert isinstance(node.estimator.rig.cameras[3].camera, EquidistantCamera)
+
+
+def test_camera_info_before_any_image_is_checked_against_the_images(ros, scene):
+    """At startup a driver's CameraInfo often comes before its first image. It is checked against
+    the images all the same, once they come: a fitting one is scaled to them, a wrong aspect ratio
+    is rejected and the images are used with the rig's intrinsics (accepted at its own size, it
+    would have made every image of that camera a bad size)."""
+    _, harness, cache = ros
+    infos = [f"/icheck/cam{i}/camera_info" for i in range(1, 5)]
+    node, topics = _side_node("depth_node_info_first", "/icheck", cache, checkpoint="none", iterations=1,
+                              use_camera_info=True, camera_info_topics=infos)
+    tester = rclpy.create_node("info_first_tester")
+    info_pubs = [tester.create_publisher(CameraInfo, t, 10) for t in infos[:2]]
+    pubs = [tester.create_publisher(Image, t, 10) for t in topics]
+    depth = []
+    sub = tester.create_subscription(Image, "/icheck/depth", depth.append, 10)
+    with _spinning(node, tester):
+        _wait_connected(harness, info_pubs + pubs, [sub])
+        info_pubs[0].publish(_equidistant_info(2 * W, 2 * H))  # fits: the images are half its size
+        info_pubs[1].publish(_equidistant_info(640, 480))  # 4:3, the images are W x H: wrong
+        assert harness.wait_for(lambda: None not in node._info_keys[:2], timeout=5), "CameraInfo not received"
+        time.sleep(0.3)  # time for the worker, had it applied them without the images
+        deadline = time.monotonic() + WAIT
+        stamps = []
+        while time.monotonic() < deadline and not any(node.views_used_at(s * 10**9) == [True] * 4 for s in stamps):
+            stamps.append(harness.next_stamp())
+            for cam, pub in enumerate(pubs):
+                pub.publish(harness.image_msg(scene.images[cam], stamps[-1]))
+            time.sleep(0.5)
+        assert any(node.views_used_at(s * 10**9) == [True] * 4 for s in stamps), "no depth from all four cameras"
+        assert harness.wait_for(lambda: [m for m in harness.error_logs("CameraInfo rejected") if infos[1] in m.msg], 5)
+        cameras = node.estimator.rig.cameras
+        assert isinstance(cameras[0].camera, EquidistantCamera) and (cameras[0].camera.height, cameras[0].camera.width) == (H, W)
+        assert cameras[1].camera.to_dict() == node.base_rig.cameras[1].camera.to_dict()
 
 
 def test_parameters_match_nodeconfig_and_params_file(ros, tmp_path):

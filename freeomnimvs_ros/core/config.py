@@ -379,10 +379,11 @@ class NodeConfig:
         0.95, "an image is 'saturated' when this fraction of its lit pixels is at >= 98% of full scale "
         "(1 disables: lit pixels are those above black_level)")
     frozen_frames: int = _param(
-        10, "this many consecutive bit-identical frames mark a camera frozen (0 disables)")
+        10, "this many consecutive bit-identical frames mark a camera frozen (0 disables; use 0 in a "
+        "simulator without camera noise)")
     corrupt_frames: int = _param(
-        3, "consecutive black/saturated frames before a camera is dropped, and consecutive good "
-        "frames before it is taken back")
+        3, "consecutive black/saturated frames, or messages that cannot be used (bad encoding, size "
+        "or stamp), before a camera is dropped, and consecutive good frames before it is taken back")
     max_output_rate: float = _param(
         0.0, "most depth outputs per second (0 = as fast as the network runs): a cap leaves CPU to other nodes; between outputs the newest set waits, older ones are dropped (dropped_stale_sets)")
     min_confidence: float = _param(

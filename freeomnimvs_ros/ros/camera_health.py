@@ -14,7 +14,10 @@ A camera is **usable** when it is *alive* (a message arrived within
 
 ``corrupt_frames`` consecutive black/saturated frames, or one ``frozen``
 verdict, mark the camera corrupt; ``corrupt_frames`` consecutive ``ok``
-frames take it back. Full scale is 255 for uint8, 65535 for uint16 and 1.0
+frames take it back. ``corrupt_frames`` consecutive messages that cannot be
+used at all (bad encoding, size or stamp: :meth:`CameraHealth.on_bad_input`)
+mark it as sending bad input, and as many usable frames take it back: a
+camera that sends only such messages is alive but can never complete a set. Full scale is 255 for uint8, 65535 for uint16 and 1.0
 for float images. The statistics use every 4th pixel of every 4th row
 (cheap, and plenty for a whole-image verdict); the frozen check uses a CRC32
 of all the bytes.
@@ -112,9 +115,13 @@ class CameraHealth:
         self.last_arrival = now  # startup counts as an arrival: a camera never seen dies after timeout_s
         self.alive = True
         self.corrupt = False
+        self.bad_input = False  # its recent messages could not be used at all (see on_bad_input)
         self.reason = ""  # why the camera is not usable ("" when usable)
         self.frames = 0
         self.dropped_bad = 0  # messages rejected before the health check (conversion, stamp, size)
+        self._bad_input_run = 0
+        self._usable_input_run = 0
+        self._bad_input_reason = ""
         self.corrupt_verdicts = collections.Counter()
         self._arrivals: collections.deque[float] = collections.deque(maxlen=64)
         self._bad_run = 0
@@ -124,7 +131,11 @@ class CameraHealth:
 
     @property
     def usable(self) -> bool:
-        return self.alive and not self.corrupt
+        return self.alive and not self.corrupt and not self.bad_input
+
+    def _state_reason(self) -> str:
+        """Why an alive camera is not usable ("" if it is)."""
+        return self._bad_input_reason if self.bad_input else self._corrupt_reason if self.corrupt else ""
 
     def on_message(self, now: float) -> bool:
         """A message (good or bad) arrived: the camera is alive. Returns True if that changed."""
@@ -133,14 +144,33 @@ class CameraHealth:
         changed = not self.alive
         self.alive = True
         if changed:
-            self.reason = self._corrupt_reason if self.corrupt else ""
+            self.reason = self._state_reason()
         return changed
+
+    def on_bad_input(self, problem: str) -> bool:
+        """A message was rejected before :meth:`on_frame` (``problem``: what was wrong with it).
+        Returns True if that made the camera unusable."""
+        self.dropped_bad += 1
+        self._usable_input_run = 0
+        self._bad_input_run += 1
+        if self.bad_input or self._bad_input_run < self.thresholds.corrupt_frames:
+            return False
+        was_usable = self.usable
+        self.bad_input = True
+        self._bad_input_reason = f"bad input ({problem})"
+        if self.alive:
+            self.reason = self._bad_input_reason
+        return was_usable
 
     def on_frame(self, image: np.ndarray, data: object | None = None) -> FrameVerdict:
         """Judge a converted frame (``data``: its raw bytes buffer for the frozen check)."""
         self.frames += 1
         verdict = classify_image(image, self.thresholds)
         th = self.thresholds
+        self._bad_input_run = 0
+        self._usable_input_run += 1
+        if self.bad_input and self._usable_input_run >= th.corrupt_frames:
+            self.bad_input = False
         if th.frozen_frames:
             buf = data if data is not None else np.ascontiguousarray(image).view(np.uint8).reshape(-1)
             crc = zlib.crc32(memoryview(buf).cast("B"))
@@ -153,7 +183,6 @@ class CameraHealth:
             self._bad_run = 0
             if self.corrupt and self._good_run >= th.corrupt_frames:
                 self.corrupt = False
-                self.reason = "" if self.alive else self.reason
         else:
             self.corrupt_verdicts[verdict.value] += 1
             self._bad_run += 1
@@ -161,7 +190,8 @@ class CameraHealth:
             if verdict is FrameVerdict.FROZEN or self._bad_run >= th.corrupt_frames:
                 self.corrupt = True
                 self._corrupt_reason = f"corrupt images ({verdict.value})"
-                self.reason = self._corrupt_reason
+        if self.alive:
+            self.reason = self._state_reason()
         return verdict
 
     def check_timeout(self, now: float) -> bool:

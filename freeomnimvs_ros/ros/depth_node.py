@@ -32,6 +32,7 @@ import rclpy.utilities
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -74,6 +75,9 @@ READ_ONLY_PARAMETERS = {
 CHECKPOINT_NONE = "none"
 _ERROR_THROTTLE_S = 5.0
 _WARN_THROTTLE_S = 10.0
+_REASON_CHARS = 160  # a bad-input reason in /diagnostics and the log: the problem, not a whole traceback
+_FROZEN_HINT = (": bit-identical frames, a driver repeating its buffer or a simulated camera without noise "
+                "(frozen_frames: 0 turns the check off)")
 _VIEWS_BY_STAMP_KEPT = 64  # published sets whose views views_used_at() can still tell
 
 
@@ -227,8 +231,12 @@ class DepthNode(Node):
             if cfg.use_camera_info
             else []
         )
-        self._liveness_timer = self.create_timer(min(0.1, cfg.camera_timeout / 4), self._check_liveness)
-        self._diagnostics_timer = self.create_timer(cfg.diagnostics_period, self._publish_diagnostics)
+        # On the steady clock, not the node's: with use_sim_time a paused bag, a bag played without
+        # --clock or a stalled simulator stops ROS time, and the camera timeouts and /diagnostics
+        # must go on then (camera_timeout is wall-clock time).
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._liveness_timer = self.create_timer(min(0.1, cfg.camera_timeout / 4), self._check_liveness, clock=steady)
+        self._diagnostics_timer = self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, clock=steady)
         self.get_logger().info(
             f"ready: {n} cameras {list(cfg.input_topics)} ({cfg.image_transport}), model {self.estimator.model_cfg.preset} on "
             f"{self.estimator.device} ({self.estimator.precision}), checkpoint {self.estimator.checkpoint or 'none (UNTRAINED, testing only)'}, "
@@ -319,23 +327,30 @@ class DepthNode(Node):
                 else:
                     image = image_to_array(msg, topic=topic)
                 stage = "size"
-                check_image_size(image.shape[0], image.shape[1], *self._calib_hw[i])
+                image_hw = (int(image.shape[0]), int(image.shape[1]))
+                first_size = self._last_image_hw[i] is None
+                self._last_image_hw[i] = image_hw  # what a CameraInfo is checked against, fitting or not
+                if first_size and i in self._pending_info and self.worker is not None:
+                    self.worker.poke()  # a CameraInfo that came first waited for this size
+                check_image_size(*image_hw, *self._calib_hw[i])
             except (ImageConversionError, CameraInfoError, SyncError, ValueError, TypeError) as exc:
-                health.dropped_bad += 1
                 self.dropped_bad_input += 1
                 text = str(exc)
                 if self._throttle((topic, stage, _problem_key(text)), _ERROR_THROTTLE_S):
                     self.get_logger().error(f"{topic}: bad {stage}, message dropped: {text}")
+                # a camera that sends only such messages would hold every set back: it leaves the view set
+                if health.on_bad_input(_shorten(f"{stage}: {text}", _REASON_CHARS)):
+                    self._camera_state_changed(i)
                 return
             was_usable = health.usable
             verdict = health.on_frame(image, msg.data)
             if health.usable != was_usable:
                 self._camera_state_changed(i)
             if verdict is not FrameVerdict.OK and self._throttle((topic, verdict.value), _WARN_THROTTLE_S):
-                self.get_logger().warn(f"{topic}: {verdict.value} image (camera {i + 1})")
+                hint = _FROZEN_HINT if verdict is FrameVerdict.FROZEN else ""
+                self.get_logger().warn(f"{topic}: {verdict.value} image (camera {i + 1}){hint}")
             if not health.usable:
                 return
-            self._last_image_hw[i] = (int(image.shape[0]), int(image.shape[1]))
             frame = _Frame(image, stamp_ns, arrival)
             jumps = self.sync.jumps_back[i]
             matched = self.sync.add(i, stamp_ns, frame)
@@ -430,32 +445,47 @@ class DepthNode(Node):
     def _apply_calibration(self) -> None:
         """Turn pending CameraInfo messages into a rig; rebuild the sweep table if the geometry changed."""
         with self._lock:
-            pending, self._pending_info = self._pending_info, {}
             image_hw = list(self._last_image_hw)
+            # a CameraInfo is checked against its camera's images: one that came before any image
+            # waits for the first (accepted at its own size, a wrong one would reject every image)
+            pending = {i: info for i, info in self._pending_info.items() if image_hw[i] is not None}
+            self._pending_info = {i: info for i, info in self._pending_info.items() if i not in pending}
         if not pending:
             return
+        info_cameras = dict(self._info_cameras)  # applied only once the sweep table is ready
         changed = False
         for i, info in sorted(pending.items()):
             topic = self.cfg.camera_info_topics[i]
             try:
-                cam = camera_from_info(info, self.base_rig.cameras[i].camera, image_hw[i])
+                info_cameras[i] = camera_from_info(info, self.base_rig.cameras[i].camera, image_hw[i])
             except UnsupportedModel:
                 continue
             except CameraInfoError as exc:
                 if self._throttle((topic, "reject", _problem_key(str(exc))), _ERROR_THROTTLE_S):
                     self.get_logger().error(f"{topic}: CameraInfo rejected, camera {i + 1} keeps its intrinsics: {exc}")
                 continue
-            self._info_cameras[i] = cam
             changed = True
         if not changed:
             return
         rig = self.base_rig
-        for i, cam in sorted(self._info_cameras.items()):
+        for i, cam in sorted(info_cameras.items()):
             rig = rig.with_camera(i, cam)
         if rig.fingerprint() == self.estimator.rig.fingerprint():
+            self._info_cameras = info_cameras
             return
         start = time.perf_counter()
-        self.estimator.set_rig(rig)
+        try:
+            self.estimator.set_rig(rig)
+        except Exception as exc:  # noqa: BLE001 - out of memory, a full disk: keep running as before
+            with self._lock:  # forgotten, so the same CameraInfo is tried again when it comes again
+                for i in pending:
+                    if self._info_keys[i] == info_key(pending[i]):
+                        self._info_keys[i] = None
+            self.get_logger().error(
+                f"CameraInfo intrinsics for camera(s) {sorted(i + 1 for i in pending)} not applied, the "
+                f"calibration in use stays: its sweep table failed ({type(exc).__name__}: {exc})")
+            return
+        self._info_cameras = info_cameras
         self.calibration_rebuilds += 1
         with self._lock:
             self._calib_hw = [(c.camera.height, c.camera.width) for c in rig.cameras]
@@ -481,7 +511,8 @@ class DepthNode(Node):
         )
         conf_msg = depth_to_image(result.confidence, header) if self.confidence_pub is not None else None
         colormap_msg = (
-            array_to_image(_colorize_depth(depth, self.estimator.rig.min_depth), "bgr8", header)
+            # colorize_depth gives OpenCV's BGR and array_to_image takes RGB: reversed, the wire bytes are BGR
+            array_to_image(_colorize_depth(depth, self.estimator.rig.min_depth)[..., ::-1], "bgr8", header)
             if self.colormap_pub is not None else None
         )
         t2 = time.perf_counter()
@@ -647,6 +678,10 @@ def usage() -> str:
         lines.append(f"  {f.name} = {value!r}: {f.metadata['description']}")
     lines += ["", "read-only:"] + [f"  {k}: {v}" for k, v in READ_ONLY_PARAMETERS.items()]
     return "\n".join(lines)
+
+
+def _shorten(text: str, limit: int) -> str:
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _colorize_depth(depth_m: np.ndarray, min_depth: float) -> np.ndarray:
