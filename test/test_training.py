@@ -379,6 +379,28 @@ def test_estimator_outputs_and_missing_camera(tmp_path):
         est.model_output([images[0], None, None, None])
 
 
+def test_estimator_keeps_its_rig_and_sweep_table_when_a_rebuild_fails(tmp_path, monkeypatch):
+    """A new rig whose sweep table cannot be built (out of memory) changes nothing, and the same
+    rig is built when tried again: the rig and its table never disagree."""
+    import freeomnimvs_ros.core.inference as inference
+
+    est = DepthEstimator(TINY, checkpoint=None, device="cpu", cache_dir=tmp_path)
+    old_rig, old_sweep = est.rig, est.sweep
+    other = old_rig.with_camera(0, old_rig.cameras[0].camera.scaled(384, 400))  # another geometry key
+    build = inference.load_or_build_sweep_grid
+
+    def fails(*args, **kwargs):
+        raise MemoryError("injected")
+
+    monkeypatch.setattr(inference, "load_or_build_sweep_grid", fails)
+    with pytest.raises(MemoryError):
+        est.set_rig(other)
+    assert est.rig is old_rig and est.sweep is old_sweep
+    monkeypatch.setattr(inference, "load_or_build_sweep_grid", build)
+    est.set_rig(other)
+    assert est.rig is other and est.sweep.key != old_sweep.key
+
+
 def test_estimator_call_options_apply_to_that_call_only(tmp_path):
     torch.manual_seed(0)
     est = DepthEstimator(TINY, checkpoint=None, device="cpu", cache_dir=tmp_path)

@@ -100,15 +100,14 @@ class DepthEstimator:
     def set_rig(self, rig: RigCalibration) -> None:
         """Use ``rig``: the sweep table is rebuilt only when the geometry changed (and cached on disk)."""
         cfg = self.model_cfg
-        key_changed = self.sweep is None or self.rig.fingerprint() != rig.fingerprint()
-        self.rig = rig
-        if not key_changed:
+        if self.sweep is not None and self.rig.fingerprint() == rig.fingerprint():
+            self.rig = rig
             return
-        self.sweep = load_or_build_sweep_grid(rig, cfg.sweep_erp, cfg.sweep_num_invdepth, self.cache_dir)
-        self._sweep_tensors = (
-            torch.from_numpy(self.sweep.grid).to(self.device),
-            torch.from_numpy(self.sweep.valid).to(self.device),
-        )
+        # built in full before anything is replaced: a failed build (out of memory) keeps the old rig
+        # and its table together, and the same rig can be tried again
+        sweep = load_or_build_sweep_grid(rig, cfg.sweep_erp, cfg.sweep_num_invdepth, self.cache_dir)
+        sweep_tensors = (torch.from_numpy(sweep.grid).to(self.device), torch.from_numpy(sweep.valid).to(self.device))
+        self.rig, self.sweep, self._sweep_tensors = rig, sweep, sweep_tensors
         self.hypotheses = InvDepthHypotheses(cfg.num_invdepth, rig.min_depth)
 
     @torch.no_grad()

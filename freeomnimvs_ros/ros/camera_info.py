@@ -12,6 +12,10 @@ testable without rclpy.
 * A CameraInfo whose size differs from the images of its camera is scaled
   to the image size when the aspect ratios agree (within 1 %), and rejected
   with :class:`CameraInfoError` otherwise.
+* A region of interest (``roi``, a crop of the sensor) is rejected: its
+  intrinsics would need the crop's offset, which the sweep does not model.
+  Binning (``binning_x == binning_y``) needs nothing: the binned images are a
+  uniform scaling of the CameraInfo's full-sensor size.
 * :func:`check_image_size` is the same rule for an image against the
   calibration it will be swept with (the sweep table is in normalised image
   coordinates, so a uniformly scaled image is fine).
@@ -56,7 +60,18 @@ def info_key(info: Any) -> tuple:
         tuple(float(v) for v in info.d),
         int(info.height),
         int(info.width),
+        _roi(info),
     )
+
+
+def _roi(info: Any) -> tuple[int, int, int, int] | None:
+    """(x_offset, y_offset, width, height) of a CameraInfo's crop, None for the whole sensor."""
+    roi = getattr(info, "roi", None)
+    if roi is None:
+        return None
+    box = (int(roi.x_offset), int(roi.y_offset), int(roi.width), int(roi.height))
+    whole = box[2:] == (0, 0) or box == (0, 0, int(info.width), int(info.height))
+    return None if whole else box
 
 
 def _aspect_matches(h1: int, w1: int, h2: int, w2: int) -> bool:
@@ -91,6 +106,12 @@ def camera_from_info(
     height, width = int(info.height), int(info.width)
     if height <= 0 or width <= 0:
         raise CameraInfoError(f"CameraInfo has zero size {width}x{height} (uncalibrated?)")
+    roi = _roi(info)
+    if roi is not None:
+        raise CameraInfoError(
+            f"CameraInfo roi (x_offset {roi[0]}, y_offset {roi[1]}, {roi[2]}x{roi[3]}) crops the sensor, "
+            f"which is not supported: publish the whole fisheye image (roi all 0)"
+        )
     k = [float(v) for v in info.k]
     d = [float(v) for v in info.d]
     if len(k) != 9 or not all(math.isfinite(v) for v in k):

@@ -1,0 +1,54 @@
+"""CameraInfo -> camera model: scaled to the images, wrong aspect ratios and crops rejected."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from sensor_msgs.msg import CameraInfo
+
+from freeomnimvs_ros.core.geometry.camera import EquidistantCamera
+from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig
+from freeomnimvs_ros.ros.camera_info import CameraInfoError, UnsupportedModel, camera_from_info, info_key
+
+RIG_CAMERA = load_rig(default_rig_path()).cameras[0].camera
+
+
+def _info(width: int, height: int, model: str = "equidistant") -> CameraInfo:
+    info = CameraInfo(width=width, height=height, distortion_model=model)
+    f = 0.48 * min(width, height) / math.radians(110)
+    info.k = [f, 0.0, (width - 1) / 2, 0.0, f, (height - 1) / 2, 0.0, 0.0, 1.0]
+    info.d = [0.01, 0.0, 0.0, 0.0]
+    return info
+
+
+def test_info_is_scaled_to_the_images_and_keeps_the_rig_field_of_view():
+    cam = camera_from_info(_info(800, 768), RIG_CAMERA, (384, 400))
+    assert isinstance(cam, EquidistantCamera) and (cam.height, cam.width) == (384, 400)
+    full = camera_from_info(_info(800, 768), RIG_CAMERA)
+    assert cam.fx == pytest.approx(full.fx / 2) and cam.max_fov_deg == RIG_CAMERA.max_fov_deg
+
+
+def test_binned_images_are_a_uniform_scaling_of_the_full_sensor_info():
+    info = _info(800, 768)
+    info.binning_x = info.binning_y = 2  # the driver bins 2x2; K stays the full sensor's
+    cam = camera_from_info(info, RIG_CAMERA, (384, 400))
+    assert (cam.height, cam.width) == (384, 400)
+
+
+def test_wrong_aspect_ratio_and_unsupported_model_are_rejected():
+    with pytest.raises(CameraInfoError, match="not a uniform scaling"):
+        camera_from_info(_info(640, 480), RIG_CAMERA, (768, 800))
+    with pytest.raises(UnsupportedModel, match="plumb_bob"):
+        camera_from_info(_info(800, 768, "plumb_bob"), RIG_CAMERA, (768, 800))
+
+
+def test_a_crop_of_the_sensor_is_rejected_and_changes_the_key():
+    info = _info(800, 768)
+    whole = info_key(info)
+    info.roi.width, info.roi.height = 800, 768  # the whole sensor spelled out: still fine
+    assert camera_from_info(info, RIG_CAMERA, (768, 800)).width == 800 and info_key(info) == whole
+    info.roi.x_offset, info.roi.y_offset, info.roi.width, info.roi.height = 100, 84, 600, 600
+    with pytest.raises(CameraInfoError, match=r"roi \(x_offset 100, y_offset 84, 600x600\) crops the sensor"):
+        camera_from_info(info, RIG_CAMERA, (600, 600))
+    assert info_key(info) != whole  # a driver that starts cropping is looked at again
