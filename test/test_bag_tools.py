@@ -126,6 +126,39 @@ def test_record_round_trip_images_stamps_camera_info_gt(dataset, recorded):
     assert math.isclose(info["duration_s"], 0.4, abs_tol=1e-6) and info["messages"] == 27
 
 
+def test_interrupted_recording_keeps_a_complete_bag_of_the_frames_written(dataset, tmp_path, monkeypatch, capsys):
+    """Ctrl-C (or a frame that cannot be read) during record-dataset: the frames written so far
+    stay a readable bag that says which frames it holds; with none written, no bag is left behind
+    to block the rerun."""
+    real_load = OmniMVSDataset.load_images
+    calls = []
+
+    def interrupted_at_frame_3(self, index):
+        calls.append(index)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real_load(self, index)
+
+    monkeypatch.setattr(OmniMVSDataset, "load_images", interrupted_at_frame_3)
+    for storage in ("sqlite3", "mcap"):
+        calls.clear()
+        bag = tmp_path / f"partial_{storage}"
+        with pytest.raises(KeyboardInterrupt):
+            record_dataset(dataset, bag, rate=5.0, storage=storage, show_progress=False)
+        assert "after 2 frames" in capsys.readouterr().err
+        info = bag_info(bag)
+        assert info["dataset_frames"] == 2 and info["topics"]["/omni/cam1/image_raw"]["count"] == 2
+        assert info["topics"][bag_tools.GT_TOPIC]["count"] == 2
+    calls.clear()
+    monkeypatch.setattr(OmniMVSDataset, "load_images", lambda self, index: (_ for _ in ()).throw(OSError("unreadable")))
+    empty = tmp_path / "empty"
+    with pytest.raises(OSError):
+        record_dataset(dataset, empty, rate=5.0, show_progress=False)
+    assert not empty.exists() and "removed" in capsys.readouterr().err
+    monkeypatch.setattr(OmniMVSDataset, "load_images", real_load)
+    assert record_dataset(dataset, empty, rate=5.0, show_progress=False)["frames"] == 3  # the rerun works
+
+
 def test_equidistant_camera_info_and_image_encodings():
     cam = EquidistantCamera(20.0, 21.0, 24.5, 23.5, [0.1, -0.01, 0.002, -0.0003], (48, 50), 200.0)
     info = camera_info_msg(cam, 5 * NS + 7, "cam2")

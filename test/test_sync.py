@@ -108,6 +108,19 @@ def test_stamps_jumping_back_restart_the_matching() -> None:
     assert 4 * sync.matched + sum(sync.dropped_unmatched) + sum(sync.queued()) == 4 * 40 - 1  # all accounted
 
 
+def test_a_bag_shorter_than_jump_back_looped_restarts_at_its_first_stamp() -> None:
+    """``play --loop`` of a 0.4 s bag: each pass jumps back by less than ``jump_back_s``, but to the
+    stream's first stamp again, which only a restart sends once the stream has moved past it."""
+    sync = ApproximateTimeSync(4, slop_s=0.005, jump_back_s=1.0)
+    events = [(cam, 100 + k / 10) for _ in range(3) for k in range(5) for cam in range(4)]
+    sets = _feed(sync, events)
+    assert len(sets) == 15 and [m.stamp_ns for m in sets[5:10]] == [m.stamp_ns for m in sets[:5]]
+    assert sync.jumps_back == [2, 2, 2, 2] and sync.dropped_unmatched == [0] * 4
+    # before the stream has moved on, an older first message is only reordered, not a restart
+    fresh = ApproximateTimeSync(2, slop_s=0.005)
+    assert _feed(fresh, [(0, 5.1), (0, 5.0), (1, 5.0), (1, 5.1)]) != [] and fresh.jumps_back == [0, 0]
+
+
 def test_late_message_is_no_jump_and_jumps_can_be_turned_off() -> None:
     sync = ApproximateTimeSync(2, slop_s=0.005, jump_back_s=1.0)
     _feed(sync, [(0, 10.0), (1, 10.0), (0, 11.0), (1, 11.0)])

@@ -315,10 +315,11 @@ def record_dataset(
     ts = typestore()
     writer = _new_writer(out_bag, storage)
     writer.set_custom_data(RIG_KEY, (root / "config.yaml").read_text())
-    writer.set_custom_data(FRAMES_KEY, ",".join(str(i) for i in indices))
     start_ns, period_ns = round(start * _NS), _NS / rate
     counts = {"frames": 0, "images": 0, "gt": 0}
-    with writer:
+    written: list[int] = []
+    writer.open()
+    try:
         img_type = COMPRESSED_TYPE if compress else IMAGE_TYPE
         img_conns = [writer.add_connection(image_topic(v) + ("/compressed" if compress else ""), img_type, typestore=ts)
                      for v in range(rig.num_views)]
@@ -343,7 +344,33 @@ def record_dataset(
                 writer.write(gt_conn, stamp, ts.serialize_cdr(msg, IMAGE_TYPE))
                 counts["gt"] += 1
             counts["frames"] += 1
+            written.append(index)
+    except BaseException as exc:  # Ctrl-C or a bad frame: what was written stays a readable bag
+        _close_partial(writer, Path(out_bag), written, exc)
+        raise
+    writer.set_custom_data(FRAMES_KEY, ",".join(str(i) for i in written))
+    writer.close()
     return {**counts, "bag": str(out_bag), "duration_s": (len(indices) - 1) / rate}
+
+
+def _close_partial(writer: Any, out_bag: Path, written: list[int], exc: BaseException) -> None:
+    """Close a bag whose recording stopped at ``exc``: with its whole frames listed, or removed
+    when it holds none (an empty bag folder would only block the rerun). Says which on stderr."""
+    import shutil
+
+    try:
+        writer.set_custom_data(FRAMES_KEY, ",".join(str(i) for i in written))
+        writer.close()
+    except Exception:  # noqa: BLE001 - the original error is the one to report
+        writer.abort()
+        written = []
+    if not written:
+        shutil.rmtree(out_bag, ignore_errors=True)
+        print(f"omni_bag: recording stopped before the first frame ({type(exc).__name__}); {out_bag} removed",
+              file=sys.stderr)
+    else:
+        print(f"omni_bag: recording stopped ({type(exc).__name__}) after {len(written)} frames; {out_bag} holds "
+              f"them (frames {written[0]}..{written[-1]}) and is a complete bag", file=sys.stderr)
 
 
 # ------------------------------------------------------------------ info

@@ -28,7 +28,9 @@ stream arrives too late to be matched: it is dropped and counted in
 
 Stamps that jump back: a message more than ``jump_back_s`` older than the
 newest stamp its stream has queued is not late, its source restarted (a bag
-played again or looped, a simulator reset). That stream starts over: its
+played again or looped, a simulator reset). So is one at or before the
+stream's first stamp once the stream has moved past it: a bag shorter than
+``jump_back_s`` looped (its first stamp again). That stream starts over: its
 queued messages are dropped (``dropped_unmatched``), its late-message
 horizon is forgotten, the message is queued and ``jumps_back[stream]``
 counts the event. Each stream starts over on its own first message after
@@ -140,6 +142,7 @@ class ApproximateTimeSync(Generic[T]):
         self._items: list[list[Any]] = [[] for _ in range(num_streams)]
         self._last_matched: list[int] = [-1] * num_streams
         self._newest: list[int] = [-1] * num_streams  # newest stamp queued per stream (the jump-back reference)
+        self._first: list[int] = [-1] * num_streams  # first stamp since the stream (re)started
         self._active: list[bool] = [True] * num_streams
         self.matched = 0
         self.dropped_unmatched = [0] * num_streams
@@ -185,7 +188,9 @@ class ApproximateTimeSync(Generic[T]):
         if not self._active[i]:
             self.dropped_inactive[i] += 1
             return None
-        if self._jump_back_ns and self._newest[i] - ns > self._jump_back_ns:
+        if self._jump_back_ns and (
+            self._newest[i] - ns > self._jump_back_ns or self._first[i] < self._newest[i] and ns <= self._first[i]
+        ):
             self._start_over(i)
         if ns <= self._last_matched[i]:
             self.dropped_unmatched[i] += 1  # too late: its stream already moved past it
@@ -195,6 +200,8 @@ class ApproximateTimeSync(Generic[T]):
         stamps.insert(pos, ns)
         items.insert(pos, item)
         self._newest[i] = max(self._newest[i], ns)
+        if self._first[i] < 0:
+            self._first[i] = ns
         if len(stamps) > self.queue_size:
             del stamps[0], items[0]
             self.dropped_queue_overflow[i] += 1
@@ -240,6 +247,7 @@ class ApproximateTimeSync(Generic[T]):
         self._items[i].clear()
         self._last_matched[i] = -1
         self._newest[i] = -1
+        self._first[i] = -1
 
     def _match(self) -> MatchedSet[T] | None:
         active = [i for i in range(self.num_streams) if self._active[i]]
