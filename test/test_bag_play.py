@@ -267,6 +267,39 @@ def test_unimportable_type_is_skipped_with_a_warning(tmp_path, ros):
         play_bag(path, topics=["/weird"], context=player_ctx, start_delay=0, warn=warnings.append)
 
 
+def test_latched_topics_are_played_transient_local(tmp_path, ros):
+    """A robot bag's /tf_static-like topic, recorded from transient_local publishers: its
+    transient_local subscribers match the player (a volatile one they refuse) and get every message."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    _, listener = ros
+    listener.reset()
+    zero = QosTime(0, 0)
+    latched = Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL, zero, zero,
+                  QosLiveliness.AUTOMATIC, zero, False)
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    path = tmp_path / "latched_bag"
+    with Writer(path, version=8) as writer:
+        # two latched publishers recorded on one topic, one message each
+        conn = writer.add_connection("/static_thing", "std_msgs/msg/String", typestore=ts,
+                                     offered_qos_profiles=[latched, latched])
+        for k in range(2):
+            writer.write(conn, NS + k, ts.serialize_cdr(ts.types["std_msgs/msg/String"](data=f"static {k}"),
+                                                        "std_msgs/msg/String"))
+    heard = []
+    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    sub = listener.node.create_subscription(String, "/static_thing", lambda m: heard.append(m.data), qos)
+    try:
+        stats = play_bag(path, rate=float("inf"), context=ros[0], start_delay=DELAY)
+        assert stats.per_topic == {"/static_thing": 2}
+        assert listener.wait_until(lambda: len(heard) >= 2), "a transient_local subscriber heard nothing"
+        assert sorted(heard) == ["static 0", "static 1"]
+        assert not bag_play._offered_transient_local([])  # no profiles (record-dataset's bags): volatile
+    finally:
+        listener.node.destroy_subscription(sub)
+
+
 def test_cli_errors_help_and_own_context(bag, tmp_path, capsys, monkeypatch):
     missing = tmp_path / "no_such_bag"
     assert main(["play", str(missing)]) == 2

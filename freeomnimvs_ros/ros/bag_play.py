@@ -29,7 +29,7 @@ __all__ = ["CLOCK_TOPIC", "PlayStats", "QOS_DEPTH", "message_class", "play_bag"]
 
 CLOCK_TOPIC = "/clock"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
-QOS_DEPTH = 10  # reliable, keep-last 10, volatile: the QoS of every publisher
+QOS_DEPTH = 10  # reliable, keep-last 10, volatile: the QoS of every publisher but latched topics'
 NODE_NAME = "omni_bag_player"
 _NS = 1_000_000_000
 ACK_TIMEOUT = 2.0  # s; at the end, how long reliable subscribers get to acknowledge the last messages
@@ -164,8 +164,6 @@ def _publishers(node: Any, conns: Sequence[Any], warn: Callable[[str], None],
     """Connection id -> publisher; connections of a type that cannot be imported are skipped (warned once)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
-                     durability=DurabilityPolicy.VOLATILE)
     by_key: dict[tuple[str, str], Any] = {}  # several connections may share a topic and type
     pubs: dict[int, Any] = {}
     for conn in conns:
@@ -177,11 +175,28 @@ def _publishers(node: Any, conns: Sequence[Any], warn: Callable[[str], None],
                      "(install its ROS 2 message package)")
                 stats.skipped[conn.topic] = conn.msgtype
                 by_key[key] = None
-            else:
-                by_key[key] = node.create_publisher(cls, conn.topic, qos)
+                continue
+            shared = [c for c in conns if (c.topic, c.msgtype) == key]
+            # Latched topics (/tf_static, /map, /robot_description) were offered transient_local: a
+            # volatile publisher would not match their transient_local subscribers at all. Such a
+            # publisher keeps every message of the topic for late joiners, as the recording had them.
+            latched = _offered_transient_local(shared)
+            depth = max(QOS_DEPTH, sum(c.msgcount for c in shared)) if latched else QOS_DEPTH
+            qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+            by_key[key] = node.create_publisher(cls, conn.topic, qos)
         if by_key[key] is not None:
             pubs[conn.id] = by_key[key]
     return pubs
+
+
+def _offered_transient_local(conns: Sequence[Any]) -> bool:
+    """Whether every recorded publisher of these connections offered transient_local durability
+    (``ros2 bag play``'s rule; bags without QoS profiles, such as record-dataset's, are volatile)."""
+    from rosbags.interfaces import QosDurability
+
+    profiles = [q for c in conns for q in (getattr(c.ext, "offered_qos_profiles", None) or [])]
+    return bool(profiles) and all(q.durability == QosDurability.TRANSIENT_LOCAL for q in profiles)
 
 
 def _clock_publisher(node: Any, enabled: bool) -> tuple[Any, Any] | None:
