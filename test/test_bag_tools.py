@@ -295,6 +295,50 @@ def test_user_errors_are_clear(dataset, recorded, checkpoint, tmp_path, capsys):
     assert "/omni/depth_gt" in capsys.readouterr().out
 
 
+def test_evaluate_names_its_assumptions_and_refuses_guesses(dataset, recorded, checkpoint, tmp_path, capsys):
+    """What evaluate cannot know is said or refused, never guessed silently."""
+    ckpt = ["--checkpoint", str(checkpoint)]
+    # a storage file instead of the bag folder: the bag's embedded rig is still found
+    storage_file = next(recorded.glob("*.db3"))
+    report = evaluate_bag(storage_file, str(checkpoint), out_dir=tmp_path / "file", images=0, show_progress=False)
+    assert report.sets == 3 and not any("packaged Sunny rig" in n for n in report.notes)
+    assert "rig order: camera 1 = /omni/cam1/image_raw, camera 2 = /omni/cam2/image_raw" in report.notes[0]
+    # a slop of half the frame period (0.2 s) or more can mix neighbouring frames
+    report = evaluate_bag(recorded, str(checkpoint), out_dir=tmp_path / "slop", images=0, slop=0.1, show_progress=False)
+    assert any("at least half the frame period (0.2000 s)" in n for n in report.notes)
+    # camera topics without numbers (front, left, ...): no order to read from their names
+    named = tmp_path / "named"
+    with Writer(named, version=8) as writer:
+        for name in ("front", "right", "back", "left"):
+            conn = writer.add_connection(f"/{name}/image_raw", bag_tools.IMAGE_TYPE, typestore=TS)
+            writer.write(conn, NS, TS.serialize_cdr(array_to_bag_image(np.zeros((48, 50), np.uint8), NS, name),
+                                                    bag_tools.IMAGE_TYPE))
+    assert main(["evaluate", str(named), *ckpt, "--out", str(tmp_path / "n"), "--quiet"]) == 2
+    assert "cannot tell the rig order" in capsys.readouterr().err
+    # ground truth whose stamps no set matches: an error, and no NaN in metrics.json
+    shifted = tmp_path / "shifted"
+    with Reader(recorded) as reader, Writer(shifted, version=8) as writer:
+        out = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=TS) for c in reader.connections}
+        for conn, t, raw in reader.messages():
+            if conn.topic == bag_tools.GT_TOPIC:
+                msg = TS.deserialize_cdr(raw, conn.msgtype)
+                msg.header.stamp.sec += 100  # another clock
+                raw = TS.serialize_cdr(msg, conn.msgtype)
+            writer.write(out[conn.id], t, raw)
+    rc = main(["evaluate", str(shifted), *ckpt, "--rig", str(dataset / "config.yaml"), "--out", str(tmp_path / "s"),
+               "--images", "0", "--quiet"])
+    assert rc == 1 and "no set matched it" in capsys.readouterr().err
+    text = (tmp_path / "s" / "metrics.json").read_text()
+    assert "NaN" not in text and json.loads(text)["results"]["mae"] is None
+    # options that cannot work are user errors, without a traceback and without a bag left behind
+    for args, message in ((["--device", "gpu"], "--device"), (["--threads", "-1"], "--threads"),
+                          (["--out", str(storage_file), "--write-bag", str(tmp_path / "w")], "exists")):
+        rc = main(["evaluate", str(recorded), *ckpt, "--quiet", *(["--out", str(tmp_path / "e")] if "--out" not in args else []), *args])
+        err = capsys.readouterr().err
+        assert rc == 2 and message in err and "Traceback" not in err, (args, err)
+    assert not (tmp_path / "w").exists()
+
+
 def test_record_frames_limit_mcap_and_cli_help(dataset, tmp_path):
     bag = tmp_path / "two"
     assert main(["record-dataset", str(dataset), str(bag), "--frames", "2", "--rate", "20", "--storage", "mcap",

@@ -43,6 +43,8 @@ Conventions of the bags written here
 from __future__ import annotations
 
 import argparse
+import math
+import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -237,10 +239,12 @@ def _open_reader(path: str | Path):
 
 
 def bag_custom_data(path: str | Path) -> dict[str, str]:
-    """``custom_data`` of a bag directory's ``metadata.yaml`` ({} if none)."""
+    """``custom_data`` of a bag's ``metadata.yaml`` ({} if none). ``path`` is the bag folder or one
+    of its storage files (``bag_0.db3``, ``bag_0.mcap``), which rosbags opens as well."""
     import yaml
 
-    meta = Path(path) / "metadata.yaml"
+    path = Path(path)
+    meta = (path.parent if path.is_file() else path) / "metadata.yaml"
     if not meta.is_file():
         return {}
     try:
@@ -290,8 +294,6 @@ def record_dataset(
     ``compress`` (``png`` | ``jpeg``): the camera images go to ``/omni/camN/image_raw/compressed``
     as ``sensor_msgs/CompressedImage`` instead (the node's ``image_transport: compressed``).
     """
-    import math
-
     from tqdm import tqdm
 
     from ..core.data.omnimvs import OmniMVSDataset
@@ -455,8 +457,6 @@ class EvalReport:
 
 
 def _natural_key(text: str) -> list[Any]:
-    import re
-
     return [int(tok) if tok.isdigit() else tok for tok in re.split(r"(\d+)", text)]
 
 
@@ -481,6 +481,12 @@ def _choose_image_topics(reader: Any, image_topics: Sequence[str] | None) -> lis
         listed = ", ".join(f"{t} ({m})" for t, m in sorted(available.items())) or "none"
         raise BagToolError(f"the bag has no camera image topics (sensor_msgs/Image other than {GT_TOPIC}, or "
                            f"CompressedImage); topics: {listed}")
+    # the rig order is read from the camera numbers in the names (cam1..cam4, camera_0..): names
+    # without one (front, left, ...) have no order to read, and sorting them would be a guess
+    numbers = [re.findall(r"\d+", t) for t in topics]
+    if len(topics) > 1 and (not all(numbers) or len({tuple(n) for n in numbers}) < len(topics)):
+        raise BagToolError(f"cannot tell the rig order of the camera topics {', '.join(topics)} from their names "
+                           f"(no camera number in each); pass --image-topics, one per rig camera, in rig order")
     return topics
 
 
@@ -498,6 +504,18 @@ def _load_rig(rig_path: str | None, bag: Path):
         except yaml.YAMLError as exc:
             raise BagToolError(f"{bag}: embedded rig YAML is invalid ({exc}); pass --rig") from None
     return load_rig(default_rig_path()), "packaged"
+
+
+def _frame_period_s(reader: Any, img_conns: Sequence[Any]) -> float | None:
+    """Shortest mean message period of the camera topics over the bag (log time), None if unknown."""
+    span_s = (reader.end_time - 1 - reader.start_time) / _NS if reader.message_count else 0.0  # end: one past
+    periods = [span_s / (c.msgcount - 1) for c in img_conns if c.msgcount > 1]
+    return min(periods) if periods and span_s > 0 else None
+
+
+def _json_numbers(metrics: dict[str, float]) -> dict[str, float | None]:
+    """NaN (no pixel evaluated) as null: strict JSON has no NaN."""
+    return {k: (v if math.isfinite(v) else None) for k, v in metrics.items()}
 
 
 def _fisheye_strip(images: Sequence[Any], width: int):
@@ -549,7 +567,6 @@ def evaluate_bag(
 ) -> EvalReport:
     """Replay a bag through the estimator (see the module docstring); returns an :class:`EvalReport`."""
     import json
-    import math
 
     import cv2
     import numpy as np
@@ -563,9 +580,15 @@ def evaluate_bag(
     from .image_conversion import ImageConversionError
     from .sync import ApproximateTimeSync
 
+    from ..core.inference import resolve_device
+
     bag = Path(bag)
     if not (math.isfinite(slop) and slop >= 0):
         raise BagToolError(f"--slop must be >= 0 seconds, got {slop}")
+    try:
+        resolve_device(device)
+    except ValueError as exc:
+        raise BagToolError(f"--device: {exc}") from None
     out_dir = Path(out_dir)
     report = EvalReport()
     ts = typestore()
@@ -584,6 +607,14 @@ def evaluate_bag(
         conns = {c.topic: c for c in reader.connections}
         img_conns = [conns[t] for t in topics]
         stream_of = {c.id: i for i, c in enumerate(img_conns)}
+        report.notes.append("rig order: " + ", ".join(f"camera {i + 1} = {t}" for i, t in enumerate(topics)))
+        if rig_source == "packaged":
+            report.notes.append("no rig in the bag and no --rig: the packaged Sunny rig's calibration and "
+                                f"min depth ({rig.min_depth:g} m) are used")
+        period = _frame_period_s(reader, img_conns)
+        if period is not None and slop >= period / 2:
+            report.notes.append(f"--slop {slop:g} s is at least half the frame period ({period:.4f} s): a set "
+                                "may mix neighbouring frames; use a slop well below half the period")
         gt_conn = conns.get(GT_TOPIC) if conns.get(GT_TOPIC) is not None and conns[GT_TOPIC].msgtype == IMAGE_TYPE else None
         bad = report.bad_messages
 
@@ -631,6 +662,7 @@ def evaluate_bag(
         max_inv = 1.0 / rig.min_depth
         acc = MetricAccumulator(min_depth=rig.min_depth) if gt_conn is not None else None
 
+        out_dir.mkdir(parents=True, exist_ok=True)  # before the output bag: a bad --out leaves nothing behind
         if write_bag is not None:
             writer = _new_writer(write_bag, storage)
             writer.open()
@@ -642,7 +674,6 @@ def evaluate_bag(
         pending: dict[int, dict[str, Any]] = {}  # set stamp -> estimate waiting for its GT
         gts: dict[int, Any] = {}  # GT stamp -> inverse depth, waiting for its set
         max_pending = 32
-        out_dir.mkdir(parents=True, exist_ok=True)
         metrics_frames: list[dict[str, Any]] = []
 
         def finish(entry: dict[str, Any], gt_full: Any | None) -> None:
@@ -750,7 +781,7 @@ def evaluate_bag(
         report.table = format_table({bag.name: report.metrics}, columns=(
             "bad1", "bad3", "bad5", "mae", "rmse", "absrel", "delta125", "sky_phantom", "n_frames"))
         (out_dir / "metrics.json").write_text(json.dumps(
-            {"bag": str(bag), "checkpoint": str(checkpoint), "rig": rig_source, "results": report.metrics,
+            {"bag": str(bag), "checkpoint": str(checkpoint), "rig": rig_source, "results": _json_numbers(report.metrics),
              "frames": metrics_frames}, indent=2))
     return report
 
@@ -828,7 +859,8 @@ def _is_user_error(exc: BaseException) -> bool:
     from ..core.geometry.rig import RigCalibrationError
 
     return isinstance(exc, (BagToolError, ReaderError, WriterError, CheckpointError, DatasetError,
-                            RigCalibrationError, FileNotFoundError, PermissionError, NotADirectoryError))
+                            RigCalibrationError, FileNotFoundError, FileExistsError, PermissionError,
+                            NotADirectoryError, IsADirectoryError))
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -846,6 +878,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "evaluate":
         from ..core.allocator import keep_large_blocks
 
+        if args.threads < 0:
+            raise BagToolError(f"--threads must be >= 0 (0 = torch's default), got {args.threads}")
         if args.threads:
             import torch
 
@@ -866,13 +900,15 @@ def _run(args: argparse.Namespace) -> int:
         if report.sets == 0:
             print("omni_bag: error: no complete image set could be estimated", file=sys.stderr)
             return 1
+        if report.metrics is not None and not report.metrics["n_frames"]:
+            print(f"omni_bag: error: the bag has ground truth ({GT_TOPIC}) but no set matched it within the slop "
+                  f"(stamps of another clock?): no metrics", file=sys.stderr)
+            return 1
         return 0
     raise AssertionError(args.command)
 
 
 def _run_play(args: argparse.Namespace) -> int:
-    import math
-
     from .bag_play import play_bag  # imports rclpy when it plays: the other subcommands stay rclpy-free
 
     stats = play_bag(args.bag, rate=math.inf if args.as_fast_as_possible else args.rate, topics=args.topics,
