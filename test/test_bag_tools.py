@@ -315,7 +315,8 @@ def test_evaluate_names_its_assumptions_and_refuses_guesses(dataset, recorded, c
                                                     bag_tools.IMAGE_TYPE))
     assert main(["evaluate", str(named), *ckpt, "--out", str(tmp_path / "n"), "--quiet"]) == 2
     assert "cannot tell the rig order" in capsys.readouterr().err
-    # ground truth whose stamps no set matches: an error, and no NaN in metrics.json
+    # ground truth whose stamps no set matches: an error, and no NaN in metrics.json; and header
+    # stamps of another clock than the log time: --write-bag logs the depth at the input's log time
     shifted = tmp_path / "shifted"
     with Reader(recorded) as reader, Writer(shifted, version=8) as writer:
         out = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=TS) for c in reader.connections}
@@ -324,12 +325,14 @@ def test_evaluate_names_its_assumptions_and_refuses_guesses(dataset, recorded, c
                 msg = TS.deserialize_cdr(raw, conn.msgtype)
                 msg.header.stamp.sec += 100  # another clock
                 raw = TS.serialize_cdr(msg, conn.msgtype)
-            writer.write(out[conn.id], t, raw)
+            writer.write(out[conn.id], t + 7 * NS, raw)
     rc = main(["evaluate", str(shifted), *ckpt, "--rig", str(dataset / "config.yaml"), "--out", str(tmp_path / "s"),
-               "--images", "0", "--quiet"])
+               "--images", "0", "--quiet", "--write-bag", str(tmp_path / "s_depth")])
     assert rc == 1 and "no set matched it" in capsys.readouterr().err
     text = (tmp_path / "s" / "metrics.json").read_text()
     assert "NaN" not in text and json.loads(text)["results"]["mae"] is None
+    depth = _read_all(tmp_path / "s_depth")["/omni/depth"]
+    assert [t - (m.header.stamp.sec * NS + m.header.stamp.nanosec) for t, m in depth] == [7 * NS] * 3
     # options that cannot work are user errors, without a traceback and without a bag left behind
     for args, message in ((["--device", "gpu"], "--device"), (["--threads", "-1"], "--threads"),
                           (["--out", str(storage_file), "--write-bag", str(tmp_path / "w")], "exists")):

@@ -701,8 +701,8 @@ def evaluate_bag(
 
         wanted = img_conns + ([gt_conn] if gt_conn is not None else [])
         total = sum(c.msgcount for c in wanted)
-        for conn, _, raw in tqdm(reader.messages(wanted), total=total, desc=f"evaluate {bag.name}",
-                                 disable=not show_progress):
+        for conn, log_time, raw in tqdm(reader.messages(wanted), total=total, desc=f"evaluate {bag.name}",
+                                        disable=not show_progress):
             try:
                 msg = ts.deserialize_cdr(raw, conn.msgtype)
             except Exception as exc:  # noqa: BLE001 - corrupt message data
@@ -748,10 +748,10 @@ def evaluate_bag(
                 report.notes.append(f"set at {matched.stamp_s:.6f} s: {exc}")
                 continue
             set_stamp = matched.stamp_ns
-            if writer is not None:
-                writer.write(depth_conn, set_stamp, ts.serialize_cdr(
+            if writer is not None:  # logged when the set was complete in the input bag: they replay side by side
+                writer.write(depth_conn, log_time, ts.serialize_cdr(
                     array_to_bag_image(result.depth, set_stamp, FRAME_ID, "32FC1"), IMAGE_TYPE))
-                writer.write(conf_conn, set_stamp, ts.serialize_cdr(
+                writer.write(conf_conn, log_time, ts.serialize_cdr(
                     array_to_bag_image(result.confidence, set_stamp, FRAME_ID, "32FC1"), IMAGE_TYPE))
                 report.written += 1
             entry = {"n": report.sets, "stamp": set_stamp, "invdepth": result.invdepth,
