@@ -699,6 +699,19 @@ def test_failed_inference_is_logged_counted_and_survived(ros, scene):
     assert harness.wait_for(counted, timeout=5), "inference_errors in /diagnostics did not count the failure"
 
 
+def test_a_set_failing_while_the_node_stops_is_not_reported(ros):
+    """Ctrl-C or destroy_node while a set is being published: its publish fails, which is no error."""
+    _, harness, cache = ros
+    node, _ = _side_node("depth_node_stopping", "/qcheck", cache, checkpoint="none", iterations=1)
+    node._on_worker_error(RuntimeError("before the stop"))
+    node._teardown()
+    node._on_worker_error(RuntimeError("while stopping"))
+    node.destroy_node()
+    assert harness.wait_for(lambda: harness.error_logs("RuntimeError: before the stop"), timeout=5)
+    time.sleep(0.3)
+    assert not harness.error_logs("while stopping")
+
+
 def _side_outputs(harness, node, topics, prefix, outputs, images):
     """Spin a side node, publish sets of ``images`` to ``topics`` until it has published every one of ``outputs``
     (names under ``prefix``: "depth", "points", "confidence") and return their messages of one stamp."""

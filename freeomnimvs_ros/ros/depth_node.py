@@ -75,6 +75,7 @@ READ_ONLY_PARAMETERS = {
 CHECKPOINT_NONE = "none"
 _ERROR_THROTTLE_S = 5.0
 _WARN_THROTTLE_S = 10.0
+_WORKER_STOP_S = 10.0  # destroy_node waits this long for a set in progress
 _REASON_CHARS = 160  # a bad-input reason in /diagnostics and the log: the problem, not a whole traceback
 _FROZEN_HINT = (": bit-identical frames, a driver repeating its buffer or a simulated camera without noise "
                 "(frozen_frames: 0 turns the check off)")
@@ -563,6 +564,8 @@ class DepthNode(Node):
         return None if views is None else list(views)
 
     def _on_worker_error(self, exc: BaseException) -> None:
+        if getattr(self, "_stopping", False) or not self.context.ok():
+            return  # Ctrl-C or destroy_node while a set was being published
         if self._throttle(("worker", type(exc).__name__), _ERROR_THROTTLE_S):
             self.get_logger().error(f"inference failed, set dropped: {type(exc).__name__}: {exc}")
 
@@ -651,9 +654,10 @@ class DepthNode(Node):
     # ----------------------------------------------------------- shutdown
 
     def _teardown(self) -> None:
+        self._stopping = True  # a set being published as the node goes fails: not an error to report
         worker = getattr(self, "worker", None)
-        if worker is not None:
-            worker.stop(timeout=10.0)
+        if worker is not None and not worker.stop(timeout=_WORKER_STOP_S):
+            self.get_logger().warn(f"the inference worker did not stop within {_WORKER_STOP_S:g} s; its set is abandoned")
 
     def destroy_node(self) -> None:
         self._teardown()
