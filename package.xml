@@ -17,15 +17,20 @@
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <!-- imported directly (depth_node: builtin_interfaces/Time, rcl_interfaces parameter types;
+       omni_bag play with its clock option: rosgraph_msgs/Clock); rclpy brings them too, REP 149 asks to name them -->
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
   <!-- launch/depth_node.launch.py (ros2 launch); the node itself does not need them -->
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <!-- PyTorch: rosdep key python3-torch (Debian/Ubuntu package python3-torch).
-       Not verified against rosdistro here: check with `rosdep resolve python3-torch`;
-       the pinned CPU wheel (pip install torch==2.13.0) is the tested alternative. -->
+  <!-- PyTorch: rosdep key python3-torch. It resolves on Ubuntu 22.04, but Ubuntu 24.04 (Jazzy)
+       has no python3-torch package: there `rosdep install -r` reports it and goes on, and
+       PyTorch is installed with pip (README, "With a ROS 2 Jazzy installation"). -->
   <exec_depend>python3-torch</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>

@@ -72,14 +72,15 @@ setup(
     license="Apache-2.0",
     python_requires=">=3.11",
     packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*"]),
-    # Network weights travel inside the package (found with importlib.resources
-    # in any install); the glob matches nothing until a weights file exists.
-    package_data={PACKAGE: ["weights/*.pt"]},
+    # Network weights and the default rig travel inside the package (found with
+    # importlib.resources in any install, whatever its prefix).
+    package_data={PACKAGE: ["weights/*.pt", "config/*.yaml"]},
     include_package_data=False,
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+        # the node's parameters, and a copy of the packaged rig to start a robot's from
+        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml") + glob(f"{PACKAGE}/config/*.yaml"))),
         (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py"))),
     ],
     install_requires=INSTALL_REQUIRES,

@@ -12,7 +12,7 @@
     qos_depth: 5
     frame_id: "omni_rig"
     # calibration
-    rig_calibration: ""            # "" = packaged Sunny rig (config/sunny_rig.yaml)
+    rig_calibration: ""            # "" = packaged Sunny rig (share/freeomnimvs_ros/config/sunny_rig.yaml has a copy)
     use_camera_info: true          # equidistant CameraInfo replaces the YAML intrinsics
     # network
     checkpoint: "default"          # default | /path/to/weights.pt | none (untrained, testing only)

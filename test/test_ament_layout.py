@@ -172,9 +172,10 @@ def test_colcon_layout_has_ament_index_share_and_config(colcon_install):
     assert marker.is_file()
     share = prefix / "share" / PACKAGE
     assert ET.parse(share / "package.xml").getroot().findtext("name") == PACKAGE
-    configs = sorted(p.name for p in (ROOT / "config").glob("*.yaml"))
-    assert configs, "the checkout has no config/*.yaml to install"
-    assert sorted(p.name for p in (share / "config").glob("*.yaml")) == configs
+    configs = sorted(p.name for p in [*(ROOT / "config").glob("*.yaml"), *(ROOT / PACKAGE / "config").glob("*.yaml")])
+    assert "depth_node.yaml" in configs and "sunny_rig.yaml" in configs
+    assert sorted(p.name for p in (share / "config").glob("*.yaml")) == configs  # the parameters, a copy of the rig
+    assert (site / PACKAGE / "config" / "sunny_rig.yaml").is_file()  # the rig the code loads: package data
     assert (share / "launch" / "depth_node.launch.py").is_file()  # ros2 launch freeomnimvs_ros depth_node.launch.py
     # every installed file is recorded (colcon uses the record to uninstall) and
     # lies inside the prefix
@@ -209,14 +210,15 @@ def test_colcon_executables_answer_help(colcon_install):
 
 
 def test_colcon_installed_demo_runs_from_the_prefix(colcon_install):
-    """The demo imports the installed copy and finds the rig in share/, not the checkout."""
+    """The demo imports the installed copy and finds the rig beside it, not in the checkout."""
     prefix, site, env, _record = colcon_install
     where = _run([sys.executable, "-c", f"import {PACKAGE}; print({PACKAGE}.__file__)"], cwd=prefix, env=env)
     assert Path(where.stdout.strip()).is_relative_to(site)
     proc = _run([str(prefix / "lib" / PACKAGE / "omni_demo")], cwd=prefix, env=env)
     rig_line = re.search(r"^rig: (.+)$", proc.stdout, re.M)
     assert rig_line, proc.stdout
-    assert Path(rig_line.group(1)) == prefix / "share" / PACKAGE / "config" / "sunny_rig.yaml"
+    assert Path(rig_line.group(1)) == site / PACKAGE / "config" / "sunny_rig.yaml"
+    assert (prefix / "share" / PACKAGE / "config" / "sunny_rig.yaml").is_file()  # the copy to start from
     cameras = re.search(r"^cameras: (\d+)$", proc.stdout, re.M)
     assert cameras and int(cameras.group(1)) == 4, proc.stdout
 
@@ -235,3 +237,8 @@ def test_pip_wheel_puts_executables_on_bin_and_data_in_share(pip_install):
     _assert_weights_installed(site)
     proc = _run([str(prefix / "bin" / "omni_demo"), "--help"], cwd=prefix, env=env)
     assert "usage: omni_demo" in proc.stdout
+    # the packaged rig travels in the wheel: found in a prefix that is not sys.prefix (--user, --prefix)
+    where = _run([sys.executable, "-c", "from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig; "
+                  "p = default_rig_path(); print(p, load_rig(p).num_views)"], cwd=prefix, env=env)
+    path, views = where.stdout.split()
+    assert Path(path) == site / PACKAGE / "config" / "sunny_rig.yaml" and views == "4"

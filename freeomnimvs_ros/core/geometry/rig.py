@@ -9,8 +9,8 @@ import json
 import logging
 import math
 import os
-import sys
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -263,18 +263,14 @@ def save_rig(rig: RigCalibration, path: str | os.PathLike[str]) -> None:
     Path(path).write_text(yaml.safe_dump(rig.to_dict(), sort_keys=False))
 
 
-def package_share_dir() -> Path:
-    """The package's ``share/freeomnimvs_ros`` (installed) or the source checkout root."""
-    candidates = [Path(__file__).resolve().parents[3]]  # source checkout / editable install
-    for prefix in [*os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep), sys.prefix]:
-        if prefix:
-            candidates.append(Path(prefix) / "share" / "freeomnimvs_ros")
-    for cand in candidates:
-        if (cand / "config" / "sunny_rig.yaml").is_file():
-            return cand
-    raise FileNotFoundError("cannot locate the freeomnimvs_ros share directory (config/sunny_rig.yaml)")
-
-
 def default_rig_path() -> Path:
-    """The packaged default rig: the real Sunny rig calibration (768x800 ocam, 4 x 220 deg)."""
-    return package_share_dir() / "config" / "sunny_rig.yaml"
+    """The packaged default rig: the real Sunny rig calibration (768x800 ocam, 4 x 220 deg).
+
+    Package data (``freeomnimvs_ros/config``), found beside the code in any install: colcon, a
+    wheel in any prefix (``--user``, ``--prefix``, a system pip's ``/usr/local``) or a checkout.
+    colcon also installs a copy in ``share/freeomnimvs_ros/config`` for people to copy from.
+    """
+    path = Path(str(resources.files("freeomnimvs_ros") / "config" / "sunny_rig.yaml"))
+    if not path.is_file():
+        raise FileNotFoundError(f"the packaged rig calibration is missing: {path}")
+    return path
