@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import yaml
 
 from freeomnimvs_ros.core.config import ConfigError, CorruptionConfig
 from freeomnimvs_ros.core.data.corruption import (
@@ -200,6 +201,9 @@ def test_corruption_cli_writes_the_split(tmp_path, capsys):
     occ = OmniMVSDataset(dst, split="test")
     assert occ.indices == [3, 4] and occ.has_gt
     assert not (dst / "cam1" / "00001.png").exists()
+    # the copy's splits and "all" name only the frames it has (the source's train split is not there)
+    assert yaml.safe_load((dst / "splits.yaml").read_text()) == {"test": [3, 4]}
+    assert OmniMVSDataset(dst).indices == [3, 4]
     expected = corrupt_images(OmniMVSDataset(src, indices=[3]).load_images(3), 3, seed=3)
     for got, want in zip(occ.load_images(3), expected):
         np.testing.assert_array_equal(got, want)

@@ -288,6 +288,18 @@ def test_default_split_file_and_explicit_indices(tmp_path):
         OmniMVSDataset(root, split="test")
 
 
+def test_all_frames_are_the_frames_there_are(tmp_path):
+    """A generated set's range spans the gaps between its splits, an occluded copy holds only some
+    frames: "all" (or no split) is the frames of the range that have images, not a list to fail on."""
+    root = tmp_path / "gappy"
+    write_config(root, _rig(), start=1, end=9)
+    for i in (2, 3, 7):
+        write_sample(root, i, [np.full((H, W), 100, np.uint8)] * 4)
+    assert OmniMVSDataset(root).indices == [2, 3, 7] == OmniMVSDataset(root, split="all").indices
+    assert len(OmniMVSDataset(root)[0].images) == 4
+    assert OmniMVSDataset(root, indices=[1, 2]).indices == [1, 2]  # asked for by number: kept as asked
+
+
 # ------------------------------------------------------------------ shared real samples
 
 

@@ -27,6 +27,7 @@ from typing import Literal, Sequence
 
 import cv2
 import numpy as np
+import yaml
 
 from ..config import CorruptionConfig
 
@@ -153,11 +154,14 @@ def corrupt_dataset(
     Images of ``indices`` (default: every frame of the source config's range)
     are corrupted and written under the same relative paths; ground-truth
     TIFFs are hard-linked (copied where linking fails) unchanged; the root's
-    plain files (``config.yaml``, ``splits.yaml``, invalid masks) are copied.
-    Returns the indices written. Only those frames exist in the copy, so read
-    it back with the same ``indices`` or a split covering them.
+    plain files (``config.yaml``, invalid masks) are copied, and ``splits.yaml``
+    with each split cut down to the frames written (empty ones left out).
+    Returns the indices written. Only those frames exist in the copy: its
+    splits and "all" name them and no others.
     """
-    from .omnimvs import OmniMVSDataset, gt_path, gt_widths, write_image  # local: avoid an import cycle
+    from .omnimvs import (  # local: avoid an import cycle
+        SPLITS_FILE, OmniMVSDataset, gt_path, gt_widths, resolve_split, write_image, write_splits,
+    )
 
     src = Path(src_root)
     dst = Path(dst_root)
@@ -166,8 +170,13 @@ def corrupt_dataset(
     dataset = OmniMVSDataset(src, indices=indices)
     dst.mkdir(parents=True, exist_ok=True)
     for entry in src.iterdir():
-        if entry.is_file():
+        if entry.is_file() and entry.name != SPLITS_FILE:
             shutil.copy2(entry, dst / entry.name)
+    if (src / SPLITS_FILE).is_file():
+        written = set(dataset.indices)
+        names = (yaml.safe_load((src / SPLITS_FILE).read_text()) or {}).keys()
+        kept = {name: [i for i in resolve_split(src, name, dataset.rig) if i in written] for name in names}
+        write_splits(dst, {name: idx for name, idx in kept.items() if idx})
     widths = gt_widths(src)  # every GT width the source has (640, 320, ...), not only the reader's default
     for index in dataset.indices:
         images = dataset.load_images(index)

@@ -428,20 +428,28 @@ class OmniMVSDataset:
             self.indices = resolve_split(self.root, split, self.rig, self.name)
         self.split = split
         self.has_gt = (self.root / (GT_DIR_FMT % self.gt_width)).is_dir()
-        self._frame_fmt = self._detect_frame_fmt(config_path)
+        cam_dir = self.root / self.rig.cameras[0].img_dir
+        on_disk = set(os.listdir(cam_dir)) if cam_dir.is_dir() else set()
+        self._frame_fmt = self._detect_frame_fmt(config_path, on_disk)
+        present = [i for i in self.indices if self._frame_fmt % i in on_disk]
+        if indices is None and split in (None, "all") and present:
+            # "every frame" of the config's start..end range is every frame there is: a generated
+            # set's range spans its splits' gaps, and an occluded copy holds only the frames corrupted
+            # (a folder without any image keeps the range: loading then names the missing files)
+            self.indices = present
 
     # -- paths
 
-    def _detect_frame_fmt(self, config_path: Path) -> str:
+    def _detect_frame_fmt(self, config_path: Path, on_disk: set[str]) -> str:
+        """The file name pattern of the frames: the configured one, or the first that names files of
+        camera 1 (``on_disk``: its folder's file names)."""
         img_fmt = str(self.rig.dataset.get("img_fmt", DEFAULT_IMG_FMT))
         _check_img_fmt(img_fmt, f"{config_path}: dataset.img_fmt")
         configured = Path(img_fmt).name
         candidates = list(dict.fromkeys([configured, "%05d.png", "%04d.png"]))
-        if self.indices:
-            cam_dir = self.root / self.rig.cameras[0].img_dir
-            for fmt in candidates:
-                if (cam_dir / (fmt % self.indices[0])).is_file():
-                    return fmt
+        for fmt in candidates:
+            if any(fmt % i in on_disk for i in self.indices):
+                return fmt
         return configured
 
     def image_path(self, view: int, index: int) -> Path:
