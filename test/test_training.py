@@ -98,6 +98,27 @@ def test_train_resume_checkpoint_log_and_curve(tiny_dataset, tmp_path):
     assert model.cfg == TINY and payload["format"] == 1
 
 
+def test_resume_applies_a_changed_peak_lr_and_says_what_changed(tiny_dataset, tmp_path, capsys):
+    """A resume with another --lr trains with it from there (the saved optimiser groups carried the
+    old peak), and the options that differ from the checkpoint's run are printed."""
+    def resumed_lr(name: str, max_lr: float, seed: int) -> float:
+        cfg = TrainConfig(datasets=(str(tiny_dataset),), split=None, out_dir=str(tmp_path / name), epochs=1,
+                          max_steps=2, batch_size=2, checkpoint_every=1, device="cpu", max_lr=5e-4)
+        train(cfg, TINY, show_progress=False)
+        train(dataclasses.replace(cfg, max_steps=4, epochs=4, max_lr=max_lr, seed=seed), TINY, show_progress=False)
+        rows = list(csv.DictReader((tmp_path / name / "log.csv").open()))
+        return float(next(r["lr"] for r in rows if int(r["step"]) == 3))
+
+    same = resumed_lr("same", 5e-4, 0)
+    assert "resuming with changed options (from here on): epochs 1 -> 4, max_steps 2 -> 4\n" in capsys.readouterr().out
+    doubled = resumed_lr("doubled", 1e-3, 5)
+    out = capsys.readouterr().out
+    assert "max_lr 0.0005 -> 0.001" in out and "seed 0 -> 5" in out and "out_dir" not in out
+    assert doubled == pytest.approx(2 * same, rel=1e-3)  # the schedule's bounds scale with the new peak
+    groups = read_checkpoint(tmp_path / "doubled" / "last.pt")["optimizer"]["param_groups"]
+    assert all(g["max_lr"] == 1e-3 and g["initial_lr"] == pytest.approx(1e-3 / 25) for g in groups)
+
+
 def test_new_run_from_init_weights_with_volume_loss(tiny_dataset, tmp_path):
     """--init-weights starts step 0 from given weights and their config; --volume-loss is logged and trained."""
     base_cfg = dataclasses.replace(TINY, feature_channels=6)  # differs from the config given below

@@ -118,6 +118,15 @@ def plot_loss_curve(log_path: Path, png_path: Path) -> None:
     plt.close(fig)
 
 
+_RESUME_SAME = ("out_dir", "init_weights")  # where the run lives, how it started: not options of a segment
+
+
+def _changed_options(saved: dict[str, Any], train_cfg: TrainConfig) -> list[str]:
+    """``name old -> new`` for every training option that differs from the checkpoint's run."""
+    now = json.loads(json.dumps(to_dict(train_cfg), default=str))
+    return [f"{k} {saved[k]!r} -> {now[k]!r}" for k in now if k in saved and k not in _RESUME_SAME and saved[k] != now[k]]
+
+
 def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, show_progress: bool = True) -> Path:
     """Run (or resume) a training job; returns the path of the final checkpoint."""
     out = Path(train_cfg.out_dir)
@@ -163,7 +172,15 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
     )
     step = 0
     if state:
+        # The saved groups carry the old run's peak lr and weight decay; the options given now apply
+        # from here on (OneCycleLR reads its bounds from the groups at every step).
+        bounds = [{k: g[k] for k in ("initial_lr", "max_lr", "min_lr", "weight_decay")} for g in optimizer.param_groups]
         optimizer.load_state_dict(state["optimizer"])
+        for group, bound in zip(optimizer.param_groups, bounds):
+            group.update(bound)
+        changed = _changed_options(state.get("train_config") or {}, train_cfg)
+        if changed:
+            print("resuming with changed options (from here on): " + ", ".join(changed))
         step = int(state["step"])
         if int(state.get("total_steps", -1)) == total_steps:
             scheduler.load_state_dict(state["scheduler"])
