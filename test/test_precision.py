@@ -37,10 +37,36 @@ def test_resolve_precision_per_device(monkeypatch, caplog):
     assert "fp16 runs on CUDA only" in caplog.text and "emulated" in caplog.text
 
 
+def test_native_bf16_on_cuda_needs_ampere_on_that_very_device(monkeypatch):
+    """Volta/Turing GPUs only emulate bf16 (torch's is_bf16_supported() says True there): fp32 is
+    the faster choice; and a cuda:1 of another generation than GPU 0 is judged by itself."""
+    capability = {0: (7, 5), 1: (8, 6)}
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: True)
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: capability[torch.device(device).index])
+    assert precision_mod.native_bf16(torch.device("cuda:0")) is False
+    assert precision_mod.native_bf16(torch.device("cuda:1")) is True
+
+
 def test_native_bf16_is_false_where_torch_cannot_tell(monkeypatch):
     monkeypatch.delattr(torch.cpu, "_is_amx_tile_supported", raising=False)
     assert precision_mod.native_bf16(CPU) is False
     assert precision_mod.native_bf16(torch.device("meta")) is False
+
+
+def test_bf16_autocast_keeps_the_sweep_coordinates_in_fp32():
+    """Rounded to bf16, the sampling coordinates would be off by up to 0.004 of the map width."""
+    from freeomnimvs_ros.core.model.extractor import SweepCache, sweep_features
+
+    g = torch.Generator().manual_seed(3)
+    feats = torch.randn(1, 2, 4, 40, 48, generator=g).to(torch.bfloat16)
+    grid = torch.rand(2, 3, 5, 6, 2, generator=g) * 1.8 - 0.9
+    valid = torch.ones(2, 3, 5, 6, dtype=torch.bool)
+    exact = sweep_features(feats.float(), grid, valid)  # the bf16 features, sampled at the exact points
+    for cache in (None, SweepCache()):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            got = sweep_features(feats, grid, valid, cache=cache)
+        torch.testing.assert_close(got.float(), exact, rtol=0, atol=1e-5)
 
 
 def test_bf16_autocast_runs_the_convolutions_in_bf16_close_to_fp32():

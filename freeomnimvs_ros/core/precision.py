@@ -26,7 +26,9 @@ _DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 def native_bf16(device: torch.device) -> bool:
     """True when ``device`` computes bf16 in hardware (CUDA with bf16; CPU with AMX or AVX512-BF16)."""
     if device.type == "cuda":
-        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+        # compute capability 8.0 (Ampere) and later: is_bf16_supported() also says True where bf16 is
+        # only emulated (Volta, Turing, Jetson Xavier), and it asks the current device, not this one
+        return torch.cuda.is_available() and torch.cuda.get_device_capability(device) >= (8, 0)
     if device.type != "cpu":
         return False
     try:  # private helpers of torch.cpu; absent or False on other architectures

@@ -82,7 +82,10 @@ def sweep_features(
     if view_present is not None:  # zero the small feature maps, not the large volume
         feats = feats * view_present.to(feats.dtype)[:, :, None, None, None]
     cached = cache is not None and not grid.requires_grad
-    masked = cache.masked_grid(grid, grid_valid, feats.dtype) if cached else _masked_grid(grid, grid_valid, feats.dtype)
+    # Under autocast the sampling coordinates stay fp32 (grid_sample then samples in fp32): in bf16
+    # they would be off by up to 0.004 of the image width, 0.4 px of a paper-size feature map.
+    grid_dtype = torch.float32 if torch.is_autocast_enabled(feats.device.type) else feats.dtype
+    masked = cache.masked_grid(grid, grid_valid, grid_dtype) if cached else _masked_grid(grid, grid_valid, grid_dtype)
     if cached and feats.requires_grad and torch.is_grad_enabled() and feats.device.type == "cpu":
         transposed = cache.matrices(grid, grid_valid, hf, wf, feats.dtype)
         return _SweepSample.apply(feats, masked, transposed).view(b, v, c, d, h, w)
