@@ -218,6 +218,12 @@ def _run_dataset(args: argparse.Namespace, estimator_kwargs: dict[str, Any], dev
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from freeomnimvs_ros.core.cli import run_cli
+
+    return run_cli("omni_demo", _main, argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
     if args.frames < 1:
         raise SystemExit("omni_demo: --frames must be >= 1")

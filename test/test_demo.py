@@ -112,6 +112,11 @@ def test_data_mode_without_gt_writes_pictures_and_depth_but_no_metrics(tiny_chec
         depth = tifffile.imread(out / f"ds_{index:05d}_depth.tiff")
         assert depth.shape == (8, 32) and depth.dtype == np.float32
         assert not np.isnan(depth).any() and (depth > 0).all()
+    # a folder that is not there: one line, exit status 2
+    assert demo.main(["--checkpoint", str(tiny_checkpoint), "--data", str(tmp_path / "no_such_folder"),
+                      "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("omni_demo: error: ") and "no_such_folder" in err and "Traceback" not in err
 
 
 def test_data_mode_with_gt_adds_gt_and_error_panels_and_metrics(tiny_checkpoint, tmp_path, capsys):

@@ -119,6 +119,30 @@ def test_resume_applies_a_changed_peak_lr_and_says_what_changed(tiny_dataset, tm
     assert all(g["max_lr"] == 1e-3 and g["initial_lr"] == pytest.approx(1e-3 / 25) for g in groups)
 
 
+def test_a_new_run_in_a_used_folder_moves_the_earlier_runs_files_aside(tiny_dataset, tmp_path, capsys):
+    """--no-resume: the earlier run's last.pt would be resumed by a rerun interrupted before its
+    first checkpoint, and its final_ema.pt would sit beside the new final.pt as if it were its own."""
+    cfg = TrainConfig(datasets=(str(tiny_dataset),), split=None, out_dir=str(tmp_path / "run"), epochs=1,
+                      max_steps=2, batch_size=2, checkpoint_every=1, device="cpu", ema_decay=0.5)
+    train(cfg, TINY, show_progress=False)
+    run = tmp_path / "run"
+    first = read_checkpoint(run / "final_ema.pt")
+    train(dataclasses.replace(cfg, ema_decay=0.0), TINY, resume=False, show_progress=False)
+    out = capsys.readouterr().out
+    assert "moved the earlier run's last.pt to last.pt.previous" in out
+    assert not (run / "final_ema.pt").exists() and (run / "final_ema.pt.previous").is_file()
+    assert torch.equal(*(next(iter(c["state_dict"].values())) for c in (read_checkpoint(run / "final_ema.pt.previous"), first)))
+    assert read_checkpoint(run / "last.pt")["step"] == 2  # the new run's own
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        TrainConfig(checkpoint_every=0)
+    # user mistakes on the command line: one line, exit status 2
+    from freeomnimvs_ros.core.train import main
+
+    assert main(["--data", str(tmp_path / "no_such_set"), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("omni_train: error: ") and "no_such_set" in err and "Traceback" not in err
+
+
 def test_new_run_from_init_weights_with_volume_loss(tiny_dataset, tmp_path):
     """--init-weights starts step 0 from given weights and their config; --volume-loss is logged and trained."""
     base_cfg = dataclasses.replace(TINY, feature_channels=6)  # differs from the config given below
@@ -238,7 +262,7 @@ def test_iterations_override_trains_and_saves_that_many_iterations(tiny_dataset,
         TrainConfig(iterations=0)
 
 
-def test_train_cli_passes_augmentation_shares_and_refuses_bad_ones(monkeypatch, tmp_path):
+def test_train_cli_passes_augmentation_shares_and_refuses_bad_ones(monkeypatch, tmp_path, capsys):
     """--occlusion-prob / --view-dropout / --iterations reach TrainConfig; a share outside [0, 1] is refused by name."""
     import freeomnimvs_ros.core.train as train_module
 
@@ -252,8 +276,9 @@ def test_train_cli_passes_augmentation_shares_and_refuses_bad_ones(monkeypatch, 
     assert train_module.main(base + ["--iterations", "8"]) == 0 and seen[2].iterations == 8
     assert seen[1].iterations is None and seen[1].ema_decay == 0.0
     assert train_module.main(base + ["--ema-decay", "0.999"]) == 0 and seen[3].ema_decay == 0.999
-    with pytest.raises(ValueError, match="occlusion_prob"):
-        train_module.main(base + ["--occlusion-prob", "1.5"])
+    capsys.readouterr()
+    assert train_module.main(base + ["--occlusion-prob", "1.5"]) == 2
+    assert "omni_train: error: train: occlusion_prob must be in [0, 1], got 1.5" in capsys.readouterr().err
 
 
 def test_training_reduces_loss_on_a_fixed_batch():
@@ -442,17 +467,31 @@ def test_estimator_call_options_apply_to_that_call_only(tmp_path):
     assert torch.equal(est.model_output(images).consistency, top1.consistency)
 
 
-def test_evaluate_cli_writes_metrics_and_pictures(tiny_dataset, tmp_path):
+def test_evaluate_cli_writes_metrics_and_pictures(tiny_dataset, tmp_path, capsys):
     from freeomnimvs_ros.core.evaluate import main
 
     ck = tmp_path / "ck.pt"
     save_checkpoint(ck, FreeOmniMVS(TINY))
     assert main(["--checkpoint", str(ck), "--data", str(tiny_dataset), "--split", "all", "--out", str(tmp_path / "ev"),
                  "--images", "1", "--device", "cpu"]) == 0
-    results = json.loads((tmp_path / "ev" / "metrics.json").read_text())["results"]
+    def strict(constant):
+        raise AssertionError(f"{constant} in metrics.json: not JSON")
+
+    results = json.loads((tmp_path / "ev" / "metrics.json").read_text(), parse_constant=strict)["results"]
     metrics = results[tiny_dataset.name]
     assert metrics["n_frames"] == 4 and metrics["n_valid"] > 0 and 0 <= metrics["bad1"] <= 100
+    assert metrics["sky_phantom"] is None  # no sky in this set: nothing to count, null
     assert len(list((tmp_path / "ev" / "images").glob("*.png"))) == 1
+    # user mistakes: one line, exit status 2 (two folders of one name would overwrite each other's row)
+    capsys.readouterr()
+    common = ["--checkpoint", str(ck), "--out", str(tmp_path / "ev2"), "--device", "cpu"]
+    copy = tmp_path / "elsewhere" / tiny_dataset.name
+    for args, message in ((["--data", str(tiny_dataset), str(copy)], "the same name"),
+                          (["--data", str(tmp_path / "absent")], "absent"),
+                          (["--data", str(tiny_dataset), "--split", "nope"], "unknown split 'nope'")):
+        assert main([*common, *args]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("omni_evaluate: error: ") and message in err and "Traceback" not in err, err
 
 
 def test_evaluate_on_the_gt_grid_reads_each_gt_map_once(tiny_dataset, monkeypatch):

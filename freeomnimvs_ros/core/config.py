@@ -263,6 +263,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.epochs < 1:
             raise ConfigError("train: batch_size and epochs must be >= 1")
+        if self.checkpoint_every < 1 or (self.max_steps is not None and self.max_steps < 1):
+            raise ConfigError(f"train: checkpoint_every and max_steps must be >= 1, got {self.checkpoint_every} "
+                              f"and {self.max_steps}")
         if self.volume_loss_weight < 0 or self.volume_loss_temperature <= 0:
             raise ConfigError("train: volume_loss_weight must be >= 0 and volume_loss_temperature > 0")
         for name in ("occlusion_prob", "view_dropout_prob"):

@@ -26,11 +26,14 @@ from tqdm import tqdm
 
 from .allocator import keep_large_blocks
 from .checkpoint import default_checkpoint_path
+from .cli import run_cli
 from .config import PRECISIONS
 from .data.omnimvs import OmniMVSDataset
 from .data.samples import ModelSampleSet, erp_nearest_lookup, erp_targets, gt_erp
 from .inference import DepthEstimator
-from .metrics import METRIC_NAMES, NUM_BINS, MetricAccumulator, format_table, invdepth_to_index, nearer_than_sweep
+from .metrics import (
+    METRIC_NAMES, NUM_BINS, MetricAccumulator, format_table, invdepth_to_index, json_numbers, nearer_than_sweep,
+)
 from .visualize import colorize_error, colorize_invdepth, frame_panel  # noqa: F401  (re-exported)
 
 
@@ -101,6 +104,10 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    return run_cli("omni_evaluate", _main, argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = _parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -109,9 +116,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     estimator = DepthEstimator(checkpoint=checkpoint, device=args.device, precision=args.precision)
     estimator.configure(iterations=args.iterations, topk=args.topk)
     out = Path(args.out)
+    names = [Path(root).resolve().name for root in args.data]  # resolved: "--data ." has a name too
+    if len(set(names)) < len(names):
+        raise ValueError(f"two --data folders have the same name ({names}): their results would overwrite each other")
     rows: dict[str, dict[str, float]] = {}
-    for root in args.data:
-        rows[Path(root).name] = evaluate_dataset(
+    for name, root in zip(names, args.data):
+        rows[name] = evaluate_dataset(
             estimator, root, None if args.split == "all" else args.split, out / "images", args.images, args.max_frames,
             grid=args.grid,
         )
@@ -121,7 +131,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "checkpoint": str(checkpoint), "split": args.split, "model": estimator.model_cfg.preset, "grid": args.grid,
         "precision": estimator.precision,
     }
-    (out / "metrics.json").write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
+    results = {name: json_numbers(metrics) for name, metrics in rows.items()}
+    (out / "metrics.json").write_text(json.dumps({"meta": meta, "results": results}, indent=2, allow_nan=False))
     with (out / "metrics.csv").open("w", newline="") as f:
         cols = [*METRIC_NAMES, "n_valid", "n_sky", "n_frames", "n_too_near_frames"]
         writer = csv.writer(f)

@@ -299,3 +299,9 @@ def format_table(
     for name, metrics in rows.items():
         lines.append(f"| {name} | " + " | ".join(cell(metrics.get(c)) for c in columns) + " |")
     return "\n".join(lines)
+
+
+def json_numbers(metrics: dict[str, float]) -> dict[str, float | None]:
+    """Metrics for JSON: NaN (nothing evaluated, e.g. the sky phantoms of a set without sky) as
+    null, since strict JSON has no NaN."""
+    return {k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in metrics.items()}

@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from .allocator import keep_large_blocks
 from .checkpoint import load_model, read_checkpoint, save_checkpoint
+from .cli import run_cli
 from .config import ModelConfig, TrainConfig, model_preset, to_dict
 from .data.corruption import corrupt_images
 from .data.omnimvs import OmniMVSDataset
@@ -136,6 +137,11 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
     last_path = out / "last.pt"
     state: dict[str, Any] = {}
     resuming = resume and last_path.is_file()
+    if not resuming:  # a new run: an earlier run's files in this folder would be taken for its own
+        for stale in ("last.pt", "final.pt", "final_ema.pt"):
+            if (out / stale).is_file():
+                (out / stale).rename(out / f"{stale}.previous")
+                print(f"moved the earlier run's {stale} to {stale}.previous")
     source = last_path if resuming else train_cfg.init_weights  # weights to start from, if any
     if source:
         model, payload = load_model(source)
@@ -281,6 +287,9 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
         ema.copy_to(averaged)
         save_checkpoint(out / "final_ema.pt", averaged,
                         {"step": step, "ema_decay": ema.decay, "ema_start_step": ema.start_step})
+    elif (out / "final_ema.pt").is_file():  # an average of an earlier segment's weights, not of these
+        (out / "final_ema.pt").rename(out / "final_ema.pt.previous")
+        print("moved the earlier final_ema.pt to final_ema.pt.previous (this run keeps no average)")
     plot_loss_curve(log_path, out / "loss_curve.png")
     return final
 
@@ -322,6 +331,10 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    return run_cli("omni_train", _main, argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = _parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.threads:

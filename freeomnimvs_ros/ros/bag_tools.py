@@ -513,11 +513,6 @@ def _frame_period_s(reader: Any, img_conns: Sequence[Any]) -> float | None:
     return min(periods) if periods and span_s > 0 else None
 
 
-def _json_numbers(metrics: dict[str, float]) -> dict[str, float | None]:
-    """NaN (no pixel evaluated) as null: strict JSON has no NaN."""
-    return {k: (v if math.isfinite(v) else None) for k, v in metrics.items()}
-
-
 def _fisheye_strip(images: Sequence[Any], width: int):
     import cv2
     import numpy as np
@@ -575,7 +570,7 @@ def evaluate_bag(
     from ..core.data.samples import erp_targets
     from ..core.evaluate import colorize_error
     from ..core.inference import DepthEstimator
-    from ..core.metrics import MetricAccumulator, format_table, invdepth_to_index, nearer_than_sweep
+    from ..core.metrics import MetricAccumulator, format_table, invdepth_to_index, json_numbers, nearer_than_sweep
     from .camera_info import CameraInfoError, camera_from_info, check_image_size
     from .image_conversion import ImageConversionError
     from .sync import ApproximateTimeSync
@@ -781,7 +776,7 @@ def evaluate_bag(
         report.table = format_table({bag.name: report.metrics}, columns=(
             "bad1", "bad3", "bad5", "mae", "rmse", "absrel", "delta125", "sky_phantom", "n_frames"))
         (out_dir / "metrics.json").write_text(json.dumps(
-            {"bag": str(bag), "checkpoint": str(checkpoint), "rig": rig_source, "results": _json_numbers(report.metrics),
+            {"bag": str(bag), "checkpoint": str(checkpoint), "rig": rig_source, "results": json_numbers(report.metrics),
              "frames": metrics_frames}, indent=2))
     return report
 

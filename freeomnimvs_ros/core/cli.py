@@ -1,0 +1,34 @@
+"""What the core command lines (omni_train, omni_evaluate, omni_demo) share: user mistakes end in
+one line, ``<prog>: error: <message>`` and exit status 2, not a traceback.
+
+A user mistake is an error the code raises about its input: a missing folder or file, a dataset
+or split that does not exist, a checkpoint that does not fit, an option value out of range
+(:class:`~freeomnimvs_ros.core.config.ConfigError` and the ``ValueError`` of option checks such as
+``resolve_device``). Anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Callable, Sequence
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    from .checkpoint import CheckpointError
+    from .data.omnimvs import DatasetError
+    from .geometry.rig import RigCalibrationError
+
+    return (CheckpointError, DatasetError, RigCalibrationError, ValueError, FileNotFoundError, FileExistsError,
+            NotADirectoryError, IsADirectoryError, PermissionError)
+
+
+def run_cli(prog: str, body: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None) -> int:
+    """``body(argv)``, with user errors printed as one line (exit status 2)."""
+    try:
+        return body(argv)
+    except Exception as exc:  # not SystemExit (--help) or KeyboardInterrupt; the types load only now
+        if not isinstance(exc, user_errors()):
+            raise
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+
