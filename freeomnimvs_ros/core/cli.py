@@ -13,13 +13,19 @@ import sys
 from typing import Callable, Sequence
 
 
-def user_errors() -> tuple[type[BaseException], ...]:
+def input_errors() -> tuple[type[BaseException], ...]:
+    """Errors about the files a command was given (omni_bag adds its own to these)."""
     from .checkpoint import CheckpointError
     from .data.omnimvs import DatasetError
     from .geometry.rig import RigCalibrationError
 
-    return (CheckpointError, DatasetError, RigCalibrationError, ValueError, FileNotFoundError, FileExistsError,
+    return (CheckpointError, DatasetError, RigCalibrationError, FileNotFoundError, FileExistsError,
             NotADirectoryError, IsADirectoryError, PermissionError)
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """:func:`input_errors` and the ``ValueError`` of option checks."""
+    return (*input_errors(), ValueError)
 
 
 def run_cli(prog: str, body: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None) -> int:

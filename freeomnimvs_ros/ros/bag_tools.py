@@ -849,13 +849,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _is_user_error(exc: BaseException) -> bool:
     from rosbags.rosbag2 import ReaderError, WriterError
 
-    from ..core.checkpoint import CheckpointError
-    from ..core.data.omnimvs import DatasetError
-    from ..core.geometry.rig import RigCalibrationError
+    from ..core.cli import input_errors
 
-    return isinstance(exc, (BagToolError, ReaderError, WriterError, CheckpointError, DatasetError,
-                            RigCalibrationError, FileNotFoundError, FileExistsError, PermissionError,
-                            NotADirectoryError, IsADirectoryError))
+    return isinstance(exc, (BagToolError, ReaderError, WriterError, *input_errors()))
 
 
 def _run(args: argparse.Namespace) -> int:

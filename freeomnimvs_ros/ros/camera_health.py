@@ -17,7 +17,8 @@ verdict, mark the camera corrupt; ``corrupt_frames`` consecutive ``ok``
 frames take it back. ``corrupt_frames`` consecutive messages that cannot be
 used at all (bad encoding, size or stamp: :meth:`CameraHealth.on_bad_input`)
 mark it as sending bad input, and as many usable frames take it back: a
-camera that sends only such messages is alive but can never complete a set. Full scale is 255 for uint8, 65535 for uint16 and 1.0
+camera that sends only such messages is alive but can never complete a set.
+Full scale is 255 for uint8, 65535 for uint16 and 1.0
 for float images. The statistics use every 4th pixel of every 4th row
 (cheap, and plenty for a whole-image verdict); the frozen check uses a CRC32
 of all the bytes.

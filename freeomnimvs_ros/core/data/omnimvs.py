@@ -431,12 +431,11 @@ class OmniMVSDataset:
         cam_dir = self.root / self.rig.cameras[0].img_dir
         on_disk = set(os.listdir(cam_dir)) if cam_dir.is_dir() else set()
         self._frame_fmt = self._detect_frame_fmt(config_path, on_disk)
-        present = [i for i in self.indices if self._frame_fmt % i in on_disk]
-        if indices is None and split in (None, "all") and present:
+        if indices is None and split in (None, "all"):
             # "every frame" of the config's start..end range is every frame there is: a generated
             # set's range spans its splits' gaps, and an occluded copy holds only the frames corrupted
             # (a folder without any image keeps the range: loading then names the missing files)
-            self.indices = present
+            self.indices = [i for i in self.indices if self._frame_fmt % i in on_disk] or self.indices
 
     # -- paths
 
