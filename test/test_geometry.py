@@ -312,3 +312,84 @@ def test_inaccurate_published_inverse_polynomial_is_refitted():
     loaded = load_rig(path).cameras[0].camera
     assert loaded.poly == published.poly  # the direct (calibrated) polynomial is kept
     assert loaded.inverse_round_trip_error() < 1e-3
+
+
+# ------------------------------------------------------------ invalid masks
+
+
+def _rig_with_masks(tmp_path, masks: dict[int, np.ndarray], names: dict[int, str] | None = None) -> Path:
+    """The packaged rig written to ``tmp_path`` with ``invalid_mask`` PNGs for some cameras."""
+    import cv2
+
+    data = _sunny_dict()
+    for index, mask in masks.items():
+        name = (names or {}).get(index, f"mask{index + 1}.png")
+        cv2.imwrite(str(tmp_path / name), mask)
+        data["cameras"][index]["invalid_mask"] = name
+    for index, name in (names or {}).items():
+        data["cameras"][index]["invalid_mask"] = name
+    path = tmp_path / "rig.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_invalid_mask_removes_its_pixels_from_the_sweep(tmp_path):
+    """A mask over camera 1's lower half (a robot body under it) drops exactly those sweep samples."""
+    plain = load_rig(default_rig_path())
+    height, width = plain.cameras[0].camera.height, plain.cameras[0].camera.width
+    body = np.zeros((height // 4, width // 4), np.uint8)  # a quarter-size mask: mapped by scale
+    body[body.shape[0] // 2 :] = 255
+    masked = load_rig(_rig_with_masks(tmp_path, {0: body}))
+    assert masked.cameras[0].invalid_pixels is not None and masked.cameras[1].invalid_pixels is None
+    assert masked.fingerprint() != plain.fingerprint()  # so the sweep cache cannot hand back the unmasked table
+
+    erp = ErpConfig(16, 32, 45.0)
+    base = load_or_build_sweep_grid(plain, erp, 8, cache_dir=tmp_path / "cache")
+    with_mask = load_or_build_sweep_grid(masked, erp, 8, cache_dir=tmp_path / "cache")
+    np.testing.assert_array_equal(with_mask.grid, base.grid)
+    np.testing.assert_array_equal(with_mask.valid[1:], base.valid[1:])  # the other cameras are untouched
+    row = (base.grid[0, ..., 1] + 1) / 2 * height - 0.5  # camera 1's image row of every sample
+    # far from the mask's edge the answer is unambiguous; at it, nearest-pixel sampling decides
+    lower = base.valid[0] & (row > height / 2 + 4)
+    upper = base.valid[0] & (row < height / 2 - 4)
+    assert lower.sum() > 100 and upper.sum() > 100
+    assert not with_mask.valid[0][lower].any()
+    assert with_mask.valid[0][upper].all()
+    assert not (with_mask.valid[0] & ~base.valid[0]).any()
+
+
+def test_invalid_mask_follows_the_camera_to_another_image_size(tmp_path):
+    body = np.zeros((768, 800), np.uint8)
+    body[:, :400] = 255  # the left half of camera 2's image
+    rig = load_rig(_rig_with_masks(tmp_path, {1: body}))
+    small = rig.scaled(192, 200)
+    assert small.cameras[1].invalid_pixels is rig.cameras[1].invalid_pixels
+    assert small.fingerprint() != load_rig(default_rig_path()).scaled(192, 200).fingerprint()
+    cam = small.cameras[1]
+    px = np.array([[10.0, 100.0], [98.0, 100.0], [101.0, 100.0], [190.0, 5.0]])  # (x, y) at 200 x 192
+    np.testing.assert_array_equal(cam.invalid_at(px), [True, True, False, False])
+
+
+def test_invalid_mask_problems_are_reported(tmp_path, caplog):
+    # a named file that is not there: one warning naming it, the whole image used
+    missing = _rig_with_masks(tmp_path, {}, names={2: "absent.png"})
+    with caplog.at_level("WARNING"):
+        rig = load_rig(missing)
+    assert "absent.png" in caplog.text and "whole image" in caplog.text
+    assert rig.cameras[2].invalid_pixels is None
+    assert rig.fingerprint() == load_rig(default_rig_path()).fingerprint()
+    # another aspect ratio than the camera's image is refused, naming the field
+    wrong = _rig_with_masks(tmp_path, {0: np.zeros((100, 300), np.uint8)})
+    with pytest.raises(RigCalibrationError, match=r"cameras\[0\]\.invalid_mask: .* aspect ratio"):
+        load_rig(wrong)
+    # a file that is no image
+    (tmp_path / "mask1.png").write_text("not a png")
+    with pytest.raises(RigCalibrationError, match=r"cameras\[0\]\.invalid_mask: cannot read"):
+        load_rig(wrong)
+    # a mask that is mostly white is probably inverted: loaded as written, with a hint
+    caplog.clear()
+    inverted = np.full((768, 800), 255, np.uint8)
+    inverted[100:600, 100:700] = 0
+    with caplog.at_level("WARNING"):
+        rig = load_rig(_rig_with_masks(tmp_path, {3: inverted}))
+    assert "invert the mask" in caplog.text and rig.cameras[3].invalid_pixels.mean() > 0.5

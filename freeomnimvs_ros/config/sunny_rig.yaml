@@ -14,6 +14,9 @@ dataset:
   step: 1 # step frame index
   end: 1 # end frame index
 
+# Per camera, `invalid_mask: file.png` (a path beside this file, or absolute) marks where the image
+# shows no scene, such as the robot's own body: nonzero pixels are left out of the sweep. The dataset's
+# mask files are not shipped, so this rig names none.
 cameras:
   - cam_id: 1
     img_dir: "cam1"
@@ -55,7 +58,6 @@ cameras:
     image_size:
       [768, 800]
       # image size: "height" and "width"
-    invalid_mask: "mask1.png"
     pose: [0.000000, 0.000000, 0.000000, 0.000000, 0.000000, 0.600000]
     max_fov: 220.0 # maximum input fov (degree)
 
@@ -88,7 +90,6 @@ cameras:
     center: [383.000000, 399.000000]
     affine: [1.000000, 0.000000, 0.000000]
     image_size: [768, 800]
-    invalid_mask: "mask2.png"
     pose: [0.000000, 1.570796326794897, 0.000000, 0.600000, 0.000000, 0.000000]
     max_fov: 220.0 # maximum input fov (degree)
 
@@ -116,7 +117,6 @@ cameras:
     center: [383.000000, 399.000000]
     affine: [1.000000, 0.000000, 0.000000]
     image_size: [768, 800]
-    invalid_mask: "mask3.png"
     pose: [0.000000, 3.141592653589793, 0.000000, 0.000000, 0.000000, -0.600000]
     max_fov: 220.0 # maximum input fov (degree)
 
@@ -145,7 +145,6 @@ cameras:
     center: [383.000000, 399.000000]
     affine: [1.000000, 0.000000, 0.000000]
     image_size: [768, 800]
-    invalid_mask: "mask4.png"
     pose:
       [0.000000, -1.570796326794897, 0.000000, -0.600000, 0.000000, 0.000000]
     max_fov: 220.0 # maximum input fov (degree)

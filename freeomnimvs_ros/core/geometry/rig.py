@@ -66,7 +66,23 @@ class RigCamera:
     camera: CameraModel
     rotation: np.ndarray  # (3, 3) camera -> rig
     translation: np.ndarray  # (3,) camera centre in the rig frame
-    invalid_mask: str | None = None
+    invalid_mask: str | None = None  # the YAML's mask file name, as written there
+    # bool (Hm, Wm), True where the image shows no scene (the robot's body, a mount); loaded from
+    # ``invalid_mask`` at the calibration's size and mapped to any image size by scale
+    invalid_pixels: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    def invalid_at(self, px: np.ndarray) -> np.ndarray:
+        """True where pixels (..., 2) as (x, y), at the camera's current size, fall on the invalid mask."""
+        px = np.asarray(px)
+        if self.invalid_pixels is None:
+            return np.zeros(px.shape[:-1], dtype=bool)
+        mask_h, mask_w = self.invalid_pixels.shape
+        # pixel centres are integers at both sizes: (x + 0.5) * scale - 0.5, rounded to the nearest
+        cols = np.floor(np.nan_to_num(px[..., 0] + 0.5) * (mask_w / self.camera.width))
+        rows = np.floor(np.nan_to_num(px[..., 1] + 0.5) * (mask_h / self.camera.height))
+        cols = np.clip(cols, 0, mask_w - 1).astype(np.intp)
+        rows = np.clip(rows, 0, mask_h - 1).astype(np.intp)
+        return self.invalid_pixels[rows, cols]
 
     def rig_to_camera(self, points_rig: Array) -> Array:
         return matvec(self.rotation.T, add_vec(points_rig, -self.translation))
@@ -122,9 +138,14 @@ class RigCalibration:
     def fingerprint(self) -> str:
         """Hash of the geometry (intrinsics, extrinsics, min depth); dataset bookkeeping excluded."""
         geo = {"min_depth": self.min_depth, "cameras": [c.to_dict() for c in self.cameras]}
-        for cam in geo["cameras"]:
+        for cam, rig_cam in zip(geo["cameras"], self.cameras):
             cam.pop("img_dir", None)
-            cam.pop("invalid_mask", None)
+            cam.pop("invalid_mask", None)  # the file's name does not matter, its pixels do
+            if rig_cam.invalid_pixels is not None:
+                pixels = rig_cam.invalid_pixels
+                cam["invalid_pixels"] = hashlib.sha256(
+                    repr(pixels.shape).encode() + np.packbits(pixels).tobytes()
+                ).hexdigest()
         blob = json.dumps(geo, sort_keys=True, default=float).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
@@ -211,8 +232,68 @@ def _checked_inverse(cam: OcamCamera, where: str) -> OcamCamera:
     return refit
 
 
-def rig_from_dict(d: Mapping[str, Any], source: str = "<dict>") -> RigCalibration:
-    """Validate and parse an OmniMVS-style rig configuration mapping."""
+# A mask marking more than this share of its image invalid is most likely inverted.
+INVALID_MASK_WARN_FRACTION = 0.5
+
+
+def load_invalid_mask(path: Path, camera: CameraModel, where: str) -> np.ndarray:
+    """A camera's ``invalid_mask`` image as bool (H, W): nonzero pixels are invalid (no scene there).
+
+    Any size with the camera's aspect ratio works: it is mapped to the image by scale.
+    """
+    import cv2  # only rigs with masks need it
+
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise RigCalibrationError(f"{where}.invalid_mask: cannot read {path} as an image")
+    if image.ndim == 3:
+        if image.shape[2] == 4:  # a transparent PNG: what is drawn counts, not the alpha channel
+            image = image[..., :3]
+        pixels = np.any(image != 0, axis=2)
+    else:
+        pixels = image != 0
+    mask_h, mask_w = pixels.shape
+    if abs(mask_h * camera.width - mask_w * camera.height) > 0.01 * camera.width * mask_h:
+        raise RigCalibrationError(
+            f"{where}.invalid_mask: {path.name} is {mask_w}x{mask_h} (w x h), which is not the aspect "
+            f"ratio of the camera's image_size {camera.width}x{camera.height}"
+        )
+    fraction = float(pixels.mean())
+    if fraction > INVALID_MASK_WARN_FRACTION:
+        _LOG.warning(
+            "%s.invalid_mask: %s marks %.0f%% of the image invalid; nonzero (white) pixels are the invalid "
+            "ones, so invert the mask if white is where the camera sees the scene", where, path.name,
+            100 * fraction,
+        )
+    return pixels
+
+
+def _invalid_pixels(raw: Mapping[str, Any], camera: CameraModel, where: str, base_dir: Path | None,
+                    missing: list[str]) -> np.ndarray | None:
+    name = raw.get("invalid_mask")
+    if not name:
+        return None
+    if not isinstance(name, str):
+        raise RigCalibrationError(f"{where}.invalid_mask: expected a file name, got {type(name).__name__}")
+    path = Path(name).expanduser()
+    if not path.is_absolute():
+        if base_dir is None:
+            missing.append(f"{name} (no folder to look in)")
+            return None
+        path = base_dir / path
+    if not path.is_file():
+        missing.append(str(path))
+        return None
+    return load_invalid_mask(path, camera, where)
+
+
+def rig_from_dict(d: Mapping[str, Any], source: str = "<dict>",
+                  base_dir: str | os.PathLike[str] | None = None) -> RigCalibration:
+    """Validate and parse an OmniMVS-style rig configuration mapping.
+
+    ``base_dir``: the folder that relative ``invalid_mask`` file names are looked up in; a named
+    mask that is not found there is reported and not applied (the whole image is used).
+    """
     if not isinstance(d, Mapping):
         raise RigCalibrationError(f"{source}: top level must be a mapping")
     cams_raw = _require(d, "cameras", source)
@@ -220,6 +301,8 @@ def rig_from_dict(d: Mapping[str, Any], source: str = "<dict>") -> RigCalibratio
         raise RigCalibrationError(f"{source}.cameras: need a list of at least 2 cameras")
     cameras = []
     seen_ids = set()
+    missing_masks: list[str] = []
+    folder = Path(base_dir) if base_dir is not None else None
     for i, raw in enumerate(cams_raw):
         where = f"{source}.cameras[{i}]"
         if not isinstance(raw, Mapping):
@@ -229,16 +312,21 @@ def rig_from_dict(d: Mapping[str, Any], source: str = "<dict>") -> RigCalibratio
             raise RigCalibrationError(f"{where}.cam_id: duplicate id {cam_id}")
         seen_ids.add(cam_id)
         pose = _numbers(_require(raw, "pose", where), f"{where}.pose", 6)
+        camera = camera_from_dict(raw, where)
         cameras.append(
             RigCamera(
                 cam_id=cam_id,
                 img_dir=str(raw.get("img_dir", f"cam{cam_id}")),
-                camera=camera_from_dict(raw, where),
+                camera=camera,
                 rotation=rodrigues(pose[:3]),
                 translation=np.asarray(pose[3:], dtype=np.float64),
-                invalid_mask=raw.get("invalid_mask"),
+                invalid_mask=raw.get("invalid_mask") or None,
+                invalid_pixels=_invalid_pixels(raw, camera, where, folder, missing_masks),
             )
         )
+    if missing_masks:
+        _LOG.warning("%s: invalid_mask files not found, so those cameras use their whole image: %s",
+                     source, ", ".join(missing_masks))
     config = d.get("config") or {}
     min_depth = _numbers([config.get("omnimvs_sweep_min_depth", 0.5)], f"{source}.config.omnimvs_sweep_min_depth", 1)[0]
     if min_depth <= 0:
@@ -256,7 +344,7 @@ def load_rig(path: str | os.PathLike[str]) -> RigCalibration:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
         raise RigCalibrationError(f"{path}: invalid YAML ({exc})") from None
-    return rig_from_dict(data, source=str(path))
+    return rig_from_dict(data, source=str(path), base_dir=path.parent)
 
 
 def save_rig(rig: RigCalibration, path: str | os.PathLike[str]) -> None:

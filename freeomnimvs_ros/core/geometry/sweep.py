@@ -28,7 +28,8 @@ class SweepGrid:
     """Sampling coordinates of the sweep volume.
 
     ``grid``: float32 (V, D, h, w, 2), (x, y) normalised for ``grid_sample(align_corners=False)``.
-    ``valid``: bool (V, D, h, w), the point is inside camera v's field of view and image.
+    ``valid``: bool (V, D, h, w), the point is inside camera v's field of view and image, and
+    not on its ``invalid_mask``.
     """
 
     grid: np.ndarray
@@ -59,6 +60,7 @@ def build_sweep_grid(rig: RigCalibration, erp: ErpConfig, num_invdepth: int) -> 
         scaled_pts = rays_hw3[None] - invdepth_d[:, None, None, None] * cam.translation  # (D, h, w, 3)
         pts_cam = scaled_pts @ cam.rotation  # R^T applied to row vectors
         px, valid = cam.camera.project(pts_cam)
+        valid = valid & ~cam.invalid_at(px)  # the rig's own body, a mount: no scene to match there
         norm_x = (px[..., 0] + 0.5) / cam.camera.width * 2 - 1
         norm_y = (px[..., 1] + 0.5) / cam.camera.height * 2 - 1
         grids.append(np.stack([norm_x, norm_y], -1).astype(np.float32))
