@@ -39,7 +39,11 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--checkpoint", default="default",
                         help="FreeOmniMVS checkpoint (.pt); 'default': the weights shipped in the package")
     parser.add_argument("--data", default=None, help="OmniMVS-format dataset folder to run on instead of the synthetic frame")
-    parser.add_argument("--frames", type=int, default=1, help="with --data: number of frames (from the first; default 1)")
+    parser.add_argument("--split", default=None,
+                        help="with --data: the split to take frames from (splits.yaml or the published table: "
+                             "train, val, test); default: every frame that has images")
+    parser.add_argument("--frames", type=int, default=1,
+                        help="with --data: number of frames (from the first of the split; default 1)")
     parser.add_argument("--out", default="omni_demo_out", help="output folder (default: ./omni_demo_out)")
     parser.add_argument("--rig", default=None, help="rig YAML for the synthetic frame instead of the packaged Sunny rig")
     parser.add_argument("--scene", default=SYNTH_SCENE, choices=["things", "indoor", "outdoor", "mixed"],
@@ -183,10 +187,11 @@ def _run_dataset(args: argparse.Namespace, estimator_kwargs: dict[str, Any], dev
     from freeomnimvs_ros.core.data.samples import erp_targets
     from freeomnimvs_ros.core.metrics import MetricAccumulator, format_table
 
-    dataset = OmniMVSDataset(args.data)
+    dataset = OmniMVSDataset(args.data, split=args.split)
     _print_rig(dataset.rig.source, dataset.rig)
     frames = dataset.indices[: max(1, args.frames)]
-    print(f"dataset: {dataset.root} ({len(dataset)} frames, ground truth: {'yes' if dataset.has_gt else 'no'}), "
+    split = f"split {args.split}: " if args.split else ""
+    print(f"dataset: {dataset.root} ({split}{len(dataset)} frames, ground truth: {'yes' if dataset.has_gt else 'no'}), "
           f"running {len(frames)}")
     estimator = _ready_estimator(dataset.rig, estimator_kwargs, device, threads)
     min_depth = dataset.rig.min_depth

@@ -119,6 +119,22 @@ def test_data_mode_without_gt_writes_pictures_and_depth_but_no_metrics(tiny_chec
     assert err.startswith("omni_demo: error: ") and "no_such_folder" in err and "Traceback" not in err
 
 
+def test_data_mode_takes_frames_from_the_split_asked_for(tiny_checkpoint, tmp_path, capsys):
+    root = _tiny_dataset(tmp_path / "ds", with_gt=False, frames=3)
+    (root / "splits.yaml").write_text("train: [1, 2]\ntest: [3]\n")
+    out = tmp_path / "out"
+    assert demo.main(["--checkpoint", str(tiny_checkpoint), "--data", str(root), "--split", "test",
+                      "--frames", "5", "--out", str(out)]) == 0
+    stdout = capsys.readouterr().out
+    assert "split test: 1 frames" in stdout
+    assert [p.name for p in _wrote(stdout)] == ["ds_00003.png"]
+    # a split the dataset does not have: one line naming it, exit status 2
+    assert demo.main(["--checkpoint", str(tiny_checkpoint), "--data", str(root), "--split", "tset",
+                      "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("omni_demo: error: ") and "'tset'" in err and "Traceback" not in err
+
+
 def test_data_mode_with_gt_adds_gt_and_error_panels_and_metrics(tiny_checkpoint, tmp_path, capsys):
     root = _tiny_dataset(tmp_path / "ds_gt", with_gt=True, frames=1)
     assert demo.main(["--checkpoint", str(tiny_checkpoint), "--data", str(root), "--out", str(tmp_path / "with")]) == 0
