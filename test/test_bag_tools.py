@@ -389,3 +389,33 @@ def test_evaluate_flags_ground_truth_nearer_than_the_sweep(dataset, recorded, ch
     report = evaluate_bag(near_bag, str(checkpoint), out_dir=tmp_path / "near_eval", images=0, show_progress=False)
     assert report.gt_too_near == 1 and report.metrics["n_too_near_frames"] == 1
     assert "1 frame with ground truth nearer than the rig's min depth" in report.summary()
+
+
+def test_a_cameras_invalid_mask_travels_in_the_bag(dataset, checkpoint, tmp_path):
+    """record-dataset embeds the mask PNGs beside the rig YAML, so evaluate masks what the dataset does."""
+    import shutil
+
+    import cv2
+    import yaml
+
+    masked_ds = tmp_path / "masked"
+    shutil.copytree(dataset, masked_ds)
+    mask = np.zeros((48, 50), np.uint8)
+    mask[30:] = 255  # the lower part of camera 2's image: the robot's body
+    cv2.imwrite(str(masked_ds / "body2.png"), mask)
+    config = yaml.safe_load((masked_ds / "config.yaml").read_text())
+    config["cameras"][1]["invalid_mask"] = "body2.png"
+    (masked_ds / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    expected = load_rig(masked_ds / "config.yaml")
+    assert expected.cameras[1].invalid_pixels is not None
+
+    bag = tmp_path / "masked_bag"
+    record_dataset(masked_ds, bag, rate=5.0, show_progress=False)
+    assert bag_tools.bag_info(bag)["masks_embedded"] == [expected.cameras[1].cam_id]
+    (masked_ds / "body2.png").unlink()  # the bag alone must carry it
+    rig, source = bag_tools._load_rig(None, bag)
+    assert source == "bag" and rig.fingerprint() == expected.fingerprint()
+    np.testing.assert_array_equal(rig.cameras[1].invalid_pixels, expected.cameras[1].invalid_pixels)
+    assert rig.cameras[1].invalid_mask == "body2.png" and rig.cameras[0].invalid_pixels is None
+    report = evaluate_bag(bag, str(checkpoint), out_dir=tmp_path / "eval", images=0, show_progress=False)
+    assert report.sets == 3 and "invalid_mask applied to camera 2" in report.notes

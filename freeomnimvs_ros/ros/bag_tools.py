@@ -38,6 +38,8 @@ Conventions of the bags written here
 * The dataset's ``config.yaml`` (the rig) is stored in the bag's
   ``metadata.yaml`` ``custom_data`` (key :data:`RIG_KEY`); ``evaluate`` uses it
   unless ``--rig`` is given, so a bag carries its own calibration and truth.
+  A camera's ``invalid_mask`` PNG travels with it, base64 under
+  :data:`MASK_KEY_FMT` (``cam_id``), so the embedded rig masks what the dataset's does.
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ DEPTH_TOPIC = "/omni/depth"
 CONFIDENCE_TOPIC = "/omni/confidence"
 RIG_KEY = "freeomnimvs_ros.rig_yaml"
 FRAMES_KEY = "freeomnimvs_ros.frames"
+MASK_KEY_FMT = "freeomnimvs_ros.invalid_mask.cam%d"  # base64 PNG of that camera's invalid_mask
 FRAME_ID = "omni_rig"
 BAG_VERSION = 8  # rosbag2 metadata version (readable by Jazzy's ros2 bag)
 _NS = 1_000_000_000
@@ -317,6 +320,8 @@ def record_dataset(
     ts = typestore()
     writer = _new_writer(out_bag, storage)
     writer.set_custom_data(RIG_KEY, (root / "config.yaml").read_text())
+    for key, value in _embedded_masks(rig, root).items():
+        writer.set_custom_data(key, value)
     start_ns, period_ns = round(start * _NS), _NS / rate
     counts = {"frames": 0, "images": 0, "gt": 0}
     written: list[int] = []
@@ -397,6 +402,8 @@ def bag_info(bag: str | Path) -> dict[str, Any]:
         "duration_s": max(0, end - start) / _NS,
         "rig_embedded": RIG_KEY in custom,
         "dataset_frames": len(custom[FRAMES_KEY].split(",")) if custom.get(FRAMES_KEY) else None,
+        "masks_embedded": sorted(int(k.rsplit("cam", 1)[1]) for k in custom
+                                 if k.startswith(MASK_KEY_FMT.split("%")[0]) and k.rsplit("cam", 1)[1].isdigit()),
     }
 
 
@@ -408,7 +415,9 @@ def format_info(info: dict[str, Any], bag: str | Path) -> str:
         lines.append(f"  {name:<{width}}  {t['count']:>6}  {t['type']}")
     if info["rig_embedded"]:
         lines.append(f"rig calibration embedded (custom_data {RIG_KEY})"
-                     + (f", {info['dataset_frames']} dataset frames" if info["dataset_frames"] else ""))
+                     + (f", {info['dataset_frames']} dataset frames" if info["dataset_frames"] else "")
+                     + (", invalid_mask of camera " + ", ".join(map(str, info["masks_embedded"]))
+                        if info["masks_embedded"] else ""))
     return "\n".join(lines)
 
 
@@ -490,20 +499,63 @@ def _choose_image_topics(reader: Any, image_topics: Sequence[str] | None) -> lis
     return topics
 
 
+def _embedded_masks(rig: Any, root: Path) -> dict[str, str]:
+    """custom_data entries carrying the PNG of every camera whose ``invalid_mask`` was loaded."""
+    import base64
+
+    entries = {}
+    for cam in rig.cameras:
+        if cam.invalid_pixels is not None:
+            png = (root / Path(cam.invalid_mask).expanduser()).read_bytes()  # absolute names stay absolute
+            entries[MASK_KEY_FMT % cam.cam_id] = base64.b64encode(png).decode("ascii")
+    return entries
+
+
 def _load_rig(rig_path: str | None, bag: Path):
+    import base64
+    import binascii
+    import tempfile
+
     import yaml
 
     from ..core.geometry.rig import default_rig_path, load_rig, rig_from_dict
 
     if rig_path:
         return load_rig(rig_path), str(rig_path)
-    text = bag_custom_data(bag).get(RIG_KEY)
-    if text:
-        try:
-            return rig_from_dict(yaml.safe_load(text), source=f"{bag} (custom_data {RIG_KEY})"), "bag"
-        except yaml.YAMLError as exc:
-            raise BagToolError(f"{bag}: embedded rig YAML is invalid ({exc}); pass --rig") from None
-    return load_rig(default_rig_path()), "packaged"
+    custom = bag_custom_data(bag)
+    text = custom.get(RIG_KEY)
+    if not text:
+        return load_rig(default_rig_path()), "packaged"
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise BagToolError(f"{bag}: embedded rig YAML is invalid ({exc}); pass --rig") from None
+    source = f"{bag} (custom_data {RIG_KEY})"
+    cams = data.get("cameras") if isinstance(data, dict) else None
+    named = {}  # cam_id -> that camera's YAML mapping, for the cameras that name an invalid_mask
+    for i, cam in enumerate(cams if isinstance(cams, list) else []):
+        if isinstance(cam, dict) and cam.get("invalid_mask"):
+            named[int(cam.get("cam_id", i + 1))] = cam
+    if not named:
+        return rig_from_dict(data, source=source), "bag"
+    originals = {cam_id: cam["invalid_mask"] for cam_id, cam in named.items()}
+    # the rig loader reads mask files: the embedded PNGs are written out for it
+    with tempfile.TemporaryDirectory(prefix="omni_bag_masks_") as folder:
+        for cam_id, cam in named.items():
+            blob = custom.get(MASK_KEY_FMT % cam_id)
+            if blob is None:
+                continue  # not embedded: the loader reports it and that camera uses its whole image
+            path = Path(folder) / f"cam{cam_id}.png"
+            try:
+                path.write_bytes(base64.b64decode(blob, validate=True))
+            except (binascii.Error, ValueError) as exc:
+                raise BagToolError(f"{bag}: the embedded invalid_mask of camera {cam_id} is not base64 "
+                                   f"({exc}); pass --rig") from None
+            cam["invalid_mask"] = str(path)
+        rig = rig_from_dict(data, source=source)
+    for rig_cam in rig.cameras:  # the YAML's own names again, not the temporary files'
+        rig_cam.invalid_mask = originals.get(rig_cam.cam_id, rig_cam.invalid_mask)
+    return rig, "bag"
 
 
 def _frame_period_s(reader: Any, img_conns: Sequence[Any]) -> float | None:
@@ -606,6 +658,9 @@ def evaluate_bag(
         if rig_source == "packaged":
             report.notes.append("no rig in the bag and no --rig: the packaged Sunny rig's calibration and "
                                 f"min depth ({rig.min_depth:g} m) are used")
+        masked = [str(c.cam_id) for c in rig.cameras if c.invalid_pixels is not None]
+        if masked:
+            report.notes.append(f"invalid_mask applied to camera{'s' if len(masked) > 1 else ''} {', '.join(masked)}")
         period = _frame_period_s(reader, img_conns)
         if period is not None and slop >= period / 2:
             report.notes.append(f"--slop {slop:g} s is at least half the frame period ({period:.4f} s): a set "
