@@ -979,6 +979,40 @@ def test_parameters_match_nodeconfig_and_params_file(ros, tmp_path):
     assert "cannot load checkpoint" in proc.stderr and "missing.pt" in proc.stderr
 
 
+def test_rig_masks_apply_and_core_warnings_reach_rosout(ros, tmp_path):
+    """A rig_calibration with an invalid_mask masks that camera's sweep; the core's warning about a
+    mask file that is not there reaches /rosout under the node's name, not only stderr."""
+    import logging
+
+    import cv2
+
+    base_node, harness, cache = ros
+    data = yaml.safe_load(default_rig_path().read_text())
+    body = np.zeros((768, 800), np.uint8)
+    body[400:] = 255  # the robot's body in the lower half of camera 1's image
+    cv2.imwrite(str(tmp_path / "body1.png"), body)
+    data["cameras"][0]["invalid_mask"] = "body1.png"
+    data["cameras"][1]["invalid_mask"] = "gone.png"
+    rig_path = tmp_path / "robot.yaml"
+    rig_path.write_text(yaml.safe_dump(data))
+    node, _ = _side_node("depth_node_masked", "/masked", cache, checkpoint="none", iterations=1,
+                         rig_calibration=str(rig_path))
+    handler = node._log_handler
+    try:
+        masked, plain = node.estimator.sweep.valid, base_node.estimator.sweep.valid
+        assert masked.shape == plain.shape and not (masked & ~plain).any()
+        assert masked[0].sum() < 0.8 * plain[0].sum()
+        np.testing.assert_array_equal(masked[1:], plain[1:])  # gone.png: camera 2 keeps its whole image
+        # (the fixture's node, in the same process, hears the core's logging as well)
+        log = harness.wait_for(lambda: next(
+            (m for m in harness.logs if "gone.png" in m.msg and m.name == "depth_node_masked"), None), 5)
+        assert log is not None and log.level == Log.WARN
+        assert log.msg.startswith("[freeomnimvs_ros.core.geometry.rig]") and "whole image" in log.msg
+    finally:
+        node.destroy_node()
+    assert handler not in logging.getLogger("freeomnimvs_ros").handlers  # nothing logs to a destroyed node
+
+
 @pytest.mark.parametrize("params, message", [
     (dict(qos_depth=0), r"invalid parameter: depth_node: out of range: qos_depth=0"),
     (dict(image_transport="theora"), r"invalid parameter: image_transport must be raw\|compressed"),

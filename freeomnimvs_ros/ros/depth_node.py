@@ -55,6 +55,7 @@ from freeomnimvs_ros.ros.image_conversion import (
     ImageConversionError, array_to_image, compressed_to_array, image_to_array,
 )
 from freeomnimvs_ros.ros.inference_worker import LatestWorker
+from freeomnimvs_ros.ros import log_bridge
 from freeomnimvs_ros.ros.pointcloud import erp_depth_to_pointcloud2
 from freeomnimvs_ros.ros.sync import ApproximateTimeSync, MatchedSet, SyncError, stamp_to_ns
 
@@ -141,6 +142,8 @@ class DepthNode(Node):
 
     def __init__(self, node_name: str = "depth_node", **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
+        # the core's logging (a calibration re-fitted, a mask not found) goes where the node's does
+        self._log_handler = log_bridge.attach(self.get_logger())
         try:
             self._setup()
         except Exception as exc:
@@ -658,6 +661,8 @@ class DepthNode(Node):
         worker = getattr(self, "worker", None)
         if worker is not None and not worker.stop(timeout=_WORKER_STOP_S):
             self.get_logger().warn(f"the inference worker did not stop within {_WORKER_STOP_S:g} s; its set is abandoned")
+        log_bridge.detach(getattr(self, "_log_handler", None))
+        self._log_handler = None
 
     def destroy_node(self) -> None:
         self._teardown()
