@@ -9,6 +9,7 @@ import pytest
 
 from freeomnimvs_ros.core.metrics import (
     METRIC_NAMES,
+    PUBLISHED_METRIC_NAMES,
     MetricAccumulator,
     depth_metrics,
     erp_window_range,
@@ -104,6 +105,38 @@ def test_accumulator_is_pixel_weighted_and_equals_batch():
     all_err = np.abs(pred - gt)[valid] / STEP
     assert pooled["mae"] == pytest.approx(all_err.mean())
     assert pooled["mae"] != pytest.approx(per_frame_mae)  # not a mean of means
+
+
+def test_published_protocol_is_percent_of_range_and_a_mean_over_frames():
+    """The units of the published tables: error / 192 * 100, thresholds on that, GT index <= 192,
+    each frame's metric first and then their mean (the released OmniMVS / RomniStereo evaluation)."""
+    # frame 0: index errors 1.5, 4, 8, 12 bins = 0.78, 2.08, 4.17, 6.25 % of the range
+    gt0 = np.array([[10.0, 20.0, 30.0, 40.0]])
+    err0 = np.array([[1.5, -4.0, 8.0, 12.0]])
+    # frame 1: one pixel, 0.96 bins off, and a GT nearer than the sweep (index 200 > 192): left out
+    gt1 = np.array([[50.0, 200.0, 60.0, 70.0]])
+    err1 = np.array([[0.96, 30.0, 0.0, 0.0]])
+    valid1 = np.array([[True, True, False, False]])
+    acc = MetricAccumulator(MIN_DEPTH)
+    acc.update((gt0 + err0) * STEP, gt0 * STEP, np.ones((1, 4), bool))
+    acc.update((gt1 + err1) * STEP, gt1 * STEP, valid1)
+    m = acc.result()
+    pct0 = np.abs(err0[0]) / 192 * 100
+    pct1 = np.array([0.96 / 192 * 100])
+    assert m["pub_mae"] == pytest.approx((pct0.mean() + pct1.mean()) / 2)
+    assert m["pub_rmse"] == pytest.approx((math.sqrt(np.mean(pct0**2)) + pct1[0]) / 2)
+    assert m["pub_bad1"] == pytest.approx((75.0 + 0.0) / 2)  # 2.08, 4.17, 6.25 > 1 %; 0.5 % is not
+    assert m["pub_bad3"] == pytest.approx((50.0 + 0.0) / 2)  # 4.17, 6.25; 4 bins (2.08 %) is not > 3
+    assert m["pub_bad5"] == pytest.approx((25.0 + 0.0) / 2)
+    # the bin-domain metrics pool the pixels and keep the too-near one (30 bins off)
+    assert m["bad3"] == pytest.approx(100 * 4 / 6) and m["mae"] == pytest.approx((25.5 + 30.96) / 6)
+    # a batch is the same as its frames one by one; a frame without valid pixels is not averaged in
+    batch = depth_metrics(np.stack([(gt0 + err0) * STEP, (gt1 + err1) * STEP, gt0 * STEP]),
+                          np.stack([gt0 * STEP, gt1 * STEP, gt0 * STEP]),
+                          np.stack([np.ones((1, 4), bool), valid1, np.zeros((1, 4), bool)]), None, MIN_DEPTH)
+    for key in PUBLISHED_METRIC_NAMES:
+        assert batch[key] == pytest.approx(m[key]), key
+    assert "% of range" in format_table({"x": m}, columns=PUBLISHED_METRIC_NAMES)
 
 
 def test_accepts_torch_tensors():

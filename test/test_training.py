@@ -481,6 +481,12 @@ def test_evaluate_cli_writes_metrics_and_pictures(tiny_dataset, tmp_path, capsys
     metrics = results[tiny_dataset.name]
     assert metrics["n_frames"] == 4 and metrics["n_valid"] > 0 and 0 <= metrics["bad1"] <= 100
     assert metrics["sky_phantom"] is None  # no sky in this set: nothing to count, null
+    # the published protocol's units beside the bin domain: % of the 192-bin range, so about 0.52 x
+    assert 0.3 * metrics["mae"] < metrics["pub_mae"] < 0.75 * metrics["mae"]
+    stdout = capsys.readouterr().out
+    assert "the published protocol" in stdout and "MAE (% of range)" in stdout
+    header = (tmp_path / "ev" / "metrics.csv").read_text().splitlines()[0]
+    assert "pub_mae" in header and "pub_bad3" in header
     assert len(list((tmp_path / "ev" / "images").glob("*.png"))) == 1
     # user mistakes: one line, exit status 2 (two folders of one name would overwrite each other's row)
     capsys.readouterr()

@@ -7,7 +7,10 @@ Errors are in the 192-bin index domain of each dataset's rig minimum depth.
 ERP grid; ``--grid gt`` evaluates on the ground truth's own grid in the model's
 latitude band (160 x 640 for a 640-wide GT at +-45 deg, the published protocol)
 with the prediction resampled (nearest) onto it, so that models of different
-ERP sizes are compared on the same pixels.
+ERP sizes are compared on the same pixels. A second table gives the published
+protocol's metrics (``pub_*``: % of the index range, mean over frames; see
+``core/metrics.py``), the units of the published tables; with ``--grid gt`` they
+are computed as that code computes them.
 """
 
 from __future__ import annotations
@@ -32,7 +35,8 @@ from .data.omnimvs import OmniMVSDataset
 from .data.samples import ModelSampleSet, erp_nearest_lookup, erp_targets, gt_erp
 from .inference import DepthEstimator
 from .metrics import (
-    METRIC_NAMES, NUM_BINS, MetricAccumulator, format_table, invdepth_to_index, json_numbers, nearer_than_sweep,
+    METRIC_NAMES, NUM_BINS, PUBLISHED_METRIC_NAMES, MetricAccumulator, format_table, invdepth_to_index, json_numbers,
+    nearer_than_sweep,
 )
 from .visualize import colorize_error, colorize_invdepth, frame_panel  # noqa: F401  (re-exported)
 
@@ -126,6 +130,9 @@ def _main(argv: Sequence[str] | None) -> int:
             grid=args.grid,
         )
     print(format_table(rows))
+    print(f"\nthe published protocol (OmniMVS / RomniStereo evaluation code: error in % of the {NUM_BINS}-bin "
+          "range, mean over frames), the units of the published tables:")
+    print(format_table(rows, columns=PUBLISHED_METRIC_NAMES))
     out.mkdir(parents=True, exist_ok=True)
     meta: dict[str, Any] = {
         "checkpoint": str(checkpoint), "split": args.split, "model": estimator.model_cfg.preset, "grid": args.grid,
@@ -134,7 +141,7 @@ def _main(argv: Sequence[str] | None) -> int:
     results = {name: json_numbers(metrics) for name, metrics in rows.items()}
     (out / "metrics.json").write_text(json.dumps({"meta": meta, "results": results}, indent=2, allow_nan=False))
     with (out / "metrics.csv").open("w", newline="") as f:
-        cols = [*METRIC_NAMES, "n_valid", "n_sky", "n_frames", "n_too_near_frames"]
+        cols = [*METRIC_NAMES, *PUBLISHED_METRIC_NAMES, "n_valid", "n_sky", "n_frames", "n_too_near_frames"]
         writer = csv.writer(f)
         writer.writerow(["dataset", *cols])
         for name, metrics in rows.items():

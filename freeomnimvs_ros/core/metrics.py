@@ -20,6 +20,16 @@ and over the sky pixels (GT inverse depth 0, not a hole):
 * ``sky_phantom``: % predicted nearer than ``phantom_depth`` (20 m).
 
 ``n_valid`` and ``n_sky`` give the pixel counts. A metric without pixels is NaN.
+
+**The published protocol** (``pub_*``, :data:`PUBLISHED_METRIC_NAMES`): the
+evaluation code released with OmniMVS and RomniStereo, which produced the
+published tables DESIGN.md quotes, measures the error in **percent of the
+index range**, ``|index error| / num_bins * 100`` (one unit = 1.92 bins),
+applies the > 1 / 3 / 5 thresholds to that, keeps only GT with index
+<= ``num_bins``, and averages each metric **over frames** (every frame's MAE
+and RMSE first, then their mean). So ``pub_mae`` is about 0.52 x ``mae``,
+and ``pub_bad3`` counts errors above 5.76 bins. Compare with published
+numbers only in these units.
 """
 
 from __future__ import annotations
@@ -33,6 +43,7 @@ import numpy as np
 __all__ = [
     "METRIC_NAMES",
     "MetricAccumulator",
+    "PUBLISHED_METRIC_NAMES",
     "clipped_depth",
     "depth_metrics",
     "format_table",
@@ -53,6 +64,7 @@ METRIC_NAMES: tuple[str, ...] = (
     "delta125",
     "sky_phantom",
 )
+PUBLISHED_METRIC_NAMES: tuple[str, ...] = ("pub_bad1", "pub_bad3", "pub_bad5", "pub_mae", "pub_rmse")
 
 
 def nearer_than_sweep(gt_invdepth: Any, valid: Any, min_depth: float) -> bool:
@@ -126,6 +138,13 @@ class _Sums:
     delta125: int = 0
     n_sky: int = 0
     sky_phantom: int = 0
+    # the published protocol: sums over frames of each frame's metric (percent-of-range units)
+    pub_frames: int = 0
+    pub_bad1: float = 0.0
+    pub_bad3: float = 0.0
+    pub_bad5: float = 0.0
+    pub_mae: float = 0.0
+    pub_rmse: float = 0.0
 
     def __iadd__(self, other: "_Sums") -> "_Sums":
         for f in fields(self):
@@ -147,6 +166,7 @@ class _Sums:
             "absrel": ratio(self.absrel, n),
             "delta125": ratio(self.delta125, n, 100.0),
             "sky_phantom": ratio(self.sky_phantom, ns, 100.0),
+            **{name: ratio(getattr(self, name), self.pub_frames) for name in PUBLISHED_METRIC_NAMES},
             "n_valid": float(n),
             "n_sky": float(ns),
         }
@@ -186,6 +206,7 @@ def _sums(
     sums.bad5 = int(np.count_nonzero(err > 5.0))
     sums.abs_err = float(err.sum())
     sums.sq_err = float(np.square(err).sum())
+    _add_published(sums, pred, gt, mask, min_depth, num_bins)
     pred_depth = clipped_depth(p, max_eval_depth)
     gt_depth = 1.0 / g
     sums.absrel = float((np.abs(pred_depth - gt_depth) / gt_depth).sum())
@@ -200,6 +221,24 @@ def _sums(
         # Non-finite predictions on sky are counted as phantom obstacles (conservative).
         sums.sky_phantom = int(np.count_nonzero(~np.isfinite(ps) | (ps > 1.0 / phantom_depth)))
     return sums
+
+
+def _add_published(sums: _Sums, pred: np.ndarray, gt: np.ndarray, mask: np.ndarray, min_depth: float,
+                   num_bins: int) -> None:
+    """Each frame's metrics in the published protocol (module docstring), added to ``sums``."""
+    frames = zip(pred, gt, mask) if pred.ndim == 3 else [(pred, gt, mask)]
+    for pred_f, gt_f, mask_f in frames:
+        gt_index = invdepth_to_index(gt_f, min_depth, num_bins)
+        keep = mask_f & (gt_index <= num_bins)
+        if not keep.any():
+            continue  # a frame without valid pixels has no metrics to average
+        err_pct = np.abs(invdepth_to_index(pred_f[keep], min_depth, num_bins) - gt_index[keep]) / num_bins * 100.0
+        sums.pub_frames += 1
+        sums.pub_bad1 += 100.0 * float(np.mean(err_pct > 1.0))
+        sums.pub_bad3 += 100.0 * float(np.mean(err_pct > 3.0))
+        sums.pub_bad5 += 100.0 * float(np.mean(err_pct > 5.0))
+        sums.pub_mae += float(np.mean(err_pct))
+        sums.pub_rmse += math.sqrt(float(np.mean(np.square(err_pct))))
 
 
 def depth_metrics(
@@ -217,7 +256,8 @@ def depth_metrics(
 
     ``valid`` is the bool evaluation mask (e.g. ``OmniMVSSample.valid_gt``),
     ``sky`` the bool sky mask (``sky_gt``); without it ``sky_phantom`` is NaN.
-    Returns the keys of :data:`METRIC_NAMES` plus ``n_valid`` and ``n_sky``.
+    Returns the keys of :data:`METRIC_NAMES` and :data:`PUBLISHED_METRIC_NAMES` (those a mean
+    over the batch's maps) plus ``n_valid`` and ``n_sky``.
     """
     return _sums(pred_invdepth, gt_invdepth, valid, sky, min_depth, num_bins, phantom_depth, max_eval_depth).result()
 
@@ -225,11 +265,12 @@ def depth_metrics(
 class MetricAccumulator:
     """Aggregates metrics over a dataset, pixel-weighted.
 
-    Every metric is computed from the pooled pixels of all updates (sums of
-    counts and errors, RMSE = sqrt(total squared error / total pixels)), not
-    as a mean of per-frame metrics: a frame with few valid pixels weighs
-    accordingly, and the result equals :func:`depth_metrics` on all frames
-    stacked into one batch.
+    Every metric of :data:`METRIC_NAMES` is computed from the pooled pixels of
+    all updates (sums of counts and errors, RMSE = sqrt(total squared error /
+    total pixels)), not as a mean of per-frame metrics: a frame with few valid
+    pixels weighs accordingly, and the result equals :func:`depth_metrics` on
+    all frames stacked into one batch. The ``pub_*`` metrics are the published
+    protocol's mean over frames (module docstring).
     """
 
     def __init__(
@@ -282,6 +323,11 @@ def format_table(
         "absrel": "AbsRel",
         "delta125": "δ<1.25 (%)",
         "sky_phantom": "sky phantom (%)",
+        "pub_bad1": ">1 % of range (%)",
+        "pub_bad3": ">3 % of range (%)",
+        "pub_bad5": ">5 % of range (%)",
+        "pub_mae": "MAE (% of range)",
+        "pub_rmse": "RMSE (% of range)",
         "n_valid": "valid px",
         "n_sky": "sky px",
         "n_frames": "frames",
