@@ -515,6 +515,44 @@ def test_camera_sending_only_unusable_images_is_dropped_and_taken_back(ros, scen
     assert _usable_in_diagnostics(harness, 1, usable=True)
 
 
+def test_camera_with_an_offset_clock_is_dropped_and_taken_back(ros, scene):
+    """Camera 4 stamped by a host whose clock is 100.5 s ahead (no PTP): no set could ever be complete
+    with it, and the other three's messages would be the ones dropped. It leaves the view set with
+    its offset named, the other three give the depth, and it returns once its clock agrees. (The
+    harness's sets are 1 s apart: an offset of whole seconds would pair camera 4 with a later set.)"""
+    node, harness, _ = ros
+
+    def publish(offset_s: float) -> int:
+        stamp = harness.publish_set(scene.images, cams=(0, 1, 2))
+        sec, frac = divmod(offset_s, 1.0)
+        harness.pubs[3].publish(harness.image_msg(scene.images[3], stamp + int(sec), nanosec=round(frac * 1e9)))
+        return stamp
+
+    deadline = time.monotonic() + WAIT
+    stamps: list[int] = []
+    got = None
+    while got is None and time.monotonic() < deadline:
+        stamps.append(publish(100.5))
+        got = harness.wait_for(lambda: next((m for m in reversed(harness.depth) if m.header.stamp.sec in stamps
+                                             and node.views_used_at(m.header.stamp.sec * 10**9)
+                                             == [True, True, True, False]), None), timeout=0.1)
+    assert got is not None, "no depth from the three cameras whose clocks agree"
+    health = node.health[3]
+    assert health.alive and not health.usable and health.clock_offset_s == pytest.approx(100.5, abs=0.01)
+    assert "+100.500 s off the other cameras'" in health.reason
+    # (logged when first found, from the stamps of that moment, so only the sign is certain there)
+    assert harness.error_logs(f"camera 4 ({TOPICS[3]}) dropped from the view set: stamps +", level=Log.WARN)
+    assert _usable_in_diagnostics(harness, 3, usable=False)
+    # the clock is fixed: once most of its recent stamps agree, it is back
+    deadline = time.monotonic() + WAIT
+    while not node.health[3].usable and time.monotonic() < deadline:
+        publish(0.0)
+        time.sleep(0.02)
+    assert node.health[3].usable and node.health[3].clock_offset_s is None
+    stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
+    assert node.views_used_at(stamp * 10**9) == [True] * 4
+
+
 def _usable_in_diagnostics(harness, index, usable):
     def check():
         status = harness.camera_status(index)

@@ -18,6 +18,9 @@ frames take it back. ``corrupt_frames`` consecutive messages that cannot be
 used at all (bad encoding, size or stamp: :meth:`CameraHealth.on_bad_input`)
 mark it as sending bad input, and as many usable frames take it back: a
 camera that sends only such messages is alive but can never complete a set.
+A camera whose stamps are off the other cameras' clock (the node's
+:class:`~freeomnimvs_ros.ros.stamp_alignment.StampAlignment` finds it) is out
+too, until its stamps agree again (:meth:`CameraHealth.set_clock_offset`).
 Full scale is 255 for uint8, 65535 for uint16 and 1.0
 for float images. The statistics use every 4th pixel of every 4th row
 (cheap, and plenty for a whole-image verdict); the frozen check uses a CRC32
@@ -117,6 +120,7 @@ class CameraHealth:
         self.alive = True
         self.corrupt = False
         self.bad_input = False  # its recent messages could not be used at all (see on_bad_input)
+        self.clock_offset_s: float | None = None  # its stamps' offset from the other cameras', when off
         self.reason = ""  # why the camera is not usable ("" when usable)
         self.frames = 0
         self.dropped_bad = 0  # messages rejected before the health check (conversion, stamp, size)
@@ -132,11 +136,27 @@ class CameraHealth:
 
     @property
     def usable(self) -> bool:
-        return self.alive and not self.corrupt and not self.bad_input
+        return self.alive and not self.corrupt and not self.bad_input and self.clock_offset_s is None
 
     def _state_reason(self) -> str:
         """Why an alive camera is not usable ("" if it is)."""
-        return self._bad_input_reason if self.bad_input else self._corrupt_reason if self.corrupt else ""
+        if self.bad_input:
+            return self._bad_input_reason
+        if self.corrupt:
+            return self._corrupt_reason
+        if self.clock_offset_s is not None:
+            return (f"stamps {self.clock_offset_s:+.3f} s off the other cameras' (clocks not synchronised? "
+                    "check PTP / chrony on the camera hosts)")
+        return ""
+
+    def set_clock_offset(self, offset_s: float | None) -> bool:
+        """The camera's stamps are ``offset_s`` off the other cameras' (None: they agree).
+        Returns True if that changed whether the camera is usable."""
+        was_usable = self.usable
+        self.clock_offset_s = offset_s
+        if self.alive:
+            self.reason = self._state_reason()
+        return self.usable != was_usable
 
     def on_message(self, now: float) -> bool:
         """A message (good or bad) arrived: the camera is alive. Returns True if that changed."""

@@ -57,6 +57,7 @@ from freeomnimvs_ros.ros.image_conversion import (
 from freeomnimvs_ros.ros.inference_worker import LatestWorker
 from freeomnimvs_ros.ros import log_bridge
 from freeomnimvs_ros.ros.pointcloud import erp_depth_to_pointcloud2
+from freeomnimvs_ros.ros.stamp_alignment import StampAlignment
 from freeomnimvs_ros.ros.sync import ApproximateTimeSync, MatchedSet, SyncError, stamp_to_ns
 
 __all__ = [
@@ -183,6 +184,7 @@ class DepthNode(Node):
         sync_cfg = cfg.sync_config()
         self.sync: ApproximateTimeSync[_Frame] = ApproximateTimeSync(
             n, sync_cfg.slop_s, sync_cfg.queue_size, sync_cfg.jump_back_s)
+        self.alignment = StampAlignment(n, round(sync_cfg.slop_s * 1e9))
         self._calib_hw = [(c.camera.height, c.camera.width) for c in self.base_rig.cameras]
         self._last_image_hw: list[tuple[int, int] | None] = [None] * n
         self._info_keys: list[tuple | None] = [None] * n
@@ -350,6 +352,7 @@ class DepthNode(Node):
             verdict = health.on_frame(image, msg.data)
             if health.usable != was_usable:
                 self._camera_state_changed(i)
+            self.alignment.add(i, stamp_ns)  # also while out of the view set: how it comes back
             if verdict is not FrameVerdict.OK and self._throttle((topic, verdict.value), _WARN_THROTTLE_S):
                 hint = _FROZEN_HINT if verdict is FrameVerdict.FROZEN else ""
                 self.get_logger().warn(f"{topic}: {verdict.value} image (camera {i + 1}){hint}")
@@ -358,6 +361,8 @@ class DepthNode(Node):
             frame = _Frame(image, stamp_ns, arrival)
             jumps = self.sync.jumps_back[i]
             matched = self.sync.add(i, stamp_ns, frame)
+            if self.sync.jumps_back[i] != jumps:
+                self.alignment.forget(i)
             if self.sync.jumps_back[i] != jumps and self._throttle((topic, "jump"), _WARN_THROTTLE_S):
                 self.get_logger().warn(
                     f"{topic}: stamps jumped back to {stamp_ns * 1e-9:.3f} s (camera {i + 1}): its source "
@@ -395,6 +400,13 @@ class DepthNode(Node):
         with self._lock:
             for i, health in enumerate(self.health):
                 if health.check_timeout(now):
+                    self.alignment.forget(i)  # its stamps from before the silence say nothing of its return
+                    self._camera_state_changed(i)
+            # a camera whose stamps are off the others' clock would hold every set back
+            candidates = [i for i, h in enumerate(self.health) if h.alive and not h.corrupt and not h.bad_input]
+            off = self.alignment.off_cameras(candidates)
+            for i in candidates:
+                if self.health[i].set_clock_offset(off.get(i)):
                     self._camera_state_changed(i)
             if now - self._last_return > self.cfg.camera_timeout:  # see _camera_state_changed
                 self._set_active([h.usable for h in self.health])
