@@ -117,6 +117,18 @@ def test_hole_mask_enclosed_small_values_only():
     inv3[5:35, 76:] = 0.0
     inv3[5:35, :2] = 0.0
     assert not hole_mask(inv3)[10:30].any()
+    # A gap 4 columns wide across the seam (cols 78, 79, 0, 1) is closed like one inside the map:
+    # the closing reaches two half-windows past either side of the seam.
+    inv4 = np.full((40, 80), 0.5, np.float32)
+    inv4[18:22, 78:] = 0.0
+    inv4[18:22, :2] = 0.0
+    inside = np.full((40, 80), 0.5, np.float32)
+    inside[18:22, 38:42] = 0.0
+    assert hole_mask(inv4)[18:22].sum() == hole_mask(inside)[18:22].sum() == 16
+    # Sky touching the top row next to finite depth is sky: nothing is assumed past the poles.
+    inv5 = np.full((40, 80), 0.5, np.float32)
+    inv5[:2, 30:33] = 0.0
+    assert not hole_mask(inv5).any()
 
 
 def test_gt_masks_valid_sky_hole():

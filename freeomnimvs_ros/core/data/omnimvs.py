@@ -119,7 +119,9 @@ def hole_mask(invdepth: np.ndarray, threshold: float = HOLE_INVDEPTH, window: in
     A hole is inverse depth < ``threshold`` inside the binary closing (square
     ``window``) of the finite-depth mask (inverse depth >= ``threshold``). The
     closing wraps around in longitude (columns 0 and w-1 are neighbours); past
-    the top and bottom rows nothing is assumed. NaN is never a hole.
+    the top and bottom rows there is no finite depth (as in the published
+    evaluation's closing), so no hole is found within half a window of them.
+    NaN is never a hole.
     """
     inv = np.asarray(invdepth)
     if inv.ndim != 2:
@@ -127,10 +129,14 @@ def hole_mask(invdepth: np.ndarray, threshold: float = HOLE_INVDEPTH, window: in
     if window < 1 or window % 2 == 0:
         raise ValueError(f"hole window must be odd and >= 1, got {window}")
     finite = (inv >= threshold).astype(np.uint8)
-    pad = window // 2
-    padded = np.concatenate([finite[:, -pad:], finite, finite[:, :pad]], axis=1) if pad else finite
+    # a closing (dilation, then erosion) reaches two half-windows: wrap that much in longitude;
+    # past the poles both steps see no finite depth, so nothing closes within reach of them
+    pad = 2 * (window // 2)
+    w = inv.shape[1]
+    padded = np.pad(finite, ((0, 0), (pad, pad)), mode="wrap")
     kernel = np.ones((window, window), np.uint8)
-    closed = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, kernel)[:, pad : pad + inv.shape[1]]
+    outside = {"borderType": cv2.BORDER_CONSTANT, "borderValue": 0}
+    closed = cv2.erode(cv2.dilate(padded, kernel, **outside), kernel, **outside)[:, pad : pad + w]
     return (inv < threshold) & closed.astype(bool)
 
 
