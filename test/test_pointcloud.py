@@ -194,3 +194,20 @@ def test_fast_path_equals_pack_of_points(organized: bool, stride: int) -> None:
     assert (fast.height, fast.width, fast.row_step, fast.is_dense) == (
         ref.height, ref.width, ref.row_step, ref.is_dense)
     assert bytes(fast.data) == bytes(ref.data)
+
+
+def test_float64_depth_beyond_float32_is_no_point() -> None:
+    """1e39 m is finite in float64 but inf in the float32 cloud: it is invalid (NaN / dropped), and
+    both the organised and the dense cloud say so the same way."""
+    depth = np.full((ERP.height, ERP.width), 2.0)
+    depth[1, 2] = 1e39
+    depth[3, 4] = -1e39
+    organized = erp_depth_to_points(depth, ERP, organized=True)
+    assert np.isnan(organized[1, 2]).all() and np.isnan(organized[3, 4]).all()
+    dense = erp_depth_to_points(depth, ERP)
+    assert dense.shape == (ERP.height * ERP.width - 2, 3) and np.isfinite(dense).all()
+    msg = erp_depth_to_pointcloud2(depth, ERP, organized=False)
+    assert msg.width == dense.shape[0] and msg.is_dense
+    xyz = unpack_pointcloud2(msg)
+    assert np.isfinite(np.stack([xyz["x"], xyz["y"], xyz["z"]])).all()
+    assert not erp_depth_to_pointcloud2(depth, ERP, organized=True).is_dense

@@ -83,6 +83,11 @@ def _valid_depth(depth: np.ndarray, max_range: float) -> np.ndarray:
         return np.isfinite(depth) & (depth > 0) & (depth <= max_range)
 
 
+def _float32(depth: np.ndarray) -> np.ndarray:
+    with np.errstate(over="ignore"):  # beyond float32's range is inf: no point, as intended
+        return depth.astype(np.float32, copy=False)
+
+
 def _check_depth(depth: np.ndarray, erp: ErpConfig, stride: int, max_range: float) -> np.ndarray:
     d = np.asarray(depth)
     if d.shape != (erp.height, erp.width):
@@ -112,13 +117,14 @@ def erp_depth_to_points(
     ``organized=True``: ``(ceil(h/stride), ceil(w/stride), 3)`` with NaN for
     invalid pixels. Pixels ``[::stride, ::stride]`` are used.
     """
-    d = _check_depth(depth, erp, stride, max_range)[::stride, ::stride]
+    # float32 first: a float64 depth beyond float32's range is inf there, not a valid point
+    d = _float32(_check_depth(depth, erp, stride, max_range)[::stride, ::stride])
     rays = erp_rays_ros(erp)[::stride, ::stride]
     valid = _valid_depth(d, max_range)
     if organized:
-        pts = rays * np.where(valid, d, np.nan).astype(np.float32)[..., None]
+        pts = rays * np.where(valid, d, np.float32(np.nan))[..., None]
         return pts
-    return rays[valid] * d[valid].astype(np.float32)[:, None]
+    return rays[valid] * d[valid][:, None]
 
 
 def pack_pointcloud2(
@@ -218,8 +224,8 @@ def erp_depth_to_pointcloud2(
             )
         inten = inten[::stride, ::stride]
     rays = erp_rays_ros(erp)[::stride, ::stride]
+    d = _float32(d)  # float32 arithmetic (and validity), like erp_depth_to_points
     valid = _valid_depth(d, max_range)
-    d = d.astype(np.float32, copy=False)  # float32 arithmetic, like erp_depth_to_points
     if organized:
         height, width = d.shape
         cols = _new_cloud(height, width)
