@@ -119,6 +119,12 @@ def test_a_bag_shorter_than_jump_back_looped_restarts_at_its_first_stamp() -> No
     # before the stream has moved on, an older first message is only reordered, not a restart
     fresh = ApproximateTimeSync(2, slop_s=0.005)
     assert _feed(fresh, [(0, 5.1), (0, 5.0), (1, 5.0), (1, 5.1)]) != [] and fresh.jumps_back == [0, 0]
+    # nor is the first message sent again (a second publisher, a network reordering) one frame on:
+    # the queued frame survives and the late-message horizon is kept
+    again = ApproximateTimeSync(2, slop_s=0.005)
+    assert _feed(again, [(0, 10.0), (0, 10.033), (0, 10.0)]) == []
+    assert again.jumps_back == [0, 0] and again.dropped_unmatched == [0, 0] and again.queued() == (3, 0)
+    assert [m.stamp_ns for m in _feed(again, [(1, 10.0), (1, 10.033)])] == [10_000_000_000, 10_033_000_000]
 
 
 def test_late_message_is_no_jump_and_jumps_can_be_turned_off() -> None:

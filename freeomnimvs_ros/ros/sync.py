@@ -29,8 +29,10 @@ stream arrives too late to be matched: it is dropped and counted in
 Stamps that jump back: a message more than ``jump_back_s`` older than the
 newest stamp its stream has queued is not late, its source restarted (a bag
 played again or looped, a simulator reset). So is one at or before the
-stream's first stamp once the stream has moved past it: a bag shorter than
-``jump_back_s`` looped (its first stamp again). That stream starts over: its
+stream's first stamp once the stream has moved past it (at least
+:data:`LOOP_MIN_MESSAGES` messages and more than twice the slop): a bag shorter
+than ``jump_back_s`` looped (its first stamp again). A first message only
+reordered or sent twice is not a restart. That stream starts over: its
 queued messages are dropped (``dropped_unmatched``), its late-message
 horizon is forgotten, the message is queued and ``jumps_back[stream]``
 counts the event. Each stream starts over on its own first message after
@@ -62,6 +64,9 @@ from typing import Any, Generic, Sequence, TypeVar
 __all__ = ["ApproximateTimeSync", "MatchedSet", "SyncError", "stamp_to_ns"]
 
 T = TypeVar("T")
+# A stream back at its first stamp restarted only if it had sent this many messages since: fewer
+# is a reordered or repeated first message.
+LOOP_MIN_MESSAGES = 3
 
 Stamp = Any  # float seconds | (sec, nanosec) | object with .sec / .nanosec
 
@@ -143,6 +148,7 @@ class ApproximateTimeSync(Generic[T]):
         self._last_matched: list[int] = [-1] * num_streams
         self._newest: list[int] = [-1] * num_streams  # newest stamp queued per stream (the jump-back reference)
         self._first: list[int] = [-1] * num_streams  # first stamp since the stream (re)started
+        self._since_first: list[int] = [0] * num_streams  # messages queued since then
         self._active: list[bool] = [True] * num_streams
         self.matched = 0
         self.dropped_unmatched = [0] * num_streams
@@ -188,9 +194,7 @@ class ApproximateTimeSync(Generic[T]):
         if not self._active[i]:
             self.dropped_inactive[i] += 1
             return None
-        if self._jump_back_ns and (
-            self._newest[i] - ns > self._jump_back_ns or self._first[i] < self._newest[i] and ns <= self._first[i]
-        ):
+        if self._jump_back_ns and (self._newest[i] - ns > self._jump_back_ns or self._loops_to_first(i, ns)):
             self._start_over(i)
         if ns <= self._last_matched[i]:
             self.dropped_unmatched[i] += 1  # too late: its stream already moved past it
@@ -200,6 +204,7 @@ class ApproximateTimeSync(Generic[T]):
         stamps.insert(pos, ns)
         items.insert(pos, item)
         self._newest[i] = max(self._newest[i], ns)
+        self._since_first[i] += 1
         if self._first[i] < 0:
             self._first[i] = ns
         if len(stamps) > self.queue_size:
@@ -235,6 +240,11 @@ class ApproximateTimeSync(Generic[T]):
 
     # ------------------------------------------------------------ private
 
+    def _loops_to_first(self, i: int, ns: int) -> bool:
+        """Stream ``i`` is back at (or before) its first stamp after it had clearly moved past it."""
+        return (ns <= self._first[i] and self._since_first[i] >= LOOP_MIN_MESSAGES
+                and self._newest[i] - ns > 2 * self._slop_ns)
+
     def _start_over(self, i: int) -> None:
         """Stream ``i``'s stamps jumped back: drop its queue (counted) and forget its horizon."""
         self.jumps_back[i] += 1
@@ -248,6 +258,7 @@ class ApproximateTimeSync(Generic[T]):
         self._last_matched[i] = -1
         self._newest[i] = -1
         self._first[i] = -1
+        self._since_first[i] = 0
 
     def _match(self) -> MatchedSet[T] | None:
         active = [i for i in range(self.num_streams) if self._active[i]]
