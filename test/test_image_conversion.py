@@ -324,3 +324,21 @@ def test_array_to_compressed_rejects_what_it_cannot_encode() -> None:
         array_to_compressed(np.zeros((4, 4), np.uint16), "jpeg")
     with pytest.raises(ImageConversionError, match="compressed images need"):
         array_to_compressed(np.zeros((4, 4), np.float32), "png")
+
+
+@pytest.mark.parametrize("encoding", ["bayer_rggb8", "bayer_gbrg16"])
+def test_compressed_bayer_is_demosaiced_like_the_raw_transport(encoding: str) -> None:
+    """image_transport compresses a Bayer image_raw as a grey PNG with format "bayer_...; png
+    compressed ": the node must see the same grey image as from the raw transport, not the mosaic."""
+    import cv2
+
+    pattern = encoding.split("_")[1][:4]
+    dtype = BAYER_ENCODINGS[encoding].dtype
+    mosaic = _mosaic(_smooth_rgb(32, 40, dtype.type), pattern)
+    ok, png = cv2.imencode(".png", mosaic)
+    assert ok
+    gray = compressed_to_array(f"{encoding}; png compressed ", png.reshape(-1))
+    raw = image_to_array(_raw(encoding, mosaic, 40 * dtype.itemsize, bigendian=False))
+    assert gray.dtype == dtype
+    np.testing.assert_array_equal(gray, raw)
+    assert not np.array_equal(compressed_to_array("mono8; png compressed ", png.reshape(-1)), raw)

@@ -281,9 +281,11 @@ def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.
     Grey images come out as ``(H, W)`` ``uint8`` (or ``uint16`` for 16-bit PNG),
     colour as ``(H, W, 3)`` ``uint8`` **RGB** (alpha dropped). ``fmt`` is the
     message's ``format`` (image_transport writes e.g. ``"bgr8; jpeg compressed
-    bgr8"``); the codec is recognised from the data itself. ``compressedDepth``
-    payloads (a depth image with its own header) are refused: they are not
-    camera images.
+    bgr8"``); the codec is recognised from the data itself. A Bayer mosaic
+    (``"bayer_rggb8; png compressed "``: image_transport compresses a Bayer
+    ``image_raw`` as a grey image) is demosaiced to grey, as the raw transport
+    does. ``compressedDepth`` payloads (a depth image with its own header) are
+    refused: they are not camera images.
     """
     if "compresseddepth" in str(fmt).lower():
         raise ImageConversionError(
@@ -307,6 +309,13 @@ def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.
         raise ImageConversionError(f"{_where(topic)}decoded image has unsupported dtype {decoded.dtype}")
     if decoded.ndim == 3 and decoded.shape[2] == 1:
         decoded = decoded[:, :, 0]
+    source_encoding = str(fmt).partition(";")[0].strip().lower() if ";" in str(fmt) else ""
+    if source_encoding.startswith("bayer_") and decoded.ndim == 2:
+        bits = 8 if decoded.dtype == np.uint8 else 16
+        enc = BAYER_ENCODINGS.get(f"{source_encoding.rstrip('0123456789')}{bits}")
+        if enc is None:
+            raise ImageConversionError(f"{_where(topic)}unknown Bayer pattern in format {fmt!r}")
+        return _demosaic_to_gray(decoded, enc, f"{_where(topic)}{source_encoding}")
     if decoded.ndim == 3:  # OpenCV decodes colour as BGR(A)
         if decoded.dtype != np.uint8:
             raise ImageConversionError(f"{_where(topic)}16-bit colour images are not supported")
