@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from freeomnimvs_ros.ros.camera_health import CameraHealth, FrameVerdict, HealthThresholds, classify_image
+from freeomnimvs_ros.ros.camera_health import (
+    CameraHealth, FrameVerdict, HealthThresholds, LowBitDepthProbe, classify_image, scale_to_white_level,
+)
 
 
 def _fisheye(seed=0, h=96, w=100, dtype=np.uint8):
@@ -115,3 +117,33 @@ def test_timeout_and_rate():
         CameraHealth(TH, timeout_s=0.0, now=0.0)
     with pytest.raises(ValueError):
         HealthThresholds(frozen_frames=1)
+
+
+def test_twelve_bit_data_in_mono16_scaled_by_the_white_level():
+    rng = np.random.default_rng(3)
+    twelve_bit = rng.integers(0, 4096, (32, 40)).astype(np.uint16)
+    twelve_bit[0, 0] = 4095
+    twelve_bit[0, 1] = 5000  # above the white level (a hot pixel): clipped to white
+    scaled = scale_to_white_level(twelve_bit, 4095)
+    assert scaled.dtype == np.uint16 and scaled[0, 0] == 65535 and scaled[0, 1] == 65535
+    np.testing.assert_allclose(scaled[1:].astype(float) / 65535, twelve_bit[1:].astype(float) / 4095, atol=1e-4)
+    assert scale_to_white_level(twelve_bit, 0) is twelve_bit
+    eight_bit = np.full((4, 4), 7, np.uint8)
+    assert scale_to_white_level(eight_bit, 4095) is eight_bit
+    # a dim 12-bit frame (mean 10 % of its range) is black on the 16-bit scale, fine once scaled
+    dim = np.full((32, 40), 410, np.uint16)
+    th = HealthThresholds(black_level=0.01)
+    assert classify_image(dim, th) is FrameVerdict.BLACK  # 410 / 65535 = 0.6 % of full scale
+    assert classify_image(scale_to_white_level(dim, 4095), th) is FrameVerdict.OK
+
+
+def test_low_bit_depth_probe_reports_once_after_its_frames():
+    probe = LowBitDepthProbe(frames=3)
+    frame = np.full((8, 8), 4000, np.uint16)
+    assert probe.observe(frame) is None and probe.observe(frame) is None
+    assert probe.observe(frame) == 12 and probe.observe(frame) is None  # once
+    ten = LowBitDepthProbe(frames=2)
+    assert [ten.observe(np.full((8, 8), 1000, np.uint16)) for _ in range(2)] == [None, 10]
+    full = LowBitDepthProbe(frames=2)
+    assert [full.observe(np.full((8, 8), 60000, np.uint16)) for _ in range(2)] == [None, None]
+    assert LowBitDepthProbe(frames=1).observe(np.zeros((8, 8), np.uint8)) is None  # 8-bit: not judged

@@ -47,6 +47,7 @@ from freeomnimvs_ros.core.visualize import colorize_depth  # noqa: E402
 from freeomnimvs_ros.ros.depth_io import image_to_depth  # noqa: E402
 from freeomnimvs_ros.ros.depth_node import READ_ONLY_PARAMETERS, DepthNode, StartupError  # noqa: E402
 from freeomnimvs_ros.ros.image_conversion import array_to_compressed, array_to_image, image_to_array  # noqa: E402
+from freeomnimvs_ros.ros.camera_health import FrameVerdict, HealthThresholds, classify_image  # noqa: E402
 from freeomnimvs_ros.ros.pointcloud import unpack_pointcloud2  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -551,6 +552,45 @@ def test_camera_with_an_offset_clock_is_dropped_and_taken_back(ros, scene):
     assert node.health[3].usable and node.health[3].clock_offset_s is None
     stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
     assert node.views_used_at(stamp * 10**9) == [True] * 4
+
+
+def test_twelve_bit_images_in_mono16_get_a_warning_naming_image_white_level(ros, scene):
+    """A machine-vision camera's Mono12 unpacked into mono16: values up to 4095 only. Without
+    image_white_level the node says so once, naming the value to set."""
+    node, harness, _ = ros
+    twelve_bit = [(img.astype(np.uint16) * 16) for img in scene.images]  # <= 4080
+
+    def mono16(cam: int, stamp: int) -> Image:
+        harness.counter += 1
+        image = twelve_bit[cam].copy()
+        image[0, 0] = harness.counter % 4096  # sensor noise: never bit-identical (the frozen check)
+        msg = array_to_image(image, "mono16")
+        msg.header.stamp.sec = stamp
+        return msg
+
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline and not harness.error_logs("image_white_level: 4095", level=Log.WARN):
+        stamp = harness.next_stamp()
+        for cam in range(4):
+            harness.pubs[cam].publish(mono16(cam, stamp))
+        time.sleep(0.02)
+    logs = harness.error_logs("image_white_level: 4095", level=Log.WARN)
+    assert logs and "a 12-bit sensor?" in logs[0].msg and "16x too dark" in logs[0].msg
+    # the dim 12-bit frames were still used (they are not black at this exposure): depth from all four
+    assert all(h.usable for h in node.health)
+    # with image_white_level: 4095 a dim 12-bit frame (10 % of its range, 0.6 % of 16 bits) is not black
+    side, _ = _side_node("depth_node_12bit", "/twelve", ros[2], checkpoint="none", image_white_level=4095)
+    try:
+        dim = np.full(scene.images[0].shape, 410, np.uint16)
+        for k in range(3):
+            dim[0, 0] = k  # not bit-identical
+            msg = array_to_image(dim, "mono16")
+            msg.header.stamp.sec = 10 + k
+            side._on_image(0, msg)  # straight into the callback: no executor needed
+        assert side.health[0].frames == 3 and not side.health[0].corrupt_verdicts
+        assert node.cfg.image_white_level == 0 and classify_image(dim, HealthThresholds()) is FrameVerdict.BLACK
+    finally:
+        side.destroy_node()
 
 
 def _usable_in_diagnostics(harness, index, usable):

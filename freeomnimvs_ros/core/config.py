@@ -376,6 +376,10 @@ class NodeConfig:
         "instead of dropping every message as late; 0 disables")
     camera_timeout: float = _param(
         0.5, "a camera silent for longer than this (s, wall clock) is dropped from the view set until it returns")
+    image_white_level: int = _param(
+        0, "16-bit images (mono16, 16UC1, bayer_*16): the value of full white, e.g. 4095 for a 12-bit sensor "
+        "unpacked into mono16 (1023 for 10-bit); images are scaled to full range with it (for the network and "
+        "the black/saturated checks); 0 = 65535; 8-bit and float images are unaffected")
     black_level: float = _param(
         0.01, "an image whose mean is below this fraction of full scale is 'black' (0 disables)")
     saturated_fraction: float = _param(
@@ -430,6 +434,7 @@ class NodeConfig:
             "sync_slop": math.isfinite(self.sync_slop) and self.sync_slop >= 0,
             "sync_jump_back": math.isfinite(self.sync_jump_back) and self.sync_jump_back >= 0,
             "camera_timeout": math.isfinite(self.camera_timeout) and self.camera_timeout > 0,
+            "image_white_level": self.image_white_level == 0 or 2 <= self.image_white_level <= 65535,
             "black_level": 0.0 <= self.black_level < 1.0,
             "saturated_fraction": 0.0 < self.saturated_fraction <= 1.0,
             "frozen_frames": self.frozen_frames >= 0 and self.frozen_frames != 1,

@@ -37,7 +37,10 @@ from typing import Iterable
 
 import numpy as np
 
-__all__ = ["CameraHealth", "FrameVerdict", "HealthThresholds", "classify_image", "full_scale", "rate_hz"]
+__all__ = [
+    "CameraHealth", "FrameVerdict", "HealthThresholds", "LowBitDepthProbe", "classify_image", "full_scale", "rate_hz",
+    "scale_to_white_level",
+]
 
 _SATURATION_LEVEL = 0.98
 _SUBSAMPLE = 4
@@ -83,6 +86,37 @@ def full_scale(dtype: np.dtype) -> float:
     if np.issubdtype(dtype, np.integer):
         return float(np.iinfo(dtype).max)
     return 1.0
+
+
+def scale_to_white_level(image: np.ndarray, white_level: int) -> np.ndarray:
+    """A ``uint16`` image whose full white is ``white_level`` (4095 for 12-bit data) on the full 16-bit
+    range, clipped there; other dtypes, and ``white_level`` 0, unchanged."""
+    if not white_level or image.dtype != np.uint16:
+        return image
+    scaled = np.minimum(image, white_level).astype(np.uint32) * 65535 // white_level
+    return scaled.astype(np.uint16)
+
+
+class LowBitDepthProbe:
+    """Notices 16-bit images that never use more than 10 or 12 bits (a 12-bit sensor unpacked into
+    ``mono16`` looks 16x too dark, and its frames may count as black)."""
+
+    def __init__(self, frames: int = 30) -> None:
+        self.frames = frames
+        self._seen = 0
+        self._peak = 0
+        self.done = False
+
+    def observe(self, image: np.ndarray) -> int | None:
+        """The likely bit depth (10 or 12), once, after ``frames`` 16-bit frames; None otherwise."""
+        if self.done or image.dtype != np.uint16:
+            return None
+        self._peak = max(self._peak, int(image[::_SUBSAMPLE, ::_SUBSAMPLE].max()))
+        self._seen += 1
+        if self._seen < self.frames:
+            return None
+        self.done = True
+        return next((bits for bits in (10, 12) if self._peak < 2**bits), None)
 
 
 def classify_image(image: np.ndarray, thresholds: HealthThresholds) -> FrameVerdict:

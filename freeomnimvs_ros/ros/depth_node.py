@@ -42,7 +42,9 @@ from std_msgs.msg import Header
 from freeomnimvs_ros.core.allocator import keep_large_blocks
 from freeomnimvs_ros.core.config import ConfigError, NodeConfig, model_preset
 from freeomnimvs_ros.core.geometry.rig import RigCalibration, default_rig_path, load_rig
-from freeomnimvs_ros.ros.camera_health import CameraHealth, FrameVerdict, HealthThresholds, rate_hz
+from freeomnimvs_ros.ros.camera_health import (
+    CameraHealth, FrameVerdict, HealthThresholds, LowBitDepthProbe, rate_hz, scale_to_white_level,
+)
 from freeomnimvs_ros.ros.camera_info import (
     CameraInfoError,
     UnsupportedModel,
@@ -185,6 +187,7 @@ class DepthNode(Node):
         self.sync: ApproximateTimeSync[_Frame] = ApproximateTimeSync(
             n, sync_cfg.slop_s, sync_cfg.queue_size, sync_cfg.jump_back_s)
         self.alignment = StampAlignment(n, round(sync_cfg.slop_s * 1e9))
+        self._bit_depth_probes = [LowBitDepthProbe() for _ in range(n)]
         self._calib_hw = [(c.camera.height, c.camera.width) for c in self.base_rig.cameras]
         self._last_image_hw: list[tuple[int, int] | None] = [None] * n
         self._info_keys: list[tuple | None] = [None] * n
@@ -348,6 +351,9 @@ class DepthNode(Node):
                 if health.on_bad_input(_shorten(f"{stage}: {text}", _REASON_CHARS)):
                     self._camera_state_changed(i)
                 return
+            if image.dtype == np.uint16:
+                self._probe_bit_depth(i, topic, image)
+                image = scale_to_white_level(image, self.cfg.image_white_level)
             was_usable = health.usable
             verdict = health.on_frame(image, msg.data)
             if health.usable != was_usable:
@@ -370,6 +376,18 @@ class DepthNode(Node):
             frame.callback_s = time.perf_counter() - t0
             if matched is not None:
                 self._submit(matched)
+
+    def _probe_bit_depth(self, i: int, topic: str, image: np.ndarray) -> None:
+        """Warn once when a camera's 16-bit images look like 10- or 12-bit data and no
+        ``image_white_level`` says so."""
+        if self.cfg.image_white_level:
+            return
+        bits = self._bit_depth_probes[i].observe(image)
+        if bits is not None:
+            self.get_logger().warn(
+                f"{topic}: its 16-bit images never exceeded {2**bits - 1} in {self._bit_depth_probes[i].frames} "
+                f"frames: a {bits}-bit sensor? Then set image_white_level: {2**bits - 1}; without it they are "
+                f"seen {2 ** (16 - bits)}x too dark (and may count as black)")
 
     def _on_camera_info(self, i: int, msg: CameraInfo) -> None:
         topic = self.cfg.camera_info_topics[i]
