@@ -83,6 +83,9 @@ def test_zero_prediction_gives_finite_absrel():
     m = depth_metrics(np.zeros((1, 1)), gt, np.ones((1, 1), bool), None, MIN_DEPTH)
     assert math.isfinite(m["absrel"]) and m["absrel"] > 1
     assert m["delta125"] == 0.0
+    # ground truth farther than the 1 km cap (finite, so valid) is matched by a prediction of infinity
+    far = depth_metrics(np.zeros((1, 1)), np.array([[1e-4]]), np.ones((1, 1), bool), None, MIN_DEPTH)
+    assert far["absrel"] == 0.0 and far["delta125"] == 100.0
 
 
 def test_accumulator_is_pixel_weighted_and_equals_batch():

@@ -11,8 +11,9 @@ pixels (finite GT depth, not a hole, inside the evaluated band):
 
 * ``bad1`` / ``bad3`` / ``bad5``: % of pixels with |index error| > 1 / 3 / 5,
 * ``mae`` / ``rmse``: mean absolute / root mean square index error,
-* ``absrel``: mean |d_pred - d_gt| / d_gt in metres (predicted depth clipped
-  to ``max_eval_depth`` so that a prediction of inverse depth 0 stays finite),
+* ``absrel``: mean |d_pred - d_gt| / d_gt in metres (both depths clipped to
+  ``max_eval_depth`` so that a prediction of inverse depth 0 stays finite, and
+  matches ground truth beyond that depth),
 * ``delta125``: % of pixels with max(d_pred/d_gt, d_gt/d_pred) < 1.25,
 
 and over the sky pixels (GT inverse depth 0, not a hole):
@@ -208,7 +209,7 @@ def _sums(
     sums.sq_err = float(np.square(err).sum())
     _add_published(sums, pred, gt, mask, min_depth, num_bins)
     pred_depth = clipped_depth(p, max_eval_depth)
-    gt_depth = 1.0 / g
+    gt_depth = clipped_depth(g, max_eval_depth)  # the same cap: GT beyond it (finite, not sky) is matchable
     sums.absrel = float((np.abs(pred_depth - gt_depth) / gt_depth).sum())
     sums.delta125 = int(np.count_nonzero(np.maximum(pred_depth / gt_depth, gt_depth / pred_depth) < 1.25))
 
