@@ -78,6 +78,50 @@ def test_prepare_images_resizes_and_marks_absent():
     assert batch[0].min() == 1.0 and batch[1].max() == 0.0
 
 
+def test_invalid_masks_blank_the_network_input_in_the_estimator_and_the_samples(tiny_dataset, tmp_path, monkeypatch):
+    """A camera's invalid_mask (the robot's body) is black in the network input as well, like the
+    corners outside the image circle: in inference (DepthEstimator) and in training samples alike."""
+    import shutil
+
+    import cv2
+    import yaml
+
+    from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset
+    from freeomnimvs_ros.core.data.samples import ModelSampleSet, input_masks
+
+    masked = tmp_path / "masked"
+    shutil.copytree(tiny_dataset, masked)
+    config = yaml.safe_load((masked / "config.yaml").read_text())
+    height, width = config["cameras"][0]["image_size"]
+    body = np.zeros((height, width), np.uint8)
+    body[height // 2 :] = 255
+    cv2.imwrite(str(masked / "body.png"), body)
+    config["cameras"][0]["invalid_mask"] = "body.png"
+    (masked / "config.yaml").write_text(yaml.safe_dump(config))
+    dataset = OmniMVSDataset(masked, split="all")
+    masks = input_masks(dataset.rig, TINY)
+    assert masks[1:] == [None] * 3 and masks[0].shape == (48, 50)
+    assert masks[0][30:].all() and not masks[0][:20].any()
+    lit = [np.full((height, width), 200, np.uint8)] * 4
+    batch, _ = prepare_images(lit, TINY, masks)
+    assert (batch[0, 0][masks[0]] == 0).all() and (batch[0, 0][~masks[0]] > 0.7).all() and batch[1].min() > 0.7
+    sample = ModelSampleSet(dataset, TINY).load(0)
+    assert (sample.images_u8[0][masks[0]] == 0).all()
+    estimator = DepthEstimator(model_cfg=TINY, rig=dataset.rig, checkpoint=None, device="cpu",
+                               cache_dir=tmp_path / "cache")
+    seen = {}
+
+    def spy(images, cfg, invalid=None):
+        seen["batch"], present = prepare_images(images, cfg, invalid)
+        return seen["batch"], present
+
+    import freeomnimvs_ros.core.inference as inference
+
+    monkeypatch.setattr(inference, "prepare_images", spy)
+    estimator.estimate(lit)
+    assert (seen["batch"][0, 0][masks[0]] == 0).all() and seen["batch"][1].min() > 0.7
+
+
 def test_train_resume_checkpoint_log_and_curve(tiny_dataset, tmp_path):
     cfg = TrainConfig(datasets=(str(tiny_dataset),), split=None, out_dir=str(tmp_path / "run"), epochs=1,
                       batch_size=2, checkpoint_every=1, device="cpu")

@@ -14,7 +14,7 @@ import torch
 
 from .checkpoint import default_checkpoint_path, load_model
 from .config import ErpConfig, ModelConfig
-from .data.samples import prepare_images
+from .data.samples import input_masks, prepare_images
 from .geometry.erp import InvDepthHypotheses
 from .geometry.rig import RigCalibration, default_rig_path, load_rig
 from .geometry.sweep import SweepGrid, load_or_build_sweep_grid
@@ -101,7 +101,7 @@ class DepthEstimator:
         """Use ``rig``: the sweep table is rebuilt only when the geometry changed (and cached on disk)."""
         cfg = self.model_cfg
         if self.sweep is not None and self.rig.fingerprint() == rig.fingerprint():
-            self.rig = rig
+            self.rig = rig  # the same geometry and masks
             return
         # built in full before anything is replaced: a failed build (out of memory) keeps the old rig
         # and its table together, and the same rig can be tried again
@@ -109,6 +109,7 @@ class DepthEstimator:
         sweep_tensors = (torch.from_numpy(sweep.grid).to(self.device), torch.from_numpy(sweep.valid).to(self.device))
         self.rig, self.sweep, self._sweep_tensors = rig, sweep, sweep_tensors
         self.hypotheses = InvDepthHypotheses(cfg.num_invdepth, rig.min_depth)
+        self._input_masks = input_masks(rig, cfg)
 
     @torch.no_grad()
     def model_output(
@@ -125,7 +126,7 @@ class DepthEstimator:
         timed part: after image preparation, before the tensors go to the device)."""
         if len(images) != self.rig.num_views:
             raise ValueError(f"expected {self.rig.num_views} images (one per rig camera), got {len(images)}")
-        batch_np, present_np = prepare_images(images, self.model_cfg)
+        batch_np, present_np = prepare_images(images, self.model_cfg, self._input_masks)
         if present_np.sum() < 2:
             raise ValueError(f"need at least 2 cameras, got {int(present_np.sum())}")
         start = time.perf_counter()

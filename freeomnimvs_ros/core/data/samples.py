@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import cv2
 import numpy as np
@@ -11,6 +11,9 @@ import numpy as np
 from ..config import ErpConfig, ModelConfig
 from ..geometry.erp import InvDepthHypotheses, erp_pixel_of_ray, erp_rays
 from .omnimvs import GT_PHI_MAX_DEG, OmniMVSDataset, gt_masks
+
+if TYPE_CHECKING:
+    from ..geometry.rig import RigCalibration
 
 
 def to_gray_unit(image: np.ndarray) -> np.ndarray:
@@ -33,8 +36,26 @@ def to_gray_unit(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"unsupported image dtype {img.dtype}")
 
 
-def prepare_images(images: Sequence[np.ndarray | None], cfg: ModelConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Images (one per camera, None = absent) -> float32 (V, 1, H_in, W_in) in [0, 1] and present (V,) bool."""
+def input_masks(rig: "RigCalibration", cfg: ModelConfig) -> list[np.ndarray | None]:
+    """Each camera's ``invalid_mask`` at the network's input size (bool, True = no scene), or None."""
+    masks: list[np.ndarray | None] = []
+    for cam in rig.cameras:
+        pixels = cam.invalid_pixels
+        if pixels is None:
+            masks.append(None)
+            continue
+        size = (cfg.input_width, cfg.input_height)
+        masks.append(cv2.resize(pixels.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0)
+    return masks
+
+
+def prepare_images(
+    images: Sequence[np.ndarray | None], cfg: ModelConfig, invalid: Sequence[np.ndarray | None] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Images (one per camera, None = absent) -> float32 (V, 1, H_in, W_in) in [0, 1] and present (V,) bool.
+
+    ``invalid``: per camera, the :func:`input_masks` pixels set to 0 (black, like the corners outside
+    a fisheye's image circle), so the robot's own body adds no texture to the features."""
     out = np.zeros((len(images), 1, cfg.input_height, cfg.input_width), dtype=np.float32)
     present = np.zeros(len(images), dtype=bool)
     for v, image in enumerate(images):
@@ -44,6 +65,8 @@ def prepare_images(images: Sequence[np.ndarray | None], cfg: ModelConfig) -> tup
         if gray.shape != (cfg.input_height, cfg.input_width):
             gray = cv2.resize(gray, (cfg.input_width, cfg.input_height), interpolation=cv2.INTER_AREA)
         out[v, 0] = gray
+        if invalid is not None and invalid[v] is not None:
+            out[v, 0][invalid[v]] = 0.0
         present[v] = True
     return out, present
 
@@ -120,6 +143,7 @@ class ModelSampleSet:
         self.dataset = dataset
         self.cfg = cfg
         self.rig = dataset.rig
+        self._invalid = input_masks(self.rig, cfg)
         self._cache: dict[int, ModelSample] | None = {} if cache_in_memory else None
 
     def __len__(self) -> int:
@@ -133,7 +157,7 @@ class ModelSampleSet:
     def load_with_gt_full(self, i: int) -> tuple[ModelSample, np.ndarray]:
         """Sample ``i`` and its uncropped GT map, read from disk once (the cache keeps only the sample)."""
         frame = self.dataset.indices[i]
-        images, _ = prepare_images(self.dataset.load_images(frame), self.cfg)
+        images, _ = prepare_images(self.dataset.load_images(frame), self.cfg, self._invalid)
         gt_full = self.dataset.load_gt_full(frame)
         targets = erp_targets(gt_full, self.cfg.erp, self.rig.min_depth)
         sample = ModelSample(
