@@ -62,3 +62,18 @@ def test_too_few_stamps_and_forget():
     assert align.off_cameras(range(3)) == {}
     with pytest.raises(ValueError):
         StampAlignment(4, slop_ns=-1)
+
+
+def test_a_large_offset_is_sized_from_stamp_minus_arrival_whatever_the_rates():
+    """Camera 3 at 15 Hz and 5 s ahead: its 32 stamps span twice the others' time, so the medians of
+    the stamps would be off by half a second; stamp minus arrival is not."""
+    align = StampAlignment(4, slop_ns=10 * MS)
+    for f in range(80):
+        arrival = 5 * 10**9 + f * PERIOD + 3 * MS  # the receiving host's clock, 3 ms latency
+        for cam in range(4):
+            if cam == 3 and f % 2:
+                continue
+            stamp = 10**12 + f * PERIOD + (5_000 * MS if cam == 3 else 0)
+            align.add(cam, stamp, arrival)
+    off = align.off_cameras(range(4))
+    assert list(off) == [3] and off[3] == pytest.approx(5.0, abs=1e-3)

@@ -358,7 +358,8 @@ class DepthNode(Node):
             verdict = health.on_frame(image, msg.data)
             if health.usable != was_usable:
                 self._camera_state_changed(i)
-            self.alignment.add(i, stamp_ns)  # also while out of the view set: how it comes back
+            # also while out of the view set: that is how it comes back
+            self.alignment.add(i, stamp_ns, round(arrival * 1e9))
             if verdict is not FrameVerdict.OK and self._throttle((topic, verdict.value), _WARN_THROTTLE_S):
                 hint = _FROZEN_HINT if verdict is FrameVerdict.FROZEN else ""
                 self.get_logger().warn(f"{topic}: {verdict.value} image (camera {i + 1}){hint}")

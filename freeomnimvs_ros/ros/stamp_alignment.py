@@ -34,13 +34,19 @@ class StampAlignment:
         self.slop_ns = int(slop_ns)
         self.min_stamps = min_stamps
         self._stamps: list[collections.deque[int]] = [collections.deque(maxlen=history) for _ in range(num_cameras)]
+        # stamp minus arrival time: the camera's clock offset plus its latency, whatever its rate
+        self._lead: list[collections.deque[int]] = [collections.deque(maxlen=history) for _ in range(num_cameras)]
 
-    def add(self, camera: int, stamp_ns: int) -> None:
+    def add(self, camera: int, stamp_ns: int, arrival_ns: int | None = None) -> None:
+        """A stamp of ``camera``; ``arrival_ns`` (any clock common to all cameras) sizes large offsets."""
         self._stamps[camera].append(int(stamp_ns))
+        if arrival_ns is not None:
+            self._lead[camera].append(int(stamp_ns) - int(arrival_ns))
 
     def forget(self, camera: int) -> None:
         """Drop a camera's stamps (its stream restarted: a bag played again, a driver restarted)."""
         self._stamps[camera].clear()
+        self._lead[camera].clear()
 
     def offset_ns(self, a: int, b: int) -> int | None:
         """Median signed distance from ``a``'s recent stamps to the nearest of ``b``'s; None without
@@ -51,7 +57,11 @@ class StampAlignment:
         theirs = np.sort(np.fromiter(self._stamps[b], dtype=np.int64))
         if mine.min() > theirs[-1] or mine.max() < theirs[0]:
             # no overlap at all (an offset beyond the history's span): the nearest stamp would be
-            # the window's end, so the medians give the size of the offset
+            # the window's end; stamp minus arrival gives the size (the latencies nearly cancel),
+            # else the medians of the stamps do
+            lead_a, lead_b = self._lead[a], self._lead[b]
+            if len(lead_a) >= self.min_stamps and len(lead_b) >= self.min_stamps:
+                return int(np.median(np.fromiter(lead_a, np.int64)) - np.median(np.fromiter(lead_b, np.int64)))
             return int(np.median(mine) - np.median(theirs))
         pos = np.clip(np.searchsorted(theirs, mine), 1, len(theirs) - 1)
         before, after = theirs[pos - 1], theirs[pos]
