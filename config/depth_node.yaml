@@ -29,6 +29,7 @@
     sync_queue_size: 10
     sync_jump_back: 1.0            # seconds back in a camera's stamps = its source restarted (bag loop); 0 = off
     # camera health / degraded mode
+    clock_check: true              # drop a camera whose stamps are off the others' clock (no PTP / chrony)
     camera_timeout: 0.5            # seconds without a message -> camera dropped
     image_white_level: 0           # 16-bit images: full white (4095 for 12-bit data in mono16); 0 = 65535
     black_level: 0.01              # mean < 1% of full scale -> black frame (0 = off)

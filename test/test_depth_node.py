@@ -556,6 +556,23 @@ def test_camera_with_an_offset_clock_is_dropped_and_taken_back(ros, scene):
     assert node.views_used_at(stamp * 10**9) == [True] * 4
 
 
+def test_two_pairs_of_cameras_on_different_clocks_get_a_warning_not_a_guess(ros, scene):
+    """Cameras 1-2 on one host, 3-4 on another 100.5 s ahead: no majority tells which clock is off,
+    so nobody is dropped; a warning names what is seen. Aligned stamps bring the depth back."""
+    node, harness, _ = ros
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline and not harness.error_logs("camera stamps disagree", level=Log.WARN):
+        stamp = harness.publish_set(scene.images, cams=(0, 1))
+        for cam in (2, 3):
+            harness.pubs[cam].publish(harness.image_msg(scene.images[cam], stamp + 100, nanosec=500_000_000))
+        time.sleep(0.02)
+    (log, *_) = harness.error_logs("camera stamps disagree", level=Log.WARN)
+    assert "no majority tells which clock is off" in log.msg and "from camera 3" in log.msg
+    assert all(h.clock_offset_s is None for h in node.health)
+    stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
+    assert node.views_used_at(stamp * 10**9) == [True] * 4
+
+
 def test_twelve_bit_images_in_mono16_get_a_warning_naming_image_white_level(ros, scene):
     """A machine-vision camera's Mono12 unpacked into mono16: values up to 4095 only. Without
     image_white_level the node says so once, naming the value to set."""

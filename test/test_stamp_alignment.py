@@ -11,45 +11,86 @@ MS = 1_000_000
 PERIOD = 33 * MS  # 30 Hz
 
 
-def _feed(align: StampAlignment, offsets_ns, frames: int = 40, jitter_ns: int = 0, rates=None, seed: int = 0):
+def _feed(align: StampAlignment, offsets_ns, frames: int = 40, jitter_ns: int = 0, rates=None, seed: int = 0,
+          arrivals: bool = True):
     """``frames`` frames of every camera, camera i's stamps shifted by ``offsets_ns[i]``, arriving
-    interleaved as a real rig's do; ``rates[i]`` = k keeps only every k-th frame of camera i."""
+    interleaved as a real rig's do (a few ms after capture, on the receiver's clock); ``rates[i]`` =
+    k keeps only every k-th frame of camera i; ``arrivals=False`` gives stamps only."""
     rng = np.random.default_rng(seed)
     for f in range(frames):
         for cam, offset in enumerate(offsets_ns):
             if rates and f % rates[cam]:
                 continue
-            align.add(cam, 10**12 + f * PERIOD + offset + int(rng.integers(-jitter_ns, jitter_ns + 1)))
+            arrival = 5 * 10**9 + f * PERIOD + (3 + cam) * MS + int(rng.integers(0, 2 * MS))
+            align.add(cam, 10**12 + f * PERIOD + offset + int(rng.integers(-jitter_ns, jitter_ns + 1)),
+                      arrival if arrivals else None)
 
 
-def test_synchronised_cameras_are_all_fine_with_jitter_and_mixed_rates():
-    align = StampAlignment(4, slop_ns=10 * MS)
-    _feed(align, [0, 0, 0, 0], jitter_ns=2 * MS, rates=[1, 1, 2, 1])  # camera 3 at 15 Hz
-    assert align.off_cameras(range(4)) == {}
-    assert abs(align.offset_ns(0, 1)) <= 4 * MS
+@pytest.mark.parametrize("rates", [[1, 1, 2, 1], [1, 1, 15, 1], [1, 4, 6, 1]])
+@pytest.mark.parametrize("jitter_ms", [0, 2])
+def test_synchronised_cameras_are_all_fine_at_any_rates(rates, jitter_ms):
+    """A camera at 15 Hz (or 2 Hz) beside 30 Hz ones keeps its stamps over a longer time: its older
+    stamps have no partner in the others' windows, which must not make it look off."""
+    for arrivals in (True, False):
+        align = StampAlignment(4, slop_ns=10 * MS)
+        _feed(align, [0, 0, 0, 0], frames=300, jitter_ns=jitter_ms * MS, rates=rates, arrivals=arrivals)
+        assert align.off_cameras(range(4)) == {}, (rates, jitter_ms, arrivals)
+    assert abs(align.offset_ns(0, 1)) <= 2 * jitter_ms * MS + 1
 
 
-@pytest.mark.parametrize("offset_ns", [5_000 * MS, -5_000 * MS, 48 * MS, -15 * MS])
+@pytest.mark.parametrize("offset_ns", [5_000 * MS, -5_000 * MS, 900 * MS, -15 * MS, 48 * MS])
 def test_the_camera_off_the_others_clock_is_found_with_its_offset(offset_ns):
     align = StampAlignment(4, slop_ns=10 * MS)
     _feed(align, [0, 0, 0, offset_ns])
     off = align.off_cameras(range(4))
     assert list(off) == [3]
-    # beyond half a frame period the nearest stamp is another frame's: the offset is known modulo the period
-    expected = offset_ns if abs(offset_ns) < PERIOD / 2 or abs(offset_ns) > 40 * PERIOD else None
-    if expected is not None:
-        assert off[3] == pytest.approx(expected * 1e-9, abs=2e-3)
+    # sized from stamp minus arrival: 900 ms is 27.3 periods, its stamps 9 ms from another frame's
+    assert off[3] == pytest.approx(offset_ns * 1e-9, abs=6e-3)
     # only the cameras asked about are judged: without camera 4, nobody is off
     assert align.off_cameras([0, 1, 2]) == {}
 
 
-def test_no_majority_no_verdict():
+def test_without_arrival_times_an_offset_near_whole_periods_pairs_with_another_frame():
+    """What arrival times are for: 900 ms is 9 ms from 27 periods, within the slop by stamps alone."""
+    align = StampAlignment(4, slop_ns=10 * MS)
+    _feed(align, [0, 0, 0, 900 * MS], arrivals=False)
+    assert align.off_cameras(range(4)) == {}
+    far = StampAlignment(4, slop_ns=10 * MS)
+    _feed(far, [0, 0, 0, 5_000 * MS], arrivals=False)  # beyond the windows' span: found all the same
+    assert list(far.off_cameras(range(4))) == [3]
+
+
+def test_a_camera_found_off_must_come_within_half_the_slop_to_return():
+    align = StampAlignment(4, slop_ns=10 * MS)
+    _feed(align, [0, 0, 0, 8 * MS])
+    assert align.verdicts(range(4)) == {0: None, 1: None, 2: None, 3: None}  # 8 ms: within the slop
+    held = align.verdicts(range(4), off_now={3})
+    assert held[3] == pytest.approx(8e-3, abs=3e-3)  # but not within half of it: stays off
+    close = StampAlignment(4, slop_ns=10 * MS)
+    _feed(close, [0, 0, 0, 3 * MS])
+    assert close.verdicts(range(4), off_now={3})[3] is None
+
+
+def test_cameras_with_too_few_stamps_are_not_judged():
+    align = StampAlignment(4, slop_ns=10 * MS)
+    _feed(align, [0, 0, 0, 5_000 * MS])
+    align.forget(3)  # silent, then back: not enough stamps to judge yet
+    for f in range(3):
+        align.add(3, 10**12 + 5 * 10**9 + f * PERIOD, 5 * 10**9 + f * PERIOD)
+    verdicts = align.verdicts(range(4))
+    assert 3 not in verdicts and verdicts[0] is None
+
+
+def test_no_majority_no_verdict_but_the_disagreement_is_seen():
     align = StampAlignment(4, slop_ns=10 * MS)
     _feed(align, [0, 0, 500 * MS, 500 * MS])  # two pairs that disagree: which clock is wrong?
     assert align.off_cameras(range(4)) == {}
+    pairs = align.disagreeing_pairs(range(4))
+    assert [(a, b) for a, b, _ in pairs] == [(0, 2), (0, 3), (1, 2), (1, 3)]
+    assert pairs[0][2] == pytest.approx(-0.5, abs=6e-3)
     two = StampAlignment(2, slop_ns=10 * MS)
     _feed(two, [0, 500 * MS])
-    assert two.off_cameras(range(2)) == {}
+    assert two.off_cameras(range(2)) == {} and len(two.disagreeing_pairs(range(2))) == 1
 
 
 def test_too_few_stamps_and_forget():

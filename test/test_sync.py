@@ -116,6 +116,10 @@ def test_a_bag_shorter_than_jump_back_looped_restarts_at_its_first_stamp() -> No
     sets = _feed(sync, events)
     assert len(sets) == 15 and [m.stamp_ns for m in sets[5:10]] == [m.stamp_ns for m in sets[:5]]
     assert sync.jumps_back == [2, 2, 2, 2] and sync.dropped_unmatched == [0] * 4
+    # a bag of two frames looped: back at the first stamp after it was matched
+    two = ApproximateTimeSync(2, slop_s=0.005, jump_back_s=1.0)
+    sets = _feed(two, [(cam, 100 + k / 10) for _ in range(3) for k in range(2) for cam in range(2)])
+    assert len(sets) == 6 and two.jumps_back == [2, 2] and two.dropped_unmatched == [0, 0]
     # before the stream has moved on, an older first message is only reordered, not a restart
     fresh = ApproximateTimeSync(2, slop_s=0.005)
     assert _feed(fresh, [(0, 5.1), (0, 5.0), (1, 5.0), (1, 5.1)]) != [] and fresh.jumps_back == [0, 0]

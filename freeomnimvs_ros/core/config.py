@@ -374,6 +374,10 @@ class NodeConfig:
         SyncConfig.jump_back_s, "a stamp this many seconds older than its camera's newest means the source "
         "restarted (a bag played again or looped, a simulator reset): that camera's sync queue starts over "
         "instead of dropping every message as late; 0 disables")
+    clock_check: bool = _param(
+        True, "drop a camera whose stamps are off the other cameras' clock (beyond sync_slop, judged by a "
+        "majority of at least two cameras that agree) until they agree again; false for rigs whose "
+        "cameras run at rates too different to judge")
     camera_timeout: float = _param(
         0.5, "a camera silent for longer than this (s, wall clock) is dropped from the view set until it returns")
     image_white_level: int = _param(

@@ -370,10 +370,10 @@ class DepthNode(Node):
             matched = self.sync.add(i, stamp_ns, frame)
             if self.sync.jumps_back[i] != jumps:
                 self.alignment.forget(i)
-            if self.sync.jumps_back[i] != jumps and self._throttle((topic, "jump"), _WARN_THROTTLE_S):
-                self.get_logger().warn(
-                    f"{topic}: stamps jumped back to {stamp_ns * 1e-9:.3f} s (camera {i + 1}): its source "
-                    f"restarted (a bag played again or looped?); its sync queue starts over")
+                if self._throttle((topic, "jump"), _WARN_THROTTLE_S):
+                    self.get_logger().warn(
+                        f"{topic}: stamps jumped back to {stamp_ns * 1e-9:.3f} s (camera {i + 1}): its source "
+                        f"restarted (a bag played again or looped?); its sync queue starts over")
             frame.callback_s = time.perf_counter() - t0
             if matched is not None:
                 self._submit(matched)
@@ -421,14 +421,27 @@ class DepthNode(Node):
                 if health.check_timeout(now):
                     self.alignment.forget(i)  # its stamps from before the silence say nothing of its return
                     self._camera_state_changed(i)
-            # a camera whose stamps are off the others' clock would hold every set back
-            candidates = [i for i, h in enumerate(self.health) if h.alive and not h.corrupt and not h.bad_input]
-            off = self.alignment.off_cameras(candidates)
-            for i in candidates:
-                if self.health[i].set_clock_offset(off.get(i)):
-                    self._camera_state_changed(i)
+            if self.cfg.clock_check:
+                self._check_clocks()
             if now - self._last_return > self.cfg.camera_timeout:  # see _camera_state_changed
                 self._set_active([h.usable for h in self.health])
+
+    def _check_clocks(self) -> None:
+        """A camera whose stamps are off the others' clock would hold every set back: out of the view
+        set until they agree again. Cameras that cannot be judged keep their verdict. Lock held."""
+        candidates = [i for i, h in enumerate(self.health) if h.alive and not h.corrupt and not h.bad_input]
+        off_now = {i for i in candidates if self.health[i].clock_offset_s is not None}
+        for i, offset in self.alignment.verdicts(candidates, off_now).items():
+            if self.health[i].set_clock_offset(offset):
+                self._camera_state_changed(i)
+        # no majority to tell which clock is off (two cameras, or two pairs): say what is seen
+        usable = [i for i in candidates if self.health[i].usable]
+        pairs = self.alignment.disagreeing_pairs(usable)
+        if pairs and self._throttle("clock_disagree", _WARN_THROTTLE_S):
+            seen = ", ".join(f"camera {a + 1} {off:+.3f} s from camera {b + 1}" for a, b, off in pairs)
+            self.get_logger().warn(
+                f"camera stamps disagree beyond sync_slop ({seen}) and no majority tells which clock is "
+                "off: sets may never complete; check PTP / chrony on the camera hosts")
 
     # ---------------------------------------------------- view-set state
 

@@ -30,9 +30,10 @@ Stamps that jump back: a message more than ``jump_back_s`` older than the
 newest stamp its stream has queued is not late, its source restarted (a bag
 played again or looped, a simulator reset). So is one at or before the
 stream's first stamp once the stream has moved past it (at least
-:data:`LOOP_MIN_MESSAGES` messages and more than twice the slop): a bag shorter
-than ``jump_back_s`` looped (its first stamp again). A first message only
-reordered or sent twice is not a restart. That stream starts over: its
+:data:`LOOP_MIN_MESSAGES` messages and more than twice the slop) or once that
+stamp was matched: a bag shorter than ``jump_back_s`` looped (its first stamp
+again). A first message only reordered or sent twice before any match is not
+a restart. That stream starts over: its
 queued messages are dropped (``dropped_unmatched``), its late-message
 horizon is forgotten, the message is queued and ``jumps_back[stream]``
 counts the event. Each stream starts over on its own first message after
@@ -147,7 +148,7 @@ class ApproximateTimeSync(Generic[T]):
         self._items: list[list[Any]] = [[] for _ in range(num_streams)]
         self._last_matched: list[int] = [-1] * num_streams
         self._newest: list[int] = [-1] * num_streams  # newest stamp queued per stream (the jump-back reference)
-        self._first: list[int] = [-1] * num_streams  # first stamp since the stream (re)started
+        self._first: list[int] = [-1] * num_streams  # earliest stamp since the stream (re)started
         self._since_first: list[int] = [0] * num_streams  # messages queued since then
         self._active: list[bool] = [True] * num_streams
         self.matched = 0
@@ -205,8 +206,8 @@ class ApproximateTimeSync(Generic[T]):
         items.insert(pos, item)
         self._newest[i] = max(self._newest[i], ns)
         self._since_first[i] += 1
-        if self._first[i] < 0:
-            self._first[i] = ns
+        if self._first[i] < 0 or ns < self._first[i]:
+            self._first[i] = ns  # the earliest stamp since the start: what a loop comes back to
         if len(stamps) > self.queue_size:
             del stamps[0], items[0]
             self.dropped_queue_overflow[i] += 1
@@ -241,9 +242,12 @@ class ApproximateTimeSync(Generic[T]):
     # ------------------------------------------------------------ private
 
     def _loops_to_first(self, i: int, ns: int) -> bool:
-        """Stream ``i`` is back at (or before) its first stamp after it had clearly moved past it."""
-        return (ns <= self._first[i] and self._since_first[i] >= LOOP_MIN_MESSAGES
-                and self._newest[i] - ns > 2 * self._slop_ns)
+        """Stream ``i`` is back at (or before) its first stamp after it had clearly moved past it, or
+        after that stamp was matched (as late, it would be dropped: a bag of two frames looped)."""
+        if ns > self._first[i] or self._first[i] < 0:
+            return False
+        moved_on = self._since_first[i] >= LOOP_MIN_MESSAGES and self._newest[i] - ns > 2 * self._slop_ns
+        return moved_on or ns <= self._last_matched[i]
 
     def _start_over(self, i: int) -> None:
         """Stream ``i``'s stamps jumped back: drop its queue (counted) and forget its horizon."""
