@@ -393,3 +393,22 @@ def test_invalid_mask_problems_are_reported(tmp_path, caplog):
     with caplog.at_level("WARNING"):
         rig = load_rig(_rig_with_masks(tmp_path, {3: inverted}))
     assert "invert the mask" in caplog.text and rig.cameras[3].invalid_pixels.mean() > 0.5
+    # an all-black mask masks nothing: said so
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        rig = load_rig(_rig_with_masks(tmp_path, {3: np.zeros((768, 800), np.uint8)}))
+    assert "marks no pixel invalid" in caplog.text and not rig.cameras[3].invalid_pixels.any()
+
+
+def test_invalid_mask_drawn_on_a_transparent_background(tmp_path):
+    """A body painted opaque black on a transparent PNG (a common editor export): the opaque pixels."""
+    rgba = np.zeros((768, 800, 4), np.uint8)
+    rgba[500:, :, 3] = 255  # opaque black body, transparent elsewhere
+    rig = load_rig(_rig_with_masks(tmp_path, {0: rgba}))
+    pixels = rig.cameras[0].invalid_pixels
+    assert pixels[500:].all() and not pixels[:500].any()
+    opaque = np.zeros((768, 800, 4), np.uint8)
+    opaque[..., 3] = 255
+    opaque[:100, :, :3] = 255  # no transparency: the colour decides, as for an RGB mask
+    pixels = load_rig(_rig_with_masks(tmp_path, {1: opaque})).cameras[1].invalid_pixels
+    assert pixels[:100].all() and not pixels[100:].any()

@@ -237,7 +237,8 @@ INVALID_MASK_WARN_FRACTION = 0.5
 
 
 def load_invalid_mask(path: Path, camera: CameraModel, where: str) -> np.ndarray:
-    """A camera's ``invalid_mask`` image as bool (H, W): nonzero pixels are invalid (no scene there).
+    """A camera's ``invalid_mask`` image as bool (H, W): nonzero pixels are invalid (no scene there),
+    or, in a PNG with a transparent background, the opaque ones.
 
     Any size with the camera's aspect ratio works: it is mapped to the image by scale.
     """
@@ -246,10 +247,10 @@ def load_invalid_mask(path: Path, camera: CameraModel, where: str) -> np.ndarray
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise RigCalibrationError(f"{where}.invalid_mask: cannot read {path} as an image")
-    if image.ndim == 3:
-        if image.shape[2] == 4:  # a transparent PNG: what is drawn counts, not the alpha channel
-            image = image[..., :3]
-        pixels = np.any(image != 0, axis=2)
+    if image.ndim == 3 and image.shape[2] == 4 and image[..., 3].min() != image[..., 3].max():
+        pixels = image[..., 3] != 0  # drawn on a transparent background: what is drawn is the mask
+    elif image.ndim == 3:
+        pixels = np.any(image[..., :3] != 0, axis=2)
     else:
         pixels = image != 0
     mask_h, mask_w = pixels.shape
@@ -259,7 +260,10 @@ def load_invalid_mask(path: Path, camera: CameraModel, where: str) -> np.ndarray
             f"ratio of the camera's image_size {camera.width}x{camera.height}"
         )
     fraction = float(pixels.mean())
-    if fraction > INVALID_MASK_WARN_FRACTION:
+    if fraction == 0.0:
+        _LOG.warning("%s.invalid_mask: %s marks no pixel invalid (all zero): that camera uses its whole image",
+                     where, path.name)
+    elif fraction > INVALID_MASK_WARN_FRACTION:
         _LOG.warning(
             "%s.invalid_mask: %s marks %.0f%% of the image invalid; nonzero (white) pixels are the invalid "
             "ones, so invert the mask if white is where the camera sees the scene", where, path.name,
