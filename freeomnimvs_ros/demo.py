@@ -232,6 +232,8 @@ def _main(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
     if args.frames < 1:
         raise SystemExit("omni_demo: --frames must be >= 1")
+    if args.split is not None and args.data is None:
+        raise SystemExit("omni_demo: --split needs --data (the synthetic frame has no splits)")
     # Imported after argument parsing so that --help needs neither numpy nor torch.
     import torch
 

@@ -217,8 +217,9 @@ def test_evaluate_metrics_pictures_and_depth_bag(dataset, recorded, checkpoint, 
     direct = evaluate_dataset(DepthEstimator(checkpoint=checkpoint, device="cpu"), str(dataset), None,
                               None, show_progress=False)
     assert metrics["n_sky"] > 0
-    for key in ("mae", "rmse", "bad1", "sky_phantom", "n_valid", "n_sky"):
+    for key in ("mae", "rmse", "bad1", "sky_phantom", "n_valid", "n_sky", "pub_mae", "pub_bad3"):
         assert metrics[key] == pytest.approx(direct[key], rel=1e-4, abs=1e-6), key
+    assert "the published protocol" in stdout and "MAE (% of range)" in stdout
 
 
 def test_compressed_bags_record_and_evaluate_like_raw_ones(dataset, recorded, checkpoint, tmp_path):

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from freeomnimvs_ros.ros.camera_health import (
-    CameraHealth, FrameVerdict, HealthThresholds, LowBitDepthProbe, classify_image, scale_to_white_level,
+    CameraHealth, FrameVerdict, HealthThresholds, LowBitDepthProbe, classify_image,
 )
+from freeomnimvs_ros.ros.image_conversion import scale_to_white_level
 
 
 def _fisheye(seed=0, h=96, w=100, dtype=np.uint8):

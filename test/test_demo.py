@@ -133,6 +133,8 @@ def test_data_mode_takes_frames_from_the_split_asked_for(tiny_checkpoint, tmp_pa
                       "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("omni_demo: error: ") and "'tset'" in err and "Traceback" not in err
+    with pytest.raises(SystemExit, match="--split needs --data"):
+        demo.main(["--checkpoint", str(tiny_checkpoint), "--split", "test", "--out", str(out)])
 
 
 def test_data_mode_with_gt_adds_gt_and_error_panels_and_metrics(tiny_checkpoint, tmp_path, capsys):

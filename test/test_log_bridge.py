@@ -51,3 +51,24 @@ def test_a_failing_ros_logger_does_not_raise(capsys):
     finally:
         log_bridge.detach(handler)
     assert "context is shut down" in capsys.readouterr().err  # logging's own report of a handler error
+
+
+def test_the_python_logger_takes_the_ros_level_and_stops_propagating_while_attached():
+    class LeveledRosLogger(_FakeRosLogger):
+        def get_effective_level(self):
+            return 10  # rcutils DEBUG
+
+    package = logging.getLogger(log_bridge.PACKAGE_LOGGER)
+    before = (package.level, package.propagate)
+    first = log_bridge.attach(LeveledRosLogger())
+    second = log_bridge.attach(LeveledRosLogger())
+    try:
+        assert package.level == logging.DEBUG and package.propagate is False
+        logging.getLogger("freeomnimvs_ros.core.x").debug("seen")
+        assert first.ros_logger.calls == [("debug", "[freeomnimvs_ros.core.x] seen")]
+        log_bridge.detach(first)
+        assert package.propagate is False  # the second is still attached
+    finally:
+        log_bridge.detach(second)
+        log_bridge.detach(first)  # twice: harmless
+    assert (package.level, package.propagate) == before

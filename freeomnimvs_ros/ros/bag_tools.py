@@ -535,7 +535,11 @@ def _load_rig(rig_path: str | None, bag: Path):
     named = {}  # cam_id -> that camera's YAML mapping, for the cameras that name an invalid_mask
     for i, cam in enumerate(cams if isinstance(cams, list) else []):
         if isinstance(cam, dict) and cam.get("invalid_mask"):
-            named[int(cam.get("cam_id", i + 1))] = cam
+            try:
+                named[int(cam.get("cam_id", i + 1))] = cam
+            except (TypeError, ValueError):
+                raise BagToolError(f"{bag}: embedded rig YAML: cameras[{i}].cam_id is not a number "
+                                   f"({cam.get('cam_id')!r}); pass --rig") from None
     if not named:
         return rig_from_dict(data, source=source), "bag"
     originals = {cam_id: cam["invalid_mask"] for cam_id, cam in named.items()}
@@ -622,7 +626,9 @@ def evaluate_bag(
     from ..core.data.samples import erp_targets
     from ..core.evaluate import colorize_error
     from ..core.inference import DepthEstimator
-    from ..core.metrics import MetricAccumulator, format_table, invdepth_to_index, json_numbers, nearer_than_sweep
+    from ..core.metrics import (
+        PUBLISHED_METRIC_NAMES, MetricAccumulator, format_table, invdepth_to_index, json_numbers, nearer_than_sweep,
+    )
     from .camera_info import CameraInfoError, camera_from_info, check_image_size
     from .image_conversion import ImageConversionError
     from .sync import ApproximateTimeSync
@@ -830,6 +836,8 @@ def evaluate_bag(
         report.metrics = {**acc.result(), "n_too_near_frames": float(report.gt_too_near)}
         report.table = format_table({bag.name: report.metrics}, columns=(
             "bad1", "bad3", "bad5", "mae", "rmse", "absrel", "delta125", "sky_phantom", "n_frames"))
+        report.table += ("\n\nthe published protocol (error in % of the 192-bin range, mean over frames):\n"
+                         + format_table({bag.name: report.metrics}, columns=PUBLISHED_METRIC_NAMES))
         (out_dir / "metrics.json").write_text(json.dumps(
             {"bag": str(bag), "checkpoint": str(checkpoint), "rig": rig_source, "results": json_numbers(report.metrics),
              "frames": metrics_frames}, indent=2))

@@ -39,7 +39,6 @@ import numpy as np
 
 __all__ = [
     "CameraHealth", "FrameVerdict", "HealthThresholds", "LowBitDepthProbe", "classify_image", "full_scale", "rate_hz",
-    "scale_to_white_level",
 ]
 
 _SATURATION_LEVEL = 0.98
@@ -86,15 +85,6 @@ def full_scale(dtype: np.dtype) -> float:
     if np.issubdtype(dtype, np.integer):
         return float(np.iinfo(dtype).max)
     return 1.0
-
-
-def scale_to_white_level(image: np.ndarray, white_level: int) -> np.ndarray:
-    """A ``uint16`` image whose full white is ``white_level`` (4095 for 12-bit data) on the full 16-bit
-    range, clipped there; other dtypes, and ``white_level`` 0, unchanged."""
-    if not white_level or image.dtype != np.uint16:
-        return image
-    scaled = np.minimum(image, white_level).astype(np.uint32) * 65535 // white_level
-    return scaled.astype(np.uint16)
 
 
 class LowBitDepthProbe:

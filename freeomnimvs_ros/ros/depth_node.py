@@ -42,9 +42,7 @@ from std_msgs.msg import Header
 from freeomnimvs_ros.core.allocator import keep_large_blocks
 from freeomnimvs_ros.core.config import ConfigError, NodeConfig, model_preset
 from freeomnimvs_ros.core.geometry.rig import RigCalibration, default_rig_path, load_rig
-from freeomnimvs_ros.ros.camera_health import (
-    CameraHealth, FrameVerdict, HealthThresholds, LowBitDepthProbe, rate_hz, scale_to_white_level,
-)
+from freeomnimvs_ros.ros.camera_health import CameraHealth, FrameVerdict, HealthThresholds, LowBitDepthProbe, rate_hz
 from freeomnimvs_ros.ros.camera_info import (
     CameraInfoError,
     UnsupportedModel,
@@ -54,7 +52,7 @@ from freeomnimvs_ros.ros.camera_info import (
 )
 from freeomnimvs_ros.ros.depth_io import depth_to_image
 from freeomnimvs_ros.ros.image_conversion import (
-    ImageConversionError, array_to_image, compressed_to_array, image_to_array,
+    ImageConversionError, array_to_image, compressed_to_array, image_to_array, scale_to_white_level,
 )
 from freeomnimvs_ros.ros.inference_worker import LatestWorker
 from freeomnimvs_ros.ros import log_bridge
@@ -387,8 +385,9 @@ class DepthNode(Node):
         if bits is not None:
             self.get_logger().warn(
                 f"{topic}: its 16-bit images never exceeded {2**bits - 1} in {self._bit_depth_probes[i].frames} "
-                f"frames: a {bits}-bit sensor? Then set image_white_level: {2**bits - 1}; without it they are "
-                f"seen {2 ** (16 - bits)}x too dark (and may count as black)")
+                f"frames: a {bits}-bit sensor? If it is, set image_white_level: {2**bits - 1}; without it they are "
+                f"seen {2 ** (16 - bits)}x too dark (and may count as black). (A dark scene on a sensor of more "
+                "bits looks the same: then leave it.)")
 
     def _on_camera_info(self, i: int, msg: CameraInfo) -> None:
         topic = self.cfg.camera_info_topics[i]

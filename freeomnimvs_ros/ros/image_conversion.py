@@ -62,6 +62,7 @@ __all__ = [
     "image_to_array",
     "image_to_gray",
     "raw_to_array",
+    "scale_to_white_level",
     "to_gray",
 ]
 
@@ -219,6 +220,15 @@ def _demosaic_to_gray(mosaic: np.ndarray, enc: _Encoding, what: str) -> np.ndarr
     import cv2
 
     return cv2.cvtColor(mosaic.astype(enc.dtype, order="C"), getattr(cv2, enc.bayer_code))
+
+
+def scale_to_white_level(image: np.ndarray, white_level: int) -> np.ndarray:
+    """A ``uint16`` image whose full white is ``white_level`` (4095 for 12-bit data) on the full 16-bit
+    range, clipped there; other dtypes, and ``white_level`` 0, unchanged."""
+    if not white_level or image.dtype != np.uint16:
+        return image
+    scaled = np.minimum(image, white_level).astype(np.uint32) * 65535 // white_level
+    return scaled.astype(np.uint16)
 
 
 def array_to_image(

@@ -22,6 +22,7 @@ class RosLogHandler(logging.Handler):
     def __init__(self, ros_logger: Any) -> None:
         super().__init__()
         self.ros_logger = ros_logger
+        self.restore: tuple[int, bool] | None = None  # the Python logger's level and propagate before
         self.setFormatter(logging.Formatter("[%(name)s] %(message)s"))
 
     def emit(self, record: logging.LogRecord) -> None:
@@ -42,12 +43,42 @@ class RosLogHandler(logging.Handler):
 
 
 def attach(ros_logger: Any, name: str = PACKAGE_LOGGER) -> RosLogHandler:
-    """Forward the records of logger ``name`` (and its children) to ``ros_logger``; undo with :func:`detach`."""
+    """Forward the records of logger ``name`` (and its children) to ``ros_logger``; undo with :func:`detach`.
+
+    While attached, the Python logger takes the ROS logger's level (``--log-level debug`` shows the
+    core's debug records too) and stops passing records on to the root logger's handlers, which
+    would print them a second time."""
+    logger = logging.getLogger(name)
     handler = RosLogHandler(ros_logger)
-    logging.getLogger(name).addHandler(handler)
+    if not any(isinstance(h, RosLogHandler) for h in logger.handlers):  # the first: keep what to restore
+        handler.restore = (logger.level, logger.propagate)
+    logger.addHandler(handler)
+    level = _python_level(ros_logger)
+    if level is not None:
+        logger.setLevel(level)
+    logger.propagate = False
     return handler
 
 
 def detach(handler: RosLogHandler | None, name: str = PACKAGE_LOGGER) -> None:
-    if handler is not None:
-        logging.getLogger(name).removeHandler(handler)
+    if handler is None:
+        return
+    logger = logging.getLogger(name)
+    logger.removeHandler(handler)
+    rest = [h for h in logger.handlers if isinstance(h, RosLogHandler)]
+    restore, handler.restore = handler.restore, None
+    if restore is not None:
+        if rest:
+            rest[0].restore = restore  # the next one to go puts the logger back
+        else:
+            logger.setLevel(restore[0])
+            logger.propagate = restore[1]
+
+
+def _python_level(ros_logger: Any) -> int | None:
+    """The ROS logger's effective severity as a ``logging`` level (rcutils and ``logging`` share
+    10/20/30/40/50); None when it cannot tell."""
+    try:
+        return int(ros_logger.get_effective_level())
+    except Exception:  # a logger without levels (a test double): leave the Python level alone
+        return None
