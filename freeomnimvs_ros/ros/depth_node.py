@@ -78,6 +78,7 @@ CHECKPOINT_NONE = "none"
 _ERROR_THROTTLE_S = 5.0
 _WARN_THROTTLE_S = 10.0
 _WORKER_STOP_S = 10.0  # destroy_node waits this long for a set in progress
+_CLOCK_CHECK_PERIOD_S = 0.5  # how often the cameras' clocks are compared (a few ms each time)
 _REASON_CHARS = 160  # a bad-input reason in /diagnostics and the log: the problem, not a whole traceback
 _FROZEN_HINT = (": bit-identical frames, a driver repeating its buffer or a simulated camera without noise "
                 "(frozen_frames: 0 turns the check off)")
@@ -184,7 +185,8 @@ class DepthNode(Node):
         sync_cfg = cfg.sync_config()
         self.sync: ApproximateTimeSync[_Frame] = ApproximateTimeSync(
             n, sync_cfg.slop_s, sync_cfg.queue_size, sync_cfg.jump_back_s)
-        self.alignment = StampAlignment(n, round(sync_cfg.slop_s * 1e9))
+        self.alignment = StampAlignment(n, round(sync_cfg.slop_s * 1e9), sync_cfg.queue_size)
+        self._next_clock_check = 0.0  # monotonic time of the next check (every _CLOCK_CHECK_PERIOD_S)
         self._bit_depth_probes = [LowBitDepthProbe() for _ in range(n)]
         self._calib_hw = [(c.camera.height, c.camera.width) for c in self.base_rig.cameras]
         self._last_image_hw: list[tuple[int, int] | None] = [None] * n
@@ -420,7 +422,8 @@ class DepthNode(Node):
                 if health.check_timeout(now):
                     self.alignment.forget(i)  # its stamps from before the silence say nothing of its return
                     self._camera_state_changed(i)
-            if self.cfg.clock_check:
+            if self.cfg.clock_check and now >= self._next_clock_check:
+                self._next_clock_check = now + _CLOCK_CHECK_PERIOD_S
                 self._check_clocks()
             if now - self._last_return > self.cfg.camera_timeout:  # see _camera_state_changed
                 self._set_active([h.usable for h in self.health])
@@ -430,12 +433,13 @@ class DepthNode(Node):
         set until they agree again. Cameras that cannot be judged keep their verdict. Lock held."""
         candidates = [i for i, h in enumerate(self.health) if h.alive and not h.corrupt and not h.bad_input]
         off_now = {i for i in candidates if self.health[i].clock_offset_s is not None}
-        for i, offset in self.alignment.verdicts(candidates, off_now).items():
+        assessment = self.alignment.assess(candidates, off_now)
+        for i, offset in assessment.verdicts.items():
             if self.health[i].set_clock_offset(offset):
                 self._camera_state_changed(i)
         # no majority to tell which clock is off (two cameras, or two pairs): say what is seen
-        usable = [i for i in candidates if self.health[i].usable]
-        pairs = self.alignment.disagreeing_pairs(usable)
+        pairs = [(a, b, off) for a, b, off in assessment.disagreeing
+                 if self.health[a].usable and self.health[b].usable]
         if pairs and self._throttle("clock_disagree", _WARN_THROTTLE_S):
             seen = ", ".join(f"camera {a + 1} {off:+.3f} s from camera {b + 1}" for a, b, off in pairs)
             self.get_logger().warn(

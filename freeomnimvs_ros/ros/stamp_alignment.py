@@ -10,8 +10,9 @@ and name the problem, and bring it back once its stamps agree again.
 For cameras ``a`` and ``b``, each of ``a``'s recent stamps inside the time ``b``'s recent stamps
 cover is paired with the nearest of them. The two *agree* when, over those pairs, the median stamp
 distance is within a tolerance (the slop) either way, and the median arrival-time difference is
-under :data:`ARRIVAL_BOUND_NS`: stamps a whole number of frame periods apart pair up too, but then
-their messages arrive that far apart. A camera at half the rate of another finds a partner for each
+within what the sync's queue of ``b`` holds (``queue_size`` messages at its arrival rate): stamps a
+whole number of frame periods apart pair up too, but then their messages arrive that far apart,
+and a message later than the queue lasts is never matched anyway. A camera at half the rate of another finds a partner for each
 of its stamps, although the faster one does not, hence "either way". The offset of ``a`` from
 ``b`` is the median of (stamp - arrival) over the pairs minus the same of ``b``, or, without
 pairs (an offset beyond the windows' span), the difference of their medians over the windows.
@@ -29,11 +30,7 @@ from typing import Collection, Sequence
 
 import numpy as np
 
-__all__ = ["ARRIVAL_BOUND_NS", "StampAlignment"]
-
-# Messages of one moment arrive within this of each other, whatever their transports' latencies;
-# stamps that pair up although their messages arrive farther apart are another frame's.
-ARRIVAL_BOUND_NS = 250_000_000
+__all__ = ["Assessment", "StampAlignment"]
 
 
 @dataclass(frozen=True)
@@ -46,13 +43,40 @@ class _Pairing:
     lead_ns: int | None  # clock offset: (stamp - arrival) of a minus that of b (with arrival times)
 
 
+@dataclass(frozen=True)
+class _Window:
+    """A camera's recent stamps, their arrival times (None if not all known) and how long its sync
+    queue lasts at its arrival rate."""
+
+    stamps: np.ndarray
+    arrivals: np.ndarray | None
+    queue_span_ns: float | None
+
+
+@dataclass(frozen=True)
+class Assessment:
+    """What the recent stamps say about the cameras' clocks.
+
+    ``verdicts``: for each camera that can be judged, its offset in seconds from the others'
+    clock (median over those that agree with each other), or None where it agrees with one of
+    them. Not judged (absent): cameras with fewer than ``min_stamps`` stamps, and any camera when
+    no two others agree (no majority). ``disagreeing``: every pair (a, b, offset of a from b in
+    seconds) whose stamps disagree beyond the slop: what there is to report without a majority.
+    """
+
+    verdicts: dict[int, float | None]
+    disagreeing: list[tuple[int, int, float]]
+
+
 class StampAlignment:
     """Recent stamps of ``num_cameras`` cameras and which of them are off the others' clock."""
 
-    def __init__(self, num_cameras: int, slop_ns: int, history: int = 32, min_stamps: int = 8) -> None:
-        if num_cameras < 1 or history < 2 or not 1 <= min_stamps <= history or slop_ns < 0:
-            raise ValueError(f"bad StampAlignment({num_cameras}, {slop_ns}, {history}, {min_stamps})")
+    def __init__(self, num_cameras: int, slop_ns: int, queue_size: int = 10, history: int = 32,
+                 min_stamps: int = 8) -> None:
+        if num_cameras < 1 or history < 2 or not 1 <= min_stamps <= history or slop_ns < 0 or queue_size < 1:
+            raise ValueError(f"bad StampAlignment({num_cameras}, {slop_ns}, {queue_size}, {history}, {min_stamps})")
         self.slop_ns = int(slop_ns)
+        self.queue_size = queue_size
         self.min_stamps = min_stamps
         # per camera: (stamp, arrival) of its recent messages; arrival None when not given
         self._recent: list[collections.deque[tuple[int, int | None]]] = [
@@ -68,28 +92,30 @@ class StampAlignment:
         """Drop a camera's stamps (its stream restarted, or it was silent)."""
         self._recent[camera].clear()
 
-    def _arrays(self, camera: int) -> tuple[np.ndarray, np.ndarray | None]:
-        stamps = np.array([s for s, _ in self._recent[camera]], dtype=np.int64)
-        arrivals = [t for _, t in self._recent[camera]]
-        return stamps, None if None in arrivals else np.array(arrivals, dtype=np.int64)
+    def _arrays(self, camera: int) -> _Window:
+        recent = self._recent[camera]
+        stamps = np.fromiter((s for s, _ in recent), dtype=np.int64, count=len(recent))
+        if any(t is None for _, t in recent):
+            return _Window(stamps, None, None)
+        arrivals = np.fromiter((t for _, t in recent), dtype=np.int64, count=len(recent))
+        # how long the sync's queue of this camera lasts: a message later than that is never matched
+        period = float(np.median(np.diff(np.sort(arrivals)))) if len(arrivals) > 1 else 0.0
+        return _Window(stamps, arrivals, self.queue_size * period)
 
-    def _pairing(self, a: int, b: int) -> _Pairing | None:
-        """``a``'s stamps paired with ``b``'s nearest (module docstring); None without
-        ``min_stamps`` stamps of both."""
-        if len(self._recent[a]) < self.min_stamps or len(self._recent[b]) < self.min_stamps:
-            return None
-        mine, mine_t = self._arrays(a)
-        theirs, theirs_t = self._arrays(b)
-        order = np.argsort(theirs, kind="stable")
-        theirs = theirs[order]
-        theirs_t = None if theirs_t is None else theirs_t[order]
+    def _pairing(self, mine: _Window, theirs_window: _Window) -> _Pairing:
+        """``a``'s stamps (``mine``) paired with ``b``'s nearest (module docstring)."""
+        order = np.argsort(theirs_window.stamps, kind="stable")
+        theirs = theirs_window.stamps[order]
+        mine_t = mine.arrivals
+        theirs_t = None if theirs_window.arrivals is None else theirs_window.arrivals[order]
         timed = mine_t is not None and theirs_t is not None
+        stamps = mine.stamps
         # only the time b's window covers: a slower camera's older stamps have no partner there
-        inside = (mine >= theirs[0] - self.slop_ns) & (mine <= theirs[-1] + self.slop_ns)
+        inside = (stamps >= theirs[0] - self.slop_ns) & (stamps <= theirs[-1] + self.slop_ns)
         if inside.sum() < 2:  # an offset beyond the windows' span
-            lead = int(np.median(mine - mine_t) - np.median(theirs - theirs_t)) if timed else None
-            return _Pairing(False, int(np.median(mine) - np.median(theirs)), None, lead)
-        shared = mine[inside]
+            lead = int(np.median(stamps - mine_t) - np.median(theirs - theirs_t)) if timed else None
+            return _Pairing(False, int(np.median(stamps) - np.median(theirs)), None, lead)
+        shared = stamps[inside]
         pos = np.clip(np.searchsorted(theirs, shared), 1, len(theirs) - 1)
         nearest = np.where(np.abs(shared - theirs[pos - 1]) <= np.abs(shared - theirs[pos]), pos - 1, pos)
         distance = int(np.median(shared - theirs[nearest]))
@@ -99,56 +125,61 @@ class StampAlignment:
         lead = (shared - theirs[nearest]) - arrival  # (stamp - arrival) of a minus that of b
         return _Pairing(True, distance, int(np.median(arrival)), int(np.median(lead)))
 
-    def offset_ns(self, a: int, b: int) -> int | None:
-        """The offset of ``a``'s clock from ``b``'s (see the module docstring); None without
-        ``min_stamps`` stamps of both."""
-        pairing = self._pairing(a, b)
-        if pairing is None:
-            return None
-        return pairing.lead_ns if pairing.lead_ns is not None else pairing.distance_ns
-
-    def _one_way(self, a: int, b: int, tolerance_ns: int) -> bool:
-        pairing = self._pairing(a, b)
-        if pairing is None or not pairing.paired or abs(pairing.distance_ns) > tolerance_ns:
-            return False
-        return pairing.arrival_ns is None or abs(pairing.arrival_ns) <= ARRIVAL_BOUND_NS
-
-    def _agree(self, a: int, b: int, tolerance_ns: int) -> bool:
-        return self._one_way(a, b, tolerance_ns) or self._one_way(b, a, tolerance_ns)
-
-    def verdicts(self, candidates: Sequence[int], off_now: Collection[int] = ()) -> dict[int, float | None]:
-        """For each of the ``candidates`` (the cameras otherwise usable) that can be judged, its offset
-        in seconds from the others' clock (median over those that agree with each other), or None
-        where it agrees with one of them. Not judged (absent): cameras with fewer than
-        ``min_stamps`` stamps, and any camera when no two others agree (no majority).
+    def assess(self, candidates: Sequence[int], off_now: Collection[int] = ()) -> Assessment:
+        """Judge the ``candidates`` (the cameras otherwise usable): see :class:`Assessment`.
 
         ``off_now``: the cameras found off before; they must come within half the slop to agree
         again, so a camera near the slop does not flap in and out."""
         cams = [c for c in candidates if len(self._recent[c]) >= self.min_stamps]
+        windows = {c: self._arrays(c) for c in cams}
+        pairing = {(a, b): self._pairing(windows[a], windows[b]) for a in cams for b in cams if a != b}
+
+        def one_way(a: int, b: int, tolerance_ns: int) -> bool:
+            p = pairing[(a, b)]
+            if not p.paired or abs(p.distance_ns) > tolerance_ns:
+                return False
+            bound = windows[b].queue_span_ns
+            return p.arrival_ns is None or bound is None or abs(p.arrival_ns) <= bound
+
+        def offset(a: int, b: int) -> int:
+            p = pairing[(a, b)]
+            return p.lead_ns if p.lead_ns is not None else p.distance_ns
+
         agree: dict[tuple[int, int], bool] = {}
+        disagreeing = []
         for i, a in enumerate(cams):
             for b in cams[i + 1 :]:
                 tolerance = self.slop_ns // 2 if a in off_now or b in off_now else self.slop_ns
-                agree[(a, b)] = agree[(b, a)] = self._agree(a, b, tolerance)
-        result: dict[int, float | None] = {}
+                agree[(a, b)] = agree[(b, a)] = one_way(a, b, tolerance) or one_way(b, a, tolerance)
+                if not (one_way(a, b, self.slop_ns) or one_way(b, a, self.slop_ns)):
+                    disagreeing.append((a, b, offset(a, b) * 1e-9))
+        verdicts: dict[int, float | None] = {}
         for a in cams:
             others = [b for b in cams if b != a]
             if any(agree[(a, b)] for b in others):
-                result[a] = None
+                verdicts[a] = None
                 continue
             cluster = [b for b in others if any(agree[(b, c)] for c in others if c != b)]
             if len(cluster) >= 2:
-                offsets = [o for o in (self.offset_ns(a, b) for b in cluster) if o is not None]
-                result[a] = float(np.median(offsets)) * 1e-9
-        return result
+                verdicts[a] = float(np.median([offset(a, b) for b in cluster])) * 1e-9
+        return Assessment(verdicts, disagreeing)
+
+    def offset_ns(self, a: int, b: int) -> int | None:
+        """The offset of ``a``'s clock from ``b``'s (see the module docstring); None without
+        ``min_stamps`` stamps of both."""
+        if len(self._recent[a]) < self.min_stamps or len(self._recent[b]) < self.min_stamps:
+            return None
+        p = self._pairing(self._arrays(a), self._arrays(b))
+        return p.lead_ns if p.lead_ns is not None else p.distance_ns
+
+    def verdicts(self, candidates: Sequence[int], off_now: Collection[int] = ()) -> dict[int, float | None]:
+        """:attr:`Assessment.verdicts` of :meth:`assess`."""
+        return self.assess(candidates, off_now).verdicts
 
     def off_cameras(self, candidates: Sequence[int]) -> dict[int, float]:
-        """The judged cameras that are off the others' clock, with their offsets (see :meth:`verdicts`)."""
+        """The judged cameras that are off the others' clock, with their offsets."""
         return {c: off for c, off in self.verdicts(candidates).items() if off is not None}
 
     def disagreeing_pairs(self, cameras: Sequence[int]) -> list[tuple[int, int, float]]:
-        """Pairs of ``cameras`` whose stamps disagree, as (a, b, offset of a from b in seconds): what
-        there is to report when no majority tells which clock is off."""
-        cams = [c for c in cameras if len(self._recent[c]) >= self.min_stamps]
-        return [(a, b, float(self.offset_ns(a, b) or 0) * 1e-9)
-                for i, a in enumerate(cams) for b in cams[i + 1 :] if not self._agree(a, b, self.slop_ns)]
+        """:attr:`Assessment.disagreeing` of :meth:`assess`."""
+        return self.assess(cameras).disagreeing
