@@ -118,3 +118,15 @@ def test_a_large_offset_is_sized_from_stamp_minus_arrival_whatever_the_rates():
             align.add(cam, stamp, arrival)
     off = align.off_cameras(range(4))
     assert list(off) == [3] and off[3] == pytest.approx(5.0, abs=1e-3)
+
+
+def test_a_camera_delivering_late_with_right_stamps_is_fine_within_the_sync_queue():
+    """Right stamps, messages 0.2 s late (a slow link): the sync's queue of 10 holds 0.33 s at
+    30 Hz, so it is matched and must stay. 0.5 s late is beyond what the queue holds."""
+    for late_ms, off in ((200, False), (500, True)):
+        align = StampAlignment(4, slop_ns=10 * MS, queue_size=10)
+        for f in range(60):
+            for cam in range(4):
+                arrival = 5 * 10**9 + f * PERIOD + 3 * MS + (late_ms * MS if cam == 3 else 0)
+                align.add(cam, 10**12 + f * PERIOD, arrival)
+        assert (3 in align.off_cameras(range(4))) is off, late_ms

@@ -170,7 +170,7 @@ class CameraHealth:
             return self._corrupt_reason
         if self.clock_offset_s is not None:
             return (f"stamps {self.clock_offset_s:+.3f} s off the other cameras' (clocks not synchronised? "
-                    "check PTP / chrony on the camera hosts)")
+                    "check PTP / chrony on the camera hosts; or its messages arrive that late)")
         return ""
 
     def set_clock_offset(self, offset_s: float | None) -> bool:
