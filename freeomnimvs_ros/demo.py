@@ -174,6 +174,7 @@ def _run_synthetic(args: argparse.Namespace, estimator_kwargs: dict[str, Any], d
     name = f"synth_{args.scene}_seed{args.seed}"
     print("metrics (DESIGN.md section 5, 192-bin index domain; sky excluded, sky phantom = sky predicted < 20 m):")
     print(format_table({name: metrics}))
+    _print_published(name, metrics)
     title = f"omni_demo: {name} frame {SYNTH_INDEX}, {estimator.model_cfg.preset} model, {result.latency_s * 1000:.0f} ms"
     path = _write_sheet(Path(args.out) / f"{name}.png", list(frame.images), panels, title)
     print(f"wrote {path}")
@@ -219,7 +220,15 @@ def _run_dataset(args: argparse.Namespace, estimator_kwargs: dict[str, Any], dev
     if acc is not None:
         print("metrics (DESIGN.md section 5, 192-bin index domain):")
         print(format_table({name: acc.result()}))
+        _print_published(name, acc.result())
     return 0
+
+
+def _print_published(name: str, metrics: dict[str, float]) -> None:
+    from freeomnimvs_ros.core.metrics import PUBLISHED_METRIC_NAMES, format_table
+
+    print("the same in the published tables' units (error in % of the 192-bin range, mean over frames):")
+    print(format_table({name: metrics}, columns=PUBLISHED_METRIC_NAMES))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -93,6 +93,9 @@ def test_default_run_renders_synthetic_frame_and_reports_metrics(tiny_checkpoint
     assert [name for name, _ in rows] == [f"synth_{demo.SYNTH_SCENE}_seed{demo.SYNTH_SEED}"]
     values = [float(v) for v in rows[0][1].replace("|", " ").split()]
     assert all(np.isfinite(values)) and 0 <= values[0] <= 100 and values[3] > 0  # bad1 in %, MAE of an untrained net
+    pub = re.search(r"^\| synth_\S+ \|((?: [-0-9.]+ \|){5})$", stdout, re.M)
+    assert "published tables' units" in stdout and pub
+    assert float(pub.group(1).split("|")[3]) == pytest.approx(values[3] / 192 * 100, rel=1e-3, abs=0.01)  # MAE
     (sheet,) = _wrote(stdout)
     assert sheet.parent == out and sheet.is_file()
     img = cv2.imread(str(sheet))
