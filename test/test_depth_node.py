@@ -945,9 +945,12 @@ def test_max_output_rate_caps_the_depth_rate(ros, scene):
     assert 1.5 <= rate_shown[0] <= 2.5, rate_shown
     during = [t for t, _ in arrivals if t >= start]
     assert arrivals and 3 <= len(during) <= 8, (len(during), sets_sent)  # 3 s at 2 Hz, not ~30 answers
-    # after the first (real, slow) answer: the starts are 0.5 s apart, and so are the outputs
-    gaps = [b - a for (a, _), (b, _) in zip(arrivals[1:], arrivals[2:])]
-    assert min(gaps) > 0.4, gaps
+    # after the first (real, slow) answer: the starts are 0.5 s apart, and so are the outputs. Timed
+    # where the node publishes: the tester's receive times carry its own executor's stalls (a 0.76 s
+    # gap then a 0.13 s one were seen on a loaded machine)
+    published = list(node._published_at)
+    gaps = [b - a for a, b in zip(published[1:], published[2:])]
+    assert len(published) >= 4 and min(gaps) > 0.4, gaps
     assert node.worker.dropped_stale > 0.5 * sets_sent  # the sets in between were replaced, not queued
 
 
