@@ -203,6 +203,14 @@ def test_stamp_forms_and_parameter_validation() -> None:
 
     assert stamp_to_ns(Time()) == stamp_to_ns((3, 250_000_000)) == stamp_to_ns(3.25) == 3_250_000_000
     assert stamp_to_ns(2) == 2_000_000_000
+    # numpy scalars, as rosbags messages and pandas columns hold them
+    import numpy as np
+
+    assert stamp_to_ns((np.int32(3), np.uint32(250_000_000))) == stamp_to_ns(np.float64(3.25)) == 3_250_000_000
+    assert stamp_to_ns(np.int64(2)) == 2_000_000_000 and isinstance(stamp_to_ns(np.int64(2)), int)
+    for bad_stamp in (True, (3, True), np.bool_(True), (3.0, 0), "3"):
+        with pytest.raises(SyncError):
+            stamp_to_ns(bad_stamp)
     for bad in [dict(num_streams=0), dict(slop_s=-1), dict(slop_s=math.nan), dict(queue_size=0),
                 dict(jump_back_s=-1.0), dict(jump_back_s=math.nan)]:
         kwargs = dict(num_streams=2, slop_s=0.01, queue_size=3) | bad

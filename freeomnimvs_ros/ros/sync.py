@@ -59,6 +59,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Any, Generic, Sequence, TypeVar
 
@@ -83,14 +84,16 @@ def stamp_to_ns(stamp: Stamp) -> int:
     if isinstance(stamp, tuple):
         if len(stamp) != 2:
             raise SyncError(f"stamp tuple must be (sec, nanosec), got {stamp!r}")
-        sec, nsec = stamp
-        if not all(isinstance(v, int) and not isinstance(v, bool) for v in (sec, nsec)):
+        # numpy integers too (rosbags messages, pandas columns): any exact integer type
+        if not all(isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in stamp):
             raise SyncError(f"stamp (sec, nanosec) must be integers, got {stamp!r}")
+        sec, nsec = (int(v) for v in stamp)
         if sec < 0 or not 0 <= nsec < 1_000_000_000:
             raise SyncError(f"stamp (sec, nanosec) out of range: {stamp!r}")
         return sec * 1_000_000_000 + nsec
-    if isinstance(stamp, bool) or not isinstance(stamp, (int, float)):
+    if isinstance(stamp, bool) or not isinstance(stamp, numbers.Real):
         raise SyncError(f"stamp must be seconds or (sec, nanosec), got {type(stamp).__name__}")
+    stamp = int(stamp) if isinstance(stamp, numbers.Integral) else float(stamp)
     if not math.isfinite(stamp) or stamp < 0:
         raise SyncError(f"stamp must be finite and >= 0 seconds, got {stamp!r}")
     if isinstance(stamp, int):
