@@ -342,3 +342,15 @@ def test_compressed_bayer_is_demosaiced_like_the_raw_transport(encoding: str) ->
     assert gray.dtype == dtype
     np.testing.assert_array_equal(gray, raw)
     assert not np.array_equal(compressed_to_array("mono8; png compressed ", png.reshape(-1)), raw)
+
+
+def test_raw_data_is_counted_in_bytes_whatever_its_item_size() -> None:
+    """rosbags hands numpy arrays; a uint16 buffer of a mono16 image is its bytes, not its items."""
+    from freeomnimvs_ros.ros.image_conversion import raw_to_array
+
+    image = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    for data in (image.tobytes(), image.reshape(-1), memoryview(image.reshape(-1))):
+        out = raw_to_array("mono16", 3, 4, 8, sys.byteorder == "big", data)
+        np.testing.assert_array_equal(out, image)
+    with pytest.raises(ImageConversionError, match="not a byte buffer"):
+        raw_to_array("mono8", 1, 2, 2, False, [1, 2])

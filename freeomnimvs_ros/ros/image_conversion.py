@@ -174,7 +174,11 @@ def raw_to_array(
             f"{where}{encoding} image {width}x{height}: step {step} < width * {bpp} bytes "
             f"per pixel = {width * bpp}"
         )
-    nbytes = len(data)  # array('B') / bytes: len is the byte count
+    try:
+        nbytes = memoryview(data).nbytes  # bytes, array('B'), numpy: the byte count, whatever the item size
+    except TypeError:
+        raise ImageConversionError(f"{where}{encoding} image data is not a byte buffer "
+                                   f"({type(data).__name__})") from None
     if nbytes == 0:
         raise ImageConversionError(f"{where}{encoding} image {width}x{height} has empty data")
     if nbytes != step * height:
