@@ -280,6 +280,7 @@ def _sunny_dict() -> dict:
         (lambda d: d["cameras"][0].__setitem__("pose", [0, 0, 0, 0, 0]), "cameras[0].pose"),
         (lambda d: d["cameras"][0].__setitem__("model", "pinhole"), "cameras[0].model"),
         (lambda d: d["config"].__setitem__("omnimvs_sweep_min_depth", -1), "omnimvs_sweep_min_depth"),
+        (lambda d: d["cameras"][2].__setitem__("cam_id", "three"), "cameras[2].cam_id: not an integer"),
     ],
 )
 def test_rig_validation_names_the_bad_field(mutate, field):

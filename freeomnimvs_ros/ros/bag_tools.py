@@ -402,8 +402,7 @@ def bag_info(bag: str | Path) -> dict[str, Any]:
         "duration_s": max(0, end - start) / _NS,
         "rig_embedded": RIG_KEY in custom,
         "dataset_frames": len(custom[FRAMES_KEY].split(",")) if custom.get(FRAMES_KEY) else None,
-        "masks_embedded": sorted(int(k.rsplit("cam", 1)[1]) for k in custom
-                                 if k.startswith(MASK_KEY_FMT.split("%")[0]) and k.rsplit("cam", 1)[1].isdigit()),
+        "masks_embedded": sorted(_mask_entries(custom)),
     }
 
 
@@ -514,7 +513,6 @@ def _embedded_masks(rig: Any, root: Path) -> dict[str, str]:
 def _load_rig(rig_path: str | None, bag: Path):
     import base64
     import binascii
-    import tempfile
 
     import yaml
 
@@ -531,35 +529,21 @@ def _load_rig(rig_path: str | None, bag: Path):
     except yaml.YAMLError as exc:
         raise BagToolError(f"{bag}: embedded rig YAML is invalid ({exc}); pass --rig") from None
     source = f"{bag} (custom_data {RIG_KEY})"
-    cams = data.get("cameras") if isinstance(data, dict) else None
-    named = {}  # cam_id -> that camera's YAML mapping, for the cameras that name an invalid_mask
-    for i, cam in enumerate(cams if isinstance(cams, list) else []):
-        if isinstance(cam, dict) and cam.get("invalid_mask"):
-            try:
-                named[int(cam.get("cam_id", i + 1))] = cam
-            except (TypeError, ValueError):
-                raise BagToolError(f"{bag}: embedded rig YAML: cameras[{i}].cam_id is not a number "
-                                   f"({cam.get('cam_id')!r}); pass --rig") from None
-    if not named:
-        return rig_from_dict(data, source=source), "bag"
-    originals = {cam_id: cam["invalid_mask"] for cam_id, cam in named.items()}
-    # the rig loader reads mask files: the embedded PNGs are written out for it
-    with tempfile.TemporaryDirectory(prefix="omni_bag_masks_") as folder:
-        for cam_id, cam in named.items():
-            blob = custom.get(MASK_KEY_FMT % cam_id)
-            if blob is None:
-                continue  # not embedded: the loader reports it and that camera uses its whole image
-            path = Path(folder) / f"cam{cam_id}.png"
-            try:
-                path.write_bytes(base64.b64decode(blob, validate=True))
-            except (binascii.Error, ValueError) as exc:
-                raise BagToolError(f"{bag}: the embedded invalid_mask of camera {cam_id} is not base64 "
-                                   f"({exc}); pass --rig") from None
-            cam["invalid_mask"] = str(path)
-        rig = rig_from_dict(data, source=source)
-    for rig_cam in rig.cameras:  # the YAML's own names again, not the temporary files'
-        rig_cam.invalid_mask = originals.get(rig_cam.cam_id, rig_cam.invalid_mask)
-    return rig, "bag"
+    masks: dict[int, bytes] = {}  # the PNGs the bag carries, by cam_id
+    for cam_id, blob in _mask_entries(custom).items():
+        try:
+            masks[cam_id] = base64.b64decode(blob, validate=True)
+        except (binascii.Error, ValueError) as exc:
+            raise BagToolError(f"{bag}: the embedded invalid_mask of camera {cam_id} is not base64 ({exc}); "
+                               "pass --rig") from None
+    return rig_from_dict(data, source=source, masks=masks), "bag"
+
+
+def _mask_entries(custom: dict[str, str]) -> dict[int, str]:
+    """The ``custom_data`` entries of embedded masks (:data:`MASK_KEY_FMT`), by cam_id."""
+    prefix = MASK_KEY_FMT.split("%")[0]
+    return {int(key[len(prefix):]): value for key, value in custom.items()
+            if key.startswith(prefix) and key[len(prefix):].isdigit()}
 
 
 def _frame_period_s(reader: Any, img_conns: Sequence[Any]) -> float | None:

@@ -237,16 +237,21 @@ INVALID_MASK_WARN_FRACTION = 0.5
 
 
 def load_invalid_mask(path: Path, camera: CameraModel, where: str) -> np.ndarray:
-    """A camera's ``invalid_mask`` image as bool (H, W): nonzero pixels are invalid (no scene there),
-    or, in a PNG with a transparent background, the opaque ones.
+    """A camera's ``invalid_mask`` file as bool (H, W): see :func:`decode_invalid_mask`."""
+    return decode_invalid_mask(path.read_bytes(), camera, where, path.name)
 
-    Any size with the camera's aspect ratio works: it is mapped to the image by scale.
+
+def decode_invalid_mask(data: bytes, camera: CameraModel, where: str, name: str) -> np.ndarray:
+    """A camera's ``invalid_mask`` image (the bytes of a PNG or other image file ``name``) as bool
+    (H, W): nonzero pixels are invalid (no scene there), or, in a PNG with a transparent
+    background, the opaque ones. Any size with the camera's aspect ratio works: it is mapped to
+    the image by scale.
     """
     import cv2  # only rigs with masks need it
 
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if image is None:
-        raise RigCalibrationError(f"{where}.invalid_mask: cannot read {path} as an image")
+        raise RigCalibrationError(f"{where}.invalid_mask: cannot read {name} as an image")
     if image.ndim == 3 and image.shape[2] == 4 and image[..., 3].min() != image[..., 3].max():
         pixels = image[..., 3] != 0  # drawn on a transparent background: what is drawn is the mask
     elif image.ndim == 3:
@@ -256,29 +261,31 @@ def load_invalid_mask(path: Path, camera: CameraModel, where: str) -> np.ndarray
     mask_h, mask_w = pixels.shape
     if abs(mask_h * camera.width - mask_w * camera.height) > 0.01 * camera.width * mask_h:
         raise RigCalibrationError(
-            f"{where}.invalid_mask: {path.name} is {mask_w}x{mask_h} (w x h), which is not the aspect "
+            f"{where}.invalid_mask: {name} is {mask_w}x{mask_h} (w x h), which is not the aspect "
             f"ratio of the camera's image_size {camera.width}x{camera.height}"
         )
     fraction = float(pixels.mean())
     if fraction == 0.0:
         _LOG.warning("%s.invalid_mask: %s marks no pixel invalid (all zero): that camera uses its whole image",
-                     where, path.name)
+                     where, name)
     elif fraction > INVALID_MASK_WARN_FRACTION:
         _LOG.warning(
             "%s.invalid_mask: %s marks %.0f%% of the image invalid; nonzero (white) pixels are the invalid "
-            "ones, so invert the mask if white is where the camera sees the scene", where, path.name,
+            "ones, so invert the mask if white is where the camera sees the scene", where, name,
             100 * fraction,
         )
     return pixels
 
 
 def _invalid_pixels(raw: Mapping[str, Any], camera: CameraModel, where: str, base_dir: Path | None,
-                    missing: list[str]) -> np.ndarray | None:
+                    embedded: bytes | None, missing: list[str]) -> np.ndarray | None:
     name = raw.get("invalid_mask")
     if not name:
         return None
     if not isinstance(name, str):
         raise RigCalibrationError(f"{where}.invalid_mask: expected a file name, got {type(name).__name__}")
+    if embedded is not None:
+        return decode_invalid_mask(embedded, camera, where, f"{name} (embedded)")
     path = Path(name).expanduser()
     if not path.is_absolute():
         if base_dir is None:
@@ -292,11 +299,14 @@ def _invalid_pixels(raw: Mapping[str, Any], camera: CameraModel, where: str, bas
 
 
 def rig_from_dict(d: Mapping[str, Any], source: str = "<dict>",
-                  base_dir: str | os.PathLike[str] | None = None) -> RigCalibration:
+                  base_dir: str | os.PathLike[str] | None = None,
+                  masks: Mapping[int, bytes] | None = None) -> RigCalibration:
     """Validate and parse an OmniMVS-style rig configuration mapping.
 
     ``base_dir``: the folder that relative ``invalid_mask`` file names are looked up in; a named
     mask that is not found there is reported and not applied (the whole image is used).
+    ``masks``: image bytes of the named masks by ``cam_id``, taken instead of the files (a bag
+    carries them so).
     """
     if not isinstance(d, Mapping):
         raise RigCalibrationError(f"{source}: top level must be a mapping")
@@ -311,7 +321,10 @@ def rig_from_dict(d: Mapping[str, Any], source: str = "<dict>",
         where = f"{source}.cameras[{i}]"
         if not isinstance(raw, Mapping):
             raise RigCalibrationError(f"{where}: must be a mapping")
-        cam_id = int(raw.get("cam_id", i + 1))
+        try:
+            cam_id = int(raw.get("cam_id", i + 1))
+        except (TypeError, ValueError):
+            raise RigCalibrationError(f"{where}.cam_id: not an integer ({raw.get('cam_id')!r})") from None
         if cam_id in seen_ids:
             raise RigCalibrationError(f"{where}.cam_id: duplicate id {cam_id}")
         seen_ids.add(cam_id)
@@ -325,7 +338,7 @@ def rig_from_dict(d: Mapping[str, Any], source: str = "<dict>",
                 rotation=rodrigues(pose[:3]),
                 translation=np.asarray(pose[3:], dtype=np.float64),
                 invalid_mask=raw.get("invalid_mask") or None,
-                invalid_pixels=_invalid_pixels(raw, camera, where, folder, missing_masks),
+                invalid_pixels=_invalid_pixels(raw, camera, where, folder, (masks or {}).get(cam_id), missing_masks),
             )
         )
     if missing_masks:
