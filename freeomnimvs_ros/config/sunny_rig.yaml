@@ -15,8 +15,8 @@ dataset:
   end: 1 # end frame index
 
 # Per camera, `invalid_mask: file.png` (a path beside this file, or absolute) marks where the image
-# shows no scene, such as the robot's own body: nonzero pixels are left out of the sweep. The dataset's
-# mask files are not shipped, so this rig names none.
+# shows no scene, such as the robot's own body: nonzero pixels are left out of the sweep and blacked
+# out in the network's input. The dataset's mask files are not shipped, so this rig names none.
 cameras:
   - cam_id: 1
     img_dir: "cam1"

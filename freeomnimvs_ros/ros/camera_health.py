@@ -1,7 +1,8 @@
 """Per-camera liveness and image sanity for the depth node (pure Python + numpy, no rclpy).
 
 A camera is **usable** when it is *alive* (a message arrived within
-``timeout_s``, wall clock) and not *corrupt*. Each frame gets a verdict:
+``timeout_s``, wall clock), not *corrupt*, not sending bad input, and on the
+other cameras' clock (all below). Each frame gets a verdict:
 
 * ``black``: the mean intensity is below ``black_level`` x full scale
   (lens cap, dead sensor, exposure stuck at 0);

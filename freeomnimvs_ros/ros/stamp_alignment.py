@@ -14,8 +14,9 @@ within what the sync's queue of ``b`` holds (``queue_size`` messages at its arri
 whole number of frame periods apart pair up too, but then their messages arrive that far apart,
 and a message later than the queue lasts is never matched anyway. A camera at half the rate of another finds a partner for each
 of its stamps, although the faster one does not, hence "either way". The offset of ``a`` from
-``b`` is the median of (stamp - arrival) over the pairs minus the same of ``b``, or, without
-pairs (an offset beyond the windows' span), the difference of their medians over the windows.
+``b`` is the median over the pairs of (stamp - arrival) of ``a`` minus that of ``b``; without
+pairs (an offset beyond the windows' span), the difference of the windows' medians of (stamp -
+arrival), or of the stamps when arrival times are not known.
 
 A camera is **off** when it agrees with none of the others while at least two of those agree with
 each other: with two cameras, or two pairs that disagree, there is no majority to tell which

@@ -68,7 +68,7 @@ class RigCamera:
     translation: np.ndarray  # (3,) camera centre in the rig frame
     invalid_mask: str | None = None  # the YAML's mask file name, as written there
     # bool (Hm, Wm), True where the image shows no scene (the robot's body, a mount); loaded from
-    # ``invalid_mask`` at the calibration's size and mapped to any image size by scale
+    # ``invalid_mask`` at the mask file's own size and mapped to any image size by scale
     invalid_pixels: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def invalid_at(self, px: np.ndarray) -> np.ndarray:
@@ -136,7 +136,8 @@ class RigCalibration:
         }
 
     def fingerprint(self) -> str:
-        """Hash of the geometry (intrinsics, extrinsics, min depth); dataset bookkeeping excluded."""
+        """Hash of the geometry (intrinsics, extrinsics, min depth) and the invalid_mask pixels;
+        dataset bookkeeping and file names excluded."""
         geo = {"min_depth": self.min_depth, "cameras": [c.to_dict() for c in self.cameras]}
         for cam, rig_cam in zip(geo["cameras"], self.cameras):
             cam.pop("img_dir", None)
