@@ -184,6 +184,19 @@ def test_corrupt_dataset_writes_occ_copy_sharing_gt(tmp_path):
     assert gt_path(tmp_path / "narrow-occ", 2, 160).is_file() and gt_path(tmp_path / "narrow-occ", 2).is_file()
     with pytest.raises(ValueError, match="source itself"):
         corrupt_dataset(src, src)
+    # a camera's invalid_mask in a subfolder travels with the copy, so both mask alike
+    import cv2
+
+    (src / "masks").mkdir()
+    body = np.zeros((h, w), np.uint8)
+    body[h // 2 :] = 255
+    cv2.imwrite(str(src / "masks" / "body1.png"), body)
+    config = yaml.safe_load((src / "config.yaml").read_text())
+    config["cameras"][0]["invalid_mask"] = "masks/body1.png"
+    (src / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    corrupt_dataset(src, tmp_path / "masked-occ", indices=[2], seed=1, config=ALWAYS)
+    copied = OmniMVSDataset(tmp_path / "masked-occ", indices=[2]).rig.cameras[0].invalid_pixels
+    np.testing.assert_array_equal(copied, OmniMVSDataset(src, indices=[2]).rig.cameras[0].invalid_pixels)
 
 
 def test_corruption_cli_writes_the_split(tmp_path, capsys):

@@ -154,7 +154,8 @@ def corrupt_dataset(
     Images of ``indices`` (default: every frame of the source config's range)
     are corrupted and written under the same relative paths; ground-truth
     TIFFs are hard-linked (copied where linking fails) unchanged; the root's
-    plain files (``config.yaml``, invalid masks) are copied, and ``splits.yaml``
+    plain files (``config.yaml``, invalid masks) and the cameras' ``invalid_mask`` files
+    are copied, and ``splits.yaml``
     with each split cut down to the frames written (empty ones left out).
     Returns the indices written. Only those frames exist in the copy: its
     splits and "all" name them and no others.
@@ -172,6 +173,11 @@ def corrupt_dataset(
     for entry in src.iterdir():
         if entry.is_file() and entry.name != SPLITS_FILE:
             shutil.copy2(entry, dst / entry.name)
+    for cam in dataset.rig.cameras:  # invalid masks in subfolders (masks/cam1.png) too: the copy masks alike
+        mask = Path(cam.invalid_mask).expanduser() if cam.invalid_mask else None
+        if mask is not None and not mask.is_absolute() and (src / mask).is_file():
+            (dst / mask).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src / mask, dst / mask)
     if (src / SPLITS_FILE).is_file():
         written = set(dataset.indices)
         names = (yaml.safe_load((src / SPLITS_FILE).read_text()) or {}).keys()
