@@ -502,10 +502,12 @@ def _embedded_masks(rig: Any, root: Path) -> dict[str, str]:
     """custom_data entries carrying the PNG of every camera whose ``invalid_mask`` was loaded."""
     import base64
 
+    from ..core.geometry.rig import invalid_mask_path
+
     entries = {}
     for cam in rig.cameras:
         if cam.invalid_pixels is not None:
-            png = (root / Path(cam.invalid_mask).expanduser()).read_bytes()  # absolute names stay absolute
+            png = invalid_mask_path(cam.invalid_mask, root).read_bytes()
             entries[MASK_KEY_FMT % cam.cam_id] = base64.b64encode(png).decode("ascii")
     return entries
 

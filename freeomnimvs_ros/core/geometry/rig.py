@@ -278,6 +278,15 @@ def decode_invalid_mask(data: bytes, camera: CameraModel, where: str, name: str)
     return pixels
 
 
+def invalid_mask_path(name: str, base_dir: str | os.PathLike[str] | None) -> Path | None:
+    """Where a rig's ``invalid_mask`` file name points: absolute (``~`` expanded) as written, else
+    relative to ``base_dir`` (the rig YAML's folder); None for a relative name without a folder."""
+    path = Path(name).expanduser()
+    if path.is_absolute():
+        return path
+    return None if base_dir is None else Path(base_dir) / path
+
+
 def _invalid_pixels(raw: Mapping[str, Any], camera: CameraModel, where: str, base_dir: Path | None,
                     embedded: bytes | None, missing: list[str]) -> np.ndarray | None:
     name = raw.get("invalid_mask")
@@ -287,12 +296,10 @@ def _invalid_pixels(raw: Mapping[str, Any], camera: CameraModel, where: str, bas
         raise RigCalibrationError(f"{where}.invalid_mask: expected a file name, got {type(name).__name__}")
     if embedded is not None:
         return decode_invalid_mask(embedded, camera, where, f"{name} (embedded)")
-    path = Path(name).expanduser()
-    if not path.is_absolute():
-        if base_dir is None:
-            missing.append(f"{name} (no folder to look in)")
-            return None
-        path = base_dir / path
+    path = invalid_mask_path(name, base_dir)
+    if path is None:
+        missing.append(f"{name} (no folder to look in)")
+        return None
     if not path.is_file():
         missing.append(str(path))
         return None
