@@ -150,10 +150,12 @@ class StampAlignment:
         disagreeing = []
         for i, a in enumerate(cams):
             for b in cams[i + 1 :]:
-                tolerance = self.slop_ns // 2 if a in off_now or b in off_now else self.slop_ns
-                agree[(a, b)] = agree[(b, a)] = one_way(a, b, tolerance) or one_way(b, a, tolerance)
-                if not (one_way(a, b, self.slop_ns) or one_way(b, a, self.slop_ns)):
+                agrees = one_way(a, b, self.slop_ns) or one_way(b, a, self.slop_ns)
+                if not agrees:
                     disagreeing.append((a, b, offset(a, b) * 1e-9))
+                elif a in off_now or b in off_now:  # back only within half the slop
+                    agrees = one_way(a, b, self.slop_ns // 2) or one_way(b, a, self.slop_ns // 2)
+                agree[(a, b)] = agree[(b, a)] = agrees
         verdicts: dict[int, float | None] = {}
         for a in cams:
             others = [b for b in cams if b != a]
