@@ -29,7 +29,7 @@ and checks that both give the same result:
 
 The one-shot forms are bound by memory traffic and fresh-page faults rather than arithmetic,
 which is why the gap depends on the CPU and on the allocator (``bench_model.py
---no-malloc-tuning``; README, "On a CPU without AMX").
+--no-malloc-tuning``; docs/performance.md).
 """
 
 from __future__ import annotations
