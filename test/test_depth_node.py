@@ -116,13 +116,16 @@ class Harness:
         msg.header.frame_id = "cam"
         return msg
 
-    def publish_set(self, images, cams=(0, 1, 2, 3), stamp=None, replace=None, frozen=(), encodings=None) -> int:
+    def publish_set(self, images, cams=(0, 1, 2, 3), stamp=None, replace=None, frozen=(), encodings=None,
+                    nanosec=None) -> int:
         """One image per camera in ``cams`` at one stamp; ``frozen`` cameras send their image unchanged,
-        ``encodings`` relabels some cameras' mono8 bytes (camera -> encoding)."""
+        ``encodings`` relabels some cameras' mono8 bytes (camera -> encoding), ``nanosec`` gives some
+        cameras' stamps a fraction of a second (camera -> nanoseconds)."""
         stamp = self.next_stamp() if stamp is None else stamp
         for i in cams:
             msg = (replace or {}).get(i) or self.image_msg(
-                images[i], stamp, vary=i not in frozen, encoding=(encodings or {}).get(i, "mono8"))
+                images[i], stamp, nanosec=(nanosec or {}).get(i, 0), vary=i not in frozen,
+                encoding=(encodings or {}).get(i, "mono8"))
             self.pubs[i].publish(msg)
         return stamp
 
@@ -385,6 +388,16 @@ def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):
         assert problem and topics[0] + "/compressed" in problem[-1].msg
         assert node.dropped_bad_input == bad_before + 1
         assert answered(900, "png")  # and it goes on
+
+
+def test_stamps_a_few_milliseconds_apart_make_one_set(ros, scene):
+    """Four camera drivers stamp their own frames: stamps within ``sync_slop`` of each other are one
+    set, and its depth carries the newest of them."""
+    node, harness, _ = ros
+    offsets = {0: 0, 1: 3_000_000, 2: 6_500_000, 3: 9_000_000}  # slop 0.01 s
+    assert node.cfg.sync_slop == pytest.approx(0.01)
+    _, msg = _answer(harness, scene.images, nanosec=offsets)
+    assert (msg.header.stamp.nanosec, msg.header.frame_id) == (9_000_000, node.cfg.frame_id)
 
 
 def test_stamps_beyond_slop_give_no_output(ros, scene):

@@ -367,7 +367,7 @@ class DepthNode(Node):
                 return
             frame = _Frame(image, stamp_ns, arrival)
             jumps = self.sync.jumps_back[i]
-            matched = self.sync.add(i, stamp_ns, frame)
+            matched = self.sync.add(i, divmod(stamp_ns, 1_000_000_000), frame)  # (sec, nanosec): an int is seconds
             if self.sync.jumps_back[i] != jumps:
                 self.alignment.forget(i)
                 if self._throttle((topic, "jump"), _WARN_THROTTLE_S):
