@@ -208,6 +208,12 @@ def test_stamp_forms_and_parameter_validation() -> None:
 
     assert stamp_to_ns((np.int32(3), np.uint32(250_000_000))) == stamp_to_ns(np.float64(3.25)) == 3_250_000_000
     assert stamp_to_ns(np.int64(2)) == 2_000_000_000 and isinstance(stamp_to_ns(np.int64(2)), int)
+    # nanoseconds passed as a plain number: far beyond ROS time in seconds, refused with a hint
+    with pytest.raises(SyncError, match="divmod"):
+        stamp_to_ns(1_765_000_000_123_456_789)
+    with pytest.raises(SyncError, match="beyond ROS time"):
+        stamp_to_ns(float(2**31))
+    assert stamp_to_ns(2**31 - 1) == (2**31 - 1) * 1_000_000_000
     for bad_stamp in (True, (3, True), np.bool_(True), (3.0, 0), "3"):
         with pytest.raises(SyncError):
             stamp_to_ns(bad_stamp)

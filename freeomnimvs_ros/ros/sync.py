@@ -77,6 +77,9 @@ class SyncError(ValueError):
     """Invalid stamp, stream index, mask or synchroniser parameter."""
 
 
+MAX_STAMP_S = 2**31  # builtin_interfaces/Time.sec is an int32
+
+
 def stamp_to_ns(stamp: Stamp) -> int:
     """Integer nanoseconds of a stamp; raises :class:`SyncError` for invalid ones."""
     if hasattr(stamp, "sec") and hasattr(stamp, "nanosec"):
@@ -96,6 +99,9 @@ def stamp_to_ns(stamp: Stamp) -> int:
     stamp = int(stamp) if isinstance(stamp, numbers.Integral) else float(stamp)
     if not math.isfinite(stamp) or stamp < 0:
         raise SyncError(f"stamp must be finite and >= 0 seconds, got {stamp!r}")
+    if stamp >= MAX_STAMP_S:  # builtin_interfaces/Time's sec is an int32: a number this big is nanoseconds
+        raise SyncError(f"stamp {stamp!r} s is beyond ROS time (sec < 2**31); for nanoseconds pass "
+                        "(sec, nanosec), e.g. divmod(ns, 10**9)")
     if isinstance(stamp, int):
         return stamp * 1_000_000_000
     return round(stamp * 1e9)
