@@ -420,3 +420,61 @@ def test_a_cameras_invalid_mask_travels_in_the_bag(dataset, checkpoint, tmp_path
     assert rig.cameras[1].invalid_mask == "body2.png" and rig.cameras[0].invalid_pixels is None
     report = evaluate_bag(bag, str(checkpoint), out_dir=tmp_path / "eval", images=0, show_progress=False)
     assert report.sets == 3 and "invalid_mask applied to camera 2" in report.notes
+
+
+def test_evaluate_runs_fp32_unless_told_otherwise_also_where_bf16_is_native(recorded, checkpoint, tmp_path,
+                                                                             monkeypatch, capsys):
+    """The documented numbers are omni_evaluate --precision fp32's: evaluate must not follow 'auto'
+    into bf16 on a CUDA / AMX machine by default, and metrics.json says what ran."""
+    from freeomnimvs_ros.core import inference
+    from freeomnimvs_ros.core import precision as precision_mod
+
+    monkeypatch.setattr(precision_mod, "native_bf16", lambda device: True)  # 'auto' would pick bf16 here
+    ran: list[str] = []  # the precision of every forward pass, as inference enters it
+    real_autocast = inference.autocast
+    monkeypatch.setattr(inference, "autocast", lambda device, p: ran.append(p) or real_autocast(device, p))
+
+    out = tmp_path / "default"
+    assert main(["evaluate", str(recorded), "--checkpoint", str(checkpoint), "--out", str(out), "--images", "0",
+                 "--quiet"]) == 0
+    assert ran == ["fp32"] * 3 and json.loads((out / "metrics.json").read_text())["precision"] == "fp32"
+    assert "3 image sets estimated (fp32)" in capsys.readouterr().out
+
+    ran.clear()
+    report = evaluate_bag(recorded, str(checkpoint), out_dir=tmp_path / "auto", images=0, show_progress=False,
+                          precision="auto")
+    assert ran == ["bf16"] * 3 and report.precision == "bf16" and report.metrics["n_frames"] == 3
+    assert json.loads((tmp_path / "auto" / "metrics.json").read_text())["precision"] == "bf16"
+    assert any("precision bf16 (asked: auto)" in note for note in report.notes)
+    with pytest.raises(BagToolError, match="--precision"):
+        evaluate_bag(recorded, str(checkpoint), out_dir=tmp_path / "bad", precision="int8", show_progress=False)
+
+
+def test_a_frame_whose_ground_truth_cannot_be_read_leaves_none_of_its_messages(dataset, tmp_path, capsys):
+    """record-dataset reads a frame's GT before writing the frame: a corrupt GT file stops the
+    recording as before (an error, the bag holding the frames before it), with no images, camera
+    infos or GT of the bad frame in the bag."""
+    import shutil
+
+    broken = tmp_path / "broken_gt"
+    shutil.copytree(dataset, broken)
+    ds = OmniMVSDataset(broken)
+    ds.gt_path(2).write_bytes(b"not a tiff")  # frame 2: the second recorded frame (k = 1)
+    bag = tmp_path / "bag"
+    assert main(["record-dataset", str(broken), str(bag), "--rate", "5", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "unreadable TIFF" in err and "after 1 frames" in err
+    bad_stamp = NS + NS // 5
+    msgs = _read_all(bag)
+    assert set(msgs) == {f"/omni/cam{v}/{kind}" for v in range(1, 5)
+                         for kind in ("image_raw", "camera_info")} | {"/omni/depth_gt"}
+    for topic, messages in msgs.items():
+        assert [t for t, _ in messages] == [NS], topic  # frame 1 only: nothing at the bad frame's stamp
+        assert all(m.header.stamp.sec * NS + m.header.stamp.nanosec != bad_stamp for _, m in messages)
+    info = bag_info(bag)
+    assert info["dataset_frames"] == 1 and info["messages"] == 9
+    # a missing GT file: the same, and with no frame written the bag is removed as before
+    ds.gt_path(1).unlink()
+    first = tmp_path / "first"
+    assert main(["record-dataset", str(broken), str(first), "--quiet"]) == 2
+    assert "ground-truth file not found" in capsys.readouterr().err and not first.exists()

@@ -127,9 +127,10 @@ def test_train_resume_checkpoint_log_and_curve(tiny_dataset, tmp_path):
                       batch_size=2, checkpoint_every=1, device="cpu")
     final = train(cfg, TINY, show_progress=False)
     assert read_checkpoint(tmp_path / "run" / "last.pt")["step"] == 2
-    # a row logged after the last checkpoint (a killed run) is dropped on resume: that step is trained again
+    # a row logged after the last checkpoint (a killed run) is dropped on resume: that step is trained again;
+    # so is a torn last line, cut mid-write (here the first digit of step 12, which the loss curve cannot read)
     with (tmp_path / "run" / "log.csv").open("a") as f:
-        f.write("3,1,999.0,9.0,1e-4,1.0\n")
+        f.write("3,1,999.0,9.0,1e-4,1.0\n1")
     # resuming a longer run continues from step 2 instead of starting again
     longer = dataclasses.replace(cfg, epochs=2)
     train(longer, TINY, show_progress=False)
@@ -140,6 +141,70 @@ def test_train_resume_checkpoint_log_and_curve(tiny_dataset, tmp_path):
     assert json.loads((tmp_path / "run" / "config.json").read_text())["model"]["num_invdepth"] == 8
     model, payload = load_model(final)
     assert model.cfg == TINY and payload["format"] == 1
+
+
+def test_a_run_interrupted_and_resumed_trains_what_an_uninterrupted_one_does(tiny_dataset, tmp_path, monkeypatch):
+    """The data order, the augmentation draws and the Gumbel noise go on from the checkpoint: a resume
+    in mid-epoch gives the same weights, step by step the same losses, as a run never stopped."""
+    import freeomnimvs_ros.core.train as train_module
+
+    def run_cfg(name: str) -> TrainConfig:
+        return TrainConfig(datasets=(str(tiny_dataset),), split=None, out_dir=str(tmp_path / name), epochs=3,
+                           batch_size=1, checkpoint_every=3, device="cpu", ema_decay=0.5)  # 4 steps an epoch
+
+    whole = train(run_cfg("whole"), TINY, show_progress=False)
+    real_plot = train_module.plot_loss_curve
+
+    def killed_after_first_checkpoint(*args):
+        raise KeyboardInterrupt  # the session ends right after last.pt at step 3 was written
+
+    monkeypatch.setattr(train_module, "plot_loss_curve", killed_after_first_checkpoint)
+    with pytest.raises(KeyboardInterrupt):
+        train(run_cfg("parts"), TINY, show_progress=False)
+    assert read_checkpoint(tmp_path / "parts" / "last.pt")["step"] == 3
+    monkeypatch.setattr(train_module, "plot_loss_curve", real_plot)
+    resumed = train(run_cfg("parts"), TINY, show_progress=False)
+
+    def losses(name: str) -> list[str]:
+        return [r["loss"] for r in csv.DictReader((tmp_path / name / "log.csv").open())]
+
+    assert len(losses("whole")) == 12 and losses("parts") == losses("whole")
+    for a, b in [(whole, resumed), (whole.with_name("final_ema.pt"), resumed.with_name("final_ema.pt"))]:
+        ours, theirs = read_checkpoint(a)["state_dict"], read_checkpoint(b)["state_dict"]
+        assert all(torch.equal(ours[k], theirs[k]) for k in ours), a.name
+
+
+def test_resume_ignores_another_init_weights_and_says_so(tiny_dataset, tmp_path, capsys):
+    """--init-weights names where a new run starts; a resume goes on from last.pt and says the option is
+    not used, and config.json keeps the run's real start. --no-resume may start from this folder's final.pt."""
+    cfg = TrainConfig(datasets=(str(tiny_dataset),), split=None, out_dir=str(tmp_path / "run"), epochs=1,
+                      max_steps=1, batch_size=2, checkpoint_every=1, device="cpu")
+    first = train(cfg, TINY, show_progress=False)
+    capsys.readouterr()
+    train(dataclasses.replace(cfg, max_steps=2, init_weights=str(first)), TINY, show_progress=False)
+    out = capsys.readouterr().out
+    assert f"--init-weights {first} is not used" in out and "started from scratch" in out
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["train"]["init_weights"] is None
+    # a new run from the folder's own final.pt: loaded before the earlier run's files are moved aside
+    train(dataclasses.replace(cfg, init_weights=str(first)), TINY, resume=False, show_progress=False)
+    out = capsys.readouterr().out
+    assert f"new run from the weights of {first}" in out and (tmp_path / "run" / "final.pt.previous").is_file()
+
+
+def test_logged_training_mae_ignores_nan_ground_truth(tmp_path):
+    """GT maps with NaN (no depth) are masked out of the loss; the logged MAE must not turn NaN either."""
+    root = tmp_path / "nan_ds"
+    write_config(root, load_rig(default_rig_path()).scaled(48, 50), 1, 2)
+    rng = np.random.default_rng(1)
+    for i in range(1, 3):
+        gt = np.full((320, 640), 1 / 5.0, np.float32)
+        gt[100:220, ::2] = np.nan  # no depth in every other column of a wide band
+        write_sample(root, i, [rng.integers(0, 255, (48, 50), dtype=np.uint8) for _ in range(4)], gt)
+    cfg = TrainConfig(datasets=(str(root),), split=None, out_dir=str(tmp_path / "run"), epochs=1,
+                      batch_size=2, checkpoint_every=1, device="cpu")
+    train(cfg, TINY, show_progress=False)
+    rows = list(csv.DictReader((tmp_path / "run" / "log.csv").open()))
+    assert rows and all(math.isfinite(float(r["mae_last"])) and math.isfinite(float(r["loss"])) for r in rows)
 
 
 def test_resume_applies_a_changed_peak_lr_and_says_what_changed(tiny_dataset, tmp_path, capsys):

@@ -85,9 +85,21 @@ def build_sample_sets(datasets: Sequence[str], split: str | None, model_cfg: Mod
     return sets
 
 
+def _complete_row(row: dict[str, str | None]) -> bool:
+    """A log row whose numbers all parse: a run killed mid-write leaves a torn last line."""
+    try:
+        int(row["step"] or "")
+        for key in ("epoch", "loss", "mae_last", "lr", "seconds"):
+            float(row[key] or "")
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
 def truncate_log(log_path: Path, last_step: int) -> None:
-    """Drop log rows written after the checkpoint a run resumes from (they are trained again)."""
-    rows = [r for r in csv.DictReader(log_path.open()) if int(r["step"]) <= last_step]
+    """Drop log rows written after the checkpoint a run resumes from (they are trained again), and
+    any torn row a killed run left (a half-written line, which the loss curve could not read)."""
+    rows = [r for r in csv.DictReader(log_path.open()) if _complete_row(r) and int(r["step"]) <= last_step]
     with log_path.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
         writer.writeheader()
@@ -119,6 +131,28 @@ def plot_loss_curve(log_path: Path, png_path: Path) -> None:
     plt.close(fig)
 
 
+def _data_streams(
+    state: dict[str, Any], train_cfg: TrainConfig, n_items: int, steps_per_epoch: int, step: int,
+    device: torch.device,
+) -> tuple[np.random.Generator, np.ndarray | None, int]:
+    """The data generator, the epoch's order and its next batch where the checkpoint left them, with
+    torch's generator restored too, so that a resumed run draws what an uninterrupted one would;
+    fresh ones from (seed, step) for a new run, an older checkpoint, or another seed, batch or data."""
+    saved = state.get("data_stream")
+    if saved and (saved["seed"], saved["batch_size"], saved["items"]) == (train_cfg.seed, train_cfg.batch_size, n_items):
+        rng = np.random.default_rng()
+        rng.bit_generator.state = saved["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        if device.type == "cuda" and len(state.get("cuda_rng", ())) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all(state["cuda_rng"])
+        order = None if saved["order"] is None else np.asarray(saved["order"], dtype=np.int64)
+        return rng, order, int(saved["next_batch"])
+    if step:
+        why = "the checkpoint has none" if not saved else "the seed, batch size or data changed"
+        print(f"data order and random draws start afresh from the seed and step {step} ({why})")
+    return np.random.default_rng([train_cfg.seed, step]), None, steps_per_epoch
+
+
 _RESUME_SAME = ("out_dir", "init_weights")  # where the run lives, how it started: not options of a segment
 
 
@@ -137,24 +171,28 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
     last_path = out / "last.pt"
     state: dict[str, Any] = {}
     resuming = resume and last_path.is_file()
+    source = last_path if resuming else train_cfg.init_weights  # weights to start from, if any
+    # loaded before an earlier run's files are moved aside: --init-weights may name this folder's final.pt
+    model, payload = load_model(source) if source else (FreeOmniMVS(model_cfg), {})
     if not resuming:  # a new run: an earlier run's files in this folder would be taken for its own
         for stale in ("last.pt", "final.pt", "final_ema.pt"):
             if (out / stale).is_file():
                 (out / stale).rename(out / f"{stale}.previous")
                 print(f"moved the earlier run's {stale} to {stale}.previous")
-    source = last_path if resuming else train_cfg.init_weights  # weights to start from, if any
     if source:
-        model, payload = load_model(source)
         if to_dict(model.cfg) != to_dict(model_cfg):
             _LOG.warning("using the model config of %s, not the one given", source)
         model_cfg = model.cfg
         if resuming:  # optimiser, schedule and step too; --init-weights starts a new run at step 0
             state = payload
             print(f"resuming from {last_path} at step {state['step']}")
+            started_from = (state.get("train_config") or {}).get("init_weights")
+            if train_cfg.init_weights and str(train_cfg.init_weights) != str(started_from):
+                print(f"--init-weights {train_cfg.init_weights} is not used: {last_path} is a run started from "
+                      f"{started_from or 'scratch'}, which goes on (--no-resume starts a new run from it)")
+            train_cfg = dataclasses.replace(train_cfg, init_weights=started_from)  # config.json: the run's start
         else:
             print(f"new run from the weights of {source}")
-    else:
-        model = FreeOmniMVS(model_cfg)
     if train_cfg.iterations is not None and train_cfg.iterations != model.cfg.iterations:
         print(f"training with {train_cfg.iterations} recurrent iterations (the model config has {model.cfg.iterations})")
         model.cfg = model_cfg = dataclasses.replace(model.cfg, iterations=train_cfg.iterations)
@@ -222,7 +260,7 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
 
     precision = resolve_precision("auto" if train_cfg.mixed_precision else "fp32", device)
     print(f"training in {precision} on {device}")
-    rng = np.random.default_rng([train_cfg.seed, step])
+    rng, order, next_batch = _data_streams(state, train_cfg, len(items), steps_per_epoch, step, device)
     start = time.time()
     progress = tqdm(total=total_steps, initial=step, desc="train", disable=not show_progress, dynamic_ncols=True)
 
@@ -232,51 +270,60 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
             "scheduler": scheduler.state_dict(),
             "train_config": json.loads(json.dumps(to_dict(train_cfg), default=str)),
             **({"ema": ema.state_dict()} if ema is not None else {}),
+            # where the data order and the random draws stand: a resume goes on with them
+            "data_stream": {
+                "seed": train_cfg.seed, "batch_size": train_cfg.batch_size, "items": len(items),
+                "rng": rng.bit_generator.state, "next_batch": next_batch,
+                "order": None if order is None else order.tolist(),
+            },
+            "torch_rng": torch.get_rng_state(),  # the Gumbel noise of the VCT draws from it
+            **({"cuda_rng": torch.cuda.get_rng_state_all()} if device.type == "cuda" else {}),
         })
 
     while step < total_steps:
-        order = rng.permutation(len(items))
-        for b in range(steps_per_epoch):
-            if step >= total_steps:
-                break
-            chosen = [items[k] for k in order[b * train_cfg.batch_size : (b + 1) * train_cfg.batch_size]]
-            loaded = [sets[si].load(i) for si, i in chosen]
-            batch = collate([(*augment(s, train_cfg, rng), s) for s in loaded])
-            images = batch["images"].to(device)
-            present = batch["present"].to(device)
-            gt = batch["gt_index"].to(device)
-            mask = batch["mask"].to(device)
-            with autocast(device, precision):
-                output = model(images, grid, grid_valid, view_present=present)
-            predictions = [p.float() for p in output.index_predictions]
-            loss = sequence_loss(predictions, gt, mask, gamma=train_cfg.gamma)
-            vol_loss = None
-            if train_cfg.volume_loss_weight > 0:
-                vol_loss = volume_loss(output.consistency, output.voxel_valid, gt, mask, model_cfg.num_invdepth,
-                                       train_cfg.volume_loss_temperature)
-                loss = loss + train_cfg.volume_loss_weight * vol_loss
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
-            optimizer.step()
-            scheduler.step()
-            if ema is not None:
-                ema.update(model)
-            step += 1
-            with torch.no_grad():
-                mae = ((predictions[-1] - gt).abs() * mask).sum() / mask.sum().clamp_min(1)
-            writer.writerow({
-                "step": step, "epoch": step // steps_per_epoch, "loss": f"{loss.item():.5f}",
-                "mae_last": f"{mae.item():.4f}", "lr": f"{scheduler.get_last_lr()[0]:.3e}",
-                "seconds": f"{time.time() - start:.1f}",
-                "volume_loss": "" if vol_loss is None else f"{vol_loss.item():.4f}",
-            })
-            progress.update(1)
-            progress.set_postfix(loss=f"{loss.item():.3f}", mae=f"{mae.item():.2f}")
-            if step % train_cfg.checkpoint_every == 0:
-                log_file.flush()
-                checkpoint(last_path)
-                plot_loss_curve(log_path, out / "loss_curve.png")
+        if order is None or next_batch >= steps_per_epoch:  # a new epoch
+            order, next_batch = rng.permutation(len(items)), 0
+        b = next_batch
+        next_batch += 1
+        chosen = [items[k] for k in order[b * train_cfg.batch_size : (b + 1) * train_cfg.batch_size]]
+        loaded = [sets[si].load(i) for si, i in chosen]
+        batch = collate([(*augment(s, train_cfg, rng), s) for s in loaded])
+        images = batch["images"].to(device)
+        present = batch["present"].to(device)
+        gt = batch["gt_index"].to(device)
+        mask = batch["mask"].to(device)
+        with autocast(device, precision):
+            output = model(images, grid, grid_valid, view_present=present)
+        predictions = [p.float() for p in output.index_predictions]
+        loss = sequence_loss(predictions, gt, mask, gamma=train_cfg.gamma)
+        vol_loss = None
+        if train_cfg.volume_loss_weight > 0:
+            vol_loss = volume_loss(output.consistency, output.voxel_valid, gt, mask, model_cfg.num_invdepth,
+                                   train_cfg.volume_loss_temperature)
+            loss = loss + train_cfg.volume_loss_weight * vol_loss
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        if ema is not None:
+            ema.update(model)
+        step += 1
+        with torch.no_grad():
+            err = torch.where(mask, (predictions[-1] - gt).abs(), 0.0)  # gt may be NaN outside the mask
+            mae = err.sum() / mask.sum().clamp_min(1)
+        writer.writerow({
+            "step": step, "epoch": step // steps_per_epoch, "loss": f"{loss.item():.5f}",
+            "mae_last": f"{mae.item():.4f}", "lr": f"{scheduler.get_last_lr()[0]:.3e}",
+            "seconds": f"{time.time() - start:.1f}",
+            "volume_loss": "" if vol_loss is None else f"{vol_loss.item():.4f}",
+        })
+        progress.update(1)
+        progress.set_postfix(loss=f"{loss.item():.3f}", mae=f"{mae.item():.2f}")
+        if step % train_cfg.checkpoint_every == 0:
+            log_file.flush()
+            checkpoint(last_path)
+            plot_loss_curve(log_path, out / "loss_curve.png")
     progress.close()
     log_file.close()
     checkpoint(last_path)

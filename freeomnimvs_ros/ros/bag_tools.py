@@ -334,6 +334,10 @@ def record_dataset(
         gt_conn = writer.add_connection(GT_TOPIC, IMAGE_TYPE, typestore=ts) if dataset.has_gt else None
         for k, index in enumerate(tqdm(indices, desc=f"record {root.name}", disable=not show_progress)):
             stamp = start_ns + round(k * period_ns)
+            # read and serialise the whole frame (its GT included) before writing any of it: an
+            # unreadable GT or a Ctrl-C during the reads then leaves no images of a frame that
+            # FRAMES_KEY does not list; only the writes themselves remain in that window
+            frame: list[tuple[Any, bytes]] = []
             images = dataset.load_images(index)
             for v, (image, cam) in enumerate(zip(images, rig.cameras)):
                 frame_id = f"cam{v + 1}"
@@ -341,15 +345,17 @@ def record_dataset(
                     msg = array_to_bag_compressed(image, stamp, frame_id, compress)
                 else:
                     msg = array_to_bag_image(image, stamp, frame_id)
-                writer.write(img_conns[v], stamp, ts.serialize_cdr(msg, img_type))
+                frame.append((img_conns[v], ts.serialize_cdr(msg, img_type)))
                 info = camera_info_msg(cam.camera, stamp, frame_id)
-                writer.write(info_conns[v], stamp, ts.serialize_cdr(info, INFO_TYPE))
-                counts["images"] += 1
+                frame.append((info_conns[v], ts.serialize_cdr(info, INFO_TYPE)))
             if gt_conn is not None:
                 gt = dataset.load_gt_full(index)
                 msg = array_to_bag_image(invdepth_to_depth(gt), stamp, FRAME_ID, "32FC1")
-                writer.write(gt_conn, stamp, ts.serialize_cdr(msg, IMAGE_TYPE))
-                counts["gt"] += 1
+                frame.append((gt_conn, ts.serialize_cdr(msg, IMAGE_TYPE)))
+            for conn, raw in frame:
+                writer.write(conn, stamp, raw)
+            counts["images"] += len(images)
+            counts["gt"] += int(gt_conn is not None)
             counts["frames"] += 1
             written.append(index)
     except BaseException as exc:  # Ctrl-C or a bad frame: what was written stays a readable bag
@@ -438,11 +444,12 @@ class EvalReport:
     sets_without_gt: int = 0
     gt_too_near: int = 0  # frames whose GT is nearer than the rig's min depth (outside the sweep)
     written: int = 0  # /omni/depth messages in --write-bag
+    precision: str | None = None  # the precision the estimator ran (resolved: fp32 | bf16 | fp16)
     notes: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
         bad = sum(self.bad_messages.values())
-        parts = [f"{self.sets} image sets estimated"]
+        parts = [f"{self.sets} image sets estimated" + (f" ({self.precision})" if self.precision else "")]
         if bad:
             parts.append(f"{bad} bad messages skipped ({', '.join(f'{t}: {n}' for t, n in self.bad_messages.items())})")
         if self.dropped_unmatched:
@@ -601,14 +608,20 @@ def evaluate_bag(
     device: str = "cpu",
     storage: str = "sqlite3",
     show_progress: bool = True,
+    precision: str = "fp32",
 ) -> EvalReport:
-    """Replay a bag through the estimator (see the module docstring); returns an :class:`EvalReport`."""
+    """Replay a bag through the estimator (see the module docstring); returns an :class:`EvalReport`.
+
+    ``precision`` (:data:`~freeomnimvs_ros.core.config.PRECISIONS`): fp32 by default, so the metrics
+    are ``omni_evaluate --precision fp32``'s; ``auto`` runs bf16 where the hardware has it, as the node.
+    """
     import json
 
     import cv2
     import numpy as np
     from tqdm import tqdm
 
+    from ..core.config import PRECISIONS
     from ..core.data.samples import erp_targets
     from ..core.evaluate import colorize_error
     from ..core.inference import DepthEstimator
@@ -628,6 +641,8 @@ def evaluate_bag(
         resolve_device(device)
     except ValueError as exc:
         raise BagToolError(f"--device: {exc}") from None
+    if precision not in PRECISIONS:  # checked before the bag is opened, like --device
+        raise BagToolError(f"--precision must be one of {'|'.join(PRECISIONS)}, got {precision!r}")
     out_dir = Path(out_dir)
     report = EvalReport()
     ts = typestore()
@@ -697,10 +712,15 @@ def evaluate_bag(
                         break
 
         if checkpoint == "none":
-            estimator = DepthEstimator(rig=rig, checkpoint=None, device=device)
+            estimator = DepthEstimator(rig=rig, checkpoint=None, device=device, precision=precision)
             report.notes.append("checkpoint 'none': untrained network, the depth is meaningless")
         else:
-            estimator = DepthEstimator(rig=rig, checkpoint=checkpoint, device=device)
+            estimator = DepthEstimator(rig=rig, checkpoint=checkpoint, device=device, precision=precision)
+        report.precision = estimator.precision  # resolved: what ran, not what was asked for
+        if estimator.precision != "fp32":
+            # the documented numbers (omni_evaluate --precision fp32) are fp32's; say why these differ
+            report.notes.append(f"precision {estimator.precision} (asked: {precision}): depth and metrics differ "
+                                "slightly from fp32's (--precision fp32, the default)")
         max_inv = 1.0 / rig.min_depth
         acc = MetricAccumulator(min_depth=rig.min_depth) if gt_conn is not None else None
 
@@ -825,8 +845,8 @@ def evaluate_bag(
         report.table += ("\n\nthe published protocol (error in % of the 192-bin range, mean over frames):\n"
                          + format_table({bag.name: report.metrics}, columns=PUBLISHED_METRIC_NAMES))
         (out_dir / "metrics.json").write_text(json.dumps(
-            {"bag": str(bag), "checkpoint": str(checkpoint), "rig": rig_source, "results": json_numbers(report.metrics),
-             "frames": metrics_frames}, indent=2))
+            {"bag": str(bag), "checkpoint": str(checkpoint), "rig": rig_source, "precision": report.precision,
+             "results": json_numbers(report.metrics), "frames": metrics_frames}, indent=2))
     return report
 
 
@@ -834,6 +854,8 @@ def evaluate_bag(
 
 
 def _parser() -> argparse.ArgumentParser:
+    from ..core.config import PRECISIONS  # torch-free: the parser stays light
+
     p = argparse.ArgumentParser(prog="omni_bag", description="rosbag2 tools for FreeOmniMVS (docs/bag_tools.md)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -861,6 +883,10 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--slop", type=float, default=0.01, help="approximate-time sync slop, seconds (default 0.01)")
     e.add_argument("--no-camera-info", action="store_true", help="ignore equidistant CameraInfo (use the rig YAML only)")
     e.add_argument("--device", default="cpu", help="auto|cpu|cuda[:N] (default cpu)")
+    e.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                   help="inference precision (default fp32: the numbers of docs/bag_tools.md and "
+                        "omni_evaluate --precision fp32); auto = bf16 where the hardware runs it natively "
+                        "(CUDA, CPUs with AMX / AVX512-BF16), as the node does, else fp32")
     e.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -927,7 +953,7 @@ def _run(args: argparse.Namespace) -> int:
         keep_large_blocks()
         report = evaluate_bag(args.bag, args.checkpoint, args.rig, args.out, args.write_bag, args.images,
                               args.slop, args.image_topics, not args.no_camera_info, args.device, args.storage,
-                              show_progress=not args.quiet)
+                              show_progress=not args.quiet, precision=args.precision)
         for note in report.notes:
             print(f"note: {note}", file=sys.stderr)
         if report.table:
