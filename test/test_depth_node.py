@@ -343,7 +343,7 @@ def test_shipped_weights_depth_close_to_truth(ros, scene, tmp_path):
         np.testing.assert_array_equal(wire, colorize_depth(depth, node.estimator.rig.min_depth))
 
 
-def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):
+def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene, monkeypatch):
     """image_transport: compressed subscribes to <topic>/compressed and decodes JPEG/PNG."""
     _, harness, cache = ros
     node, topics = _side_node("depth_node_compressed", "/ccheck", cache, image_transport="compressed",
@@ -354,13 +354,13 @@ def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):
     subs = [tester.create_subscription(Image, "/ccheck/depth", got.append, 10)]
     pubs = [tester.create_publisher(CompressedImage, t + "/compressed", 10) for t in topics]
 
-    def publish(stamp, codec, bad=None):
+    def publish(stamp, codec, bad=None, payload=b"\x89PNG garbage"):
         for i, pub in enumerate(pubs):
             img = scene.images[i].copy()
             img[0, 0] = stamp % 256  # never bit-identical (frozen check)
             msg = array_to_compressed(img, codec)
             if i == bad:
-                msg.data = array.array("B", b"\x89PNG garbage")
+                msg.data = array.array("B", payload)
             msg.header.stamp.sec = stamp
             pub.publish(msg)
 
@@ -388,6 +388,21 @@ def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene):
         assert problem and topics[0] + "/compressed" in problem[-1].msg
         assert node.dropped_bad_input == bad_before + 1
         assert answered(900, "png")  # and it goes on
+        # a header claiming 60000 x 60000 pixels: OpenCV raised its own error (not a ValueError) out of
+        # the callback, and the executor stopped the node
+        huge = bytearray(array_to_compressed(scene.images[1], "png").data)
+        huge[16:24] = (60000).to_bytes(4, "big") * 2
+        publish(1000, "png", bad=1, payload=bytes(huge))
+        assert harness.wait_for(lambda: harness.error_logs("claims 60000 x 60000 pixels"), timeout=5)
+        # whatever else a decoder raises is bad input too, named by its type
+        def decoder_bug(*args, **kwargs):
+            raise RuntimeError("a decoder's own failure")
+
+        monkeypatch.setattr("freeomnimvs_ros.ros.depth_node.compressed_to_array", decoder_bug)
+        publish(1100, "png")
+        assert harness.wait_for(lambda: harness.error_logs("RuntimeError: a decoder's own failure"), timeout=5)
+        monkeypatch.undo()
+        assert answered(1200, "png")
 
 
 def test_stamps_a_few_milliseconds_apart_make_one_set(ros, scene):

@@ -317,6 +317,50 @@ def test_bad_compressed_payloads_raise_named_errors(fmt: str, data: bytes, words
         assert word in str(err.value)
 
 
+def _with_claimed_size(codec: str, height: int, width: int) -> bytes:
+    """A small real image whose header claims another size (a corrupt or hostile message)."""
+    data = bytearray(array_to_compressed(np.zeros((8, 8), np.uint8), codec).data)
+    if codec == "png":  # IHDR: width, height as 4-byte big-endian from byte 16
+        data[16:20], data[20:24] = width.to_bytes(4, "big"), height.to_bytes(4, "big")
+    else:  # the SOF0 segment: FF C0, length, precision, then height and width (2 bytes each)
+        sof = bytes(data).index(b"\xff\xc0")
+        data[sof + 5:sof + 7], data[sof + 7:sof + 9] = height.to_bytes(2, "big"), width.to_bytes(2, "big")
+    return bytes(data)
+
+
+@pytest.mark.parametrize("codec", ["png", "jpeg"])
+def test_compressed_header_size_is_read_and_a_huge_claim_refused_before_decoding(codec: str, monkeypatch) -> None:
+    """A header claiming 60000 x 60000 (PNG) or 65535 x 65535 (JPEG) pixels made OpenCV raise its own
+    cv2.error (not a ValueError) or, just under its cap, allocate gigabytes: refused from the header."""
+    from freeomnimvs_ros.ros.image_conversion import compressed_image_size
+
+    real = np.frombuffer(array_to_compressed(np.zeros((37, 53, 3), np.uint8), codec).data, np.uint8)
+    assert compressed_image_size(real) == (37, 53)
+    side = 60000 if codec == "png" else 65535
+    huge = _with_claimed_size(codec, side, side)
+    assert compressed_image_size(np.frombuffer(huge, np.uint8)) == (side, side)
+    import cv2
+
+    def must_not_decode(*args):
+        raise AssertionError("decoded despite the header")
+
+    monkeypatch.setattr(cv2, "imdecode", must_not_decode)
+    with pytest.raises(ImageConversionError, match=f"claims {side} x {side} pixels.*not decoded"):
+        compressed_to_array(f"mono8; {codec} compressed mono8", huge, topic="/cam1")
+
+
+def test_opencv_decoder_errors_become_image_conversion_errors(monkeypatch) -> None:
+    import cv2
+
+    def refuses(*args):
+        raise cv2.error("imdecode_: pixels <= CV_IO_MAX_IMAGE_PIXELS")
+
+    monkeypatch.setattr(cv2, "imdecode", refuses)
+    data = array_to_compressed(np.zeros((8, 8), np.uint8), "png").data
+    with pytest.raises(ImageConversionError, match="/cam1.*cannot decode.*CV_IO_MAX_IMAGE_PIXELS"):
+        compressed_to_array("mono8; png compressed mono8", data, topic="/cam1")
+
+
 def test_array_to_compressed_rejects_what_it_cannot_encode() -> None:
     with pytest.raises(ImageConversionError, match="png or jpeg"):
         array_to_compressed(np.zeros((4, 4), np.uint8), "webp")

@@ -139,6 +139,10 @@ def _kv(key: str, value: Any) -> KeyValue:
     return KeyValue(key=key, value=str(value))
 
 
+# what the conversions raise for input they refuse; anything else is still bad input, named by its type
+_EXPECTED_BAD_INPUT = (ImageConversionError, CameraInfoError, SyncError, ValueError, TypeError)
+
+
 class DepthNode(Node):
     """FreeOmniMVS depth node (see the module docstring and ``docs/ros_interface.md``)."""
 
@@ -342,9 +346,11 @@ class DepthNode(Node):
                 if first_size and i in self._pending_info and self.worker is not None:
                     self.worker.poke()  # a CameraInfo that came first waited for this size
                 check_image_size(*image_hw, *self._calib_hw[i])
-            except (ImageConversionError, CameraInfoError, SyncError, ValueError, TypeError) as exc:
+            except Exception as exc:  # noqa: BLE001 - bad input never stops the node, whatever raises
                 self.dropped_bad_input += 1
                 text = str(exc)
+                if not isinstance(exc, _EXPECTED_BAD_INPUT):  # a decoder's own error: name its kind
+                    text = f"{type(exc).__name__}: {text}"
                 if self._throttle((topic, stage, _problem_key(text)), _ERROR_THROTTLE_S):
                     self.get_logger().error(f"{topic}: bad {stage}, message dropped: {text}")
                 # a camera that sends only such messages would hold every set back: it leaves the view set

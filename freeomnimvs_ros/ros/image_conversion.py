@@ -289,6 +289,41 @@ def array_to_image(
     return msg
 
 
+MAX_COMPRESSED_PIXELS = 1 << 26  # 64 Mpx (8192 x 8192): far above any fisheye, far below what would exhaust RAM
+
+
+def compressed_image_size(buf: np.ndarray) -> tuple[int, int] | None:
+    """(height, width) from a PNG's IHDR or a JPEG's frame header, without decoding; None if not found.
+
+    Read before decoding so that a corrupt or hostile header (a PNG claiming 60000 x 60000 pixels)
+    is refused instead of allocating gigabytes.
+    """
+    data = buf.tobytes()[:65536] if buf.size > 65536 else buf.tobytes()
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24 and data[12:16] == b"IHDR":
+        return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
+    if data[:2] != b"\xff\xd8":
+        return None
+    pos = 2
+    while pos + 4 <= len(data):  # JPEG segments: FF <marker> <length, 2 bytes big-endian> ...
+        if data[pos] != 0xFF:
+            return None
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # no length
+            pos += 2
+            continue
+        length = int.from_bytes(data[pos + 2:pos + 4], "big")
+        # start of frame: SOF0..SOF15 except DHT (C4), JPG (C8) and DAC (CC)
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC) and pos + 9 <= len(data):
+            return int.from_bytes(data[pos + 5:pos + 7], "big"), int.from_bytes(data[pos + 7:pos + 9], "big")
+        if marker == 0xDA:  # start of scan before any frame header
+            return None
+        pos += 2 + length
+    return None
+
+
 def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.ndarray:
     """Decode a ``sensor_msgs/CompressedImage`` payload (JPEG or PNG), same layout as :func:`image_to_array`.
 
@@ -311,9 +346,20 @@ def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.
         buf = np.asarray(data, dtype=np.uint8).reshape(-1)
     if buf.size == 0:
         raise ImageConversionError(f"{_where(topic)}empty data in a CompressedImage (format {fmt!r})")
+    size = compressed_image_size(buf)
+    if size is not None and size[0] * size[1] > MAX_COMPRESSED_PIXELS:
+        raise ImageConversionError(
+            f"{_where(topic)}CompressedImage header claims {size[1]} x {size[0]} pixels (format {fmt!r}): "
+            f"over {MAX_COMPRESSED_PIXELS} pixels, not decoded"
+        )
     import cv2
 
-    decoded = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    try:
+        decoded = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:  # not a ValueError: OpenCV refuses some headers by raising
+        raise ImageConversionError(
+            f"{_where(topic)}cannot decode CompressedImage data (format {fmt!r}): {str(exc).strip()[-200:]}"
+        ) from None
     if decoded is None:
         raise ImageConversionError(
             f"{_where(topic)}cannot decode {buf.size} bytes of CompressedImage data (format {fmt!r}): "
