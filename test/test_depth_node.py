@@ -449,6 +449,30 @@ def test_stamps_beyond_slop_give_no_output(ros, scene):
     assert float(values["slop_s"]) == pytest.approx(node.cfg.sync_slop) and int(values["matched_sets"]) > 0
 
 
+def test_usable_cameras_whose_stamps_never_meet_turn_the_sync_status_to_warn(ros, scene, monkeypatch):
+    """Images arrive from every camera, no set completes (the stamps never meet within the slop): no
+    depth comes out, and /diagnostics must say so instead of showing OK."""
+    node, harness, _ = ros
+    _answer(harness, scene.images)
+    monkeypatch.setattr("freeomnimvs_ros.ros.depth_node._STALL_S", 0.6)
+
+    def warned():
+        sync = harness.status(": sync")
+        return sync is not None and sync.level == DiagnosticStatus.WARN and "no complete set" in sync.message and sync
+
+    deadline = time.monotonic() + WAIT
+    shown = None
+    while shown is None and time.monotonic() < deadline:
+        base = harness.next_stamp()
+        for i in range(4):  # 0.1 s apart, slop 0.01 s: never one set, every camera alive
+            harness.pubs[i].publish(harness.image_msg(scene.images[i], base, nanosec=100_000_000 * i))
+        shown = harness.wait_for(warned, timeout=0.2)
+    assert shown, "/diagnostics showed the sync as OK while no set completed"
+    assert "sync_slop (0.01 s)" in shown.message
+    _answer(harness, scene.images)  # matching stamps again: the warning goes
+    assert harness.wait_for(lambda: harness.status(": sync").level == DiagnosticStatus.OK, timeout=5)
+
+
 def test_stamps_jumping_back_restart_the_matching(ros, scene):
     """A bag played again (or ``--loop``): the stamps jump back, and the depth goes on with them."""
     node, harness, _ = ros
@@ -817,6 +841,11 @@ def test_failed_inference_is_logged_counted_and_survived(ros, scene):
     assert node.worker.errors == errors + 1 and node.worker.alive
     assert harness.wait_for(lambda: harness.error_logs("inference failed, set dropped: RuntimeError: injected failure"),
                             timeout=5)
+    # /diagnostics shows the recent failure (WARN: depth still comes out); it was OK before
+    def failure_shown():
+        status = harness.inference_status()
+        return status is not None and status.level == DiagnosticStatus.WARN and "injected failure" in status.message
+    assert harness.wait_for(failure_shown, timeout=5), "the inference status stayed OK after a failed set"
     def counted():
         status = harness.inference_status()
         values = {} if status is None else {kv.key: kv.value for kv in status.values}

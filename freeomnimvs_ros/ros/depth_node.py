@@ -82,6 +82,8 @@ _CLOCK_CHECK_PERIOD_S = 0.5  # how often the cameras' clocks are compared (a few
 _REASON_CHARS = 160  # a bad-input reason in /diagnostics and the log: the problem, not a whole traceback
 _FROZEN_HINT = (": bit-identical frames, a driver repeating its buffer or a simulated camera without noise "
                 "(frozen_frames: 0 turns the check off)")
+_STALL_S = 5.0  # usable cameras but no complete set, or sets but no depth, this long: /diagnostics warns
+_ERROR_WINDOW_S = 5.0  # an inference failure this recent shows in /diagnostics (the output rate's window)
 _VIEWS_BY_STAMP_KEPT = 64  # published sets whose views views_used_at() can still tell
 
 
@@ -201,6 +203,8 @@ class DepthNode(Node):
         self.dropped_too_few_cameras = 0
         self.published = 0
         self._published_at: collections.deque[float] = collections.deque(maxlen=32)  # monotonic
+        self._started_at = time.monotonic()
+        self._last_set_at: float | None = None  # monotonic time of the last matched set
         # stamp (ns) -> views used, for the last few published sets in publishing order: whoever
         # holds a depth message can ask which cameras made it even after later sets were published
         self._views_by_stamp: collections.OrderedDict[int, list[bool]] = collections.OrderedDict()
@@ -486,6 +490,7 @@ class DepthNode(Node):
                 self._submit(matched)
 
     def _submit(self, matched: MatchedSet[_Frame]) -> None:
+        self._last_set_at = time.monotonic()
         frames = tuple(matched.items)
         present = [f is not None for f in frames]
         if sum(present) < 2:
@@ -659,9 +664,18 @@ class DepthNode(Node):
             output_rate = rate_hz(self._published_at, now, window_s=5.0)
             too_few = self.dropped_too_few_cameras
             bad = self.dropped_bad_input
+            last_set_at = self._last_set_at
+            last_published_at = self._published_at[-1] if self._published_at else None
         worker = self.worker
         n_usable = sum(usable)
+        # a rate cap spaces the outputs out: "no depth for a while" is measured against it
+        stall_s = max(_STALL_S, 2.0 / self.cfg.max_output_rate) if self.cfg.max_output_rate > 0 else _STALL_S
+        since_set = now - (self._started_at if last_set_at is None else last_set_at)
         sync_status = DiagnosticStatus(level=DiagnosticStatus.OK, name=f"{name}: sync", message="ok")
+        if n_usable >= 2 and since_set > stall_s:  # images come, sets do not: the stamps never meet
+            sync_status.level = DiagnosticStatus.WARN
+            sync_status.message = (f"no complete set for {since_set:.0f} s from {n_usable} usable cameras: their "
+                                   f"stamps do not meet within sync_slop ({self.cfg.sync_slop:g} s)")
         sync_status.values = [
             _kv("matched_sets", sync["matched"]),
             _kv("dropped_unmatched", sum(sync["dropped_unmatched"])),
@@ -682,6 +696,16 @@ class DepthNode(Node):
             level, message = DiagnosticStatus.OK, "ok"
         if worker is not None and not worker.alive:
             level, message = DiagnosticStatus.ERROR, "inference worker stopped"
+        elif worker is not None and level != DiagnosticStatus.ERROR:
+            since_output = now - (self._started_at if last_published_at is None else last_published_at)
+            if worker.last_error_at is not None and now - worker.last_error_at <= _ERROR_WINDOW_S:
+                failing = _shorten(worker.last_error, _REASON_CHARS)
+                if output_rate > 0:
+                    level, message = DiagnosticStatus.WARN, f"some sets fail: {failing}"
+                else:
+                    level, message = DiagnosticStatus.ERROR, f"inference failing, no depth: {failing}"
+            elif last_set_at is not None and now - last_set_at <= stall_s and since_output > stall_s:
+                level, message = DiagnosticStatus.WARN, f"sets arrive but no depth for {since_output:.0f} s"
         inference = DiagnosticStatus(level=level, name=f"{name}: inference", message=message)
 
         def mean_ms(key: str) -> float:
@@ -770,6 +794,9 @@ def main(args: list[str] | None = None) -> int:
         rclpy.logging.get_logger("depth_node").fatal(f"startup failed: {exc}")
         rclpy.try_shutdown()
         return 1
+    except KeyboardInterrupt:  # Ctrl-C while the weights or the sweep table load: a stop, not a crash
+        rclpy.try_shutdown()
+        return 0
     executor = MultiThreadedExecutor(num_threads=2)
     executor.add_node(node)
     try:
