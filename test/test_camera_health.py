@@ -113,7 +113,9 @@ def test_timeout_and_rate():
     assert h.check_timeout(1.6) and not h.alive and "timeout" in h.reason
     assert not h.check_timeout(1.7)  # reported once
     assert h.rate_hz(10.0) == 0.0
-    assert h.on_message(1.8) and h.usable
+    # /diagnostics counts the silence up to now, not the 0.6 s it had lasted at the timeout
+    assert h.reason_at(3601.0) == "no message for 3600.0 s (timeout 0.5 s)"
+    assert h.on_message(1.8) and h.usable and h.reason_at(1.9) == ""
     with pytest.raises(ValueError):
         CameraHealth(TH, timeout_s=0.0, now=0.0)
     with pytest.raises(ValueError):

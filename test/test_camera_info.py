@@ -52,3 +52,16 @@ def test_a_crop_of_the_sensor_is_rejected_and_changes_the_key():
     with pytest.raises(CameraInfoError, match=r"roi \(x_offset 100, y_offset 84, 600x600\) crops the sensor"):
         camera_from_info(info, RIG_CAMERA, (600, 600))
     assert info_key(info) != whole  # a driver that starts cropping is looked at again
+
+
+def test_a_camera_info_with_nan_has_no_key():
+    """NaN != NaN: a key holding one would be "new" at every message, re-queued and rejected again at
+    the camera rate instead of once."""
+    info = _info(800, 768)
+    info.k[2] = float("nan")
+    with pytest.raises(CameraInfoError, match="non-finite"):
+        info_key(info)
+    info = _info(800, 768)
+    info.d = [0.0, float("inf"), 0.0, 0.0]
+    with pytest.raises(CameraInfoError, match="non-finite"):
+        info_key(info)

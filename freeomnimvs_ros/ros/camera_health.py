@@ -248,6 +248,13 @@ class CameraHealth:
             return True
         return False
 
+    def reason_at(self, now: float) -> str:
+        """:attr:`reason` as of ``now``: a dead camera's silence counted up to now (the reason set at
+        the timeout would say "0.50 s" for a camera silent for hours)."""
+        if not self.alive:
+            return f"no message for {now - self.last_arrival:.1f} s (timeout {self.timeout_s:g} s)"
+        return self.reason
+
     def rate_hz(self, now: float, window_s: float = 2.0) -> float:
         """Input message rate over the last ``window_s`` seconds."""
         return rate_hz(self._arrivals, now, window_s)

@@ -54,10 +54,13 @@ class UnsupportedModel(CameraInfoError):
 
 def info_key(info: Any) -> tuple:
     """Everything of a CameraInfo that matters for the camera model (to detect changes cheaply)."""
+    k, d = tuple(float(v) for v in info.k), tuple(float(v) for v in info.d)
+    if not all(math.isfinite(v) for v in k + d):  # NaN != NaN: such a key would be "new" every time
+        raise CameraInfoError(f"CameraInfo k / d hold non-finite values (k={list(k)}, d={list(d)})")
     return (
         str(info.distortion_model),
-        tuple(float(v) for v in info.k),
-        tuple(float(v) for v in info.d),
+        k,
+        d,
         int(info.height),
         int(info.width),
         _roi(info),

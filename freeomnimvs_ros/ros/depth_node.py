@@ -644,7 +644,7 @@ class DepthNode(Node):
                     level=DiagnosticStatus.OK if h.usable else DiagnosticStatus.WARN,
                     name=f"{name}: camera {i + 1}",
                     hardware_id=self.cfg.input_topics[i],
-                    message="ok" if h.usable else h.reason or "not usable",
+                    message="ok" if h.usable else h.reason_at(now) or "not usable",
                 )
                 status.values = [
                     _kv("topic", self.cfg.input_topics[i]),
