@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -601,9 +602,14 @@ def test_evaluate_cli_writes_metrics_and_pictures(tiny_dataset, tmp_path, capsys
     capsys.readouterr()
     common = ["--checkpoint", str(ck), "--out", str(tmp_path / "ev2"), "--device", "cpu"]
     copy = tmp_path / "elsewhere" / tiny_dataset.name
+    empty_split = tmp_path / "empty_split"  # an empty split gave a table of dashes, null metrics and exit 0
+    shutil.copytree(tiny_dataset, empty_split)
+    (empty_split / "splits.yaml").write_text("test: []\n")
     for args, message in ((["--data", str(tiny_dataset), str(copy)], "the same name"),
                           (["--data", str(tmp_path / "absent")], "absent"),
-                          (["--data", str(tiny_dataset), "--split", "nope"], "unknown split 'nope'")):
+                          (["--data", str(tiny_dataset), "--split", "nope"], "unknown split 'nope'"),
+                          (["--data", str(tiny_dataset), "--split", "all", "--max-frames", "0"], "--max-frames must be >= 1"),
+                          (["--data", str(empty_split), "--split", "test"], "no frames to evaluate in split 'test'")):
         assert main([*common, *args]) == 2
         err = capsys.readouterr().err
         assert err.startswith("omni_evaluate: error: ") and message in err and "Traceback" not in err, err

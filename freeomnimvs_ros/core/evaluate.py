@@ -31,7 +31,7 @@ from .allocator import keep_large_blocks
 from .checkpoint import default_checkpoint_path
 from .cli import run_cli
 from .config import PRECISIONS
-from .data.omnimvs import OmniMVSDataset
+from .data.omnimvs import DatasetError, OmniMVSDataset
 from .data.samples import ModelSampleSet, erp_nearest_lookup, erp_targets, gt_erp
 from .inference import DepthEstimator
 from .metrics import (
@@ -51,12 +51,16 @@ def evaluate_dataset(
     """Metrics of ``estimator`` on one dataset; ``grid``: the evaluation grid (module docstring)."""
     if grid not in EVAL_GRIDS:
         raise ValueError(f"grid must be one of {EVAL_GRIDS}, got {grid!r}")
+    if max_frames is not None and max_frames < 1:
+        raise ValueError(f"--max-frames must be >= 1, got {max_frames}")
     dataset = OmniMVSDataset(root, split=split)
     samples = ModelSampleSet(dataset, estimator.model_cfg)
     estimator.set_rig(dataset.rig)
     min_depth = dataset.rig.min_depth
     acc = MetricAccumulator(min_depth=min_depth)
     n = len(samples) if max_frames is None else min(max_frames, len(samples))
+    if n == 0:  # an empty table and null metrics would pass for a result beside the other datasets
+        raise DatasetError(f"{root}: no frames to evaluate in split {split or 'all'!r}")
     pred_lookup: tuple[np.ndarray, np.ndarray] | None = None  # --grid gt: model pixel of each GT pixel
     too_near_frames: list[int] = []  # frames with valid GT nearer than the sweep's nearest hypothesis
     for i in tqdm(range(n), desc=f"eval {Path(root).name}", disable=not show_progress):
