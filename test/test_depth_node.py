@@ -1173,6 +1173,7 @@ def test_rig_masks_apply_and_core_warnings_reach_rosout(ros, tmp_path):
 @pytest.mark.parametrize("params, message", [
     (dict(qos_depth=0), r"invalid parameter: depth_node: out of range: qos_depth=0"),
     (dict(image_transport="theora"), r"invalid parameter: image_transport must be raw\|compressed"),
+    (dict(sync_slop="fast"), r"invalid parameter: sync_slop must be a number, got 'fast'"),
     (dict(image_topics=[f"/s/c{i}" for i in range(3)], camera_info_topics=[f"/s/i{i}" for i in range(3)]),
      r"rig calibration .*sunny_rig.yaml has 4 cameras but image_topics has 3 entries"),
 ])
@@ -1181,6 +1182,19 @@ def test_bad_parameters_are_a_startup_error_naming_them(ros, params, message):
     overrides = {"checkpoint": "none", "sweep_cache_dir": str(cache), **params}
     with pytest.raises(StartupError, match=message):
         DepthNode("depth_node_bad_params", parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+
+
+def test_float_parameters_take_integer_values(ros):
+    """``black_level: 0`` in a YAML file or ``-p max_output_rate:=5`` are integers to rclpy, which
+    refused them for parameters declared with a float default, and the node did not start."""
+    _, _, cache = ros
+    node, _ = _side_node("depth_node_int_params", "/icheck", cache, checkpoint="none", black_level=0,
+                         max_output_rate=5, sync_jump_back=2)
+    try:
+        assert (node.cfg.black_level, node.cfg.max_output_rate, node.cfg.sync_jump_back) == (0.0, 5.0, 2.0)
+        assert all(isinstance(v, float) for v in (node.cfg.black_level, node.cfg.max_output_rate))
+    finally:
+        node.destroy_node()
 
 
 def test_params_file_loads_in_rclpy(ros):

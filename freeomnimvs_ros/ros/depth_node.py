@@ -268,8 +268,15 @@ class DepthNode(Node):
             default = getattr(defaults, f.name)
             if isinstance(default, tuple):
                 default = list(default)
-            param = self.declare_parameter(f.name, default, ParameterDescriptor(description=f.metadata["description"]))
-            value = param.value
+            number = isinstance(default, float)
+            # rclpy types a parameter by its default: without dynamic typing a float parameter would
+            # refuse an integer (black_level: 0, -p max_output_rate:=5) and stop the node
+            descriptor = ParameterDescriptor(description=f.metadata["description"], dynamic_typing=number)
+            value = self.declare_parameter(f.name, default, descriptor).value
+            if number:
+                if isinstance(value, bool) or not isinstance(value, (int, float)):
+                    raise StartupError(f"invalid parameter: {f.name} must be a number, got {value!r}")
+                value = float(value)
             values[f.name] = tuple(value) if isinstance(value, (list, tuple)) else value
         try:
             return NodeConfig(**values)
