@@ -150,3 +150,13 @@ def test_low_bit_depth_probe_reports_once_after_its_frames():
     full = LowBitDepthProbe(frames=2)
     assert [full.observe(np.full((8, 8), 60000, np.uint16)) for _ in range(2)] == [None, None]
     assert LowBitDepthProbe(frames=1).observe(np.zeros((8, 8), np.uint8)) is None  # 8-bit: not judged
+
+
+def test_the_clock_offset_reason_tells_a_trigger_phase_from_a_clock():
+    """An offset of a few ms is an untriggered camera's phase (raise sync_slop), seconds a clock (PTP)."""
+    h = CameraHealth(TH, timeout_s=0.5, now=0.0)
+    assert h.set_clock_offset(0.014) and not h.usable
+    assert "+0.014 s" in h.reason and "not triggered together" in h.reason and "sync_slop" in h.reason
+    h.set_clock_offset(-5.012)
+    assert "-5.012 s" in h.reason and "clocks not synchronised" in h.reason and "triggered" not in h.reason
+    assert h.set_clock_offset(None) and h.usable and h.reason == ""

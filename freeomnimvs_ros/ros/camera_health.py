@@ -44,6 +44,7 @@ __all__ = [
 
 _SATURATION_LEVEL = 0.98
 _SUBSAMPLE = 4
+_FRAME_SCALE_S = 0.1  # a clock offset below this is a frame or two at camera rates: a trigger phase, not a clock
 
 
 class FrameVerdict(str, enum.Enum):
@@ -170,6 +171,10 @@ class CameraHealth:
         if self.corrupt:
             return self._corrupt_reason
         if self.clock_offset_s is not None:
+            if abs(self.clock_offset_s) < _FRAME_SCALE_S:  # within a frame or two: the trigger, not the clock
+                return (f"stamps {self.clock_offset_s:+.3f} s off the other cameras' (cameras not triggered "
+                        "together? sync_slop must cover their phase, up to half a frame period; or clocks "
+                        "not synchronised: check PTP / chrony)")
             return (f"stamps {self.clock_offset_s:+.3f} s off the other cameras' (clocks not synchronised? "
                     "check PTP / chrony on the camera hosts; or its messages arrive that late)")
         return ""
