@@ -173,7 +173,7 @@ class CameraHealth:
         if self.clock_offset_s is not None:
             if abs(self.clock_offset_s) < _FRAME_SCALE_S:  # within a frame or two: the trigger, not the clock
                 return (f"stamps {self.clock_offset_s:+.3f} s off the other cameras' (cameras not triggered "
-                        "together? sync_slop must cover their phase, up to half a frame period; or clocks "
+                        "together? sync_slop must cover their phases, up to 3/4 of a frame period for four; or clocks "
                         "not synchronised: check PTP / chrony)")
             return (f"stamps {self.clock_offset_s:+.3f} s off the other cameras' (clocks not synchronised? "
                     "check PTP / chrony on the camera hosts; or its messages arrive that late)")
