@@ -478,3 +478,112 @@ def test_a_frame_whose_ground_truth_cannot_be_read_leaves_none_of_its_messages(d
     first = tmp_path / "first"
     assert main(["record-dataset", str(broken), str(first), "--quiet"]) == 2
     assert "ground-truth file not found" in capsys.readouterr().err and not first.exists()
+
+
+def _camera_bag(path: Path, frames, info_cameras=None, extra=None) -> Path:
+    """A bag of ``frames`` (one image per camera each) on /omni/camN/image_raw at 5 Hz, with a
+    CameraInfo per image from ``info_cameras`` and ``extra`` {topic: (array, encoding)} per frame."""
+    with Writer(path, version=8) as writer:
+        n = len(frames[0])
+        cams = [writer.add_connection(f"/omni/cam{v}/image_raw", bag_tools.IMAGE_TYPE, typestore=TS)
+                for v in range(1, n + 1)]
+        infos = [writer.add_connection(f"/omni/cam{v}/camera_info", bag_tools.INFO_TYPE, typestore=TS)
+                 for v in range(1, n + 1)] if info_cameras else []
+        others = {t: writer.add_connection(t, bag_tools.IMAGE_TYPE, typestore=TS) for t in extra or {}}
+        for k, images in enumerate(frames):
+            stamp = NS + k * NS // 5
+            for v, image in enumerate(images):
+                msg = array_to_bag_image(image, stamp, f"cam{v + 1}")
+                writer.write(cams[v], stamp, TS.serialize_cdr(msg, bag_tools.IMAGE_TYPE))
+                if info_cameras:
+                    info = camera_info_msg(info_cameras[v], stamp, f"cam{v + 1}")
+                    writer.write(infos[v], stamp, TS.serialize_cdr(info, bag_tools.INFO_TYPE))
+            for topic, (array, encoding) in (extra or {}).items():
+                msg = array_to_bag_image(array, stamp, "omni_rig")
+                msg.encoding = encoding  # e.g. bgr8: the same bytes as rgb8
+                writer.write(others[topic], stamp, TS.serialize_cdr(msg, bag_tools.IMAGE_TYPE))
+    return path
+
+
+@pytest.fixture
+def estimator_calls(monkeypatch):
+    """(rig, images) of every DepthEstimator.estimate call, which still runs."""
+    from freeomnimvs_ros.core.inference import DepthEstimator
+
+    calls = []
+    real = DepthEstimator.estimate
+
+    def spy(self, images, *args, **kwargs):
+        calls.append((self.rig, [None if im is None else np.array(im) for im in images]))
+        return real(self, images, *args, **kwargs)
+
+    monkeypatch.setattr(DepthEstimator, "estimate", spy)
+    return calls
+
+
+def test_evaluate_scales_16_bit_images_to_the_white_level_as_the_node(dataset, checkpoint, tmp_path, estimator_calls,
+                                                                       capsys):
+    """12-bit data in mono16 with --image-white-level 4095 reaches the network as the 8-bit images
+    of the same content; without it ~16x darker, and a note says so (the node's LowBitDepthProbe)."""
+    from freeomnimvs_ros.core.data.samples import to_gray_unit
+
+    frames8 = [OmniMVSDataset(dataset).load_images(k) for k in (1, 2, 3)]
+    frames12 = [[((im.astype(np.uint32) * 4095 + 127) // 255).astype(np.uint16) for im in f] for f in frames8]
+    bag8, bag12 = _camera_bag(tmp_path / "b8", frames8), _camera_bag(tmp_path / "b12", frames12)
+    common = ["--checkpoint", str(checkpoint), "--rig", str(dataset / "config.yaml"), "--images", "0", "--quiet"]
+    seen, errs = {}, {}
+    for name, bag, extra in (("8", bag8, []), ("12", bag12, ["--image-white-level", "4095"]), ("raw", bag12, [])):
+        estimator_calls.clear()
+        assert main(["evaluate", str(bag), *common, "--out", str(tmp_path / name), *extra]) == 0
+        seen[name] = [[to_gray_unit(im) for im in images] for _, images in estimator_calls]
+        errs[name] = capsys.readouterr().err
+    assert len(seen["8"]) == len(seen["12"]) == len(seen["raw"]) == 3
+    for set8, set12, set_raw in zip(seen["8"], seen["12"], seen["raw"]):
+        for a, b, c in zip(set8, set12, set_raw):
+            np.testing.assert_allclose(b, a, atol=1e-3)  # 12-bit quantisation only
+            assert b.mean() / c.mean() == pytest.approx(65535 / 4095, rel=1e-3)
+    assert "never exceeded 4095" in errs["raw"] and "pass --image-white-level 4095" in errs["raw"]
+    assert "never exceeded" not in errs["12"] + errs["8"]
+    assert main(["evaluate", str(bag12), *common, "--out", str(tmp_path / "x"), "--image-white-level", "1"]) == 2
+    assert "--image-white-level must be 0 (off) or 2..65535" in capsys.readouterr().err
+
+
+def test_evaluate_leaves_the_nodes_output_topics_out_of_the_cameras(dataset, checkpoint, tmp_path):
+    """A `ros2 bag record -a` of a running node holds its /omni/depth_colormap (bgr8) and the other
+    outputs: the camera topics are still found without --image-topics."""
+    frames = [OmniMVSDataset(dataset).load_images(k) for k in (1, 2, 3)]
+    bag = _camera_bag(tmp_path / "record_all", frames, extra={
+        "/omni/depth_colormap": (np.zeros((8, 32, 3), np.uint8), "bgr8"),
+        "/omni/depth": (np.ones((8, 32), np.float32), "32FC1"),
+        "/omni/confidence": (np.ones((8, 32), np.float32), "32FC1"),
+    })
+    report = evaluate_bag(bag, str(checkpoint), rig_path=str(dataset / "config.yaml"), out_dir=tmp_path / "o",
+                          images=0, show_progress=False)
+    assert report.sets == 3 and not report.bad_messages
+    assert report.notes[0] == "rig order: " + ", ".join(f"camera {v} = /omni/cam{v}/image_raw" for v in range(1, 5))
+
+
+def test_bag_tools_output_topics_are_the_nodes():
+    pytest.importorskip("rclpy")
+    from freeomnimvs_ros.ros import depth_node
+
+    assert (bag_tools.DEPTH_TOPIC, bag_tools.CONFIDENCE_TOPIC, bag_tools.DEPTH_COLORMAP_TOPIC) == (
+        depth_node.DEPTH_TOPIC, depth_node.CONFIDENCE_TOPIC, depth_node.DEPTH_COLORMAP_TOPIC)
+
+
+def test_camera_info_is_checked_against_the_bags_images_not_the_rig_yaml(checkpoint, tmp_path, estimator_calls):
+    """No rig in the bag (the packaged 768x800 rig) and 48x64 cameras with a 48x64 equidistant
+    CameraInfo: the node checks the CameraInfo against the images and uses it; so does evaluate."""
+    packaged = load_rig(default_rig_path())
+    assert (packaged.cameras[0].camera.height, packaged.cameras[0].camera.width) == (768, 800)  # another aspect
+    cams = [EquidistantCamera(16.0 + v, 16.5, 31.5, 23.5, [0.05, -0.01, 0.002, -0.0003], (48, 64),
+                              packaged.cameras[v].camera.max_fov_deg) for v in range(4)]
+    rng = np.random.default_rng(1)
+    frames = [[rng.integers(0, 255, (48, 64), dtype=np.uint8) for _ in range(4)] for _ in range(2)]
+    bag = _camera_bag(tmp_path / "small_cams", frames, info_cameras=cams)
+    report = evaluate_bag(bag, str(checkpoint), out_dir=tmp_path / "o", images=0, show_progress=False)
+    assert report.sets == 2 and not report.bad_messages, report.notes
+    assert any("packaged Sunny rig" in n for n in report.notes)
+    assert "equidistant CameraInfo intrinsics used for cameras 1, 2, 3, 4" in report.notes
+    rig, _ = estimator_calls[0]
+    assert [c.camera.to_dict() for c in rig.cameras] == [c.to_dict() for c in cams]

@@ -66,8 +66,12 @@ COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
 CAMERA_TYPES = (IMAGE_TYPE, COMPRESSED_TYPE)
 INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 GT_TOPIC = "/omni/depth_gt"
+# the node's Image outputs (depth_node.py defines the same names; it imports rclpy, this module must not)
 DEPTH_TOPIC = "/omni/depth"
 CONFIDENCE_TOPIC = "/omni/confidence"
+DEPTH_COLORMAP_TOPIC = "/omni/depth_colormap"
+# Image topics that are never camera input: a `ros2 bag record -a` of a running node holds its outputs too
+NOT_CAMERA_TOPICS = (GT_TOPIC, DEPTH_TOPIC, CONFIDENCE_TOPIC, DEPTH_COLORMAP_TOPIC)
 RIG_KEY = "freeomnimvs_ros.rig_yaml"
 FRAMES_KEY = "freeomnimvs_ros.frames"
 MASK_KEY_FMT = "freeomnimvs_ros.invalid_mask.cam%d"  # base64 PNG of that camera's invalid_mask
@@ -488,14 +492,14 @@ def _choose_image_topics(reader: Any, image_topics: Sequence[str] | None) -> lis
         return list(image_topics)
     # raw images when the bag has them, else compressed ones (a bag may hold both for the same camera)
     for msgtype in CAMERA_TYPES:
-        topics = sorted((t for t, m in available.items() if m == msgtype and t not in (GT_TOPIC, DEPTH_TOPIC, CONFIDENCE_TOPIC)),
+        topics = sorted((t for t, m in available.items() if m == msgtype and t not in NOT_CAMERA_TOPICS),
                         key=_natural_key)
         if topics:
             break
     if not topics:
         listed = ", ".join(f"{t} ({m})" for t, m in sorted(available.items())) or "none"
-        raise BagToolError(f"the bag has no camera image topics (sensor_msgs/Image other than {GT_TOPIC}, or "
-                           f"CompressedImage); topics: {listed}")
+        raise BagToolError(f"the bag has no camera image topics (sensor_msgs/Image other than "
+                           f"{', '.join(NOT_CAMERA_TOPICS)}, or CompressedImage); topics: {listed}")
     # the rig order is read from the camera numbers in the names (cam1..cam4, camera_0..): names
     # without one (front, left, ...) have no order to read, and sorting them would be a guess
     numbers = [re.findall(r"\d+", t) for t in topics]
@@ -562,6 +566,28 @@ def _frame_period_s(reader: Any, img_conns: Sequence[Any]) -> float | None:
     return min(periods) if periods and span_s > 0 else None
 
 
+def _first_image_sizes(reader: Any, img_conns: Sequence[Any]) -> list[tuple[int, int] | None]:
+    """(height, width) of each camera's first usable image (decodable, stamp set), None if it has none."""
+    ts = typestore()
+    stream_of = {c.id: i for i, c in enumerate(img_conns)}
+    sizes: list[tuple[int, int] | None] = [None] * len(img_conns)
+    for conn, _, raw in reader.messages(img_conns):
+        i = stream_of[conn.id]
+        if sizes[i] is not None:
+            continue
+        try:
+            msg = ts.deserialize_cdr(raw, conn.msgtype)
+            if header_stamp_ns(msg) <= 0:
+                continue  # the node drops it before looking at its size; the main pass counts it
+            image = bag_image_to_array(msg, conn.topic)
+        except Exception:  # noqa: BLE001 - undecodable data or image: the main pass counts it
+            continue
+        sizes[i] = (int(image.shape[0]), int(image.shape[1]))
+        if all(s is not None for s in sizes):
+            break
+    return sizes
+
+
 def _fisheye_strip(images: Sequence[Any], width: int):
     import cv2
     import numpy as np
@@ -609,11 +635,14 @@ def evaluate_bag(
     storage: str = "sqlite3",
     show_progress: bool = True,
     precision: str = "fp32",
+    image_white_level: int = 0,
 ) -> EvalReport:
     """Replay a bag through the estimator (see the module docstring); returns an :class:`EvalReport`.
 
     ``precision`` (:data:`~freeomnimvs_ros.core.config.PRECISIONS`): fp32 by default, so the metrics
     are ``omni_evaluate --precision fp32``'s; ``auto`` runs bf16 where the hardware has it, as the node.
+    ``image_white_level``: full white of 16-bit images (4095: 12-bit data in mono16), scaled to the full
+    range before the network as the node's parameter of that name does; 0 = off.
     """
     import json
 
@@ -628,8 +657,9 @@ def evaluate_bag(
     from ..core.metrics import (
         PUBLISHED_METRIC_NAMES, MetricAccumulator, format_table, invdepth_to_index, json_numbers, nearer_than_sweep,
     )
+    from .camera_health import LowBitDepthProbe
     from .camera_info import CameraInfoError, camera_from_info, check_image_size
-    from .image_conversion import ImageConversionError
+    from .image_conversion import ImageConversionError, scale_to_white_level
     from .sync import ApproximateTimeSync
 
     from ..core.inference import resolve_device
@@ -643,6 +673,8 @@ def evaluate_bag(
         raise BagToolError(f"--device: {exc}") from None
     if precision not in PRECISIONS:  # checked before the bag is opened, like --device
         raise BagToolError(f"--precision must be one of {'|'.join(PRECISIONS)}, got {precision!r}")
+    if not (image_white_level == 0 or 2 <= image_white_level <= 65535):  # NodeConfig's range
+        raise BagToolError(f"--image-white-level must be 0 (off) or 2..65535, got {image_white_level}")
     out_dir = Path(out_dir)
     report = EvalReport()
     ts = typestore()
@@ -689,7 +721,14 @@ def evaluate_bag(
                 if name in conns and conns[name].msgtype == INFO_TYPE:
                     info_conns[conns[name].id] = (i, name)
             done: set[int] = set()
+            applied: list[int] = []  # cameras whose intrinsics came from their CameraInfo
             if info_conns:
+                # The node checks a CameraInfo against the size of its camera's images, not the rig
+                # YAML's (it waits for the first image): a CameraInfo sized like the images fits even
+                # when the YAML is another camera's (the packaged rig). The estimator is built once,
+                # before the replay, so the sizes are read up front from each camera's first usable
+                # image; a camera without one keeps the YAML, as the node would (it never applies it).
+                image_hw = _first_image_sizes(reader, img_conns)
                 for conn, _, raw in reader.messages([conns[n] for _, n in info_conns.values()]):
                     i, name = info_conns[conn.id]
                     if i in done:
@@ -702,14 +741,20 @@ def evaluate_bag(
                     if str(info.distortion_model) != "equidistant":
                         done.add(i)  # informational (e.g. ocam): the rig YAML stays
                         continue
-                    cam = rig.cameras[i].camera
+                    if image_hw[i] is None:
+                        done.add(i)
+                        continue
                     try:
-                        rig = rig.with_camera(i, camera_from_info(info, cam, (cam.height, cam.width)))
+                        rig = rig.with_camera(i, camera_from_info(info, rig.cameras[i].camera, image_hw[i]))
+                        applied.append(i)
                     except CameraInfoError as exc:
                         count_bad(name, str(exc))
                     done.add(i)
                     if len(done) == len(info_conns):
                         break
+            if applied:
+                which = ", ".join(str(i + 1) for i in sorted(applied))
+                report.notes.append(f"equidistant CameraInfo intrinsics used for camera{'s' if len(applied) > 1 else ''} {which}")
 
         if checkpoint == "none":
             estimator = DepthEstimator(rig=rig, checkpoint=None, device=device, precision=precision)
@@ -737,6 +782,10 @@ def evaluate_bag(
         gts: dict[int, Any] = {}  # GT stamp -> inverse depth, waiting for its set
         max_pending = 32
         metrics_frames: list[dict[str, Any]] = []
+        # as the node: without a white level, say once per camera when 16-bit images look like 10/12-bit
+        # data; judged after 30 images as the node does, or after all of a shorter bag's
+        probes = None if image_white_level else [LowBitDepthProbe(max(1, min(30, c.msgcount))) for c in img_conns]
+        low_bits: dict[int, list[str]] = {}  # bits -> topics
 
         def finish(entry: dict[str, Any], gt_full: Any | None) -> None:
             err_img = gt_inv = None
@@ -800,6 +849,11 @@ def evaluate_bag(
             except (ImageConversionError, CameraInfoError) as exc:
                 count_bad(conn.topic, str(exc))
                 continue
+            if image.dtype == np.uint16:  # where and how the node scales: after the checks, before the sync
+                bits = probes[i].observe(image) if probes is not None else None
+                if bits is not None:
+                    low_bits.setdefault(bits, []).append(conn.topic)
+                image = scale_to_white_level(image, image_white_level)
             matched = sync.add(i, divmod(stamp, _NS), image)  # (sec, nanosec): an int would be seconds
             if matched is None:
                 continue
@@ -831,6 +885,11 @@ def evaluate_bag(
                     finish(pending.pop(min(pending)), None)
         for stamp in sorted(pending):
             finish(pending.pop(stamp), None)
+        for bits, names in sorted(low_bits.items()):
+            report.notes.append(
+                f"{', '.join(names)}: 16-bit images never exceeded {2**bits - 1}: a {bits}-bit sensor? If it is, "
+                f"pass --image-white-level {2**bits - 1}; without it they are seen {2 ** (16 - bits)}x too dark. "
+                "(A dark scene on a sensor of more bits looks the same: then leave it.)")
         report.gt_unmatched += len(gts)
         report.dropped_unmatched = sum(sync.dropped_unmatched) + sum(sync.dropped_queue_overflow) + sum(sync.queued())
     finally:
@@ -882,6 +941,9 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--image-topics", nargs="+", default=None, help="camera topics in rig order (default: all Image topics, else all CompressedImage topics)")
     e.add_argument("--slop", type=float, default=0.01, help="approximate-time sync slop, seconds (default 0.01)")
     e.add_argument("--no-camera-info", action="store_true", help="ignore equidistant CameraInfo (use the rig YAML only)")
+    e.add_argument("--image-white-level", type=int, default=0, metavar="N",
+                   help="full white of 16-bit images, e.g. 4095 for 12-bit data in mono16 (1023: 10-bit); they are "
+                        "scaled to the full range as the node's image_white_level does (default 0: off)")
     e.add_argument("--device", default="cpu", help="auto|cpu|cuda[:N] (default cpu)")
     e.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="inference precision (default fp32: the numbers of docs/bag_tools.md and "
@@ -953,7 +1015,8 @@ def _run(args: argparse.Namespace) -> int:
         keep_large_blocks()
         report = evaluate_bag(args.bag, args.checkpoint, args.rig, args.out, args.write_bag, args.images,
                               args.slop, args.image_topics, not args.no_camera_info, args.device, args.storage,
-                              show_progress=not args.quiet, precision=args.precision)
+                              show_progress=not args.quiet, precision=args.precision,
+                              image_white_level=args.image_white_level)
         for note in report.notes:
             print(f"note: {note}", file=sys.stderr)
         if report.table:
