@@ -163,8 +163,10 @@ def test_corrupt_dataset_writes_occ_copy_sharing_gt(tmp_path):
     for k in range(1, 7):
         write_sample(src, k, [_textured(h, w, seed=10 * k + v) for v in range(4)],
                      np.full((320, 640), 0.25, np.float32))
+    (src / "preview.png").write_bytes(b"a clean training frame")
     written = corrupt_dataset(src, dst, indices=[2, 3, 4, 5], seed=1, config=ALWAYS)
     assert written == [2, 3, 4, 5]
+    assert not (dst / "preview.png").exists()  # the source's clean preview would pass for an occluded frame
     assert not (dst / "cam1" / "00001.png").exists()
     original = OmniMVSDataset(src, indices=written)
     occluded = OmniMVSDataset(dst, indices=written)

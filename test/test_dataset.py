@@ -325,3 +325,26 @@ def test_real_samples_without_gt():
     assert len(sample.images) == 4 and sample.invdepth_gt is None
     for image, cam in zip(sample.images, ds.rig.cameras):
         assert image.shape == (cam.camera.height, cam.camera.width, 3) and image.dtype == np.uint8
+
+
+@pytest.mark.parametrize("kind", ["image", "gt"])
+def test_a_writer_killed_midway_leaves_no_truncated_file(tmp_path, monkeypatch, kind):
+    """A resume takes any file that exists for a complete one: a frame cut off while being written
+    must leave nothing under its name (it is written under a temporary name, then moved)."""
+    import cv2
+    import tifffile
+
+    from freeomnimvs_ros.core.data import omnimvs
+
+    def cut_off(path, *args, **kwargs):
+        open(path, "wb").write(b"\x89PNG half")  # the first bytes, then the process dies
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cv2 if kind == "image" else tifffile, "imwrite", cut_off)
+    target = tmp_path / ("cam1/00001.png" if kind == "image" else "omnidepth_gt_640/00001.tiff")
+    with pytest.raises(KeyboardInterrupt):
+        if kind == "image":
+            omnimvs.write_image(target, np.zeros((4, 4), np.uint8))
+        else:
+            omnimvs.write_gt(target, np.zeros((4, 8), np.float32))
+    assert not target.exists() and list(target.parent.iterdir()) == []

@@ -233,6 +233,23 @@ def test_cli_is_byte_deterministic_loads_and_resumes(tmp_path, capsys):
     assert missing.read_bytes() == before
 
 
+def test_a_folder_takes_no_frames_of_another_recipe_or_split(tmp_path):
+    """One seed renders frame i one way: frames listed in two splits are the same frames (train in
+    test), and frames of another seed or scene in one folder are two datasets under one config."""
+    renderer = _renderer(_equidistant_rig())
+    out = tmp_path / "set"
+    generate(renderer, out, seed=0, indices=[1, 2], split_name="train")
+    with pytest.raises(ValueError, match=r"frames 2..2 \(1\) of split 'test' are in split 'train'"):
+        generate(renderer, out, seed=0, indices=[2, 3], split_name="test")
+    with pytest.raises(ValueError, match="seed 0, not 5"):
+        generate(renderer, out, seed=5, indices=[3], split_name="test")
+    other_scene = SynthRenderer(renderer.rig, dataclasses.replace(renderer.cfg, scene="indoor"))
+    with pytest.raises(ValueError, match="scene 'things', not 'indoor'"):
+        generate(other_scene, out, seed=0, indices=[3])
+    assert not (out / "cam1" / "00003.png").exists()  # refused before anything was written
+    assert generate(renderer, out, seed=0, indices=[3], split_name="test") == [3]  # a new frame is fine
+
+
 def test_different_seeds_and_frames_differ(sunny_rig):
     r = _renderer(sunny_rig)
     f1, f2, f3 = r.render(0, 1), r.render(0, 2), r.render(1, 1)

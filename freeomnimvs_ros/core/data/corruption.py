@@ -171,7 +171,8 @@ def corrupt_dataset(
     dataset = OmniMVSDataset(src, indices=indices)
     dst.mkdir(parents=True, exist_ok=True)
     for entry in src.iterdir():
-        if entry.is_file() and entry.name != SPLITS_FILE:
+        # preview.png shows a clean frame of the source (a training one): in the copy it would mislead
+        if entry.is_file() and entry.name not in (SPLITS_FILE, "preview.png"):
             shutil.copy2(entry, dst / entry.name)
     for cam in dataset.rig.cameras:  # invalid masks in subfolders (masks/cam1.png) too: the copy masks alike
         mask = Path(cam.invalid_mask).expanduser() if cam.invalid_mask else None

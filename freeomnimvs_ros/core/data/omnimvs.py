@@ -14,6 +14,7 @@ comes with masks: ``valid_gt`` (finite depth, not a rendering hole),
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -199,7 +200,8 @@ def write_gt(path: str | os.PathLike[str], invdepth: np.ndarray) -> Path:
         raise ValueError(f"GT inverse depth must be a 2-D float array, got {inv.dtype}{inv.shape}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tifffile.imwrite(path, inv.astype(np.float32, copy=False))
+    with _written_whole(path) as tmp:
+        tifffile.imwrite(tmp, inv.astype(np.float32, copy=False))
     return path
 
 
@@ -236,9 +238,23 @@ def write_image(path: str | os.PathLike[str], image: np.ndarray) -> Path:
         raise ValueError(f"{path}: image must be (H, W) or (H, W, 3), got shape {image.shape}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), image):
-        raise OSError(f"cannot write image {path}")
+    with _written_whole(path) as tmp:
+        if not cv2.imwrite(str(tmp), image):
+            raise OSError(f"cannot write image {path}")
     return path
+
+
+@contextlib.contextmanager
+def _written_whole(path: Path) -> Iterator[Path]:
+    """A temporary name beside ``path`` (same extension: the writers pick the format by it), moved
+    onto ``path`` once written: a killed writer leaves no truncated file that a resume would take
+    for a complete frame."""
+    tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _check_img_fmt(img_fmt: str, where: str) -> None:

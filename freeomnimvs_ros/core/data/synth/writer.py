@@ -17,7 +17,7 @@ import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import yaml
 
@@ -69,11 +69,38 @@ def _merged_range(root: Path, start: int, end: int) -> tuple[int, int]:
     return start, end
 
 
-def _record_split(root: Path, name: str, indices: Sequence[int]) -> None:
+def _check_same_recipe(root: Path, seed: int, scene: str) -> None:
+    """Refuse to add frames of another seed or scene to a folder: frame ``i`` of one recipe is not
+    frame ``i`` of the other, and ``config.yaml`` could name only one of them."""
+    config = root / "config.yaml"
+    if not config.is_file():
+        return
+    ds = (yaml.safe_load(config.read_text()) or {}).get("dataset") or {}
+    for key, value in (("seed", int(seed)), ("scene", scene)):
+        if key in ds and ds[key] != value:
+            raise ValueError(f"{root} holds frames rendered with {key} {ds[key]!r}, not {value!r}: writing "
+                             "these there would mix two datasets (choose another --out)")
+
+
+def _split_table(root: Path) -> dict[str, Any]:
     path = root / SPLITS_FILE
-    table = yaml.safe_load(path.read_text()) if path.is_file() else {}
-    table = dict(table or {})
-    merged = sorted(set(int(i) for i in table.get(name, [])) | set(indices))
+    return dict((yaml.safe_load(path.read_text()) if path.is_file() else {}) or {})
+
+
+def _check_split_is_new(root: Path, name: str, indices: Sequence[int]) -> None:
+    """Refuse frames that another split of the folder lists: one seed renders frame ``i`` one way,
+    so a shared index is a shared frame (train frames in test)."""
+    new = set(int(i) for i in indices)
+    for other, listed in _split_table(root).items():
+        shared = sorted(new & set(int(i) for i in (listed or [])))
+        if other != name and shared:
+            raise ValueError(f"frames {shared[0]}..{shared[-1]} ({len(shared)}) of split {name!r} are in split "
+                             f"{other!r} of {root / SPLITS_FILE} already: the two splits would share frames")
+
+
+def _record_split(root: Path, name: str, indices: Sequence[int]) -> None:
+    table = _split_table(root)
+    merged = sorted(set(int(i) for i in table.get(name, [])) | set(int(i) for i in indices))
     table[name] = merged
     write_splits(root, table)
 
@@ -189,6 +216,9 @@ def generate(
     workers = resolve_workers(workers)
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
+    _check_same_recipe(root, seed, renderer.cfg.scene)
+    if split_name:  # checked before anything is written
+        _check_split_is_new(root, split_name, indices)
     start, end = _merged_range(root, min(indices), max(indices))
     write_config(root, dataset_rig(renderer), start, end, generator="freeomnimvs_ros synth",
                  scene=renderer.cfg.scene, seed=int(seed))
