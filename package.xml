@@ -22,7 +22,9 @@
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
-  <!-- launch/depth_node.launch.py (ros2 launch); the node itself does not need them -->
+  <!-- launch/depth_node.launch.py: the `ros2 launch` command and the libraries it imports (the
+       launch tutorial's advice for packages that install launch files); the node itself needs none -->
+  <exec_depend>ros2launch</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>

@@ -37,6 +37,8 @@ REQUIRED_EXEC_DEPENDS = {
     "python3-opencv",
     "python3-yaml",
     "python3-torch",
+    "ros2launch",  # the package installs a launch file: `ros2 launch` must be there to run it
+    "launch_ros",
 }
 
 
