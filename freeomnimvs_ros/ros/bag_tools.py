@@ -703,7 +703,8 @@ def evaluate_bag(
         period = _frame_period_s(reader, img_conns)
         if period is not None and slop >= period / 2:
             report.notes.append(f"--slop {slop:g} s is at least half the frame period ({period:.4f} s): a set "
-                                "may mix neighbouring frames; use a slop well below half the period")
+                                "may join a camera's frame with a neighbour of the right one: for triggered cameras use a slop well "
+                                "below half the period (free-running ones need this much, up to 3/4 of it for four)")
         gt_conn = conns.get(GT_TOPIC) if conns.get(GT_TOPIC) is not None and conns[GT_TOPIC].msgtype == IMAGE_TYPE else None
         bad = report.bad_messages
 
@@ -938,7 +939,8 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--images", type=int, default=3, help="number of sets rendered as pictures (default 3)")
     e.add_argument("--write-bag", default=None, metavar="OUT_BAG", help="also write /omni/depth (+ /omni/confidence) here")
     e.add_argument("--storage", default="sqlite3", choices=("sqlite3", "mcap"), help="storage of --write-bag")
-    e.add_argument("--image-topics", nargs="+", default=None, help="camera topics in rig order (default: all Image topics, else all CompressedImage topics)")
+    e.add_argument("--image-topics", nargs="+", default=None, help="camera topics in rig order (default: all Image topics but the GT and the node's outputs, else all "
+                        "CompressedImage topics)")
     e.add_argument("--slop", type=float, default=0.01, help="approximate-time sync slop, seconds (default 0.01)")
     e.add_argument("--no-camera-info", action="store_true", help="ignore equidistant CameraInfo (use the rig YAML only)")
     e.add_argument("--image-white-level", type=int, default=0, metavar="N",

@@ -15,7 +15,9 @@ head:
 
 This is greedy (earliest set first). When the streams' period is larger
 than twice ``slop`` - the intended use: triggered cameras, slop well below
-half a frame period - every matchable set is unique and greedy is optimal.
+half a frame period - every matchable set is unique and greedy is optimal. Free-running
+cameras need a larger slop (up to 3/4 of a period for four phases spread over it): then a set
+is still within the slop, but not always the set of nearest frames.
 If several sets become complete at once (e.g. a backlog), :meth:`add`
 returns the **newest** one and counts the older ones in
 ``dropped_superseded`` (a depth estimator wants the latest frame);
