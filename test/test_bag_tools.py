@@ -480,9 +480,10 @@ def test_a_frame_whose_ground_truth_cannot_be_read_leaves_none_of_its_messages(d
     assert "ground-truth file not found" in capsys.readouterr().err and not first.exists()
 
 
-def _camera_bag(path: Path, frames, info_cameras=None, extra=None) -> Path:
+def _camera_bag(path: Path, frames, info_cameras=None, extra=None, offsets_ns=None) -> Path:
     """A bag of ``frames`` (one image per camera each) on /omni/camN/image_raw at 5 Hz, with a
-    CameraInfo per image from ``info_cameras`` and ``extra`` {topic: (array, encoding)} per frame."""
+    CameraInfo per image from ``info_cameras`` and ``extra`` {topic: (array, encoding)} per frame;
+    ``offsets_ns[v]`` shifts camera v's stamps (drivers that stamp their own frames)."""
     with Writer(path, version=8) as writer:
         n = len(frames[0])
         cams = [writer.add_connection(f"/omni/cam{v}/image_raw", bag_tools.IMAGE_TYPE, typestore=TS)
@@ -493,8 +494,9 @@ def _camera_bag(path: Path, frames, info_cameras=None, extra=None) -> Path:
         for k, images in enumerate(frames):
             stamp = NS + k * NS // 5
             for v, image in enumerate(images):
-                msg = array_to_bag_image(image, stamp, f"cam{v + 1}")
-                writer.write(cams[v], stamp, TS.serialize_cdr(msg, bag_tools.IMAGE_TYPE))
+                cam_stamp = stamp + (offsets_ns[v] if offsets_ns else 0)
+                msg = array_to_bag_image(image, cam_stamp, f"cam{v + 1}")
+                writer.write(cams[v], cam_stamp, TS.serialize_cdr(msg, bag_tools.IMAGE_TYPE))
                 if info_cameras:
                     info = camera_info_msg(info_cameras[v], stamp, f"cam{v + 1}")
                     writer.write(infos[v], stamp, TS.serialize_cdr(info, bag_tools.INFO_TYPE))
@@ -587,3 +589,13 @@ def test_camera_info_is_checked_against_the_bags_images_not_the_rig_yaml(checkpo
     assert "equidistant CameraInfo intrinsics used for cameras 1, 2, 3, 4" in report.notes
     rig, _ = estimator_calls[0]
     assert [c.camera.to_dict() for c in rig.cameras] == [c.to_dict() for c in cams]
+
+
+def test_evaluate_matches_cameras_whose_stamps_are_a_few_milliseconds_apart(dataset, checkpoint, tmp_path):
+    """A real bag's four cameras are stamped by their drivers, a few ms apart: within --slop they are
+    one set (the node once matched only bit-identical stamps; evaluate must not either)."""
+    frames = [OmniMVSDataset(dataset).load_images(k) for k in (1, 2, 3)]
+    bag = _camera_bag(tmp_path / "jitter", frames, offsets_ns=[0, 3_000_000, 6_500_000, 9_000_000])
+    report = evaluate_bag(bag, str(checkpoint), rig_path=str(dataset / "config.yaml"), out_dir=tmp_path / "o",
+                          images=0, show_progress=False)
+    assert report.sets == 3 and report.dropped_unmatched == 0
