@@ -1213,3 +1213,41 @@ def test_params_file_loads_in_rclpy(ros):
             node.destroy_node()
     finally:
         rclpy.shutdown(context=context)
+
+
+# Last in the file: the bag's cameras are the fixture node's topics too, and its early stamps make
+# that node restart its matching; no test after this one relies on its state.
+def test_a_recorded_dataset_played_with_clock_gives_depth_in_a_sim_time_node(ros, scene, tmp_path):
+    """The replay story end to end: ``omni_bag record-dataset``, ``omni_bag play --clock`` and a node
+    with ``use_sim_time``: depth for the bag's frames, at their stamps, and the node's clock follows."""
+    from freeomnimvs_ros.core.data.omnimvs import write_config, write_sample
+    from freeomnimvs_ros.ros.bag_play import play_bag
+    from freeomnimvs_ros.ros.bag_tools import record_dataset
+
+    _, _, cache = ros
+    data = tmp_path / "set"
+    write_config(data, load_rig(default_rig_path()).scaled(H, W), 1, 3)
+    gt = np.full((64, 128), 0.1, np.float32)
+    for k in range(1, 4):
+        images = [im.copy() for im in scene.images]
+        images[0][0, 0] = k  # never bit-identical
+        write_sample(data, k, images, gt)
+    bag = tmp_path / "bag"
+    record_dataset(data, bag, rate=5.0, show_progress=False)  # stamps 1.0, 1.2, 1.4 s
+    topics = [f"/omni/cam{i}/image_raw" for i in range(1, 5)]
+    node, _ = _side_node("depth_node_replay", "/replay", cache, checkpoint="none", iterations=1,
+                         image_topics=topics, use_sim_time=True)
+    tester = rclpy.create_node("replay_tester")
+    got = []
+    tester.create_subscription(Image, "/replay/depth", got.append, 10)
+    with _spinning(node, tester):
+        stats = play_bag(bag, rate=1.0, clock=True, start_delay=1.0, context=rclpy.get_default_context())
+        assert stats.passes == 1 and not stats.interrupted
+        stamps = {1_000_000_000 + k * 200_000_000 for k in range(3)}
+        deadline = time.monotonic() + WAIT
+        while time.monotonic() < deadline and not {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in got}:
+            time.sleep(0.05)
+        answered = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in got}
+        assert answered and answered <= stamps, (answered, stamps)
+        now_ns = node.get_clock().now().nanoseconds  # sim time: the bag's /clock, not the wall clock
+        assert 1_000_000_000 <= now_ns <= 2_000_000_000, now_ns
