@@ -61,6 +61,7 @@ CONSOLE_SCRIPTS = [
     "omni_evaluate = freeomnimvs_ros.core.evaluate:main",
     "omni_synth = freeomnimvs_ros.core.data.synth.cli:main",
     "omni_bag = freeomnimvs_ros.ros.bag_tools:main",
+    "omni_rig = freeomnimvs_ros.core.rig_tool:main",
 ]
 
 setup(

@@ -1,0 +1,174 @@
+"""Check a rig calibration before a robot uses it (``omni_rig``).
+
+    omni_rig RIG.yaml [--out coverage.png] [--erp HxW] [--phi-max DEG]
+
+Loads and validates an OmniMVS rig YAML (the node's ``rig_calibration``) and prints each camera
+(model, image size, field of view, position and optical axis in the rig frame and in REP 103),
+the baseline of every pair, and where on the ERP band the rig can give depth at all: the share
+of it that at least two cameras see, at the sweep's farthest, middle and nearest hypotheses
+(the network needs two views of a point; its pair masking leaves the rest without an estimate).
+It warns about what usually is a mistake: positions in millimetres, two cameras at one place, a
+rig frame whose "down" is not the cameras' down (DESIGN.md: x right, y down, z forward), a min
+depth inside the rig, little two-view coverage. ``--out`` writes the coverage as a picture.
+Exit status 0 (warnings included), 2 for a rig that does not load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .cli import run_cli
+from .config import ErpConfig, ModelConfig
+from .geometry.erp import InvDepthHypotheses, rig_to_ros
+from .geometry.rig import RigCalibration, load_rig
+from .geometry.sweep import build_sweep_grid
+
+COVERAGE_HYPOTHESES = 5  # inverse depths 0 (far), ..., 1 / min_depth (near): index 0, middle, last reported
+FAR_FROM_CENTRE_M = 5.0  # a camera farther than this from the rig centre: poses in millimetres?
+SAME_PLACE_M = 0.01  # two cameras closer than this: no baseline
+TILT_WARN_DEG = 30.0  # cameras' mean "down" axis this far off the rig's +y
+MIN_TWO_VIEW_SHARE = 0.5  # of the ERP band, at the far hypothesis
+
+
+@dataclass
+class CoverageAt:
+    """Views per ERP pixel at one sweep hypothesis."""
+
+    label: str
+    depth_m: float  # inf for the far hypothesis
+    views: np.ndarray  # (h, w) int: cameras that see the point (mask and field of view applied)
+
+    def share(self, at_least: int) -> float:
+        return float((self.views >= at_least).mean())
+
+
+@dataclass
+class RigReport:
+    cameras: list[str]
+    pairs: list[str]
+    coverage: list[CoverageAt]
+    warnings: list[str] = field(default_factory=list)
+
+
+def check_rig(rig: RigCalibration, erp: ErpConfig) -> RigReport:
+    """Describe ``rig`` and its two-view coverage on ``erp``; see the module docstring."""
+    cameras, pairs, warnings = [], [], []
+    for cam in rig.cameras:
+        axis = cam.rotation @ np.array([0.0, 0.0, 1.0])  # optical axis in the rig frame
+        masked = "" if cam.invalid_pixels is None else f", invalid_mask {100 * cam.invalid_pixels.mean():.0f} %"
+        cameras.append(
+            f"camera {cam.cam_id}: {type(cam.camera).__name__} {cam.camera.height}x{cam.camera.width}, "
+            f"fov {cam.camera.max_fov_deg:g} deg, at {_vec(cam.translation)} m, axis {_vec(axis)} "
+            f"(REP 103: at {_vec(rig_to_ros(cam.translation))}, axis {_vec(rig_to_ros(axis))}){masked}")
+        distance = float(np.linalg.norm(cam.translation))
+        if distance > FAR_FROM_CENTRE_M:
+            warnings.append(f"camera {cam.cam_id} sits {distance:.1f} m from the rig centre: positions in "
+                            "millimetres? (pose = Rodrigues rotation camera -> rig, then the position in metres)")
+    for a, b in itertools.combinations(rig.cameras, 2):
+        baseline = float(np.linalg.norm(a.translation - b.translation))
+        cos = float(np.clip((a.rotation[:, 2] @ b.rotation[:, 2]), -1.0, 1.0))
+        pairs.append(f"cameras {a.cam_id}-{b.cam_id}: baseline {baseline:.3f} m, axes {math.degrees(math.acos(cos)):.0f} deg apart")
+        if baseline < SAME_PLACE_M:
+            warnings.append(f"cameras {a.cam_id} and {b.cam_id} are {baseline * 1000:.1f} mm apart: their pair has "
+                            "no baseline and gives no depth")
+    # the rig frame's y is down (DESIGN.md section 2): cameras mounted upright share it as their own y
+    down = np.mean([cam.rotation[:, 1] for cam in rig.cameras], axis=0)
+    if np.linalg.norm(down) > 0.5:
+        tilt = math.degrees(math.acos(float(np.clip(down[1] / np.linalg.norm(down), -1.0, 1.0))))
+        if tilt > TILT_WARN_DEG:
+            warnings.append(f"the cameras' 'down' (image y) axes point {tilt:.0f} deg off the rig's +y: the rig frame "
+                            "must be x right, y down, z forward (a z-up frame turns the ERP band away from the horizon)")
+    reach = max(float(np.linalg.norm(cam.translation)) for cam in rig.cameras)
+    if rig.min_depth <= reach:
+        warnings.append(f"min depth {rig.min_depth:g} m (omnimvs_sweep_min_depth) is inside the rig: cameras sit "
+                        f"up to {reach:.2f} m from its centre")
+    valid = build_sweep_grid(rig, erp, COVERAGE_HYPOTHESES).valid  # (V, D, h, w)
+    depths = InvDepthHypotheses(COVERAGE_HYPOTHESES, rig.min_depth).invdepths()
+    coverage = []
+    for label, d in (("far", 0), ("middle", COVERAGE_HYPOTHESES // 2), ("near", COVERAGE_HYPOTHESES - 1)):
+        depth = math.inf if depths[d] <= 0 else 1.0 / float(depths[d])
+        coverage.append(CoverageAt(label, depth, valid[:, d].sum(axis=0)))
+    if coverage[0].share(2) < MIN_TWO_VIEW_SHARE:
+        warnings.append(f"only {100 * coverage[0].share(2):.0f} % of the ERP band is seen by two cameras or more, far "
+                        "away: the rest gets no depth (poses or fields of view wrong?)")
+    return RigReport(cameras, pairs, coverage, warnings)
+
+
+def coverage_picture(report: RigReport, scale: int = 2):
+    """BGR image: per hypothesis, the ERP band coloured by the number of cameras that see it."""
+    import cv2
+
+    from .visualize import labelled
+
+    colours = np.array([[0, 0, 0], [40, 40, 200], [0, 200, 230], [60, 200, 60], [220, 120, 30]], np.uint8)  # BGR
+    rows = []
+    for c in report.coverage:
+        img = colours[np.clip(c.views, 0, len(colours) - 1)]
+        img = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
+        depth = "infinity" if math.isinf(c.depth_m) else f"{c.depth_m:.2f} m"
+        rows.append(labelled(img, f"{c.label} ({depth}): 2+ views {100 * c.share(2):.0f} %, 3+ {100 * c.share(3):.0f} %"
+                                  "   black 0, red 1, yellow 2, green 3, blue 4+ cameras"))
+    return np.concatenate(rows, 0)
+
+
+def _vec(v: np.ndarray) -> str:
+    return "(" + ", ".join(f"{x + 0.0:+.3f}" for x in np.asarray(v, float)) + ")"  # + 0.0: no "-0.000"
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW, e.g. 96x384, got {text!r}") from None
+    return h, w
+
+
+def _body(argv: Sequence[str] | None) -> int:
+    default_erp = ModelConfig().erp
+    p = argparse.ArgumentParser(prog="omni_rig", description=__doc__.splitlines()[0],
+                                epilog="Prints the cameras, their pairs and the two-view coverage; see docs/ros_interface.md, "
+                                       "'Calibration', for the YAML format.")
+    p.add_argument("rig", help="OmniMVS rig YAML (what the node's rig_calibration names)")
+    p.add_argument("--out", default=None, help="write the coverage picture (PNG) here")
+    p.add_argument("--erp", type=_size, default=(default_erp.height, default_erp.width),
+                   help=f"ERP grid HxW (default {default_erp.height}x{default_erp.width}, the shipped weights')")
+    p.add_argument("--phi-max", type=float, default=default_erp.phi_max_deg,
+                   help=f"latitude half-range of the ERP band, degrees (default {default_erp.phi_max_deg:g})")
+    args = p.parse_args(argv)
+    if not 0 < args.phi_max <= 90:
+        raise ValueError(f"--phi-max must be in (0, 90] degrees, got {args.phi_max}")
+    rig = load_rig(args.rig)
+    report = check_rig(rig, ErpConfig(args.erp[0], args.erp[1], args.phi_max))
+    print(f"rig: {Path(args.rig)}: {rig.num_views} cameras, min depth {rig.min_depth:g} m")
+    for line in report.cameras + report.pairs:
+        print(f"  {line}")
+    print(f"two-view coverage of the ERP band (+-{args.phi_max:g} deg latitude, {args.erp[0]}x{args.erp[1]}):")
+    for c in report.coverage:
+        depth = "infinity" if math.isinf(c.depth_m) else f"{c.depth_m:.2f} m"
+        print(f"  {c.label:>6} ({depth}): 2+ cameras {100 * c.share(2):5.1f} %, 3+ {100 * c.share(3):5.1f} %, "
+              f"none {100 * (c.views == 0).mean():5.1f} %")
+    for warning in report.warnings:
+        print(f"warning: {warning}")
+    if args.out:
+        import cv2
+
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(args.out), coverage_picture(report)):
+            raise OSError(f"cannot write {args.out}")
+        print(f"coverage picture: {args.out}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_cli("omni_rig", _body, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,75 @@
+"""omni_rig: a rig calibration's cameras, baselines and two-view coverage, and warnings on likely mistakes."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from freeomnimvs_ros.core.config import ErpConfig
+from freeomnimvs_ros.core.geometry import default_rig_path, load_rig, rig_from_dict
+from freeomnimvs_ros.core.geometry.rig import rodrigues, rotation_to_rodrigues
+from freeomnimvs_ros.core.rig_tool import check_rig, main
+
+ERP = ErpConfig(24, 96, 45.0)
+H, W = 96, 100
+
+
+def _rig(scale: float = 1.0, frame: np.ndarray | None = None, min_depth: float = 1.0, same_place: bool = False):
+    """Four equidistant 220 deg fisheyes facing front, right, back and left, 0.3 m out (times ``scale``);
+    ``frame`` turns the whole rig (a rig frame defined another way)."""
+    frame = np.eye(3) if frame is None else frame
+    f = (W / 2) / math.radians(110)
+    cams = []
+    for i, yaw in enumerate((0.0, math.pi / 2, math.pi, -math.pi / 2)):
+        rotation = frame @ rodrigues([0.0, yaw, 0.0])
+        centre = frame @ (rodrigues([0.0, yaw, 0.0]) @ np.array([0.0, 0.0, 0.3 * scale]))
+        if same_place and i == 1:
+            centre = cams[0]["pose"][3:]
+        cams.append({"cam_id": i + 1, "model": "equidistant", "K": [f, 0, W / 2 - 0.5, 0, f, H / 2 - 0.5, 0, 0, 1],
+                     "D": [0.0] * 4, "image_size": [H, W], "max_fov": 220.0,
+                     "pose": [*rotation_to_rodrigues(rotation), *np.asarray(centre, float)]})
+    return rig_from_dict({"config": {"omnimvs_sweep_min_depth": min_depth}, "cameras": cams})
+
+
+def test_the_packaged_rig_is_fully_covered_and_draws_no_warning(tmp_path, capsys):
+    report = check_rig(load_rig(default_rig_path()), ERP)
+    assert report.warnings == []
+    far, middle, near = report.coverage
+    assert math.isinf(far.depth_m) and near.depth_m == pytest.approx(1.65)
+    assert far.share(2) == near.share(2) == 1.0  # every direction seen by two cameras or more
+    assert far.share(3) > middle.share(3) > near.share(3)  # three views only where fields of view overlap far
+    assert len(report.pairs) == 6 and "baseline 1.200 m, axes 180 deg apart" in report.pairs[1]
+    out = tmp_path / "coverage.png"
+    assert main([str(default_rig_path()), "--erp", "24x96", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "4 cameras, min depth 1.65 m" in printed and "warning" not in printed
+    picture = cv2.imread(str(out))
+    assert picture is not None and picture.shape[1] == 2 * 96
+
+
+def test_likely_mistakes_are_named():
+    assert check_rig(_rig(), ERP).warnings == []
+    mm = check_rig(_rig(scale=1000.0, min_depth=1000.0), ERP).warnings
+    assert any("millimetres" in w for w in mm)
+    same = check_rig(_rig(same_place=True), ERP).warnings
+    assert any("cameras 1 and 2 are 0.0 mm apart" in w for w in same)
+    z_up = rodrigues([-math.pi / 2, 0.0, 0.0])  # the rig frame of a ROS habit: z up instead of y down
+    assert any("'down'" in w and "90 deg" in w for w in check_rig(_rig(frame=z_up), ERP).warnings)
+    inside = check_rig(_rig(min_depth=0.2), ERP).warnings
+    assert any("min depth 0.2 m" in w and "inside the rig" in w for w in inside)
+    narrow = _rig()
+    for cam in narrow.cameras:
+        cam.camera.max_fov_deg = 90.0  # four 90 deg cameras barely overlap
+    assert any("seen by two cameras or more" in w for w in check_rig(narrow, ERP).warnings)
+
+
+def test_a_rig_that_does_not_load_is_one_line_and_exit_2(tmp_path, capsys):
+    bad = tmp_path / "rig.yaml"
+    bad.write_text("cameras: [1]\n")
+    assert main([str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("omni_rig: error: ") and "Traceback" not in err
+    assert main([str(default_rig_path()), "--phi-max", "120"]) == 2
