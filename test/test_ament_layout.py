@@ -133,7 +133,15 @@ def pip_install(tmp_path_factory: pytest.TempPathFactory):
     wheels = sorted((tmp / "dist").glob(f"{PACKAGE}-*.whl"))
     assert len(wheels) == 1, wheels
     prefix = tmp / "prefix"
-    _run([*pip, "install", "--no-deps", "--no-index", "--prefix", str(prefix), str(wheels[0])], cwd=tmp)
+    def installed_here() -> bool:
+        return subprocess.run([*pip, "show", "-q", PACKAGE], capture_output=True).returncode == 0
+
+    was_installed = installed_here()
+    # --ignore-installed: without it pip uninstalls the package from the environment running the tests
+    # (the developer's editable install) before installing it under the prefix
+    _run([*pip, "install", "--no-deps", "--no-index", "--ignore-installed", "--prefix", str(prefix), str(wheels[0])],
+         cwd=tmp)
+    assert installed_here() or not was_installed, "installing under a prefix uninstalled the test environment's copy"
     site = _site_packages(prefix)
     return prefix, site, _installed_env(prefix, site, tmp)
 

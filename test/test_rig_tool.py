@@ -29,7 +29,7 @@ def _rig(scale: float = 1.0, frame: np.ndarray | None = None, min_depth: float =
         if same_place and i == 1:
             centre = cams[0]["pose"][3:]
         cams.append({"cam_id": i + 1, "model": "equidistant", "K": [f, 0, W / 2 - 0.5, 0, f, H / 2 - 0.5, 0, 0, 1],
-                     "D": [0.0] * 4, "image_size": [H, W], "max_fov": 220.0,
+                     "D": [0.02, -0.003, 0.001, -0.0002], "image_size": [H, W], "max_fov": 220.0,
                      "pose": [*rotation_to_rodrigues(rotation), *np.asarray(centre, float)]})
     return rig_from_dict({"config": {"omnimvs_sweep_min_depth": min_depth}, "cameras": cams})
 
@@ -43,7 +43,7 @@ def test_the_packaged_rig_is_fully_covered_and_draws_no_warning(tmp_path, capsys
     assert far.share(3) > middle.share(3) > near.share(3)  # three views only where fields of view overlap far
     assert len(report.pairs) == 6 and "baseline 1.200 m, axes 180 deg apart" in report.pairs[1]
     out = tmp_path / "coverage.png"
-    assert main([str(default_rig_path()), "--erp", "24x96", "--out", str(out)]) == 0
+    assert main(["check", str(default_rig_path()), "--erp", "24x96", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "4 cameras, min depth 1.65 m" in printed and "warning" not in printed
     picture = cv2.imread(str(out))
@@ -69,7 +69,59 @@ def test_likely_mistakes_are_named():
 def test_a_rig_that_does_not_load_is_one_line_and_exit_2(tmp_path, capsys):
     bad = tmp_path / "rig.yaml"
     bad.write_text("cameras: [1]\n")
-    assert main([str(bad)]) == 2
+    assert main(["check", str(bad)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("omni_rig: error: ") and "Traceback" not in err
-    assert main([str(default_rig_path()), "--phi-max", "120"]) == 2
+    assert main(["check", str(default_rig_path()), "--phi-max", "120"]) == 2
+
+
+def _camchain(rig, turn: np.ndarray) -> dict:
+    """The Kalibr camchain of ``rig``'s equidistant cameras, with cam0's frame turned by ``turn``
+    (Kalibr knows the cameras relative to each other only)."""
+    chain, previous = {}, None
+    for n, cam in enumerate(rig.cameras):
+        world_from_cam = np.eye(4)
+        world_from_cam[:3, :3], world_from_cam[:3, 3] = turn @ cam.rotation, turn @ cam.translation + [5.0, -2.0, 1.0]
+        cam_from_world = np.linalg.inv(world_from_cam)
+        k = cam.camera
+        entry = {"camera_model": "pinhole", "distortion_model": "equidistant",
+                 "intrinsics": [k.fx, k.fy, k.cx, k.cy], "distortion_coeffs": list(k.k),
+                 "resolution": [k.width, k.height], "rostopic": f"/robot/fisheye_{n}/image_raw"}
+        if previous is not None:
+            entry["T_cn_cnm1"] = (cam_from_world @ np.linalg.inv(previous)).tolist()
+        previous = cam_from_world
+        chain[f"cam{n}"] = entry
+    return chain
+
+
+def test_a_kalibr_camchain_becomes_the_rig_it_was_made_from(tmp_path, capsys):
+    """Kalibr's chain of relative transforms, anywhere in the world: the rig frame chosen from it
+    (centroid origin, the cameras' mean down as +y, cam0 forward as +z) gives back the rig."""
+    import yaml
+
+    from freeomnimvs_ros.core.geometry.kalibr import rig_from_kalibr
+
+    original = _rig()
+    chain = _camchain(original, rodrigues([0.3, -1.1, 0.4]))
+    rig, topics = rig_from_kalibr(chain, 220.0, 1.0)
+    assert topics == [f"/robot/fisheye_{n}/image_raw" for n in range(4)]
+    for a, b in zip(original.cameras, rig.cameras):
+        np.testing.assert_allclose(b.rotation, a.rotation, atol=1e-9)
+        np.testing.assert_allclose(b.translation, a.translation, atol=1e-9)
+        assert (b.camera.fx, b.camera.cx, b.camera.height, b.camera.max_fov_deg) == (
+            a.camera.fx, a.camera.cx, a.camera.height, 220.0)
+    # the command: writes a YAML the node loads, checks it, prints the topics to give the node
+    (tmp_path / "camchain.yaml").write_text(yaml.safe_dump(chain))
+    out = tmp_path / "rig.yaml"
+    assert main(["from-kalibr", str(tmp_path / "camchain.yaml"), "--max-fov", "220", "--min-depth", "1.0",
+                 "--out", str(out), "--erp", "24x96"]) == 0
+    printed = capsys.readouterr().out
+    assert "image_topics: [/robot/fisheye_0/image_raw, " in printed and "warning" not in printed
+    assert load_rig(out).fingerprint() == rig.fingerprint()
+    # what does not convert is named
+    chain["cam2"]["camera_model"] = "omni"
+    with pytest.raises(Exception, match=r"cam2: camera_model 'omni'.*only pinhole \+ equidistant"):
+        rig_from_kalibr(chain, 220.0, 1.0)
+    del chain["cam1"]
+    with pytest.raises(Exception, match="need cameras cam0, cam1"):
+        rig_from_kalibr(chain, 220.0, 1.0)

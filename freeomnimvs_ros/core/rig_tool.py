@@ -1,8 +1,9 @@
-"""Check a rig calibration before a robot uses it (``omni_rig``).
+"""Check a rig calibration before a robot uses it, or make one from Kalibr's (``omni_rig``).
 
-    omni_rig RIG.yaml [--out coverage.png] [--erp HxW] [--phi-max DEG]
+    omni_rig check RIG.yaml [--out coverage.png] [--erp HxW] [--phi-max DEG]
+    omni_rig from-kalibr CAMCHAIN.yaml --max-fov DEG --min-depth M --out RIG.yaml
 
-Loads and validates an OmniMVS rig YAML (the node's ``rig_calibration``) and prints each camera
+``check`` loads and validates an OmniMVS rig YAML (the node's ``rig_calibration``) and prints each camera
 (model, image size, field of view, position and optical axis in the rig frame and in REP 103),
 the baseline of every pair, and where on the ERP band the rig can give depth at all: the share
 of it that at least two cameras see, at the sweep's farthest, middle and nearest hypotheses
@@ -11,6 +12,10 @@ It warns about what usually is a mistake: positions in millimetres, two cameras 
 rig frame whose "down" is not the cameras' down (DESIGN.md: x right, y down, z forward), a min
 depth inside the rig, little two-view coverage. ``--out`` writes the coverage as a picture.
 Exit status 0 (warnings included), 2 for a rig that does not load.
+
+``from-kalibr`` writes the rig of a Kalibr ``camchain.yaml`` (pinhole + equidistant cameras; the
+rig frame it chooses: :mod:`~freeomnimvs_ros.core.geometry.kalibr`), checks it as ``check`` does,
+and prints the ``image_topics`` to give the node, in rig order.
 """
 
 from __future__ import annotations
@@ -130,39 +135,80 @@ def _size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def _body(argv: Sequence[str] | None) -> int:
+def _parser() -> argparse.ArgumentParser:
     default_erp = ModelConfig().erp
     p = argparse.ArgumentParser(prog="omni_rig", description=__doc__.splitlines()[0],
-                                epilog="Prints the cameras, their pairs and the two-view coverage; see docs/ros_interface.md, "
-                                       "'Calibration', for the YAML format.")
-    p.add_argument("rig", help="OmniMVS rig YAML (what the node's rig_calibration names)")
-    p.add_argument("--out", default=None, help="write the coverage picture (PNG) here")
-    p.add_argument("--erp", type=_size, default=(default_erp.height, default_erp.width),
-                   help=f"ERP grid HxW (default {default_erp.height}x{default_erp.width}, the shipped weights')")
-    p.add_argument("--phi-max", type=float, default=default_erp.phi_max_deg,
-                   help=f"latitude half-range of the ERP band, degrees (default {default_erp.phi_max_deg:g})")
-    args = p.parse_args(argv)
+                                epilog="The YAML format and the pose convention: docs/ros_interface.md, 'Calibration'.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    check = sub.add_parser("check", help="cameras, baselines and two-view coverage of a rig YAML, with warnings")
+    check.add_argument("rig", help="OmniMVS rig YAML (what the node's rig_calibration names)")
+    check.add_argument("--out", default=None, help="write the coverage picture (PNG) here")
+    kalibr = sub.add_parser("from-kalibr", help="a Kalibr camchain.yaml (pinhole + equidistant) as a rig YAML")
+    kalibr.add_argument("camchain", help="Kalibr's camchain.yaml (or camchain-imucam.yaml)")
+    kalibr.add_argument("--out", required=True, help="the rig YAML to write")
+    kalibr.add_argument("--max-fov", type=float, required=True,
+                        help="the lenses' field of view, degrees (Kalibr does not record it), e.g. 220")
+    kalibr.add_argument("--min-depth", type=float, required=True,
+                        help="nearest depth of the sweep, metres (the Sunny rig's 0.6 m arms use 1.65)")
+    kalibr.add_argument("--coverage", default=None, help="also write the coverage picture (PNG) here")
+    for q in (check, kalibr):
+        q.add_argument("--erp", type=_size, default=(default_erp.height, default_erp.width),
+                       help=f"ERP grid HxW (default {default_erp.height}x{default_erp.width}, the shipped weights')")
+        q.add_argument("--phi-max", type=float, default=default_erp.phi_max_deg,
+                       help=f"latitude half-range of the ERP band, degrees (default {default_erp.phi_max_deg:g})")
+    return p
+
+
+def _body(argv: Sequence[str] | None) -> int:
+    args = _parser().parse_args(argv)
     if not 0 < args.phi_max <= 90:
         raise ValueError(f"--phi-max must be in (0, 90] degrees, got {args.phi_max}")
-    rig = load_rig(args.rig)
-    report = check_rig(rig, ErpConfig(args.erp[0], args.erp[1], args.phi_max))
-    print(f"rig: {Path(args.rig)}: {rig.num_views} cameras, min depth {rig.min_depth:g} m")
+    erp = ErpConfig(args.erp[0], args.erp[1], args.phi_max)
+    if args.command == "check":
+        return _check(load_rig(args.rig), args.rig, erp, args.out)
+    import yaml
+
+    from .geometry.kalibr import rig_from_kalibr
+
+    path = Path(args.camchain)
+    if not path.is_file():
+        raise FileNotFoundError(f"camchain file not found: {path}")
+    try:
+        camchain = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{path}: invalid YAML ({exc})") from None
+    rig, topics = rig_from_kalibr(camchain, args.max_fov, args.min_depth, str(path))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    content = rig.to_dict()
+    content.pop("dataset", None)  # no dataset here: a calibration for the node
+    out.write_text(f"# omni_rig from-kalibr {path.name} --max-fov {args.max_fov:g} --min-depth {args.min_depth:g}\n"
+                   + yaml.safe_dump(content, sort_keys=False))
+    print(f"wrote {out}")
+    _check(load_rig(out), str(out), erp, args.coverage)
+    print("image_topics: [" + ", ".join(topics) + "]   # the node's parameter, in rig order")
+    return 0
+
+
+def _check(rig: RigCalibration, name: str, erp: ErpConfig, picture: str | None) -> int:
+    report = check_rig(rig, erp)
+    print(f"rig: {Path(name)}: {rig.num_views} cameras, min depth {rig.min_depth:g} m")
     for line in report.cameras + report.pairs:
         print(f"  {line}")
-    print(f"two-view coverage of the ERP band (+-{args.phi_max:g} deg latitude, {args.erp[0]}x{args.erp[1]}):")
+    print(f"two-view coverage of the ERP band (+-{erp.phi_max_deg:g} deg latitude, {erp.height}x{erp.width}):")
     for c in report.coverage:
         depth = "infinity" if math.isinf(c.depth_m) else f"{c.depth_m:.2f} m"
         print(f"  {c.label:>6} ({depth}): 2+ cameras {100 * c.share(2):5.1f} %, 3+ {100 * c.share(3):5.1f} %, "
               f"none {100 * (c.views == 0).mean():5.1f} %")
     for warning in report.warnings:
         print(f"warning: {warning}")
-    if args.out:
+    if picture:
         import cv2
 
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        if not cv2.imwrite(str(args.out), coverage_picture(report)):
-            raise OSError(f"cannot write {args.out}")
-        print(f"coverage picture: {args.out}")
+        Path(picture).parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(picture), coverage_picture(report)):
+            raise OSError(f"cannot write {picture}")
+        print(f"coverage picture: {picture}")
     return 0
 
 

@@ -1,0 +1,87 @@
+"""A Kalibr camera chain (``camchain.yaml``) as an OmniMVS rig.
+
+Kalibr calibrates a multi-camera rig and writes, per camera ``camN``: ``camera_model``,
+``distortion_model``, ``intrinsics`` ``[fu, fv, pu, pv]``, ``distortion_coeffs``, ``resolution``
+``[width, height]``, ``rostopic`` and, from ``cam1`` on, ``T_cn_cnm1``: the 4x4 transform that
+takes points of camera n-1's frame into camera n's. Only ``pinhole`` + ``equidistant`` (the
+Kannala-Brandt fisheye model, the same as ROS's ``equidistant`` CameraInfo and
+:class:`~freeomnimvs_ros.core.geometry.camera.EquidistantCamera`) is converted; Kalibr's camera
+axes are the same as ours (x right, y down, z forward).
+
+The chain fixes the cameras relative to each other only, so the rig frame is chosen here, as the
+sweep wants it (DESIGN.md section 2): the origin at the centroid of the camera centres, y along
+the mean of the cameras' own y (down) axes, z along the first camera's optical axis made
+orthogonal to y, x = y x z. Cameras mounted upright around the robot then give an ERP band
+around the horizon, with its centre column looking where the first camera looks.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any, Mapping
+
+import numpy as np
+
+from .rig import RigCalibration, RigCalibrationError, rig_from_dict, rotation_to_rodrigues
+
+
+def rig_from_kalibr(
+    camchain: Mapping[str, Any], max_fov_deg: float, min_depth: float, source: str = "camchain"
+) -> tuple[RigCalibration, list[str]]:
+    """The rig of a Kalibr ``camchain`` (parsed YAML) and its cameras' ``rostopic`` names, in order.
+
+    ``max_fov_deg``: every lens's field of view (Kalibr does not record it); ``min_depth``: the
+    sweep's nearest depth, metres.
+    """
+    if not isinstance(camchain, Mapping):
+        raise RigCalibrationError(f"{source}: top level must map camN -> camera")
+    names = sorted((k for k in camchain if re.fullmatch(r"cam\d+", str(k))), key=lambda k: int(k[3:]))
+    if [int(n[3:]) for n in names] != list(range(len(names))) or len(names) < 2:
+        raise RigCalibrationError(f"{source}: need cameras cam0, cam1, ... (at least 2), got {sorted(camchain)}")
+    cam0_to_cam = [np.eye(4)]  # T_cn_c0: points of cam0's frame into camera n's
+    cameras, topics = [], []
+    for n, name in enumerate(names):
+        raw = camchain[name]
+        where = f"{source}.{name}"
+        if not isinstance(raw, Mapping):
+            raise RigCalibrationError(f"{where}: must be a mapping")
+        model = (raw.get("camera_model"), raw.get("distortion_model"))
+        if model != ("pinhole", "equidistant"):
+            raise RigCalibrationError(f"{where}: camera_model {model[0]!r} with distortion_model {model[1]!r}; only "
+                                      "pinhole + equidistant (Kannala-Brandt) converts to this package's models")
+        try:
+            fu, fv, pu, pv = (float(v) for v in raw["intrinsics"])
+            k1, k2, k3, k4 = (float(v) for v in raw["distortion_coeffs"])
+            width, height = (int(v) for v in raw["resolution"])
+            if n:
+                step = np.asarray(raw["T_cn_cnm1"], dtype=np.float64)
+                if step.shape != (4, 4):
+                    raise ValueError(f"T_cn_cnm1 must be 4x4, got shape {step.shape}")
+                cam0_to_cam.append(step @ cam0_to_cam[-1])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise RigCalibrationError(f"{where}: {exc!r} (needs intrinsics [fu, fv, pu, pv], distortion_coeffs "
+                                      "[k1..k4], resolution [w, h] and, after cam0, T_cn_cnm1)") from None
+        cameras.append({"K": [fu, 0.0, pu, 0.0, fv, pv, 0.0, 0.0, 1.0], "D": [k1, k2, k3, k4],
+                        "image_size": [height, width]})
+        topics.append(str(raw.get("rostopic", f"/{name}/image_raw")))
+    # each camera in cam0's frame: rotation camera -> cam0 and its centre
+    rotations = [t[:3, :3].T for t in cam0_to_cam]
+    centres = [-t[:3, :3].T @ t[:3, 3] for t in cam0_to_cam]
+    down = np.mean([r[:, 1] for r in rotations], axis=0)
+    if np.linalg.norm(down) < 1e-6:
+        raise RigCalibrationError(f"{source}: the cameras' y axes cancel out: no common 'down' to build the rig frame on")
+    y = down / np.linalg.norm(down)
+    forward = rotations[0][:, 2] - (rotations[0][:, 2] @ y) * y
+    if np.linalg.norm(forward) < 1e-6:
+        raise RigCalibrationError(f"{source}: cam0 looks along the cameras' mean 'down': no forward direction")
+    z = forward / np.linalg.norm(forward)
+    rig_from_cam0 = np.stack([np.cross(y, z), y, z])  # rows: the rig's x, y, z in cam0's frame
+    origin = np.mean(centres, axis=0)
+    for cam, rotation, centre in zip(cameras, rotations, centres):
+        cam["pose"] = [*rotation_to_rodrigues(rig_from_cam0 @ rotation), *(rig_from_cam0 @ (centre - origin))]
+    rig = rig_from_dict({
+        "config": {"omnimvs_sweep_min_depth": float(min_depth)},
+        "cameras": [{"cam_id": i + 1, "model": "equidistant", "max_fov": float(max_fov_deg), **cam}
+                    for i, cam in enumerate(cameras)],
+    }, source)
+    return rig, topics
