@@ -853,6 +853,47 @@ def test_failed_inference_is_logged_counted_and_survived(ros, scene):
     assert harness.wait_for(counted, timeout=5), "inference_errors in /diagnostics did not count the failure"
 
 
+def test_diagnostics_rules_read_recent_output_and_pauses_right(ros, scene):
+    """A failed set beside depth that still comes (slowly, or rate-capped) is a WARN, not an ERROR;
+    after a pause, the first set's depth is one inference away and not "no depth for 60 s", and the
+    first set after the cameras' return is not "no complete set for 60 s"."""
+    node, harness, _ = ros
+    _answer(harness, scene.images)  # every camera usable for the next camera_timeout
+    saved = (node.worker.last_failure, list(node._published_at), node._last_set_at, node._sets_since,
+             node._last_return)
+
+    def status(suffix):
+        return next(s for s in node.diagnostics().status if s.name.endswith(suffix))
+
+    try:
+        now = time.monotonic()
+        with node._lock:
+            node._published_at.clear()
+            node._published_at.append(now - 3.0)  # one output 3 s ago: 0 per second over a 5 s window
+        node.worker.last_failure = (now, "RuntimeError: injected")
+        inference = status("inference")
+        assert inference.level == DiagnosticStatus.WARN and "some sets fail" in inference.message
+        with node._lock:
+            node._published_at.clear()
+            node._published_at.append(now - 30.0)
+        inference = status("inference")
+        assert inference.level == DiagnosticStatus.ERROR and "no depth: RuntimeError: injected" in inference.message
+        # a bag resumed after a minute: sets again since 0.1 s, the last depth a minute old
+        node.worker.last_failure = None
+        with node._lock:
+            node._last_set_at = node._sets_since = node._last_return = time.monotonic() - 0.1
+        assert status("inference").level == DiagnosticStatus.OK
+        with node._lock:
+            node._last_set_at = time.monotonic() - 60.0  # the cameras back 0.1 s ago, no set yet
+        assert status(": sync").level == DiagnosticStatus.OK
+    finally:
+        node.worker.last_failure = saved[0]
+        with node._lock:
+            node._published_at.clear()
+            node._published_at.extend(saved[1])
+            node._last_set_at, node._sets_since, node._last_return = saved[2:]
+
+
 def test_a_set_failing_while_the_node_stops_is_not_reported(ros):
     """Ctrl-C or destroy_node while a set is being published: its publish fails, which is no error."""
     _, harness, cache = ros

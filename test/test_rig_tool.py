@@ -75,13 +75,15 @@ def test_a_rig_that_does_not_load_is_one_line_and_exit_2(tmp_path, capsys):
     assert main(["check", str(default_rig_path()), "--phi-max", "120"]) == 2
 
 
-def _camchain(rig, turn: np.ndarray) -> dict:
+def _camchain(rig, turn: np.ndarray, roll: float = 0.0) -> dict:
     """The Kalibr camchain of ``rig``'s equidistant cameras, with cam0's frame turned by ``turn``
-    (Kalibr knows the cameras relative to each other only)."""
+    (Kalibr knows the cameras relative to each other only), each camera rolled by ``roll`` about
+    its optical axis."""
     chain, previous = {}, None
     for n, cam in enumerate(rig.cameras):
         world_from_cam = np.eye(4)
-        world_from_cam[:3, :3], world_from_cam[:3, 3] = turn @ cam.rotation, turn @ cam.translation + [5.0, -2.0, 1.0]
+        rotation = turn @ cam.rotation @ rodrigues([0.0, 0.0, roll])
+        world_from_cam[:3, :3], world_from_cam[:3, 3] = rotation, turn @ cam.translation + [5.0, -2.0, 1.0]
         cam_from_world = np.linalg.inv(world_from_cam)
         k = cam.camera
         entry = {"camera_model": "pinhole", "distortion_model": "equidistant",
@@ -118,6 +120,9 @@ def test_a_kalibr_camchain_becomes_the_rig_it_was_made_from(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "image_topics: [/robot/fisheye_0/image_raw, " in printed and "warning" not in printed
     assert load_rig(out).fingerprint() == rig.fingerprint()
+    # cameras mounted rolled (portrait): their image y axes agree on no "down" to build the rig on
+    with pytest.raises(Exception, match="do not agree on a 'down'"):
+        rig_from_kalibr(_camchain(original, np.eye(3), roll=math.pi / 2), 220.0, 1.0)
     # what does not convert is named
     chain["cam2"]["camera_model"] = "omni"
     with pytest.raises(Exception, match=r"cam2: camera_model 'omni'.*only pinhole \+ equidistant"):

@@ -187,7 +187,8 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
             state = payload
             print(f"resuming from {last_path} at step {state['step']}")
             started_from = (state.get("train_config") or {}).get("init_weights")
-            if train_cfg.init_weights and str(train_cfg.init_weights) != str(started_from):
+            if train_cfg.init_weights and (started_from is None
+                                           or Path(train_cfg.init_weights).resolve() != Path(started_from).resolve()):
                 print(f"--init-weights {train_cfg.init_weights} is not used: {last_path} is a run started from "
                       f"{started_from or 'scratch'}, which goes on (--no-resume starts a new run from it)")
             train_cfg = dataclasses.replace(train_cfg, init_weights=started_from)  # config.json: the run's start

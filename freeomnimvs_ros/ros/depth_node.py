@@ -205,6 +205,7 @@ class DepthNode(Node):
         self._published_at: collections.deque[float] = collections.deque(maxlen=32)  # monotonic
         self._started_at = time.monotonic()
         self._last_set_at: float | None = None  # monotonic time of the last matched set
+        self._sets_since = self._started_at  # when the current run of sets began (after startup or a pause)
         # stamp (ns) -> views used, for the last few published sets in publishing order: whoever
         # holds a depth message can ask which cameras made it even after later sets were published
         self._views_by_stamp: collections.OrderedDict[int, list[bool]] = collections.OrderedDict()
@@ -497,7 +498,10 @@ class DepthNode(Node):
                 self._submit(matched)
 
     def _submit(self, matched: MatchedSet[_Frame]) -> None:
-        self._last_set_at = time.monotonic()
+        now = time.monotonic()
+        if self._last_set_at is None or now - self._last_set_at > _STALL_S:
+            self._sets_since = now  # sets again after a pause: its depth is one inference away, not late
+        self._last_set_at = now
         frames = tuple(matched.items)
         present = [f is not None for f in frames]
         if sum(present) < 2:
@@ -671,13 +675,14 @@ class DepthNode(Node):
             output_rate = rate_hz(self._published_at, now, window_s=5.0)
             too_few = self.dropped_too_few_cameras
             bad = self.dropped_bad_input
-            last_set_at = self._last_set_at
+            last_set_at, sets_since, last_return = self._last_set_at, self._sets_since, self._last_return
             last_published_at = self._published_at[-1] if self._published_at else None
         worker = self.worker
         n_usable = sum(usable)
         # a rate cap spaces the outputs out: "no depth for a while" is measured against it
         stall_s = max(_STALL_S, 2.0 / self.cfg.max_output_rate) if self.cfg.max_output_rate > 0 else _STALL_S
-        since_set = now - (self._started_at if last_set_at is None else last_set_at)
+        # from the last set, or the last camera's return (after a pause the first set is a moment away)
+        since_set = now - max(self._started_at if last_set_at is None else last_set_at, last_return)
         sync_status = DiagnosticStatus(level=DiagnosticStatus.OK, name=f"{name}: sync", message="ok")
         if n_usable >= 2 and since_set > stall_s:  # images come, sets do not: the stamps never meet
             sync_status.level = DiagnosticStatus.WARN
@@ -704,15 +709,19 @@ class DepthNode(Node):
         if worker is not None and not worker.alive:
             level, message = DiagnosticStatus.ERROR, "inference worker stopped"
         elif worker is not None and level != DiagnosticStatus.ERROR:
-            since_output = now - (self._started_at if last_published_at is None else last_published_at)
-            if worker.last_error_at is not None and now - worker.last_error_at <= _ERROR_WINDOW_S:
-                failing = _shorten(worker.last_error, _REASON_CHARS)
-                if output_rate > 0:
+            failure = worker.last_failure  # one read: (time, text) of the last failed set
+            output_recent = last_published_at is not None and now - last_published_at <= stall_s
+            if failure is not None and now - failure[0] <= _ERROR_WINDOW_S:
+                failing = _shorten(failure[1], _REASON_CHARS)
+                if output_recent:
                     level, message = DiagnosticStatus.WARN, f"some sets fail: {failing}"
                 else:
                     level, message = DiagnosticStatus.ERROR, f"inference failing, no depth: {failing}"
-            elif last_set_at is not None and now - last_set_at <= stall_s and since_output > stall_s:
-                level, message = DiagnosticStatus.WARN, f"sets arrive but no depth for {since_output:.0f} s"
+            elif last_set_at is not None and now - last_set_at <= stall_s:
+                since_output = now - max(self._started_at if last_published_at is None else last_published_at,
+                                         sets_since)
+                if since_output > stall_s:
+                    level, message = DiagnosticStatus.WARN, f"sets arrive but no depth for {since_output:.0f} s"
         inference = DiagnosticStatus(level=level, name=f"{name}: inference", message=message)
 
         def mean_ms(key: str) -> float:

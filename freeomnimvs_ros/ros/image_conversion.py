@@ -298,7 +298,7 @@ def compressed_image_size(buf: np.ndarray) -> tuple[int, int] | None:
     Read before decoding so that a corrupt or hostile header (a PNG claiming 60000 x 60000 pixels)
     is refused instead of allocating gigabytes.
     """
-    data = buf.tobytes()[:65536] if buf.size > 65536 else buf.tobytes()
+    data = buf[:65536].tobytes()  # the headers are at the start: no copy of a whole large payload
     if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24 and data[12:16] == b"IHDR":
         return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
     if data[:2] != b"\xff\xd8":

@@ -58,8 +58,9 @@ class LatestWorker(Generic[T]):
         self.processed = 0
         self.dropped_stale = 0
         self.errors = 0
-        self.last_error_at: float | None = None  # time.monotonic() of the last failure
-        self.last_error = ""  # "Type: message" of the last failure
+        # (time.monotonic(), "Type: message") of the last failure, or None: one tuple, so that another
+        # thread never reads the time of one failure with the text of another
+        self.last_failure: tuple[float, str] | None = None
         self.last_process_s = 0.0
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
@@ -156,8 +157,7 @@ class LatestWorker(Generic[T]):
             return True
         except Exception as exc:  # noqa: BLE001 - the worker must survive anything
             self.errors += 1
-            self.last_error_at = time.monotonic()
-            self.last_error = f"{type(exc).__name__}: {exc}"
+            self.last_failure = (time.monotonic(), f"{type(exc).__name__}: {exc}")
             if self._on_error is not None:
                 try:
                     self._on_error(exc)

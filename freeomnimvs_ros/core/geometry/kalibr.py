@@ -68,8 +68,10 @@ def rig_from_kalibr(
     rotations = [t[:3, :3].T for t in cam0_to_cam]
     centres = [-t[:3, :3].T @ t[:3, 3] for t in cam0_to_cam]
     down = np.mean([r[:, 1] for r in rotations], axis=0)
-    if np.linalg.norm(down) < 1e-6:
-        raise RigCalibrationError(f"{source}: the cameras' y axes cancel out: no common 'down' to build the rig frame on")
+    if np.linalg.norm(down) < 0.5:  # cameras rolled (portrait) or upside down: a mean that is mostly noise
+        raise RigCalibrationError(f"{source}: the cameras' image y axes do not agree on a 'down' (their mean has length "
+                                  f"{np.linalg.norm(down):.2f}): the rig frame is built on it; with cameras mounted "
+                                  "rolled, write the rig YAML by hand")
     y = down / np.linalg.norm(down)
     forward = rotations[0][:, 2] - (rotations[0][:, 2] @ y) * y
     if np.linalg.norm(forward) < 1e-6:
