@@ -13,6 +13,7 @@ import yaml
 
 from freeomnimvs_ros.core.config import ErpConfig
 from freeomnimvs_ros.core.geometry import (
+    DoubleSphereCamera,
     EquidistantCamera,
     InvDepthHypotheses,
     OcamCamera,
@@ -27,6 +28,7 @@ from freeomnimvs_ros.core.geometry import (
     rig_from_dict,
     rig_to_ros,
 )
+from freeomnimvs_ros.core.geometry.rig import camera_from_dict
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 REAL = SHARED / "data" / "real"
@@ -84,6 +86,28 @@ def test_equidistant_round_trip_numpy_and_torch():
     assert (valid_t.numpy() == valid_n).all()
 
 
+def test_double_sphere_round_trip_numpy_and_torch_and_its_field_of_view():
+    """Kalibr's ds model (intrinsics of the order of the double sphere paper's fisheyes): pixel ->
+    ray -> pixel exact, numpy and torch agree, and 220 deg means 110 deg off the axis."""
+    ds = DoubleSphereCamera(-0.2, 0.59, 250.0, 251.0, 639.5, 511.5, (1024, 1280), 220.0)
+    assert _round_trip_error(ds) < 1e-6
+    px = torch.tensor([[400.0, 300.0], [639.5, 511.5], [1000.0, 800.0]], dtype=torch.float64)
+    ray_t, valid_t = ds.unproject(px)
+    ray_n, valid_n = ds.unproject(px.numpy())
+    np.testing.assert_allclose(ray_t.numpy(), ray_n, atol=1e-12)
+    assert (valid_t.numpy() == valid_n).all() and valid_n.all()
+    np.testing.assert_allclose(ray_n[1], [0.0, 0.0, 1.0], atol=1e-12)  # the principal point is the axis
+    for angle, expected in ((105, True), (115, False)):
+        a = math.radians(angle)
+        _, valid = ds.project(np.array([math.sin(a), 0.0, math.cos(a)]))
+        assert bool(valid) is expected
+    with pytest.raises(ValueError, match="alpha"):
+        DoubleSphereCamera(0.0, 1.5, 350.0, 350.0, 0.0, 0.0, (10, 10), 200.0)
+    yaml_cam = {"model": "double_sphere", "intrinsics": [-0.2, 0.59, 250.0, 251.0, 639.5, 511.5],
+                "image_size": [1024, 1280], "max_fov": 220.0}
+    assert camera_from_dict(yaml_cam, "cam").to_dict() == ds.to_dict() == yaml_cam
+
+
 def test_field_of_view_limits_validity():
     cam = load_rig(default_rig_path()).cameras[0].camera
     # 100 deg off-axis: inside 220/2; 120 deg off-axis: outside
@@ -96,7 +120,8 @@ def test_field_of_view_limits_validity():
 @pytest.mark.parametrize("factor", [0.5, 0.25])
 def test_scaled_camera_matches_resampled_pixels(factor):
     rig = load_rig(default_rig_path())
-    for cam in (rig.cameras[1].camera, EquidistantCamera(190, 191, 400, 380, [0.02, -0.01, 0, 0], (768, 800), 200)):
+    for cam in (rig.cameras[1].camera, EquidistantCamera(190, 191, 400, 380, [0.02, -0.01, 0, 0], (768, 800), 200),
+                DoubleSphereCamera(-0.2, 0.59, 220.0, 221.0, 399.5, 383.5, (768, 800), 220.0)):
         small = cam.scaled(int(cam.height * factor), int(cam.width * factor))
         rays = np.array([[0.3, -0.2, 1.0], [-1.0, 0.1, 0.2], [0.5, 0.5, -0.1]])
         px_full, v_full = cam.project(rays)

@@ -130,3 +130,23 @@ def test_a_kalibr_camchain_becomes_the_rig_it_was_made_from(tmp_path, capsys):
     del chain["cam1"]
     with pytest.raises(Exception, match="need cameras cam0, cam1"):
         rig_from_kalibr(chain, 220.0, 1.0)
+
+
+def test_a_kalibr_double_sphere_chain_converts_and_its_rig_is_covered(tmp_path):
+    """Kalibr's ds model (double sphere, common for lenses over 180 deg) becomes double_sphere
+    cameras that the sweep projects through: the rig is seen twice all around."""
+    from freeomnimvs_ros.core.geometry.camera import DoubleSphereCamera
+    from freeomnimvs_ros.core.geometry.kalibr import rig_from_kalibr
+
+    chain = _camchain(_rig(), np.eye(3))
+    for entry in chain.values():
+        entry.update(camera_model="ds", distortion_model="none", distortion_coeffs=[],
+                     intrinsics=[-0.2, 0.59, 20.0, 20.0, W / 2 - 0.5, H / 2 - 0.5])
+    rig, _ = rig_from_kalibr(chain, 220.0, 1.0)
+    assert all(isinstance(c.camera, DoubleSphereCamera) for c in rig.cameras)
+    assert rig.cameras[2].camera.to_dict()["intrinsics"] == [-0.2, 0.59, 20.0, 20.0, W / 2 - 0.5, H / 2 - 0.5]
+    report = check_rig(rig, ERP)
+    assert report.warnings == [] and report.coverage[0].share(2) == 1.0
+    chain["cam1"]["intrinsics"] = [0.59, 20.0, 20.0, 49.5, 47.5]
+    with pytest.raises(Exception, match=r"ds intrinsics are \[xi, alpha, fu, fv, pu, pv\], got 5"):
+        rig_from_kalibr(chain, 220.0, 1.0)

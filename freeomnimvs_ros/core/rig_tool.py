@@ -13,7 +13,7 @@ rig frame whose "down" is not the cameras' down (DESIGN.md: x right, y down, z f
 depth inside the rig, little two-view coverage. ``--out`` writes the coverage as a picture.
 Exit status 0 (warnings included), 2 for a rig that does not load.
 
-``from-kalibr`` writes the rig of a Kalibr ``camchain.yaml`` (pinhole + equidistant cameras; the
+``from-kalibr`` writes the rig of a Kalibr ``camchain.yaml`` (pinhole + equidistant or ds cameras; the
 rig frame it chooses: :mod:`~freeomnimvs_ros.core.geometry.kalibr`), checks it as ``check`` does,
 and prints the ``image_topics`` to give the node, in rig order.
 """
@@ -143,7 +143,7 @@ def _parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check", help="cameras, baselines and two-view coverage of a rig YAML, with warnings")
     check.add_argument("rig", help="OmniMVS rig YAML (what the node's rig_calibration names)")
     check.add_argument("--out", default=None, help="write the coverage picture (PNG) here")
-    kalibr = sub.add_parser("from-kalibr", help="a Kalibr camchain.yaml (pinhole + equidistant) as a rig YAML")
+    kalibr = sub.add_parser("from-kalibr", help="a Kalibr camchain.yaml (pinhole + equidistant, or ds) as a rig YAML")
     kalibr.add_argument("camchain", help="Kalibr's camchain.yaml (or camchain-imucam.yaml)")
     kalibr.add_argument("--out", required=True, help="the rig YAML to write")
     kalibr.add_argument("--max-fov", type=float, required=True,

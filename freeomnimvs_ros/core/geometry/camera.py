@@ -256,3 +256,77 @@ class EquidistantCamera(CameraModel):
             "image_size": [self.height, self.width],
             "max_fov": self.max_fov_deg,
         }
+
+
+class DoubleSphereCamera(CameraModel):
+    """The double sphere model (Usenko, Demmel and Cremers, 3DV 2018): Kalibr's ``ds``, common for
+    lenses over 180 deg. Intrinsics ``xi``, ``alpha`` (in [0, 1]), ``fx``, ``fy``, ``cx``, ``cy``;
+    closed forms both ways, no distortion polynomial."""
+
+    model_name = "double_sphere"
+
+    def __init__(
+        self, xi: float, alpha: float, fx: float, fy: float, cx: float, cy: float,
+        image_size_hw: Sequence[int], max_fov_deg: float,
+    ) -> None:
+        self.xi, self.alpha = float(xi), float(alpha)
+        self.fx, self.fy, self.cx, self.cy = float(fx), float(fy), float(cx), float(cy)
+        if self.fx <= 0 or self.fy <= 0:
+            raise ValueError(f"double sphere focal lengths must be positive, got fx={fx}, fy={fy}")
+        if not 0.0 <= self.alpha <= 1.0:
+            raise ValueError(f"double sphere alpha must be in [0, 1], got {alpha}")
+        self.height, self.width = (int(v) for v in image_size_hw)
+        self.max_fov_deg = float(max_fov_deg)
+
+    def project(self, points_cam: Array) -> tuple[Array, Array]:
+        xp = ops(points_cam)
+        p = to_float_array(points_cam)
+        x, y, z = p[..., 0], p[..., 1], p[..., 2]
+        xi, alpha = self.xi, self.alpha
+        d1 = xp.sqrt(x * x + y * y + z * z)
+        shifted = xi * d1 + z  # z seen from the second sphere's centre
+        d2 = xp.sqrt(x * x + y * y + shifted * shifted)
+        denom = alpha * d2 + (1 - alpha) * shifted
+        safe = xp.where(xp.abs(denom) > _EPS, denom, denom * 0 + 1.0)
+        u = self.fx * x / safe + self.cx
+        v = self.fy * y / safe + self.cy
+        px = xp.stack([u, v], -1)
+        # the model's own domain: points behind the plane where the projection folds over
+        w1 = alpha / (1 - alpha) if alpha <= 0.5 else (1 - alpha) / alpha
+        w2 = (w1 + xi) / math.sqrt(2 * w1 * xi + xi * xi + 1)
+        theta = xp.atan2(xp.sqrt(x * x + y * y), z)
+        valid = (z > -w2 * d1) & (xp.abs(denom) > _EPS) & (theta <= self.half_fov_rad) & self._in_image(px)
+        return px, valid
+
+    def unproject(self, pixels: Array) -> tuple[Array, Array]:
+        xp = ops(pixels)
+        px = to_float_array(pixels)
+        xi, alpha = self.xi, self.alpha
+        mx = (px[..., 0] - self.cx) / self.fx
+        my = (px[..., 1] - self.cy) / self.fy
+        r2 = mx * mx + my * my
+        inside = r2 * 0 == 0 if alpha <= 0.5 else r2 <= 1.0 / (2 * alpha - 1)  # where the inverse exists
+        under = 1 - (2 * alpha - 1) * r2
+        root = xp.sqrt(xp.where(under > 0, under, under * 0))
+        mz = (1 - alpha * alpha * r2) / (alpha * root + 1 - alpha)
+        disc = mz * mz + (1 - xi * xi) * r2
+        factor = (mz * xi + xp.sqrt(xp.where(disc > 0, disc, disc * 0))) / (mz * mz + r2)
+        ray = xp.stack([factor * mx, factor * my, factor * mz - xi], -1)
+        norm = xp.sqrt((ray * ray).sum(-1))
+        ray = ray / norm[..., None]
+        theta = xp.atan2(xp.sqrt(ray[..., 0] ** 2 + ray[..., 1] ** 2), ray[..., 2])
+        valid = inside & (theta <= self.half_fov_rad) & self._in_image(px) & xp.isfinite(norm)
+        return ray, valid
+
+    def scaled(self, height: int, width: int) -> "DoubleSphereCamera":
+        sy, sx = self._scale_factors(height, width)
+        return DoubleSphereCamera(self.xi, self.alpha, self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5,
+                                  (self.cy + 0.5) * sy - 0.5, (height, width), self.max_fov_deg)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "model": "double_sphere",
+            "intrinsics": [self.xi, self.alpha, self.fx, self.fy, self.cx, self.cy],
+            "image_size": [self.height, self.width],
+            "max_fov": self.max_fov_deg,
+        }

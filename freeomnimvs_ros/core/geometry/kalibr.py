@@ -3,10 +3,11 @@
 Kalibr calibrates a multi-camera rig and writes, per camera ``camN``: ``camera_model``,
 ``distortion_model``, ``intrinsics`` ``[fu, fv, pu, pv]``, ``distortion_coeffs``, ``resolution``
 ``[width, height]``, ``rostopic`` and, from ``cam1`` on, ``T_cn_cnm1``: the 4x4 transform that
-takes points of camera n-1's frame into camera n's. Only ``pinhole`` + ``equidistant`` (the
-Kannala-Brandt fisheye model, the same as ROS's ``equidistant`` CameraInfo and
-:class:`~freeomnimvs_ros.core.geometry.camera.EquidistantCamera`) is converted; Kalibr's camera
-axes are the same as ours (x right, y down, z forward).
+takes points of camera n-1's frame into camera n's. Two of its models convert: ``pinhole`` +
+``equidistant`` (the Kannala-Brandt fisheye model, the same as ROS's ``equidistant`` CameraInfo
+and :class:`~freeomnimvs_ros.core.geometry.camera.EquidistantCamera`) and ``ds`` + ``none`` (the
+double sphere model, :class:`~freeomnimvs_ros.core.geometry.camera.DoubleSphereCamera`, common
+for lenses over 180 deg). Kalibr's camera axes are the same as ours (x right, y down, z forward).
 
 The chain fixes the cameras relative to each other only, so the rig frame is chosen here, as the
 sweep wants it (DESIGN.md section 2): the origin at the centroid of the camera centres, y along
@@ -46,23 +47,31 @@ def rig_from_kalibr(
         if not isinstance(raw, Mapping):
             raise RigCalibrationError(f"{where}: must be a mapping")
         model = (raw.get("camera_model"), raw.get("distortion_model"))
-        if model != ("pinhole", "equidistant"):
+        if model not in (("pinhole", "equidistant"), ("ds", "none")):
             raise RigCalibrationError(f"{where}: camera_model {model[0]!r} with distortion_model {model[1]!r}; only "
-                                      "pinhole + equidistant (Kannala-Brandt) converts to this package's models")
+                                      "pinhole + equidistant (Kannala-Brandt) and ds + none (double sphere) convert "
+                                      "to this package's models")
         try:
-            fu, fv, pu, pv = (float(v) for v in raw["intrinsics"])
-            k1, k2, k3, k4 = (float(v) for v in raw["distortion_coeffs"])
+            intrinsics = [float(v) for v in raw["intrinsics"]]
             width, height = (int(v) for v in raw["resolution"])
+            if model[0] == "ds":
+                if len(intrinsics) != 6:
+                    raise ValueError(f"ds intrinsics are [xi, alpha, fu, fv, pu, pv], got {len(intrinsics)} values")
+                camera = {"model": "double_sphere", "intrinsics": intrinsics}
+            else:
+                fu, fv, pu, pv = intrinsics
+                k1, k2, k3, k4 = (float(v) for v in raw["distortion_coeffs"])
+                camera = {"model": "equidistant", "K": [fu, 0.0, pu, 0.0, fv, pv, 0.0, 0.0, 1.0], "D": [k1, k2, k3, k4]}
             if n:
                 step = np.asarray(raw["T_cn_cnm1"], dtype=np.float64)
                 if step.shape != (4, 4):
                     raise ValueError(f"T_cn_cnm1 must be 4x4, got shape {step.shape}")
                 cam0_to_cam.append(step @ cam0_to_cam[-1])
         except (KeyError, TypeError, ValueError) as exc:
-            raise RigCalibrationError(f"{where}: {exc!r} (needs intrinsics [fu, fv, pu, pv], distortion_coeffs "
-                                      "[k1..k4], resolution [w, h] and, after cam0, T_cn_cnm1)") from None
-        cameras.append({"K": [fu, 0.0, pu, 0.0, fv, pv, 0.0, 0.0, 1.0], "D": [k1, k2, k3, k4],
-                        "image_size": [height, width]})
+            raise RigCalibrationError(f"{where}: {exc!r} (needs intrinsics ([fu, fv, pu, pv] with distortion_coeffs "
+                                      "[k1..k4], or ds: [xi, alpha, fu, fv, pu, pv]), resolution [w, h] and, after "
+                                      "cam0, T_cn_cnm1)") from None
+        cameras.append({**camera, "image_size": [height, width]})
         topics.append(str(raw.get("rostopic", f"/{name}/image_raw")))
     # each camera in cam0's frame: rotation camera -> cam0 and its centre
     rotations = [t[:3, :3].T for t in cam0_to_cam]
@@ -83,7 +92,7 @@ def rig_from_kalibr(
         cam["pose"] = [*rotation_to_rodrigues(rig_from_cam0 @ rotation), *(rig_from_cam0 @ (centre - origin))]
     rig = rig_from_dict({
         "config": {"omnimvs_sweep_min_depth": float(min_depth)},
-        "cameras": [{"cam_id": i + 1, "model": "equidistant", "max_fov": float(max_fov_deg), **cam}
+        "cameras": [{"cam_id": i + 1, "max_fov": float(max_fov_deg), **cam}
                     for i, cam in enumerate(cameras)],
     }, source)
     return rig, topics

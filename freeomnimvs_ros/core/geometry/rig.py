@@ -18,7 +18,7 @@ import numpy as np
 import yaml
 
 from ._backend import Array, add_vec, matvec
-from .camera import CameraModel, EquidistantCamera, OcamCamera
+from .camera import CameraModel, DoubleSphereCamera, EquidistantCamera, OcamCamera
 
 
 _LOG = logging.getLogger(__name__)
@@ -188,7 +188,7 @@ def _require(mapping: Mapping[str, Any], key: str, where: str) -> Any:
 
 
 def camera_from_dict(d: Mapping[str, Any], where: str) -> CameraModel:
-    """Parse one camera's intrinsics (``model: ocam`` or ``model: equidistant``)."""
+    """Parse one camera's intrinsics (``model: ocam``, ``equidistant`` or ``double_sphere``)."""
     model = str(d.get("model", "ocam"))
     size = _numbers(_require(d, "image_size", where), f"{where}.image_size", 2)
     if any(s <= 0 or s != int(s) for s in size):
@@ -211,11 +211,14 @@ def camera_from_dict(d: Mapping[str, Any], where: str) -> CameraModel:
             k = _numbers(_require(d, "K", where), f"{where}.K", 9)
             dist = _numbers(_require(d, "D", where), f"{where}.D", 4)
             return EquidistantCamera.from_camera_info(k, dist, int(size[0]), int(size[1]), fov)
+        if model == "double_sphere":  # intrinsics in Kalibr's ds order
+            xi, alpha, fx, fy, cx, cy = _numbers(_require(d, "intrinsics", where), f"{where}.intrinsics", 6)
+            return DoubleSphereCamera(xi, alpha, fx, fy, cx, cy, [int(s) for s in size], fov)
     except ValueError as exc:
         if isinstance(exc, RigCalibrationError):
             raise
         raise RigCalibrationError(f"{where}: {exc}") from None
-    raise RigCalibrationError(f"{where}.model: unsupported camera model {model!r} (ocam, equidistant)")
+    raise RigCalibrationError(f"{where}.model: unsupported camera model {model!r} (ocam, equidistant, double_sphere)")
 
 
 def _checked_inverse(cam: OcamCamera, where: str) -> OcamCamera:
