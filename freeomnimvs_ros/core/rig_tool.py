@@ -169,15 +169,10 @@ def _body(argv: Sequence[str] | None) -> int:
     import yaml
 
     from .geometry.kalibr import rig_from_kalibr
+    from .geometry.rig import read_calibration_yaml
 
     path = Path(args.camchain)
-    if not path.is_file():
-        raise FileNotFoundError(f"camchain file not found: {path}")
-    try:
-        camchain = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ValueError(f"{path}: invalid YAML ({exc})") from None
-    rig, topics = rig_from_kalibr(camchain, args.max_fov, args.min_depth, str(path))
+    rig, topics = rig_from_kalibr(read_calibration_yaml(path, "Kalibr camchain"), args.max_fov, args.min_depth, str(path))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     content = rig.to_dict()

@@ -363,16 +363,20 @@ def rig_from_dict(d: Mapping[str, Any], source: str = "<dict>",
     return RigCalibration(cameras=cameras, min_depth=min_depth, dataset=dataset, source=source)
 
 
-def load_rig(path: str | os.PathLike[str]) -> RigCalibration:
-    """Load and validate a rig ``config.yaml``."""
+def read_calibration_yaml(path: str | os.PathLike[str], what: str = "rig calibration") -> Any:
+    """The parsed YAML of a calibration file; a missing file or bad YAML is a :class:`RigCalibrationError`."""
     path = Path(path)
     if not path.is_file():
-        raise RigCalibrationError(f"rig calibration file not found: {path}")
+        raise RigCalibrationError(f"{what} file not found: {path}")
     try:
-        data = yaml.safe_load(path.read_text())
+        return yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
         raise RigCalibrationError(f"{path}: invalid YAML ({exc})") from None
-    return rig_from_dict(data, source=str(path), base_dir=path.parent)
+
+
+def load_rig(path: str | os.PathLike[str]) -> RigCalibration:
+    """Load and validate a rig ``config.yaml``."""
+    return rig_from_dict(read_calibration_yaml(path), source=str(path), base_dir=Path(path).parent)
 
 
 def save_rig(rig: RigCalibration, path: str | os.PathLike[str]) -> None:
