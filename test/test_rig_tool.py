@@ -58,6 +58,10 @@ def test_likely_mistakes_are_named():
     assert any("cameras 1 and 2 are 0.0 mm apart" in w for w in same)
     z_up = rodrigues([-math.pi / 2, 0.0, 0.0])  # the rig frame of a ROS habit: z up instead of y down
     assert any("'down'" in w and "90 deg" in w for w in check_rig(_rig(frame=z_up), ERP).warnings)
+    rolled = _rig()
+    for cam in rolled.cameras:  # each camera turned 90 deg about its optical axis (portrait mounts)
+        cam.rotation[:] = cam.rotation @ rodrigues([0.0, 0.0, math.pi / 2])
+    assert any("agree on no 'down'" in w for w in check_rig(rolled, ERP).warnings)
     inside = check_rig(_rig(min_depth=0.2), ERP).warnings
     assert any("min depth 0.2 m" in w and "inside the rig" in w for w in inside)
     narrow = _rig()

@@ -90,6 +90,9 @@ def check_rig(rig: RigCalibration, erp: ErpConfig) -> RigReport:
         if tilt > TILT_WARN_DEG:
             warnings.append(f"the cameras' 'down' (image y) axes point {tilt:.0f} deg off the rig's +y: the rig frame "
                             "must be x right, y down, z forward (a z-up frame turns the ERP band away from the horizon)")
+    else:
+        warnings.append("the cameras' image y axes agree on no 'down' (cameras mounted rolled?): the ERP band is "
+                        "the rig frame's x-z plane, whatever way the cameras look")
     reach = max(float(np.linalg.norm(cam.translation)) for cam in rig.cameras)
     if rig.min_depth <= reach:
         warnings.append(f"min depth {rig.min_depth:g} m (omnimvs_sweep_min_depth) is inside the rig: cameras sit "
