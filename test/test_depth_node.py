@@ -1211,6 +1211,24 @@ def test_rig_masks_apply_and_core_warnings_reach_rosout(ros, tmp_path):
     assert handler not in logging.getLogger("freeomnimvs_ros").handlers  # nothing logs to a destroyed node
 
 
+def test_a_rig_with_a_likely_mistake_starts_with_a_warning_naming_it(ros, tmp_path):
+    """A rig YAML that loads but is probably wrong (here a min depth inside the rig, whose cameras sit
+    0.6 m out) gets omni_rig's warning in the node's log, so a user who skipped omni_rig sees it."""
+    _, harness, cache = ros
+    data = yaml.safe_load(default_rig_path().read_text())
+    data["config"]["omnimvs_sweep_min_depth"] = 0.3
+    rig_path = tmp_path / "robot.yaml"
+    rig_path.write_text(yaml.safe_dump(data))
+    node, _ = _side_node("depth_node_rig_warning", "/rigwarn", cache, checkpoint="none", iterations=1,
+                         rig_calibration=str(rig_path))
+    try:
+        log = harness.wait_for(lambda: next((m for m in harness.logs if m.name == "depth_node_rig_warning"
+                                             and "inside the rig" in m.msg), None), 5)
+        assert log is not None and log.level == Log.WARN and "omni_rig check" in log.msg and str(rig_path) in log.msg
+    finally:
+        node.destroy_node()
+
+
 @pytest.mark.parametrize("params, message", [
     (dict(qos_depth=0), r"invalid parameter: depth_node: out of range: qos_depth=0"),
     (dict(image_transport="theora"), r"invalid parameter: image_transport must be raw\|compressed"),

@@ -64,7 +64,7 @@ class RigReport:
 
 def check_rig(rig: RigCalibration, erp: ErpConfig) -> RigReport:
     """Describe ``rig`` and its two-view coverage on ``erp``; see the module docstring."""
-    cameras, pairs, warnings = [], [], []
+    cameras, pairs = [], []
     for cam in rig.cameras:
         axis = cam.rotation @ np.array([0.0, 0.0, 1.0])  # optical axis in the rig frame
         masked = "" if cam.invalid_pixels is None else f", invalid_mask {100 * cam.invalid_pixels.mean():.0f} %"
@@ -72,14 +72,33 @@ def check_rig(rig: RigCalibration, erp: ErpConfig) -> RigReport:
             f"camera {cam.cam_id}: {type(cam.camera).__name__} {cam.camera.height}x{cam.camera.width}, "
             f"fov {cam.camera.max_fov_deg:g} deg, at {_vec(cam.translation)} m, axis {_vec(axis)} "
             f"(REP 103: at {_vec(rig_to_ros(cam.translation))}, axis {_vec(rig_to_ros(axis))}){masked}")
+    for a, b in itertools.combinations(rig.cameras, 2):
+        baseline = float(np.linalg.norm(a.translation - b.translation))
+        cos = float(np.clip((a.rotation[:, 2] @ b.rotation[:, 2]), -1.0, 1.0))
+        pairs.append(f"cameras {a.cam_id}-{b.cam_id}: baseline {baseline:.3f} m, axes {math.degrees(math.acos(cos)):.0f} deg apart")
+    warnings = pose_warnings(rig)
+    valid = build_sweep_grid(rig, erp, COVERAGE_HYPOTHESES).valid  # (V, D, h, w)
+    depths = InvDepthHypotheses(COVERAGE_HYPOTHESES, rig.min_depth).invdepths()
+    coverage = []
+    for label, d in (("far", 0), ("middle", COVERAGE_HYPOTHESES // 2), ("near", COVERAGE_HYPOTHESES - 1)):
+        depth = math.inf if depths[d] <= 0 else 1.0 / float(depths[d])
+        coverage.append(CoverageAt(label, depth, valid[:, d].sum(axis=0)))
+    if coverage[0].share(2) < MIN_TWO_VIEW_SHARE:
+        warnings.append(f"only {100 * coverage[0].share(2):.0f} % of the ERP band is seen by two cameras or more, far "
+                        "away: the rest gets no depth (poses or fields of view wrong?)")
+    return RigReport(cameras, pairs, coverage, warnings)
+
+
+def pose_warnings(rig: RigCalibration) -> list[str]:
+    """The likely mistakes in ``rig``'s poses and min depth (no sweep needed: the node logs these)."""
+    warnings = []
+    for cam in rig.cameras:
         distance = float(np.linalg.norm(cam.translation))
         if distance > FAR_FROM_CENTRE_M:
             warnings.append(f"camera {cam.cam_id} sits {distance:.1f} m from the rig centre: positions in "
                             "millimetres? (pose = Rodrigues rotation camera -> rig, then the position in metres)")
     for a, b in itertools.combinations(rig.cameras, 2):
         baseline = float(np.linalg.norm(a.translation - b.translation))
-        cos = float(np.clip((a.rotation[:, 2] @ b.rotation[:, 2]), -1.0, 1.0))
-        pairs.append(f"cameras {a.cam_id}-{b.cam_id}: baseline {baseline:.3f} m, axes {math.degrees(math.acos(cos)):.0f} deg apart")
         if baseline < SAME_PLACE_M:
             warnings.append(f"cameras {a.cam_id} and {b.cam_id} are {baseline * 1000:.1f} mm apart: their pair has "
                             "no baseline and gives no depth")
@@ -97,16 +116,7 @@ def check_rig(rig: RigCalibration, erp: ErpConfig) -> RigReport:
     if rig.min_depth <= reach:
         warnings.append(f"min depth {rig.min_depth:g} m (omnimvs_sweep_min_depth) is inside the rig: cameras sit "
                         f"up to {reach:.2f} m from its centre")
-    valid = build_sweep_grid(rig, erp, COVERAGE_HYPOTHESES).valid  # (V, D, h, w)
-    depths = InvDepthHypotheses(COVERAGE_HYPOTHESES, rig.min_depth).invdepths()
-    coverage = []
-    for label, d in (("far", 0), ("middle", COVERAGE_HYPOTHESES // 2), ("near", COVERAGE_HYPOTHESES - 1)):
-        depth = math.inf if depths[d] <= 0 else 1.0 / float(depths[d])
-        coverage.append(CoverageAt(label, depth, valid[:, d].sum(axis=0)))
-    if coverage[0].share(2) < MIN_TWO_VIEW_SHARE:
-        warnings.append(f"only {100 * coverage[0].share(2):.0f} % of the ERP band is seen by two cameras or more, far "
-                        "away: the rest gets no depth (poses or fields of view wrong?)")
-    return RigReport(cameras, pairs, coverage, warnings)
+    return warnings
 
 
 def coverage_picture(report: RigReport, scale: int = 2):

@@ -285,6 +285,8 @@ class DepthNode(Node):
             raise StartupError(f"invalid parameter: {exc}") from None
 
     def _load_rig(self, cfg: NodeConfig) -> RigCalibration:
+        from freeomnimvs_ros.core.rig_tool import pose_warnings
+
         path = cfg.rig_calibration or default_rig_path()
         rig = load_rig(path)
         if rig.num_views != cfg.num_cameras:
@@ -292,6 +294,8 @@ class DepthNode(Node):
                 f"rig calibration {path} has {rig.num_views} cameras but image_topics has "
                 f"{cfg.num_cameras} entries (one topic per rig camera, in rig order)"
             )
+        for warning in pose_warnings(rig):  # likely mistakes that still load: say so, and where to look
+            self.get_logger().warn(f"rig_calibration {path}: {warning} (omni_rig check {path} shows the rig)")
         return rig
 
     def _load_estimator(self, cfg: NodeConfig, rig: RigCalibration):
