@@ -6,7 +6,8 @@ Starts the real node in-process (rclpy, MultiThreadedExecutor, localhost-only
 discovery on a private domain) with the ``cpu`` preset (the packaged weights
 when present, else ``checkpoint: none``: same network cost), publishes N
 synchronised sets of four fisheye images (one set at a time, so nothing is
-dropped as stale) and prints medians (p90) in ms:
+dropped as stale; camera i stamped ``--stamp-spread-ms`` times i later, as separate
+drivers do) and prints medians (p90) in ms:
 
 * ROS side: image callbacks of the set (conversion to numpy views, health
   checks, sync), depth Image + PointCloud2 (+ confidence) packing, publish;
@@ -59,7 +60,12 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--cloud-stride", type=int, default=1)
     parser.add_argument("--precision", choices=PRECISIONS, default="auto", help="the node's precision parameter")
+    parser.add_argument("--stamp-spread-ms", type=float, default=3.0,
+                        help="camera i's stamp is i times this after camera 0's, as drivers that stamp their own "
+                             "frames do (default 3 ms; within the 10 ms sync_slop)")
     args = parser.parse_args()
+    if not 0 <= args.stamp_spread_ms * 3 < 1000:  # four cameras' stamps within one second (nanosec < 1e9)
+        parser.error(f"--stamp-spread-ms must be in [0, 333), got {args.stamp_spread_ms}")
     h, w = (int(v) for v in args.size.lower().split("x"))
     torch.set_num_threads(args.threads)
 
@@ -101,6 +107,7 @@ def main() -> int:
                 a[0, 0] = k % 256
                 m = array_to_image(a, "mono8")
                 m.header.stamp.sec = stamp
+                m.header.stamp.nanosec = round(i * args.stamp_spread_ms * 1e6)  # the set's depth keeps .sec
                 msgs.append(m)
             for pub, m in zip(pubs, msgs):
                 pub.publish(m)
