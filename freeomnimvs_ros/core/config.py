@@ -310,6 +310,11 @@ class PointCloudConfig:
             raise ConfigError(f"pointcloud.max_range must be > 0, got {self.max_range}")
 
 
+def valid_image_white_level(value: int) -> bool:
+    """0 (off) or the full white of 16-bit images, 2..65535 (the node's ``image_white_level``)."""
+    return value == 0 or 2 <= value <= 65535
+
+
 def _param(default: Any, description: str, **kwargs: Any) -> Any:
     """A :class:`NodeConfig` field: its default plus the ROS parameter description."""
     if isinstance(default, (list, tuple)):
@@ -438,7 +443,7 @@ class NodeConfig:
             "sync_slop": math.isfinite(self.sync_slop) and self.sync_slop >= 0,
             "sync_jump_back": math.isfinite(self.sync_jump_back) and self.sync_jump_back >= 0,
             "camera_timeout": math.isfinite(self.camera_timeout) and self.camera_timeout > 0,
-            "image_white_level": self.image_white_level == 0 or 2 <= self.image_white_level <= 65535,
+            "image_white_level": valid_image_white_level(self.image_white_level),
             "black_level": 0.0 <= self.black_level < 1.0,
             "saturated_fraction": 0.0 < self.saturated_fraction <= 1.0,
             "frozen_frames": self.frozen_frames >= 0 and self.frozen_frames != 1,

@@ -650,7 +650,7 @@ def evaluate_bag(
     import numpy as np
     from tqdm import tqdm
 
-    from ..core.config import PRECISIONS
+    from ..core.config import PRECISIONS, valid_image_white_level
     from ..core.data.samples import erp_targets
     from ..core.evaluate import colorize_error
     from ..core.inference import DepthEstimator
@@ -673,7 +673,7 @@ def evaluate_bag(
         raise BagToolError(f"--device: {exc}") from None
     if precision not in PRECISIONS:  # checked before the bag is opened, like --device
         raise BagToolError(f"--precision must be one of {'|'.join(PRECISIONS)}, got {precision!r}")
-    if not (image_white_level == 0 or 2 <= image_white_level <= 65535):  # NodeConfig's range
+    if not valid_image_white_level(image_white_level):  # the node parameter's range
         raise BagToolError(f"--image-white-level must be 0 (off) or 2..65535, got {image_white_level}")
     out_dir = Path(out_dir)
     report = EvalReport()
@@ -757,11 +757,10 @@ def evaluate_bag(
                 which = ", ".join(str(i + 1) for i in sorted(applied))
                 report.notes.append(f"equidistant CameraInfo intrinsics used for camera{'s' if len(applied) > 1 else ''} {which}")
 
+        estimator = DepthEstimator(rig=rig, checkpoint=None if checkpoint == "none" else checkpoint, device=device,
+                                   precision=precision)
         if checkpoint == "none":
-            estimator = DepthEstimator(rig=rig, checkpoint=None, device=device, precision=precision)
             report.notes.append("checkpoint 'none': untrained network, the depth is meaningless")
-        else:
-            estimator = DepthEstimator(rig=rig, checkpoint=checkpoint, device=device, precision=precision)
         report.precision = estimator.precision  # resolved: what ran, not what was asked for
         if estimator.precision != "fp32":
             # the documented numbers (omni_evaluate --precision fp32) are fp32's; say why these differ
@@ -887,10 +886,8 @@ def evaluate_bag(
         for stamp in sorted(pending):
             finish(pending.pop(stamp), None)
         for bits, names in sorted(low_bits.items()):
-            report.notes.append(
-                f"{', '.join(names)}: 16-bit images never exceeded {2**bits - 1}: a {bits}-bit sensor? If it is, "
-                f"pass --image-white-level {2**bits - 1}; without it they are seen {2 ** (16 - bits)}x too dark. "
-                "(A dark scene on a sensor of more bits looks the same: then leave it.)")
+            report.notes.append(f"{', '.join(names)}: 16-bit images never exceeded {2**bits - 1}: "
+                                + LowBitDepthProbe.advice(bits, "pass --image-white-level"))
         report.gt_unmatched += len(gts)
         report.dropped_unmatched = sum(sync.dropped_unmatched) + sum(sync.dropped_queue_overflow) + sum(sync.queued())
     finally:

@@ -110,6 +110,15 @@ class LowBitDepthProbe:
         self.done = True
         return next((bits for bits in (10, 12) if self._peak < 2**bits), None)
 
+    @staticmethod
+    def advice(bits: int, how_to_set: str, consequence: str = "") -> str:
+        """What to tell a user whose 16-bit images look like ``bits``-bit data: ``how_to_set`` names the
+        setting (``"set image_white_level:"``), ``consequence`` adds what else the darkness does."""
+        white = 2**bits - 1
+        return (f"a {bits}-bit sensor? If it is, {how_to_set} {white}; without it they are seen "
+                f"{2 ** (16 - bits)}x too dark{consequence}. (A dark scene on a sensor of more bits looks the same: "
+                "then leave it.)")
+
 
 def classify_image(image: np.ndarray, thresholds: HealthThresholds) -> FrameVerdict:
     """Black / saturated / ok verdict of one image ``(H, W)`` or ``(H, W, C)`` (no history)."""

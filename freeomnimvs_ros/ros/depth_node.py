@@ -409,9 +409,7 @@ class DepthNode(Node):
         if bits is not None:
             self.get_logger().warn(
                 f"{topic}: its 16-bit images never exceeded {2**bits - 1} in {self._bit_depth_probes[i].frames} "
-                f"frames: a {bits}-bit sensor? If it is, set image_white_level: {2**bits - 1}; without it they are "
-                f"seen {2 ** (16 - bits)}x too dark (and may count as black). (A dark scene on a sensor of more "
-                "bits looks the same: then leave it.)")
+                "frames: " + LowBitDepthProbe.advice(bits, "set image_white_level:", " (and may count as black)"))
 
     def _on_camera_info(self, i: int, msg: CameraInfo) -> None:
         topic = self.cfg.camera_info_topics[i]
