@@ -53,6 +53,10 @@ class CoverageAt:
     def share(self, at_least: int) -> float:
         return float((self.views >= at_least).mean())
 
+    @property
+    def depth_text(self) -> str:
+        return "infinity" if math.isinf(self.depth_m) else f"{self.depth_m:.2f} m"
+
 
 @dataclass
 class RigReport:
@@ -130,8 +134,7 @@ def coverage_picture(report: RigReport, scale: int = 2):
     for c in report.coverage:
         img = colours[np.clip(c.views, 0, len(colours) - 1)]
         img = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
-        depth = "infinity" if math.isinf(c.depth_m) else f"{c.depth_m:.2f} m"
-        rows.append(labelled(img, f"{c.label} ({depth}): 2+ views {100 * c.share(2):.0f} %, 3+ {100 * c.share(3):.0f} %"
+        rows.append(labelled(img, f"{c.label} ({c.depth_text}): 2+ views {100 * c.share(2):.0f} %, 3+ {100 * c.share(3):.0f} %"
                                   "   black 0, red 1, yellow 2, green 3, blue 4+ cameras"))
     return np.concatenate(rows, 0)
 
@@ -205,8 +208,7 @@ def _check(rig: RigCalibration, name: str, erp: ErpConfig, picture: str | None) 
         print(f"  {line}")
     print(f"two-view coverage of the ERP band (+-{erp.phi_max_deg:g} deg latitude, {erp.height}x{erp.width}):")
     for c in report.coverage:
-        depth = "infinity" if math.isinf(c.depth_m) else f"{c.depth_m:.2f} m"
-        print(f"  {c.label:>6} ({depth}): 2+ cameras {100 * c.share(2):5.1f} %, 3+ {100 * c.share(3):5.1f} %, "
+        print(f"  {c.label:>6} ({c.depth_text}): 2+ cameras {100 * c.share(2):5.1f} %, 3+ {100 * c.share(3):5.1f} %, "
               f"none {100 * (c.views == 0).mean():5.1f} %")
     for warning in report.warnings:
         print(f"warning: {warning}")
