@@ -17,7 +17,7 @@ import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import yaml
 
@@ -60,22 +60,22 @@ def resolve_workers(workers: int) -> int:
     return workers
 
 
-def _merged_range(root: Path, start: int, end: int) -> tuple[int, int]:
+def _dataset_block(root: Path) -> dict[str, Any]:
+    """The ``dataset`` block of the folder's ``config.yaml`` (empty for a new folder)."""
     config = root / "config.yaml"
-    if config.is_file():
-        ds = (yaml.safe_load(config.read_text()) or {}).get("dataset") or {}
-        if "start" in ds and "end" in ds:
-            return min(start, int(ds["start"])), max(end, int(ds["end"]))
+    return dict(((yaml.safe_load(config.read_text()) or {}).get("dataset") or {}) if config.is_file() else {})
+
+
+def _merged_range(ds: Mapping[str, Any], start: int, end: int) -> tuple[int, int]:
+    """The frame range of the folder's dataset block ``ds`` grown to hold ``start..end``."""
+    if "start" in ds and "end" in ds:
+        return min(start, int(ds["start"])), max(end, int(ds["end"]))
     return start, end
 
 
-def _check_same_recipe(root: Path, seed: int, scene: str) -> None:
-    """Refuse to add frames of another seed or scene to a folder: frame ``i`` of one recipe is not
-    frame ``i`` of the other, and ``config.yaml`` could name only one of them."""
-    config = root / "config.yaml"
-    if not config.is_file():
-        return
-    ds = (yaml.safe_load(config.read_text()) or {}).get("dataset") or {}
+def _check_same_recipe(root: Path, ds: Mapping[str, Any], seed: int, scene: str) -> None:
+    """Refuse to add frames of another seed or scene to a folder (its dataset block ``ds``): frame
+    ``i`` of one recipe is not frame ``i`` of the other, and ``config.yaml`` could name only one."""
     for key, value in (("seed", int(seed)), ("scene", scene)):
         if key in ds and ds[key] != value:
             raise ValueError(f"{root} holds frames rendered with {key} {ds[key]!r}, not {value!r}: writing "
@@ -216,10 +216,11 @@ def generate(
     workers = resolve_workers(workers)
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
-    _check_same_recipe(root, seed, renderer.cfg.scene)
+    existing = _dataset_block(root)
+    _check_same_recipe(root, existing, seed, renderer.cfg.scene)
     if split_name:  # checked before anything is written
         _check_split_is_new(root, split_name, indices)
-    start, end = _merged_range(root, min(indices), max(indices))
+    start, end = _merged_range(existing, min(indices), max(indices))
     write_config(root, dataset_rig(renderer), start, end, generator="freeomnimvs_ros synth",
                  scene=renderer.cfg.scene, seed=int(seed))
     if split_name:
