@@ -27,6 +27,7 @@ from freeomnimvs_ros.ros.image_conversion import (
     encode_compressed,
     image_to_array,
     image_to_gray,
+    preview_jpeg,
 )
 from freeomnimvs_ros.ros.pointcloud import erp_depth_to_pointcloud2, erp_depth_to_points
 from freeomnimvs_ros.ros.sync import ApproximateTimeSync
@@ -100,6 +101,11 @@ def main() -> None:
             fmt, data = encode_compressed(smooth, codec)
             bench(f"4x compressed_to_array {codec} {label} 768x800 ({data.size // 1024} KiB)",
                   lambda fmt=fmt, data=data: [compressed_to_array(fmt, data) for _ in range(4)])
+        # what depth_node's image callbacks do with JPEG: a 1/4 preview for the health checks (the
+        # full decode waits until a set is run, once per output, not per camera frame)
+        fmt, data = encode_compressed(smooth, "jpeg")
+        bench(f"4x preview_jpeg {label} 768x800 (callbacks; full decode deferred)",
+              lambda fmt=fmt, data=data: [preview_jpeg(fmt, data) for _ in range(4)])
 
     # How to fill msg.data (rclpy 7.1.6 stores array('B')), 768x800x3 bytes.
     plain, checked = Image(), Image(check_fields=True)

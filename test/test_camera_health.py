@@ -160,3 +160,26 @@ def test_the_clock_offset_reason_tells_a_trigger_phase_from_a_clock():
     h.set_clock_offset(-5.012)
     assert "-5.012 s" in h.reason and "clocks not synchronised" in h.reason and "triggered" not in h.reason
     assert h.set_clock_offset(None) and h.usable and h.reason == ""
+
+
+def test_a_jpeg_preview_gets_the_verdict_of_its_full_image():
+    """The node judges JPEG input on a 1/4-size preview (each pixel about a 4 x 4 block's mean): a
+    textured, a black, a saturated and a half-saturated fisheye get the verdicts of their full decodes."""
+    from freeomnimvs_ros.ros.image_conversion import array_to_compressed, compressed_to_array, preview_jpeg
+
+    img = _fisheye(h=768, w=800)
+    sat = np.where(img > 0, 255, 0).astype(np.uint8)
+    half = img.copy()
+    half[:384][half[:384] > 0] = 255
+    cases = [(FrameVerdict.OK, img), (FrameVerdict.BLACK, np.zeros_like(img)), (FrameVerdict.SATURATED, sat),
+             (FrameVerdict.OK, half)]  # a bright sky is not a broken camera
+    for expected, image in cases:
+        msg = array_to_compressed(np.repeat(image[..., None], 3, axis=2), "jpeg")
+        _, preview = preview_jpeg(msg.format, msg.data)
+        assert classify_image(compressed_to_array(msg.format, msg.data), TH) is expected
+        assert classify_image(preview, TH, step=1) is expected
+    # the step is what it says: a checkerboard of black and grey pixels reads lit at step 1 and,
+    # sampled every 4th pixel (all on black), black
+    board = (np.indices((64, 64)).sum(0) % 2 * 128).astype(np.uint8)
+    assert classify_image(board, TH, step=1) is FrameVerdict.OK
+    assert classify_image(board, TH) is FrameVerdict.BLACK

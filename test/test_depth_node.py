@@ -405,6 +405,64 @@ def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene, mon
         assert answered(1200, "png")
 
 
+def test_jpeg_input_is_decoded_in_full_only_for_the_sets_that_run(ros, scene, monkeypatch):
+    """JPEG frames are judged on a preview; only the sets the network runs on are decoded in full. One
+    that fails its full decode leaves its set, and the other cameras' depth still comes."""
+    from freeomnimvs_ros.ros.image_conversion import DeferredJpeg
+
+    _, harness, cache = ros
+    node, topics = _side_node("depth_node_jpeg", "/jcheck", cache, image_transport="compressed",
+                              checkpoint="none", iterations=1)
+    tester = rclpy.create_node("jpeg_tester")
+    got = []
+    subs = [tester.create_subscription(Image, "/jcheck/depth", got.append, 50)]
+    pubs = [tester.create_publisher(CompressedImage, t + "/compressed", 50) for t in topics]
+    full_decodes = []
+    real_decode = DeferredJpeg.decode
+    failing = False
+
+    def counted(self):
+        full_decodes.append(self.topic)
+        if self.topic == topics[1] + "/compressed" and failing:
+            raise ValueError("truncated JPEG data")
+        return real_decode(self)
+
+    monkeypatch.setattr(DeferredJpeg, "decode", counted)
+
+    def publish(stamp):
+        for pub, image in zip(pubs, scene.images):
+            image = image.copy()
+            image[0, 0] = stamp % 256  # never bit-identical (frozen check)
+            msg = array_to_compressed(image, "jpeg")
+            msg.header.stamp.sec = stamp
+            pub.publish(msg)
+
+    def settled():  # every frame taken, the worker idle, every depth heard
+        time.sleep(0.5)
+        return node.published and not node.worker.busy and len(got) == node.published
+
+    with _spinning(node, tester):
+        _wait_connected(harness, pubs, subs)
+        for stamp in range(100, 140):  # 40 sets in a burst: the worker takes the latest when it is free
+            publish(stamp)
+        assert harness.wait_for(settled, timeout=3 * WAIT)
+        assert node.published < 40  # sets were skipped: their frames were never decoded in full
+        assert len(full_decodes) == 4 * node.published < sum(h.frames for h in node.health)
+        failing = True
+        bad_before = node.dropped_bad_input
+        stamp = 200
+        views = None
+        while views is None and stamp < 230:
+            stamp += 1
+            publish(stamp)
+            harness.wait_for(lambda: any(m.header.stamp.sec == stamp for m in got), timeout=2.0)
+            views = node.views_used_at(stamp * 10**9)
+        assert views == [True, False, True, True]
+        assert node.dropped_bad_input > bad_before
+        assert harness.wait_for(lambda: harness.error_logs("left out of the set"), timeout=5)
+        assert topics[1] + "/compressed" in harness.error_logs("left out of the set")[-1].msg
+
+
 def test_stamps_a_few_milliseconds_apart_make_one_set(ros, scene):
     """Four camera drivers stamp their own frames: stamps within ``sync_slop`` of each other are one
     set, and its depth carries the newest of them."""

@@ -20,6 +20,7 @@ from freeomnimvs_ros.ros.image_conversion import (
     compressed_to_array,
     image_to_array,
     image_to_gray,
+    preview_jpeg,
     to_gray,
 )
 
@@ -359,6 +360,42 @@ def test_opencv_decoder_errors_become_image_conversion_errors(monkeypatch) -> No
     data = array_to_compressed(np.zeros((8, 8), np.uint8), "png").data
     with pytest.raises(ImageConversionError, match="/cam1.*cannot decode.*CV_IO_MAX_IMAGE_PIXELS"):
         compressed_to_array("mono8; png compressed mono8", data, topic="/cam1")
+
+
+@pytest.mark.parametrize("channels", [1, 3])
+def test_jpeg_preview_is_an_eighth_and_its_deferred_decode_is_the_full_decode(channels: int) -> None:
+    """The node judges a JPEG on a 1/4 preview and decodes it in full only when its set runs: the
+    deferred decode must give exactly what decoding at once gives, and the preview the same brightness."""
+    import cv2
+
+    rng = np.random.default_rng(1)
+    noise = rng.integers(0, 256, (101, 83, 3), dtype=np.uint8)
+    image = cv2.GaussianBlur(noise, (0, 0), 3.0)
+    image = image[..., 0].copy() if channels == 1 else image
+    msg = array_to_compressed(image, "jpeg")
+    previewed = preview_jpeg(msg.format, msg.data, topic="/cam1")
+    assert previewed is not None
+    deferred, preview = previewed
+    assert (deferred.height, deferred.width, deferred.topic) == (101, 83, "/cam1")
+    assert preview.shape == (26, 21, 3) and preview.dtype == np.uint8  # ceil(101 / 4), ceil(83 / 4)
+    full = deferred.decode()
+    np.testing.assert_array_equal(full, compressed_to_array(msg.format, msg.data))
+    assert abs(float(preview.mean()) - float(full.mean())) < 1.0
+
+
+def test_jpeg_preview_leaves_other_payloads_to_the_full_decoder_and_refuses_bad_ones() -> None:
+    image = np.full((16, 24), 90, np.uint8)
+    png = array_to_compressed(image, "png")
+    assert preview_jpeg(png.format, png.data) is None  # PNG: no cheap preview, decoded in full
+    jpeg = array_to_compressed(image, "jpeg")
+    assert preview_jpeg("bayer_rggb8; jpeg compressed ", jpeg.data) is None  # demosaiced: in full
+    with pytest.raises(ImageConversionError, match="/cam1.*cannot decode"):
+        preview_jpeg("jpeg", bytes(jpeg.data)[:2] + b"\xff\xc0\x00\x11\x08\x00\x10\x00\x18" + b"\x00" * 40,
+                     topic="/cam1")
+    with pytest.raises(ImageConversionError, match="claims 65535 x 65535 pixels.*not decoded"):
+        preview_jpeg("jpeg", _with_claimed_size("jpeg", 65535, 65535), topic="/cam1")
+    with pytest.raises(ImageConversionError, match="compressedDepth"):
+        preview_jpeg("16UC1; compressedDepth png", jpeg.data)
 
 
 def test_array_to_compressed_rejects_what_it_cannot_encode() -> None:

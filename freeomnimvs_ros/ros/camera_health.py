@@ -120,12 +120,14 @@ class LowBitDepthProbe:
                 "then leave it.)")
 
 
-def classify_image(image: np.ndarray, thresholds: HealthThresholds) -> FrameVerdict:
-    """Black / saturated / ok verdict of one image ``(H, W)`` or ``(H, W, C)`` (no history)."""
+def classify_image(image: np.ndarray, thresholds: HealthThresholds, step: int | None = None) -> FrameVerdict:
+    """Black / saturated / ok verdict of one image ``(H, W)`` or ``(H, W, C)`` (no history), from
+    every ``step``-th pixel in each direction (default 4; 1 for a preview that is already small)."""
     a = np.asarray(image)
     if a.ndim not in (2, 3) or a.size == 0:
         raise ValueError(f"image must be (H, W) or (H, W, C), got shape {a.shape}")
-    sample = a[::_SUBSAMPLE, ::_SUBSAMPLE]
+    step = _SUBSAMPLE if step is None else step
+    sample = a[::step, ::step]
     if sample.ndim == 3:
         sample = sample.max(axis=2)  # a pixel is lit / saturated by its brightest channel
     scale = full_scale(a.dtype)
@@ -222,10 +224,11 @@ class CameraHealth:
             self.reason = self._bad_input_reason
         return was_usable
 
-    def on_frame(self, image: np.ndarray, data: object | None = None) -> FrameVerdict:
-        """Judge a converted frame (``data``: its raw bytes buffer for the frozen check)."""
+    def on_frame(self, image: np.ndarray, data: object | None = None, step: int | None = None) -> FrameVerdict:
+        """Judge a converted frame (``data``: its raw bytes buffer for the frozen check; ``step``: see
+        :func:`classify_image`)."""
         self.frames += 1
-        verdict = classify_image(image, self.thresholds)
+        verdict = classify_image(image, self.thresholds, step)
         th = self.thresholds
         self._bad_input_run = 0
         self._usable_input_run += 1

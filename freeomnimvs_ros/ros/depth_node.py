@@ -52,7 +52,8 @@ from freeomnimvs_ros.ros.camera_info import (
 )
 from freeomnimvs_ros.ros.depth_io import depth_to_image
 from freeomnimvs_ros.ros.image_conversion import (
-    ImageConversionError, array_to_image, compressed_to_array, image_to_array, scale_to_white_level,
+    DeferredJpeg, ImageConversionError, array_to_image, compressed_to_array, image_to_array, preview_jpeg,
+    scale_to_white_level,
 )
 from freeomnimvs_ros.ros.inference_worker import LatestWorker
 from freeomnimvs_ros.ros import log_bridge
@@ -95,7 +96,7 @@ class StartupError(RuntimeError):
 class _Frame:
     """One accepted camera image waiting in the synchroniser."""
 
-    image: np.ndarray  # zero-copy view of the message buffer
+    image: np.ndarray | DeferredJpeg  # zero-copy view of the message buffer, or a JPEG decoded when used
     stamp_ns: int
     arrival: float  # time.monotonic() when the callback started
     callback_s: float = 0.0  # time the callback spent on it (conversion, checks, sync)
@@ -351,33 +352,32 @@ class DepthNode(Node):
                 if stamp_ns == 0:
                     raise SyncError("stamp is 0 (unset)")
                 stage = "image"
+                deferred = None
                 if isinstance(msg, CompressedImage):
-                    image = compressed_to_array(msg.format, msg.data, topic=topic)
+                    # a JPEG is judged on a 1/4 preview and decoded in full only if its set is run
+                    previewed = preview_jpeg(msg.format, msg.data, topic=topic)
+                    if previewed is not None:
+                        deferred, image = previewed
+                    else:
+                        image = compressed_to_array(msg.format, msg.data, topic=topic)
                 else:
                     image = image_to_array(msg, topic=topic)
                 stage = "size"
-                image_hw = (int(image.shape[0]), int(image.shape[1]))
+                image_hw = ((deferred.height, deferred.width) if deferred is not None
+                            else (int(image.shape[0]), int(image.shape[1])))
                 first_size = self._last_image_hw[i] is None
                 self._last_image_hw[i] = image_hw  # what a CameraInfo is checked against, fitting or not
                 if first_size and i in self._pending_info and self.worker is not None:
                     self.worker.poke()  # a CameraInfo that came first waited for this size
                 check_image_size(*image_hw, *self._calib_hw[i])
             except Exception as exc:  # noqa: BLE001 - bad input never stops the node, whatever raises
-                self.dropped_bad_input += 1
-                text = str(exc)
-                if not isinstance(exc, _EXPECTED_BAD_INPUT):  # a decoder's own error: name its kind
-                    text = f"{type(exc).__name__}: {text}"
-                if self._throttle((topic, stage, _problem_key(text)), _ERROR_THROTTLE_S):
-                    self.get_logger().error(f"{topic}: bad {stage}, message dropped: {text}")
-                # a camera that sends only such messages would hold every set back: it leaves the view set
-                if health.on_bad_input(_shorten(f"{stage}: {text}", _REASON_CHARS)):
-                    self._camera_state_changed(i)
+                self._bad_input(i, stage, exc, "message dropped")
                 return
             if image.dtype == np.uint16:
                 self._probe_bit_depth(i, topic, image)
                 image = scale_to_white_level(image, self.cfg.image_white_level)
             was_usable = health.usable
-            verdict = health.on_frame(image, msg.data)
+            verdict = health.on_frame(image, msg.data, step=1 if deferred is not None else None)
             if health.usable != was_usable:
                 self._camera_state_changed(i)
             # also while out of the view set: that is how it comes back
@@ -387,7 +387,7 @@ class DepthNode(Node):
                 self.get_logger().warn(f"{topic}: {verdict.value} image (camera {i + 1}){hint}")
             if not health.usable:
                 return
-            frame = _Frame(image, stamp_ns, arrival)
+            frame = _Frame(image if deferred is None else deferred, stamp_ns, arrival)
             jumps = self.sync.jumps_back[i]
             matched = self.sync.add(i, divmod(stamp_ns, 1_000_000_000), frame)  # (sec, nanosec): an int is seconds
             if self.sync.jumps_back[i] != jumps:
@@ -399,6 +399,20 @@ class DepthNode(Node):
             frame.callback_s = time.perf_counter() - t0
             if matched is not None:
                 self._submit(matched)
+
+    def _bad_input(self, i: int, stage: str, exc: Exception, outcome: str) -> None:
+        """Count, log (throttled) and tell camera ``i``'s health about a message that could not be used.
+        Lock held."""
+        topic = self.cfg.input_topics[i]
+        self.dropped_bad_input += 1
+        text = str(exc)
+        if not isinstance(exc, _EXPECTED_BAD_INPUT):  # a decoder's own error: name its kind
+            text = f"{type(exc).__name__}: {text}"
+        if self._throttle((topic, stage, _problem_key(text)), _ERROR_THROTTLE_S):
+            self.get_logger().error(f"{topic}: bad {stage}, {outcome}: {text}")
+        # a camera that sends only such messages would hold every set back: it leaves the view set
+        if self.health[i].on_bad_input(_shorten(f"{stage}: {text}", _REASON_CHARS)):
+            self._camera_state_changed(i)
 
     def _probe_bit_depth(self, i: int, topic: str, image: np.ndarray) -> None:
         """Warn once when a camera's 16-bit images look like 10- or 12-bit data and no
@@ -569,10 +583,31 @@ class DepthNode(Node):
             f"sweep table ready in {time.perf_counter() - start:.2f} s"
         )
 
+    def _full_images(self, job: _Job) -> list[np.ndarray | None]:
+        """The set's images at full size, deferred JPEGs decoded now. A frame that cannot be decoded
+        leaves the set, and its camera counts the bad input as the image callback would."""
+        images: list[np.ndarray | None] = []
+        for i, frame in enumerate(job.frames):
+            if frame is None or not isinstance(frame.image, DeferredJpeg):
+                images.append(None if frame is None else frame.image)
+                continue
+            try:
+                images.append(frame.image.decode())
+            except Exception as exc:  # noqa: BLE001 - as in the callback: bad input, not a failed inference
+                images.append(None)
+                with self._lock:
+                    self._bad_input(i, "image", exc, f"left out of the set at {job.stamp_ns * 1e-9:.3f} s")
+        return images
+
     def _process(self, job: _Job) -> None:
         start = time.monotonic()
+        t_decode = time.perf_counter()
+        images = self._full_images(job)
+        if sum(image is not None for image in images) < 2:
+            with self._lock:
+                self.dropped_too_few_cameras += 1
+            return  # the failed decode is logged; the next set may do
         t0 = time.perf_counter()
-        images = [f.image if f is not None else None for f in job.frames]
         result = self.estimator.estimate(images)
         t1 = time.perf_counter()
         depth = result.depth
@@ -611,6 +646,7 @@ class DepthNode(Node):
             self.timings.append({
                 "callbacks_s": sum(f.callback_s for f in job.frames if f is not None),
                 "queue_wait_s": start - job.submitted,
+                "decode_s": t0 - t_decode,  # JPEG input: the set's full-size decodes
                 "estimate_s": t1 - t0,  # preprocessing (grey, resize) + network
                 "model_s": result.latency_s,  # network only
                 "pack_s": t2 - t1,

@@ -31,6 +31,8 @@ Conventions
 * :func:`compressed_to_array` decodes a ``sensor_msgs/CompressedImage``
   (JPEG/PNG, as image_transport's ``compressed`` plugin publishes it) to the
   same layouts (a decoded, owned array); :func:`encode_compressed` / :func:`array_to_compressed` encode.
+  :func:`preview_jpeg` checks a JPEG and gives a 1/4-size preview, its full decode deferred
+  (:class:`DeferredJpeg`).
 
 Bad input raises :class:`ImageConversionError` (a ``ValueError``) whose
 message names the problem (encoding, size, step, data length) and the
@@ -53,7 +55,9 @@ if TYPE_CHECKING:  # rclpy messages are imported lazily: raw_to_array serves ros
 
 __all__ = [
     "BAYER_ENCODINGS",
+    "DeferredJpeg",
     "ENCODINGS",
+    "JPEG_PREVIEW_SCALE",
     "ImageConversionError",
     "array_to_compressed",
     "array_to_image",
@@ -61,6 +65,7 @@ __all__ = [
     "encode_compressed",
     "image_to_array",
     "image_to_gray",
+    "preview_jpeg",
     "raw_to_array",
     "scale_to_white_level",
     "to_gray",
@@ -324,18 +329,9 @@ def compressed_image_size(buf: np.ndarray) -> tuple[int, int] | None:
     return None
 
 
-def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.ndarray:
-    """Decode a ``sensor_msgs/CompressedImage`` payload (JPEG or PNG), same layout as :func:`image_to_array`.
-
-    Grey images come out as ``(H, W)`` ``uint8`` (or ``uint16`` for 16-bit PNG),
-    colour as ``(H, W, 3)`` ``uint8`` **RGB** (alpha dropped). ``fmt`` is the
-    message's ``format`` (image_transport writes e.g. ``"bgr8; jpeg compressed
-    bgr8"``); the codec is recognised from the data itself. A Bayer mosaic
-    (``"bayer_rggb8; png compressed "``: image_transport compresses a Bayer
-    ``image_raw`` as a grey image) is demosaiced to grey, as the raw transport
-    does. ``compressedDepth`` payloads (a depth image with its own header) are
-    refused: they are not camera images.
-    """
+def _checked_payload(fmt: str, data: Any, topic: str | None) -> np.ndarray:
+    """A CompressedImage payload as ``uint8`` (no copy), refused when it is no camera image or its
+    header claims more than :data:`MAX_COMPRESSED_PIXELS`."""
     if "compresseddepth" in str(fmt).lower():
         raise ImageConversionError(
             f"{_where(topic)}format {fmt!r} is a compressedDepth image, not a camera image"
@@ -352,6 +348,27 @@ def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.
             f"{_where(topic)}CompressedImage header claims {size[1]} x {size[0]} pixels (format {fmt!r}): "
             f"over {MAX_COMPRESSED_PIXELS} pixels, not decoded"
         )
+    return buf
+
+
+def _source_encoding(fmt: str) -> str:
+    """The encoding image_transport compressed from (``"bayer_rggb8; png compressed "`` -> ``bayer_rggb8``)."""
+    return str(fmt).partition(";")[0].strip().lower() if ";" in str(fmt) else ""
+
+
+def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.ndarray:
+    """Decode a ``sensor_msgs/CompressedImage`` payload (JPEG or PNG), same layout as :func:`image_to_array`.
+
+    Grey images come out as ``(H, W)`` ``uint8`` (or ``uint16`` for 16-bit PNG),
+    colour as ``(H, W, 3)`` ``uint8`` **RGB** (alpha dropped). ``fmt`` is the
+    message's ``format`` (image_transport writes e.g. ``"bgr8; jpeg compressed
+    bgr8"``); the codec is recognised from the data itself. A Bayer mosaic
+    (``"bayer_rggb8; png compressed "``: image_transport compresses a Bayer
+    ``image_raw`` as a grey image) is demosaiced to grey, as the raw transport
+    does. ``compressedDepth`` payloads (a depth image with its own header) are
+    refused: they are not camera images.
+    """
+    buf = _checked_payload(fmt, data, topic)
     import cv2
 
     try:
@@ -369,7 +386,7 @@ def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.
         raise ImageConversionError(f"{_where(topic)}decoded image has unsupported dtype {decoded.dtype}")
     if decoded.ndim == 3 and decoded.shape[2] == 1:
         decoded = decoded[:, :, 0]
-    source_encoding = str(fmt).partition(";")[0].strip().lower() if ";" in str(fmt) else ""
+    source_encoding = _source_encoding(fmt)
     if source_encoding.startswith("bayer_") and decoded.ndim == 2:
         bits = 8 if decoded.dtype == np.uint8 else 16
         enc = BAYER_ENCODINGS.get(f"{source_encoding.rstrip('0123456789')}{bits}")
@@ -381,6 +398,65 @@ def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.
             raise ImageConversionError(f"{_where(topic)}16-bit colour images are not supported")
         decoded = np.ascontiguousarray(decoded[:, :, 2::-1])
     return decoded
+
+
+# libjpeg decodes at 1/4 size with a scaled inverse DCT: about 60 % of a full decode's cost, as many
+# pixels as the health checks sample from a full image, and a saturated fisheye circle still reads as
+# saturated (at 1/8, its edge's part-lit blocks are 4 % of the lit ones for a 768-pixel circle)
+JPEG_PREVIEW_SCALE = 4
+
+
+@dataclass(frozen=True)
+class DeferredJpeg:
+    """An 8-bit JPEG ``CompressedImage`` payload whose full-size decode waits until it is needed.
+
+    The node judges every frame on a :func:`preview_jpeg` preview and decodes in full only the frames
+    of the sets it runs the network on: at camera rates far above the output rate, most are never
+    decoded.
+    """
+
+    fmt: str
+    data: np.ndarray  # the payload, uint8 (a view of the message's buffer)
+    height: int
+    width: int
+    topic: str | None = None
+
+    def decode(self) -> np.ndarray:
+        """The full image, exactly as :func:`compressed_to_array` gives it."""
+        return compressed_to_array(self.fmt, self.data, topic=self.topic)
+
+
+def preview_jpeg(fmt: str, data: Any, *, topic: str | None = None) -> tuple[DeferredJpeg, np.ndarray] | None:
+    """For an 8-bit JPEG payload: its :class:`DeferredJpeg` and a preview at 1/:data:`JPEG_PREVIEW_SCALE`
+    size (``(ceil(H/4), ceil(W/4), 3)`` ``uint8``, OpenCV's BGR order; each pixel about the mean of a
+    4 x 4 block), for brightness checks at about 60 % of a full decode's cost.
+
+    None for any other payload (PNG, a Bayer mosaic, 12-bit JPEG, a header not found), which
+    :func:`compressed_to_array` decodes. Bad input raises :class:`ImageConversionError` as
+    :func:`compressed_to_array` does: an undecodable payload is refused here, not when its set runs.
+    """
+    buf = _checked_payload(fmt, data, topic)
+    size = compressed_image_size(buf)
+    if size is None or buf[:2].tobytes() != b"\xff\xd8" or _source_encoding(fmt).startswith("bayer_"):
+        return None
+    import cv2
+
+    try:
+        preview = cv2.imdecode(buf, cv2.IMREAD_REDUCED_COLOR_4)
+    except cv2.error as exc:
+        raise ImageConversionError(
+            f"{_where(topic)}cannot decode CompressedImage data (format {fmt!r}): {str(exc).strip()[-200:]}"
+        ) from None
+    if preview is None:
+        raise ImageConversionError(
+            f"{_where(topic)}cannot decode {buf.size} bytes of CompressedImage data (format {fmt!r}): "
+            "not a JPEG image"
+        )
+    height, width = size
+    scaled = (-(-height // JPEG_PREVIEW_SCALE), -(-width // JPEG_PREVIEW_SCALE))
+    if preview.dtype != np.uint8 or preview.shape[:2] != scaled:
+        return None  # not the 8-bit baseline case the preview stands for: decoded in full instead
+    return DeferredJpeg(str(fmt), buf, height, width, topic), preview
 
 
 def encode_compressed(array_: np.ndarray, codec: str = "png", *, jpeg_quality: int = 95) -> tuple[str, np.ndarray]:
