@@ -1,6 +1,7 @@
 """depth_node latency: ROS-side overhead per frame vs the network, and end-to-end latency.
 
-Run: ``python benchmarks/bench_node_latency.py [--frames N] [--size HxW] [--threads T] [--precision auto|fp32|bf16]``.
+Run: ``python benchmarks/bench_node_latency.py [--frames N] [--size HxW] [--threads T] [--precision auto|fp32|bf16]
+[--transport raw|jpeg|png]``.
 
 Starts the real node in-process (rclpy, MultiThreadedExecutor, localhost-only
 discovery on a private domain) with the ``cpu`` preset (the packaged weights
@@ -10,7 +11,10 @@ dropped as stale; camera i stamped ``--stamp-spread-ms`` times i later, as separ
 drivers do) and prints medians (p90) in ms:
 
 * ROS side: image callbacks of the set (conversion to numpy views, health
-  checks, sync), depth Image + PointCloud2 (+ confidence) packing, publish;
+  checks, sync; with ``--transport jpeg|png`` CompressedImage input and its
+  decoding: a JPEG's quarter-size preview in the callback, its full decode on
+  the worker once the set runs), depth Image + PointCloud2 (+ confidence)
+  packing, publish;
 * model side: preprocessing (grey, resize) and the network (``DepthResult.latency_s``);
 * end to end: from the arrival of the set's last image in the node to the
   publication of its outputs (node clock), and from the test publisher's
@@ -37,13 +41,13 @@ import rclpy  # noqa: E402
 import torch  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
-from sensor_msgs.msg import Image  # noqa: E402
+from sensor_msgs.msg import CompressedImage, Image  # noqa: E402
 
 from freeomnimvs_ros.core.config import PRECISIONS, SynthConfig  # noqa: E402
 from freeomnimvs_ros.core.data.synth.render import SynthRenderer  # noqa: E402
 from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig  # noqa: E402
 from freeomnimvs_ros.ros.depth_node import DepthNode  # noqa: E402
-from freeomnimvs_ros.ros.image_conversion import array_to_image  # noqa: E402
+from freeomnimvs_ros.ros.image_conversion import array_to_compressed, array_to_image  # noqa: E402
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "freeomnimvs_ros" / "weights" / "freeomnimvs_cpu.pt"
 
@@ -63,6 +67,9 @@ def main() -> int:
     parser.add_argument("--stamp-spread-ms", type=float, default=3.0,
                         help="camera i's stamp is i times this after camera 0's, as drivers that stamp their own "
                              "frames do (default 3 ms; within the 10 ms sync_slop)")
+    parser.add_argument("--transport", choices=("raw", "jpeg", "png"), default="raw",
+                        help="raw sensor_msgs/Image (default), or CompressedImage of that codec on <topic>/compressed "
+                             "(the node's image_transport: compressed)")
     args = parser.parse_args()
     if not 0 <= args.stamp_spread_ms * 3 < 1000:  # four cameras' stamps within one second (nanosec < 1e9)
         parser.error(f"--stamp-spread-ms must be in [0, 333), got {args.stamp_spread_ms}")
@@ -79,6 +86,7 @@ def main() -> int:
         Parameter("precision", value=args.precision),
         Parameter("publish_confidence", value=True), Parameter("cloud_stride", value=args.cloud_stride),
         Parameter("camera_timeout", value=30.0),
+        Parameter("image_transport", value="raw" if args.transport == "raw" else "compressed"),
     ])
     tester = rclpy.create_node("bench_tester")
     received: dict[int, float] = {}
@@ -90,7 +98,8 @@ def main() -> int:
             cond.notify_all()
 
     tester.create_subscription(Image, "/omni/depth", on_depth, 10)
-    pubs = [tester.create_publisher(Image, t, 10) for t in node.cfg.image_topics]
+    pubs = ([tester.create_publisher(Image, t, 10) for t in node.cfg.image_topics] if args.transport == "raw" else
+            [tester.create_publisher(CompressedImage, f"{t}/compressed", 10) for t in node.cfg.image_topics])
     executor = MultiThreadedExecutor(num_threads=3)
     executor.add_node(node)
     executor.add_node(tester)
@@ -105,7 +114,7 @@ def main() -> int:
             for i, img in enumerate(frame.images):
                 a = img.copy()
                 a[0, 0] = k % 256
-                m = array_to_image(a, "mono8")
+                m = array_to_image(a, "mono8") if args.transport == "raw" else array_to_compressed(a, args.transport)
                 m.header.stamp.sec = stamp
                 m.header.stamp.nanosec = round(i * args.stamp_spread_ms * 1e6)  # the set's depth keeps .sec
                 msgs.append(m)
@@ -129,10 +138,11 @@ def main() -> int:
     def col(key: str) -> list[float]:
         return [t[key] for t in timings]
 
-    ros_side = [t["callbacks_s"] + t["pack_s"] + t["publish_s"] for t in timings]
+    ros_side = [t["callbacks_s"] + t["decode_s"] + t["pack_s"] + t["publish_s"] for t in timings]
     preprocess = [t["estimate_s"] - t["model_s"] for t in timings]
     rows = [
         ("4 image callbacks (convert, health, sync)", col("callbacks_s")),
+        ("full decode of the set's JPEGs (worker)", col("decode_s")),
         ("pack depth + cloud + confidence", col("pack_s")),
         ("publish 3 outputs", col("publish_s")),
         ("= ROS-side overhead", ros_side),
@@ -143,7 +153,8 @@ def main() -> int:
         ("end to end: client publish -> depth received", client_e2e),
     ]
     cfg = node.estimator.model_cfg
-    print(f"depth_node latency, {len(timings)} sets, images {h}x{w} mono8, model {cfg.preset} "
+    transport = "mono8" if args.transport == "raw" else f"mono8 as {args.transport} CompressedImage"
+    print(f"depth_node latency, {len(timings)} sets, images {h}x{w} {transport}, model {cfg.preset} "
           f"(input {cfg.input_height}x{cfg.input_width}, ERP {cfg.erp.height}x{cfg.erp.width}, "
           f"{cfg.iterations} it, {node.estimator.precision}), checkpoint {checkpoint}, torch threads {args.threads}, "
           f"cloud stride {args.cloud_stride}")
