@@ -407,7 +407,8 @@ def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene, mon
 
 def test_jpeg_input_is_decoded_in_full_only_for_the_sets_that_run(ros, scene, monkeypatch):
     """JPEG frames are judged on a preview; only the sets the network runs on are decoded in full. One
-    that fails its full decode leaves its set, and the other cameras' depth still comes."""
+    that fails its full decode leaves its set, the other cameras' depth still comes, and the camera's
+    next frames are decoded in the callback, where failures would count as any bad message."""
     from freeomnimvs_ros.ros.image_conversion import DeferredJpeg
 
     _, harness, cache = ros
@@ -441,26 +442,38 @@ def test_jpeg_input_is_decoded_in_full_only_for_the_sets_that_run(ros, scene, mo
         time.sleep(0.5)
         return node.published and not node.worker.busy and len(got) == node.published
 
+    def views_of_next_set(first_stamp):
+        """Publish sets from ``first_stamp`` until one is answered; its stamp and views."""
+        for stamp in range(first_stamp, first_stamp + 10):
+            publish(stamp)
+            if harness.wait_for(lambda: any(m.header.stamp.sec == stamp for m in got), timeout=WAIT / 4):
+                return stamp, node.views_used_at(stamp * 10**9)
+        raise AssertionError(f"no depth for the sets from {first_stamp}")
+
     with _spinning(node, tester):
         _wait_connected(harness, pubs, subs)
         for stamp in range(100, 140):  # 40 sets in a burst: the worker takes the latest when it is free
             publish(stamp)
         assert harness.wait_for(settled, timeout=3 * WAIT)
         assert node.published < 40  # sets were skipped: their frames were never decoded in full
-        assert len(full_decodes) == 4 * node.published < sum(h.frames for h in node.health)
+        # exactly the frames of the published sets (a camera a stall timed out is in none of them)
+        views_published = [node.views_used_at(m.header.stamp.sec * 10**9) for m in got]
+        assert len(full_decodes) == sum(map(sum, views_published)) < sum(h.frames for h in node.health)
         failing = True
         bad_before = node.dropped_bad_input
-        stamp = 200
-        views = None
-        while views is None and stamp < 230:
-            stamp += 1
-            publish(stamp)
-            harness.wait_for(lambda: any(m.header.stamp.sec == stamp for m in got), timeout=2.0)
-            views = node.views_used_at(stamp * 10**9)
+        stamp, views = 200, None
+        while views != [True, False, True, True] and stamp < 260:  # the failing set (if no stall hit the others)
+            stamp, views = views_of_next_set(stamp + 1)
         assert views == [True, False, True, True]
         assert node.dropped_bad_input > bad_before
         assert harness.wait_for(lambda: harness.error_logs("left out of the set"), timeout=5)
         assert topics[1] + "/compressed" in harness.error_logs("left out of the set")[-1].msg
+        # camera 2 is decoded in the callback now (the patched deferred decode is not called for it)
+        decodes_before = full_decodes.count(topics[1] + "/compressed")
+        while views != [True] * 4 and stamp < 300:
+            stamp, views = views_of_next_set(stamp + 1)
+        assert views == [True] * 4
+        assert full_decodes.count(topics[1] + "/compressed") == decodes_before
 
 
 def test_stamps_a_few_milliseconds_apart_make_one_set(ros, scene):

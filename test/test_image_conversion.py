@@ -363,7 +363,7 @@ def test_opencv_decoder_errors_become_image_conversion_errors(monkeypatch) -> No
 
 
 @pytest.mark.parametrize("channels", [1, 3])
-def test_jpeg_preview_is_an_eighth_and_its_deferred_decode_is_the_full_decode(channels: int) -> None:
+def test_jpeg_preview_is_a_quarter_and_its_deferred_decode_is_the_full_decode(channels: int) -> None:
     """The node judges a JPEG on a 1/4 preview and decodes it in full only when its set runs: the
     deferred decode must give exactly what decoding at once gives, and the preview the same brightness."""
     import cv2
@@ -389,6 +389,9 @@ def test_jpeg_preview_leaves_other_payloads_to_the_full_decoder_and_refuses_bad_
     assert preview_jpeg(png.format, png.data) is None  # PNG: no cheap preview, decoded in full
     jpeg = array_to_compressed(image, "jpeg")
     assert preview_jpeg("bayer_rggb8; jpeg compressed ", jpeg.data) is None  # demosaiced: in full
+    twelve_bit = bytearray(jpeg.data)
+    twelve_bit[bytes(twelve_bit).index(b"\xff\xc0") + 4] = 12  # the frame header's sample precision
+    assert preview_jpeg(jpeg.format, bytes(twelve_bit)) is None  # an 8-bit preview would hide its range
     with pytest.raises(ImageConversionError, match="/cam1.*cannot decode"):
         preview_jpeg("jpeg", bytes(jpeg.data)[:2] + b"\xff\xc0\x00\x11\x08\x00\x10\x00\x18" + b"\x00" * 40,
                      topic="/cam1")

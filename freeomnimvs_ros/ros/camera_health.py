@@ -13,6 +13,10 @@ other cameras' clock (all below). Each frame gets a verdict:
   frames (a driver repeating its last buffer; real sensors always have noise);
 * ``ok`` otherwise.
 
+Black and saturated are judged on every 4th pixel each way, or on every pixel of a
+JPEG's quarter-size preview (``image_conversion.preview_jpeg``: 4 x 4 block means,
+so a fully saturated fisheye circle's part-lit edge blocks make it read about 0.98).
+
 ``corrupt_frames`` consecutive black/saturated frames, or one ``frozen``
 verdict, mark the camera corrupt; ``corrupt_frames`` consecutive ``ok``
 frames take it back. ``corrupt_frames`` consecutive messages that cannot be

@@ -195,6 +195,9 @@ class DepthNode(Node):
         self.alignment = StampAlignment(n, round(sync_cfg.slop_s * 1e9), sync_cfg.queue_size)
         self._next_clock_check = 0.0  # monotonic time of the next check (every _CLOCK_CHECK_PERIOD_S)
         self._bit_depth_probes = [LowBitDepthProbe() for _ in range(n)]
+        # JPEG frames still to decode at once, in the callback: after a deferred decode failed, so that
+        # a camera whose frames keep failing meets the bad-input rules of every other message
+        self._decode_eagerly = [0] * n
         self._calib_hw = [(c.camera.height, c.camera.width) for c in self.base_rig.cameras]
         self._last_image_hw: list[tuple[int, int] | None] = [None] * n
         self._info_keys: list[tuple | None] = [None] * n
@@ -355,11 +358,12 @@ class DepthNode(Node):
                 deferred = None
                 if isinstance(msg, CompressedImage):
                     # a JPEG is judged on a 1/4 preview and decoded in full only if its set is run
-                    previewed = preview_jpeg(msg.format, msg.data, topic=topic)
+                    previewed = None if self._decode_eagerly[i] else preview_jpeg(msg.format, msg.data, topic=topic)
                     if previewed is not None:
                         deferred, image = previewed
                     else:
                         image = compressed_to_array(msg.format, msg.data, topic=topic)
+                        self._decode_eagerly[i] = max(0, self._decode_eagerly[i] - 1)
                 else:
                     image = image_to_array(msg, topic=topic)
                 stage = "size"
@@ -513,6 +517,12 @@ class DepthNode(Node):
             if matched is not None:
                 self._submit(matched)
 
+    def _too_few_cameras(self, count: int) -> None:
+        """Count and warn (throttled) about a set that gives no depth. Lock held."""
+        self.dropped_too_few_cameras += 1
+        if self._throttle("too_few", _WARN_THROTTLE_S):
+            self.get_logger().warn(f"only {count} usable camera(s): no depth (need >= 2)")
+
     def _submit(self, matched: MatchedSet[_Frame]) -> None:
         now = time.monotonic()
         if self._last_set_at is None or now - self._last_set_at > _STALL_S:
@@ -521,9 +531,7 @@ class DepthNode(Node):
         frames = tuple(matched.items)
         present = [f is not None for f in frames]
         if sum(present) < 2:
-            self.dropped_too_few_cameras += 1
-            if self._throttle("too_few", _WARN_THROTTLE_S):
-                self.get_logger().warn(f"only {sum(present)} usable camera(s): no depth (need >= 2)")
+            self._too_few_cameras(sum(present))
             return
         stamp_ns = max(f.stamp_ns for f in frames if f is not None)
         if self.worker is not None:
@@ -597,6 +605,9 @@ class DepthNode(Node):
                 images.append(None)
                 with self._lock:
                     self._bad_input(i, "image", exc, f"left out of the set at {job.stamp_ns * 1e-9:.3f} s")
+                    # its next frames are decoded in the callback: bad there too, they take it out of
+                    # the view set as any bad message does; good, it goes back to previews
+                    self._decode_eagerly[i] = self.health[i].thresholds.corrupt_frames
         return images
 
     def _process(self, job: _Job) -> None:
@@ -605,8 +616,8 @@ class DepthNode(Node):
         images = self._full_images(job)
         if sum(image is not None for image in images) < 2:
             with self._lock:
-                self.dropped_too_few_cameras += 1
-            return  # the failed decode is logged; the next set may do
+                self._too_few_cameras(sum(image is not None for image in images))
+            return
         t0 = time.perf_counter()
         result = self.estimator.estimate(images)
         t1 = time.perf_counter()

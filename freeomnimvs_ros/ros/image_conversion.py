@@ -306,6 +306,12 @@ def compressed_image_size(buf: np.ndarray) -> tuple[int, int] | None:
     data = buf[:65536].tobytes()  # the headers are at the start: no copy of a whole large payload
     if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24 and data[12:16] == b"IHDR":
         return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
+    frame = _jpeg_frame_header(data)
+    return None if frame is None else frame[1:]
+
+
+def _jpeg_frame_header(data: bytes) -> tuple[int, int, int] | None:
+    """(sample precision in bits, height, width) from a JPEG's start-of-frame segment; None if not found."""
     if data[:2] != b"\xff\xd8":
         return None
     pos = 2
@@ -322,7 +328,8 @@ def compressed_image_size(buf: np.ndarray) -> tuple[int, int] | None:
         length = int.from_bytes(data[pos + 2:pos + 4], "big")
         # start of frame: SOF0..SOF15 except DHT (C4), JPG (C8) and DAC (CC)
         if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC) and pos + 9 <= len(data):
-            return int.from_bytes(data[pos + 5:pos + 7], "big"), int.from_bytes(data[pos + 7:pos + 9], "big")
+            return (data[pos + 4], int.from_bytes(data[pos + 5:pos + 7], "big"),
+                    int.from_bytes(data[pos + 7:pos + 9], "big"))
         if marker == 0xDA:  # start of scan before any frame header
             return None
         pos += 2 + length
@@ -400,8 +407,8 @@ def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.
     return decoded
 
 
-# libjpeg decodes at 1/4 size with a scaled inverse DCT: about 60 % of a full decode's cost, as many
-# pixels as the health checks sample from a full image, and a saturated fisheye circle still reads as
+# libjpeg decodes at 1/4 size with a scaled inverse DCT and colour conversion: as many pixels as the
+# health checks sample from a full image, and a saturated fisheye circle still reads as
 # saturated (at 1/8, its edge's part-lit blocks are 4 % of the lit ones for a 768-pixel circle)
 JPEG_PREVIEW_SCALE = 4
 
@@ -429,15 +436,17 @@ class DeferredJpeg:
 def preview_jpeg(fmt: str, data: Any, *, topic: str | None = None) -> tuple[DeferredJpeg, np.ndarray] | None:
     """For an 8-bit JPEG payload: its :class:`DeferredJpeg` and a preview at 1/:data:`JPEG_PREVIEW_SCALE`
     size (``(ceil(H/4), ceil(W/4), 3)`` ``uint8``, OpenCV's BGR order; each pixel about the mean of a
-    4 x 4 block), for brightness checks at about 60 % of a full decode's cost.
+    4 x 4 block), for brightness checks: about a quarter of a colour image's full decode, 80 % of a
+    grey one's (``benchmarks/bench_ros_overhead.py``).
 
     None for any other payload (PNG, a Bayer mosaic, 12-bit JPEG, a header not found), which
     :func:`compressed_to_array` decodes. Bad input raises :class:`ImageConversionError` as
     :func:`compressed_to_array` does: an undecodable payload is refused here, not when its set runs.
     """
     buf = _checked_payload(fmt, data, topic)
-    size = compressed_image_size(buf)
-    if size is None or buf[:2].tobytes() != b"\xff\xd8" or _source_encoding(fmt).startswith("bayer_"):
+    frame = _jpeg_frame_header(buf[:65536].tobytes())
+    # 12-bit JPEG: the preview would be 8-bit; a Bayer mosaic is demosaiced from the full image
+    if frame is None or frame[0] != 8 or _source_encoding(fmt).startswith("bayer_"):
         return None
     import cv2
 
@@ -452,7 +461,7 @@ def preview_jpeg(fmt: str, data: Any, *, topic: str | None = None) -> tuple[Defe
             f"{_where(topic)}cannot decode {buf.size} bytes of CompressedImage data (format {fmt!r}): "
             "not a JPEG image"
         )
-    height, width = size
+    _, height, width = frame
     scaled = (-(-height // JPEG_PREVIEW_SCALE), -(-width // JPEG_PREVIEW_SCALE))
     if preview.dtype != np.uint8 or preview.shape[:2] != scaled:
         return None  # not the 8-bit baseline case the preview stands for: decoded in full instead
