@@ -9,8 +9,10 @@ Subcommands (usage: ``docs/bag_tools.md``):
   section 5 metrics when the bag has ``/omni/depth_gt``; colour-map pictures;
   optionally ``--write-bag`` with the predicted ``/omni/depth``.
 * ``info BAG``: topics, message counts, duration.
-* ``play BAG``: publish the bag with rclpy at the recorded rate (``bag_play.py``;
-  the only subcommand that needs rclpy, imported when it runs).
+* ``play BAG``: publish the bag with rclpy at the recorded rate (``bag_play.py``).
+* ``record OUT_BAG TOPIC... | --all``: write live topics to a new bag with rclpy
+  (``bag_record.py``). ``play`` and ``record`` are the subcommands that need
+  rclpy, imported when they run.
 
 Conventions of the bags written here
 ------------------------------------
@@ -954,6 +956,15 @@ def _parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="topics, message counts and duration of a bag")
     i.add_argument("bag")
 
+    rec = sub.add_parser("record", help="write live topics to a new bag with rclpy (for installs without ros2 bag)")
+    rec.add_argument("out_bag", help="output bag folder (must not exist)")
+    rec.add_argument("topics", nargs="*", metavar="TOPIC", help="topics to record (or --all)")
+    rec.add_argument("-a", "--all", action="store_true", help="every topic that appears, but hidden ones")
+    rec.add_argument("--storage", default="sqlite3", choices=("sqlite3", "mcap"))
+    rec.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: Ctrl-C)")
+    rec.add_argument("--max-messages", type=int, default=None, metavar="N", help="stop after N messages")
+    rec.add_argument("--quiet", action="store_true", help="no progress bar, no subscription lines")
+
     pl = sub.add_parser("play", help="publish a bag with rclpy at the recorded rate (for installs without ros2 bag)")
     pl.add_argument("bag")
     pl.add_argument("--rate", type=float, default=1.0,
@@ -1002,6 +1013,8 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     if args.command == "play":
         return _run_play(args)
+    if args.command == "record":
+        return _run_record(args)
     if args.command == "evaluate":
         from ..core.allocator import keep_large_blocks
 
@@ -1043,6 +1056,20 @@ def _run_play(args: argparse.Namespace) -> int:
                      loop=args.loop, start_delay=args.start_delay, clock=args.clock, show_progress=not args.quiet)
     print(stats.summary())
     return 130 if stats.interrupted else 0  # 128 + SIGINT, as main() answers Ctrl-C elsewhere
+
+
+def _run_record(args: argparse.Namespace) -> int:
+    from .bag_record import record_bag  # imports rclpy when it records
+
+    def note(text: str) -> None:
+        print(f"omni_bag: {text}", file=sys.stderr)
+
+    stats = record_bag(args.out_bag, args.topics, all_topics=args.all, storage=args.storage, duration=args.duration,
+                       max_messages=args.max_messages, show_progress=not args.quiet,
+                       info=(lambda text: None) if args.quiet else note)
+    print(stats.summary())
+    print(f"wrote {args.out_bag}")
+    return 0  # Ctrl-C is how a recording ends: the bag is whole
 
 
 if __name__ == "__main__":

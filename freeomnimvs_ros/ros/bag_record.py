@@ -1,0 +1,254 @@
+"""``omni_bag record``: write live topics to a rosbag2 with rclpy, for installs without ``ros2 bag record``.
+
+Every message is taken from DDS as its serialized CDR bytes (a ``raw``
+subscription) and written unchanged with ``rosbags``, stamped with its receive
+time (system clock, as ``ros2 bag record`` does by default). Each topic is
+subscribed once its type is seen on the graph, with the QoS its publishers
+offer (reliable only if they all are, transient_local only if they all are),
+and their offered profiles are stored in the bag, so ``omni_bag play`` and
+``ros2 bag play`` replay latched topics as latched. Usage and semantics:
+``docs/bag_tools.md`` (section ``record``).
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Sequence
+
+from .bag_play import _import_rclpy, _stderr_warning, message_class
+from .bag_tools import BagToolError, _new_writer
+
+if TYPE_CHECKING:
+    from rclpy.context import Context
+
+__all__ = ["RecordStats", "record_bag"]
+
+NODE_NAME = "omni_bag_recorder"
+QUEUE_DEPTH = 100  # keep-last depth of every subscription: bursts wait here while the bag is written
+GRAPH_POLL_S = 0.5  # how often the graph is looked at for the topics still awaited
+_INFINITE_S = 2**31 - 1  # rmw's "infinite" duration, as rosbag2 writes it: (2147483647 s, 4294967295 ns)
+
+
+@dataclass
+class RecordStats:
+    """What :func:`record_bag` wrote."""
+
+    written: int = 0
+    per_topic: dict[str, int] = field(default_factory=dict)  # topic -> messages written (0: subscribed, none came)
+    types: dict[str, str] = field(default_factory=dict)  # topic -> message type recorded
+    skipped: dict[str, str] = field(default_factory=dict)  # topic -> why it could not be recorded
+    never_seen: list[str] = field(default_factory=list)  # requested topics no publisher ever offered
+    duration_s: float = 0.0  # from the start of recording to its end
+    interrupted: bool = False  # stopped by Ctrl-C or the ``stop`` event (not by duration or max messages)
+
+    def summary(self) -> str:
+        state = ", interrupted" if self.interrupted else ""
+        return (f"wrote {self.written} messages on {sum(1 for n in self.per_topic.values() if n)} topics "
+                f"in {self.duration_s:.3f} s{state}")
+
+
+def _absolute(topic: str) -> str:
+    if not topic or topic == "/" or any(c.isspace() for c in topic):
+        raise BagToolError(f"invalid topic name {topic!r}")
+    return topic if topic.startswith("/") else "/" + topic
+
+
+def _qos_time(duration: Any) -> Any:
+    from rosbags.interfaces import QosTime
+
+    ns = int(duration.nanoseconds)
+    if ns < 0 or ns >= _INFINITE_S * 1_000_000_000:
+        return QosTime(_INFINITE_S, 2**32 - 1)
+    return QosTime(*divmod(ns, 1_000_000_000))
+
+
+def _bag_qos(profile: Any) -> Any:
+    """A publisher's offered rclpy QoSProfile as a rosbags ``Qos`` for the bag's metadata."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability
+
+    return Qos(QosHistory(int(profile.history)), int(profile.depth), QosReliability(int(profile.reliability)),
+               QosDurability(int(profile.durability)), _qos_time(profile.deadline), _qos_time(profile.lifespan),
+               QosLiveliness(int(profile.liveliness)), _qos_time(profile.liveliness_lease_duration),
+               bool(profile.avoid_ros_namespace_conventions))
+
+
+def _subscription_qos(offered: Sequence[Any]) -> Any:
+    """Reliable / transient_local only when every publisher offers it: a stricter request would not
+    match the others (``ros2 bag record``'s adaptive rule)."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    reliable = bool(offered) and all(p.reliability == ReliabilityPolicy.RELIABLE for p in offered)
+    latched = bool(offered) and all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offered)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QUEUE_DEPTH,
+                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+def record_bag(
+    out_bag: str | Path,
+    topics: Sequence[str] = (),
+    all_topics: bool = False,
+    storage: str = "sqlite3",
+    duration: float | None = None,
+    max_messages: int | None = None,
+    context: Context | None = None,
+    show_progress: bool = False,
+    stop: threading.Event | None = None,
+    warn: Callable[[str], None] = _stderr_warning,
+    info: Callable[[str], None] = lambda text: None,
+) -> RecordStats:
+    """Record ``topics`` (or, with ``all_topics``, every topic that appears) into the new bag ``out_bag``
+    until Ctrl-C, ``stop``, ``duration`` seconds or ``max_messages`` messages; returns what was written.
+
+    ``context``: an initialised rclpy context to use (left running); None: a private one
+    (``ROS_DOMAIN_ID`` etc. from the environment), shut down at the end. The bag is closed, with
+    its metadata, however recording ends. ``warn`` gets the topics that cannot be recorded,
+    ``info`` each subscription as it is made.
+    """
+    if bool(topics) == bool(all_topics):
+        raise BagToolError("name the topics to record, or --all for every topic (not both)")
+    wanted = list(dict.fromkeys(_absolute(t) for t in topics))
+    if duration is not None and not duration > 0:
+        raise BagToolError(f"--duration must be > 0 seconds, got {duration}")
+    if max_messages is not None and max_messages < 1:
+        raise BagToolError(f"--max-messages must be >= 1, got {max_messages}")
+    rclpy = _import_rclpy()
+    stop = stop if stop is not None else threading.Event()
+    writer = _new_writer(out_bag, storage)
+    writer.open()
+    own_context = context is None
+    try:
+        if own_context:
+            from rclpy.context import Context as _Context
+
+            context = _Context()  # a non-default context: rclpy installs no signal handlers
+            rclpy.init(context=context)
+        try:
+            node = rclpy.create_node(NODE_NAME, context=context, start_parameter_services=False)
+            try:
+                return _record(node, writer, wanted, all_topics, duration, max_messages, show_progress, stop,
+                               warn, info)
+            finally:
+                node.destroy_node()
+        finally:
+            if own_context:
+                context.try_shutdown()
+    finally:
+        writer.close()  # the metadata: a bag that ros2 bag and rosbags can read, however it ended
+
+
+class _Recorder:
+    """Subscriptions and bag connections of one recording; callbacks run on the recording thread."""
+
+    def __init__(self, node: Any, writer: Any, stats: RecordStats, warn: Callable[[str], None],
+                 info: Callable[[str], None], progress: Callable[[int], Any]) -> None:
+        from rosbags.typesys import Stores, get_typestore
+
+        self.node, self.writer, self.stats, self.warn, self.info, self.progress = node, writer, stats, warn, info, progress
+        self.typestore = get_typestore(Stores.ROS2_JAZZY)
+        self.handled: set[str] = set()  # topics subscribed or skipped
+        self.mixed_warned: set[str] = set()  # recorded topics that gained a publisher of another type
+        self.subscriptions: list[Any] = []
+
+    def add_new(self, wanted: Sequence[str] | None) -> None:
+        """Subscribe to the wanted topics (every topic if None) that the graph now shows."""
+        for topic, types in self.node.get_topic_names_and_types():
+            if topic in self.handled:
+                self._check_types(topic, types)
+                continue
+            if wanted is not None and topic not in wanted:
+                continue
+            if wanted is None and any(part.startswith("_") for part in topic.split("/")):
+                continue  # hidden topics: ros2 bag record -a leaves them out too (name one to record it)
+            if not self.node.count_publishers(topic):
+                continue  # only subscribed so far (a node waiting for it): its publishers' QoS is not known
+            self.handled.add(topic)
+            self._subscribe(topic, types)
+
+    def _check_types(self, topic: str, types: Sequence[str]) -> None:
+        """Warn once when a recorded topic gains a publisher of another type (DDS delivers it none)."""
+        recorded = self.stats.types.get(topic)
+        if recorded is None or topic in self.mixed_warned or list(types) == [recorded]:
+            return
+        self.mixed_warned.add(topic)
+        self.warn(f"{topic} now has publishers of several types ({', '.join(types)}): only its {recorded} "
+                  "messages are recorded")
+
+    def _skip(self, topic: str, why: str) -> None:
+        self.stats.skipped[topic] = why
+        self.warn(f"not recording {topic}: {why}")
+
+    def _subscribe(self, topic: str, types: Sequence[str]) -> None:
+        if len(types) != 1:
+            return self._skip(topic, f"published with several types ({', '.join(types)})")
+        msgtype = types[0]
+        cls = message_class(msgtype)
+        if cls is None:
+            return self._skip(topic, f"message type {msgtype} cannot be imported (install its ROS 2 message package)")
+        if msgtype not in self.typestore.fielddefs:
+            return self._skip(topic, f"message type {msgtype} is not in rosbags' Jazzy typestore (its definition "
+                                     "is needed in the bag)")
+        offered = [p.qos_profile for p in self.node.get_publishers_info_by_topic(topic)]
+        conn = self.writer.add_connection(topic, msgtype, typestore=self.typestore,
+                                          offered_qos_profiles=[_bag_qos(p) for p in offered])
+        qos = _subscription_qos(offered)
+        self.stats.per_topic[topic] = 0
+        self.stats.types[topic] = msgtype
+        self.subscriptions.append(self.node.create_subscription(
+            cls, topic, lambda data, conn=conn: self._write(conn, data), qos, raw=True))
+        self.info(f"recording {topic} ({msgtype}, {qos.reliability.name.lower()}, {qos.durability.name.lower()})")
+
+    def _write(self, conn: Any, data: bytes) -> None:
+        self.writer.write(conn, time.time_ns(), data)  # receive time, as ros2 bag record stamps it
+        self.stats.written += 1
+        self.stats.per_topic[conn.topic] += 1
+        self.progress(1)
+
+
+def _record(node: Any, writer: Any, wanted: list[str], all_topics: bool, duration: float | None,
+            max_messages: int | None, show_progress: bool, stop: threading.Event,
+            warn: Callable[[str], None], info: Callable[[str], None]) -> RecordStats:
+    from rclpy.executors import SingleThreadedExecutor
+    from tqdm import tqdm
+
+    stats = RecordStats()
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    start = time.monotonic()
+    interrupt = threading.Event()
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        # Ctrl-C ends the loop between two messages: none is half-written, the bag closes whole
+        previous = signal.signal(signal.SIGINT, lambda *_: interrupt.set())
+    try:
+        with tqdm(unit="msg", desc="record", disable=not show_progress) as bar:
+            recorder = _Recorder(node, writer, stats, warn, info, bar.update)
+            next_poll = start
+            while not (stop.is_set() or interrupt.is_set()):
+                now = time.monotonic()
+                if duration is not None and now - start >= duration:
+                    break
+                if max_messages is not None and stats.written >= max_messages:
+                    break
+                if now >= next_poll:
+                    recorder.add_new(None if all_topics else wanted)
+                    next_poll = now + GRAPH_POLL_S
+                executor.spin_once(timeout_sec=0.05)
+        stats.interrupted = stop.is_set() or interrupt.is_set()
+    except KeyboardInterrupt:  # a second Ctrl-C, or one outside the main thread's handler
+        stats.interrupted = True
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+        executor.remove_node(node)
+        executor.shutdown(timeout_sec=1.0)
+        stats.duration_s = time.monotonic() - start
+        stats.never_seen = [t for t in wanted if t not in stats.per_topic and t not in stats.skipped]
+    if stats.never_seen:
+        warn(f"no publisher ever offered {', '.join(stats.never_seen)}: not in the bag")
+    return stats
+

@@ -1,0 +1,249 @@
+"""omni_bag record (freeomnimvs_ros/ros/bag_record.py): real rclpy/DDS in-process, bounded waits.
+
+The publishers run in one rclpy context and the recorder in another (two DDS
+participants, as two processes would be) on a private domain id.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.context import Context  # noqa: E402
+from rclpy.duration import Duration  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from rclpy.serialization import deserialize_message  # noqa: E402
+from rosbags.interfaces import QosDurability, QosReliability  # noqa: E402
+from rosbags.rosbag2 import Reader  # noqa: E402
+from sensor_msgs.msg import Image  # noqa: E402
+from std_msgs.msg import Int32, String  # noqa: E402
+
+from freeomnimvs_ros.ros import bag_play  # noqa: E402
+from freeomnimvs_ros.ros.bag_record import RecordStats, record_bag  # noqa: E402
+from freeomnimvs_ros.ros.bag_tools import BagToolError, main  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+DOMAIN = 82  # test_depth_node.py uses 77 and 78, test_bag_play.py 79
+WAIT = 20.0  # generous: a loaded 2-core machine
+
+
+@pytest.fixture(scope="module")
+def contexts():
+    """(publisher node, recorder context) on domain DOMAIN."""
+    pub_ctx, rec_ctx = Context(), Context()
+    rclpy.init(context=pub_ctx, domain_id=DOMAIN)
+    rclpy.init(context=rec_ctx, domain_id=DOMAIN)
+    node = rclpy.create_node("bag_record_publisher", context=pub_ctx)
+    try:
+        yield node, rec_ctx
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=rec_ctx)
+        rclpy.shutdown(context=pub_ctx)
+
+
+class _Recording:
+    """record_bag on a thread until :meth:`finish`."""
+
+    def __init__(self, out: Path, **kwargs) -> None:
+        self.stop = threading.Event()
+        self.infos: list[str] = []
+        self.warnings: list[str] = []
+        self.stats: RecordStats | None = None
+        self.thread = threading.Thread(target=self._run, args=(out,), kwargs=kwargs, daemon=True)
+        self.thread.start()
+
+    def _run(self, out: Path, **kwargs) -> None:
+        self.stats = record_bag(out, stop=self.stop, info=self.infos.append, warn=self.warnings.append, **kwargs)
+
+    def finish(self) -> RecordStats:
+        self.stop.set()
+        self.thread.join(WAIT)
+        assert self.stats is not None, "record_bag did not return"
+        return self.stats
+
+
+def _wait_subscribed(publishers, timeout: float = WAIT) -> None:
+    deadline = time.monotonic() + timeout
+    while any(p.get_subscription_count() < 1 for p in publishers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert all(p.get_subscription_count() >= 1 for p in publishers), "the recorder never subscribed"
+
+
+def _bag(path: Path) -> dict[str, tuple[str, list, list[bytes]]]:
+    """topic -> (type, offered QoS profiles, [raw CDR]) as rosbags reads the bag."""
+    out: dict[str, tuple[str, list, list[bytes]]] = {}
+    with Reader(path) as reader:
+        for conn in reader.connections:
+            out[conn.topic] = (conn.msgtype, list(conn.ext.offered_qos_profiles), [])
+        for conn, _, raw in reader.messages():
+            out[conn.topic][2].append(bytes(raw))
+    return out
+
+
+def test_named_topics_are_recorded_whole_in_order_with_their_publishers_qos(contexts, tmp_path):
+    node, rec_ctx = contexts
+    latched = node.create_publisher(String, "/rec/static", QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    images = node.create_publisher(Image, "/rec/image", QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+    chatter = node.create_publisher(String, "/rec/chatter", 10)
+    static = String(data="published before the recording started")
+    latched.publish(static)
+    out = tmp_path / "named_bag"
+    rec = _Recording(out, topics=["/rec/static", "/rec/image", "rec/chatter", "/rec/never"], context=rec_ctx)
+    try:
+        _wait_subscribed([latched, images, chatter])
+        sent_strings = [String(data=f"message {k}") for k in range(20)]
+        sent_images = [Image(height=2, width=3, encoding="mono8", step=3, data=list(range(k, k + 6)))
+                       for k in range(5)]
+        for k, msg in enumerate(sent_strings):
+            chatter.publish(msg)
+            if k < len(sent_images):
+                images.publish(sent_images[k])
+            time.sleep(0.01)
+        assert chatter.wait_for_all_acked(Duration(seconds=WAIT))
+        time.sleep(1.0)  # best effort has no acks: let it arrive
+    finally:
+        stats = rec.finish()
+        for pub in (latched, images, chatter):
+            node.destroy_publisher(pub)
+    assert stats.interrupted and stats.never_seen == ["/rec/never"]
+    assert any("/rec/never" in w for w in rec.warnings)
+    assert (stats.per_topic["/rec/static"], stats.per_topic["/rec/chatter"]) == (1, 20)
+    assert 1 <= stats.per_topic["/rec/image"] <= 5  # best effort: on a loaded machine one may be lost
+    assert any("/rec/image (sensor_msgs/msg/Image, best_effort, volatile)" in i for i in rec.infos)
+    bag = _bag(out)
+    assert set(bag) == {"/rec/static", "/rec/image", "/rec/chatter"}
+    # (compared deserialized: CDR alignment padding is whatever the sender's memory held)
+    assert [deserialize_message(raw, String) for raw in bag["/rec/chatter"][2]] == sent_strings  # in order
+    recorded = [deserialize_message(raw, Image) for raw in bag["/rec/image"][2]]
+    assert all(m in sent_images for m in recorded) and recorded == sorted(recorded, key=sent_images.index)
+    assert [deserialize_message(raw, String) for raw in bag["/rec/static"][2]] == [static]  # sent before recording
+    (static_qos,), (image_qos,) = bag["/rec/static"][1], bag["/rec/image"][1]
+    assert (static_qos.durability, static_qos.reliability) == (QosDurability.TRANSIENT_LOCAL, QosReliability.RELIABLE)
+    assert image_qos.reliability == QosReliability.BEST_EFFORT
+    with Reader(out) as reader:  # and a replay offers the latched topic as latched again
+        static_conns = [c for c in reader.connections if c.topic == "/rec/static"]
+        assert bag_play._offered_transient_local(static_conns)
+
+
+def test_all_records_late_topics_but_not_hidden_ones_and_warns_of_mixed_types(contexts, tmp_path):
+    node, rec_ctx = contexts
+    other_ctx = Context()  # one DDS participant refuses a second type on a topic: another process would do it
+    rclpy.init(context=other_ctx, domain_id=DOMAIN)
+    other = rclpy.create_node("bag_record_other_publisher", context=other_ctx)
+    mixed = [node.create_publisher(String, "/rec/mixed", 10)]
+    other.create_publisher(Int32, "/rec/mixed", 10)
+    probe = rclpy.create_node("bag_record_probe", context=rec_ctx)  # the recorder's participant, its graph
+
+    def both_types_seen():
+        return len(dict(probe.get_topic_names_and_types()).get("/rec/mixed", [])) == 2
+
+    deadline = time.monotonic() + WAIT
+    while not both_types_seen() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    probe.destroy_node()
+    out = tmp_path / "all_bag"
+    rec = _Recording(out, all_topics=True, context=rec_ctx)
+    pubs = list(mixed)
+    try:
+        time.sleep(1.0)  # the recorder is up before these topics exist
+        late = node.create_publisher(String, "/rec/late", 10)
+        hidden = node.create_publisher(String, "/rec/_hidden", 10)
+        pubs += [late, hidden]
+        _wait_subscribed([late])
+        for k in range(3):
+            late.publish(String(data=f"late {k}"))
+            hidden.publish(String(data="not recorded"))
+        assert late.wait_for_all_acked(Duration(seconds=WAIT))
+        time.sleep(0.5)
+    finally:
+        stats = rec.finish()
+        for pub in pubs:
+            node.destroy_publisher(pub)
+        other.destroy_node()
+        rclpy.shutdown(context=other_ctx)
+    assert stats.per_topic["/rec/late"] == 3
+    assert "/rec/_hidden" not in stats.per_topic
+    # skipped when both types are seen at once; when the graph shows one first, recorded and warned about
+    mixed_warnings = [w for w in rec.warnings if "/rec/mixed" in w and "several types" in w]
+    assert len(mixed_warnings) == 1
+    assert "several types" in stats.skipped.get("/rec/mixed", "") or stats.types["/rec/mixed"] in mixed_warnings[0]
+    assert [deserialize_message(raw, String) for raw in _bag(out)["/rec/late"][2]] == [
+        String(data=f"late {k}") for k in range(3)]
+
+
+def test_bad_requests_are_named_errors_and_nothing_is_left_behind(tmp_path, capsys):
+    with pytest.raises(BagToolError, match="name the topics to record, or --all"):
+        record_bag(tmp_path / "a")
+    with pytest.raises(BagToolError, match="not both"):
+        record_bag(tmp_path / "a", ["/x"], all_topics=True)
+    with pytest.raises(BagToolError, match="--duration must be > 0"):
+        record_bag(tmp_path / "a", ["/x"], duration=0)
+    with pytest.raises(BagToolError, match="invalid topic name"):
+        record_bag(tmp_path / "a", ["/x y"])
+    assert not (tmp_path / "a").exists()
+    (tmp_path / "taken").mkdir()
+    assert main(["record", str(tmp_path / "taken"), "/x"]) == 2
+    assert "exists already" in capsys.readouterr().err
+    assert main(["record", str(tmp_path / "b")]) == 2
+    assert "--all" in capsys.readouterr().err
+
+
+def test_cli_duration_and_ctrl_c_end_with_a_whole_bag(contexts, tmp_path, capsys, monkeypatch):
+    """The CLI's own context, ended by --duration and --max-messages in-process, then by SIGINT in a
+    separate process."""
+    node, _ = contexts
+    chatter = node.create_publisher(String, "/rec/cli", 10)
+    stop = threading.Event()
+
+    def publish_until_stopped():
+        k = 0
+        while not stop.is_set():
+            chatter.publish(String(data=f"cli {k}"))
+            k += 1
+            time.sleep(0.02)
+
+    publisher = threading.Thread(target=publish_until_stopped, daemon=True)
+    publisher.start()
+    try:
+        monkeypatch.setenv("ROS_DOMAIN_ID", str(DOMAIN))
+        out = tmp_path / "duration_bag"
+        assert main(["record", str(out), "/rec/cli", "--duration", "3", "--quiet"]) == 0
+        assert "wrote" in capsys.readouterr().out
+        assert len(_bag(out)["/rec/cli"][2]) > 0
+        out = tmp_path / "max_bag"
+        assert main(["record", str(out), "/rec/cli", "--max-messages", "5", "--quiet"]) == 0
+        assert len(_bag(out)["/rec/cli"][2]) == 5
+        out = tmp_path / "sigint_bag"
+        env = {**os.environ, "PYTHONPATH": str(ROOT), "ROS_DOMAIN_ID": str(DOMAIN), "PYTHONFAULTHANDLER": "1"}
+        proc = subprocess.Popen([sys.executable, "-m", "freeomnimvs_ros.ros.bag_tools", "record", str(out),
+                                 "/rec/cli"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        try:
+            deadline = time.monotonic() + 30
+            while chatter.get_subscription_count() < 1 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(1.0)  # some messages recorded
+            proc.send_signal(signal.SIGINT)
+            stdout, stderr = proc.communicate(timeout=WAIT)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert proc.returncode == 0, stderr
+        assert "interrupted" in stdout and "Traceback" not in stderr
+        assert len(_bag(out)["/rec/cli"][2]) > 0  # the metadata was written: rosbags reads it whole
+    finally:
+        stop.set()
+        publisher.join(5)
+        node.destroy_publisher(chatter)
