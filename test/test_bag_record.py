@@ -105,12 +105,11 @@ def test_named_topics_are_recorded_whole_in_order_with_their_publishers_qos(cont
         _wait_subscribed([latched, images, chatter])
         sent_strings = [String(data=f"message {k}") for k in range(20)]
         sent_images = [Image(height=2, width=3, encoding="mono8", step=3, data=list(range(k, k + 6)))
-                       for k in range(5)]
-        for k, msg in enumerate(sent_strings):
+                       for k in range(20)]
+        for msg, image in zip(sent_strings, sent_images):  # over a second: best effort needs both sides matched
             chatter.publish(msg)
-            if k < len(sent_images):
-                images.publish(sent_images[k])
-            time.sleep(0.01)
+            images.publish(image)
+            time.sleep(0.05)
         assert chatter.wait_for_all_acked(Duration(seconds=WAIT))
         time.sleep(1.0)  # best effort has no acks: let it arrive
     finally:
@@ -120,7 +119,7 @@ def test_named_topics_are_recorded_whole_in_order_with_their_publishers_qos(cont
     assert stats.interrupted and stats.never_seen == ["/rec/never"]
     assert any("/rec/never" in w for w in rec.warnings)
     assert (stats.per_topic["/rec/static"], stats.per_topic["/rec/chatter"]) == (1, 20)
-    assert 1 <= stats.per_topic["/rec/image"] <= 5  # best effort: on a loaded machine one may be lost
+    assert 1 <= stats.per_topic["/rec/image"] <= 20  # best effort: the first ones may go before it matched
     assert any("/rec/image (sensor_msgs/msg/Image, best_effort, volatile)" in i for i in rec.infos)
     bag = _bag(out)
     assert set(bag) == {"/rec/static", "/rec/image", "/rec/chatter"}
@@ -176,7 +175,7 @@ def test_all_records_late_topics_but_not_hidden_ones_and_warns_of_mixed_types(co
     assert stats.per_topic["/rec/late"] == 3
     assert "/rec/_hidden" not in stats.per_topic
     # skipped when both types are seen at once; when the graph shows one first, recorded and warned about
-    mixed_warnings = [w for w in rec.warnings if "/rec/mixed" in w and "several types" in w]
+    mixed_warnings = [w for w in rec.warnings if "/rec/mixed" in w and ("several types" in w or "another type" in w)]
     assert len(mixed_warnings) == 1
     assert "several types" in stats.skipped.get("/rec/mixed", "") or stats.types["/rec/mixed"] in mixed_warnings[0]
     assert [deserialize_message(raw, String) for raw in _bag(out)["/rec/late"][2]] == [
@@ -200,50 +199,100 @@ def test_bad_requests_are_named_errors_and_nothing_is_left_behind(tmp_path, caps
     assert "--all" in capsys.readouterr().err
 
 
-def test_cli_duration_and_ctrl_c_end_with_a_whole_bag(contexts, tmp_path, capsys, monkeypatch):
-    """The CLI's own context, ended by --duration and --max-messages in-process, then by SIGINT in a
-    separate process."""
+def _recording_process(out: Path, topic: str) -> tuple[subprocess.Popen, list[str]]:
+    """``omni_bag record out topic`` in a separate process, returned once it has subscribed; the
+    stderr lines it printed so far (and later ones, read on a thread)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "ROS_DOMAIN_ID": str(DOMAIN), "PYTHONFAULTHANDLER": "1",
+           "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "freeomnimvs_ros.ros.bag_tools", "record", str(out), topic],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True).start()
+    deadline = time.monotonic() + 60
+    while not any(f"recording {topic}" in line for line in lines) and time.monotonic() < deadline:
+        if proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    assert any(f"recording {topic}" in line for line in lines), lines
+    return proc, lines
+
+
+def _bag_rows(path: Path) -> int:
+    """Messages committed to a sqlite3 bag's database, read without its metadata."""
+    import sqlite3
+
+    with sqlite3.connect(path / f"{path.name}.db3") as db:
+        return db.execute("SELECT COUNT(*) FROM messages").fetchone()[0]
+
+
+@pytest.fixture()
+def chatter(contexts):
+    """A publisher on /rec/cli sending every 20 ms on a thread."""
     node, _ = contexts
-    chatter = node.create_publisher(String, "/rec/cli", 10)
+    pub = node.create_publisher(String, "/rec/cli", 10)
     stop = threading.Event()
 
     def publish_until_stopped():
         k = 0
         while not stop.is_set():
-            chatter.publish(String(data=f"cli {k}"))
+            pub.publish(String(data=f"cli {k}"))
             k += 1
             time.sleep(0.02)
 
-    publisher = threading.Thread(target=publish_until_stopped, daemon=True)
-    publisher.start()
+    thread = threading.Thread(target=publish_until_stopped, daemon=True)
+    thread.start()
     try:
-        monkeypatch.setenv("ROS_DOMAIN_ID", str(DOMAIN))
-        out = tmp_path / "duration_bag"
-        assert main(["record", str(out), "/rec/cli", "--duration", "3", "--quiet"]) == 0
-        assert "wrote" in capsys.readouterr().out
-        assert len(_bag(out)["/rec/cli"][2]) > 0
-        out = tmp_path / "max_bag"
-        assert main(["record", str(out), "/rec/cli", "--max-messages", "5", "--quiet"]) == 0
-        assert len(_bag(out)["/rec/cli"][2]) == 5
-        out = tmp_path / "sigint_bag"
-        env = {**os.environ, "PYTHONPATH": str(ROOT), "ROS_DOMAIN_ID": str(DOMAIN), "PYTHONFAULTHANDLER": "1"}
-        proc = subprocess.Popen([sys.executable, "-m", "freeomnimvs_ros.ros.bag_tools", "record", str(out),
-                                 "/rec/cli"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True)
-        try:
-            deadline = time.monotonic() + 30
-            while chatter.get_subscription_count() < 1 and time.monotonic() < deadline:
-                time.sleep(0.05)
-            time.sleep(1.0)  # some messages recorded
-            proc.send_signal(signal.SIGINT)
-            stdout, stderr = proc.communicate(timeout=WAIT)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-        assert proc.returncode == 0, stderr
-        assert "interrupted" in stdout and "Traceback" not in stderr
-        assert len(_bag(out)["/rec/cli"][2]) > 0  # the metadata was written: rosbags reads it whole
+        yield pub
     finally:
         stop.set()
-        publisher.join(5)
-        node.destroy_publisher(chatter)
+        thread.join(5)
+        node.destroy_publisher(pub)
+
+
+def test_cli_duration_and_max_messages(chatter, tmp_path, capsys, monkeypatch):
+    """The CLI's own context, ended by --duration, then by --max-messages (exactly that many)."""
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(DOMAIN))
+    out = tmp_path / "duration_bag"
+    assert main(["record", str(out), "/rec/cli", "--duration", "5", "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "/rec/cli (std_msgs/msg/String):" in printed and "wrote" in printed
+    assert len(_bag(out)["/rec/cli"][2]) > 0
+    out = tmp_path / "max_bag"
+    assert main(["record", str(out), "/rec/cli", "--max-messages", "5", "--duration", "60", "--quiet"]) == 0
+    assert len(_bag(out)["/rec/cli"][2]) == 5
+
+
+@pytest.mark.parametrize("signals", [(signal.SIGINT, signal.SIGINT), (signal.SIGTERM,)], ids=["ctrl-c-twice", "sigterm"])
+def test_a_stop_signal_ends_the_recording_with_a_whole_bag(chatter, tmp_path, signals):
+    """Ctrl-C (twice, as people do) or SIGTERM (systemd, docker stop): exit 0, the bag closed with
+    its metadata. Without the handler, SIGTERM killed the process and left no metadata."""
+    out = tmp_path / "signal_bag"
+    proc, lines = _recording_process(out, "/rec/cli")
+    try:
+        time.sleep(1.0)  # some messages recorded
+        for sig in signals:
+            proc.send_signal(sig)
+            time.sleep(0.05)
+        stdout, _ = proc.communicate(timeout=WAIT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, lines
+    assert "interrupted" in stdout and not any("Traceback" in line for line in lines)
+    assert len(_bag(out)["/rec/cli"][2]) > 0  # rosbags reads it: the metadata was written
+
+
+def test_a_killed_recording_keeps_what_it_had_committed(chatter, tmp_path):
+    """SIGKILL (the OOM killer, a power cut of the process): no metadata, but the sqlite3 database
+    holds the messages of all but the last second (ros2 bag reindex rebuilds the metadata)."""
+    out = tmp_path / "killed_bag"
+    proc, _ = _recording_process(out, "/rec/cli")
+    try:
+        time.sleep(2.5)
+        proc.kill()
+        proc.wait(WAIT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not (out / "metadata.yaml").exists()
+    assert _bag_rows(out) > 0

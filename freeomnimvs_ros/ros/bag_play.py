@@ -67,12 +67,12 @@ def message_class(msgtype: str) -> type | None:
     return cls if hasattr(type(cls), "__import_type_support__") else None
 
 
-def _import_rclpy() -> Any:
+def _import_rclpy(command: str = "play") -> Any:
     try:
         import rclpy
     except ImportError as exc:
         raise BagToolError(
-            f"omni_bag play needs rclpy (a ROS 2 Jazzy install or its PyPI wheels): {exc}") from exc
+            f"omni_bag {command} needs rclpy (a ROS 2 Jazzy install or its PyPI wheels): {exc}") from exc
     return rclpy
 
 

@@ -12,12 +12,14 @@ and their offered profiles are stored in the bag, so ``omni_bag play`` and
 
 from __future__ import annotations
 
+import contextlib
 import signal
+import sqlite3
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
 from .bag_play import _import_rclpy, _stderr_warning, message_class
 from .bag_tools import BagToolError, _new_writer
@@ -29,8 +31,11 @@ __all__ = ["RecordStats", "record_bag"]
 
 NODE_NAME = "omni_bag_recorder"
 QUEUE_DEPTH = 100  # keep-last depth of every subscription: bursts wait here while the bag is written
-GRAPH_POLL_S = 0.5  # how often the graph is looked at for the topics still awaited
-_INFINITE_S = 2**31 - 1  # rmw's "infinite" duration, as rosbag2 writes it: (2147483647 s, 4294967295 ns)
+GRAPH_POLL_S = 0.5  # how often the graph is looked at for new topics and publishers
+COMMIT_PERIOD_S = 1.0  # sqlite3: what was received is committed this often, so a killed recording keeps it
+# RMW_DURATION_INFINITE as Jazzy's rosbag2 writes it in a bag's QoS profiles (INT64_MAX ns)
+_INFINITE = (9_223_372_036, 854_775_807)
+_STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
 
 
 @dataclass
@@ -61,8 +66,8 @@ def _qos_time(duration: Any) -> Any:
     from rosbags.interfaces import QosTime
 
     ns = int(duration.nanoseconds)
-    if ns < 0 or ns >= _INFINITE_S * 1_000_000_000:
-        return QosTime(_INFINITE_S, 2**32 - 1)
+    if ns < 0 or ns >= _INFINITE[0] * 1_000_000_000 + _INFINITE[1]:
+        return QosTime(*_INFINITE)
     return QosTime(*divmod(ns, 1_000_000_000))
 
 
@@ -105,8 +110,11 @@ def record_bag(
     until Ctrl-C, ``stop``, ``duration`` seconds or ``max_messages`` messages; returns what was written.
 
     ``context``: an initialised rclpy context to use (left running); None: a private one
-    (``ROS_DOMAIN_ID`` etc. from the environment), shut down at the end. The bag is closed, with
-    its metadata, however recording ends. ``warn`` gets the topics that cannot be recorded,
+    (``ROS_DOMAIN_ID`` etc. from the environment), shut down at the end. Called on the main thread,
+    SIGINT, SIGTERM and SIGHUP end the recording between two messages, and a second one does not
+    break the closing. The bag is closed with its metadata however the recording ends (sqlite3
+    bags are also committed every second, so even a killed recording keeps what it had: ``ros2 bag
+    reindex`` rebuilds the metadata). ``warn`` gets the topics that cannot be (fully) recorded,
     ``info`` each subscription as it is made.
     """
     if bool(topics) == bool(all_topics):
@@ -116,29 +124,51 @@ def record_bag(
         raise BagToolError(f"--duration must be > 0 seconds, got {duration}")
     if max_messages is not None and max_messages < 1:
         raise BagToolError(f"--max-messages must be >= 1, got {max_messages}")
-    rclpy = _import_rclpy()
+    rclpy = _import_rclpy("record")
     stop = stop if stop is not None else threading.Event()
-    writer = _new_writer(out_bag, storage)
-    writer.open()
-    own_context = context is None
-    try:
+    writer = _new_writer(out_bag, storage)  # the path checked; nothing is created before the node is up
+    with _stop_signals(stop, warn):
+        own_context = context is None
         if own_context:
             from rclpy.context import Context as _Context
 
-            context = _Context()  # a non-default context: rclpy installs no signal handlers
+            context = _Context()  # a non-default context: rclpy installs no signal handlers of its own
             rclpy.init(context=context)
         try:
             node = rclpy.create_node(NODE_NAME, context=context, start_parameter_services=False)
             try:
-                return _record(node, writer, wanted, all_topics, duration, max_messages, show_progress, stop,
-                               warn, info)
+                writer.open()
+                try:
+                    return _record(node, writer, wanted, all_topics, duration, max_messages, show_progress,
+                                   stop, warn, info)
+                finally:
+                    writer.close()  # the metadata: a bag that ros2 bag and rosbags read, however it ended
             finally:
                 node.destroy_node()
         finally:
             if own_context:
                 context.try_shutdown()
+
+
+@contextlib.contextmanager
+def _stop_signals(stop: threading.Event, warn: Callable[[str], None]) -> Iterator[None]:
+    """On the main thread: SIGINT / SIGTERM / SIGHUP set ``stop`` (the recording ends between two
+    messages) until the bag is closed; a repeated one only says that it is closing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        if stop.is_set():
+            warn("closing the bag, a moment")
+        stop.set()
+
+    previous = {sig: signal.signal(sig, handler) for sig in _STOP_SIGNALS}
+    try:
+        yield
     finally:
-        writer.close()  # the metadata: a bag that ros2 bag and rosbags can read, however it ended
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
 
 class _Recorder:
@@ -150,41 +180,58 @@ class _Recorder:
 
         self.node, self.writer, self.stats, self.warn, self.info, self.progress = node, writer, stats, warn, info, progress
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
-        self.handled: set[str] = set()  # topics subscribed or skipped
-        self.mixed_warned: set[str] = set()  # recorded topics that gained a publisher of another type
-        self.subscriptions: list[Any] = []
+        self.subscribed: dict[str, Any] = {}  # topic -> the QoS profile its subscription asked for
+        self.skipped_for_good: set[str] = set()  # types that cannot be recorded: not looked at again
+        self.warned: set[tuple[str, str]] = set()  # (topic, kind): late-publisher warnings given
 
-    def add_new(self, wanted: Sequence[str] | None) -> None:
-        """Subscribe to the wanted topics (every topic if None) that the graph now shows."""
+    def poll(self, wanted: Sequence[str] | None) -> None:
+        """Subscribe to the wanted topics (every topic if None) that the graph now shows with a
+        publisher; warn about publishers that joined a recorded topic and cannot be heard."""
         for topic, types in self.node.get_topic_names_and_types():
-            if topic in self.handled:
-                self._check_types(topic, types)
+            if topic in self.subscribed:
+                self._check_late_publishers(topic, types)
                 continue
-            if wanted is not None and topic not in wanted:
+            if topic in self.skipped_for_good or (wanted is not None and topic not in wanted):
                 continue
             if wanted is None and any(part.startswith("_") for part in topic.split("/")):
                 continue  # hidden topics: ros2 bag record -a leaves them out too (name one to record it)
             if not self.node.count_publishers(topic):
                 continue  # only subscribed so far (a node waiting for it): its publishers' QoS is not known
-            self.handled.add(topic)
             self._subscribe(topic, types)
 
-    def _check_types(self, topic: str, types: Sequence[str]) -> None:
-        """Warn once when a recorded topic gains a publisher of another type (DDS delivers it none)."""
-        recorded = self.stats.types.get(topic)
-        if recorded is None or topic in self.mixed_warned or list(types) == [recorded]:
-            return
-        self.mixed_warned.add(topic)
-        self.warn(f"{topic} now has publishers of several types ({', '.join(types)}): only its {recorded} "
-                  "messages are recorded")
+    def _warn_once(self, topic: str, kind: str, text: str) -> None:
+        if (topic, kind) not in self.warned:
+            self.warned.add((topic, kind))
+            self.warn(text)
 
-    def _skip(self, topic: str, why: str) -> None:
+    def _check_late_publishers(self, topic: str, types: Sequence[str]) -> None:
+        from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+        recorded = self.stats.types[topic]
+        if any(t != recorded for t in types):
+            self._warn_once(topic, "type", f"{topic} now has publishers of another type ({', '.join(types)}): "
+                                           f"only its {recorded} messages are recorded")
+        asked = self.subscribed[topic]
+        for pub in self.node.get_publishers_info_by_topic(topic):
+            offered = pub.qos_profile
+            if (asked.reliability == ReliabilityPolicy.RELIABLE and offered.reliability != ReliabilityPolicy.RELIABLE
+                    or asked.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                    and offered.durability != DurabilityPolicy.TRANSIENT_LOCAL):
+                self._warn_once(topic, "qos", (
+                    f"a publisher joined {topic} offering {offered.reliability.name.lower()} / "
+                    f"{offered.durability.name.lower()}: the recording asked for "
+                    f"{asked.reliability.name.lower()} / {asked.durability.name.lower()} (what the publishers "
+                    "offered when it started), so its messages are not recorded; start the recording again"))
+
+    def _skip(self, topic: str, why: str, for_good: bool = True) -> None:
+        if for_good:
+            self.skipped_for_good.add(topic)
         self.stats.skipped[topic] = why
-        self.warn(f"not recording {topic}: {why}")
+        self._warn_once(topic, "skip", f"not recording {topic}: {why}")
 
     def _subscribe(self, topic: str, types: Sequence[str]) -> None:
-        if len(types) != 1:
-            return self._skip(topic, f"published with several types ({', '.join(types)})")
+        if len(types) != 1:  # looked at again: it is recorded once one type is left
+            return self._skip(topic, f"published with several types ({', '.join(types)})", for_good=False)
         msgtype = types[0]
         cls = message_class(msgtype)
         if cls is None:
@@ -196,17 +243,30 @@ class _Recorder:
         conn = self.writer.add_connection(topic, msgtype, typestore=self.typestore,
                                           offered_qos_profiles=[_bag_qos(p) for p in offered])
         qos = _subscription_qos(offered)
+        self.stats.skipped.pop(topic, None)
         self.stats.per_topic[topic] = 0
         self.stats.types[topic] = msgtype
-        self.subscriptions.append(self.node.create_subscription(
-            cls, topic, lambda data, conn=conn: self._write(conn, data), qos, raw=True))
+        self.subscribed[topic] = qos
+        self.node.create_subscription(cls, topic, lambda data, msg_info, conn=conn: self._write(conn, data, msg_info),
+                                      qos, raw=True)
         self.info(f"recording {topic} ({msgtype}, {qos.reliability.name.lower()}, {qos.durability.name.lower()})")
 
-    def _write(self, conn: Any, data: bytes) -> None:
-        self.writer.write(conn, time.time_ns(), data)  # receive time, as ros2 bag record stamps it
+    def _write(self, conn: Any, data: bytes, msg_info: dict[str, int]) -> None:
+        # when the middleware received it (system clock, as ros2 bag record stamps), not when its turn came
+        stamp = msg_info.get("received_timestamp") or time.time_ns()
+        self.writer.write(conn, stamp, data)
         self.stats.written += 1
         self.stats.per_topic[conn.topic] += 1
         self.progress(1)
+
+
+def _commit(writer: Any) -> None:
+    """Commit the sqlite3 storage's open transaction (rosbags commits only when the bag closes): a
+    recording killed later keeps every message received until now. No-op for mcap, which writes
+    its chunks to the file as it goes."""
+    conn = getattr(getattr(writer, "storage", None), "conn", None)
+    if isinstance(conn, sqlite3.Connection):
+        conn.commit()
 
 
 def _record(node: Any, writer: Any, wanted: list[str], all_topics: bool, duration: float | None,
@@ -219,31 +279,27 @@ def _record(node: Any, writer: Any, wanted: list[str], all_topics: bool, duratio
     executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
     start = time.monotonic()
-    interrupt = threading.Event()
-    previous = None
-    if threading.current_thread() is threading.main_thread():
-        # Ctrl-C ends the loop between two messages: none is half-written, the bag closes whole
-        previous = signal.signal(signal.SIGINT, lambda *_: interrupt.set())
     try:
         with tqdm(unit="msg", desc="record", disable=not show_progress) as bar:
             recorder = _Recorder(node, writer, stats, warn, info, bar.update)
-            next_poll = start
-            while not (stop.is_set() or interrupt.is_set()):
+            next_poll = next_commit = start
+            while not stop.is_set():
                 now = time.monotonic()
                 if duration is not None and now - start >= duration:
                     break
                 if max_messages is not None and stats.written >= max_messages:
                     break
                 if now >= next_poll:
-                    recorder.add_new(None if all_topics else wanted)
+                    recorder.poll(None if all_topics else wanted)
                     next_poll = now + GRAPH_POLL_S
+                if now >= next_commit:
+                    _commit(writer)
+                    next_commit = now + COMMIT_PERIOD_S
                 executor.spin_once(timeout_sec=0.05)
-        stats.interrupted = stop.is_set() or interrupt.is_set()
-    except KeyboardInterrupt:  # a second Ctrl-C, or one outside the main thread's handler
+        stats.interrupted = stop.is_set()
+    except KeyboardInterrupt:  # off the main thread, where no signal handler stands in between
         stats.interrupted = True
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGINT, previous)
         executor.remove_node(node)
         executor.shutdown(timeout_sec=1.0)
         stats.duration_s = time.monotonic() - start
@@ -251,4 +307,3 @@ def _record(node: Any, writer: Any, wanted: list[str], all_topics: bool, duratio
     if stats.never_seen:
         warn(f"no publisher ever offered {', '.join(stats.never_seen)}: not in the bag")
     return stats
-

@@ -1059,14 +1059,18 @@ def _run_play(args: argparse.Namespace) -> int:
 
 
 def _run_record(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
     from .bag_record import record_bag  # imports rclpy when it records
 
-    def note(text: str) -> None:
-        print(f"omni_bag: {text}", file=sys.stderr)
+    def note(text: str) -> None:  # above the progress bar, not through it
+        tqdm.write(f"omni_bag: {text}", file=sys.stderr)
 
     stats = record_bag(args.out_bag, args.topics, all_topics=args.all, storage=args.storage, duration=args.duration,
                        max_messages=args.max_messages, show_progress=not args.quiet,
-                       info=(lambda text: None) if args.quiet else note)
+                       warn=lambda text: note(f"warning: {text}"), info=(lambda text: None) if args.quiet else note)
+    for topic, count in sorted(stats.per_topic.items()):
+        print(f"  {topic} ({stats.types[topic]}): {count} messages")
     print(stats.summary())
     print(f"wrote {args.out_bag}")
     return 0  # Ctrl-C is how a recording ends: the bag is whole
