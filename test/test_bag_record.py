@@ -30,7 +30,7 @@ from std_msgs.msg import Int32, String  # noqa: E402
 
 from freeomnimvs_ros.ros import bag_play  # noqa: E402
 from freeomnimvs_ros.ros.bag_record import RecordStats, record_bag  # noqa: E402
-from freeomnimvs_ros.ros.bag_tools import BagToolError, main  # noqa: E402
+from freeomnimvs_ros.ros.bag_tools import BagToolError, bag_info, main  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DOMAIN = 82  # test_depth_node.py uses 77 and 78, test_bag_play.py 79
@@ -131,6 +131,9 @@ def test_named_topics_are_recorded_whole_in_order_with_their_publishers_qos(cont
     (static_qos,), (image_qos,) = bag["/rec/static"][1], bag["/rec/image"][1]
     assert (static_qos.durability, static_qos.reliability) == (QosDurability.TRANSIENT_LOCAL, QosReliability.RELIABLE)
     assert image_qos.reliability == QosReliability.BEST_EFFORT
+    qos = {topic: t["qos"] for topic, t in bag_info(out)["topics"].items()}  # what omni_bag info shows
+    assert qos == {"/rec/static": "reliable/transient_local", "/rec/image": "best_effort/volatile",
+                   "/rec/chatter": "reliable/volatile"}
     with Reader(out) as reader:  # and a replay offers the latched topic as latched again
         static_conns = [c for c in reader.connections if c.topic == "/rec/static"]
         assert bag_play._offered_transient_local(static_conns)

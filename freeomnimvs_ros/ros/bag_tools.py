@@ -396,10 +396,11 @@ def _close_partial(writer: Any, out_bag: Path, written: list[int], exc: BaseExce
 
 
 def bag_info(bag: str | Path) -> dict[str, Any]:
-    """Topics (type, count), message count, start/end/duration in seconds."""
+    """Topics (type, count, offered QoS), message count, start/end/duration in seconds."""
     reader = _open_reader(bag)
     try:
-        topics = {name: {"type": t.msgtype, "count": t.msgcount} for name, t in sorted(reader.topics.items())}
+        topics = {name: {"type": t.msgtype, "count": t.msgcount, "qos": _offered_qos_text(t.connections)}
+                  for name, t in sorted(reader.topics.items())}
         count = reader.message_count
         start = reader.start_time if count else 0
         end = reader.end_time - 1 if count else 0  # rosbags: end_time is one past the last message
@@ -418,12 +419,20 @@ def bag_info(bag: str | Path) -> dict[str, Any]:
     }
 
 
+def _offered_qos_text(connections: Sequence[Any]) -> str:
+    """The recorded publishers' reliability / durability ("reliable/transient_local": a latched topic),
+    each distinct one once; "" when the bag stores none (record-dataset's bags)."""
+    profiles = [q for c in connections for q in (getattr(c.ext, "offered_qos_profiles", None) or [])]
+    return ", ".join(sorted({f"{q.reliability.name.lower()}/{q.durability.name.lower()}" for q in profiles}))
+
+
 def format_info(info: dict[str, Any], bag: str | Path) -> str:
     width = max([len(t) for t in info["topics"]] + [5])
     lines = [f"bag: {bag}", f"messages: {info['messages']}, duration {info['duration_s']:.3f} s "
              f"({info['start_s']:.3f} .. {info['end_s']:.3f} s)"]
     for name, t in info["topics"].items():
-        lines.append(f"  {name:<{width}}  {t['count']:>6}  {t['type']}")
+        qos = f"  ({t['qos']})" if t["qos"] else ""
+        lines.append(f"  {name:<{width}}  {t['count']:>6}  {t['type']}{qos}")
     if info["rig_embedded"]:
         lines.append(f"rig calibration embedded (custom_data {RIG_KEY})"
                      + (f", {info['dataset_frames']} dataset frames" if info["dataset_frames"] else "")
