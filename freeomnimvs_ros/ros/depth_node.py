@@ -18,6 +18,7 @@ from any thread). Memory is bounded: per-camera sync queues of
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import dataclasses
 import re
 import sys
@@ -198,6 +199,9 @@ class DepthNode(Node):
         # JPEG frames still to decode at once, in the callback: after a deferred decode failed, so that
         # a camera whose frames keep failing meets the bad-input rules of every other message
         self._decode_eagerly = [0] * n
+        # a set's JPEGs are decoded side by side (OpenCV lets go of the GIL) while the network waits
+        self._decode_pool = (concurrent.futures.ThreadPoolExecutor(max_workers=n, thread_name_prefix="jpeg_decode")
+                             if cfg.image_transport == "compressed" else None)
         self._calib_hw = [(c.camera.height, c.camera.width) for c in self.base_rig.cameras]
         self._last_image_hw: list[tuple[int, int] | None] = [None] * n
         self._info_keys: list[tuple | None] = [None] * n
@@ -594,15 +598,14 @@ class DepthNode(Node):
     def _full_images(self, job: _Job) -> list[np.ndarray | None]:
         """The set's images at full size, deferred JPEGs decoded now. A frame that cannot be decoded
         leaves the set, and its camera counts the bad input as the image callback would."""
-        images: list[np.ndarray | None] = []
-        for i, frame in enumerate(job.frames):
-            if frame is None or not isinstance(frame.image, DeferredJpeg):
-                images.append(None if frame is None else frame.image)
-                continue
-            try:
-                images.append(frame.image.decode())
-            except Exception as exc:  # noqa: BLE001 - as in the callback: bad input, not a failed inference
-                images.append(None)
+        images = [None if f is None else f.image for f in job.frames]
+        deferred = [i for i, image in enumerate(images) if isinstance(image, DeferredJpeg)]
+        if not deferred:
+            return images
+        decoded = self._decode_pool.map(_decode_or_error, [images[i] for i in deferred])
+        for i, (image, exc) in zip(deferred, decoded):
+            images[i] = image
+            if exc is not None:
                 with self._lock:
                     self._bad_input(i, "image", exc, f"left out of the set at {job.stamp_ns * 1e-9:.3f} s")
                     # its next frames are decoded in the callback: bad there too, they take it out of
@@ -805,6 +808,9 @@ class DepthNode(Node):
             self.get_logger().warn(f"the inference worker did not stop within {_WORKER_STOP_S:g} s; its set is abandoned")
         log_bridge.detach(getattr(self, "_log_handler", None))
         self._log_handler = None
+        pool = getattr(self, "_decode_pool", None)
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
 
     def destroy_node(self) -> None:
         self._teardown()
@@ -829,6 +835,14 @@ def usage() -> str:
         lines.append(f"  {f.name} = {value!r}: {f.metadata['description']}")
     lines += ["", "read-only:"] + [f"  {k}: {v}" for k, v in READ_ONLY_PARAMETERS.items()]
     return "\n".join(lines)
+
+
+def _decode_or_error(deferred: DeferredJpeg) -> tuple[np.ndarray | None, Exception | None]:
+    """A deferred JPEG decoded, or what its decoder raised (bad input, never a failed set)."""
+    try:
+        return deferred.decode(), None
+    except Exception as exc:  # noqa: BLE001 - whatever a decoder raises
+        return None, exc
 
 
 def _shorten(text: str, limit: int) -> str:
