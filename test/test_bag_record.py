@@ -282,6 +282,8 @@ def test_a_stop_signal_ends_the_recording_with_a_whole_bag(chatter, tmp_path, si
             proc.kill()
     assert proc.returncode == 0, lines
     assert "interrupted" in stdout and not any("Traceback" in line for line in lines)
+    if len(signals) > 1:
+        assert any("closing the bag" in line for line in lines)  # the second one only said so
     assert len(_bag(out)["/rec/cli"][2]) > 0  # rosbags reads it: the metadata was written
 
 

@@ -412,8 +412,10 @@ def test_jpeg_input_is_decoded_in_full_only_for_the_sets_that_run(ros, scene, mo
     from freeomnimvs_ros.ros.image_conversion import DeferredJpeg
 
     _, harness, cache = ros
+    # corrupt_frames 10: camera 2 stays on eager decodes for 10 frames after the failure, time enough
+    # for the check below to see a set of all four on a loaded machine
     node, topics = _side_node("depth_node_jpeg", "/jcheck", cache, image_transport="compressed",
-                              checkpoint="none", iterations=1)
+                              checkpoint="none", iterations=1, corrupt_frames=10)
     tester = rclpy.create_node("jpeg_tester")
     got = []
     subs = [tester.create_subscription(Image, "/jcheck/depth", got.append, 50)]
@@ -470,7 +472,8 @@ def test_jpeg_input_is_decoded_in_full_only_for_the_sets_that_run(ros, scene, mo
         assert topics[1] + "/compressed" in harness.error_logs("left out of the set")[-1].msg
         # camera 2 is decoded in the callback now (the patched deferred decode is not called for it)
         decodes_before = full_decodes.count(topics[1] + "/compressed")
-        while views != [True] * 4 and stamp < 300:
+        failed_at = stamp
+        while views != [True] * 4 and stamp < failed_at + 8:  # within its 10 eager frames
             stamp, views = views_of_next_set(stamp + 1)
         assert views == [True] * 4
         assert full_decodes.count(topics[1] + "/compressed") == decodes_before

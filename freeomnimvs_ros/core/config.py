@@ -393,8 +393,9 @@ class NodeConfig:
         0.01, "an image whose mean is below this fraction of full scale is 'black' (0 disables)")
     saturated_fraction: float = _param(
         0.95, "an image is 'saturated' when this fraction of its lit pixels is at >= 98% of full scale "
-        "(1 disables: lit pixels are those above black_level; with JPEG input keep it <= 0.97: a fisheye circle's "
-        "edge blocks in the quarter-size preview the checks use count as lit, not saturated)")
+        "(1 disables: lit pixels are those above black_level). JPEG input is judged on a quarter-size preview, "
+        "where a fully saturated fisheye reads about 0.98 at 768x800 and 0.96 at 384x400 (its circle's part-lit "
+        "edge blocks): the default 0.95 holds down to circles of about 380 px")
     frozen_frames: int = _param(
         10, "this many consecutive bit-identical frames mark a camera frozen (0 disables; use 0 in a "
         "simulator without camera noise)")

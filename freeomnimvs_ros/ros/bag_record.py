@@ -27,7 +27,7 @@ from .bag_tools import BagToolError, _new_writer
 if TYPE_CHECKING:
     from rclpy.context import Context
 
-__all__ = ["RecordStats", "record_bag"]
+__all__ = ["RecordStats", "record_bag", "stop_signals"]
 
 NODE_NAME = "omni_bag_recorder"
 QUEUE_DEPTH = 100  # keep-last depth of every subscription: bursts wait here while the bag is written
@@ -127,7 +127,7 @@ def record_bag(
     rclpy = _import_rclpy("record")
     stop = stop if stop is not None else threading.Event()
     writer = _new_writer(out_bag, storage)  # the path checked; nothing is created before the node is up
-    with _stop_signals(stop, warn):
+    with stop_signals(stop, warn):
         own_context = context is None
         if own_context:
             from rclpy.context import Context as _Context
@@ -151,10 +151,18 @@ def record_bag(
 
 
 @contextlib.contextmanager
-def _stop_signals(stop: threading.Event, warn: Callable[[str], None]) -> Iterator[None]:
-    """On the main thread: SIGINT / SIGTERM / SIGHUP set ``stop`` (the recording ends between two
-    messages) until the bag is closed; a repeated one only says that it is closing."""
-    if threading.current_thread() is not threading.main_thread():
+def stop_signals(stop: threading.Event, warn: Callable[[str], None]) -> Iterator[None]:
+    """On the main thread: SIGINT / SIGTERM / SIGHUP set ``stop`` (a recording ends between two
+    messages) while inside; a repeated one only says that the bag is closing.
+
+    Left alone: a signal the process ignores (``nohup`` ignores SIGHUP: the recording goes on when
+    the ssh session closes), and all of them where rclpy's own handlers are installed (a program
+    that called ``rclpy.init()``: its Ctrl-C then ends the recording as a KeyboardInterrupt).
+    """
+    from rclpy.signals import SignalHandlerOptions, get_current_signal_handlers_options
+
+    if (threading.current_thread() is not threading.main_thread()
+            or get_current_signal_handlers_options() != SignalHandlerOptions.NO):
         yield
         return
 
@@ -163,7 +171,7 @@ def _stop_signals(stop: threading.Event, warn: Callable[[str], None]) -> Iterato
             warn("closing the bag, a moment")
         stop.set()
 
-    previous = {sig: signal.signal(sig, handler) for sig in _STOP_SIGNALS}
+    previous = {sig: signal.signal(sig, handler) for sig in _STOP_SIGNALS if signal.getsignal(sig) is not signal.SIG_IGN}
     try:
         yield
     finally:
@@ -187,32 +195,34 @@ class _Recorder:
     def poll(self, wanted: Sequence[str] | None) -> None:
         """Subscribe to the wanted topics (every topic if None) that the graph now shows with a
         publisher; warn about publishers that joined a recorded topic and cannot be heard."""
-        for topic, types in self.node.get_topic_names_and_types():
+        for topic, _ in self.node.get_topic_names_and_types():
+            if topic not in self.subscribed and (
+                    topic in self.skipped_for_good or (wanted is not None and topic not in wanted)
+                    # hidden topics: ros2 bag record -a leaves them out too (name one to record it)
+                    or wanted is None and any(part.startswith("_") for part in topic.split("/"))):
+                continue
+            # the publishers' types and QoS (the graph's list of types has its subscribers' too)
+            publishers = self.node.get_publishers_info_by_topic(topic)
             if topic in self.subscribed:
-                self._check_late_publishers(topic, types)
-                continue
-            if topic in self.skipped_for_good or (wanted is not None and topic not in wanted):
-                continue
-            if wanted is None and any(part.startswith("_") for part in topic.split("/")):
-                continue  # hidden topics: ros2 bag record -a leaves them out too (name one to record it)
-            if not self.node.count_publishers(topic):
-                continue  # only subscribed so far (a node waiting for it): its publishers' QoS is not known
-            self._subscribe(topic, types)
+                self._check_late_publishers(topic, publishers)
+            elif publishers:  # none yet (a node waiting for it): their QoS is not known
+                self._subscribe(topic, publishers)
 
     def _warn_once(self, topic: str, kind: str, text: str) -> None:
         if (topic, kind) not in self.warned:
             self.warned.add((topic, kind))
             self.warn(text)
 
-    def _check_late_publishers(self, topic: str, types: Sequence[str]) -> None:
+    def _check_late_publishers(self, topic: str, publishers: Sequence[Any]) -> None:
         from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
         recorded = self.stats.types[topic]
+        types = sorted({p.topic_type for p in publishers})
         if any(t != recorded for t in types):
             self._warn_once(topic, "type", f"{topic} now has publishers of another type ({', '.join(types)}): "
                                            f"only its {recorded} messages are recorded")
         asked = self.subscribed[topic]
-        for pub in self.node.get_publishers_info_by_topic(topic):
+        for pub in publishers:
             offered = pub.qos_profile
             if (asked.reliability == ReliabilityPolicy.RELIABLE and offered.reliability != ReliabilityPolicy.RELIABLE
                     or asked.durability == DurabilityPolicy.TRANSIENT_LOCAL
@@ -229,7 +239,8 @@ class _Recorder:
         self.stats.skipped[topic] = why
         self._warn_once(topic, "skip", f"not recording {topic}: {why}")
 
-    def _subscribe(self, topic: str, types: Sequence[str]) -> None:
+    def _subscribe(self, topic: str, publishers: Sequence[Any]) -> None:
+        types = sorted({p.topic_type for p in publishers})
         if len(types) != 1:  # looked at again: it is recorded once one type is left
             return self._skip(topic, f"published with several types ({', '.join(types)})", for_good=False)
         msgtype = types[0]
@@ -239,7 +250,7 @@ class _Recorder:
         if msgtype not in self.typestore.fielddefs:
             return self._skip(topic, f"message type {msgtype} is not in rosbags' Jazzy typestore (its definition "
                                      "is needed in the bag)")
-        offered = [p.qos_profile for p in self.node.get_publishers_info_by_topic(topic)]
+        offered = [p.qos_profile for p in publishers]
         conn = self.writer.add_connection(topic, msgtype, typestore=self.typestore,
                                           offered_qos_profiles=[_bag_qos(p) for p in offered])
         qos = _subscription_qos(offered)
@@ -297,7 +308,7 @@ def _record(node: Any, writer: Any, wanted: list[str], all_topics: bool, duratio
                     next_commit = now + COMMIT_PERIOD_S
                 executor.spin_once(timeout_sec=0.05)
         stats.interrupted = stop.is_set()
-    except KeyboardInterrupt:  # off the main thread, where no signal handler stands in between
+    except KeyboardInterrupt:  # Ctrl-C where rclpy's signal handlers, not ours, are installed
         stats.interrupted = True
     finally:
         executor.remove_node(node)

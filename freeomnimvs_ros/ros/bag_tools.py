@@ -968,7 +968,7 @@ def _parser() -> argparse.ArgumentParser:
     rec = sub.add_parser("record", help="write live topics to a new bag with rclpy (for installs without ros2 bag)")
     rec.add_argument("out_bag", help="output bag folder (must not exist)")
     rec.add_argument("topics", nargs="*", metavar="TOPIC", help="topics to record (or --all)")
-    rec.add_argument("-a", "--all", action="store_true", help="every topic that appears, but hidden ones")
+    rec.add_argument("-a", "--all", action="store_true", help="every topic that appears, except hidden ones")
     rec.add_argument("--storage", default="sqlite3", choices=("sqlite3", "mcap"))
     rec.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: Ctrl-C)")
     rec.add_argument("--max-messages", type=int, default=None, metavar="N", help="stop after N messages")
@@ -1068,20 +1068,30 @@ def _run_play(args: argparse.Namespace) -> int:
 
 
 def _run_record(args: argparse.Namespace) -> int:
+    import threading
+
     from tqdm import tqdm
 
-    from .bag_record import record_bag  # imports rclpy when it records
+    from .bag_record import record_bag, stop_signals  # imports rclpy when it records
 
     def note(text: str) -> None:  # above the progress bar, not through it
         tqdm.write(f"omni_bag: {text}", file=sys.stderr)
 
-    stats = record_bag(args.out_bag, args.topics, all_topics=args.all, storage=args.storage, duration=args.duration,
-                       max_messages=args.max_messages, show_progress=not args.quiet,
-                       warn=lambda text: note(f"warning: {text}"), info=(lambda text: None) if args.quiet else note)
-    for topic, count in sorted(stats.per_topic.items()):
-        print(f"  {topic} ({stats.types[topic]}): {count} messages")
-    print(stats.summary())
-    print(f"wrote {args.out_bag}")
+    def warn(text: str) -> None:
+        note(f"warning: {text}")
+
+    stop = threading.Event()
+    with stop_signals(stop, warn):  # also while the summary prints: a late second Ctrl-C changes nothing
+        stats = record_bag(args.out_bag, args.topics, all_topics=args.all, storage=args.storage,
+                           duration=args.duration, max_messages=args.max_messages, show_progress=not args.quiet,
+                           stop=stop, warn=warn, info=(lambda text: None) if args.quiet else note)
+        for topic, count in sorted(stats.per_topic.items()):
+            print(f"  {topic} ({stats.types[topic]}): {count} messages")
+        print(stats.summary())
+        print(f"wrote {args.out_bag}")
+    if not stats.written:
+        print("omni_bag: error: no message was recorded", file=sys.stderr)
+        return 1
     return 0  # Ctrl-C is how a recording ends: the bag is whole
 
 

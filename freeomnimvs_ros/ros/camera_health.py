@@ -13,10 +13,6 @@ other cameras' clock (all below). Each frame gets a verdict:
   frames (a driver repeating its last buffer; real sensors always have noise);
 * ``ok`` otherwise.
 
-Black and saturated are judged on every 4th pixel each way, or on every pixel of a
-JPEG's quarter-size preview (``image_conversion.preview_jpeg``: 4 x 4 block means,
-so a fully saturated fisheye circle's part-lit edge blocks make it read about 0.98).
-
 ``corrupt_frames`` consecutive black/saturated frames, or one ``frozen``
 verdict, mark the camera corrupt; ``corrupt_frames`` consecutive ``ok``
 frames take it back. ``corrupt_frames`` consecutive messages that cannot be
@@ -28,8 +24,11 @@ A camera whose stamps are off the other cameras' clock (the node's
 too, until its stamps agree again (:meth:`CameraHealth.set_clock_offset`).
 Full scale is 255 for uint8, 65535 for uint16 and 1.0
 for float images. The statistics use every 4th pixel of every 4th row
-(cheap, and plenty for a whole-image verdict); the frozen check uses a CRC32
-of all the bytes.
+(cheap, and plenty for a whole-image verdict), or every pixel of a JPEG's
+quarter-size preview (``image_conversion.preview_jpeg``: 4 x 4 block means, so
+the part-lit blocks at a fully saturated fisheye circle's edge make it read
+about 0.98 saturated at 768 x 800, 0.96 at 384 x 400); the frozen check uses a
+CRC32 of all the bytes.
 """
 
 from __future__ import annotations

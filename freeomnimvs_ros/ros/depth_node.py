@@ -6,12 +6,14 @@ is documented in ``docs/ros_interface.md``; every parameter and its default
 is a field of :class:`freeomnimvs_ros.core.config.NodeConfig`.
 
 Threading. Executor callbacks only convert (zero-copy views of the message
-buffers), check and synchronise; they never run the network. A complete
+buffers; a JPEG's quarter-size preview, its full decode deferred), check and
+synchronise; they never run the network. A complete
 set goes to a :class:`LatestWorker` (one pending slot: the newest set wins,
 replaced sets are counted as stale), whose thread applies calibration
-changes (sweep table rebuilt there, cached on disk), runs the estimator,
-packs the outputs and publishes them itself (rclpy publishers may be used
-from any thread). Memory is bounded: per-camera sync queues of
+changes (sweep table rebuilt there, cached on disk), decodes the set's
+deferred JPEGs (side by side on a pool of one thread per camera), runs the
+estimator, packs the outputs and publishes them itself (rclpy publishers may
+be used from any thread). Memory is bounded: per-camera sync queues of
 ``sync_queue_size``, one set in progress and one pending.
 """
 

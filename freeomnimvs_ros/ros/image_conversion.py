@@ -413,7 +413,7 @@ def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.
 JPEG_PREVIEW_SCALE = 4
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # identity, not the payload's bytes, tells two frames apart
 class DeferredJpeg:
     """An 8-bit JPEG ``CompressedImage`` payload whose full-size decode waits until it is needed.
 
@@ -451,7 +451,8 @@ def preview_jpeg(fmt: str, data: Any, *, topic: str | None = None) -> tuple[Defe
     import cv2
 
     try:
-        preview = cv2.imdecode(buf, cv2.IMREAD_REDUCED_COLOR_4)
+        # the flag that goes with JPEG_PREVIEW_SCALE; EXIF orientation ignored, as the full decode does
+        preview = cv2.imdecode(buf, cv2.IMREAD_REDUCED_COLOR_4 | cv2.IMREAD_IGNORE_ORIENTATION)
     except cv2.error as exc:
         raise ImageConversionError(
             f"{_where(topic)}cannot decode CompressedImage data (format {fmt!r}): {str(exc).strip()[-200:]}"
