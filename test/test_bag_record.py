@@ -185,7 +185,7 @@ def test_all_records_late_topics_but_not_hidden_ones_and_warns_of_mixed_types(co
         String(data=f"late {k}") for k in range(3)]
 
 
-def test_bad_requests_are_named_errors_and_nothing_is_left_behind(tmp_path, capsys):
+def test_bad_requests_are_named_errors_and_nothing_is_left_behind(tmp_path, capsys, monkeypatch):
     with pytest.raises(BagToolError, match="name the topics to record, or --all"):
         record_bag(tmp_path / "a")
     with pytest.raises(BagToolError, match="not both"):
@@ -200,6 +200,10 @@ def test_bad_requests_are_named_errors_and_nothing_is_left_behind(tmp_path, caps
     assert "exists already" in capsys.readouterr().err
     assert main(["record", str(tmp_path / "b")]) == 2
     assert "--all" in capsys.readouterr().err
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(DOMAIN))
+    assert main(["record", str(tmp_path / "silent"), "/rec/nobody", "--duration", "1", "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "no publisher ever offered /rec/nobody" in err and "no message was recorded" in err
 
 
 def _recording_process(out: Path, topic: str) -> tuple[subprocess.Popen, list[str]]:
