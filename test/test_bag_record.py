@@ -272,7 +272,8 @@ def test_cli_duration_and_max_messages(chatter, tmp_path, capsys, monkeypatch):
 @pytest.mark.parametrize("signals", [(signal.SIGINT, signal.SIGINT), (signal.SIGTERM,)], ids=["ctrl-c-twice", "sigterm"])
 def test_a_stop_signal_ends_the_recording_with_a_whole_bag(chatter, tmp_path, signals):
     """Ctrl-C (twice, as people do) or SIGTERM (systemd, docker stop): exit 0, the bag closed with
-    its metadata. Without the handler, SIGTERM killed the process and left no metadata."""
+    its metadata. Without the handler, SIGTERM killed the process and left no metadata; a second
+    Ctrl-C landing in the interpreter's exit ended it with status -2."""
     out = tmp_path / "signal_bag"
     proc, lines = _recording_process(out, "/rec/cli")
     try:
@@ -286,8 +287,6 @@ def test_a_stop_signal_ends_the_recording_with_a_whole_bag(chatter, tmp_path, si
             proc.kill()
     assert proc.returncode == 0, lines
     assert "interrupted" in stdout and not any("Traceback" in line for line in lines)
-    if len(signals) > 1:
-        assert any("closing the bag" in line for line in lines)  # the second one only said so
     assert len(_bag(out)["/rec/cli"][2]) > 0  # rosbags reads it: the metadata was written
 
 

@@ -27,7 +27,7 @@ from .bag_tools import BagToolError, _new_writer
 if TYPE_CHECKING:
     from rclpy.context import Context
 
-__all__ = ["RecordStats", "record_bag", "stop_signals"]
+__all__ = ["RecordStats", "install_stop_signals", "record_bag", "stop_signals"]
 
 NODE_NAME = "omni_bag_recorder"
 QUEUE_DEPTH = 100  # keep-last depth of every subscription: bursts wait here while the bag is written
@@ -150,10 +150,11 @@ def record_bag(
                 context.try_shutdown()
 
 
-@contextlib.contextmanager
-def stop_signals(stop: threading.Event, warn: Callable[[str], None]) -> Iterator[None]:
-    """On the main thread: SIGINT / SIGTERM / SIGHUP set ``stop`` (a recording ends between two
-    messages) while inside; a repeated one only says that the bag is closing.
+def install_stop_signals(stop: threading.Event, warn: Callable[[str], None]) -> dict[int, Any]:
+    """On the main thread: make SIGINT / SIGTERM / SIGHUP set ``stop`` (a recording ends between two
+    messages); a repeated one only says that the bag is closing. Returns the handlers replaced
+    (for :func:`stop_signals` to put back; ``omni_bag record`` keeps its own to the process's end,
+    so that a late second Ctrl-C cannot cut the summary or the exit short).
 
     Left alone: a signal the process ignores (``nohup`` ignores SIGHUP: the recording goes on when
     the ssh session closes), and all of them where rclpy's own handlers are installed (a program
@@ -163,15 +164,20 @@ def stop_signals(stop: threading.Event, warn: Callable[[str], None]) -> Iterator
 
     if (threading.current_thread() is not threading.main_thread()
             or get_current_signal_handlers_options() != SignalHandlerOptions.NO):
-        yield
-        return
+        return {}
 
     def handler(signum: int, frame: Any) -> None:
         if stop.is_set():
             warn("closing the bag, a moment")
         stop.set()
 
-    previous = {sig: signal.signal(sig, handler) for sig in _STOP_SIGNALS if signal.getsignal(sig) is not signal.SIG_IGN}
+    return {sig: signal.signal(sig, handler) for sig in _STOP_SIGNALS if signal.getsignal(sig) is not signal.SIG_IGN}
+
+
+@contextlib.contextmanager
+def stop_signals(stop: threading.Event, warn: Callable[[str], None]) -> Iterator[None]:
+    """:func:`install_stop_signals` while inside; the previous handlers back after."""
+    previous = install_stop_signals(stop, warn)
     try:
         yield
     finally:

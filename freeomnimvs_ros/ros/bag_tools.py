@@ -47,6 +47,7 @@ Conventions of the bags written here
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import re
 import sys
@@ -990,6 +991,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    args.owns_process = argv is None  # the command line's own process, not a call from Python
     try:
         return _run(args)
     except KeyboardInterrupt:
@@ -1072,7 +1074,7 @@ def _run_record(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from .bag_record import record_bag, stop_signals  # imports rclpy when it records
+    from .bag_record import install_stop_signals, record_bag, stop_signals  # imports rclpy when it records
 
     def note(text: str) -> None:  # above the progress bar, not through it
         tqdm.write(f"omni_bag: {text}", file=sys.stderr)
@@ -1081,14 +1083,24 @@ def _run_record(args: argparse.Namespace) -> int:
         note(f"warning: {text}")
 
     stop = threading.Event()
-    with stop_signals(stop, warn):  # also while the summary prints: a late second Ctrl-C changes nothing
+    # the command line's own process keeps these handlers to its end (a late second Ctrl-C cannot cut
+    # the exit short); a call from Python gets its own handlers back when it returns
+    if args.owns_process:
+        install_stop_signals(stop, warn)
+    with contextlib.nullcontext() if args.owns_process else stop_signals(stop, warn):
         stats = record_bag(args.out_bag, args.topics, all_topics=args.all, storage=args.storage,
                            duration=args.duration, max_messages=args.max_messages, show_progress=not args.quiet,
                            stop=stop, warn=warn, info=(lambda text: None) if args.quiet else note)
         for topic, count in sorted(stats.per_topic.items()):
             print(f"  {topic} ({stats.types[topic]}): {count} messages")
         print(stats.summary())
-        print(f"wrote {args.out_bag}")
+        print(f"wrote {args.out_bag}", flush=True)
+    if args.owns_process:
+        import signal
+
+        # all is written: the interpreter's exit resets Python's handlers to the default, and a last
+        # Ctrl-C then would end the exit with status -2 instead of this one; ignored from here on
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     if not stats.written:
         print("omni_bag: error: no message was recorded", file=sys.stderr)
         return 1
