@@ -26,7 +26,7 @@ from rclpy.serialization import deserialize_message  # noqa: E402
 from rosbags.interfaces import QosDurability, QosReliability  # noqa: E402
 from rosbags.rosbag2 import Reader  # noqa: E402
 from sensor_msgs.msg import Image  # noqa: E402
-from std_msgs.msg import Int32, String  # noqa: E402
+from std_msgs.msg import String  # noqa: E402
 
 from freeomnimvs_ros.ros import bag_play  # noqa: E402
 from freeomnimvs_ros.ros.bag_record import RecordStats, record_bag  # noqa: E402
@@ -139,25 +139,11 @@ def test_named_topics_are_recorded_whole_in_order_with_their_publishers_qos(cont
         assert bag_play._offered_transient_local(static_conns)
 
 
-def test_all_records_late_topics_but_not_hidden_ones_and_warns_of_mixed_types(contexts, tmp_path):
+def test_all_records_late_topics_but_not_hidden_ones(contexts, tmp_path):
     node, rec_ctx = contexts
-    other_ctx = Context()  # one DDS participant refuses a second type on a topic: another process would do it
-    rclpy.init(context=other_ctx, domain_id=DOMAIN)
-    other = rclpy.create_node("bag_record_other_publisher", context=other_ctx)
-    mixed = [node.create_publisher(String, "/rec/mixed", 10)]
-    other.create_publisher(Int32, "/rec/mixed", 10)
-    probe = rclpy.create_node("bag_record_probe", context=rec_ctx)  # the recorder's participant, its graph
-
-    def both_types_seen():
-        return len(dict(probe.get_topic_names_and_types()).get("/rec/mixed", [])) == 2
-
-    deadline = time.monotonic() + WAIT
-    while not both_types_seen() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    probe.destroy_node()
     out = tmp_path / "all_bag"
     rec = _Recording(out, all_topics=True, context=rec_ctx)
-    pubs = list(mixed)
+    pubs = []
     try:
         time.sleep(1.0)  # the recorder is up before these topics exist
         late = node.create_publisher(String, "/rec/late", 10)
@@ -173,16 +159,59 @@ def test_all_records_late_topics_but_not_hidden_ones_and_warns_of_mixed_types(co
         stats = rec.finish()
         for pub in pubs:
             node.destroy_publisher(pub)
-        other.destroy_node()
-        rclpy.shutdown(context=other_ctx)
     assert stats.per_topic["/rec/late"] == 3
     assert "/rec/_hidden" not in stats.per_topic
-    # skipped when both types are seen at once; when the graph shows one first, recorded and warned about
-    mixed_warnings = [w for w in rec.warnings if "/rec/mixed" in w and ("several types" in w or "another type" in w)]
-    assert len(mixed_warnings) == 1
-    assert "several types" in stats.skipped.get("/rec/mixed", "") or stats.types["/rec/mixed"] in mixed_warnings[0]
     assert [deserialize_message(raw, String) for raw in _bag(out)["/rec/late"][2]] == [
         String(data=f"late {k}") for k in range(3)]
+
+
+class _FakeGraph:
+    """The node API _Recorder uses, with a graph the test sets (DDS discovery order is not)."""
+
+    def __init__(self) -> None:
+        self.publishers: dict[str, list] = {}
+        self.subscribed: list[str] = []
+
+    def get_topic_names_and_types(self):
+        return [(t, sorted({p.topic_type for p in pubs})) for t, pubs in self.publishers.items()]
+
+    def get_publishers_info_by_topic(self, topic):
+        return list(self.publishers.get(topic, []))
+
+    def create_subscription(self, cls, topic, callback, qos, raw=False):
+        self.subscribed.append(topic)
+
+
+def test_a_topic_of_several_types_waits_and_a_late_one_is_warned_about(tmp_path):
+    from types import SimpleNamespace
+
+    from rclpy.qos import QoSProfile
+
+    from freeomnimvs_ros.ros.bag_record import _Recorder
+
+    def publisher(msgtype, **qos):
+        return SimpleNamespace(topic_type=msgtype, qos_profile=QoSProfile(depth=10, **qos))
+
+    graph, warnings, written = _FakeGraph(), [], []
+    writer = SimpleNamespace(add_connection=lambda topic, msgtype, **kw: SimpleNamespace(topic=topic),
+                             write=lambda *a: written.append(a))
+    recorder = _Recorder(graph, writer, RecordStats(), warnings.append, lambda text: None, lambda n: None)
+    graph.publishers["/mixed"] = [publisher("std_msgs/msg/String"), publisher("std_msgs/msg/Int32")]
+    recorder.poll(None)
+    recorder.poll(None)
+    assert graph.subscribed == [] and "several types" in recorder.stats.skipped["/mixed"]
+    assert len(warnings) == 1  # once, however often it is looked at
+    graph.publishers["/mixed"] = [publisher("std_msgs/msg/String")]  # one type left: recorded now
+    recorder.poll(None)
+    assert graph.subscribed == ["/mixed"] and "/mixed" not in recorder.stats.skipped
+    # a publisher of another type, and one offering best effort to a reliable subscription: warned, once
+    graph.publishers["/mixed"] += [publisher("std_msgs/msg/Int32"),
+                                   publisher("std_msgs/msg/String", reliability=ReliabilityPolicy.BEST_EFFORT)]
+    recorder.poll(None)
+    recorder.poll(None)
+    late = warnings[1:]
+    assert len(late) == 2 and "another type" in late[0] and "best_effort" in late[1]
+    assert graph.subscribed == ["/mixed"]
 
 
 def test_bad_requests_are_named_errors_and_nothing_is_left_behind(tmp_path, capsys, monkeypatch):
