@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
-from .bag_tools import BagToolError, _open_reader
+from .bag_tools import BagToolError, _open_reader, offered_qos_profiles
 
 if TYPE_CHECKING:
     from rclpy.context import Context
@@ -195,7 +195,7 @@ def _offered_transient_local(conns: Sequence[Any]) -> bool:
     (``ros2 bag play``'s rule; bags without QoS profiles, such as record-dataset's, are volatile)."""
     from rosbags.interfaces import QosDurability
 
-    profiles = [q for c in conns for q in (getattr(c.ext, "offered_qos_profiles", None) or [])]
+    profiles = offered_qos_profiles(conns)
     return bool(profiles) and all(q.durability == QosDurability.TRANSIENT_LOCAL for q in profiles)
 
 

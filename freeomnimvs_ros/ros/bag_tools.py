@@ -420,10 +420,16 @@ def bag_info(bag: str | Path) -> dict[str, Any]:
     }
 
 
+def offered_qos_profiles(connections: Sequence[Any]) -> list[Any]:
+    """The QoS profiles the recorded publishers of these connections offered (rosbags ``Qos``);
+    [] when the bag stores none (record-dataset's bags)."""
+    return [q for c in connections for q in (getattr(c.ext, "offered_qos_profiles", None) or [])]
+
+
 def _offered_qos_text(connections: Sequence[Any]) -> str:
     """The recorded publishers' reliability / durability ("reliable/transient_local": a latched topic),
-    each distinct one once; "" when the bag stores none (record-dataset's bags)."""
-    profiles = [q for c in connections for q in (getattr(c.ext, "offered_qos_profiles", None) or [])]
+    each distinct one once; "" when the bag stores none."""
+    profiles = offered_qos_profiles(connections)
     return ", ".join(sorted({f"{q.reliability.name.lower()}/{q.durability.name.lower()}" for q in profiles}))
 
 

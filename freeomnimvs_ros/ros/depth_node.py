@@ -619,9 +619,10 @@ class DepthNode(Node):
         start = time.monotonic()
         t_decode = time.perf_counter()
         images = self._full_images(job)
-        if sum(image is not None for image in images) < 2:
+        present = sum(image is not None for image in images)
+        if present < 2:
             with self._lock:
-                self._too_few_cameras(sum(image is not None for image in images))
+                self._too_few_cameras(present)
             return
         t0 = time.perf_counter()
         result = self.estimator.estimate(images)

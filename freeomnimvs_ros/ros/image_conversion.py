@@ -303,10 +303,18 @@ def compressed_image_size(buf: np.ndarray) -> tuple[int, int] | None:
     Read before decoding so that a corrupt or hostile header (a PNG claiming 60000 x 60000 pixels)
     is refused instead of allocating gigabytes.
     """
-    data = buf[:65536].tobytes()  # the headers are at the start: no copy of a whole large payload
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24 and data[12:16] == b"IHDR":
-        return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
-    frame = _jpeg_frame_header(data)
+    return _header_size(_head(buf))
+
+
+def _head(buf: np.ndarray) -> bytes:
+    return buf[:65536].tobytes()  # the headers are at the start: no copy of a whole large payload
+
+
+def _header_size(head: bytes) -> tuple[int, int] | None:
+    """:func:`compressed_image_size` of a payload's first bytes."""
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24 and head[12:16] == b"IHDR":
+        return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+    frame = _jpeg_frame_header(head)
     return None if frame is None else frame[1:]
 
 
@@ -336,9 +344,9 @@ def _jpeg_frame_header(data: bytes) -> tuple[int, int, int] | None:
     return None
 
 
-def _checked_payload(fmt: str, data: Any, topic: str | None) -> np.ndarray:
-    """A CompressedImage payload as ``uint8`` (no copy), refused when it is no camera image or its
-    header claims more than :data:`MAX_COMPRESSED_PIXELS`."""
+def _checked_payload(fmt: str, data: Any, topic: str | None) -> tuple[np.ndarray, bytes]:
+    """A CompressedImage payload as ``uint8`` (no copy) and its first bytes (the headers), refused
+    when it is no camera image or its header claims more than :data:`MAX_COMPRESSED_PIXELS`."""
     if "compresseddepth" in str(fmt).lower():
         raise ImageConversionError(
             f"{_where(topic)}format {fmt!r} is a compressedDepth image, not a camera image"
@@ -349,13 +357,14 @@ def _checked_payload(fmt: str, data: Any, topic: str | None) -> np.ndarray:
         buf = np.asarray(data, dtype=np.uint8).reshape(-1)
     if buf.size == 0:
         raise ImageConversionError(f"{_where(topic)}empty data in a CompressedImage (format {fmt!r})")
-    size = compressed_image_size(buf)
+    head = _head(buf)
+    size = _header_size(head)
     if size is not None and size[0] * size[1] > MAX_COMPRESSED_PIXELS:
         raise ImageConversionError(
             f"{_where(topic)}CompressedImage header claims {size[1]} x {size[0]} pixels (format {fmt!r}): "
             f"over {MAX_COMPRESSED_PIXELS} pixels, not decoded"
         )
-    return buf
+    return buf, head
 
 
 def _source_encoding(fmt: str) -> str:
@@ -375,7 +384,7 @@ def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.
     does. ``compressedDepth`` payloads (a depth image with its own header) are
     refused: they are not camera images.
     """
-    buf = _checked_payload(fmt, data, topic)
+    buf, _ = _checked_payload(fmt, data, topic)
     import cv2
 
     try:
@@ -443,8 +452,8 @@ def preview_jpeg(fmt: str, data: Any, *, topic: str | None = None) -> tuple[Defe
     :func:`compressed_to_array` decodes. Bad input raises :class:`ImageConversionError` as
     :func:`compressed_to_array` does: an undecodable payload is refused here, not when its set runs.
     """
-    buf = _checked_payload(fmt, data, topic)
-    frame = _jpeg_frame_header(buf[:65536].tobytes())
+    buf, head = _checked_payload(fmt, data, topic)
+    frame = _jpeg_frame_header(head)
     # 12-bit JPEG: the preview would be 8-bit; a Bayer mosaic is demosaiced from the full image
     if frame is None or frame[0] != 8 or _source_encoding(fmt).startswith("bayer_"):
         return None
