@@ -12,6 +12,7 @@ import contextlib
 import dataclasses
 import math
 import os
+import statistics
 import subprocess
 import sys
 import threading
@@ -1080,9 +1081,10 @@ def test_max_output_rate_caps_the_depth_rate(ros, scene):
     _, harness, cache = ros
     node, topics = _side_node("depth_node_rate", "/rcheck", cache, checkpoint="none", iterations=1,
                               max_output_rate=2.0)
-    estimate, first = node.estimator.estimate, []
+    estimate, first, called_at = node.estimator.estimate, [], []
 
     def instant(*args, **kwargs):
+        called_at.append(time.monotonic())  # where the rate cap acts: the start of each set's work
         if not first:
             first.append(estimate(*args, **kwargs))
         return dataclasses.replace(first[0])
@@ -1117,12 +1119,16 @@ def test_max_output_rate_caps_the_depth_rate(ros, scene):
     assert 1.5 <= rate_shown[0] <= 2.5, rate_shown
     during = [t for t, _ in arrivals if t >= start]
     assert arrivals and 3 <= len(during) <= 8, (len(during), sets_sent)  # 3 s at 2 Hz, not ~30 answers
-    # after the first (real, slow) answer: the starts are 0.5 s apart, and so are the outputs. Timed
-    # where the node publishes: the tester's receive times carry its own executor's stalls (a 0.76 s
-    # gap then a 0.13 s one were seen on a loaded machine)
+    # after the first (real, slow) answer: the starts are 0.5 s apart, each one, and so are the
+    # outputs, typically. The outputs are timed where the node publishes (the tester's receive times
+    # carry its own executor's stalls: a 0.76 s gap then a 0.13 s one were seen on a loaded machine),
+    # but a stall while one set is packed still shortens the gap after it (0.24 s was seen in CI), so
+    # only their median is held to the cap
+    start_gaps = [b - a for a, b in zip(called_at[1:], called_at[2:])]
+    assert len(called_at) >= 4 and min(start_gaps) > 0.45, start_gaps
     published = list(node._published_at)
     gaps = [b - a for a, b in zip(published[1:], published[2:])]
-    assert len(published) >= 4 and min(gaps) > 0.4, gaps
+    assert len(published) >= 4 and statistics.median(gaps) > 0.45, gaps
     assert node.worker.dropped_stale > 0.5 * sets_sent  # the sets in between were replaced, not queued
 
 
