@@ -29,3 +29,31 @@ def test_bench_model_stages_cover_the_forward_pass():
     assert calls == {"updater step (GRU, heads)": "2", "sample_depth": "5"}  # per pass: 2 iterations
     total = float(re.search(r"stages, mean over 5 passes of ([\d.]+) ms", out).group(1))
     assert abs(sum(float(v) for v in rows.values()) - total) < 0.5  # the stages and the rest add up
+
+
+def test_check_output_filters_scores_every_filter_on_a_dataset(tmp_path):
+    """The README's filter table comes from this script: it runs on an OmniMVS folder and prints a
+    row per filter and threshold, with the shares kept falling as the thresholds tighten."""
+    import numpy as np
+
+    from freeomnimvs_ros.core.data.omnimvs import write_config, write_sample
+    from freeomnimvs_ros.core.geometry import default_rig_path, load_rig
+
+    root = tmp_path / "tiny_things"
+    write_config(root, load_rig(default_rig_path()).scaled(48, 50), 1, 2)
+    rng = np.random.default_rng(0)
+    gt = np.full((320, 640), 1 / 8.0, np.float32)
+    gt[:, :320] = 1 / 2.0  # a depth edge: 2 m against 8 m
+    gt[80:110] = 0.0  # sky inside the +-45 degree band
+    for i in (1, 2):
+        write_sample(root, i, [rng.integers(0, 255, (48, 50), dtype=np.uint8) for _ in range(4)], gt)
+    png = tmp_path / "filters.png"
+    out = _run("check_output_filters.py", "--data", str(root), "--split", "all", "--max-frames", "2",
+               "--threads", "1", "--out", str(png))
+    assert re.search(r"frames=2 .* sky pixels=[1-9]", out), out
+    assert re.search(r"no filter\s+0\.000\s+kept 100\.0 %", out), out
+    by_value = out.split("thresholds a user would set:")[1]
+    for name in ("min_confidence", "max_depth_jump", "nearer only", "between only"):
+        kept = [float(k) for k in re.findall(rf"^\s*{name}\s+[\d.]+\s+kept\s+([\d.]+) %", by_value, re.M)]
+        assert len(kept) == 6 and kept == sorted(kept, reverse=True), (name, out)
+    assert png.stat().st_size > 10_000

@@ -1034,6 +1034,34 @@ def test_min_confidence_publishes_nan_below_it(ros, scene):
     assert np.isnan(pts["x"][low]).all() and not np.isnan(pts["x"][~low & np.isfinite(depth)]).any()
 
 
+def test_max_depth_jump_publishes_nan_at_depth_edges(ros, scene):
+    """``max_depth_jump: 2``: depth and points NaN on both sides of a depth edge, across the ERP
+    seam too, and nowhere else. The side node's estimator returns a known map: columns at 2 m, one
+    flying column at 4 m, then 10 m to the seam."""
+    _, harness, cache = ros
+    node, topics = _side_node("depth_node_jump", "/jcheck", cache, checkpoint="none", iterations=1,
+                              max_depth_jump=2.0)
+    estimate = node.estimator.estimate
+
+    def step_edge(*args, **kwargs):
+        result = estimate(*args, **kwargs)
+        h, w = result.depth.shape
+        columns = np.full(w, 10.0, dtype=np.float32)
+        columns[: w // 2], columns[w // 2] = 2.0, 4.0
+        depth = np.repeat(columns[None], h, axis=0)
+        return dataclasses.replace(result, depth=depth, invdepth=1.0 / depth)
+
+    node.estimator.estimate = step_edge
+    got = _side_outputs(harness, node, topics, "/jcheck", ["depth", "points"], scene.images)
+    depth = image_to_depth(got["depth"])
+    w = depth.shape[1]
+    edge_columns = [0, w // 2, w // 2 + 1, w - 1]  # 2 -> 4 m (1.99) stays; 4 -> 10 and 10 -> 2 m do not
+    assert np.flatnonzero(np.isnan(depth).all(axis=0)).tolist() == edge_columns
+    assert np.isnan(depth).sum() == len(edge_columns) * depth.shape[0]
+    pts = unpack_pointcloud2(got["points"])
+    np.testing.assert_array_equal(np.isnan(pts["x"]), np.isnan(depth))  # the organised cloud: same holes
+
+
 def test_cloud_parameters_stride_max_range_unorganized(ros, scene):
     """``cloud_stride``, ``cloud_max_range`` and ``cloud_organized: false`` shape /omni/points.
 

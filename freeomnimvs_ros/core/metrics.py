@@ -89,11 +89,11 @@ def clipped_depth(invdepth: np.ndarray, max_eval_depth: float = MAX_EVAL_DEPTH) 
     return 1.0 / np.maximum(np.asarray(invdepth, dtype=np.float64), 1.0 / max_eval_depth)
 
 
-def erp_window_range(index: np.ndarray, known: np.ndarray, size: int = 3) -> np.ndarray:
-    """Max minus min of ``index`` over each pixel's ``size`` x ``size`` ERP window.
+def erp_window_extremes(index: np.ndarray, known: np.ndarray, size: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Min and max of ``index`` over each pixel's ``size`` x ``size`` ERP window.
 
     The window wraps in longitude (the ERP seam) and is cut at the poles; pixels
-    where ``known`` is False are left out of every window (0 where none is known).
+    where ``known`` is False are left out of every window (+inf / -inf where none is known).
     """
     index = np.asarray(index, dtype=np.float64)
     known = np.asarray(known, dtype=bool)
@@ -113,6 +113,13 @@ def erp_window_range(index: np.ndarray, known: np.ndarray, size: int = 3) -> np.
             ok = np.roll(known[rows], -dx, axis=1)
             hi[dst] = np.where(ok, np.maximum(hi[dst], val), hi[dst])
             lo[dst] = np.where(ok, np.minimum(lo[dst], val), lo[dst])
+    return lo, hi
+
+
+def erp_window_range(index: np.ndarray, known: np.ndarray, size: int = 3) -> np.ndarray:
+    """Max minus min of ``index`` over each pixel's ``size`` x ``size`` ERP window
+    (:func:`erp_window_extremes`; 0 where no pixel of the window is known)."""
+    lo, hi = erp_window_extremes(index, known, size)
     return np.where(np.isfinite(hi), hi - lo, 0.0)
 
 

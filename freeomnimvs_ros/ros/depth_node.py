@@ -45,6 +45,7 @@ from std_msgs.msg import Header
 from freeomnimvs_ros.core.allocator import keep_large_blocks
 from freeomnimvs_ros.core.config import ConfigError, NodeConfig, model_preset
 from freeomnimvs_ros.core.geometry.rig import RigCalibration, default_rig_path, load_rig
+from freeomnimvs_ros.core.output_filter import filter_depth
 from freeomnimvs_ros.ros.camera_health import CameraHealth, FrameVerdict, HealthThresholds, LowBitDepthProbe, rate_hz
 from freeomnimvs_ros.ros.camera_info import (
     CameraInfoError,
@@ -627,9 +628,8 @@ class DepthNode(Node):
         t0 = time.perf_counter()
         result = self.estimator.estimate(images)
         t1 = time.perf_counter()
-        depth = result.depth
-        if self.cfg.min_confidence > 0:
-            depth = np.where(result.confidence < self.cfg.min_confidence, np.float32(np.nan), depth)
+        depth = filter_depth(result.depth, result.invdepth, result.confidence, self.estimator.rig.min_depth,
+                             self.cfg.min_confidence, self.cfg.max_depth_jump)
         header = Header(stamp=_time_msg(job.stamp_ns), frame_id=self.cfg.frame_id)
         depth_msg = depth_to_image(depth, header)
         cloud_msg = erp_depth_to_pointcloud2(
