@@ -1,4 +1,4 @@
-"""Cost of the ROS-side pieces: image conversion and decoding, depth Image, PointCloud2, sync.
+"""Cost of the ROS-side pieces: image conversion and decoding, depth Image, depth filters, PointCloud2, sync.
 
 Run: ``/work/venv/bin/python benchmarks/bench_ros_overhead.py [--runs N]``.
 Prints the median (and p90) wall time in milliseconds over N runs; no rclpy
@@ -20,6 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a sourc
 from sensor_msgs.msg import Image
 
 from freeomnimvs_ros.core.config import ErpConfig, model_preset
+from freeomnimvs_ros.core.output_filter import filter_depth
 from freeomnimvs_ros.ros.depth_io import depth_to_image
 from freeomnimvs_ros.ros.image_conversion import (
     array_to_image,
@@ -137,6 +138,11 @@ def main() -> None:
               lambda: erp_depth_to_pointcloud2(depth, erp, intensity=inten, organized=False))
         bench(f"PointCloud2 organized stride 2 {tag}",
               lambda: erp_depth_to_pointcloud2(depth, erp, intensity=inten, stride=2))
+        invdepth = np.float32(1.0) / depth
+        bench(f"filter_depth max_depth_jump 2.0 {tag}",
+              lambda: filter_depth(depth, invdepth, inten, 1.65, max_depth_jump=2.0))
+        bench(f"filter_depth min_confidence 0.75 + max_depth_jump 2.0 {tag}",
+              lambda: filter_depth(depth, invdepth, inten, 1.65, min_confidence=0.75, max_depth_jump=2.0))
 
     sync = ApproximateTimeSync(4, slop_s=0.005, queue_size=10)
     counter = iter(range(10**9))

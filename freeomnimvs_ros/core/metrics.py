@@ -101,19 +101,25 @@ def erp_window_extremes(index: np.ndarray, known: np.ndarray, size: int = 3) -> 
         raise ValueError(f"index and known must be equal 2D shapes, got {index.shape} and {known.shape}")
     if size < 1 or size % 2 == 0:
         raise ValueError(f"size must be odd and >= 1, got {size}")
-    r = size // 2
-    h = index.shape[0]
-    hi = np.full(index.shape, -np.inf)
-    lo = np.full(index.shape, np.inf)
-    for dy in range(-r, r + 1):
-        rows = slice(max(dy, 0), h + min(dy, 0))  # source rows of the shift; out-of-image rows stay out
-        dst = slice(max(-dy, 0), h - max(dy, 0))
-        for dx in range(-r, r + 1):
-            val = np.roll(index[rows], -dx, axis=1)
-            ok = np.roll(known[rows], -dx, axis=1)
-            hi[dst] = np.where(ok, np.maximum(hi[dst], val), hi[dst])
-            lo[dst] = np.where(ok, np.minimum(lo[dst], val), lo[dst])
+    # max and min over a rectangle are separable: the window's columns first, then its rows
+    hi = _window_reduce(np.where(known, index, -np.inf), size // 2, np.maximum, -np.inf)
+    lo = _window_reduce(np.where(known, index, np.inf), size // 2, np.minimum, np.inf)
     return lo, hi
+
+
+def _window_reduce(values: np.ndarray, r: int, reduce: np.ufunc, fill: float) -> np.ndarray:
+    """``reduce`` over each pixel's (2r + 1)^2 window: wrapped in longitude, ``fill`` past the poles."""
+    h, w = values.shape
+    across = values[:, np.arange(-r, w + r) % w]  # (h, w + 2r), the seam's columns on both sides
+    out = across[:, :w].copy()
+    for k in range(1, 2 * r + 1):
+        reduce(out, across[:, k : k + w], out=out)
+    down = np.full((h + 2 * r, w), fill)
+    down[r : r + h] = out
+    out = down[:h].copy()
+    for k in range(1, 2 * r + 1):
+        reduce(out, down[k : k + h], out=out)
+    return out
 
 
 def erp_window_range(index: np.ndarray, known: np.ndarray, size: int = 3) -> np.ndarray:
