@@ -12,6 +12,7 @@ from freeomnimvs_ros.core.metrics import (
     PUBLISHED_METRIC_NAMES,
     MetricAccumulator,
     depth_metrics,
+    erp_window_extremes,
     erp_window_range,
     format_table,
     invdepth_to_index,
@@ -170,6 +171,23 @@ def test_format_table():
     assert lines[1] == "|---|---|---|---|"
     assert lines[2] == "| omnithings | 1.32 | 4.10 | 20.00 |"
     assert lines[3] == "| sunny | - | 2.67 | - |" or lines[3] == "| sunny | - | 2.68 | - |"
+
+
+@pytest.mark.parametrize("shape", [(7, 11), (5, 2), (1, 1), (6, 3)])
+@pytest.mark.parametrize("size", [1, 3, 5])
+def test_erp_window_extremes_match_a_pixel_by_pixel_window(shape, size):
+    rng = np.random.default_rng(size)
+    index = rng.normal(size=shape)
+    known = rng.random(shape) > 0.3
+    lo, hi = erp_window_extremes(index, known, size)
+    h, w = shape
+    r = size // 2
+    for y in range(h):
+        for x in range(w):
+            rows = [yy for yy in range(y - r, y + r + 1) if 0 <= yy < h]  # cut at the poles
+            values = [index[yy, xx % w] for yy in rows for xx in range(x - r, x + r + 1) if known[yy, xx % w]]
+            assert lo[y, x] == (min(values) if values else np.inf)
+            assert hi[y, x] == (max(values) if values else -np.inf)
 
 
 def test_erp_window_range_wraps_in_longitude_and_skips_unknown_pixels():
