@@ -1,7 +1,7 @@
 """How much depth to keep: coverage against error for the node's output filters.
 
     python benchmarks/check_output_filters.py --data /work/data_synth/synth_things [--split val]
-        [--checkpoint PATH] [--max-frames 50] [--gross 10] [--out filters.png]
+        [--checkpoint PATH] [--max-frames 50] [--gross 10] [--out filters.png] [--frame-out frame.png]
 
 A planner reads every published depth pixel as an obstacle, so a wrong one costs
 more than a missing one: the pixels a filter should drop are the *gross* errors
@@ -27,7 +27,9 @@ It prints, for each, the thresholds that keep 99, 98, 97, 95, 90 and 80 % of the
 pixels, with the MAE, >3 and >gross shares of what is kept and the shares of the
 gross errors and of the phantoms removed, and the sky pixels left predicted
 nearer than 20 m (sky phantoms, as ``omni_evaluate`` counts them); then the same
-at threshold values a user would set. ``--out`` plots gross errors left and MAE against pixels kept.
+at threshold values a user would set. ``--out`` plots gross errors left and MAE against pixels kept;
+``--frame-out`` writes the first frame's GT, prediction, error, and the prediction
+with ``max_depth_jump: 2`` (dropped pixels black).
 """
 
 from __future__ import annotations
@@ -41,7 +43,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a sourc
 
 from _diagnostics import diagnostic_parser, open_diagnostic  # noqa: E402
 from freeomnimvs_ros.core.metrics import PHANTOM_DEPTH, erp_window_extremes, invdepth_to_index  # noqa: E402
-from freeomnimvs_ros.core.output_filter import depth_jump_ratio, depth_levels  # noqa: E402
+from freeomnimvs_ros.core.output_filter import depth_jump_ratio, depth_levels, filter_depth  # noqa: E402
+from freeomnimvs_ros.core.visualize import colorize_depth, colorize_error, colorize_invdepth, labelled  # noqa: E402
 
 KEEP_SHARES = (0.99, 0.98, 0.97, 0.95, 0.90, 0.80)
 CONFIDENCE_VALUES = (0.5, 0.6, 0.7, 0.75, 0.8, 0.85)
@@ -77,6 +80,7 @@ def main() -> None:
     ap = diagnostic_parser(__doc__, max_frames=50)
     ap.add_argument("--gross", type=float, default=10.0, help="error (192 bins) that counts as gross")
     ap.add_argument("--out", default=None, help="PNG: gross errors left and MAE against pixels kept")
+    ap.add_argument("--frame-out", default=None, help="PNG of the first frame, with and without the edge filter")
     args = ap.parse_args()
     est, samples, min_depth = open_diagnostic(args)
     keys = ("err", "sky_phantom", "conf", "jump", "nearer", "between")
@@ -89,6 +93,8 @@ def main() -> None:
         err = np.where(sample.eval_valid, err, np.nan)
         sky_phantom = sample.sky & (result.depth < PHANTOM_DEPTH)
         nearer, between = one_sided_ratios(result.invdepth, min_depth)
+        if args.frame_out and i == 0:
+            write_frame(args.frame_out, sample, result, min_depth)
         for key, value in zip(keys, (err, sky_phantom, result.confidence,
                                      depth_jump_ratio(result.invdepth, min_depth), nearer, between)):
             columns[key].append(value[m])
@@ -113,10 +119,33 @@ def main() -> None:
     for name, score, keeps in filters:
         for t in CONFIDENCE_VALUES if name == "min_confidence" else JUMP_VALUES:
             print(row(name, t, keeps(score, t), err, sky_phantom, args.gross))
+    if args.frame_out:
+        print(f"wrote {args.frame_out}")
     if args.out:
         plot([(n, sc[valid], k) for n, sc, k in filters], ev, args.gross, args.out,
              f"{Path(args.data).name} {args.split}, {frames} frames")
         print(f"wrote {args.out}")
+
+
+def write_frame(path: str, sample, result, min_depth: float, max_depth_jump: float = 2.0) -> None:
+    """GT, prediction, |error| and the edge-filtered prediction of one frame, stacked, 3x nearest."""
+    import cv2
+
+    filtered = filter_depth(result.depth, result.invdepth, result.confidence, min_depth, max_depth_jump=max_depth_jump)
+    err = np.abs(invdepth_to_index(result.invdepth, min_depth) - invdepth_to_index(sample.invdepth, min_depth))
+    dropped = np.isnan(filtered) & sample.eval_valid
+    big = lambda img: cv2.resize(img, (img.shape[1] * 3, img.shape[0] * 3), interpolation=cv2.INTER_NEAREST)  # noqa: E731
+    max_inv = 1.0 / min_depth
+    sheet = np.concatenate([
+        labelled(big(colorize_invdepth(sample.invdepth, max_inv)), f"GT frame {sample.frame}"),
+        labelled(big(colorize_depth(result.depth, min_depth)), "prediction"),
+        labelled(big(colorize_error(err, sample.eval_valid)), "|error| (0-10 bins)"),
+        labelled(big(colorize_depth(filtered, min_depth)),
+                 f"max_depth_jump: {max_depth_jump:g} (black: dropped, {100 * dropped.mean():.1f} % of the pixels"
+                 + (f"; their error {err[dropped].mean():.1f} bins against {err[sample.eval_valid & ~dropped].mean():.1f})"
+                    if dropped.any() else ")")),
+    ], 0)
+    cv2.imwrite(path, sheet)
 
 
 def plot(filters: list, err: np.ndarray, gross: float, out: str, title: str) -> None:

@@ -49,11 +49,11 @@ def test_check_output_filters_scores_every_filter_on_a_dataset(tmp_path):
         write_sample(root, i, [rng.integers(0, 255, (48, 50), dtype=np.uint8) for _ in range(4)], gt)
     png = tmp_path / "filters.png"
     out = _run("check_output_filters.py", "--data", str(root), "--split", "all", "--max-frames", "2",
-               "--threads", "1", "--out", str(png))
+               "--threads", "1", "--out", str(png), "--frame-out", str(tmp_path / "frame.png"))
     assert re.search(r"frames=2 .* sky pixels=[1-9]", out), out
     assert re.search(r"no filter\s+0\.000\s+kept 100\.0 %", out), out
     by_value = out.split("thresholds a user would set:")[1]
     for name in ("min_confidence", "max_depth_jump", "nearer only", "between only"):
         kept = [float(k) for k in re.findall(rf"^\s*{name}\s+[\d.]+\s+kept\s+([\d.]+) %", by_value, re.M)]
         assert len(kept) == 6 and kept == sorted(kept, reverse=True), (name, out)
-    assert png.stat().st_size > 10_000
+    assert png.stat().st_size > 10_000 and (tmp_path / "frame.png").stat().st_size > 1_000
