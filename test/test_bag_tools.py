@@ -480,10 +480,11 @@ def test_a_frame_whose_ground_truth_cannot_be_read_leaves_none_of_its_messages(d
     assert "ground-truth file not found" in capsys.readouterr().err and not first.exists()
 
 
-def _camera_bag(path: Path, frames, info_cameras=None, extra=None, offsets_ns=None) -> Path:
+def _camera_bag(path: Path, frames, info_cameras=None, extra=None, offsets_ns=None, info_change=None) -> Path:
     """A bag of ``frames`` (one image per camera each) on /omni/camN/image_raw at 5 Hz, with a
     CameraInfo per image from ``info_cameras`` and ``extra`` {topic: (array, encoding)} per frame;
-    ``offsets_ns[v]`` shifts camera v's stamps (drivers that stamp their own frames)."""
+    ``offsets_ns[v]`` shifts camera v's stamps (drivers that stamp their own frames);
+    ``info_change`` = (k, cameras): the CameraInfo from ``cameras`` from frame k on."""
     with Writer(path, version=8) as writer:
         n = len(frames[0])
         cams = [writer.add_connection(f"/omni/cam{v}/image_raw", bag_tools.IMAGE_TYPE, typestore=TS)
@@ -498,7 +499,8 @@ def _camera_bag(path: Path, frames, info_cameras=None, extra=None, offsets_ns=No
                 msg = array_to_bag_image(image, cam_stamp, f"cam{v + 1}")
                 writer.write(cams[v], cam_stamp, TS.serialize_cdr(msg, bag_tools.IMAGE_TYPE))
                 if info_cameras:
-                    info = camera_info_msg(info_cameras[v], stamp, f"cam{v + 1}")
+                    now = info_change[1] if info_change and k >= info_change[0] else info_cameras
+                    info = camera_info_msg(now[v], stamp, f"cam{v + 1}")
                     writer.write(infos[v], stamp, TS.serialize_cdr(info, bag_tools.INFO_TYPE))
             for topic, (array, encoding) in (extra or {}).items():
                 msg = array_to_bag_image(array, stamp, "omni_rig")
@@ -589,6 +591,34 @@ def test_camera_info_is_checked_against_the_bags_images_not_the_rig_yaml(checkpo
     assert "equidistant CameraInfo intrinsics used for cameras 1, 2, 3, 4" in report.notes
     rig, _ = estimator_calls[0]
     assert [c.camera.to_dict() for c in rig.cameras] == [c.to_dict() for c in cams]
+
+
+def test_a_camera_info_that_changes_during_the_bag_applies_from_then_on(checkpoint, tmp_path, estimator_calls):
+    """As the node: camera 2's CameraInfo changes at frame 2 and the later sets run with its new
+    intrinsics (the sweep table rebuilt once); camera 3's new CameraInfo does not fit its images and
+    is refused once, counted as one bad message, and camera 3 keeps its intrinsics."""
+    packaged = load_rig(default_rig_path())
+
+    def cams(focal_2=17.0, size_3=(48, 64)):
+        return [EquidistantCamera(focal_2 if v == 1 else 16.0 + v, 16.5, 31.5, 23.5, [0.05, -0.01, 0.002, -0.0003],
+                                  size_3 if v == 2 else (48, 64), packaged.cameras[v].camera.max_fov_deg)
+                for v in range(4)]
+
+    rng = np.random.default_rng(2)
+    frames = [[rng.integers(0, 255, (48, 64), dtype=np.uint8) for _ in range(4)] for _ in range(5)]
+    bag = _camera_bag(tmp_path / "recalibrated", frames, info_cameras=cams(),
+                      info_change=(2, cams(focal_2=18.5, size_3=(40, 64))))
+    report = evaluate_bag(bag, str(checkpoint), out_dir=tmp_path / "o", images=0, show_progress=False)
+    assert report.sets == 5, report.notes
+    assert report.calibration_changes == 1
+    assert report.bad_messages == {"/omni/cam3/camera_info": 1}, report.notes
+    assert any(n.startswith("CameraInfo of camera 2 changed") for n in report.notes), report.notes
+    assert "1 CameraInfo change applied" in report.summary()
+    focal = [rig.cameras[1].camera.to_dict() for rig, _ in estimator_calls]
+    before, after = cams()[1].to_dict(), cams(focal_2=18.5)[1].to_dict()
+    assert focal[:2] == [before, before] and focal[3:] == [after, after]  # set 2 may run just before its CameraInfo
+    for rig, _ in estimator_calls:  # the others as they were
+        assert [rig.cameras[v].camera.to_dict() for v in (0, 2, 3)] == [cams()[v].to_dict() for v in (0, 2, 3)]
 
 
 def test_evaluate_matches_cameras_whose_stamps_are_a_few_milliseconds_apart(dataset, checkpoint, tmp_path):

@@ -466,6 +466,7 @@ class EvalReport:
     sets_without_gt: int = 0
     gt_too_near: int = 0  # frames whose GT is nearer than the rig's min depth (outside the sweep)
     written: int = 0  # /omni/depth messages in --write-bag
+    calibration_changes: int = 0  # CameraInfo changes applied during the replay (each rebuilt the sweep table)
     precision: str | None = None  # the precision the estimator ran (resolved: fp32 | bf16 | fp16)
     notes: list[str] = field(default_factory=list)
 
@@ -488,6 +489,9 @@ class EvalReport:
                 frames = "frame" if self.gt_too_near == 1 else "frames"
                 parts.append(f"{self.gt_too_near} {frames} with ground truth nearer than the rig's min depth "
                              f"(outside the sweep: their index errors are unbounded)")
+        if self.calibration_changes:
+            parts.append(f"{self.calibration_changes} CameraInfo change{'s' if self.calibration_changes > 1 else ''} "
+                         "applied")
         if self.written:
             parts.append(f"{self.written} depth maps written")
         return "; ".join(parts)
@@ -676,7 +680,7 @@ def evaluate_bag(
         PUBLISHED_METRIC_NAMES, MetricAccumulator, format_table, invdepth_to_index, json_numbers, nearer_than_sweep,
     )
     from .camera_health import LowBitDepthProbe
-    from .camera_info import CameraInfoError, camera_from_info, check_image_size
+    from .camera_info import CameraInfoError, camera_from_info, check_image_size, info_key
     from .image_conversion import ImageConversionError, scale_to_white_level
     from .sync import ApproximateTimeSync
 
@@ -731,9 +735,13 @@ def evaluate_bag(
             if len(report.notes) < 20:
                 report.notes.append(f"{topic}: {problem}")
 
-        # CameraInfo: the first 'equidistant' message of a camera replaces its intrinsics (as the node does).
+        # CameraInfo: the first 'equidistant' message of a camera replaces its intrinsics (as the node does),
+        # before the replay; one that differs later is applied from the next set on, as the node applies it
+        base_rig = rig  # the rig YAML's intrinsics: what a CameraInfo replaces
+        info_conns: dict[int, tuple[int, str]] = {}  # connection id -> (camera, topic)
+        seen_keys: dict[int, tuple] = {}  # camera -> the last CameraInfo considered (info_key), as the node keeps
+        handled: set[tuple[int, int]] = set()  # (connection id, n-th message) judged before the replay
         if use_camera_info:
-            info_conns = {}
             for i, t in enumerate(topics):
                 base = t.removesuffix("/compressed")  # <camera>/image_raw/compressed -> <camera>/camera_info
                 name = base.rsplit("/", 1)[0] + "/camera_info"
@@ -748,10 +756,13 @@ def evaluate_bag(
                 # before the replay, so the sizes are read up front from each camera's first usable
                 # image; a camera without one keeps the YAML, as the node would (it never applies it).
                 image_hw = _first_image_sizes(reader, img_conns)
+                read: dict[int, int] = {}  # connection id -> messages read
                 for conn, _, raw in reader.messages([conns[n] for _, n in info_conns.values()]):
                     i, name = info_conns[conn.id]
+                    read[conn.id] = read.get(conn.id, 0) + 1
                     if i in done:
                         continue
+                    handled.add((conn.id, read[conn.id]))  # the replay skips it: judged (and counted) here
                     try:
                         info = ts.deserialize_cdr(raw, INFO_TYPE)
                     except Exception as exc:  # noqa: BLE001 - corrupt message data
@@ -764,6 +775,7 @@ def evaluate_bag(
                         done.add(i)
                         continue
                     try:
+                        seen_keys[i] = info_key(info)
                         rig = rig.with_camera(i, camera_from_info(info, rig.cameras[i].camera, image_hw[i]))
                         applied.append(i)
                     except CameraInfoError as exc:
@@ -828,10 +840,59 @@ def evaluate_bag(
             best = min(table, key=lambda s: abs(s - stamp), default=None)
             return best if best is not None and abs(best - stamp) <= slop_ns else None
 
-        wanted = img_conns + ([gt_conn] if gt_conn is not None else [])
+        info_pending: dict[int, Any] = {}  # camera -> a changed CameraInfo, applied before the next set
+        last_hw: list[tuple[int, int] | None] = [None] * rig.num_views  # each camera's last usable image size
+
+        def on_camera_info(i: int, topic: str, info: Any) -> None:
+            if str(info.distortion_model) != "equidistant":
+                return
+            try:
+                key = info_key(info)
+            except CameraInfoError as exc:
+                count_bad(topic, str(exc))
+                return
+            if key != seen_keys.get(i):
+                seen_keys[i] = key
+                info_pending[i] = info
+
+        def apply_camera_info(set_stamp_s: float) -> None:
+            """The node's rule: a changed CameraInfo is checked against its camera's images and, when the
+            geometry changes, the sweep table is rebuilt before the next set runs."""
+            nonlocal rig
+            new_rig = rig
+            for i in sorted(i for i in info_pending if last_hw[i] is not None):
+                info, name = info_pending.pop(i), info_conns_by_camera[i]
+                try:
+                    new_rig = new_rig.with_camera(i, camera_from_info(info, base_rig.cameras[i].camera, last_hw[i]))
+                except CameraInfoError as exc:
+                    count_bad(name, f"CameraInfo rejected, camera {i + 1} keeps its intrinsics: {exc}")
+            if new_rig.fingerprint() != rig.fingerprint():
+                changed = [str(i + 1) for i in range(rig.num_views)
+                           if new_rig.cameras[i].camera.to_dict() != rig.cameras[i].camera.to_dict()]
+                estimator.set_rig(new_rig)
+                rig = new_rig
+                report.calibration_changes += 1
+                report.notes.append(f"CameraInfo of camera{'s' if len(changed) > 1 else ''} {', '.join(changed)} "
+                                    f"changed: its intrinsics apply from the set at {set_stamp_s:.6f} s on")
+
+        info_conns_by_camera = {i: name for i, name in info_conns.values()}
+        info_read: dict[int, int] = {}  # connection id -> CameraInfo messages read in the replay
+        wanted = img_conns + ([gt_conn] if gt_conn is not None else []) + [conns[n] for n in info_conns_by_camera.values()]
         total = sum(c.msgcount for c in wanted)
         for conn, log_time, raw in tqdm(reader.messages(wanted), total=total, desc=f"evaluate {bag.name}",
                                         disable=not show_progress):
+            if conn.id in info_conns:
+                i, name = info_conns[conn.id]
+                info_read[conn.id] = info_read.get(conn.id, 0) + 1
+                if (conn.id, info_read[conn.id]) in handled:
+                    continue
+                try:
+                    info = ts.deserialize_cdr(raw, INFO_TYPE)
+                except Exception as exc:  # noqa: BLE001 - corrupt message data
+                    count_bad(name, f"undecodable ({exc})")
+                    continue
+                on_camera_info(i, name, info)
+                continue
             try:
                 msg = ts.deserialize_cdr(raw, conn.msgtype)
             except Exception as exc:  # noqa: BLE001 - corrupt message data
@@ -872,9 +933,12 @@ def evaluate_bag(
                 if bits is not None:
                     low_bits.setdefault(bits, []).append(conn.topic)
                 image = scale_to_white_level(image, image_white_level)
+            last_hw[i] = image.shape[:2]
             matched = sync.add(i, divmod(stamp, _NS), image)  # (sec, nanosec): an int would be seconds
             if matched is None:
                 continue
+            if info_pending:
+                apply_camera_info(matched.stamp_s)
             try:
                 result = estimator.estimate(list(matched.items))
             except ValueError as exc:
