@@ -139,10 +139,10 @@ def main() -> None:
         bench(f"PointCloud2 organized stride 2 {tag}",
               lambda: erp_depth_to_pointcloud2(depth, erp, intensity=inten, stride=2))
         invdepth = np.float32(1.0) / depth
-        bench(f"filter_depth max_depth_jump 2.0 {tag}",
-              lambda: filter_depth(depth, invdepth, inten, 1.65, max_depth_jump=2.0))
-        bench(f"filter_depth min_confidence 0.75 + max_depth_jump 2.0 {tag}",
-              lambda: filter_depth(depth, invdepth, inten, 1.65, min_confidence=0.75, max_depth_jump=2.0))
+        bench(f"filter_depth max_depth_ratio 2.0 {tag}",
+              lambda: filter_depth(depth, invdepth, inten, 1.65, max_depth_ratio=2.0))
+        bench(f"filter_depth min_confidence 0.75 + max_depth_ratio 2.0 {tag}",
+              lambda: filter_depth(depth, invdepth, inten, 1.65, min_confidence=0.75, max_depth_ratio=2.0))
 
     sync = ApproximateTimeSync(4, slop_s=0.005, queue_size=10)
     counter = iter(range(10**9))

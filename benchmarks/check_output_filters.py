@@ -11,8 +11,8 @@ grid, over the valid ground-truth pixels, the script scores the node's two
 filters (``freeomnimvs_ros/core/output_filter.py``):
 
 - ``min_confidence``: kept where the confidence is >= the threshold;
-- ``max_depth_jump``: kept where the 3x3 window of the published depth spans a
-  depth ratio <= the threshold (``depth_jump_ratio``: a band of about one pixel
+- ``max_depth_ratio``: kept where the 3x3 window of the published depth spans a
+  depth ratio <= the threshold (``window_depth_ratio``: a band of about one pixel
   on each side of every edge goes, and anything thinner than 3 pixels);
 
 and two one-sided variants of the second, which the node does not offer (their
@@ -29,7 +29,7 @@ gross errors and of the phantoms removed, and the sky pixels left predicted
 nearer than 20 m (sky phantoms, as ``omni_evaluate`` counts them); then the same
 at threshold values a user would set. ``--out`` plots gross errors left and MAE against pixels kept;
 ``--frame-out`` writes the first frame's GT, prediction, error, and the prediction
-with ``max_depth_jump: 2`` (dropped pixels black).
+with ``max_depth_ratio: 2`` (dropped pixels black).
 """
 
 from __future__ import annotations
@@ -43,18 +43,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a sourc
 
 from _diagnostics import diagnostic_parser, open_diagnostic  # noqa: E402
 from freeomnimvs_ros.core.metrics import PHANTOM_DEPTH, erp_window_extremes, invdepth_to_index  # noqa: E402
-from freeomnimvs_ros.core.output_filter import depth_jump_ratio, depth_levels, filter_depth  # noqa: E402
+from freeomnimvs_ros.core.output_filter import window_depth_ratio, ratio_levels, filter_depth  # noqa: E402
 from freeomnimvs_ros.core.visualize import colorize_depth, colorize_error, colorize_invdepth, labelled  # noqa: E402
 
 KEEP_SHARES = (0.99, 0.98, 0.97, 0.95, 0.90, 0.80)
 CONFIDENCE_VALUES = (0.5, 0.6, 0.7, 0.75, 0.8, 0.85)
-JUMP_VALUES = (3.0, 2.0, 1.5, 1.3, 1.2, 1.1)
+RATIO_VALUES = (3.0, 2.0, 1.5, 1.3, 1.2, 1.1)
 
 
 def one_sided_ratios(invdepth: np.ndarray, min_depth: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per pixel, in the levels of ``depth_jump_ratio``: how much nearer the window's nearest
+    """Per pixel, in the levels of ``window_depth_ratio``: how much nearer the window's nearest
     depth is, and the smaller of its ratios to the window's nearest and farthest (both >= 1)."""
-    level, known = depth_levels(invdepth, min_depth)
+    level, known = ratio_levels(invdepth, min_depth)
     lo, hi = erp_window_extremes(level, known)
     return np.exp(hi - level), np.exp(np.minimum(level - lo, hi - level))
 
@@ -83,7 +83,7 @@ def main() -> None:
     ap.add_argument("--frame-out", default=None, help="PNG of the first frame, with and without the edge filter")
     args = ap.parse_args()
     est, samples, min_depth = open_diagnostic(args)
-    keys = ("err", "sky_phantom", "conf", "jump", "nearer", "between")
+    keys = ("err", "sky_phantom", "conf", "ratio", "nearer", "between")
     columns: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     for i in range(min(args.max_frames, len(samples))):
         sample = samples.load(i)
@@ -96,12 +96,12 @@ def main() -> None:
         if args.frame_out and i == 0:
             write_frame(args.frame_out, sample, result, min_depth)
         for key, value in zip(keys, (err, sky_phantom, result.confidence,
-                                     depth_jump_ratio(result.invdepth, min_depth), nearer, between)):
+                                     window_depth_ratio(result.invdepth, min_depth), nearer, between)):
             columns[key].append(value[m])
-    err, sky_phantom, conf, jump, nearer, between = (np.concatenate(columns[k]) for k in keys)
+    err, sky_phantom, conf, ratio, nearer, between = (np.concatenate(columns[k]) for k in keys)
     valid = ~np.isnan(err)
-    # each filter as (name, score, keep rule): kept where score >= t (confidence) or <= t (the jumps)
-    filters = [("min_confidence", conf, np.greater_equal), ("max_depth_jump", jump, np.less_equal),
+    # each filter as (name, score, keep rule): kept where score >= t (confidence) or <= t (the ratios)
+    filters = [("min_confidence", conf, np.greater_equal), ("max_depth_ratio", ratio, np.less_equal),
                ("nearer only", nearer, np.less_equal), ("between only", between, np.less_equal)]
     frames, ev = len(columns["err"]), err[valid]
     print(f"{Path(args.data).name} split={args.split} frames={frames} checkpoint={args.checkpoint} "
@@ -117,7 +117,7 @@ def main() -> None:
             print(row(name, t, keeps(score, t), err, sky_phantom, args.gross))
     print("thresholds a user would set:")
     for name, score, keeps in filters:
-        for t in CONFIDENCE_VALUES if name == "min_confidence" else JUMP_VALUES:
+        for t in CONFIDENCE_VALUES if name == "min_confidence" else RATIO_VALUES:
             print(row(name, t, keeps(score, t), err, sky_phantom, args.gross))
     if args.frame_out:
         print(f"wrote {args.frame_out}")
@@ -127,11 +127,11 @@ def main() -> None:
         print(f"wrote {args.out}")
 
 
-def write_frame(path: str, sample, result, min_depth: float, max_depth_jump: float = 2.0) -> None:
+def write_frame(path: str, sample, result, min_depth: float, max_depth_ratio: float = 2.0) -> None:
     """GT, prediction, |error| and the edge-filtered prediction of one frame, stacked, 3x nearest."""
     import cv2
 
-    filtered = filter_depth(result.depth, result.invdepth, result.confidence, min_depth, max_depth_jump=max_depth_jump)
+    filtered = filter_depth(result.depth, result.invdepth, result.confidence, min_depth, max_depth_ratio=max_depth_ratio)
     err = np.abs(invdepth_to_index(result.invdepth, min_depth) - invdepth_to_index(sample.invdepth, min_depth))
     dropped = np.isnan(filtered) & sample.eval_valid
     big = lambda img: cv2.resize(img, (img.shape[1] * 3, img.shape[0] * 3), interpolation=cv2.INTER_NEAREST)  # noqa: E731
@@ -141,7 +141,7 @@ def write_frame(path: str, sample, result, min_depth: float, max_depth_jump: flo
         labelled(big(colorize_depth(result.depth, min_depth)), "prediction"),
         labelled(big(colorize_error(err, sample.eval_valid)), "|error| (0-10 bins)"),
         labelled(big(colorize_depth(filtered, min_depth)),
-                 f"max_depth_jump: {max_depth_jump:g} (black: dropped, {100 * dropped.mean():.1f} % of the pixels"
+                 f"max_depth_ratio: {max_depth_ratio:g} (black: dropped, {100 * dropped.mean():.1f} % of the pixels"
                  + (f"; their error {err[dropped].mean():.1f} bins against {err[sample.eval_valid & ~dropped].mean():.1f})"
                     if dropped.any() else ")")),
     ], 0)

@@ -39,7 +39,7 @@
     # outputs
     max_output_rate: 0.0           # Hz, 0 = as fast as the network runs
     min_confidence: 0.0            # depth below this confidence -> NaN (0 = off)
-    max_depth_jump: 0.0            # depth edges -> NaN where a 3x3 window spans more than this depth ratio (0 = off; 2.0 for planners)
+    max_depth_ratio: 0.0           # depth edges -> NaN where a 3x3 window's far / near depth exceeds this (a ratio, not metres; 0 = off; e.g. 2.0)
     publish_confidence: false
     publish_depth_colormap: false  # bgr8 view of the depth on /omni/depth_colormap
     cloud_stride: 1

@@ -53,7 +53,7 @@ def test_check_output_filters_scores_every_filter_on_a_dataset(tmp_path):
     assert re.search(r"frames=2 .* sky pixels=[1-9]", out), out
     assert re.search(r"no filter\s+0\.000\s+kept 100\.0 %", out), out
     by_value = out.split("thresholds a user would set:")[1]
-    for name in ("min_confidence", "max_depth_jump", "nearer only", "between only"):
+    for name in ("min_confidence", "max_depth_ratio", "nearer only", "between only"):
         kept = [float(k) for k in re.findall(rf"^\s*{name}\s+[\d.]+\s+kept\s+([\d.]+) %", by_value, re.M)]
         assert len(kept) == 6 and kept == sorted(kept, reverse=True), (name, out)
     assert png.stat().st_size > 10_000 and (tmp_path / "frame.png").stat().st_size > 1_000

@@ -982,9 +982,10 @@ def test_a_set_failing_while_the_node_stops_is_not_reported(ros):
     assert not harness.error_logs("while stopping")
 
 
-def _side_outputs(harness, node, topics, prefix, outputs, images):
+def _side_outputs(harness, node, topics, prefix, outputs, images, with_diagnostics=False):
     """Spin a side node, publish sets of ``images`` to ``topics`` until it has published every one of ``outputs``
-    (names under ``prefix``: "depth", "points", "confidence") and return their messages of one stamp."""
+    (names under ``prefix``: "depth", "points", "confidence") and return their messages of one stamp;
+    ``with_diagnostics``: also the node's DiagnosticArray of then, as "diagnostics"."""
     kinds = {"depth": Image, "points": PointCloud2, "confidence": Image}
     tester = rclpy.create_node(f"{node.get_name()}_tester")
     pubs = [tester.create_publisher(Image, t, 10) for t in topics]
@@ -1005,7 +1006,10 @@ def _side_outputs(harness, node, topics, prefix, outputs, images):
             time.sleep(0.5)
         stamps = common_stamps()
         assert stamps, f"the side node did not publish {outputs} of one set: got {[len(v) for v in got.values()]}"
-        return {name: next(m for m in list(got[name]) if m.header.stamp.sec == stamps[0]) for name in outputs}
+        result = {name: next(m for m in list(got[name]) if m.header.stamp.sec == stamps[0]) for name in outputs}
+        if with_diagnostics:
+            result["diagnostics"] = node.diagnostics()
+        return result
 
 
 def test_min_confidence_publishes_nan_below_it(ros, scene):
@@ -1034,13 +1038,13 @@ def test_min_confidence_publishes_nan_below_it(ros, scene):
     assert np.isnan(pts["x"][low]).all() and not np.isnan(pts["x"][~low & np.isfinite(depth)]).any()
 
 
-def test_max_depth_jump_publishes_nan_at_depth_edges(ros, scene):
-    """``max_depth_jump: 2``: depth and points NaN on both sides of a depth edge, across the ERP
+def test_max_depth_ratio_publishes_nan_at_depth_edges(ros, scene):
+    """``max_depth_ratio: 2``: depth and points NaN on both sides of a depth edge, across the ERP
     seam too, and nowhere else. The side node's estimator returns a known map: columns at 2 m, one
     flying column at 4 m, then 10 m to the seam."""
     _, harness, cache = ros
     node, topics = _side_node("depth_node_jump", "/jcheck", cache, checkpoint="none", iterations=1,
-                              max_depth_jump=2.0)
+                              max_depth_ratio=2.0)
     estimate = node.estimator.estimate
 
     def step_edge(*args, **kwargs):
@@ -1052,7 +1056,7 @@ def test_max_depth_jump_publishes_nan_at_depth_edges(ros, scene):
         return dataclasses.replace(result, depth=depth, invdepth=1.0 / depth)
 
     node.estimator.estimate = step_edge
-    got = _side_outputs(harness, node, topics, "/jcheck", ["depth", "points"], scene.images)
+    got = _side_outputs(harness, node, topics, "/jcheck", ["depth", "points"], scene.images, with_diagnostics=True)
     depth = image_to_depth(got["depth"])
     w = depth.shape[1]
     edge_columns = [0, w // 2, w // 2 + 1, w - 1]  # 2 -> 4 m (1.99) stays; 4 -> 10 and 10 -> 2 m do not
@@ -1060,6 +1064,9 @@ def test_max_depth_jump_publishes_nan_at_depth_edges(ros, scene):
     assert np.isnan(depth).sum() == len(edge_columns) * depth.shape[0]
     pts = unpack_pointcloud2(got["points"])
     np.testing.assert_array_equal(np.isnan(pts["x"]), np.isnan(depth))  # the organised cloud: same holes
+    inference = next(st for st in got["diagnostics"].status if st.name.endswith("inference"))
+    shown = float({kv.key: kv.value for kv in inference.values}["no_estimate_pct"])
+    assert shown == pytest.approx(100 * len(edge_columns) / w, abs=0.01)  # each set: the same four columns
 
 
 def test_cloud_parameters_stride_max_range_unorganized(ros, scene):
@@ -1138,7 +1145,7 @@ def test_max_output_rate_caps_the_depth_rate(ros, scene):
             for cam, pub in enumerate(pubs):
                 pub.publish(harness.image_msg(scene.images[cam], stamps[-1]))
             time.sleep(0.1)
-        inference = next(st for st in node.diagnostics().status if st.name.endswith("inference"))
+        inference = next(st for st in got["diagnostics"].status if st.name.endswith("inference"))
         rate_shown.append(float({kv.key: kv.value for kv in inference.values}["output_rate_hz"]))
         time.sleep(0.7)
     sets_sent = len(stamps)

@@ -31,10 +31,11 @@ FOUR = [f"/c{i}/image_raw" for i in range(1, 5)]
     ("max_output_rate", math.inf),
     ("min_confidence", 1.5),
     ("min_confidence", math.nan),
-    ("max_depth_jump", 0.5),  # a ratio: 0 (off) or >= 1
-    ("max_depth_jump", -1.0),
-    ("max_depth_jump", math.inf),
-    ("max_depth_jump", math.nan),
+    ("max_depth_ratio", 0.5),  # a ratio: 0 (off) or > 1
+    ("max_depth_ratio", 1.0),  # would drop every pixel whose window is not exactly flat
+    ("max_depth_ratio", -1.0),
+    ("max_depth_ratio", math.inf),
+    ("max_depth_ratio", math.nan),
     ("cloud_stride", 0),
     ("cloud_max_range", -1.0),
     ("diagnostics_period", 0.0),
@@ -62,7 +63,7 @@ def test_inconsistent_parameters_are_refused(changes, message):
 def test_valid_edges_and_derived_topics():
     cfg = NodeConfig(image_topics=FOUR, camera_info_topics=[t.replace("image_raw", "camera_info") for t in FOUR],
                      image_transport="compressed", frozen_frames=0, topk=-1, min_confidence=1.0, device="cuda:1",
-                     sync_jump_back=0.0, max_depth_jump=1.0)
+                     sync_jump_back=0.0, max_depth_ratio=1.01)
     assert cfg.num_cameras == 4 and isinstance(cfg.image_topics, tuple)
     assert cfg.input_topics == tuple(f"{t}/compressed" for t in FOUR)
     six = [f"/c{i}/image_raw" for i in range(6)]  # a rig of six cameras: one CameraInfo topic each

@@ -406,10 +406,11 @@ class NodeConfig:
         0.0, "most depth outputs per second (0 = as fast as the network runs): a cap leaves CPU to other nodes; between outputs the newest set waits, older ones are dropped (dropped_stale_sets)")
     min_confidence: float = _param(
         0.0, "depth pixels with confidence below this are published as NaN (no estimate); 0 = off")
-    max_depth_jump: float = _param(
-        0.0, "depth pixels whose 3x3 neighbourhood spans a depth ratio above this (an edge: flying pixels "
-        "and the sides the network mixes) are published as NaN; drops about one pixel each side of every "
-        "edge and objects thinner than 3 pixels; 0 = off, e.g. 2.0 (>= 1)")
+    max_depth_ratio: float = _param(
+        0.0, "depth pixels whose 3x3 neighbourhood spans a larger ratio of depths (a ratio, not metres: "
+        "far / near > this marks a depth edge, with its flying pixels and the sides the network mixes) are "
+        "published as NaN; drops about one pixel each side of every edge and objects thinner than 3 pixels; "
+        "0 = off, else > 1, e.g. 2.0")
     publish_confidence: bool = _param(False, "also publish the confidence map (32FC1, [0, 1]) on /omni/confidence")
     publish_depth_colormap: bool = _param(
         False, "also publish a colour-mapped view of the depth on /omni/depth_colormap (bgr8 for "
@@ -456,8 +457,8 @@ class NodeConfig:
             "corrupt_frames": self.corrupt_frames >= 1,
             "max_output_rate": math.isfinite(self.max_output_rate) and self.max_output_rate >= 0,
             "min_confidence": 0.0 <= self.min_confidence <= 1.0,
-            "max_depth_jump": self.max_depth_jump == 0.0 or (math.isfinite(self.max_depth_jump)
-                                                            and self.max_depth_jump >= 1.0),
+            "max_depth_ratio": self.max_depth_ratio == 0.0 or (math.isfinite(self.max_depth_ratio)
+                                                              and self.max_depth_ratio > 1.0),
             "cloud_stride": self.cloud_stride >= 1,
             "cloud_max_range": self.cloud_max_range >= 0,
             "diagnostics_period": self.diagnostics_period > 0,

@@ -629,7 +629,7 @@ class DepthNode(Node):
         result = self.estimator.estimate(images)
         t1 = time.perf_counter()
         depth = filter_depth(result.depth, result.invdepth, result.confidence, self.estimator.rig.min_depth,
-                             self.cfg.min_confidence, self.cfg.max_depth_jump)
+                             self.cfg.min_confidence, self.cfg.max_depth_ratio)
         header = Header(stamp=_time_msg(job.stamp_ns), frame_id=self.cfg.frame_id)
         depth_msg = depth_to_image(depth, header)
         cloud_msg = erp_depth_to_pointcloud2(
@@ -664,6 +664,7 @@ class DepthNode(Node):
                 "callbacks_s": sum(f.callback_s for f in job.frames if f is not None),
                 "queue_wait_s": start - job.submitted,
                 "decode_s": t0 - t_decode,  # JPEG input: the set's full-size decodes
+                "no_estimate": float(np.isnan(depth).mean()),  # the share min_confidence / max_depth_ratio dropped
                 "estimate_s": t1 - t0,  # preprocessing (grey, resize) + network
                 "model_s": result.latency_s,  # network only
                 "pack_s": t2 - t1,
@@ -788,6 +789,8 @@ class DepthNode(Node):
             _kv("output_rate_hz", output_rate),
             _kv("latency_model_ms", mean_ms("model_s")),
             _kv("latency_end_to_end_ms", mean_ms("end_to_end_s")),
+            # the filters' share: an operator sees when they blank most of the view
+            _kv("no_estimate_pct", 100 * float(np.mean([t["no_estimate"] for t in timings])) if timings else float("nan")),
             _kv("inference_errors", worker.errors if worker else 0),
             _kv("device", self.estimator.device),
             _kv("precision", self.estimator.precision),
