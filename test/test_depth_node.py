@@ -982,10 +982,11 @@ def test_a_set_failing_while_the_node_stops_is_not_reported(ros):
     assert not harness.error_logs("while stopping")
 
 
-def _side_outputs(harness, node, topics, prefix, outputs, images, with_diagnostics=False):
+def _side_outputs(harness, node, topics, prefix, outputs, images, with_diagnostics=False, between=None):
     """Spin a side node, publish sets of ``images`` to ``topics`` until it has published every one of ``outputs``
     (names under ``prefix``: "depth", "points", "confidence") and return their messages of one stamp;
-    ``with_diagnostics``: also the node's DiagnosticArray of then, as "diagnostics"."""
+    ``with_diagnostics``: also the node's DiagnosticArray of then, as "diagnostics". ``between``: called
+    with that result while the node still runs, then the same again for sets sent after it returned."""
     kinds = {"depth": Image, "points": PointCloud2, "confidence": Image}
     tester = rclpy.create_node(f"{node.get_name()}_tester")
     pubs = [tester.create_publisher(Image, t, 10) for t in topics]
@@ -994,22 +995,30 @@ def _side_outputs(harness, node, topics, prefix, outputs, images, with_diagnosti
     with _spinning(node, tester):
         _wait_connected(harness, pubs, subs)
 
-        def common_stamps():
-            stamps = [{m.header.stamp.sec for m in list(got[name])} for name in outputs]
-            return sorted(set.intersection(*stamps))
+        def one_set(after_sec):
+            def common_stamps():
+                stamps = [{m.header.stamp.sec for m in list(got[name]) if m.header.stamp.sec > after_sec}
+                          for name in outputs]
+                return sorted(set.intersection(*stamps))
 
-        deadline = time.monotonic() + WAIT
-        while not common_stamps() and time.monotonic() < deadline:
-            stamp = harness.next_stamp()
-            for cam, pub in enumerate(pubs):
-                pub.publish(harness.image_msg(images[cam], stamp))
-            time.sleep(0.5)
-        stamps = common_stamps()
-        assert stamps, f"the side node did not publish {outputs} of one set: got {[len(v) for v in got.values()]}"
-        result = {name: next(m for m in list(got[name]) if m.header.stamp.sec == stamps[0]) for name in outputs}
-        if with_diagnostics:
-            result["diagnostics"] = node.diagnostics()
-        return result
+            deadline = time.monotonic() + WAIT
+            while not common_stamps() and time.monotonic() < deadline:
+                stamp = harness.next_stamp()
+                for cam, pub in enumerate(pubs):
+                    pub.publish(harness.image_msg(images[cam], stamp))
+                time.sleep(0.5)
+            stamps = common_stamps()
+            assert stamps, f"the side node did not publish {outputs} of one set: got {[len(v) for v in got.values()]}"
+            result = {name: next(m for m in list(got[name]) if m.header.stamp.sec == stamps[0]) for name in outputs}
+            if with_diagnostics:
+                result["diagnostics"] = node.diagnostics()
+            return result
+
+        result = one_set(-1)
+        if between is None:
+            return result
+        between(result)
+        return one_set(harness.next_stamp())  # sets sent from now on: their work starts after the change
 
 
 def test_min_confidence_publishes_nan_below_it(ros, scene):
@@ -1067,6 +1076,45 @@ def test_max_depth_ratio_publishes_nan_at_depth_edges(ros, scene):
     inference = next(st for st in got["diagnostics"].status if st.name.endswith("inference"))
     shown = float({kv.key: kv.value for kv in inference.values}["no_estimate_pct"])
     assert shown == pytest.approx(100 * len(edge_columns) / w, abs=0.01)  # each set: the same four columns
+
+
+def test_output_parameters_change_while_running_and_bad_values_are_refused(ros, scene):
+    """``ros2 param set`` on the output parameters: checked as at startup (a refused value leaves
+    both the parameter and the node as they were), applied from the next set on."""
+    _, harness, cache = ros
+    node, topics = _side_node("depth_node_params", "/qcheck", cache, checkpoint="none", iterations=1)
+    estimate = node.estimator.estimate
+
+    def step_edge(*args, **kwargs):  # 2 m on the left half, 10 m on the right: four edge columns
+        result = estimate(*args, **kwargs)
+        h, w = result.depth.shape
+        depth = np.where(np.arange(w) < w // 2, np.float32(2.0), np.float32(10.0))[None].repeat(h, axis=0)
+        return dataclasses.replace(result, depth=depth, invdepth=1.0 / depth)
+
+    node.estimator.estimate = step_edge
+
+    def set_parameters(before):
+        assert not np.isnan(image_to_depth(before["depth"])).any()  # the filter is off
+        for name, value, why in (("max_depth_ratio", 0.5, "out of range: max_depth_ratio=0.5"),
+                                 ("max_depth_ratio", True, "must be a number"),
+                                 ("cloud_stride", 0, "out of range: cloud_stride=0")):
+            result = node.set_parameters([Parameter(name, value=value)])[0]
+            assert not result.successful and why in result.reason, result.reason
+        assert node.get_parameter("max_depth_ratio").value == 0.0 and node.cfg.max_depth_ratio == 0.0
+        result = node.set_parameters([Parameter("max_depth_ratio", value=2)])[0]  # an integer is a number
+        assert result.successful and node.cfg.max_depth_ratio == 2.0
+        assert node.set_parameters([Parameter("cloud_organized", value=False)])[0].successful
+        assert node.set_parameters([Parameter("max_output_rate", value=4)])[0].successful
+        assert node.worker.min_period_s == 0.25  # the worker's cap follows
+        assert node.set_parameters([Parameter("max_output_rate", value=0.0)])[0].successful
+        assert node.worker.min_period_s == 0.0
+
+    got = _side_outputs(harness, node, topics, "/qcheck", ["depth", "points"], scene.images, between=set_parameters)
+    depth = image_to_depth(got["depth"])
+    w = depth.shape[1]
+    assert np.flatnonzero(np.isnan(depth).all(axis=0)).tolist() == [0, w // 2 - 1, w // 2, w - 1]
+    assert got["points"].height == 1 and got["points"].width == np.isfinite(depth).sum()  # dense now
+    assert harness.wait_for(lambda: any("max_depth_ratio 0.0 -> 2.0" in m.msg for m in harness.logs), 5)
 
 
 def test_cloud_parameters_stride_max_range_unorganized(ros, scene):
@@ -1145,7 +1193,7 @@ def test_max_output_rate_caps_the_depth_rate(ros, scene):
             for cam, pub in enumerate(pubs):
                 pub.publish(harness.image_msg(scene.images[cam], stamps[-1]))
             time.sleep(0.1)
-        inference = next(st for st in got["diagnostics"].status if st.name.endswith("inference"))
+        inference = next(st for st in node.diagnostics().status if st.name.endswith("inference"))
         rate_shown.append(float({kv.key: kv.value for kv in inference.values}["output_rate_hz"]))
         time.sleep(0.7)
     sets_sent = len(stamps)
@@ -1275,8 +1323,9 @@ def test_parameters_match_nodeconfig_and_params_file(ros, tmp_path):
     erp = node.estimator.erp
     for name, value in {"erp_height": erp.height, "erp_width": erp.width, "erp_phi_max_deg": erp.phi_max_deg}.items():
         assert node.get_parameter(name).value == value and node.describe_parameter(name).read_only
-    result = node.set_parameters([Parameter("min_confidence", value=0.5)])[0]
-    assert not result.successful and "restart" in result.reason
+    result = node.set_parameters([Parameter("sync_slop", value=0.02)])[0]  # read at startup
+    assert not result.successful and "restart" in result.reason and "max_depth_ratio" in result.reason
+    assert node.get_parameter("sync_slop").value == 0.01 and node.cfg.sync_slop == 0.01
     doc = (ROOT / "docs" / "ros_interface.md").read_text()
     missing = [n for n in sorted(fields | set(READ_ONLY_PARAMETERS)) if f"`{n}`" not in doc]
     assert not missing, f"docs/ros_interface.md lacks {missing}"

@@ -2,6 +2,8 @@
 
 import threading
 
+import pytest
+
 from freeomnimvs_ros.ros.inference_worker import LatestWorker
 
 
@@ -128,3 +130,27 @@ def test_poke_is_not_held_back_by_the_rate_cap():
 
     with pytest.raises(ValueError, match="min_period_s"):
         LatestWorker(lambda item: None, min_period_s=-1.0)
+
+
+def test_lifting_the_rate_cap_while_an_item_waits_starts_it_at_once():
+    import time
+
+    starts = []
+    w = LatestWorker(lambda item: starts.append((item, time.monotonic())), min_period_s=30.0)
+    try:
+        w.submit(1)
+        assert w.wait_idle(5) and [i for i, _ in starts] == [1]
+        w.submit(2)  # held back by the 30 s cap
+        time.sleep(0.3)
+        assert len(starts) == 1
+        lifted = time.monotonic()
+        w.set_min_period(0.0)
+        assert w.wait_idle(5) and [i for i, _ in starts] == [1, 2]
+        assert starts[1][1] - lifted < 1.0  # not the rest of the 30 s
+        w.set_min_period(0.5)  # a new cap counts from the last start
+        w.submit(3)
+        assert w.wait_idle(5) and starts[2][1] - starts[1][1] >= 0.5 - 0.005
+        with pytest.raises(ValueError, match="min_period_s"):
+            w.set_min_period(float("nan"))
+    finally:
+        w.stop(5)

@@ -74,6 +74,11 @@ POINTS_TOPIC = "/omni/points"
 CONFIDENCE_TOPIC = "/omni/confidence"
 DEPTH_COLORMAP_TOPIC = "/omni/depth_colormap"
 DIAGNOSTICS_TOPIC = "/diagnostics"
+# what ros2 param set may change while the node runs: what it does with each depth it publishes
+RUNTIME_PARAMETERS = frozenset({
+    "min_confidence", "max_depth_ratio", "max_output_rate", "cloud_stride", "cloud_max_range", "cloud_organized",
+})
+
 READ_ONLY_PARAMETERS = {
     "erp_height": "ERP output height in pixels (read-only: set by the model)",
     "erp_width": "ERP output width in pixels, 360 degrees of longitude (read-only: set by the model)",
@@ -341,10 +346,35 @@ class DepthNode(Node):
         return est
 
     def _on_set_parameters(self, params: Sequence[Any]) -> SetParametersResult:
-        names = ", ".join(p.name for p in params)
-        return SetParametersResult(
-            successful=False, reason=f"depth_node parameters are read at startup ({names}); restart the node"
-        )
+        """``ros2 param set``: the output parameters (:data:`RUNTIME_PARAMETERS`) change from the next
+        set on, checked as at startup; the others are read at startup and refused."""
+        fixed = [p.name for p in params if p.name not in RUNTIME_PARAMETERS]
+        if fixed:
+            return SetParametersResult(
+                successful=False, reason=f"depth_node parameters are read at startup ({', '.join(fixed)}); "
+                f"restart the node (settable while running: {', '.join(sorted(RUNTIME_PARAMETERS))})")
+        changes: dict[str, Any] = {}
+        for p in params:
+            value, default = p.value, getattr(self.cfg, p.name)
+            if isinstance(default, float):  # declared with dynamic typing: an integer is a number too
+                if isinstance(value, bool) or not isinstance(value, (int, float)):
+                    return SetParametersResult(successful=False, reason=f"{p.name} must be a number, got {value!r}")
+                value = float(value)
+            elif type(value) is not type(default):
+                return SetParametersResult(
+                    successful=False, reason=f"{p.name} must be {type(default).__name__}, got {value!r}")
+            changes[p.name] = value
+        try:
+            cfg = dataclasses.replace(self.cfg, **changes)
+        except ConfigError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        old = self.cfg
+        self.cfg, self._pc = cfg, cfg.pointcloud_config()  # each read whole by the worker, once per set
+        if self.worker is not None and cfg.max_output_rate != old.max_output_rate:
+            self.worker.set_min_period(1.0 / cfg.max_output_rate if cfg.max_output_rate > 0 else 0.0)
+        self.get_logger().info("parameters changed: " + ", ".join(
+            f"{name} {getattr(old, name)!r} -> {value!r}" for name, value in changes.items()))
+        return SetParametersResult(successful=True)
 
     # --------------------------------------------------------- callbacks
 
@@ -628,13 +658,14 @@ class DepthNode(Node):
         t0 = time.perf_counter()
         result = self.estimator.estimate(images)
         t1 = time.perf_counter()
+        cfg, pc = self.cfg, self._pc  # one snapshot per set: ros2 param set may replace them meanwhile
         depth = filter_depth(result.depth, result.invdepth, result.confidence, self.estimator.rig.min_depth,
-                             self.cfg.min_confidence, self.cfg.max_depth_ratio)
+                             cfg.min_confidence, cfg.max_depth_ratio)
         header = Header(stamp=_time_msg(job.stamp_ns), frame_id=self.cfg.frame_id)
         depth_msg = depth_to_image(depth, header)
         cloud_msg = erp_depth_to_pointcloud2(
-            depth, result.erp, header, intensity=result.confidence, stride=self._pc.stride,
-            max_range=self._pc.max_range, organized=self._pc.organized,
+            depth, result.erp, header, intensity=result.confidence, stride=pc.stride,
+            max_range=pc.max_range, organized=pc.organized,
         )
         conf_msg = depth_to_image(result.confidence, header) if self.confidence_pub is not None else None
         colormap_msg = (

@@ -44,6 +44,7 @@ class LatestWorker(Generic[T]):
         if not (math.isfinite(min_period_s) and min_period_s >= 0):
             raise ValueError(f"min_period_s must be finite and >= 0, got {min_period_s!r}")
         self.min_period_s = float(min_period_s)
+        self._last_start: float | None = None  # monotonic time the last item started
         self._next_start = 0.0  # monotonic time before which no item is started (the rate cap)
         self._process = process
         self._prepare = prepare
@@ -80,6 +81,17 @@ class LatestWorker(Generic[T]):
             self.submitted += 1
             self._cond.notify()
         return not replaced
+
+    def set_min_period(self, min_period_s: float) -> None:
+        """Change the rate cap while running: the next item may start ``min_period_s`` after the last
+        one started (at once if that is past), so lifting a long cap does not wait out the old one."""
+        if not (math.isfinite(min_period_s) and min_period_s >= 0):
+            raise ValueError(f"min_period_s must be finite and >= 0, got {min_period_s!r}")
+        with self._cond:
+            self.min_period_s = float(min_period_s)
+            if self._last_start is not None:
+                self._next_start = self._last_start + self.min_period_s
+            self._cond.notify_all()
 
     def poke(self) -> None:
         """Wake the worker to run ``prepare`` even without an item."""
@@ -139,7 +151,9 @@ class LatestWorker(Generic[T]):
                 if self._prepare is not None:
                     self._guarded(self._prepare)
                 if has_item:
-                    self._next_start = time.monotonic() + self.min_period_s
+                    with self._cond:
+                        self._last_start = time.monotonic()
+                        self._next_start = self._last_start + self.min_period_s
                     start = time.perf_counter()
                     ok = self._guarded(lambda: self._process(item))  # type: ignore[arg-type]
                     self.last_process_s = time.perf_counter() - start
