@@ -480,11 +480,13 @@ def test_a_frame_whose_ground_truth_cannot_be_read_leaves_none_of_its_messages(d
     assert "ground-truth file not found" in capsys.readouterr().err and not first.exists()
 
 
-def _camera_bag(path: Path, frames, info_cameras=None, extra=None, offsets_ns=None, info_change=None) -> Path:
+def _camera_bag(path: Path, frames, info_cameras=None, extra=None, offsets_ns=None, info_change=None,
+                info_edit=None) -> Path:
     """A bag of ``frames`` (one image per camera each) on /omni/camN/image_raw at 5 Hz, with a
     CameraInfo per image from ``info_cameras`` and ``extra`` {topic: (array, encoding)} per frame;
     ``offsets_ns[v]`` shifts camera v's stamps (drivers that stamp their own frames);
-    ``info_change`` = (k, cameras): the CameraInfo from ``cameras`` from frame k on."""
+    ``info_change`` = (k, cameras): the CameraInfo from ``cameras`` from frame k on; ``info_edit(v, msg)``
+    may change camera v's CameraInfo messages before they are written."""
     with Writer(path, version=8) as writer:
         n = len(frames[0])
         cams = [writer.add_connection(f"/omni/cam{v}/image_raw", bag_tools.IMAGE_TYPE, typestore=TS)
@@ -501,6 +503,8 @@ def _camera_bag(path: Path, frames, info_cameras=None, extra=None, offsets_ns=No
                 if info_cameras:
                     now = info_change[1] if info_change and k >= info_change[0] else info_cameras
                     info = camera_info_msg(now[v], stamp, f"cam{v + 1}")
+                    if info_edit is not None:
+                        info_edit(v, info)
                     writer.write(infos[v], stamp, TS.serialize_cdr(info, bag_tools.INFO_TYPE))
             for topic, (array, encoding) in (extra or {}).items():
                 msg = array_to_bag_image(array, stamp, "omni_rig")
@@ -619,6 +623,35 @@ def test_a_camera_info_that_changes_during_the_bag_applies_from_then_on(checkpoi
     assert focal[:2] == [before, before] and focal[3:] == [after, after]  # set 2 may run just before its CameraInfo
     for rig, _ in estimator_calls:  # the others as they were
         assert [rig.cameras[v].camera.to_dict() for v in (0, 2, 3)] == [cams()[v].to_dict() for v in (0, 2, 3)]
+
+
+def test_a_new_resolution_with_its_camera_info_and_an_unusable_camera_info(checkpoint, tmp_path, estimator_calls):
+    """Camera 1 switches to 48x48 images with a 48x48 CameraInfo at frame 2: the image that comes
+    before its CameraInfo is refused as in the node, then the new intrinsics apply and every later
+    set runs. Camera 4's CameraInfo holds NaN from frame 3 on: one bad message, not one per image, and
+    camera 4 keeps the intrinsics of its earlier CameraInfo."""
+    packaged = load_rig(default_rig_path())
+
+    def cams(size_1=(48, 64)):
+        return [EquidistantCamera(16.0 + v, 16.5, (size_1[1] - 1) / 2 if v == 0 else 31.5, 23.5,
+                                  [0.05, -0.01, 0.002, -0.0003], size_1 if v == 0 else (48, 64),
+                                  packaged.cameras[v].camera.max_fov_deg) for v in range(4)]
+
+    def nan_d(v, info):
+        if v == 3 and info.header.stamp.sec * NS + info.header.stamp.nanosec >= NS + 3 * NS // 5:  # frame 3 on
+            info.d = np.array([np.nan, 0.0, 0.0, 0.0])
+
+    rng = np.random.default_rng(3)
+    frames = [[rng.integers(0, 255, (48, 48) if (v == 0 and k >= 2) else (48, 64), dtype=np.uint8) for v in range(4)]
+              for k in range(5)]
+    bag = _camera_bag(tmp_path / "rescaled", frames, info_cameras=cams(), info_change=(2, cams(size_1=(48, 48))),
+                      info_edit=nan_d)
+    report = evaluate_bag(bag, str(checkpoint), out_dir=tmp_path / "o", images=0, show_progress=False)
+    assert report.bad_messages == {"/omni/cam4/camera_info": 1, "/omni/cam1/image_raw": 1}, report.notes
+    assert report.sets == 4 and report.calibration_changes == 1, report.notes
+    sizes = [(rig.cameras[0].camera.height, rig.cameras[0].camera.width) for rig, _ in estimator_calls]
+    assert sizes == [(48, 64), (48, 64), (48, 48), (48, 48)]
+    assert all(rig.cameras[3].camera.to_dict() == cams()[3].to_dict() for rig, _ in estimator_calls)
 
 
 def test_evaluate_matches_cameras_whose_stamps_are_a_few_milliseconds_apart(dataset, checkpoint, tmp_path):

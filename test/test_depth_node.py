@@ -1097,6 +1097,7 @@ def test_output_parameters_change_while_running_and_bad_values_are_refused(ros, 
         assert not np.isnan(image_to_depth(before["depth"])).any()  # the filter is off
         for name, value, why in (("max_depth_ratio", 0.5, "out of range: max_depth_ratio=0.5"),
                                  ("max_depth_ratio", True, "must be a number"),
+                                 ("max_output_rate", 1e-320, "out of range: max_output_rate=1e-320"),
                                  ("cloud_stride", 0, "out of range: cloud_stride=0")):
             result = node.set_parameters([Parameter(name, value=value)])[0]
             assert not result.successful and why in result.reason, result.reason
@@ -1326,6 +1327,8 @@ def test_parameters_match_nodeconfig_and_params_file(ros, tmp_path):
     result = node.set_parameters([Parameter("sync_slop", value=0.02)])[0]  # read at startup
     assert not result.successful and "restart" in result.reason and "max_depth_ratio" in result.reason
     assert node.get_parameter("sync_slop").value == 0.01 and node.cfg.sync_slop == 0.01
+    # its current value is no change: ros2 param load of the whole params file works
+    assert node.set_parameters([Parameter("sync_slop", value=0.01)])[0].successful
     doc = (ROOT / "docs" / "ros_interface.md").read_text()
     missing = [n for n in sorted(fields | set(READ_ONLY_PARAMETERS)) if f"`{n}`" not in doc]
     assert not missing, f"docs/ros_interface.md lacks {missing}"

@@ -149,7 +149,7 @@ def test_lifting_the_rate_cap_while_an_item_waits_starts_it_at_once():
         assert starts[1][1] - lifted < 1.0  # not the rest of the 30 s
         w.set_min_period(0.5)  # a new cap counts from the last start
         w.submit(3)
-        assert w.wait_idle(5) and starts[2][1] - starts[1][1] >= 0.5 - 0.005
+        assert w.wait_idle(5) and starts[2][1] - starts[1][1] >= 0.5 - 0.05  # starts[] lag the worker's own
         with pytest.raises(ValueError, match="min_period_s"):
             w.set_min_period(float("nan"))
     finally:

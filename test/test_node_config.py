@@ -29,6 +29,7 @@ FOUR = [f"/c{i}/image_raw" for i in range(1, 5)]
     ("corrupt_frames", 0),
     ("max_output_rate", -1.0),
     ("max_output_rate", math.inf),
+    ("max_output_rate", 1e-320),  # its period would be infinite
     ("min_confidence", 1.5),
     ("min_confidence", math.nan),
     ("max_depth_ratio", 0.5),  # a ratio: 0 (off) or > 1

@@ -455,7 +455,10 @@ class NodeConfig:
             "saturated_fraction": 0.0 < self.saturated_fraction <= 1.0,
             "frozen_frames": self.frozen_frames >= 0 and self.frozen_frames != 1,
             "corrupt_frames": self.corrupt_frames >= 1,
-            "max_output_rate": math.isfinite(self.max_output_rate) and self.max_output_rate >= 0,
+            # 0 = off, else its period must be finite too (1e-320 Hz would be an infinite one)
+            "max_output_rate": self.max_output_rate == 0 or (
+                math.isfinite(self.max_output_rate) and self.max_output_rate > 0
+                and math.isfinite(1.0 / self.max_output_rate)),
             "min_confidence": 0.0 <= self.min_confidence <= 1.0,
             "max_depth_ratio": self.max_depth_ratio == 0.0 or (math.isfinite(self.max_depth_ratio)
                                                               and self.max_depth_ratio > 1.0),
@@ -483,6 +486,11 @@ class NodeConfig:
 
     def sync_config(self) -> SyncConfig:
         return SyncConfig(slop_s=self.sync_slop, queue_size=self.sync_queue_size, jump_back_s=self.sync_jump_back)
+
+    @property
+    def min_output_period_s(self) -> float:
+        """Seconds between the starts of two depth outputs at most ``max_output_rate`` (0: no cap)."""
+        return 1.0 / self.max_output_rate if self.max_output_rate > 0 else 0.0
 
     def pointcloud_config(self) -> PointCloudConfig:
         return PointCloudConfig(

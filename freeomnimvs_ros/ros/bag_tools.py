@@ -643,6 +643,20 @@ def _picture(images: Sequence[Any], pred_inv: Any, max_inv: float, gt_inv: Any =
     return np.concatenate(rows, axis=0)
 
 
+_BAD_INFO = "unusable"  # first item of the key of a CameraInfo that info_key refuses
+
+
+def _info_key_or_marker(info: Any) -> tuple:
+    """``info_key``, or for a CameraInfo it refuses (NaN in k or d) (_BAD_INFO, its problem), which
+    compares equal for the same bad values (NaN != NaN would make every one new)."""
+    from .camera_info import CameraInfoError, info_key
+
+    try:
+        return info_key(info)
+    except CameraInfoError as exc:
+        return (_BAD_INFO, str(exc))
+
+
 def evaluate_bag(
     bag: str | Path,
     checkpoint: str = "default",
@@ -680,7 +694,7 @@ def evaluate_bag(
         PUBLISHED_METRIC_NAMES, MetricAccumulator, format_table, invdepth_to_index, json_numbers, nearer_than_sweep,
     )
     from .camera_health import LowBitDepthProbe
-    from .camera_info import CameraInfoError, camera_from_info, check_image_size, info_key
+    from .camera_info import CameraInfoError, camera_from_info, check_image_size
     from .image_conversion import ImageConversionError, scale_to_white_level
     from .sync import ApproximateTimeSync
 
@@ -775,7 +789,7 @@ def evaluate_bag(
                         done.add(i)
                         continue
                     try:
-                        seen_keys[i] = info_key(info)
+                        seen_keys[i] = _info_key_or_marker(info)
                         rig = rig.with_camera(i, camera_from_info(info, rig.cameras[i].camera, image_hw[i]))
                         applied.append(i)
                     except CameraInfoError as exc:
@@ -846,16 +860,16 @@ def evaluate_bag(
         def on_camera_info(i: int, topic: str, info: Any) -> None:
             if str(info.distortion_model) != "equidistant":
                 return
-            try:
-                key = info_key(info)
-            except CameraInfoError as exc:
-                count_bad(topic, str(exc))
-                return
-            if key != seen_keys.get(i):
-                seen_keys[i] = key
+            key = _info_key_or_marker(info)
+            if key == seen_keys.get(i):
+                return  # the usual case: the same CameraInfo with every image (a bad one counts once)
+            seen_keys[i] = key
+            if key[0] == _BAD_INFO:
+                count_bad(topic, key[1])
+            else:
                 info_pending[i] = info
 
-        def apply_camera_info(set_stamp_s: float) -> None:
+        def apply_camera_info(stamp_s: float) -> None:
             """The node's rule: a changed CameraInfo is checked against its camera's images and, when the
             geometry changes, the sweep table is rebuilt before the next set runs."""
             nonlocal rig
@@ -872,8 +886,9 @@ def evaluate_bag(
                 estimator.set_rig(new_rig)
                 rig = new_rig
                 report.calibration_changes += 1
-                report.notes.append(f"CameraInfo of camera{'s' if len(changed) > 1 else ''} {', '.join(changed)} "
-                                    f"changed: its intrinsics apply from the set at {set_stamp_s:.6f} s on")
+                if len(report.notes) < 20:  # the cap of count_bad's notes: a flapping calibration is counted
+                    report.notes.append(f"CameraInfo of camera{'s' if len(changed) > 1 else ''} {', '.join(changed)} "
+                                        f"changed: its intrinsics apply from {stamp_s:.6f} s on")
 
         info_conns_by_camera = {i: name for i, name in info_conns.values()}
         info_read: dict[int, int] = {}  # connection id -> CameraInfo messages read in the replay
@@ -919,11 +934,14 @@ def evaluate_bag(
                         report.gt_unmatched += 1
                 continue
             i = stream_of[conn.id]
-            cam = rig.cameras[i].camera
             try:
                 if stamp <= 0:
                     raise ImageConversionError(f"{conn.topic}: stamp 0 (unset)")
                 image = bag_image_to_array(msg, conn.topic)
+                last_hw[i] = image.shape[:2]  # before the size check, as the node: a new CameraInfo is judged by it
+                if i in info_pending:  # a new resolution with its new CameraInfo: applied before this image is judged
+                    apply_camera_info(stamp / _NS)
+                cam = rig.cameras[i].camera
                 check_image_size(image.shape[0], image.shape[1], cam.height, cam.width, f"{conn.topic} image")
             except (ImageConversionError, CameraInfoError) as exc:
                 count_bad(conn.topic, str(exc))
@@ -933,11 +951,10 @@ def evaluate_bag(
                 if bits is not None:
                     low_bits.setdefault(bits, []).append(conn.topic)
                 image = scale_to_white_level(image, image_white_level)
-            last_hw[i] = image.shape[:2]
             matched = sync.add(i, divmod(stamp, _NS), image)  # (sec, nanosec): an int would be seconds
             if matched is None:
                 continue
-            if info_pending:
+            if info_pending:  # changes whose camera had no image since
                 apply_camera_info(matched.stamp_s)
             try:
                 result = estimator.estimate(list(matched.items))

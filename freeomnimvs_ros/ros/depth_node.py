@@ -151,6 +151,15 @@ def _kv(key: str, value: Any) -> KeyValue:
     return KeyValue(key=key, value=str(value))
 
 
+def _same_value(a: Any, b: Any) -> bool:
+    """Two parameter values are the same (an integer and its float are; lists compare by items)."""
+    if isinstance(a, (list, tuple)) or isinstance(b, (list, tuple)):
+        return isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and list(a) == list(b)
+    if isinstance(a, bool) or isinstance(b, bool):
+        return type(a) is type(b) and a == b
+    return a == b
+
+
 # what the conversions raise for input they refuse; anything else is still bad input, named by its type
 _EXPECTED_BAD_INPUT = (ImageConversionError, CameraInfoError, SyncError, ValueError, TypeError)
 
@@ -229,7 +238,7 @@ class DepthNode(Node):
         self.calibration_rebuilds = 0
         self._last_return = 0.0
 
-        self._pc = cfg.pointcloud_config()
+        self._stall_floor = (0.0, 0.0)  # (monotonic time, stall_s): the old cap's stall time, until then
         input_qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST,
             depth=cfg.qos_depth,
@@ -251,7 +260,7 @@ class DepthNode(Node):
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         self.worker = LatestWorker(
             self._process, prepare=self._apply_calibration, on_error=self._on_worker_error,
-            min_period_s=1.0 / cfg.max_output_rate if cfg.max_output_rate > 0 else 0.0)
+            min_period_s=cfg.min_output_period_s)
         image_type = CompressedImage if cfg.image_transport == "compressed" else Image
         self._image_subs = [
             self.create_subscription(image_type, topic, lambda msg, i=i: self._on_image(i, msg), input_qos)
@@ -348,13 +357,15 @@ class DepthNode(Node):
     def _on_set_parameters(self, params: Sequence[Any]) -> SetParametersResult:
         """``ros2 param set``: the output parameters (:data:`RUNTIME_PARAMETERS`) change from the next
         set on, checked as at startup; the others are read at startup and refused."""
-        fixed = [p.name for p in params if p.name not in RUNTIME_PARAMETERS]
+        # a fixed parameter set to its current value is no change (ros2 param load of the whole YAML)
+        fixed = [p.name for p in params
+                 if p.name not in RUNTIME_PARAMETERS and not _same_value(p.value, self.get_parameter(p.name).value)]
         if fixed:
             return SetParametersResult(
                 successful=False, reason=f"depth_node parameters are read at startup ({', '.join(fixed)}); "
                 f"restart the node (settable while running: {', '.join(sorted(RUNTIME_PARAMETERS))})")
         changes: dict[str, Any] = {}
-        for p in params:
+        for p in (p for p in params if p.name in RUNTIME_PARAMETERS):
             value, default = p.value, getattr(self.cfg, p.name)
             if isinstance(default, float):  # declared with dynamic typing: an integer is a number too
                 if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -369,12 +380,21 @@ class DepthNode(Node):
         except ConfigError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         old = self.cfg
-        self.cfg, self._pc = cfg, cfg.pointcloud_config()  # each read whole by the worker, once per set
-        if self.worker is not None and cfg.max_output_rate != old.max_output_rate:
-            self.worker.set_min_period(1.0 / cfg.max_output_rate if cfg.max_output_rate > 0 else 0.0)
-        self.get_logger().info("parameters changed: " + ", ".join(
-            f"{name} {getattr(old, name)!r} -> {value!r}" for name, value in changes.items()))
+        if cfg.max_output_rate != old.max_output_rate:
+            if self.worker is not None:
+                self.worker.set_min_period(cfg.min_output_period_s)
+            # the last output may be one old period back: no "no depth" warning for that long
+            self._stall_floor = (time.monotonic() + self._stall_s(old), self._stall_s(old))
+        self.cfg = cfg  # one reference: the worker reads it once per set
+        if changes:
+            self.get_logger().info("parameters changed: " + ", ".join(
+                f"{name} {getattr(old, name)!r} -> {value!r}" for name, value in changes.items()))
         return SetParametersResult(successful=True)
+
+    @staticmethod
+    def _stall_s(cfg: NodeConfig) -> float:
+        """How long without a set or an output is a stall: a rate cap spaces the outputs out."""
+        return max(_STALL_S, 2.0 * cfg.min_output_period_s)
 
     # --------------------------------------------------------- callbacks
 
@@ -658,10 +678,11 @@ class DepthNode(Node):
         t0 = time.perf_counter()
         result = self.estimator.estimate(images)
         t1 = time.perf_counter()
-        cfg, pc = self.cfg, self._pc  # one snapshot per set: ros2 param set may replace them meanwhile
+        cfg = self.cfg  # one snapshot per set: ros2 param set may replace it meanwhile
+        pc = cfg.pointcloud_config()
         depth = filter_depth(result.depth, result.invdepth, result.confidence, self.estimator.rig.min_depth,
                              cfg.min_confidence, cfg.max_depth_ratio)
-        header = Header(stamp=_time_msg(job.stamp_ns), frame_id=self.cfg.frame_id)
+        header = Header(stamp=_time_msg(job.stamp_ns), frame_id=cfg.frame_id)
         depth_msg = depth_to_image(depth, header)
         cloud_msg = erp_depth_to_pointcloud2(
             depth, result.erp, header, intensity=result.confidence, stride=pc.stride,
@@ -767,7 +788,10 @@ class DepthNode(Node):
         worker = self.worker
         n_usable = sum(usable)
         # a rate cap spaces the outputs out: "no depth for a while" is measured against it
-        stall_s = max(_STALL_S, 2.0 / self.cfg.max_output_rate) if self.cfg.max_output_rate > 0 else _STALL_S
+        stall_s = self._stall_s(self.cfg)
+        floor_until, floor_s = self._stall_floor
+        if now < floor_until:  # the cap was just lifted: the last output may be an old period back
+            stall_s = max(stall_s, floor_s)
         # from the last set, or the last camera's return (after a pause the first set is a moment away)
         since_set = now - max(self._started_at if last_set_at is None else last_set_at, last_return)
         sync_status = DiagnosticStatus(level=DiagnosticStatus.OK, name=f"{name}: sync", message="ok")
