@@ -1083,9 +1083,10 @@ def test_output_parameters_change_while_running_and_bad_values_are_refused(ros, 
     both the parameter and the node as they were), applied from the next set on."""
     _, harness, cache = ros
     node, topics = _side_node("depth_node_params", "/qcheck", cache, checkpoint="none", iterations=1)
-    estimate = node.estimator.estimate
+    estimate, options = node.estimator.estimate, []
 
     def step_edge(*args, **kwargs):  # 2 m on the left half, 10 m on the right: four edge columns
+        options.append(kwargs)
         result = estimate(*args, **kwargs)
         h, w = result.depth.shape
         depth = np.where(np.arange(w) < w // 2, np.float32(2.0), np.float32(10.0))[None].repeat(h, axis=0)
@@ -1109,6 +1110,9 @@ def test_output_parameters_change_while_running_and_bad_values_are_refused(ros, 
         assert node.worker.min_period_s == 0.25  # the worker's cap follows
         assert node.set_parameters([Parameter("max_output_rate", value=0.0)])[0].successful
         assert node.worker.min_period_s == 0.0
+        assert options[-1] == {"iterations": 1, "topk": 3}  # the startup iterations, the checkpoint's top-k
+        assert node.set_parameters([Parameter("iterations", value=2), Parameter("topk", value=0)])[0].successful
+        options.clear()
 
     got = _side_outputs(harness, node, topics, "/qcheck", ["depth", "points"], scene.images, between=set_parameters)
     depth = image_to_depth(got["depth"])
@@ -1116,6 +1120,7 @@ def test_output_parameters_change_while_running_and_bad_values_are_refused(ros, 
     assert np.flatnonzero(np.isnan(depth).all(axis=0)).tolist() == [0, w // 2 - 1, w // 2, w - 1]
     assert got["points"].height == 1 and got["points"].width == np.isfinite(depth).sum()  # dense now
     assert harness.wait_for(lambda: any("max_depth_ratio 0.0 -> 2.0" in m.msg for m in harness.logs), 5)
+    assert options and all(o == {"iterations": 2, "topk": None} for o in options)  # 0: no top-k
 
 
 def test_cloud_parameters_stride_max_range_unorganized(ros, scene):

@@ -74,9 +74,10 @@ POINTS_TOPIC = "/omni/points"
 CONFIDENCE_TOPIC = "/omni/confidence"
 DEPTH_COLORMAP_TOPIC = "/omni/depth_colormap"
 DIAGNOSTICS_TOPIC = "/diagnostics"
-# what ros2 param set may change while the node runs: what it does with each depth it publishes
+# what ros2 param set may change while the node runs: how each set is run and what is published
 RUNTIME_PARAMETERS = frozenset({
-    "min_confidence", "max_depth_ratio", "max_output_rate", "cloud_stride", "cloud_max_range", "cloud_organized",
+    "iterations", "topk", "min_confidence", "max_depth_ratio", "max_output_rate",
+    "cloud_stride", "cloud_max_range", "cloud_organized",
 })
 
 READ_ONLY_PARAMETERS = {
@@ -348,11 +349,17 @@ class DepthNode(Node):
                 if cfg.checkpoint == "default" else ""
             )
             raise StartupError(f"cannot load checkpoint {cfg.checkpoint!r}: {exc}{hint}") from None
-        est.configure(
-            iterations=cfg.iterations or None,
-            topk="keep" if cfg.topk < 0 else (None if cfg.topk == 0 else cfg.topk),
-        )
+        # the checkpoint's own values: what iterations: 0 and topk: -1 mean, at startup and later
+        self._checkpoint_iterations, self._checkpoint_topk = est.model_cfg.iterations, est.model_cfg.topk
+        est.configure(**self._inference_options(cfg))
         return est
+
+    def _inference_options(self, cfg: NodeConfig) -> dict[str, Any]:
+        """``iterations`` and ``topk`` for the estimator: 0 / -1 are the checkpoint's, topk 0 none."""
+        return {
+            "iterations": cfg.iterations or self._checkpoint_iterations,
+            "topk": self._checkpoint_topk if cfg.topk < 0 else (None if cfg.topk == 0 else cfg.topk),
+        }
 
     def _on_set_parameters(self, params: Sequence[Any]) -> SetParametersResult:
         """``ros2 param set``: the output parameters (:data:`RUNTIME_PARAMETERS`) change from the next
@@ -676,9 +683,9 @@ class DepthNode(Node):
                 self._too_few_cameras(present)
             return
         t0 = time.perf_counter()
-        result = self.estimator.estimate(images)
-        t1 = time.perf_counter()
         cfg = self.cfg  # one snapshot per set: ros2 param set may replace it meanwhile
+        result = self.estimator.estimate(images, **self._inference_options(cfg))
+        t1 = time.perf_counter()
         pc = cfg.pointcloud_config()
         depth = filter_depth(result.depth, result.invdepth, result.confidence, self.estimator.rig.min_depth,
                              cfg.min_confidence, cfg.max_depth_ratio)
