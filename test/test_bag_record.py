@@ -23,6 +23,7 @@ from rclpy.context import Context  # noqa: E402
 from rclpy.duration import Duration  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from rclpy.serialization import deserialize_message  # noqa: E402
+from builtin_interfaces.msg import Time  # noqa: E402
 from rosbags.interfaces import QosDurability, QosReliability  # noqa: E402
 from rosbags.rosbag2 import Reader  # noqa: E402
 from sensor_msgs.msg import Image  # noqa: E402
@@ -163,6 +164,57 @@ def test_all_records_late_topics_but_not_hidden_ones(contexts, tmp_path):
     assert "/rec/_hidden" not in stats.per_topic
     assert [deserialize_message(raw, String) for raw in _bag(out)["/rec/late"][2]] == [
         String(data=f"late {k}") for k in range(3)]
+
+
+def _log_times(path: Path, topic: str) -> list[int]:
+    with Reader(path) as reader:
+        return [t for conn, t, _ in reader.messages() if conn.topic == topic]
+
+
+def test_use_sim_time_stamps_with_clock_and_holds_what_came_before_it(contexts, tmp_path):
+    """--use-sim-time: log times from /clock (a replay's), messages before the first /clock written
+    at its time; without any /clock, the receive times and a warning (nothing is lost)."""
+    from rosgraph_msgs.msg import Clock
+
+    node, rec_ctx = contexts
+    chatter = node.create_publisher(String, "/rec/simchat", 10)
+    clock = node.create_publisher(Clock, "/clock", 10)
+    out = tmp_path / "sim_bag"
+    rec = _Recording(out, topics=["/rec/simchat"], context=rec_ctx, use_sim_time=True)
+    try:
+        _wait_subscribed([chatter, clock])  # the recorder's node subscribes /clock for its clock
+        chatter.publish(String(data="before any clock"))
+        assert chatter.wait_for_all_acked(Duration(seconds=WAIT))
+        time.sleep(0.3)
+        for sec, count in ((1000, 2), (1001, 3)):
+            clock.publish(Clock(clock=Time(sec=sec)))
+            assert clock.wait_for_all_acked(Duration(seconds=WAIT))
+            time.sleep(0.3)  # the recorder's clock has taken it
+            for k in range(count):
+                chatter.publish(String(data=f"at {sec} #{k}"))
+            assert chatter.wait_for_all_acked(Duration(seconds=WAIT))
+            time.sleep(0.3)
+    finally:
+        stats = rec.finish()
+        node.destroy_publisher(clock)
+    assert stats.per_topic["/rec/simchat"] == 6 and not rec.warnings, rec.warnings
+    assert _log_times(out, "/rec/simchat") == [1000 * 10**9] * 3 + [1001 * 10**9] * 3
+
+    wall = tmp_path / "no_clock_bag"
+    rec = _Recording(wall, topics=["/rec/simchat"], context=rec_ctx, use_sim_time=True)
+    try:
+        _wait_subscribed([chatter])
+        before = time.time_ns()
+        chatter.publish(String(data="no clock"))
+        assert chatter.wait_for_all_acked(Duration(seconds=WAIT))
+        time.sleep(0.3)
+    finally:
+        stats = rec.finish()
+        node.destroy_publisher(chatter)
+    assert stats.per_topic["/rec/simchat"] == 1
+    assert any("no /clock came" in w for w in rec.warnings), rec.warnings
+    (logged,) = _log_times(wall, "/rec/simchat")
+    assert before <= logged <= time.time_ns()  # its receive time
 
 
 class _FakeGraph:

@@ -2,7 +2,8 @@
 
 Every message is taken from DDS as its serialized CDR bytes (a ``raw``
 subscription) and written unchanged with ``rosbags``, stamped with its receive
-time (system clock, as ``ros2 bag record`` does by default). Each topic is
+time (system clock, as ``ros2 bag record`` does by default; with ``use_sim_time``
+the ``/clock`` time, as ``ros2 bag record --use-sim-time``). Each topic is
 subscribed once its type is seen on the graph, with the QoS its publishers
 offer (reliable only if they all are, transient_local only if they all are),
 and their offered profiles are stored in the bag, so ``omni_bag play`` and
@@ -33,6 +34,7 @@ NODE_NAME = "omni_bag_recorder"
 QUEUE_DEPTH = 100  # keep-last depth of every subscription: bursts wait here while the bag is written
 GRAPH_POLL_S = 0.5  # how often the graph is looked at for new topics and publishers
 COMMIT_PERIOD_S = 1.0  # sqlite3: what was received is committed this often, so a killed recording keeps it
+HOLD_BYTES = 512 * 2**20  # use_sim_time: messages held until the first /clock, at most this much
 # RMW_DURATION_INFINITE as Jazzy's rosbag2 writes it in a bag's QoS profiles (INT64_MAX ns)
 _INFINITE = (9_223_372_036, 854_775_807)
 _STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
@@ -105,6 +107,7 @@ def record_bag(
     stop: threading.Event | None = None,
     warn: Callable[[str], None] = _stderr_warning,
     info: Callable[[str], None] = lambda text: None,
+    use_sim_time: bool = False,
 ) -> RecordStats:
     """Record ``topics`` (or, with ``all_topics``, every topic that appears) into the new bag ``out_bag``
     until Ctrl-C, ``stop``, ``duration`` seconds or ``max_messages`` messages; returns what was written.
@@ -116,6 +119,12 @@ def record_bag(
     bags are also committed every second, so even a killed recording keeps what it had: ``ros2 bag
     reindex`` rebuilds the metadata). ``warn`` gets the topics that cannot be (fully) recorded,
     ``info`` each subscription as it is made.
+
+    ``use_sim_time``: log times from ``/clock`` (a replay with ``omni_bag play --clock``, a
+    simulator), so the new bag lines up with the bag being played. Messages that come before the
+    first ``/clock`` are held and written at its time; if none comes (or more than
+    :data:`HOLD_BYTES` waits), they and all later ones are written with their receive times, and
+    ``warn`` says so.
     """
     if bool(topics) == bool(all_topics):
         raise BagToolError("name the topics to record, or --all for every topic (not both)")
@@ -135,12 +144,16 @@ def record_bag(
             context = _Context()  # a non-default context: rclpy installs no signal handlers of its own
             rclpy.init(context=context)
         try:
-            node = rclpy.create_node(NODE_NAME, context=context, start_parameter_services=False)
+            from rclpy.parameter import Parameter
+
+            overrides = [Parameter("use_sim_time", Parameter.Type.BOOL, True)] if use_sim_time else []
+            node = rclpy.create_node(NODE_NAME, context=context, start_parameter_services=False,
+                                     parameter_overrides=overrides)
             try:
                 writer.open()
                 try:
                     return _record(node, writer, wanted, all_topics, duration, max_messages, show_progress,
-                                   stop, warn, info)
+                                   stop, warn, info, node.get_clock() if use_sim_time else None)
                 finally:
                     writer.close()  # the metadata: a bag that ros2 bag and rosbags read, however it ended
             finally:
@@ -189,10 +202,13 @@ class _Recorder:
     """Subscriptions and bag connections of one recording; callbacks run on the recording thread."""
 
     def __init__(self, node: Any, writer: Any, stats: RecordStats, warn: Callable[[str], None],
-                 info: Callable[[str], None], progress: Callable[[int], Any]) -> None:
+                 info: Callable[[str], None], progress: Callable[[int], Any], sim_clock: Any = None) -> None:
         from rosbags.typesys import Stores, get_typestore
 
         self.node, self.writer, self.stats, self.warn, self.info, self.progress = node, writer, stats, warn, info, progress
+        self.sim_clock = sim_clock  # use_sim_time: the node's clock, which follows /clock
+        self.held: list[tuple[Any, bytes, int]] = []  # (connection, data, receive time) before the first /clock
+        self.held_bytes = 0
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
         self.subscribed: dict[str, Any] = {}  # topic -> the QoS profile its subscription asked for
         self.skipped_for_good: set[str] = set()  # types that cannot be recorded: not looked at again
@@ -270,7 +286,52 @@ class _Recorder:
 
     def _write(self, conn: Any, data: bytes, msg_info: dict[str, int]) -> None:
         # when the middleware received it (system clock, as ros2 bag record stamps), not when its turn came
-        stamp = msg_info.get("received_timestamp") or time.time_ns()
+        received = msg_info.get("received_timestamp") or time.time_ns()
+        if self.sim_clock is None:
+            self._put(conn, received, data)
+            return
+        sim_now = self.sim_clock.now().nanoseconds  # 0 until the first /clock
+        if not sim_now:
+            self.held.append((conn, data, received))
+            self.held_bytes += len(data)
+            if self.held_bytes > HOLD_BYTES:
+                self.without_sim_time(f"more than {HOLD_BYTES >> 20} MiB came before any /clock")
+            return
+        self.release_held(sim_now)
+        self._put(conn, sim_now, data)
+
+    def release_held(self, sim_now: int) -> None:
+        """Write what came before the first /clock, in order, at that clock's time."""
+        for conn, data, _ in self.held:
+            self._put(conn, sim_now, data)
+        self.held, self.held_bytes = [], 0
+
+    def without_sim_time(self, why: str) -> None:
+        """No /clock to stamp with: the held messages and all later ones get their receive times."""
+        self.warn(f"--use-sim-time: {why}; the bag's times are the system clock's (is a clock "
+                  "published? omni_bag play --clock, or the simulator's)")
+        self.sim_clock = None
+        for conn, data, received in self.held:
+            self._put(conn, received, data)
+        self.held, self.held_bytes = [], 0
+
+    def tick(self) -> None:
+        """Between callbacks: once the first /clock has come, what was held before it is written."""
+        if self.held and self.sim_clock is not None:
+            sim_now = self.sim_clock.now().nanoseconds
+            if sim_now:
+                self.release_held(sim_now)
+
+    def finish(self) -> None:
+        """Write what is still held when the recording ends."""
+        if self.held:
+            sim_now = self.sim_clock.now().nanoseconds if self.sim_clock is not None else 0
+            if sim_now:
+                self.release_held(sim_now)
+            else:
+                self.without_sim_time("no /clock came during the recording")
+
+    def _put(self, conn: Any, stamp: int, data: bytes) -> None:
         self.writer.write(conn, stamp, data)
         self.stats.written += 1
         self.stats.per_topic[conn.topic] += 1
@@ -288,7 +349,7 @@ def _commit(writer: Any) -> None:
 
 def _record(node: Any, writer: Any, wanted: list[str], all_topics: bool, duration: float | None,
             max_messages: int | None, show_progress: bool, stop: threading.Event,
-            warn: Callable[[str], None], info: Callable[[str], None]) -> RecordStats:
+            warn: Callable[[str], None], info: Callable[[str], None], sim_clock: Any = None) -> RecordStats:
     from rclpy.executors import SingleThreadedExecutor
     from tqdm import tqdm
 
@@ -296,9 +357,10 @@ def _record(node: Any, writer: Any, wanted: list[str], all_topics: bool, duratio
     executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
     start = time.monotonic()
+    recorder = None
     try:
         with tqdm(unit="msg", desc="record", disable=not show_progress) as bar:
-            recorder = _Recorder(node, writer, stats, warn, info, bar.update)
+            recorder = _Recorder(node, writer, stats, warn, info, bar.update, sim_clock)
             next_poll = next_commit = start
             while not stop.is_set():
                 now = time.monotonic()
@@ -313,10 +375,14 @@ def _record(node: Any, writer: Any, wanted: list[str], all_topics: bool, duratio
                     _commit(writer)
                     next_commit = now + COMMIT_PERIOD_S
                 executor.spin_once(timeout_sec=0.05)
+                recorder.tick()
         stats.interrupted = stop.is_set()
     except KeyboardInterrupt:  # Ctrl-C where rclpy's signal handlers, not ours, are installed
         stats.interrupted = True
     finally:
+        if recorder is not None:
+            recorder.progress = lambda n: None  # the bar is closed
+            recorder.finish()  # nothing held is lost
         executor.remove_node(node)
         executor.shutdown(timeout_sec=1.0)
         stats.duration_s = time.monotonic() - start

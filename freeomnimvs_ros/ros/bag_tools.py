@@ -1060,6 +1060,8 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--storage", default="sqlite3", choices=("sqlite3", "mcap"))
     rec.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: Ctrl-C)")
     rec.add_argument("--max-messages", type=int, default=None, metavar="N", help="stop after N messages")
+    rec.add_argument("--use-sim-time", action="store_true",
+                     help="log times from /clock (a replay with omni_bag play --clock, a simulator), not the system clock")
     rec.add_argument("--quiet", action="store_true", help="no progress bar, no subscription lines")
 
     pl = sub.add_parser("play", help="publish a bag with rclpy at the recorded rate (for installs without ros2 bag)")
@@ -1177,7 +1179,8 @@ def _run_record(args: argparse.Namespace) -> int:
     with contextlib.nullcontext() if args.owns_process else stop_signals(stop, warn):
         stats = record_bag(args.out_bag, args.topics, all_topics=args.all, storage=args.storage,
                            duration=args.duration, max_messages=args.max_messages, show_progress=not args.quiet,
-                           stop=stop, warn=warn, info=(lambda text: None) if args.quiet else note)
+                           stop=stop, warn=warn, info=(lambda text: None) if args.quiet else note,
+                           use_sim_time=args.use_sim_time)
         for topic, count in sorted(stats.per_topic.items()):
             print(f"  {topic} ({stats.types[topic]}): {count} messages")
         print(stats.summary())
