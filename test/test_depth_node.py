@@ -46,7 +46,7 @@ from freeomnimvs_ros.core.geometry.erp import erp_rays  # noqa: E402
 from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig  # noqa: E402
 from freeomnimvs_ros.core.visualize import colorize_depth  # noqa: E402
 from freeomnimvs_ros.ros.depth_io import image_to_depth  # noqa: E402
-from freeomnimvs_ros.ros.depth_node import READ_ONLY_PARAMETERS, DepthNode, StartupError  # noqa: E402
+from freeomnimvs_ros.ros.depth_node import READ_ONLY_PARAMETERS, RUNTIME_PARAMETERS, DepthNode, StartupError  # noqa: E402
 from freeomnimvs_ros.ros.image_conversion import array_to_compressed, array_to_image, image_to_array  # noqa: E402
 from freeomnimvs_ros.ros.camera_health import FrameVerdict, HealthThresholds, classify_image  # noqa: E402
 from freeomnimvs_ros.ros.pointcloud import unpack_pointcloud2  # noqa: E402
@@ -1325,7 +1325,9 @@ def test_parameters_match_nodeconfig_and_params_file(ros, tmp_path):
     declared = set(node._parameters) - {"use_sim_time", "start_type_description_service"}  # rclpy built-ins
     assert declared == fields | set(READ_ONLY_PARAMETERS)
     for name in fields:
-        assert node.describe_parameter(name).description == NodeConfig.description(name) != ""
+        described = node.describe_parameter(name).description
+        assert described.startswith(NodeConfig.description(name)) and NodeConfig.description(name) != ""
+        assert described.endswith("[ros2 param set: while running]") == (name in RUNTIME_PARAMETERS)
     erp = node.estimator.erp
     for name, value in {"erp_height": erp.height, "erp_width": erp.width, "erp_phi_max_deg": erp.phi_max_deg}.items():
         assert node.get_parameter(name).value == value and node.describe_parameter(name).read_only

@@ -298,7 +298,7 @@ class DepthNode(Node):
             number = isinstance(default, float)
             # rclpy types a parameter by its default: without dynamic typing a float parameter would
             # refuse an integer (black_level: 0, -p max_output_rate:=5) and stop the node
-            descriptor = ParameterDescriptor(description=f.metadata["description"], dynamic_typing=number)
+            descriptor = ParameterDescriptor(description=parameter_description(f.name), dynamic_typing=number)
             value = self.declare_parameter(f.name, default, descriptor).value
             if number:
                 if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -885,6 +885,12 @@ class DepthNode(Node):
         super().destroy_node()
 
 
+def parameter_description(name: str) -> str:
+    """A parameter's description as ``ros2 param describe`` and ``--help`` show it: the config's,
+    and whether ``ros2 param set`` may change it while the node runs."""
+    return NodeConfig.description(name) + (" [ros2 param set: while running]" if name in RUNTIME_PARAMETERS else "")
+
+
 def usage() -> str:
     """``--help`` text: the command line and every parameter with its default."""
     defaults = NodeConfig()
@@ -900,7 +906,7 @@ def usage() -> str:
     for f in dataclasses.fields(NodeConfig):
         value = getattr(defaults, f.name)
         value = list(value) if isinstance(value, tuple) else value
-        lines.append(f"  {f.name} = {value!r}: {f.metadata['description']}")
+        lines.append(f"  {f.name} = {value!r}: {parameter_description(f.name)}")
     lines += ["", "read-only:"] + [f"  {k}: {v}" for k, v in READ_ONLY_PARAMETERS.items()]
     return "\n".join(lines)
 
