@@ -187,8 +187,9 @@ def test_use_sim_time_stamps_with_clock_and_holds_what_came_before_it(contexts, 
         assert chatter.wait_for_all_acked(Duration(seconds=WAIT))
         time.sleep(0.3)
         for sec, count in ((1000, 2), (1001, 3)):
-            clock.publish(Clock(clock=Time(sec=sec)))
-            assert clock.wait_for_all_acked(Duration(seconds=WAIT))
+            for _ in range(3):  # the clock's subscription is best effort: one may be dropped
+                clock.publish(Clock(clock=Time(sec=sec)))
+                time.sleep(0.1)
             time.sleep(0.3)  # the recorder's clock has taken it
             for k in range(count):
                 chatter.publish(String(data=f"at {sec} #{k}"))
@@ -385,3 +386,76 @@ def test_a_killed_recording_keeps_what_it_had_committed(chatter, tmp_path):
             proc.kill()
     assert not (out / "metadata.yaml").exists()
     assert _bag_rows(out) > 0
+
+
+class _SimClock:
+    """A node clock that follows /clock, set by the test: 0 until the first /clock."""
+
+    def __init__(self) -> None:
+        self.ns = 0
+
+    def now(self):
+        return type("Time", (), {"nanoseconds": self.ns})()
+
+
+class _ListWriter:
+    def __init__(self, fail_at: int | None = None) -> None:
+        self.rows: list[tuple[str, int, bytes]] = []
+        self.fail_at = fail_at
+
+    def write(self, conn, stamp: int, data: bytes) -> None:
+        if self.fail_at is not None and len(self.rows) == self.fail_at:
+            self.fail_at = None
+            raise OSError("disk full")
+        self.rows.append((conn.topic, stamp, data))
+
+
+def _sim_recorder(writer, clock, warnings, infos):
+    from freeomnimvs_ros.ros.bag_record import _Recorder
+
+    stats = RecordStats(per_topic={"/t": 0})
+    return _Recorder(None, writer, stats, warnings.append, infos.append, lambda n: None, clock), stats
+
+
+def test_use_sim_time_rules_on_a_clock_the_test_sets(monkeypatch):
+    """The --use-sim-time rules, deterministically: held until the first /clock and written at it
+    (by the next message or between callbacks), /clock going back warned once, too much held or no
+    /clock at all -> receive times; a write failing part-way through the held ones writes none twice."""
+    from freeomnimvs_ros.ros import bag_record
+
+    conn = type("Conn", (), {"topic": "/t"})()
+    clock, writer, warnings, infos = _SimClock(), _ListWriter(), [], []
+    rec, stats = _sim_recorder(writer, clock, warnings, infos)
+    rec._write(conn, b"a", {"received_timestamp": 11})
+    rec._write(conn, b"b", {"received_timestamp": 12})
+    rec.tick()
+    assert writer.rows == [] and len(rec.held) == 2 and any("waiting for /clock" in i for i in infos)
+    clock.ns = 5 * 10**9
+    rec.tick()  # the first /clock came between callbacks
+    rec._write(conn, b"c", {"received_timestamp": 13})
+    clock.ns = 2 * 10**9  # back 3 s
+    rec._write(conn, b"d", {"received_timestamp": 14})
+    rec._write(conn, b"e", {"received_timestamp": 15})
+    assert writer.rows == [("/t", 5 * 10**9, b"a"), ("/t", 5 * 10**9, b"b"), ("/t", 5 * 10**9, b"c"),
+                           ("/t", 2 * 10**9, b"d"), ("/t", 2 * 10**9, b"e")]
+    assert stats.written == 5 and len([w for w in warnings if "went back 3.0 s" in w]) == 1
+
+    clock, writer, warnings, infos = _SimClock(), _ListWriter(fail_at=1), [], []
+    rec, stats = _sim_recorder(writer, clock, warnings, infos)
+    for k in range(3):
+        rec._write(conn, bytes([k]), {"received_timestamp": 31 + k})
+    with pytest.raises(OSError):
+        rec.finish()  # no /clock: the receive times; the second write fails
+    rec.finish()  # what is left, once
+    assert [d for _, _, d in writer.rows] == [b"\x00", b"\x02"] and [t for _, t, _ in writer.rows] == [31, 33]
+    assert any("no /clock came" in w for w in warnings)
+
+    monkeypatch.setattr(bag_record, "HOLD_BYTES", 300)  # two held messages are more than that
+    clock, writer, warnings, infos = _SimClock(), _ListWriter(), [], []
+    rec, stats = _sim_recorder(writer, clock, warnings, infos)
+    rec._write(conn, b"x" * 100, {"received_timestamp": 21})
+    rec._write(conn, b"y" * 100, {"received_timestamp": 22})
+    rec._write(conn, b"z", {"received_timestamp": 23})
+    clock.ns = 9 * 10**9  # too late: the bag is on the system clock now
+    rec._write(conn, b"w", {"received_timestamp": 24})
+    assert [t for _, t, _ in writer.rows] == [21, 22, 23, 24] and any("MiB came before any /clock" in w for w in warnings)

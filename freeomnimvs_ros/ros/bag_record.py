@@ -13,6 +13,7 @@ and their offered profiles are stored in the bag, so ``omni_bag play`` and
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import signal
 import sqlite3
@@ -35,6 +36,7 @@ QUEUE_DEPTH = 100  # keep-last depth of every subscription: bursts wait here whi
 GRAPH_POLL_S = 0.5  # how often the graph is looked at for new topics and publishers
 COMMIT_PERIOD_S = 1.0  # sqlite3: what was received is committed this often, so a killed recording keeps it
 HOLD_BYTES = 512 * 2**20  # use_sim_time: messages held until the first /clock, at most this much
+_HELD_OVERHEAD = 128  # bytes of Python objects per held message, counted with its data
 # RMW_DURATION_INFINITE as Jazzy's rosbag2 writes it in a bag's QoS profiles (INT64_MAX ns)
 _INFINITE = (9_223_372_036, 854_775_807)
 _STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
@@ -207,8 +209,11 @@ class _Recorder:
 
         self.node, self.writer, self.stats, self.warn, self.info, self.progress = node, writer, stats, warn, info, progress
         self.sim_clock = sim_clock  # use_sim_time: the node's clock, which follows /clock
-        self.held: list[tuple[Any, bytes, int]] = []  # (connection, data, receive time) before the first /clock
-        self.held_bytes = 0
+        self.held: collections.deque[tuple[Any, bytes, int]] = collections.deque()  # (connection, data, receive
+        self.held_bytes = 0  # time) that came before the first /clock, and what they take in memory
+        self.sim_started = False  # a /clock has come: from then on its time, whatever it is
+        self.last_sim = 0  # the latest /clock time written
+        self.warned_back = False
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
         self.subscribed: dict[str, Any] = {}  # topic -> the QoS profile its subscription asked for
         self.skipped_for_good: set[str] = set()  # types that cannot be recorded: not looked at again
@@ -290,30 +295,46 @@ class _Recorder:
         if self.sim_clock is None:
             self._put(conn, received, data)
             return
+        # use_sim_time: the /clock time when the callback runs (a backlog is stamped late, as rosbag2 does)
         sim_now = self.sim_clock.now().nanoseconds  # 0 until the first /clock
-        if not sim_now:
+        if not sim_now and not self.sim_started:
+            if not self.held:
+                self.info("--use-sim-time: waiting for /clock; what comes before it is held")
             self.held.append((conn, data, received))
-            self.held_bytes += len(data)
+            self.held_bytes += len(data) + _HELD_OVERHEAD
             if self.held_bytes > HOLD_BYTES:
                 self.without_sim_time(f"more than {HOLD_BYTES >> 20} MiB came before any /clock")
             return
         self.release_held(sim_now)
+        self._put_sim(conn, sim_now, data)
+
+    def _put_sim(self, conn: Any, sim_now: int, data: bytes) -> None:
+        if sim_now < self.last_sim - 10**9 and not self.warned_back:  # a looping play, a simulator reset
+            self.warned_back = True
+            self.warn(f"--use-sim-time: /clock went back {(self.last_sim - sim_now) / 1e9:.1f} s (a looping play, "
+                      "a simulator reset?): the bag's passes overlap in time")
+        self.last_sim = max(self.last_sim, sim_now)
         self._put(conn, sim_now, data)
 
     def release_held(self, sim_now: int) -> None:
         """Write what came before the first /clock, in order, at that clock's time."""
-        for conn, data, _ in self.held:
-            self._put(conn, sim_now, data)
-        self.held, self.held_bytes = [], 0
+        self.sim_started = True
+        if self.held:
+            self.info(f"--use-sim-time: /clock at {sim_now / 1e9:.3f} s; {len(self.held)} held messages written at it")
+        while self.held:  # one at a time off the queue: an error part-way writes none twice
+            conn, data, _ = self.held.popleft()
+            self.held_bytes -= len(data) + _HELD_OVERHEAD
+            self._put_sim(conn, sim_now, data)
 
     def without_sim_time(self, why: str) -> None:
         """No /clock to stamp with: the held messages and all later ones get their receive times."""
         self.warn(f"--use-sim-time: {why}; the bag's times are the system clock's (is a clock "
                   "published? omni_bag play --clock, or the simulator's)")
         self.sim_clock = None
-        for conn, data, received in self.held:
+        while self.held:
+            conn, data, received = self.held.popleft()
+            self.held_bytes -= len(data) + _HELD_OVERHEAD
             self._put(conn, received, data)
-        self.held, self.held_bytes = [], 0
 
     def tick(self) -> None:
         """Between callbacks: once the first /clock has come, what was held before it is written."""
@@ -366,8 +387,8 @@ def _record(node: Any, writer: Any, wanted: list[str], all_topics: bool, duratio
                 now = time.monotonic()
                 if duration is not None and now - start >= duration:
                     break
-                if max_messages is not None and stats.written >= max_messages:
-                    break
+                if max_messages is not None and stats.written + len(recorder.held) >= max_messages:
+                    break  # the held ones are written at the end: they count
                 if now >= next_poll:
                     recorder.poll(None if all_topics else wanted)
                     next_poll = now + GRAPH_POLL_S
@@ -380,13 +401,15 @@ def _record(node: Any, writer: Any, wanted: list[str], all_topics: bool, duratio
     except KeyboardInterrupt:  # Ctrl-C where rclpy's signal handlers, not ours, are installed
         stats.interrupted = True
     finally:
-        if recorder is not None:
-            recorder.progress = lambda n: None  # the bar is closed
-            recorder.finish()  # nothing held is lost
-        executor.remove_node(node)
-        executor.shutdown(timeout_sec=1.0)
-        stats.duration_s = time.monotonic() - start
-        stats.never_seen = [t for t in wanted if t not in stats.per_topic and t not in stats.skipped]
+        try:
+            if recorder is not None:
+                recorder.progress = lambda n: None  # the bar is closed
+                recorder.finish()  # nothing held is lost
+        finally:  # even if that fails (a full disk): the node leaves the executor, the stats are whole
+            executor.remove_node(node)
+            executor.shutdown(timeout_sec=1.0)
+            stats.duration_s = time.monotonic() - start
+            stats.never_seen = [t for t in wanted if t not in stats.per_topic and t not in stats.skipped]
     if stats.never_seen:
         warn(f"no publisher ever offered {', '.join(stats.never_seen)}: not in the bag")
     return stats
