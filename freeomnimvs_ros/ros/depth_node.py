@@ -362,8 +362,8 @@ class DepthNode(Node):
         }
 
     def _on_set_parameters(self, params: Sequence[Any]) -> SetParametersResult:
-        """``ros2 param set``: the output parameters (:data:`RUNTIME_PARAMETERS`) change from the next
-        set on, checked as at startup; the others are read at startup and refused."""
+        """``ros2 param set``: :data:`RUNTIME_PARAMETERS` change from the next set the network starts,
+        checked as at startup; the others are read at startup, and refused unless set to their value."""
         # a fixed parameter set to its current value is no change (ros2 param load of the whole YAML)
         fixed = [p.name for p in params
                  if p.name not in RUNTIME_PARAMETERS and not _same_value(p.value, self.get_parameter(p.name).value)]
