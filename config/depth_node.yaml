@@ -42,6 +42,9 @@
     max_depth_ratio: 0.0           # depth edges -> NaN where a 3x3 window's far / near depth exceeds this (a ratio, not metres; 0 = off; e.g. 2.0)
     publish_confidence: false
     publish_depth_colormap: false  # bgr8 view of the depth on /omni/depth_colormap
+    publish_scan: false            # 360-degree sensor_msgs/LaserScan on /omni/scan (2-D SLAM, AMCL)
+    scan_min_height: -0.3          # metres above the rig centre: the scan's height slab
+    scan_max_height: 0.3
     cloud_stride: 1
     cloud_max_range: 0.0           # metres, 0 = no limit
     cloud_organized: true

@@ -35,7 +35,7 @@ from rcl_interfaces.msg import Log  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2  # noqa: E402
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, LaserScan, PointCloud2  # noqa: E402
 
 from freeomnimvs_ros.core.allocator import has_glibc_malloc  # noqa: E402
 from freeomnimvs_ros.core.config import NodeConfig, SynthConfig, to_dict  # noqa: E402
@@ -260,7 +260,8 @@ def _side_node(name: str, prefix: str, cache, **params) -> tuple[DepthNode, list
     topics = [f"{prefix}/cam{i}/image_raw" for i in range(1, 5)]
     params = {"image_topics": topics, "torch_threads": 1, "sweep_cache_dir": str(cache), "use_camera_info": False,
               **params}
-    remaps = [arg for out in ("/omni/depth", "/omni/points", "/omni/confidence", "/omni/depth_colormap", "/diagnostics")
+    remaps = [arg for out in ("/omni/depth", "/omni/points", "/omni/confidence", "/omni/depth_colormap", "/omni/scan",
+                              "/diagnostics")
               for arg in ("-r", f"{out}:={prefix}/{out.rsplit('/', 1)[-1]}")]
     node = DepthNode(name, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()],
                      cli_args=["--ros-args", *remaps])
@@ -987,7 +988,7 @@ def _side_outputs(harness, node, topics, prefix, outputs, images, with_diagnosti
     (names under ``prefix``: "depth", "points", "confidence") and return their messages of one stamp;
     ``with_diagnostics``: also the node's DiagnosticArray of then, as "diagnostics". ``between``: called
     with that result while the node still runs, then the same again for sets sent after it returned."""
-    kinds = {"depth": Image, "points": PointCloud2, "confidence": Image}
+    kinds = {"depth": Image, "points": PointCloud2, "confidence": Image, "scan": LaserScan}
     tester = rclpy.create_node(f"{node.get_name()}_tester")
     pubs = [tester.create_publisher(Image, t, 10) for t in topics]
     got = {name: [] for name in outputs}
@@ -1121,6 +1122,38 @@ def test_output_parameters_change_while_running_and_bad_values_are_refused(ros, 
     assert got["points"].height == 1 and got["points"].width == np.isfinite(depth).sum()  # dense now
     assert harness.wait_for(lambda: any("max_depth_ratio 0.0 -> 2.0" in m.msg for m in harness.logs), 5)
     assert options and all(o == {"iterations": 2, "topk": None} for o in options)  # 0: no top-k
+
+
+def test_publish_scan_gives_a_360_degree_laserscan_of_the_published_depth(ros, scene):
+    """``publish_scan``: /omni/scan holds, per ERP column, the horizontal range of the nearest point
+    in the height slab, REP 103 angles, in the depth's frame. The side node's estimator returns a
+    round wall at 4 m with a post at 2 m on the left."""
+    from freeomnimvs_ros.core.geometry.erp import erp_lonlat
+
+    _, harness, cache = ros
+    node, topics = _side_node("depth_node_scan", "/scheck", cache, checkpoint="none", iterations=1,
+                              publish_scan=True, scan_min_height=-0.2, scan_max_height=0.2)
+    estimate = node.estimator.estimate
+
+    def wall_and_post(*args, **kwargs):
+        result = estimate(*args, **kwargs)
+        _, phi = erp_lonlat(result.erp)
+        depth = (4.0 / np.cos(phi)).astype(np.float32)
+        depth[:, result.erp.width // 4] /= 2  # the column looking left (+y)
+        return dataclasses.replace(result, depth=depth, invdepth=1.0 / depth)
+
+    node.estimator.estimate = wall_and_post
+    got = _side_outputs(harness, node, topics, "/scheck", ["depth", "scan"], scene.images)
+    scan, w = got["scan"], image_to_depth(got["depth"]).shape[1]
+    assert scan.header.frame_id == got["depth"].header.frame_id and scan.header.stamp == got["depth"].header.stamp
+    ranges = np.asarray(scan.ranges)
+    assert ranges.shape == (w,) and scan.angle_increment == pytest.approx(2 * math.pi / w, rel=1e-6)
+    angles = scan.angle_min + scan.angle_increment * np.arange(w)
+    assert angles[-1] == pytest.approx(scan.angle_max, abs=1e-5) == pytest.approx(math.pi, abs=1e-5)
+    post = int(np.argmin(ranges))
+    assert ranges[post] == pytest.approx(2.0, rel=1e-4) and angles[post] == pytest.approx(math.pi / 2, abs=1e-5)
+    np.testing.assert_allclose(np.delete(ranges, post), 4.0, rtol=1e-4)
+    assert scan.range_max >= 999.0  # no cloud_max_range: the far end of the depth (1 km)
 
 
 def test_cloud_parameters_stride_max_range_unorganized(ros, scene):

@@ -37,6 +37,9 @@ FOUR = [f"/c{i}/image_raw" for i in range(1, 5)]
     ("max_depth_ratio", -1.0),
     ("max_depth_ratio", math.inf),
     ("max_depth_ratio", math.nan),
+    ("scan_min_height", 0.3),  # not below scan_max_height (0.3)
+    ("scan_min_height", math.nan),
+    ("scan_max_height", math.inf),
     ("cloud_stride", 0),
     ("cloud_max_range", -1.0),
     ("diagnostics_period", 0.0),

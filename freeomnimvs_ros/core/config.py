@@ -415,6 +415,12 @@ class NodeConfig:
     publish_depth_colormap: bool = _param(
         False, "also publish a colour-mapped view of the depth on /omni/depth_colormap (bgr8 for "
         "rqt_image_view/RViz: inverse depth, near = warm, far and sky = dark blue, no estimate = black)")
+    publish_scan: bool = _param(
+        False, "also publish a 360-degree sensor_msgs/LaserScan on /omni/scan (2-D SLAM, AMCL): per ERP column, "
+        "the horizontal range of the nearest point between scan_min_height and scan_max_height")
+    scan_min_height: float = _param(-0.3, "scan: lowest point counted, metres above the rig centre (z up)")
+    scan_max_height: float = _param(0.3, "scan: highest point counted, metres above the rig centre; the two "
+                                    "ERP rows at the horizon always count")
     cloud_stride: int = _param(PointCloudConfig.stride, "point cloud uses ERP pixels [::stride, ::stride]")
     cloud_max_range: float = _param(0.0, "point cloud: points farther than this (m) are invalid; 0 = no limit")
     cloud_organized: bool = _param(
@@ -462,6 +468,8 @@ class NodeConfig:
             "min_confidence": 0.0 <= self.min_confidence <= 1.0,
             "max_depth_ratio": self.max_depth_ratio == 0.0 or (math.isfinite(self.max_depth_ratio)
                                                               and self.max_depth_ratio > 1.0),
+            "scan_min_height": math.isfinite(self.scan_min_height) and self.scan_min_height < self.scan_max_height,
+            "scan_max_height": math.isfinite(self.scan_max_height),
             "cloud_stride": self.cloud_stride >= 1,
             "cloud_max_range": self.cloud_max_range >= 0,
             "diagnostics_period": self.diagnostics_period > 0,

@@ -22,6 +22,7 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import dataclasses
+import math
 import re
 import sys
 import threading
@@ -39,7 +40,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, LaserScan, PointCloud2
 from std_msgs.msg import Header
 
 from freeomnimvs_ros.core.allocator import keep_large_blocks
@@ -60,24 +61,27 @@ from freeomnimvs_ros.ros.image_conversion import (
     scale_to_white_level,
 )
 from freeomnimvs_ros.ros.inference_worker import LatestWorker
+from freeomnimvs_ros.ros.laserscan import depth_to_laserscan
 from freeomnimvs_ros.ros import log_bridge
 from freeomnimvs_ros.ros.pointcloud import erp_depth_to_pointcloud2
 from freeomnimvs_ros.ros.stamp_alignment import StampAlignment
 from freeomnimvs_ros.ros.sync import ApproximateTimeSync, MatchedSet, SyncError, stamp_to_ns
 
 __all__ = [
-    "DEPTH_TOPIC", "DepthNode", "POINTS_TOPIC", "CONFIDENCE_TOPIC", "DEPTH_COLORMAP_TOPIC", "StartupError", "main",
+    "DEPTH_TOPIC", "DepthNode", "POINTS_TOPIC", "CONFIDENCE_TOPIC", "DEPTH_COLORMAP_TOPIC", "SCAN_TOPIC",
+    "StartupError", "main",
 ]
 
 DEPTH_TOPIC = "/omni/depth"
 POINTS_TOPIC = "/omni/points"
 CONFIDENCE_TOPIC = "/omni/confidence"
 DEPTH_COLORMAP_TOPIC = "/omni/depth_colormap"
+SCAN_TOPIC = "/omni/scan"
 DIAGNOSTICS_TOPIC = "/diagnostics"
 # what ros2 param set may change while the node runs: how each set is run and what is published
 RUNTIME_PARAMETERS = frozenset({
     "iterations", "topk", "min_confidence", "max_depth_ratio", "max_output_rate",
-    "cloud_stride", "cloud_max_range", "cloud_organized",
+    "cloud_stride", "cloud_max_range", "cloud_organized", "scan_min_height", "scan_max_height",
 })
 
 READ_ONLY_PARAMETERS = {
@@ -255,6 +259,7 @@ class DepthNode(Node):
         self.confidence_pub = (
             self.create_publisher(Image, CONFIDENCE_TOPIC, output_qos) if cfg.publish_confidence else None
         )
+        self.scan_pub = self.create_publisher(LaserScan, SCAN_TOPIC, output_qos) if cfg.publish_scan else None
         self.colormap_pub = (
             self.create_publisher(Image, DEPTH_COLORMAP_TOPIC, output_qos) if cfg.publish_depth_colormap else None
         )
@@ -696,6 +701,10 @@ class DepthNode(Node):
             max_range=pc.max_range, organized=pc.organized,
         )
         conf_msg = depth_to_image(result.confidence, header) if self.confidence_pub is not None else None
+        scan_msg = depth_to_laserscan(
+            depth, result.erp, header, cfg.scan_min_height, cfg.scan_max_height,
+            range_max=pc.max_range if math.isfinite(pc.max_range) else 1.0 / self.estimator.FAR_INVDEPTH,
+        ) if self.scan_pub is not None else None
         colormap_msg = (
             # colorize_depth gives OpenCV's BGR and array_to_image takes RGB: reversed, the wire bytes are BGR
             array_to_image(_colorize_depth(depth, self.estimator.rig.min_depth)[..., ::-1], "bgr8", header)
@@ -713,6 +722,8 @@ class DepthNode(Node):
             self.confidence_pub.publish(conf_msg)
         if colormap_msg is not None:
             self.colormap_pub.publish(colormap_msg)
+        if scan_msg is not None:
+            self.scan_pub.publish(scan_msg)
         t3 = time.perf_counter()
         end = time.monotonic()
         last_arrival = max(f.arrival for f in job.frames if f is not None)

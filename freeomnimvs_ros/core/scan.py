@@ -1,0 +1,62 @@
+"""A 360° laser scan from the ERP depth, for 2-D SLAM and navigation (slam_toolbox, AMCL). numpy only.
+
+Each ERP column is one beam: its range is the horizontal distance of the nearest point in
+that column whose height above the rig centre lies within ``[min_height, max_height]``, as
+``pointcloud_to_laserscan`` makes a scan of a cloud. The two rows nearest the horizon always
+count, so a wall farther than the slab's rows reach (about 24 m for a slab of +-0.2 m at
+96x384, whose rows are 0.95° apart) is still seen. Ranges follow REP 117: ``+inf`` no return
+(sky, or nothing in the slab), ``NaN`` no estimate (the column's horizon rows are NaN and
+nothing else in the slab has a depth).
+
+Angles follow REP 103 in the rig's ROS frame (x forward, y left, z up), counter-clockwise
+from x: scan index i is the ERP column ``w - 1 - i``, at ``angle_min + i * angle_increment``
+with ``angle_min = -pi + 2 pi / w`` and ``angle_increment = 2 pi / w``, so the last beam
+points backwards (pi) and the one at index ``w / 2 - 1`` forwards (0).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import ErpConfig
+from .geometry.erp import erp_lonlat
+
+
+@dataclass(frozen=True)
+class ScanRanges:
+    """One scan: beam i at ``angle_min + i * angle_increment`` (radians) has range ``ranges[i]`` (m)."""
+
+    angle_min: float
+    angle_increment: float
+    ranges: np.ndarray  # float32 (w,)
+
+    @property
+    def angle_max(self) -> float:
+        return self.angle_min + (len(self.ranges) - 1) * self.angle_increment
+
+
+def erp_depth_to_scan(depth: np.ndarray, erp: ErpConfig, min_height: float, max_height: float) -> ScanRanges:
+    """``depth`` (h, w) in metres along each ray (+inf sky, NaN no estimate) -> :class:`ScanRanges`
+    of the nearest point per column within the height slab (module docstring)."""
+    depth = np.asarray(depth, dtype=np.float64)
+    h, w = erp.height, erp.width
+    if depth.shape != (h, w):
+        raise ValueError(f"depth shape {depth.shape} does not match the ERP grid {(h, w)}")
+    if not (math.isfinite(min_height) and math.isfinite(max_height) and min_height < max_height):
+        raise ValueError(f"the scan's height slab must be finite with min < max, got [{min_height}, {max_height}]")
+    _, phi = erp_lonlat(erp)  # latitude, positive below the horizon
+    finite = np.isfinite(depth)
+    d = np.where(finite, depth, 0.0)
+    height = -d * np.sin(phi)  # REP 103: z up
+    horizontal = d * np.cos(phi)
+    horizon_rows = np.zeros((h, 1), dtype=bool)
+    horizon_rows[(h - 1) // 2 : h // 2 + 1] = True  # the row at 0 latitude, or the two either side of it
+    counted = finite & (((height >= min_height) & (height <= max_height)) | horizon_rows)
+    nearest = np.where(counted, horizontal, np.inf).min(axis=0)  # (w,)
+    unknown = np.isnan(depth[horizon_rows[:, 0]]).all(axis=0) & ~np.isfinite(nearest)
+    ranges = np.where(unknown, np.nan, nearest).astype(np.float32)[::-1]  # column w - 1 first
+    step = 2 * math.pi / w
+    return ScanRanges(angle_min=-math.pi + step, angle_increment=step, ranges=np.ascontiguousarray(ranges))

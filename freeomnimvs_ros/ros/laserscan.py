@@ -1,0 +1,28 @@
+"""``sensor_msgs/LaserScan`` of the ERP depth (``/omni/scan``): the ROS side of :mod:`core.scan`."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from sensor_msgs.msg import LaserScan
+from std_msgs.msg import Header
+
+from freeomnimvs_ros.core.config import ErpConfig
+from freeomnimvs_ros.core.scan import erp_depth_to_scan
+
+
+def depth_to_laserscan(depth: np.ndarray, erp: ErpConfig, header: Header, min_height: float, max_height: float,
+                       range_max: float) -> LaserScan:
+    """The scan of ``depth`` (:func:`~freeomnimvs_ros.core.scan.erp_depth_to_scan`) as a LaserScan in
+    ``header.frame_id``; beams beyond ``range_max`` read +inf (REP 117: no return)."""
+    scan = erp_depth_to_scan(depth, erp, min_height, max_height)
+    ranges = np.where(scan.ranges > range_max, np.float32(np.inf), scan.ranges)
+    msg = LaserScan(header=header)
+    msg.angle_min, msg.angle_max, msg.angle_increment = scan.angle_min, scan.angle_max, scan.angle_increment
+    msg.time_increment = 0.0  # every beam of one set at once: the set's stamp
+    msg.scan_time = 0.0
+    msg.range_min = 0.0
+    msg.range_max = float(range_max) if math.isfinite(range_max) else float(np.finfo(np.float32).max)
+    msg.ranges = ranges.astype(np.float32)
+    return msg

@@ -1,0 +1,67 @@
+"""The 360° laser scan from ERP depth (core.scan): ranges, angles, slab, REP 117 values."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from freeomnimvs_ros.core.config import ErpConfig
+from freeomnimvs_ros.core.geometry.erp import erp_lonlat
+from freeomnimvs_ros.core.scan import erp_depth_to_scan
+
+ERP = ErpConfig(96, 384, 45.0)
+
+
+def _round_wall(radius: float) -> np.ndarray:
+    """Depth along each ray of a vertical cylinder of ``radius`` around the rig (no floor, no ceiling)."""
+    _, phi = erp_lonlat(ERP)
+    return (radius / np.cos(phi)).astype(np.float32)
+
+
+def test_a_round_wall_is_at_its_radius_in_every_direction_with_rep103_angles():
+    scan = erp_depth_to_scan(_round_wall(5.0), ERP, -0.3, 0.3)
+    assert scan.ranges.shape == (384,) and scan.ranges.dtype == np.float32
+    np.testing.assert_allclose(scan.ranges, 5.0, rtol=1e-5)
+    assert scan.angle_increment == pytest.approx(2 * math.pi / 384)
+    assert scan.angle_min == pytest.approx(-math.pi + 2 * math.pi / 384) and scan.angle_max == pytest.approx(math.pi)
+
+
+def test_obstacles_land_on_their_beam_and_only_those_in_the_slab_count():
+    depth = _round_wall(8.0)
+    _, phi = erp_lonlat(ERP)
+    left, front = ERP.width // 4, ERP.width // 2  # ERP columns looking left (+y) and forward (+x)
+    rows = np.abs(np.degrees(phi[:, 0])) < 3  # a post 2 m to the left, +-0.1 m around the rig's height
+    depth[rows, left] = 2.0 / np.cos(phi[rows, 0])
+    floor = np.degrees(phi[:, 0]) > 20  # something 1 m below, in front: outside a +-0.3 m slab
+    depth[floor, front] = 1.0 / np.sin(phi[floor, 0])
+    scan = erp_depth_to_scan(depth, ERP, -0.3, 0.3)
+    angles = scan.angle_min + scan.angle_increment * np.arange(ERP.width)
+    i_left = int(np.argmin(scan.ranges))
+    assert scan.ranges[i_left] == pytest.approx(2.0, rel=1e-5) and angles[i_left] == pytest.approx(math.pi / 2)
+    i_front = int(np.argmin(np.abs(angles)))
+    assert scan.ranges[i_front] == pytest.approx(8.0, rel=1e-5)  # the low thing is below the slab
+    lowered = erp_depth_to_scan(depth, ERP, -1.2, 0.3)  # a slab down to the floor sees it
+    assert lowered.ranges[i_front] < 8.0 * 0.5
+
+
+def test_sky_is_no_return_and_a_column_without_estimates_is_nan():
+    depth = _round_wall(6.0)
+    depth[:, 10] = np.inf  # open sky that way
+    depth[:, 20] = np.nan  # no estimate (a filter dropped it)
+    far = depth.copy()
+    far[:, 30] = 500.0 / np.cos(erp_lonlat(ERP)[1][:, 0])  # a far wall: beyond the slab rows, on the horizon rows
+    scan = erp_depth_to_scan(far, ERP, -0.2, 0.2)
+    i = lambda col: ERP.width - 1 - col  # noqa: E731 - the beam of an ERP column
+    assert np.isposinf(scan.ranges[i(10)]) and np.isnan(scan.ranges[i(20)])
+    assert scan.ranges[i(30)] == pytest.approx(500.0, rel=1e-4)
+    assert np.isfinite(scan.ranges[[i(c) for c in range(ERP.width) if c not in (10, 20)]]).all()
+
+
+@pytest.mark.parametrize("low, high", [(0.3, -0.3), (0.0, 0.0), (-math.inf, 0.3), (math.nan, 1.0)])
+def test_a_bad_slab_or_shape_is_named(low, high):
+    with pytest.raises(ValueError, match="height slab"):
+        erp_depth_to_scan(_round_wall(5.0), ERP, low, high)
+    with pytest.raises(ValueError, match="does not match the ERP grid"):
+        erp_depth_to_scan(np.ones((10, 10)), ERP, -0.2, 0.2)
