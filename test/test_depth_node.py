@@ -985,7 +985,7 @@ def test_a_set_failing_while_the_node_stops_is_not_reported(ros):
 
 def _side_outputs(harness, node, topics, prefix, outputs, images, with_diagnostics=False, between=None):
     """Spin a side node, publish sets of ``images`` to ``topics`` until it has published every one of ``outputs``
-    (names under ``prefix``: "depth", "points", "confidence") and return their messages of one stamp;
+    (names under ``prefix``: "depth", "points", "confidence", "scan") and return their messages of one stamp;
     ``with_diagnostics``: also the node's DiagnosticArray of then, as "diagnostics". ``between``: called
     with that result while the node still runs, then the same again for sets sent after it returned."""
     kinds = {"depth": Image, "points": PointCloud2, "confidence": Image, "scan": LaserScan}

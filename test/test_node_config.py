@@ -37,7 +37,6 @@ FOUR = [f"/c{i}/image_raw" for i in range(1, 5)]
     ("max_depth_ratio", -1.0),
     ("max_depth_ratio", math.inf),
     ("max_depth_ratio", math.nan),
-    ("scan_min_height", 0.3),  # not below scan_max_height (0.3)
     ("scan_min_height", math.nan),
     ("scan_max_height", math.inf),
     ("cloud_stride", 0),
@@ -58,6 +57,7 @@ def test_out_of_range_parameter_is_named(field, value):
     (dict(device="tpu"), r"device must be auto\|cpu\|cuda\[:N\]"),
     (dict(checkpoint=""), "checkpoint must be 'default', 'none' or a path"),
     (dict(sync_jump_back=0.01, sync_slop=0.01), r"sync_jump_back \(0.01\) must be 0 \(off\) or larger than sync_slop"),
+    (dict(scan_min_height=0.3), r"scan_min_height \(0.3\) must be below scan_max_height \(0.3\)"),
 ])
 def test_inconsistent_parameters_are_refused(changes, message):
     with pytest.raises(ConfigError, match=message):

@@ -65,3 +65,36 @@ def test_a_bad_slab_or_shape_is_named(low, high):
         erp_depth_to_scan(_round_wall(5.0), ERP, low, high)
     with pytest.raises(ValueError, match="does not match the ERP grid"):
         erp_depth_to_scan(np.ones((10, 10)), ERP, -0.2, 0.2)
+
+
+def test_a_slab_off_the_rigs_height_ignores_the_horizon_rows_and_odd_heights_have_one():
+    depth = _round_wall(3.0)
+    below = erp_depth_to_scan(depth, ERP, -1.0, -0.3)  # a mast-mounted rig scanning under itself
+    _, phi = erp_lonlat(ERP)
+    rows = (-3.0 * np.tan(phi[:, 0]) >= -1.0) & (-3.0 * np.tan(phi[:, 0]) <= -0.3)
+    assert rows.any() and not rows[47:49].any()
+    np.testing.assert_allclose(below.ranges, 3.0, rtol=1e-5)  # the wall, from its rows under the rig
+    above = erp_depth_to_scan(depth, ERP, 5.0, 6.0)  # above the whole ±45° view of a 3 m wall
+    assert np.isposinf(above.ranges).all()
+    odd = ErpConfig(97, 384, 45.0)
+    _, phi = erp_lonlat(odd)
+    wall = (3.0 / np.cos(phi)).astype(np.float32)
+    wall[48] = np.nan  # the one horizon row: unknown, but the slab's other rows see the wall
+    np.testing.assert_allclose(erp_depth_to_scan(wall, odd, -0.3, 0.3).ranges, 3.0, rtol=1e-5)
+    wall[:, 5] = np.nan
+    assert np.isnan(erp_depth_to_scan(wall, odd, -0.3, 0.3).ranges[384 - 1 - 5])
+
+
+def test_laserscan_message_clips_beyond_range_max_to_no_return():
+    pytest.importorskip("sensor_msgs")
+    from std_msgs.msg import Header
+
+    from freeomnimvs_ros.ros.laserscan import depth_to_laserscan
+
+    depth = _round_wall(6.0)
+    depth[:, 0] = _round_wall(2.0)[:, 0]
+    msg = depth_to_laserscan(depth, ERP, Header(frame_id="omni_rig"), -0.3, 0.3, range_max=5.0)
+    ranges = np.asarray(msg.ranges)
+    assert msg.range_max == 5.0 and msg.range_min == 0.0 and len(ranges) == 384
+    assert ranges[383] == pytest.approx(2.0, rel=1e-5) and np.isposinf(ranges[:383]).all()
+    assert (msg.angle_max - msg.angle_min) / msg.angle_increment + 1 == pytest.approx(384)

@@ -419,8 +419,8 @@ class NodeConfig:
         False, "also publish a 360-degree sensor_msgs/LaserScan on /omni/scan (2-D SLAM, AMCL): per ERP column, "
         "the horizontal range of the nearest point between scan_min_height and scan_max_height")
     scan_min_height: float = _param(-0.3, "scan: lowest point counted, metres above the rig centre (z up)")
-    scan_max_height: float = _param(0.3, "scan: highest point counted, metres above the rig centre; the two "
-                                    "ERP rows at the horizon always count")
+    scan_max_height: float = _param(0.3, "scan: highest point counted, metres above the rig centre; when the "
+                                    "slab holds 0, the two ERP rows at the horizon always count")
     cloud_stride: int = _param(PointCloudConfig.stride, "point cloud uses ERP pixels [::stride, ::stride]")
     cloud_max_range: float = _param(0.0, "point cloud: points farther than this (m) are invalid; 0 = no limit")
     cloud_organized: bool = _param(
@@ -468,7 +468,7 @@ class NodeConfig:
             "min_confidence": 0.0 <= self.min_confidence <= 1.0,
             "max_depth_ratio": self.max_depth_ratio == 0.0 or (math.isfinite(self.max_depth_ratio)
                                                               and self.max_depth_ratio > 1.0),
-            "scan_min_height": math.isfinite(self.scan_min_height) and self.scan_min_height < self.scan_max_height,
+            "scan_min_height": math.isfinite(self.scan_min_height),
             "scan_max_height": math.isfinite(self.scan_max_height),
             "cloud_stride": self.cloud_stride >= 1,
             "cloud_max_range": self.cloud_max_range >= 0,
@@ -477,6 +477,10 @@ class NodeConfig:
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
             raise ConfigError("depth_node: out of range: " + ", ".join(f"{n}={getattr(self, n)!r}" for n in bad))
+        if not self.scan_min_height < self.scan_max_height:
+            raise ConfigError(f"scan_min_height ({self.scan_min_height}) must be below scan_max_height "
+                              f"({self.scan_max_height}); with ros2 param set, move the bound that leads first, "
+                              "or set both in one call")
         if 0 < self.sync_jump_back <= self.sync_slop:  # messages reordered within a set are not a restart
             raise ConfigError(f"sync_jump_back ({self.sync_jump_back}) must be 0 (off) or larger than "
                               f"sync_slop ({self.sync_slop})")

@@ -2,11 +2,13 @@
 
 Each ERP column is one beam: its range is the horizontal distance of the nearest point in
 that column whose height above the rig centre lies within ``[min_height, max_height]``, as
-``pointcloud_to_laserscan`` makes a scan of a cloud. The two rows nearest the horizon always
-count, so a wall farther than the slab's rows reach (about 24 m for a slab of +-0.2 m at
-96x384, whose rows are 0.95° apart) is still seen. Ranges follow REP 117: ``+inf`` no return
-(sky, or nothing in the slab), ``NaN`` no estimate (the column's horizon rows are NaN and
-nothing else in the slab has a depth).
+``pointcloud_to_laserscan`` makes a scan of a cloud. When the slab holds the rig's own height
+(``min_height <= 0 <= max_height``), the two rows nearest the horizon always count, so a wall
+farther than the slab's rows reach is still seen: at 96x384 the rows are 0.95° apart, and a
+slab of +-0.3 m holds only the two horizon rows beyond about 12 m, and not even those beyond
+about 36 m. Ranges follow REP 117: ``+inf`` no return (sky, or nothing in the slab), ``NaN``
+no estimate (the column's horizon rows are NaN and nothing else in the slab has a depth).
+The slab and the angles are in the rig frame: for a 2-D scan of the world, mount the rig level.
 
 Angles follow REP 103 in the rig's ROS frame (x forward, y left, z up), counter-clockwise
 from x: scan index i is the ERP column ``w - 1 - i``, at ``angle_min + i * angle_increment``
@@ -48,13 +50,16 @@ def erp_depth_to_scan(depth: np.ndarray, erp: ErpConfig, min_height: float, max_
     if not (math.isfinite(min_height) and math.isfinite(max_height) and min_height < max_height):
         raise ValueError(f"the scan's height slab must be finite with min < max, got [{min_height}, {max_height}]")
     _, phi = erp_lonlat(erp)  # latitude, positive below the horizon
-    finite = np.isfinite(depth)
+    finite = np.isfinite(depth) & (depth > 0)
     d = np.where(finite, depth, 0.0)
     height = -d * np.sin(phi)  # REP 103: z up
     horizontal = d * np.cos(phi)
     horizon_rows = np.zeros((h, 1), dtype=bool)
     horizon_rows[(h - 1) // 2 : h // 2 + 1] = True  # the row at 0 latitude, or the two either side of it
-    counted = finite & (((height >= min_height) & (height <= max_height)) | horizon_rows)
+    in_slab = (height >= min_height) & (height <= max_height)
+    if min_height <= 0 <= max_height:  # the rig's own height: far walls on the horizon count
+        in_slab |= horizon_rows
+    counted = finite & in_slab
     nearest = np.where(counted, horizontal, np.inf).min(axis=0)  # (w,)
     unknown = np.isnan(depth[horizon_rows[:, 0]]).all(axis=0) & ~np.isfinite(nearest)
     ranges = np.where(unknown, np.nan, nearest).astype(np.float32)[::-1]  # column w - 1 first

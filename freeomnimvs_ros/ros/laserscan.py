@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import array
 import math
 
 import numpy as np
@@ -24,5 +25,12 @@ def depth_to_laserscan(depth: np.ndarray, erp: ErpConfig, header: Header, min_he
     msg.scan_time = 0.0
     msg.range_min = 0.0
     msg.range_max = float(range_max) if math.isfinite(range_max) else float(np.finfo(np.float32).max)
-    msg.ranges = ranges.astype(np.float32)
+    msg.ranges = _float_array(ranges)
     return msg
+
+
+def _float_array(values: np.ndarray) -> array.array:
+    """float32 values as the array('f') rclpy stores (an ndarray fails ROS_PYTHON_CHECK_FIELDS)."""
+    out = array.array("f")
+    out.frombytes(np.ascontiguousarray(values, dtype=np.float32).tobytes())
+    return out
