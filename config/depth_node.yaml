@@ -45,6 +45,7 @@
     publish_scan: false            # 360-degree sensor_msgs/LaserScan on /omni/scan (2-D SLAM, AMCL)
     scan_min_height: -0.3          # metres above the rig centre: the scan's height slab
     scan_max_height: 0.3
+    scan_max_range: 0.0            # metres: the scan's range_max; 0 = the far end of the depth (1 km)
     cloud_stride: 1
     cloud_max_range: 0.0           # metres, 0 = no limit
     cloud_organized: true

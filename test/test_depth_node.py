@@ -1153,7 +1153,34 @@ def test_publish_scan_gives_a_360_degree_laserscan_of_the_published_depth(ros, s
     post = int(np.argmin(ranges))
     assert ranges[post] == pytest.approx(2.0, rel=1e-4) and angles[post] == pytest.approx(math.pi / 2, abs=1e-5)
     np.testing.assert_allclose(np.delete(ranges, post), 4.0, rtol=1e-4)
-    assert scan.range_max >= 999.0  # no cloud_max_range: the far end of the depth (1 km)
+    assert scan.range_max == pytest.approx(1000.0)  # scan_max_range 0: the far end of the depth (1 km)
+
+
+def test_scan_max_range_set_while_running_clips_the_far_beams(ros, scene):
+    """``ros2 param set scan_max_range 3``: the wall at 4 m reads no return (+inf), the post at 2 m stays."""
+    from freeomnimvs_ros.core.geometry.erp import erp_lonlat
+
+    _, harness, cache = ros
+    node, topics = _side_node("depth_node_scan_range", "/srcheck", cache, checkpoint="none", iterations=1,
+                              publish_scan=True)
+    estimate = node.estimator.estimate
+
+    def wall_and_post(*args, **kwargs):
+        result = estimate(*args, **kwargs)
+        _, phi = erp_lonlat(result.erp)
+        depth = (4.0 / np.cos(phi)).astype(np.float32)
+        depth[:, result.erp.width // 4] /= 2
+        return dataclasses.replace(result, depth=depth, invdepth=1.0 / depth)
+
+    node.estimator.estimate = wall_and_post
+
+    def set_range(first):
+        assert np.isfinite(np.asarray(first["scan"].ranges)).all()
+        assert node.set_parameters([Parameter("scan_max_range", value=3)])[0].successful
+
+    scan = _side_outputs(harness, node, topics, "/srcheck", ["scan"], scene.images, between=set_range)["scan"]
+    ranges = np.asarray(scan.ranges)
+    assert scan.range_max == 3.0 and np.isfinite(ranges).sum() == 1 and np.nanmin(ranges) == pytest.approx(2.0, rel=1e-4)
 
 
 def test_cloud_parameters_stride_max_range_unorganized(ros, scene):

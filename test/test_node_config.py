@@ -39,6 +39,8 @@ FOUR = [f"/c{i}/image_raw" for i in range(1, 5)]
     ("max_depth_ratio", math.nan),
     ("scan_min_height", math.nan),
     ("scan_max_height", math.inf),
+    ("scan_max_range", -1.0),
+    ("scan_max_range", math.inf),  # 0 is "no limit"
     ("cloud_stride", 0),
     ("cloud_max_range", -1.0),
     ("diagnostics_period", 0.0),

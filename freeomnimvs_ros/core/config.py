@@ -421,6 +421,8 @@ class NodeConfig:
     scan_min_height: float = _param(-0.3, "scan: lowest point counted, metres above the rig centre (z up)")
     scan_max_height: float = _param(0.3, "scan: highest point counted, metres above the rig centre; when the "
                                     "slab holds 0, the two ERP rows at the horizon always count")
+    scan_max_range: float = _param(0.0, "scan: range_max, metres of horizontal distance; beams beyond it read "
+                                   "+inf (no return); 0 = the far end of the depth (1 km)")
     cloud_stride: int = _param(PointCloudConfig.stride, "point cloud uses ERP pixels [::stride, ::stride]")
     cloud_max_range: float = _param(0.0, "point cloud: points farther than this (m) are invalid; 0 = no limit")
     cloud_organized: bool = _param(
@@ -470,6 +472,7 @@ class NodeConfig:
                                                               and self.max_depth_ratio > 1.0),
             "scan_min_height": math.isfinite(self.scan_min_height),
             "scan_max_height": math.isfinite(self.scan_max_height),
+            "scan_max_range": math.isfinite(self.scan_max_range) and self.scan_max_range >= 0,
             "cloud_stride": self.cloud_stride >= 1,
             "cloud_max_range": self.cloud_max_range >= 0,
             "diagnostics_period": self.diagnostics_period > 0,

@@ -81,7 +81,7 @@ DIAGNOSTICS_TOPIC = "/diagnostics"
 # what ros2 param set may change while the node runs: how each set is run and what is published
 RUNTIME_PARAMETERS = frozenset({
     "iterations", "topk", "min_confidence", "max_depth_ratio", "max_output_rate",
-    "cloud_stride", "cloud_max_range", "cloud_organized", "scan_min_height", "scan_max_height",
+    "cloud_stride", "cloud_max_range", "cloud_organized", "scan_min_height", "scan_max_height", "scan_max_range",
 })
 
 READ_ONLY_PARAMETERS = {
@@ -703,7 +703,7 @@ class DepthNode(Node):
         conf_msg = depth_to_image(result.confidence, header) if self.confidence_pub is not None else None
         scan_msg = depth_to_laserscan(
             depth, result.erp, header, cfg.scan_min_height, cfg.scan_max_height,
-            range_max=pc.max_range if math.isfinite(pc.max_range) else 1.0 / self.estimator.FAR_INVDEPTH,
+            range_max=cfg.scan_max_range or 1.0 / self.estimator.FAR_INVDEPTH,
         ) if self.scan_pub is not None else None
         colormap_msg = (
             # colorize_depth gives OpenCV's BGR and array_to_image takes RGB: reversed, the wire bytes are BGR
