@@ -222,6 +222,26 @@ def test_evaluate_metrics_pictures_and_depth_bag(dataset, recorded, checkpoint, 
     assert "the published protocol" in stdout and "MAE (% of range)" in stdout
 
 
+def test_evaluate_with_the_nodes_output_filters_scores_what_they_keep(recorded, checkpoint, tmp_path, capsys):
+    """--max-depth-ratio / --min-confidence: the depth as the node would publish it. The metrics
+    score the pixels kept, kept_pct says how many of the evaluated ones, --write-bag has the NaN."""
+    plain = evaluate_bag(recorded, str(checkpoint), out_dir=tmp_path / "plain", images=0, show_progress=False)
+    assert plain.metrics["kept_pct"] == 100.0 and "output filters" not in plain.summary()
+    out_bag = tmp_path / "filtered_bag"
+    rc = main(["evaluate", str(recorded), "--checkpoint", str(checkpoint), "--out", str(tmp_path / "f"), "--images", "0",
+               "--max-depth-ratio", "1.05", "--min-confidence", "0.01", "--write-bag", str(out_bag), "--quiet"])
+    assert rc == 0
+    stdout = capsys.readouterr().out
+    metrics = json.loads((tmp_path / "f" / "metrics.json").read_text())["results"]
+    assert 0 < metrics["kept_pct"] < 100 and "kept_pct" in stdout and "the output filters kept" in stdout
+    assert metrics["n_valid"] == pytest.approx(plain.metrics["n_valid"] * metrics["kept_pct"] / 100)
+    depths = [bag_image_to_array(msg) for _, msg in _read_all(out_bag)["/omni/depth"]]
+    assert len(depths) == 3 and all(np.isnan(d).any() and not np.isnan(d).all() for d in depths)
+    assert main(["evaluate", str(recorded), "--checkpoint", str(checkpoint), "--out", str(tmp_path / "x"),
+                 "--max-depth-ratio", "1.0", "--quiet"]) == 2
+    assert "--max-depth-ratio must be 0 (off) or a ratio > 1" in capsys.readouterr().err
+
+
 def test_compressed_bags_record_and_evaluate_like_raw_ones(dataset, recorded, checkpoint, tmp_path):
     """--compress png writes CompressedImage on <camera>/image_raw/compressed, losslessly: evaluate
     gives the raw bag's metrics; jpeg is lossy but evaluates too."""

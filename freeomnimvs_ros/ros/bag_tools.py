@@ -467,6 +467,8 @@ class EvalReport:
     gt_too_near: int = 0  # frames whose GT is nearer than the rig's min depth (outside the sweep)
     written: int = 0  # /omni/depth messages in --write-bag
     calibration_changes: int = 0  # CameraInfo changes applied during the replay (each rebuilt the sweep table)
+    pixels_evaluated: int = 0  # valid GT pixels of the frames scored
+    pixels_kept: int = 0  # of those, the ones the output filters kept (all of them without filters)
     precision: str | None = None  # the precision the estimator ran (resolved: fp32 | bf16 | fp16)
     notes: list[str] = field(default_factory=list)
 
@@ -489,6 +491,9 @@ class EvalReport:
                 frames = "frame" if self.gt_too_near == 1 else "frames"
                 parts.append(f"{self.gt_too_near} {frames} with ground truth nearer than the rig's min depth "
                              f"(outside the sweep: their index errors are unbounded)")
+        if self.pixels_kept < self.pixels_evaluated:
+            parts.append(f"the output filters kept {100 * self.pixels_kept / self.pixels_evaluated:.1f} % of the "
+                         "evaluated pixels (the metrics score those)")
         if self.calibration_changes:
             parts.append(f"{self.calibration_changes} CameraInfo change{'s' if self.calibration_changes > 1 else ''} "
                          "applied")
@@ -672,6 +677,8 @@ def evaluate_bag(
     show_progress: bool = True,
     precision: str = "fp32",
     image_white_level: int = 0,
+    min_confidence: float = 0.0,
+    max_depth_ratio: float = 0.0,
 ) -> EvalReport:
     """Replay a bag through the estimator (see the module docstring); returns an :class:`EvalReport`.
 
@@ -679,6 +686,9 @@ def evaluate_bag(
     are ``omni_evaluate --precision fp32``'s; ``auto`` runs bf16 where the hardware has it, as the node.
     ``image_white_level``: full white of 16-bit images (4095: 12-bit data in mono16), scaled to the full
     range before the network as the node's parameter of that name does; 0 = off.
+    ``min_confidence``, ``max_depth_ratio``: the node's output filters (0 = off), applied to the
+    depth as the node publishes it: the metrics then score the pixels kept, ``kept_pct`` says how
+    many of the evaluated ones that is, and ``--write-bag`` holds the filtered depth.
     """
     import json
 
@@ -690,6 +700,7 @@ def evaluate_bag(
     from ..core.data.samples import erp_targets
     from ..core.evaluate import colorize_error
     from ..core.inference import DepthEstimator
+    from ..core.output_filter import filter_depth
     from ..core.metrics import (
         PUBLISHED_METRIC_NAMES, MetricAccumulator, format_table, invdepth_to_index, json_numbers, nearer_than_sweep,
     )
@@ -711,6 +722,11 @@ def evaluate_bag(
         raise BagToolError(f"--precision must be one of {'|'.join(PRECISIONS)}, got {precision!r}")
     if not valid_image_white_level(image_white_level):  # the node parameter's range
         raise BagToolError(f"--image-white-level must be 0 (off) or 2..65535, got {image_white_level}")
+    if not 0.0 <= min_confidence <= 1.0:  # the node parameters' ranges
+        raise BagToolError(f"--min-confidence must be in [0, 1], got {min_confidence}")
+    if max_depth_ratio != 0.0 and not (math.isfinite(max_depth_ratio) and max_depth_ratio > 1.0):
+        raise BagToolError(f"--max-depth-ratio must be 0 (off) or a ratio > 1, got {max_depth_ratio}")
+    filtered = min_confidence > 0 or max_depth_ratio > 0
     out_dir = Path(out_dir)
     report = EvalReport()
     ts = typestore()
@@ -835,7 +851,10 @@ def evaluate_bag(
             err_img = gt_inv = None
             if gt_full is not None:
                 targets = erp_targets(gt_full, estimator.erp, rig.min_depth)
-                acc.update(entry["invdepth"], targets.invdepth, targets.eval_valid, targets.sky)
+                kept = entry["kept"]  # the filters' NaN are not scored: the coverage says how many went
+                acc.update(entry["invdepth"], targets.invdepth, targets.eval_valid & kept, targets.sky & kept)
+                report.pixels_evaluated += int(targets.eval_valid.sum())
+                report.pixels_kept += int((targets.eval_valid & kept).sum())
                 if nearer_than_sweep(targets.invdepth, targets.eval_valid, rig.min_depth):
                     report.gt_too_near += 1
                 gt_inv = targets.invdepth
@@ -963,13 +982,15 @@ def evaluate_bag(
                 report.notes.append(f"set at {matched.stamp_s:.6f} s: {exc}")
                 continue
             set_stamp = matched.stamp_ns
+            depth = filter_depth(result.depth, result.invdepth, result.confidence, rig.min_depth,
+                                 min_confidence, max_depth_ratio) if filtered else result.depth
             if writer is not None:  # logged when the set was complete in the input bag: they replay side by side
                 writer.write(depth_conn, log_time, ts.serialize_cdr(
-                    array_to_bag_image(result.depth, set_stamp, FRAME_ID, "32FC1"), IMAGE_TYPE))
+                    array_to_bag_image(depth, set_stamp, FRAME_ID, "32FC1"), IMAGE_TYPE))
                 writer.write(conf_conn, log_time, ts.serialize_cdr(
                     array_to_bag_image(result.confidence, set_stamp, FRAME_ID, "32FC1"), IMAGE_TYPE))
                 report.written += 1
-            entry = {"n": report.sets, "stamp": set_stamp, "invdepth": result.invdepth,
+            entry = {"n": report.sets, "stamp": set_stamp, "invdepth": result.invdepth, "kept": ~np.isnan(depth),
                      "picture": list(matched.items) if report.sets < images else None}
             report.sets += 1
             if gt_conn is None:
@@ -995,9 +1016,11 @@ def evaluate_bag(
             writer.close()
 
     if acc is not None:
-        report.metrics = {**acc.result(), "n_too_near_frames": float(report.gt_too_near)}
+        kept_pct = 100.0 * report.pixels_kept / report.pixels_evaluated if report.pixels_evaluated else math.nan
+        report.metrics = {**acc.result(), "n_too_near_frames": float(report.gt_too_near), "kept_pct": kept_pct}
         report.table = format_table({bag.name: report.metrics}, columns=(
-            "bad1", "bad3", "bad5", "mae", "rmse", "absrel", "delta125", "sky_phantom", "n_frames"))
+            "bad1", "bad3", "bad5", "mae", "rmse", "absrel", "delta125", "sky_phantom", "n_frames")
+            + (("kept_pct",) if filtered else ()))
         report.table += ("\n\nthe published protocol (error in % of the 192-bin range, mean over frames):\n"
                          + format_table({bag.name: report.metrics}, columns=PUBLISHED_METRIC_NAMES))
         (out_dir / "metrics.json").write_text(json.dumps(
@@ -1042,6 +1065,10 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--image-white-level", type=int, default=0, metavar="N",
                    help="full white of 16-bit images, e.g. 4095 for 12-bit data in mono16 (1023: 10-bit); they are "
                         "scaled to the full range as the node's image_white_level does (default 0: off)")
+    e.add_argument("--min-confidence", type=float, default=0.0, metavar="C",
+                   help="the node's min_confidence: depth below it is dropped, and the metrics score what is kept (default 0: off)")
+    e.add_argument("--max-depth-ratio", type=float, default=0.0, metavar="R",
+                   help="the node's max_depth_ratio: depth edges are dropped, and the metrics score what is kept (default 0: off)")
     e.add_argument("--device", default="cpu", help="auto|cpu|cuda[:N] (default cpu)")
     e.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="inference precision (default fp32: the numbers of docs/bag_tools.md and "
@@ -1128,7 +1155,8 @@ def _run(args: argparse.Namespace) -> int:
         report = evaluate_bag(args.bag, args.checkpoint, args.rig, args.out, args.write_bag, args.images,
                               args.slop, args.image_topics, not args.no_camera_info, args.device, args.storage,
                               show_progress=not args.quiet, precision=args.precision,
-                              image_white_level=args.image_white_level)
+                              image_white_level=args.image_white_level, min_confidence=args.min_confidence,
+                              max_depth_ratio=args.max_depth_ratio)
         for note in report.notes:
             print(f"note: {note}", file=sys.stderr)
         if report.table:
