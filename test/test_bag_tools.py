@@ -222,24 +222,42 @@ def test_evaluate_metrics_pictures_and_depth_bag(dataset, recorded, checkpoint, 
     assert "the published protocol" in stdout and "MAE (% of range)" in stdout
 
 
-def test_evaluate_with_the_nodes_output_filters_scores_what_they_keep(recorded, checkpoint, tmp_path, capsys):
-    """--max-depth-ratio / --min-confidence: the depth as the node would publish it. The metrics
-    score the pixels kept, kept_pct says how many of the evaluated ones, --write-bag has the NaN."""
-    plain = evaluate_bag(recorded, str(checkpoint), out_dir=tmp_path / "plain", images=0, show_progress=False)
+def test_evaluate_with_the_nodes_output_filters_scores_what_they_keep(dataset, recorded, checkpoint, tmp_path,
+                                                                      capsys):
+    """--max-depth-ratio / --min-confidence: the depth as the node would publish it (the same NaN as
+    filter_depth gives on the unfiltered depth and confidence). The metrics score the pixels kept,
+    kept_pct says how many of the evaluated ones, the sky keeps its count."""
+    from freeomnimvs_ros.core.output_filter import filter_depth
+
+    plain_bag, out_bag = tmp_path / "plain_bag", tmp_path / "filtered_bag"
+    plain = evaluate_bag(recorded, str(checkpoint), out_dir=tmp_path / "plain", images=0, show_progress=False,
+                         write_bag=plain_bag)
     assert plain.metrics["kept_pct"] == 100.0 and "output filters" not in plain.summary()
-    out_bag = tmp_path / "filtered_bag"
+    confidence = [bag_image_to_array(msg) for _, msg in _read_all(plain_bag)["/omni/confidence"]]
+    threshold = float(np.median(np.concatenate([c.ravel() for c in confidence])))  # drops about half
     rc = main(["evaluate", str(recorded), "--checkpoint", str(checkpoint), "--out", str(tmp_path / "f"), "--images", "0",
-               "--max-depth-ratio", "1.05", "--min-confidence", "0.01", "--write-bag", str(out_bag), "--quiet"])
+               "--max-depth-ratio", "1.05", "--min-confidence", str(threshold), "--write-bag", str(out_bag), "--quiet"])
     assert rc == 0
     stdout = capsys.readouterr().out
     metrics = json.loads((tmp_path / "f" / "metrics.json").read_text())["results"]
-    assert 0 < metrics["kept_pct"] < 100 and "kept_pct" in stdout and "the output filters kept" in stdout
+    assert 0 < metrics["kept_pct"] < 100 and "kept (%)" in stdout and "the output filters dropped" in stdout
     assert metrics["n_valid"] == pytest.approx(plain.metrics["n_valid"] * metrics["kept_pct"] / 100)
-    depths = [bag_image_to_array(msg) for _, msg in _read_all(out_bag)["/omni/depth"]]
-    assert len(depths) == 3 and all(np.isnan(d).any() and not np.isnan(d).all() for d in depths)
-    assert main(["evaluate", str(recorded), "--checkpoint", str(checkpoint), "--out", str(tmp_path / "x"),
-                 "--max-depth-ratio", "1.0", "--quiet"]) == 2
-    assert "--max-depth-ratio must be 0 (off) or a ratio > 1" in capsys.readouterr().err
+    assert metrics["n_sky"] == plain.metrics["n_sky"] > 0 and metrics["sky_phantom"] <= plain.metrics["sky_phantom"]
+    min_depth = OmniMVSDataset(dataset).rig.min_depth
+    plain_depth = [bag_image_to_array(msg) for _, msg in _read_all(plain_bag)["/omni/depth"]]
+    filtered = [bag_image_to_array(msg) for _, msg in _read_all(out_bag)["/omni/depth"]]
+    assert len(filtered) == 3
+    for d, c, f in zip(plain_depth, confidence, filtered):
+        with np.errstate(divide="ignore"):  # (+inf depth was an inverse depth under 1e-3: 0 here, the same
+            # verdicts on this fixed fixture; the tool itself filters the estimator's own inverse depth)
+            expected = filter_depth(d, np.where(np.isinf(d), 0.0, 1.0 / d), c, min_depth, threshold, 1.05)
+        np.testing.assert_array_equal(np.isnan(f), np.isnan(expected))
+        assert np.isnan(f).any() and not np.isnan(f).all()
+    for flag, value, why in (("--max-depth-ratio", "1.0", "--max-depth-ratio must be 0 (off) or a ratio > 1"),
+                             ("--min-confidence", "1.5", "--min-confidence must be in [0, 1]")):
+        assert main(["evaluate", str(recorded), "--checkpoint", str(checkpoint), "--out", str(tmp_path / "x"),
+                     flag, value, "--quiet"]) == 2
+        assert why in capsys.readouterr().err
 
 
 def test_compressed_bags_record_and_evaluate_like_raw_ones(dataset, recorded, checkpoint, tmp_path):

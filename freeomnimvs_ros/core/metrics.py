@@ -345,6 +345,7 @@ def format_table(
         "n_valid": "valid px",
         "n_sky": "sky px",
         "n_frames": "frames",
+        "kept_pct": "kept (%)",
     }
 
     def cell(value: float | None) -> str:

@@ -469,6 +469,8 @@ class EvalReport:
     calibration_changes: int = 0  # CameraInfo changes applied during the replay (each rebuilt the sweep table)
     pixels_evaluated: int = 0  # valid GT pixels of the frames scored
     pixels_kept: int = 0  # of those, the ones the output filters kept (all of them without filters)
+    depth_pixels: int = 0  # pixels of every depth map estimated, with or without ground truth
+    depth_dropped: int = 0  # of those, the ones the output filters dropped (NaN)
     precision: str | None = None  # the precision the estimator ran (resolved: fp32 | bf16 | fp16)
     notes: list[str] = field(default_factory=list)
 
@@ -491,9 +493,12 @@ class EvalReport:
                 frames = "frame" if self.gt_too_near == 1 else "frames"
                 parts.append(f"{self.gt_too_near} {frames} with ground truth nearer than the rig's min depth "
                              f"(outside the sweep: their index errors are unbounded)")
+        if self.depth_dropped:
+            parts.append(f"the output filters dropped {100 * self.depth_dropped / self.depth_pixels:.1f} % of the "
+                         "depth pixels")
         if self.pixels_kept < self.pixels_evaluated:
-            parts.append(f"the output filters kept {100 * self.pixels_kept / self.pixels_evaluated:.1f} % of the "
-                         "evaluated pixels (the metrics score those)")
+            parts.append(f"they kept {100 * self.pixels_kept / self.pixels_evaluated:.1f} % of the evaluated "
+                         "pixels (the metrics score those)")
         if self.calibration_changes:
             parts.append(f"{self.calibration_changes} CameraInfo change{'s' if self.calibration_changes > 1 else ''} "
                          "applied")
@@ -852,7 +857,10 @@ def evaluate_bag(
             if gt_full is not None:
                 targets = erp_targets(gt_full, estimator.erp, rig.min_depth)
                 kept = entry["kept"]  # the filters' NaN are not scored: the coverage says how many went
-                acc.update(entry["invdepth"], targets.invdepth, targets.eval_valid & kept, targets.sky & kept)
+                # a dropped sky pixel is no phantom (a planner ignores NaN): it stays in the sky's count as
+                # "far", as check_output_filters.py counts the sky phantoms left
+                acc.update(np.where(kept, entry["invdepth"], 0.0), targets.invdepth, targets.eval_valid & kept,
+                           targets.sky)
                 report.pixels_evaluated += int(targets.eval_valid.sum())
                 report.pixels_kept += int((targets.eval_valid & kept).sum())
                 if nearer_than_sweep(targets.invdepth, targets.eval_valid, rig.min_depth):
@@ -990,6 +998,8 @@ def evaluate_bag(
                 writer.write(conf_conn, log_time, ts.serialize_cdr(
                     array_to_bag_image(result.confidence, set_stamp, FRAME_ID, "32FC1"), IMAGE_TYPE))
                 report.written += 1
+            report.depth_pixels += depth.size
+            report.depth_dropped += int(np.isnan(depth).sum())
             entry = {"n": report.sets, "stamp": set_stamp, "invdepth": result.invdepth, "kept": ~np.isnan(depth),
                      "picture": list(matched.items) if report.sets < images else None}
             report.sets += 1
