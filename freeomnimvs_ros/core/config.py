@@ -315,6 +315,16 @@ def valid_image_white_level(value: int) -> bool:
     return value == 0 or 2 <= value <= 65535
 
 
+def valid_min_confidence(value: float) -> bool:
+    """0 (off) up to 1 (the node's ``min_confidence``)."""
+    return 0.0 <= value <= 1.0
+
+
+def valid_max_depth_ratio(value: float) -> bool:
+    """0 (off) or a finite ratio > 1 (the node's ``max_depth_ratio``)."""
+    return value == 0.0 or (math.isfinite(value) and value > 1.0)
+
+
 def _param(default: Any, description: str, **kwargs: Any) -> Any:
     """A :class:`NodeConfig` field: its default plus the ROS parameter description."""
     if isinstance(default, (list, tuple)):
@@ -467,9 +477,8 @@ class NodeConfig:
             "max_output_rate": self.max_output_rate == 0 or (
                 math.isfinite(self.max_output_rate) and self.max_output_rate > 0
                 and math.isfinite(1.0 / self.max_output_rate)),
-            "min_confidence": 0.0 <= self.min_confidence <= 1.0,
-            "max_depth_ratio": self.max_depth_ratio == 0.0 or (math.isfinite(self.max_depth_ratio)
-                                                              and self.max_depth_ratio > 1.0),
+            "min_confidence": valid_min_confidence(self.min_confidence),
+            "max_depth_ratio": valid_max_depth_ratio(self.max_depth_ratio),
             "scan_min_height": math.isfinite(self.scan_min_height),
             "scan_max_height": math.isfinite(self.scan_max_height),
             "scan_max_range": math.isfinite(self.scan_max_range) and self.scan_max_range >= 0,

@@ -21,10 +21,9 @@ both on, a pixel goes when either drops it:
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from .config import valid_max_depth_ratio, valid_min_confidence
 from .metrics import NUM_BINS, erp_window_range
 
 FAR_DEPTH_FACTOR = NUM_BINS - 1  # far = 191 x min depth: depths beyond it saturate in the ratio
@@ -60,9 +59,9 @@ def filter_depth(
     turns a filter off. The ratio is measured on the network's whole map, so the pixels the
     confidence drops still show their edges to their neighbours: the two filters add up. Returns
     ``depth`` itself when nothing is dropped, else a new array."""
-    if not 0.0 <= min_confidence <= 1.0:
+    if not valid_min_confidence(min_confidence):
         raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
-    if max_depth_ratio != 0.0 and not (math.isfinite(max_depth_ratio) and max_depth_ratio > 1.0):
+    if not valid_max_depth_ratio(max_depth_ratio):
         raise ValueError(f"max_depth_ratio must be 0 (off) or a finite ratio > 1, got {max_depth_ratio}")
     if not depth.shape == np.shape(invdepth) == np.shape(confidence):
         raise ValueError(f"depth {depth.shape}, invdepth {np.shape(invdepth)} and confidence "

@@ -701,7 +701,7 @@ def evaluate_bag(
     import numpy as np
     from tqdm import tqdm
 
-    from ..core.config import PRECISIONS, valid_image_white_level
+    from ..core.config import PRECISIONS, valid_image_white_level, valid_max_depth_ratio, valid_min_confidence
     from ..core.data.samples import erp_targets
     from ..core.evaluate import colorize_error
     from ..core.inference import DepthEstimator
@@ -727,9 +727,9 @@ def evaluate_bag(
         raise BagToolError(f"--precision must be one of {'|'.join(PRECISIONS)}, got {precision!r}")
     if not valid_image_white_level(image_white_level):  # the node parameter's range
         raise BagToolError(f"--image-white-level must be 0 (off) or 2..65535, got {image_white_level}")
-    if not 0.0 <= min_confidence <= 1.0:  # the node parameters' ranges
+    if not valid_min_confidence(min_confidence):  # the node parameters' ranges
         raise BagToolError(f"--min-confidence must be in [0, 1], got {min_confidence}")
-    if max_depth_ratio != 0.0 and not (math.isfinite(max_depth_ratio) and max_depth_ratio > 1.0):
+    if not valid_max_depth_ratio(max_depth_ratio):
         raise BagToolError(f"--max-depth-ratio must be 0 (off) or a ratio > 1, got {max_depth_ratio}")
     filtered = min_confidence > 0 or max_depth_ratio > 0
     out_dir = Path(out_dir)
@@ -775,7 +775,7 @@ def evaluate_bag(
         base_rig = rig  # the rig YAML's intrinsics: what a CameraInfo replaces
         info_conns: dict[int, tuple[int, str]] = {}  # connection id -> (camera, topic)
         seen_keys: dict[int, tuple] = {}  # camera -> the last CameraInfo considered (info_key), as the node keeps
-        handled: set[tuple[int, int]] = set()  # (connection id, n-th message) judged before the replay
+        handled: dict[int, int] = {}  # connection id -> its first messages judged before the replay (a prefix)
         if use_camera_info:
             for i, t in enumerate(topics):
                 base = t.removesuffix("/compressed")  # <camera>/image_raw/compressed -> <camera>/camera_info
@@ -797,7 +797,7 @@ def evaluate_bag(
                     read[conn.id] = read.get(conn.id, 0) + 1
                     if i in done:
                         continue
-                    handled.add((conn.id, read[conn.id]))  # the replay skips it: judged (and counted) here
+                    handled[conn.id] = read[conn.id]  # the replay skips it: judged (and counted) here
                     try:
                         info = ts.deserialize_cdr(raw, INFO_TYPE)
                     except Exception as exc:  # noqa: BLE001 - corrupt message data
@@ -926,7 +926,7 @@ def evaluate_bag(
             if conn.id in info_conns:
                 i, name = info_conns[conn.id]
                 info_read[conn.id] = info_read.get(conn.id, 0) + 1
-                if (conn.id, info_read[conn.id]) in handled:
+                if info_read[conn.id] <= handled.get(conn.id, 0):
                     continue
                 try:
                     info = ts.deserialize_cdr(raw, INFO_TYPE)
@@ -998,9 +998,10 @@ def evaluate_bag(
                 writer.write(conf_conn, log_time, ts.serialize_cdr(
                     array_to_bag_image(result.confidence, set_stamp, FRAME_ID, "32FC1"), IMAGE_TYPE))
                 report.written += 1
+            dropped = np.isnan(depth)
             report.depth_pixels += depth.size
-            report.depth_dropped += int(np.isnan(depth).sum())
-            entry = {"n": report.sets, "stamp": set_stamp, "invdepth": result.invdepth, "kept": ~np.isnan(depth),
+            report.depth_dropped += int(dropped.sum())
+            entry = {"n": report.sets, "stamp": set_stamp, "invdepth": result.invdepth, "kept": ~dropped,
                      "picture": list(matched.items) if report.sets < images else None}
             report.sets += 1
             if gt_conn is None:
