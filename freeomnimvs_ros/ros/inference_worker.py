@@ -45,7 +45,6 @@ class LatestWorker(Generic[T]):
             raise ValueError(f"min_period_s must be finite and >= 0, got {min_period_s!r}")
         self.min_period_s = float(min_period_s)
         self._last_start: float | None = None  # monotonic time the last item started
-        self._next_start = 0.0  # monotonic time before which no item is started (the rate cap)
         self._process = process
         self._prepare = prepare
         self._on_error = on_error
@@ -89,9 +88,11 @@ class LatestWorker(Generic[T]):
             raise ValueError(f"min_period_s must be finite and >= 0, got {min_period_s!r}")
         with self._cond:
             self.min_period_s = float(min_period_s)
-            if self._last_start is not None:
-                self._next_start = self._last_start + self.min_period_s
             self._cond.notify_all()
+
+    def _next_start(self) -> float:
+        """Monotonic time before which no item is started (the rate cap)."""
+        return 0.0 if self._last_start is None else self._last_start + self.min_period_s
 
     def poke(self) -> None:
         """Wake the worker to run ``prepare`` even without an item."""
@@ -138,10 +139,10 @@ class LatestWorker(Generic[T]):
                 while True:
                     if self._stop:
                         return
-                    has_item = self._has_pending and time.monotonic() >= self._next_start
+                    has_item = self._has_pending and time.monotonic() >= self._next_start()
                     if has_item or self._poked:  # a poke is not held back by the rate cap
                         break
-                    self._cond.wait(self._next_start - time.monotonic() if self._has_pending else None)
+                    self._cond.wait(self._next_start() - time.monotonic() if self._has_pending else None)
                 item = self._pending if has_item else None
                 if has_item:
                     self._pending, self._has_pending = None, False
@@ -151,9 +152,7 @@ class LatestWorker(Generic[T]):
                 if self._prepare is not None:
                     self._guarded(self._prepare)
                 if has_item:
-                    with self._cond:
-                        self._last_start = time.monotonic()
-                        self._next_start = self._last_start + self.min_period_s
+                    self._last_start = time.monotonic()  # the worker's own: read only on this thread
                     start = time.perf_counter()
                     ok = self._guarded(lambda: self._process(item))  # type: ignore[arg-type]
                     self.last_process_s = time.perf_counter() - start
