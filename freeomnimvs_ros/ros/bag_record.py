@@ -321,9 +321,7 @@ class _Recorder:
         self.sim_started = True
         if self.held:
             self.info(f"--use-sim-time: /clock at {sim_now / 1e9:.3f} s; {len(self.held)} held messages written at it")
-        while self.held:  # one at a time off the queue: an error part-way writes none twice
-            conn, data, _ = self.held.popleft()
-            self.held_bytes -= len(data) + _HELD_OVERHEAD
+        for conn, data, _ in self._drain_held():
             self._put_sim(conn, sim_now, data)
 
     def without_sim_time(self, why: str) -> None:
@@ -331,10 +329,16 @@ class _Recorder:
         self.warn(f"--use-sim-time: {why}; the bag's times are the system clock's (is a clock "
                   "published? omni_bag play --clock, or the simulator's)")
         self.sim_clock = None
+        for conn, data, received in self._drain_held():
+            self._put(conn, received, data)
+
+    def _drain_held(self) -> Iterator[tuple[Any, bytes, int]]:
+        """The held messages in order, each off the queue before it is written: an error part-way
+        writes none twice."""
         while self.held:
             conn, data, received = self.held.popleft()
             self.held_bytes -= len(data) + _HELD_OVERHEAD
-            self._put(conn, received, data)
+            yield conn, data, received
 
     def tick(self) -> None:
         """Between callbacks: once the first /clock has come, what was held before it is written."""
@@ -345,12 +349,9 @@ class _Recorder:
 
     def finish(self) -> None:
         """Write what is still held when the recording ends."""
+        self.tick()
         if self.held:
-            sim_now = self.sim_clock.now().nanoseconds if self.sim_clock is not None else 0
-            if sim_now:
-                self.release_held(sim_now)
-            else:
-                self.without_sim_time("no /clock came during the recording")
+            self.without_sim_time("no /clock came during the recording")
 
     def _put(self, conn: Any, stamp: int, data: bytes) -> None:
         self.writer.write(conn, stamp, data)
