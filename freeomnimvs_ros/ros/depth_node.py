@@ -156,6 +156,13 @@ def _kv(key: str, value: Any) -> KeyValue:
     return KeyValue(key=key, value=str(value))
 
 
+def _number(name: str, value: Any) -> float:
+    """A float parameter's value: rclpy types it dynamically, so an integer is a number too."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    return float(value)
+
+
 def _same_value(a: Any, b: Any) -> bool:
     """Two parameter values are the same (an integer and its float are; lists compare by items)."""
     if isinstance(a, (list, tuple)) or isinstance(b, (list, tuple)):
@@ -306,9 +313,10 @@ class DepthNode(Node):
             descriptor = ParameterDescriptor(description=parameter_description(f.name), dynamic_typing=number)
             value = self.declare_parameter(f.name, default, descriptor).value
             if number:
-                if isinstance(value, bool) or not isinstance(value, (int, float)):
-                    raise StartupError(f"invalid parameter: {f.name} must be a number, got {value!r}")
-                value = float(value)
+                try:
+                    value = _number(f.name, value)
+                except ValueError as exc:
+                    raise StartupError(f"invalid parameter: {exc}") from None
             values[f.name] = tuple(value) if isinstance(value, (list, tuple)) else value
         try:
             return NodeConfig(**values)
@@ -379,10 +387,11 @@ class DepthNode(Node):
         changes: dict[str, Any] = {}
         for p in (p for p in params if p.name in RUNTIME_PARAMETERS):
             value, default = p.value, getattr(self.cfg, p.name)
-            if isinstance(default, float):  # declared with dynamic typing: an integer is a number too
-                if isinstance(value, bool) or not isinstance(value, (int, float)):
-                    return SetParametersResult(successful=False, reason=f"{p.name} must be a number, got {value!r}")
-                value = float(value)
+            if isinstance(default, float):
+                try:
+                    value = _number(p.name, value)
+                except ValueError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
             elif type(value) is not type(default):
                 return SetParametersResult(
                     successful=False, reason=f"{p.name} must be {type(default).__name__}, got {value!r}")
@@ -853,17 +862,17 @@ class DepthNode(Node):
                     level, message = DiagnosticStatus.WARN, f"sets arrive but no depth for {since_output:.0f} s"
         inference = DiagnosticStatus(level=level, name=f"{name}: inference", message=message)
 
-        def mean_ms(key: str) -> float:
-            return 1e3 * float(np.mean([t[key] for t in timings])) if timings else float("nan")
+        def mean_of(key: str) -> float:  # over the last sets' timings
+            return float(np.mean([t[key] for t in timings])) if timings else float("nan")
 
         inference.values = [
             _kv("cameras_alive", f"{n_usable}/{len(usable)}"),
             _kv("published", published),
             _kv("output_rate_hz", output_rate),
-            _kv("latency_model_ms", mean_ms("model_s")),
-            _kv("latency_end_to_end_ms", mean_ms("end_to_end_s")),
+            _kv("latency_model_ms", 1e3 * mean_of("model_s")),
+            _kv("latency_end_to_end_ms", 1e3 * mean_of("end_to_end_s")),
             # the filters' share: an operator sees when they blank most of the view
-            _kv("no_estimate_pct", 100 * float(np.mean([t["no_estimate"] for t in timings])) if timings else float("nan")),
+            _kv("no_estimate_pct", 100 * mean_of("no_estimate")),
             _kv("inference_errors", worker.errors if worker else 0),
             _kv("device", self.estimator.device),
             _kv("precision", self.estimator.precision),
