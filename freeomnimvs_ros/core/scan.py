@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -40,6 +41,17 @@ class ScanRanges:
         return self.angle_min + (len(self.ranges) - 1) * self.angle_increment
 
 
+@lru_cache(maxsize=8)
+def _row_sin_cos(erp: ErpConfig) -> tuple[np.ndarray, np.ndarray]:
+    """sin and cos of each ERP row's latitude (positive below the horizon), (h, 1), read-only: the
+    grid is fixed, so the scan of every frame reuses them."""
+    _, phi = erp_lonlat(erp)
+    sin, cos = np.sin(phi[:, :1]), np.cos(phi[:, :1])
+    sin.setflags(write=False)
+    cos.setflags(write=False)
+    return sin, cos
+
+
 def erp_depth_to_scan(depth: np.ndarray, erp: ErpConfig, min_height: float, max_height: float) -> ScanRanges:
     """``depth`` (h, w) in metres along each ray (+inf sky, NaN no estimate) -> :class:`ScanRanges`
     of the nearest point per column within the height slab (module docstring)."""
@@ -49,11 +61,11 @@ def erp_depth_to_scan(depth: np.ndarray, erp: ErpConfig, min_height: float, max_
         raise ValueError(f"depth shape {depth.shape} does not match the ERP grid {(h, w)}")
     if not (math.isfinite(min_height) and math.isfinite(max_height) and min_height < max_height):
         raise ValueError(f"the scan's height slab must be finite with min < max, got [{min_height}, {max_height}]")
-    _, phi = erp_lonlat(erp)  # latitude, positive below the horizon
+    sin_phi, cos_phi = _row_sin_cos(erp)
     finite = np.isfinite(depth) & (depth > 0)
     d = np.where(finite, depth, 0.0)
-    height = -d * np.sin(phi)  # REP 103: z up
-    horizontal = d * np.cos(phi)
+    height = -d * sin_phi  # REP 103: z up
+    horizontal = d * cos_phi
     horizon_rows = np.zeros((h, 1), dtype=bool)
     horizon_rows[(h - 1) // 2 : h // 2 + 1] = True  # the row at 0 latitude, or the two either side of it
     in_slab = (height >= min_height) & (height <= max_height)
