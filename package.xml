@@ -22,6 +22,8 @@
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
+  <!-- depth_lifecycle_node: rclpy.lifecycle and its services' lifecycle_msgs -->
+  <exec_depend>lifecycle_msgs</exec_depend>
   <!-- launch/depth_node.launch.py: the `ros2 launch` command and the libraries it imports (the
        launch tutorial's advice for packages that install launch files); the node itself needs none -->
   <exec_depend>ros2launch</exec_depend>

@@ -43,6 +43,7 @@ EXTRAS_REQUIRE = {
         "ros-sensor-msgs==5.3.6",
         "ros-std-msgs==5.3.6",
         "ros-diagnostic-msgs==5.3.6",
+        "ros-lifecycle-msgs==2.0.3",  # depth_lifecycle_node; rclpy brings it, pinned to Jazzy's like the rest
         "ros-rmw-fastrtps-cpp==8.4.3",
     ],
     # setuptools: test/test_ament_layout.py runs setup.py the way colcon does.
@@ -56,6 +57,7 @@ EXTRAS_REQUIRE = {
 # PATH (pip). Names are prefixed so they do not collide with other tools.
 CONSOLE_SCRIPTS = [
     "depth_node = freeomnimvs_ros.ros.depth_node:main",
+    "depth_lifecycle_node = freeomnimvs_ros.ros.depth_lifecycle_node:main",
     "omni_demo = freeomnimvs_ros.demo:main",
     "omni_train = freeomnimvs_ros.core.train:main",
     "omni_evaluate = freeomnimvs_ros.core.evaluate:main",

@@ -350,7 +350,7 @@ def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene, mon
     _, harness, cache = ros
     node, topics = _side_node("depth_node_compressed", "/ccheck", cache, image_transport="compressed",
                               checkpoint="none", iterations=1)
-    assert [s.topic_name for s in node._image_subs] == [t + "/compressed" for t in topics]
+    assert [s.topic_name for s in node._inputs[:4]] == [t + "/compressed" for t in topics]
     tester = rclpy.create_node("compressed_tester")
     got = []
     subs = [tester.create_subscription(Image, "/ccheck/depth", got.append, 10)]

@@ -28,11 +28,12 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import rclpy
 import rclpy.utilities
+from rclpy.timer import Timer
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -176,27 +177,70 @@ def _same_value(a: Any, b: Any) -> bool:
 _EXPECTED_BAD_INPUT = (ImageConversionError, CameraInfoError, SyncError, ValueError, TypeError)
 
 
-class DepthNode(Node):
-    """FreeOmniMVS depth node (see the module docstring and ``docs/ros_interface.md``)."""
+class DepthPipeline:
+    """The depth node's work, shared by :class:`DepthNode` (starts at once) and
+    ``DepthLifecycleNode`` (a managed node that starts when told): a mixin on an rclpy node.
 
-    def __init__(self, node_name: str = "depth_node", **kwargs: Any) -> None:
-        super().__init__(node_name, **kwargs)
+    Its phases: :meth:`_declare_parameters` (every parameter, once), :meth:`_configure` (the config
+    read and checked, the calibration, the network and the output publishers), :meth:`_start_inputs`
+    (subscriptions, timers and the worker, fresh camera and sync state), :meth:`_stop_inputs` and
+    :meth:`_release` (their reverse).
+    """
+
+    # how the refusal of a startup parameter says to change it
+    _restart_hint = "restart the node"
+
+    def _init_state(self) -> None:
+        """What every phase and callback may look at, before any of them runs."""
+        self.cfg: NodeConfig | None = None
+        self.estimator = None
+        self.worker: LatestWorker[_Job] | None = None
+        self._lock = threading.RLock()
+        self._throttle = _Throttle()
+        self._outputs: list[Any] = []  # the output publishers (_configure), destroyed by _release
+        self._inputs: list[Any] = []  # subscriptions and timers (_start_inputs), destroyed by _stop_inputs
+        self._decode_pool: concurrent.futures.ThreadPoolExecutor | None = None
+        self._stopping = False
         # the core's logging (a calibration re-fitted, a mask not found) goes where the node's does
         self._log_handler = log_bridge.attach(self.get_logger())
-        try:
-            self._setup()
-        except Exception as exc:
-            self._teardown()
-            super().destroy_node()
-            if isinstance(exc, StartupError):
-                raise
-            raise StartupError(f"{type(exc).__name__}: {exc}") from exc
 
     # ------------------------------------------------------------ startup
 
-    def _setup(self) -> None:
-        self.worker: LatestWorker[_Job] | None = None
-        self.cfg = cfg = self._declare_parameters()
+    def _declare_parameters(self) -> None:
+        defaults = NodeConfig()
+        for f in dataclasses.fields(NodeConfig):
+            default = getattr(defaults, f.name)
+            if isinstance(default, tuple):
+                default = list(default)
+            # rclpy types a parameter by its default: without dynamic typing a float parameter would
+            # refuse an integer (black_level: 0, -p max_output_rate:=5) and stop the node
+            descriptor = ParameterDescriptor(
+                description=parameter_description(f.name), dynamic_typing=isinstance(default, float))
+            self.declare_parameter(f.name, default, descriptor)
+
+    def _read_config(self) -> NodeConfig:
+        """The parameters' current values as a checked :class:`NodeConfig`."""
+        defaults, values = NodeConfig(), {}
+        for f in dataclasses.fields(NodeConfig):
+            value = self.get_parameter(f.name).value
+            if isinstance(getattr(defaults, f.name), float):
+                try:
+                    value = _number(f.name, value)
+                except ValueError as exc:
+                    raise StartupError(f"invalid parameter: {exc}") from None
+            values[f.name] = tuple(value) if isinstance(value, (list, tuple)) else value
+        try:
+            return NodeConfig(**values)
+        except ConfigError as exc:
+            raise StartupError(f"invalid parameter: {exc}") from None
+
+    def _create_output(self, msg_type: Any, topic: str, qos: Any) -> Any:
+        """An output publisher (a managed node's is a lifecycle publisher)."""
+        return self.create_publisher(msg_type, topic, qos)
+
+    def _configure(self) -> None:
+        """Read the parameters, load the calibration and the network, create the output publishers."""
+        self.cfg = cfg = self._read_config()
         if cfg.torch_threads:
             import torch
 
@@ -207,16 +251,54 @@ class DepthNode(Node):
         erp = self.estimator.erp
         values = {"erp_height": erp.height, "erp_width": erp.width, "erp_phi_max_deg": float(erp.phi_max_deg)}
         for name, value in values.items():
-            self.declare_parameter(
-                name, value, ParameterDescriptor(description=READ_ONLY_PARAMETERS[name], read_only=True),
-                ignore_override=True,
-            )
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+            if not self.has_parameter(name):
+                self.declare_parameter(
+                    name, value, ParameterDescriptor(description=READ_ONLY_PARAMETERS[name], read_only=True),
+                    ignore_override=True,
+                )
+            elif self.get_parameter(name).value != value:  # a managed node configured again
+                raise StartupError(
+                    f"checkpoint {cfg.checkpoint!r} gives {name} {value}, but the read-only parameter is "
+                    f"{self.get_parameter(name).value} from the first configuration: restart the node to "
+                    "change the ERP grid")
+        self._calib_hw = [(c.camera.height, c.camera.width) for c in self.base_rig.cameras]
+        self._info_cameras: dict[int, Any] = {}  # camera index -> model from CameraInfo (applied)
+        self.dropped_bad_input = 0
+        self.dropped_too_few_cameras = 0
+        self.published = 0
+        self._published_at: collections.deque[float] = collections.deque(maxlen=32)  # monotonic
+        # stamp (ns) -> views used, for the last few published sets in publishing order: whoever
+        # holds a depth message can ask which cameras made it even after later sets were published
+        self._views_by_stamp: collections.OrderedDict[int, list[bool]] = collections.OrderedDict()
+        self.timings: collections.deque[dict[str, float]] = collections.deque(maxlen=200)
+        self.calibration_rebuilds = 0
+        output_qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE,
+        )
+        optional = {CONFIDENCE_TOPIC: cfg.publish_confidence, SCAN_TOPIC: cfg.publish_scan,
+                    DEPTH_COLORMAP_TOPIC: cfg.publish_depth_colormap}
 
+        def output(msg_type: Any, topic: str, qos: Any = output_qos) -> Any:
+            if not optional.get(topic, True):
+                return None
+            pub = self._create_output(msg_type, topic, qos)
+            self._outputs.append(pub)
+            return pub
+
+        self.depth_pub = output(Image, DEPTH_TOPIC)
+        self.points_pub = output(PointCloud2, POINTS_TOPIC)
+        self.confidence_pub = output(Image, CONFIDENCE_TOPIC)
+        self.scan_pub = output(LaserScan, SCAN_TOPIC)
+        self.colormap_pub = output(Image, DEPTH_COLORMAP_TOPIC)
+        self.diagnostics_pub = output(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+
+    def _start_inputs(self) -> None:
+        """Fresh camera, sync and timing state; the worker, the subscriptions and the timers."""
+        cfg = self.cfg
         n = cfg.num_cameras
         now = time.monotonic()
-        self._lock = threading.RLock()
-        self._throttle = _Throttle()
+        self._stopping = False
         thresholds = HealthThresholds(cfg.black_level, cfg.saturated_fraction, cfg.frozen_frames, cfg.corrupt_frames)
         self.health = [CameraHealth(thresholds, cfg.camera_timeout, now) for _ in range(n)]
         sync_cfg = cfg.sync_config()
@@ -231,97 +313,51 @@ class DepthNode(Node):
         # a set's JPEGs are decoded side by side (OpenCV lets go of the GIL) while the network waits
         self._decode_pool = (concurrent.futures.ThreadPoolExecutor(max_workers=n, thread_name_prefix="jpeg_decode")
                              if cfg.image_transport == "compressed" else None)
-        self._calib_hw = [(c.camera.height, c.camera.width) for c in self.base_rig.cameras]
         self._last_image_hw: list[tuple[int, int] | None] = [None] * n
+        # CameraInfo is judged afresh (the same one again rebuilds nothing: the rig's fingerprint is kept)
         self._info_keys: list[tuple | None] = [None] * n
         self._pending_info: dict[int, CameraInfo] = {}
-        self._info_cameras: dict[int, Any] = {}  # camera index -> model from CameraInfo (applied)
-        self.dropped_bad_input = 0
-        self.dropped_too_few_cameras = 0
-        self.published = 0
-        self._published_at: collections.deque[float] = collections.deque(maxlen=32)  # monotonic
-        self._started_at = time.monotonic()
+        self._started_at = now
         self._last_set_at: float | None = None  # monotonic time of the last matched set
-        self._sets_since = self._started_at  # when the current run of sets began (after startup or a pause)
-        # stamp (ns) -> views used, for the last few published sets in publishing order: whoever
-        # holds a depth message can ask which cameras made it even after later sets were published
-        self._views_by_stamp: collections.OrderedDict[int, list[bool]] = collections.OrderedDict()
-        self.timings: collections.deque[dict[str, float]] = collections.deque(maxlen=200)
-        self.calibration_rebuilds = 0
+        self._sets_since = now  # when the current run of sets began (after startup or a pause)
         self._last_return = 0.0
-
         self._stall_floor = (0.0, 0.0)  # (monotonic time, stall_s): the old cap's stall time, until then
+        self.worker = LatestWorker(
+            self._process, prepare=self._apply_calibration, on_error=self._on_worker_error,
+            min_period_s=cfg.min_output_period_s)
         input_qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST,
             depth=cfg.qos_depth,
             reliability=ReliabilityPolicy.BEST_EFFORT if cfg.reliability == "best_effort" else ReliabilityPolicy.RELIABLE,
             durability=DurabilityPolicy.VOLATILE,
         )
-        output_qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.VOLATILE,
-        )
-        self.depth_pub = self.create_publisher(Image, DEPTH_TOPIC, output_qos)
-        self.points_pub = self.create_publisher(PointCloud2, POINTS_TOPIC, output_qos)
-        self.confidence_pub = (
-            self.create_publisher(Image, CONFIDENCE_TOPIC, output_qos) if cfg.publish_confidence else None
-        )
-        self.scan_pub = self.create_publisher(LaserScan, SCAN_TOPIC, output_qos) if cfg.publish_scan else None
-        self.colormap_pub = (
-            self.create_publisher(Image, DEPTH_COLORMAP_TOPIC, output_qos) if cfg.publish_depth_colormap else None
-        )
-        self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
-        self.worker = LatestWorker(
-            self._process, prepare=self._apply_calibration, on_error=self._on_worker_error,
-            min_period_s=cfg.min_output_period_s)
         image_type = CompressedImage if cfg.image_transport == "compressed" else Image
-        self._image_subs = [
+        self._inputs = [
             self.create_subscription(image_type, topic, lambda msg, i=i: self._on_image(i, msg), input_qos)
             for i, topic in enumerate(cfg.input_topics)
         ]
-        self._info_subs = (
-            [
+        if cfg.use_camera_info:
+            self._inputs += [
                 self.create_subscription(CameraInfo, topic, lambda msg, i=i: self._on_camera_info(i, msg), input_qos)
                 for i, topic in enumerate(cfg.camera_info_topics)
             ]
-            if cfg.use_camera_info
-            else []
-        )
         # On the steady clock, not the node's: with use_sim_time a paused bag, a bag played without
         # --clock or a stalled simulator stops ROS time, and the camera timeouts and /diagnostics
         # must go on then (camera_timeout is wall-clock time).
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._liveness_timer = self.create_timer(min(0.1, cfg.camera_timeout / 4), self._check_liveness, clock=steady)
-        self._diagnostics_timer = self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, clock=steady)
-        self.get_logger().info(
-            f"ready: {n} cameras {list(cfg.input_topics)} ({cfg.image_transport}), model {self.estimator.model_cfg.preset} on "
-            f"{self.estimator.device} ({self.estimator.precision}), checkpoint {self.estimator.checkpoint or 'none (UNTRAINED, testing only)'}, "
-            f"ERP {erp.height}x{erp.width} +-{erp.phi_max_deg:g} deg -> {DEPTH_TOPIC}, {POINTS_TOPIC}; "
-            f"allocator: {self.allocator or 'unchanged'}"
-        )
+        self._inputs += [
+            self.create_timer(min(0.1, cfg.camera_timeout / 4), self._check_liveness, clock=steady),
+            self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, clock=steady),
+        ]
 
-    def _declare_parameters(self) -> NodeConfig:
-        defaults = NodeConfig()
-        values: dict[str, Any] = {}
-        for f in dataclasses.fields(NodeConfig):
-            default = getattr(defaults, f.name)
-            if isinstance(default, tuple):
-                default = list(default)
-            number = isinstance(default, float)
-            # rclpy types a parameter by its default: without dynamic typing a float parameter would
-            # refuse an integer (black_level: 0, -p max_output_rate:=5) and stop the node
-            descriptor = ParameterDescriptor(description=parameter_description(f.name), dynamic_typing=number)
-            value = self.declare_parameter(f.name, default, descriptor).value
-            if number:
-                try:
-                    value = _number(f.name, value)
-                except ValueError as exc:
-                    raise StartupError(f"invalid parameter: {exc}") from None
-            values[f.name] = tuple(value) if isinstance(value, (list, tuple)) else value
-        try:
-            return NodeConfig(**values)
-        except ConfigError as exc:
-            raise StartupError(f"invalid parameter: {exc}") from None
+    def _ready_message(self) -> str:
+        cfg, erp = self.cfg, self.estimator.erp
+        return (
+            f"{cfg.num_cameras} cameras {list(cfg.input_topics)} ({cfg.image_transport}), model "
+            f"{self.estimator.model_cfg.preset} on {self.estimator.device} ({self.estimator.precision}), checkpoint "
+            f"{self.estimator.checkpoint or 'none (UNTRAINED, testing only)'}, ERP {erp.height}x{erp.width} "
+            f"+-{erp.phi_max_deg:g} deg -> {DEPTH_TOPIC}, {POINTS_TOPIC}; allocator: {self.allocator or 'unchanged'}"
+        )
 
     def _load_rig(self, cfg: NodeConfig) -> RigCalibration:
         from freeomnimvs_ros.core.rig_tool import pose_warnings
@@ -376,14 +412,18 @@ class DepthNode(Node):
 
     def _on_set_parameters(self, params: Sequence[Any]) -> SetParametersResult:
         """``ros2 param set``: :data:`RUNTIME_PARAMETERS` change from the next set the network starts,
-        checked as at startup; the others are read at startup, and refused unless set to their value."""
-        # a fixed parameter set to its current value is no change (ros2 param load of the whole YAML)
-        fixed = [p.name for p in params
-                 if p.name not in RUNTIME_PARAMETERS and not _same_value(p.value, self.get_parameter(p.name).value)]
+        checked as at startup; the others are read at startup, and refused unless set to their value.
+        A managed node not configured yet takes any value: :meth:`_configure` checks them all."""
+        if self.cfg is None:
+            return SetParametersResult(successful=True)
+        # a fixed parameter set to its current value is no change (ros2 param load of the whole YAML);
+        # one not declared yet is being declared (the read-only ERP values)
+        fixed = [p.name for p in params if p.name not in RUNTIME_PARAMETERS and self.has_parameter(p.name)
+                 and not _same_value(p.value, self.get_parameter(p.name).value)]
         if fixed:
             return SetParametersResult(
                 successful=False, reason=f"depth_node parameters are read at startup ({', '.join(fixed)}); "
-                f"restart the node (settable while running: {', '.join(sorted(RUNTIME_PARAMETERS))})")
+                f"{self._restart_hint} (settable while running: {', '.join(sorted(RUNTIME_PARAMETERS))})")
         changes: dict[str, Any] = {}
         for p in (p for p in params if p.name in RUNTIME_PARAMETERS):
             value, default = p.value, getattr(self.cfg, p.name)
@@ -889,16 +929,58 @@ class DepthNode(Node):
 
     # ----------------------------------------------------------- shutdown
 
-    def _teardown(self) -> None:
+    def _stop_inputs(self) -> None:
+        """Subscriptions and timers gone, the worker stopped (a set in progress is published first)."""
         self._stopping = True  # a set being published as the node goes fails: not an error to report
-        worker = getattr(self, "worker", None)
+        inputs, self._inputs = self._inputs, []
+        for entity in inputs:
+            if isinstance(entity, Timer):
+                self.destroy_timer(entity)
+            else:
+                self.destroy_subscription(entity)
+        worker = self.worker  # kept, stopped: its counts stay readable (a new one starts with the inputs)
         if worker is not None and not worker.stop(timeout=_WORKER_STOP_S):
             self.get_logger().warn(f"the inference worker did not stop within {_WORKER_STOP_S:g} s; its set is abandoned")
-        log_bridge.detach(getattr(self, "_log_handler", None))
-        self._log_handler = None
-        pool = getattr(self, "_decode_pool", None)
+        pool, self._decode_pool = self._decode_pool, None
         if pool is not None:
             pool.shutdown(wait=False, cancel_futures=True)
+
+    def _release(self) -> None:
+        """The output publishers destroyed (the reverse of :meth:`_configure`'s)."""
+        outputs, self._outputs = self._outputs, []
+        for pub in outputs:
+            self._destroy_output(pub)
+
+    def _destroy_output(self, pub: Any) -> None:
+        self.destroy_publisher(pub)
+
+    def _teardown(self) -> None:
+        """Everything the node made, for ``destroy_node`` and a failed start."""
+        self._stop_inputs()
+        self._release()
+        log_bridge.detach(getattr(self, "_log_handler", None))
+        self._log_handler = None
+
+
+class DepthNode(DepthPipeline, Node):
+    """FreeOmniMVS depth node (see the module docstring and ``docs/ros_interface.md``): configured
+    and running from construction on."""
+
+    def __init__(self, node_name: str = "depth_node", **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        self._init_state()
+        try:
+            self._declare_parameters()
+            self._configure()
+            self.add_on_set_parameters_callback(self._on_set_parameters)
+            self._start_inputs()
+        except Exception as exc:
+            self._teardown()
+            Node.destroy_node(self)
+            if isinstance(exc, StartupError):
+                raise
+            raise StartupError(f"{type(exc).__name__}: {exc}") from exc
+        self.get_logger().info(f"ready: {self._ready_message()}")
 
     def destroy_node(self) -> None:
         self._teardown()
@@ -911,14 +993,15 @@ def parameter_description(name: str) -> str:
     return NodeConfig.description(name) + (" [ros2 param set: while running]" if name in RUNTIME_PARAMETERS else "")
 
 
-def usage() -> str:
+def usage(executable: str = "depth_node", summary: str = "") -> str:
     """``--help`` text: the command line and every parameter with its default."""
     defaults = NodeConfig()
     lines = [
-        "usage: depth_node [-h] [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] [-r FROM:=TO ...]]",
+        f"usage: {executable} [-h] [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] [-r FROM:=TO ...]]",
         "",
         f"FreeOmniMVS 360-degree ERP depth from fisheye cameras -> {DEPTH_TOPIC}, {POINTS_TOPIC}, "
         f"{CONFIDENCE_TOPIC}, {DIAGNOSTICS_TOPIC}.",
+        *([summary] if summary else []),
         "Defaults: config/depth_node.yaml; reference: docs/ros_interface.md.",
         "",
         "parameters (name = default: description):",
@@ -951,20 +1034,23 @@ def _colorize_depth(depth_m: np.ndarray, min_depth: float) -> np.ndarray:
     return colorize_depth(depth_m, min_depth)
 
 
-def main(args: list[str] | None = None) -> int:
+def run_node(make_node: Callable[[], Node], help_text: str, args: list[str] | None = None) -> int:
+    """An executable's main: ``--help``, rclpy up, the node spun on two threads until Ctrl-C, all down.
+    A :class:`StartupError` is logged as fatal (exit 1)."""
     argv = list(args if args is not None else sys.argv)
+    name = help_text.split()[1]  # "usage: <executable> ..."
     user_args = rclpy.utilities.remove_ros_args(argv)[1:]
     if {"-h", "--help"} & set(user_args):
-        print(usage())
+        print(help_text)
         return 0
     if user_args:
-        print(f"depth_node: unknown argument(s) {user_args}\n\n{usage()}", file=sys.stderr)
+        print(f"{name}: unknown argument(s) {user_args}\n\n{help_text}", file=sys.stderr)
         return 2
     rclpy.init(args=argv)
     try:
-        node = DepthNode()
+        node = make_node()
     except StartupError as exc:
-        rclpy.logging.get_logger("depth_node").fatal(f"startup failed: {exc}")
+        rclpy.logging.get_logger(name).fatal(f"startup failed: {exc}")
         rclpy.try_shutdown()
         return 1
     except KeyboardInterrupt:  # Ctrl-C while the weights or the sweep table load: a stop, not a crash
@@ -981,6 +1067,10 @@ def main(args: list[str] | None = None) -> int:
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(DepthNode, usage(), args)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,118 @@
+"""``depth_lifecycle_node``: the depth node as a ROS 2 managed (lifecycle) node.
+
+Run: ``ros2 run freeomnimvs_ros depth_lifecycle_node [--ros-args --params-file config/depth_node.yaml]``,
+then move it with a lifecycle manager (nav2's ``lifecycle_manager``) or ``ros2 lifecycle set``.
+The same work, parameters and topics as ``depth_node`` (:class:`DepthPipeline`), in the states of
+the ROS 2 node lifecycle:
+
+* **unconfigured** (at start, and after ``cleanup``): parameters declared, nothing loaded; any
+  parameter may be set, and is checked at ``configure``.
+* ``configure``: parameters read and checked, calibration and network loaded (the sweep table
+  built), output publishers created. A bad value fails the transition with an error naming it, and
+  the node stays unconfigured: set it and configure again.
+* **inactive**: loaded, not subscribed, nothing published, no CPU spent on the network.
+* ``activate``: subscriptions, timers and the worker start, camera and sync state afresh.
+* **active**: as ``depth_node`` runs.
+* ``deactivate``: subscriptions and timers go, the set in progress is published, the worker stops.
+* ``cleanup``: publishers destroyed, the network let go. ``shutdown``: from any state.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+
+from freeomnimvs_ros.ros.depth_node import DepthPipeline, StartupError, run_node, usage
+
+__all__ = ["DepthLifecycleNode", "main"]
+
+
+class DepthLifecycleNode(DepthPipeline, LifecycleNode):
+    """FreeOmniMVS depth node as a managed node: loads at ``configure``, runs while active."""
+
+    _restart_hint = "deactivate and clean up the node (ros2 lifecycle set <node> cleanup), set it, configure again"
+
+    def __init__(self, node_name: str = "depth_node", **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        self._init_state()
+        try:
+            self._declare_parameters()
+        except Exception as exc:
+            self._teardown()
+            LifecycleNode.destroy_node(self)
+            raise StartupError(f"{type(exc).__name__}: {exc}") from exc
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    def _create_output(self, msg_type: Any, topic: str, qos: Any) -> Any:
+        return self.create_lifecycle_publisher(msg_type, topic, qos)
+
+    def _destroy_output(self, pub: Any) -> None:
+        self.destroy_lifecycle_publisher(pub)
+
+    def _unload(self) -> None:
+        """Back to unconfigured: publishers destroyed, the network and the config let go."""
+        self._release()
+        self.estimator = None
+        self.cfg = None
+
+    # rclpy turns an exception in a transition into a silent ERROR: each one says what failed itself
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self._configure()
+        except Exception as exc:  # noqa: BLE001 - a bad parameter, calibration or checkpoint
+            text = str(exc) if isinstance(exc, StartupError) else f"{type(exc).__name__}: {exc}"
+            self.get_logger().error(f"configure failed, the node stays unconfigured: {text}")
+            self._unload()
+            return TransitionCallbackReturn.FAILURE
+        self.get_logger().info(f"configured (inactive until activated): {self._ready_message()}")
+        return super().on_configure(state)
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        result = super().on_activate(state)  # the publishers first: the first set's outputs go out
+        try:
+            self._start_inputs()
+        except Exception as exc:  # noqa: BLE001 - out of threads or memory: stay inactive
+            self.get_logger().error(f"activate failed, the node stays inactive: {type(exc).__name__}: {exc}")
+            self._stop_inputs()
+            super().on_deactivate(state)
+            return TransitionCallbackReturn.FAILURE
+        self.get_logger().info(f"active: subscribed to {list(self.cfg.input_topics)}")
+        return result
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_inputs()  # the set in progress is published before the publishers are disabled
+        self.get_logger().info("inactive: unsubscribed, the network stays loaded")
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._unload()
+        self.get_logger().info("cleaned up (unconfigured): parameters may be set, then configure")
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_inputs()
+        self._unload()
+        return super().on_shutdown(state)
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.get_logger().error(f"a transition from {state.label} failed: unloading, back to unconfigured")
+        self._stop_inputs()
+        self._unload()
+        return TransitionCallbackReturn.SUCCESS
+
+    def destroy_node(self) -> None:
+        self._teardown()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    summary = ("A managed (lifecycle) node: it starts unconfigured; configure loads the network, activate "
+               "starts it (nav2 lifecycle_manager, or ros2 lifecycle set <node> configure / activate).")
+    return run_node(DepthLifecycleNode, usage("depth_lifecycle_node", summary), args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,233 @@
+"""depth_lifecycle_node on real DDS: moved through its states by the lifecycle services, as nav2's
+lifecycle_manager or ``ros2 lifecycle set`` move it, it loads, runs and stops when told."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+import types
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+import numpy as np
+import pytest
+import torch
+
+torch.set_num_threads(1)
+
+rclpy = pytest.importorskip("rclpy")
+from lifecycle_msgs.msg import Transition  # noqa: E402
+from lifecycle_msgs.srv import ChangeState, GetState  # noqa: E402
+from rcl_interfaces.msg import Log  # noqa: E402
+from rcl_interfaces.srv import SetParameters  # noqa: E402
+from rclpy.context import Context  # noqa: E402
+from rclpy.executors import MultiThreadedExecutor  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import Image  # noqa: E402
+
+from freeomnimvs_ros.core.config import ErpConfig, SynthConfig  # noqa: E402
+from freeomnimvs_ros.core.data.synth.render import SynthRenderer  # noqa: E402
+from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig  # noqa: E402
+from freeomnimvs_ros.ros.depth_lifecycle_node import DepthLifecycleNode  # noqa: E402
+from freeomnimvs_ros.ros.image_conversion import array_to_image  # noqa: E402
+
+DOMAIN = 81  # test_depth_node.py uses 77 and 78, test_bag_play.py 79, test_bag_record.py 82
+H, W = 192, 200
+TOPICS = [f"/omni/cam{i}/image_raw" for i in range(1, 5)]
+WAIT = 30.0  # one transition or one inference on a loaded 2-core machine, generously
+
+
+@pytest.fixture(scope="module")
+def images():
+    rig = load_rig(default_rig_path())
+    cfg = SynthConfig(image_height=H, image_width=W, gt_height=64, gt_width=128, texture_size=64,
+                      num_procedural=3, min_objects=8, max_objects=16, max_distance=15.0)
+    return SynthRenderer(rig, cfg).render(seed=3, index=0).images
+
+
+class Manager:
+    """What a lifecycle manager does, over the node's services; plus cameras and a depth listener."""
+
+    def __init__(self, context: Context, node_name: str) -> None:
+        self.node = rclpy.create_node("lifecycle_tester", context=context)
+        self.change = self.node.create_client(ChangeState, f"/{node_name}/change_state")
+        self.get = self.node.create_client(GetState, f"/{node_name}/get_state")
+        self.set_params = self.node.create_client(SetParameters, f"/{node_name}/set_parameters")
+        self.lock = threading.Lock()
+        self.depth: list[Image] = []
+        self.logs: list[Log] = []
+        self.node.create_subscription(Image, "/omni/depth", self._keep(self.depth), 10)
+        rosout_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.node.create_subscription(Log, "/rosout", self._keep(self.logs), rosout_qos)
+        self.pubs = [self.node.create_publisher(Image, t, 10) for t in TOPICS]
+        self.stamp = 100
+        for client in (self.change, self.get, self.set_params):
+            assert client.wait_for_service(timeout_sec=WAIT), client.srv_name
+
+    def _keep(self, target):
+        def callback(msg):
+            with self.lock:
+                target.append(msg)
+        return callback
+
+    def _call(self, client, request):
+        future = client.call_async(request)
+        deadline = time.monotonic() + WAIT
+        while not future.done() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert future.done(), f"{client.srv_name} did not answer within {WAIT} s"
+        return future.result()
+
+    def transition(self, transition_id: int) -> bool:
+        return self._call(self.change, ChangeState.Request(transition=Transition(id=transition_id))).success
+
+    def state(self) -> str:
+        return self._call(self.get, GetState.Request()).current_state.label
+
+    def set(self, name: str, value) -> tuple[bool, str]:
+        result = self._call(self.set_params, SetParameters.Request(
+            parameters=[Parameter(name, value=value).to_parameter_msg()])).results[0]
+        return result.successful, result.reason
+
+    def publish_sets(self, images, seconds: float) -> list[int]:
+        """Sets of the four cameras at 5 Hz for ``seconds``; returns their stamps."""
+        stamps = []
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.stamp += 1
+            for i, pub in enumerate(self.pubs):
+                img = images[i].copy()
+                img[0, 0] = self.stamp % 256  # never bit-identical: a frozen camera would be dropped
+                msg = array_to_image(img, "mono8")
+                msg.header.stamp.sec = self.stamp
+                pub.publish(msg)
+            stamps.append(self.stamp)
+            time.sleep(0.2)
+        return stamps
+
+    def depth_for(self, stamps) -> list[int]:
+        with self.lock:
+            return [m.header.stamp.sec for m in self.depth if m.header.stamp.sec in set(stamps)]
+
+    def wait_depth(self, images) -> int:
+        """Publish sets until one comes back as depth; returns its stamp."""
+        deadline = time.monotonic() + WAIT
+        stamps: list[int] = []
+        while time.monotonic() < deadline:
+            stamps += self.publish_sets(images, 0.6)
+            got = self.depth_for(stamps)
+            if got:
+                return got[0]
+        raise AssertionError(f"no depth for any of {len(stamps)} sets within {WAIT} s")
+
+    def errors(self, text: str) -> list[str]:
+        with self.lock:
+            return [m.msg for m in self.logs if m.level >= Log.ERROR and text in m.msg]
+
+
+@pytest.fixture()
+def managed(tmp_path):
+    context = Context()
+    rclpy.init(context=context, domain_id=DOMAIN)
+    overrides = {"checkpoint": "none", "iterations": 1, "torch_threads": 1, "sweep_cache_dir": str(tmp_path),
+                 "use_camera_info": False, "camera_timeout": 2.0}
+    node = DepthLifecycleNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+    executor = MultiThreadedExecutor(num_threads=3, context=context)
+    executor.add_node(node)
+    manager = Manager(context, node.get_name())
+    executor.add_node(manager.node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    try:
+        yield node, manager
+    finally:
+        executor.shutdown(timeout_sec=5)
+        thread.join(5)
+        node.destroy_node()
+        manager.node.destroy_node()
+        rclpy.shutdown(context=context)
+
+
+def _subscribers(manager: Manager) -> int:
+    return manager.pubs[0].get_subscription_count()
+
+
+def test_the_lifecycle_loads_runs_pauses_and_unloads_when_told(managed, images):
+    node, manager = managed
+    # unconfigured: nothing loaded, nothing subscribed or published; any value may be set
+    assert manager.state() == "unconfigured"
+    assert node.estimator is None and _subscribers(manager) == 0
+    assert node.count_publishers("/omni/depth") == 0
+    assert manager.set("sync_slop", -1.0)[0]  # checked at configure, not here
+
+    # a bad value fails configure, naming it; the node stays unconfigured and can be configured once fixed
+    assert not manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert manager.state() == "unconfigured" and node.estimator is None
+    assert any("sync_slop" in text for text in manager.errors("configure failed"))
+    assert manager.set("sync_slop", 0.01)[0]
+    assert manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert manager.state() == "inactive" and node.estimator is not None
+    assert node.count_publishers("/omni/depth") == 1
+
+    # inactive: loaded but not subscribed, so no set is run
+    assert _subscribers(manager) == 0
+    assert not manager.depth_for(manager.publish_sets(images, 1.0))
+
+    # active: the depth node's work
+    assert manager.transition(Transition.TRANSITION_ACTIVATE)
+    assert manager.state() == "active"
+    manager.wait_depth(images)
+    assert all(h.usable for h in node.health)
+    # while configured, startup parameters are refused with the way to change them; runtime ones apply
+    ok, reason = manager.set("sync_slop", 0.02)
+    assert not ok and "cleanup" in reason
+    assert manager.set("max_depth_ratio", 2.0)[0] and node.cfg.max_depth_ratio == 2.0
+
+    # deactivate: unsubscribed, the worker stopped, nothing more published
+    assert manager.transition(Transition.TRANSITION_DEACTIVATE)
+    assert manager.state() == "inactive"
+    assert not node.worker.alive
+    deadline = time.monotonic() + 5
+    while _subscribers(manager) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _subscribers(manager) == 0
+    assert not manager.depth_for(manager.publish_sets(images, 1.5))
+
+    # activate again: a fresh start, depth again
+    assert manager.transition(Transition.TRANSITION_ACTIVATE)
+    manager.wait_depth(images)
+    assert manager.transition(Transition.TRANSITION_DEACTIVATE)
+
+    # cleanup: publishers and network gone; a startup parameter may change, and configure reads it
+    assert manager.transition(Transition.TRANSITION_CLEANUP)
+    assert manager.state() == "unconfigured" and node.estimator is None
+    assert node.count_publishers("/omni/depth") == 0
+    assert manager.set("sync_slop", 0.02)[0]
+    assert manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert node.cfg.sync_slop == 0.02 and node.cfg.max_depth_ratio == 2.0
+
+    assert manager.transition(Transition.TRANSITION_INACTIVE_SHUTDOWN)
+    assert manager.state() == "finalized"
+    assert node.count_publishers("/omni/depth") == 0
+
+
+def test_configure_again_with_another_erp_grid_is_refused_naming_the_restart(managed, monkeypatch):
+    """The ERP parameters are read-only (a planner reads them once): a checkpoint with another grid
+    cannot replace them; the configure fails and says to restart the node."""
+    node, manager = managed
+    assert manager.transition(Transition.TRANSITION_CONFIGURE)
+    erp = node.estimator.erp
+    assert node.get_parameter("erp_width").value == erp.width
+    assert manager.transition(Transition.TRANSITION_CLEANUP)
+    other = types.SimpleNamespace(erp=ErpConfig(erp.height // 2, erp.width // 2, erp.phi_max_deg))
+    monkeypatch.setattr(node, "_load_estimator", lambda cfg, rig: other)
+    assert not manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert manager.state() == "unconfigured"
+    assert any("erp_height" in text and "restart the node" in text for text in manager.errors("configure failed"))
+    monkeypatch.undo()
+    assert manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert node.get_parameter("erp_width").value == erp.width
+    assert np.isfinite(node.estimator.rig.min_depth)
