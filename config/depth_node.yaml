@@ -49,4 +49,5 @@
     cloud_stride: 1
     cloud_max_range: 0.0           # metres, 0 = no limit
     cloud_organized: true
+    lazy: false                    # true: no network while nothing subscribes to an output
     diagnostics_period: 1.0        # seconds

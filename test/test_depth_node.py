@@ -1183,6 +1183,74 @@ def test_scan_max_range_set_while_running_clips_the_far_beams(ros, scene):
     assert scan.range_max == 3.0 and np.isfinite(ranges).sum() == 1 and np.nanmin(ranges) == pytest.approx(2.0, rel=1e-4)
 
 
+def test_lazy_runs_the_network_only_while_an_output_has_a_subscriber(ros, scene):
+    """``lazy: true``: with nothing subscribed to its outputs the side node runs no set (counted, and
+    /diagnostics says it idles, with no "no depth" warning); a subscriber to /omni/scan alone wakes
+    it, and ``ros2 param set lazy false`` runs it without one."""
+    _, harness, cache = ros
+    node, topics = _side_node("depth_node_lazy", "/lcheck", cache, checkpoint="none", iterations=1, lazy=True,
+                              publish_scan=True)
+    calls = []
+    estimate = node.estimator.estimate
+    node.estimator.estimate = lambda *a, **k: calls.append(time.monotonic()) or estimate(*a, **k)
+    tester = rclpy.create_node("lazy_tester")
+    pubs = [tester.create_publisher(Image, t, 10) for t in topics]
+    got = []
+
+    def send_sets(seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            stamp = harness.next_stamp()
+            for cam, pub in enumerate(pubs):
+                pub.publish(harness.image_msg(scene.images[cam], stamp))
+            time.sleep(0.25)
+
+    def inference_status():
+        return next(st for st in node.diagnostics().status if st.name.endswith("inference"))
+
+    def sync_value(key):
+        sync = next(st for st in node.diagnostics().status if st.name.endswith("sync"))
+        return int({kv.key: kv.value for kv in sync.values}[key])
+
+    with _spinning(node, tester):
+        _wait_connected(harness, pubs, [])
+        deadline = time.monotonic() + WAIT
+        while not node.sync.stats()["matched"] and time.monotonic() < deadline:
+            send_sets(0.5)
+        assert node.sync.stats()["matched"]
+        send_sets(6.0)  # longer than the 5 s after which sets without depth would be warned about
+        assert not calls and node.published == 0
+        assert sync_value("dropped_no_subscribers") >= 10
+        status = inference_status()
+        assert status.level == DiagnosticStatus.OK and "idle (lazy)" in status.message, status.message
+
+        sub = tester.create_subscription(LaserScan, "/lcheck/scan", got.append, 10)
+        _wait_connected(harness, [], [sub])
+        deadline = time.monotonic() + WAIT
+        while not got and time.monotonic() < deadline:
+            send_sets(0.5)
+        assert got and calls
+        status = inference_status()
+        assert status.level == DiagnosticStatus.OK and status.message == "ok", status.message
+
+        tester.destroy_subscription(sub)
+        deadline = time.monotonic() + 5
+        while node.scan_pub.get_subscription_count() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        send_sets(1.0)
+        idle_calls, idle_dropped = len(calls), sync_value("dropped_no_subscribers")
+        send_sets(1.5)
+        assert sync_value("dropped_no_subscribers") > idle_dropped
+        assert len(calls) <= idle_calls + 1  # at most the set already in the worker when the last one left
+
+        node.set_parameters([Parameter("lazy", value=False)])
+        published = node.published
+        deadline = time.monotonic() + WAIT
+        while node.published == published and time.monotonic() < deadline:
+            send_sets(0.5)
+        assert node.published > published  # no subscriber, but lazy is off
+
+
 def test_cloud_parameters_stride_max_range_unorganized(ros, scene):
     """``cloud_stride``, ``cloud_max_range`` and ``cloud_organized: false`` shape /omni/points.
 

@@ -437,6 +437,10 @@ class NodeConfig:
     cloud_max_range: float = _param(0.0, "point cloud: points farther than this (m) are invalid; 0 = no limit")
     cloud_organized: bool = _param(
         PointCloudConfig.organized, "point cloud: true = ERP-shaped grid with NaN points, false = 1 x N valid points")
+    lazy: bool = _param(
+        False, "run the network only while a node subscribes to an output (/omni/depth, points, confidence, scan, "
+        "depth_colormap): the sets that come while none does are dropped (dropped_no_subscribers), the CPU stays "
+        "free; cameras, sync and /diagnostics go on")
     diagnostics_period: float = _param(1.0, "seconds between /diagnostics messages")
 
     def __post_init__(self) -> None:

@@ -81,7 +81,7 @@ SCAN_TOPIC = "/omni/scan"
 DIAGNOSTICS_TOPIC = "/diagnostics"
 # what ros2 param set may change while the node runs: how each set is run and what is published
 RUNTIME_PARAMETERS = frozenset({
-    "iterations", "topk", "min_confidence", "max_depth_ratio", "max_output_rate",
+    "iterations", "topk", "min_confidence", "max_depth_ratio", "max_output_rate", "lazy",
     "cloud_stride", "cloud_max_range", "cloud_organized", "scan_min_height", "scan_max_height", "scan_max_range",
 })
 
@@ -265,6 +265,7 @@ class DepthPipeline:
         self._info_cameras: dict[int, Any] = {}  # camera index -> model from CameraInfo (applied)
         self.dropped_bad_input = 0
         self.dropped_too_few_cameras = 0
+        self.dropped_no_subscribers = 0
         self.published = 0
         self._published_at: collections.deque[float] = collections.deque(maxlen=32)  # monotonic
         # stamp (ns) -> views used, for the last few published sets in publishing order: whoever
@@ -322,6 +323,8 @@ class DepthPipeline:
         self._sets_since = now  # when the current run of sets began (after startup or a pause)
         self._last_return = 0.0
         self._stall_floor = (0.0, 0.0)  # (monotonic time, stall_s): the old cap's stall time, until then
+        self._lazy_idle = False  # lazy, and the last set found nothing subscribed
+        self._lazy_woke_at = now  # when the last set found a subscriber after an idle spell
         self.worker = LatestWorker(
             self._process, prepare=self._apply_calibration, on_error=self._on_worker_error,
             min_period_s=cfg.min_output_period_s)
@@ -652,8 +655,22 @@ class DepthPipeline:
             self._too_few_cameras(sum(present))
             return
         stamp_ns = max(f.stamp_ns for f in frames if f is not None)
+        if self.cfg.lazy:
+            idle = not self._output_subscribed()
+            if self._lazy_idle and not idle:
+                self._lazy_woke_at = now  # its first depth is one inference away, not late
+            self._lazy_idle = idle
+            if idle:
+                self.dropped_no_subscribers += 1
+                return
+        elif self._lazy_idle:  # lazy turned off while idle
+            self._lazy_idle, self._lazy_woke_at = False, now
         if self.worker is not None:
             self.worker.submit(_Job(frames, stamp_ns, time.monotonic()))
+
+    def _output_subscribed(self) -> bool:
+        """Whether any node subscribes to an output (``/diagnostics`` aside)."""
+        return any(pub.get_subscription_count() for pub in self._outputs if pub is not self.diagnostics_pub)
 
     # ------------------------------------------------------ worker thread
 
@@ -851,6 +868,7 @@ class DepthPipeline:
             too_few = self.dropped_too_few_cameras
             bad = self.dropped_bad_input
             last_set_at, sets_since, last_return = self._last_set_at, self._sets_since, self._last_return
+            lazy_idle, lazy_woke_at, no_subscribers = self._lazy_idle, self._lazy_woke_at, self.dropped_no_subscribers
             last_published_at = self._published_at[-1] if self._published_at else None
         worker = self.worker
         n_usable = sum(usable)
@@ -876,6 +894,7 @@ class DepthPipeline:
             _kv("dropped_stale_sets", worker.dropped_stale if worker else 0),
             _kv("dropped_bad_input", bad),
             _kv("dropped_too_few_cameras", too_few),
+            _kv("dropped_no_subscribers", no_subscribers),
             _kv("slop_s", self.cfg.sync_slop),
         ]
         if n_usable < 2:
@@ -884,6 +903,8 @@ class DepthPipeline:
             level, message = DiagnosticStatus.WARN, f"degraded: {n_usable}/{len(usable)} cameras"
         else:
             level, message = DiagnosticStatus.OK, "ok"
+        if lazy_idle and level == DiagnosticStatus.OK:
+            message = "idle (lazy): nothing subscribes to the outputs"
         if worker is not None and not worker.alive:
             level, message = DiagnosticStatus.ERROR, "inference worker stopped"
         elif worker is not None and level != DiagnosticStatus.ERROR:
@@ -895,9 +916,9 @@ class DepthPipeline:
                     level, message = DiagnosticStatus.WARN, f"some sets fail: {failing}"
                 else:
                     level, message = DiagnosticStatus.ERROR, f"inference failing, no depth: {failing}"
-            elif last_set_at is not None and now - last_set_at <= stall_s:
+            elif not lazy_idle and last_set_at is not None and now - last_set_at <= stall_s:
                 since_output = now - max(self._started_at if last_published_at is None else last_published_at,
-                                         sets_since)
+                                         sets_since, lazy_woke_at)
                 if since_output > stall_s:
                     level, message = DiagnosticStatus.WARN, f"sets arrive but no depth for {since_output:.0f} s"
         inference = DiagnosticStatus(level=level, name=f"{name}: inference", message=message)
