@@ -51,3 +51,5 @@
     cloud_organized: true
     lazy: false                    # true: no network while nothing subscribes to an output
     diagnostics_period: 1.0        # seconds
+    # an output's QoS (default reliable, keep last 2) takes ROS 2's QoS overrides, e.g.
+    # qos_overrides: {/omni/points: {publisher: {reliability: best_effort, depth: 1}}}

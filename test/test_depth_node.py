@@ -1183,6 +1183,33 @@ def test_scan_max_range_set_while_running_clips_the_far_beams(ros, scene):
     assert scan.range_max == 3.0 and np.isfinite(ranges).sum() == 1 and np.nanmin(ranges) == pytest.approx(2.0, rel=1e-4)
 
 
+def test_output_qos_follows_the_standard_qos_overrides_parameters(ros):
+    """``qos_overrides./omni/depth.publisher.reliability: best_effort`` (and ``depth``), as in a parameters
+    file: the depth publisher is matched best effort, keep last 1; the other outputs keep the defaults."""
+    _, harness, cache = ros
+    node, _ = _side_node("depth_node_qos", "/ocheck", cache, checkpoint="none", iterations=1, **{
+        "qos_overrides./ocheck/depth.publisher.reliability": "best_effort",
+        "qos_overrides./ocheck/depth.publisher.depth": 1,
+    })
+    try:
+        def qos(topic):
+            infos = harness.node.get_publishers_info_by_topic(topic)
+            return infos[0].qos_profile if infos else None
+
+        assert harness.wait_for(lambda: qos("/ocheck/depth") is not None and qos("/ocheck/points") is not None, 10)
+        depth, points = qos("/ocheck/depth"), qos("/ocheck/points")
+        assert depth.reliability == ReliabilityPolicy.BEST_EFFORT
+        assert points.reliability == ReliabilityPolicy.RELIABLE
+        assert node.depth_pub.qos_profile.depth == 1 and node.points_pub.qos_profile.depth == 2
+        # read-only, as rclpy declares them: a running node keeps its QoS
+        result = node.set_parameters([Parameter("qos_overrides./ocheck/depth.publisher.reliability",
+                                                value="reliable")])[0]
+        assert not result.successful
+        assert node.depth_pub.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+    finally:
+        node.destroy_node()
+
+
 def test_lazy_runs_the_network_only_while_an_output_has_a_subscriber(ros, scene):
     """``lazy: true``: with nothing subscribed to its outputs the side node runs no set (counted, and
     /diagnostics says it idles, with no "no depth" warning); a subscriber to /omni/scan alone wakes
@@ -1451,7 +1478,9 @@ def test_parameters_match_nodeconfig_and_params_file(ros, tmp_path):
     defaults = {k: list(v) if isinstance(v, tuple) else v for k, v in to_dict(NodeConfig()).items()}
     assert params == defaults
     declared = set(node._parameters) - {"use_sim_time", "start_type_description_service"}  # rclpy built-ins
-    assert declared == fields | set(READ_ONLY_PARAMETERS)
+    qos_overrides = {n for n in declared if n.startswith("qos_overrides.")}  # rclpy's, one per output and policy
+    assert declared - qos_overrides == fields | set(READ_ONLY_PARAMETERS)
+    assert {f"qos_overrides./omni/depth.publisher.{policy}" for policy in ("reliability", "depth", "history")} <= qos_overrides
     for name in fields:
         described = node.describe_parameter(name).description
         assert described.startswith(NodeConfig.description(name)) and NodeConfig.description(name) != ""

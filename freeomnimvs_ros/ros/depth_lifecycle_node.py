@@ -33,6 +33,8 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
     """FreeOmniMVS depth node as a managed node: loads at ``configure``, runs while active."""
 
     _restart_hint = "deactivate and clean up the node (ros2 lifecycle set <node> cleanup), set it, configure again"
+    # lifecycle publishers publish only while the node is active
+    _create_publisher_method, _destroy_publisher_method = "create_lifecycle_publisher", "destroy_lifecycle_publisher"
 
     def __init__(self, node_name: str = "depth_node", **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
@@ -44,12 +46,6 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
             LifecycleNode.destroy_node(self)
             raise StartupError(f"{type(exc).__name__}: {exc}") from exc
         self.add_on_set_parameters_callback(self._on_set_parameters)
-
-    def _create_output(self, msg_type: Any, topic: str, qos: Any) -> Any:
-        return self.create_lifecycle_publisher(msg_type, topic, qos)
-
-    def _destroy_output(self, pub: Any) -> None:
-        self.destroy_lifecycle_publisher(pub)
 
     def _unload(self) -> None:
         """Back to unconfigured: publishers destroyed, the network and the config let go."""

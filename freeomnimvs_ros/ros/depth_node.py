@@ -41,6 +41,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, LaserScan, PointCloud2
 from std_msgs.msg import Header
 
@@ -189,6 +190,8 @@ class DepthPipeline:
 
     # how the refusal of a startup parameter says to change it
     _restart_hint = "restart the node"
+    # the node's methods that make and destroy an output publisher
+    _create_publisher_method, _destroy_publisher_method = "create_publisher", "destroy_publisher"
 
     def _init_state(self) -> None:
         """What every phase and callback may look at, before any of them runs."""
@@ -235,8 +238,10 @@ class DepthPipeline:
             raise StartupError(f"invalid parameter: {exc}") from None
 
     def _create_output(self, msg_type: Any, topic: str, qos: Any) -> Any:
-        """An output publisher (a managed node's is a lifecycle publisher)."""
-        return self.create_publisher(msg_type, topic, qos)
+        """An output publisher (a managed node's is a lifecycle publisher). Its history, depth and
+        reliability take the standard ``qos_overrides.<topic>.publisher.*`` parameters."""
+        create = getattr(self, self._create_publisher_method)
+        return create(msg_type, topic, qos, qos_overriding_options=QoSOverridingOptions.with_default_policies())
 
     def _configure(self) -> None:
         """Read the parameters, load the calibration and the network, create the output publishers."""
@@ -273,16 +278,15 @@ class DepthPipeline:
         self._views_by_stamp: collections.OrderedDict[int, list[bool]] = collections.OrderedDict()
         self.timings: collections.deque[dict[str, float]] = collections.deque(maxlen=200)
         self.calibration_rebuilds = 0
-        output_qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.VOLATILE,
-        )
         optional = {CONFIDENCE_TOPIC: cfg.publish_confidence, SCAN_TOPIC: cfg.publish_scan,
                     DEPTH_COLORMAP_TOPIC: cfg.publish_depth_colormap}
 
-        def output(msg_type: Any, topic: str, qos: Any = output_qos) -> Any:
+        def output(msg_type: Any, topic: str, depth: int = 2) -> Any:
             if not optional.get(topic, True):
                 return None
+            # a profile of its own: rclpy writes a publisher's QoS overrides into the profile it is given
+            qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
             pub = self._create_output(msg_type, topic, qos)
             self._outputs.append(pub)
             return pub
@@ -973,7 +977,7 @@ class DepthPipeline:
             self._destroy_output(pub)
 
     def _destroy_output(self, pub: Any) -> None:
-        self.destroy_publisher(pub)
+        getattr(self, self._destroy_publisher_method)(pub)
 
     def _teardown(self) -> None:
         """Everything the node made, for ``destroy_node`` and a failed start."""
