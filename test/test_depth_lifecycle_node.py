@@ -123,16 +123,28 @@ class Manager:
                 return got[0]
         raise AssertionError(f"no depth for any of {len(stamps)} sets within {WAIT} s")
 
-    def errors(self, text: str) -> list[str]:
-        with self.lock:
-            return [m.msg for m in self.logs if m.level >= Log.ERROR and text in m.msg]
+    def logged(self, text: str, level: int = Log.ERROR) -> list[str]:
+        """The node's /rosout messages at ``level`` or above holding ``text``, waiting a while for one
+        (the log arrives on another thread than the service's answer)."""
+        deadline = time.monotonic() + 5
+        while True:
+            with self.lock:
+                found = [m.msg for m in self.logs if m.level >= level and text in m.msg]
+            if found or time.monotonic() > deadline:
+                return found
+            time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def sweep_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("sweep")  # one sweep table for every test's configure
 
 
 @pytest.fixture()
-def managed(tmp_path):
+def managed(sweep_cache):
     context = Context()
     rclpy.init(context=context, domain_id=DOMAIN)
-    overrides = {"checkpoint": "none", "iterations": 1, "torch_threads": 1, "sweep_cache_dir": str(tmp_path),
+    overrides = {"checkpoint": "none", "iterations": 1, "torch_threads": 1, "sweep_cache_dir": str(sweep_cache),
                  "use_camera_info": False, "camera_timeout": 2.0}
     node = DepthLifecycleNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
     executor = MultiThreadedExecutor(num_threads=3, context=context)
@@ -166,15 +178,26 @@ def test_the_lifecycle_loads_runs_pauses_and_unloads_when_told(managed, images):
     # a bad value fails configure, naming it; the node stays unconfigured and can be configured once fixed
     assert not manager.transition(Transition.TRANSITION_CONFIGURE)
     assert manager.state() == "unconfigured" and node.estimator is None
-    assert any("sync_slop" in text for text in manager.errors("configure failed"))
+    assert any("sync_slop" in text for text in manager.logged("configure failed"))
     assert manager.set("sync_slop", 0.01)[0]
+    # a topic name rclpy would refuse only when subscribing is refused at configure, before any loading
+    assert manager.set("image_topics", [*TOPICS[:3], "/omni/cam 4"])[0]
+    assert not manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert any("image_topics" in text and "/omni/cam 4" in text for text in manager.logged("configure failed"))
+    assert node.estimator is None
+    assert manager.set("image_topics", TOPICS)[0]
     assert manager.transition(Transition.TRANSITION_CONFIGURE)
     assert manager.state() == "inactive" and node.estimator is not None
     assert node.count_publishers("/omni/depth") == 1
 
     # inactive: loaded but not subscribed, so no set is run
-    assert _subscribers(manager) == 0
+    assert node._inputs == [] and node.worker is None
+    assert node.count_subscribers(TOPICS[0]) == 0 and _subscribers(manager) == 0
     assert not manager.depth_for(manager.publish_sets(images, 1.0))
+    # a transition the state does not have is refused, and the node goes on answering
+    assert not manager.transition(Transition.TRANSITION_DEACTIVATE)
+    assert manager.state() == "inactive"
+    assert manager.logged("not available in state inactive", level=Log.WARN)
 
     # active: the depth node's work
     assert manager.transition(Transition.TRANSITION_ACTIVATE)
@@ -189,12 +212,16 @@ def test_the_lifecycle_loads_runs_pauses_and_unloads_when_told(managed, images):
     # deactivate: unsubscribed, the worker stopped, nothing more published
     assert manager.transition(Transition.TRANSITION_DEACTIVATE)
     assert manager.state() == "inactive"
-    assert not node.worker.alive
+    assert not node.worker.alive and node._inputs == []
+    assert node.count_subscribers(TOPICS[0]) == 0
     deadline = time.monotonic() + 5
     while _subscribers(manager) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert _subscribers(manager) == 0
     assert not manager.depth_for(manager.publish_sets(images, 1.5))
+    # runtime parameters still apply while inactive, startup ones are still refused
+    assert manager.set("iterations", 2)[0] and node.cfg.iterations == 2
+    assert not manager.set("frame_id", "elsewhere")[0]
 
     # activate again: a fresh start, depth again
     assert manager.transition(Transition.TRANSITION_ACTIVATE)
@@ -226,8 +253,20 @@ def test_configure_again_with_another_erp_grid_is_refused_naming_the_restart(man
     monkeypatch.setattr(node, "_load_estimator", lambda cfg, rig: other)
     assert not manager.transition(Transition.TRANSITION_CONFIGURE)
     assert manager.state() == "unconfigured"
-    assert any("erp_height" in text and "restart the node" in text for text in manager.errors("configure failed"))
+    assert any("erp_height" in text and "restart the node" in text for text in manager.logged("configure failed"))
     monkeypatch.undo()
     assert manager.transition(Transition.TRANSITION_CONFIGURE)
     assert node.get_parameter("erp_width").value == erp.width
     assert np.isfinite(node.estimator.rig.min_depth)
+
+
+def test_shutdown_from_active_stops_everything(managed, images):
+    node, manager = managed
+    assert manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert manager.transition(Transition.TRANSITION_ACTIVATE)
+    manager.wait_depth(images)
+    worker = node.worker
+    assert manager.transition(Transition.TRANSITION_ACTIVE_SHUTDOWN)
+    assert manager.state() == "finalized"
+    assert not worker.alive and node._inputs == [] and node.estimator is None
+    assert node.count_publishers("/omni/depth") == 0 and node.count_subscribers(TOPICS[0]) == 0

@@ -1251,16 +1251,19 @@ def test_lazy_runs_the_network_only_while_an_output_has_a_subscriber(ros, scene)
         status = inference_status()
         assert status.level == DiagnosticStatus.OK and "idle (lazy)" in status.message, status.message
 
-        sub = tester.create_subscription(LaserScan, "/lcheck/scan", got.append, 10)
-        _wait_connected(harness, [], [sub])
-        deadline = time.monotonic() + WAIT
-        while not got and time.monotonic() < deadline:
-            send_sets(0.5)
-        assert got and calls
-        status = inference_status()
-        assert status.level == DiagnosticStatus.OK and status.message == "ok", status.message
+        # the subscriber on a node of its own, spun and destroyed apart: a subscription destroyed while
+        # its executor spins can leave rclpy a failed task to report
+        listener = rclpy.create_node("lazy_listener")
+        sub = listener.create_subscription(LaserScan, "/lcheck/scan", got.append, 10)
+        with _spinning(listener):
+            _wait_connected(harness, [], [sub])
+            deadline = time.monotonic() + WAIT
+            while not got and time.monotonic() < deadline:
+                send_sets(0.5)
+            assert got and calls
+            status = inference_status()
+            assert status.level == DiagnosticStatus.OK and status.message == "ok", status.message
 
-        tester.destroy_subscription(sub)
         deadline = time.monotonic() + 5
         while node.scan_pub.get_subscription_count() and time.monotonic() < deadline:
             time.sleep(0.05)

@@ -46,6 +46,22 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
             LifecycleNode.destroy_node(self)
             raise StartupError(f"{type(exc).__name__}: {exc}") from exc
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        # rclpy 7.1.6 raises out of the change_state service on a transition the current state does not
+        # have (a manager deactivating an inactive node: nav2's reset after a pause), which ends the
+        # process; such a request is answered "not done" instead
+        self._rclpy_change_state = self._service_change_state.callback
+        self._service_change_state.callback = self._on_change_state
+
+    def _on_change_state(self, request: Any, response: Any) -> Any:
+        transition = request.transition
+        available = self._state_machine.available_transitions  # (id, label, start id, ...) per transition
+        if not any((t[1] == transition.label) if transition.label else (t[0] == transition.id) for t in available):
+            self.get_logger().warn(
+                f"transition {transition.label or transition.id} is not available in state "
+                f"{self._state_machine.current_state[1]} (available: {', '.join(t[1] for t in available)}): refused")
+            response.success = False
+            return response
+        return self._rclpy_change_state(request, response)
 
     def _unload(self) -> None:
         """Back to unconfigured: publishers destroyed, the network and the config let go."""
@@ -78,25 +94,36 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
         self.get_logger().info(f"active: subscribed to {list(self.cfg.input_topics)}")
         return result
 
+    def _done(self, transition: str, *steps: Any) -> bool:
+        """Run the steps of a transition; a failure is logged with its cause (rclpy would keep it quiet)."""
+        try:
+            for step in steps:
+                step()
+        except Exception as exc:  # noqa: BLE001
+            self.get_logger().error(f"{transition} failed: {type(exc).__name__}: {exc}")
+            return False
+        return True
+
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._stop_inputs()  # the set in progress is published before the publishers are disabled
+        # the set in progress is published before the publishers are disabled
+        if not self._done("deactivate", self._stop_inputs):
+            return TransitionCallbackReturn.ERROR  # on_error unloads: back to unconfigured
         self.get_logger().info("inactive: unsubscribed, the network stays loaded")
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._unload()
+        if not self._done("cleanup", self._unload):
+            return TransitionCallbackReturn.ERROR
         self.get_logger().info("cleaned up (unconfigured): parameters may be set, then configure")
         return super().on_cleanup(state)
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._stop_inputs()
-        self._unload()
+        self._done("shutdown", self._stop_inputs, self._unload)  # finalized whatever happens
         return super().on_shutdown(state)
 
     def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
         self.get_logger().error(f"a transition from {state.label} failed: unloading, back to unconfigured")
-        self._stop_inputs()
-        self._unload()
+        self._done("unloading after the error", self._stop_inputs, self._unload)
         return TransitionCallbackReturn.SUCCESS
 
     def destroy_node(self) -> None:

@@ -204,6 +204,9 @@ class DepthPipeline:
         self._inputs: list[Any] = []  # subscriptions and timers (_start_inputs), destroyed by _stop_inputs
         self._decode_pool: concurrent.futures.ThreadPoolExecutor | None = None
         self._stopping = False
+        # stamp (ns) -> views used, for the last few published sets in publishing order: whoever
+        # holds a depth message can ask which cameras made it even after later sets were published
+        self._views_by_stamp: collections.OrderedDict[int, list[bool]] = collections.OrderedDict()
         # the core's logging (a calibration re-fitted, a mask not found) goes where the node's does
         self._log_handler = log_bridge.attach(self.get_logger())
 
@@ -245,7 +248,9 @@ class DepthPipeline:
 
     def _configure(self) -> None:
         """Read the parameters, load the calibration and the network, create the output publishers."""
+        self._previous_worker_stopped()
         self.cfg = cfg = self._read_config()
+        self._check_topic_names(cfg)
         if cfg.torch_threads:
             import torch
 
@@ -268,15 +273,6 @@ class DepthPipeline:
                     "change the ERP grid")
         self._calib_hw = [(c.camera.height, c.camera.width) for c in self.base_rig.cameras]
         self._info_cameras: dict[int, Any] = {}  # camera index -> model from CameraInfo (applied)
-        self.dropped_bad_input = 0
-        self.dropped_too_few_cameras = 0
-        self.dropped_no_subscribers = 0
-        self.published = 0
-        self._published_at: collections.deque[float] = collections.deque(maxlen=32)  # monotonic
-        # stamp (ns) -> views used, for the last few published sets in publishing order: whoever
-        # holds a depth message can ask which cameras made it even after later sets were published
-        self._views_by_stamp: collections.OrderedDict[int, list[bool]] = collections.OrderedDict()
-        self.timings: collections.deque[dict[str, float]] = collections.deque(maxlen=200)
         self.calibration_rebuilds = 0
         optional = {CONFIDENCE_TOPIC: cfg.publish_confidence, SCAN_TOPIC: cfg.publish_scan,
                     DEPTH_COLORMAP_TOPIC: cfg.publish_depth_colormap}
@@ -299,11 +295,19 @@ class DepthPipeline:
         self.diagnostics_pub = output(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
 
     def _start_inputs(self) -> None:
-        """Fresh camera, sync and timing state; the worker, the subscriptions and the timers."""
+        """Fresh camera, sync and timing state and counts (/diagnostics counts from here, as the sync
+        and the worker do); the worker, the subscriptions and the timers."""
+        self._previous_worker_stopped()
         cfg = self.cfg
         n = cfg.num_cameras
         now = time.monotonic()
         self._stopping = False
+        self.dropped_bad_input = 0
+        self.dropped_too_few_cameras = 0
+        self.dropped_no_subscribers = 0
+        self.published = 0
+        self._published_at: collections.deque[float] = collections.deque(maxlen=32)  # monotonic
+        self.timings: collections.deque[dict[str, float]] = collections.deque(maxlen=200)
         thresholds = HealthThresholds(cfg.black_level, cfg.saturated_fraction, cfg.frozen_frames, cfg.corrupt_frames)
         self.health = [CameraHealth(thresholds, cfg.camera_timeout, now) for _ in range(n)]
         sync_cfg = cfg.sync_config()
@@ -339,23 +343,40 @@ class DepthPipeline:
             durability=DurabilityPolicy.VOLATILE,
         )
         image_type = CompressedImage if cfg.image_transport == "compressed" else Image
-        self._inputs = [
-            self.create_subscription(image_type, topic, lambda msg, i=i: self._on_image(i, msg), input_qos)
-            for i, topic in enumerate(cfg.input_topics)
-        ]
-        if cfg.use_camera_info:
-            self._inputs += [
-                self.create_subscription(CameraInfo, topic, lambda msg, i=i: self._on_camera_info(i, msg), input_qos)
-                for i, topic in enumerate(cfg.camera_info_topics)
-            ]
+        # each one kept as it is made: if a later one fails, _stop_inputs still finds every earlier one
+        self._inputs = []
+        for i, topic in enumerate(cfg.input_topics):
+            self._inputs.append(
+                self.create_subscription(image_type, topic, lambda msg, i=i: self._on_image(i, msg), input_qos))
+        for i, topic in enumerate(cfg.camera_info_topics if cfg.use_camera_info else ()):
+            self._inputs.append(self.create_subscription(
+                CameraInfo, topic, lambda msg, i=i: self._on_camera_info(i, msg), input_qos))
         # On the steady clock, not the node's: with use_sim_time a paused bag, a bag played without
         # --clock or a stalled simulator stops ROS time, and the camera timeouts and /diagnostics
         # must go on then (camera_timeout is wall-clock time).
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._inputs += [
-            self.create_timer(min(0.1, cfg.camera_timeout / 4), self._check_liveness, clock=steady),
-            self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, clock=steady),
-        ]
+        self._inputs.append(self.create_timer(min(0.1, cfg.camera_timeout / 4), self._check_liveness, clock=steady))
+        self._inputs.append(self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, clock=steady))
+
+    def _check_topic_names(self, cfg: NodeConfig) -> None:
+        """Every input topic a valid ROS name, checked before anything loads (rclpy would refuse it only
+        when subscribing)."""
+        named = [("image_topics", t) for t in cfg.input_topics]
+        named += [("camera_info_topics", t) for t in (cfg.camera_info_topics if cfg.use_camera_info else ())]
+        for name, topic in named:
+            try:
+                self.resolve_topic_name(topic)
+            except Exception as exc:  # noqa: BLE001 - rclpy's RCLError names the rule broken
+                reason = str(exc).split(", at ")[0]
+                raise StartupError(f"invalid parameter: {name}: {topic!r} is not a valid topic name ({reason})") from None
+
+    def _previous_worker_stopped(self) -> None:
+        """A worker that outlived its stop (a set or a sweep-table rebuild longer than the stop's wait)
+        must end before a new configuration or a new worker: it would write into their state."""
+        worker = self.worker
+        if worker is not None and worker.alive and not worker.stop(timeout=_WORKER_STOP_S):
+            raise StartupError(f"the previous inference worker is still busy after {2 * _WORKER_STOP_S:g} s; "
+                               "try again once it has finished")
 
     def _ready_message(self) -> str:
         cfg, erp = self.cfg, self.estimator.erp
@@ -840,7 +861,8 @@ class DepthPipeline:
     # -------------------------------------------------------- diagnostics
 
     def diagnostics(self) -> DiagnosticArray:
-        """The current /diagnostics message (also used by tests)."""
+        """The current /diagnostics message (also used by tests), while the node runs (configured and
+        its inputs started)."""
         now = time.monotonic()
         name = self.get_name()
         statuses = []
