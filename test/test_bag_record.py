@@ -224,6 +224,7 @@ class _FakeGraph:
     def __init__(self) -> None:
         self.publishers: dict[str, list] = {}
         self.subscribed: list[str] = []
+        self.callbacks: dict[str, object] = {}  # topic -> the raw subscription's callback
 
     def get_topic_names_and_types(self):
         return [(t, sorted({p.topic_type for p in pubs})) for t, pubs in self.publishers.items()]
@@ -233,6 +234,7 @@ class _FakeGraph:
 
     def create_subscription(self, cls, topic, callback, qos, raw=False):
         self.subscribed.append(topic)
+        self.callbacks[topic] = callback
 
 
 def test_a_topic_of_several_types_waits_and_a_late_one_is_warned_about(tmp_path):
@@ -265,6 +267,66 @@ def test_a_topic_of_several_types_waits_and_a_late_one_is_warned_about(tmp_path)
     late = warnings[1:]
     assert len(late) == 2 and "another type" in late[0] and "best_effort" in late[1]
     assert graph.subscribed == ["/mixed"]
+
+
+def test_a_type_rosbags_lacks_is_recorded_with_its_installed_definition(tmp_path):
+    """A robot's own message type is not in rosbags' Jazzy typestore. Here the recorder's typestore
+    lacks diagnostic_msgs (standing in for such a package): its definitions come from the installed
+    share/diagnostic_msgs/msg/*.msg, nested types included, and the bag reads back with them alone.
+    With no definition installed, the topic is skipped, naming the folders searched."""
+    from types import SimpleNamespace
+
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from rclpy.qos import QoSProfile
+    from rclpy.serialization import serialize_message
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+
+    from freeomnimvs_ros.ros.bag_record import _Recorder
+
+    def publisher(msgtype):
+        return SimpleNamespace(topic_type=msgtype, qos_profile=QoSProfile(depth=10))
+
+    jazzy = get_typestore(Stores.ROS2_JAZZY)
+    graph, infos, warnings = _FakeGraph(), [], []
+    writer = Writer(tmp_path / "bag", version=9)
+    writer.open()
+    recorder = _Recorder(graph, writer, RecordStats(), warnings.append, infos.append, lambda n: None)
+    recorder.typestore = get_typestore(Stores.EMPTY)
+    recorder.typestore.register({name: jazzy.fielddefs[name] for name in jazzy.fielddefs
+                                 if not name.startswith("diagnostic_msgs/")})
+    graph.publishers["/diagnostics"] = [publisher("diagnostic_msgs/msg/DiagnosticArray")]
+    recorder.poll(None)
+    assert graph.subscribed == ["/diagnostics"] and not warnings
+    assert {"diagnostic_msgs/msg/DiagnosticArray", "diagnostic_msgs/msg/DiagnosticStatus",
+            "diagnostic_msgs/msg/KeyValue"} <= set(recorder.typestore.fielddefs)
+    assert any("DiagnosticStatus" in text and "installed package" in text for text in infos)
+    sent = DiagnosticArray(status=[DiagnosticStatus(level=DiagnosticStatus.WARN, name="cam 1", message="slow",
+                                                    values=[KeyValue(key="rate_hz", value="9.5")])])
+    sent.header.stamp.sec = 42
+    graph.callbacks["/diagnostics"](serialize_message(sent), {"received_timestamp": 7})
+
+    # a type whose definition is nowhere: skipped with the reason, nothing subscribed
+    recorder.definition_dirs = [tmp_path / "empty_share"]
+    graph.publishers["/lifecycle"] = [publisher("lifecycle_msgs/msg/TransitionEvent")]
+    recorder.typestore = get_typestore(Stores.EMPTY)
+    recorder.poll(None)
+    assert graph.subscribed == ["/diagnostics"]
+    reason = recorder.stats.skipped["/lifecycle"]
+    assert "TransitionEvent.msg" in reason and str(tmp_path / "empty_share") in reason
+    writer.close()
+
+    with Reader(tmp_path / "bag") as reader:
+        (conn,) = reader.connections
+        assert conn.msgtype == "diagnostic_msgs/msg/DiagnosticArray"
+        # the bag alone is enough to read it: its stored definition, on a store without the type
+        store = get_typestore(Stores.EMPTY)
+        store.register(get_types_from_msg(conn.msgdef.data, conn.msgtype))
+        store.register({n: jazzy.fielddefs[n] for n in ("std_msgs/msg/Header", "builtin_interfaces/msg/Time")})
+        (raw,) = [bytes(r) for _, _, r in reader.messages()]
+    got = store.deserialize_cdr(raw, conn.msgtype)
+    assert got.header.stamp.sec == 42 and got.status[0].name == "cam 1" and got.status[0].values[0].value == "9.5"
+    assert deserialize_message(raw, DiagnosticArray) == sent
 
 
 def test_bad_requests_are_named_errors_and_nothing_is_left_behind(tmp_path, capsys, monkeypatch):

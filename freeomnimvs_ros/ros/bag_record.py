@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
 from .bag_play import _import_rclpy, _stderr_warning, message_class
 from .bag_tools import BagToolError, _new_writer
+from .msg_definitions import add_installed_types, definition_dirs
 
 if TYPE_CHECKING:
     from rclpy.context import Context
@@ -215,6 +216,7 @@ class _Recorder:
         self.last_sim = 0  # the latest /clock time written
         self.warned_back = False
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
+        self.definition_dirs = definition_dirs()  # where the types rosbags lacks are looked up
         self.subscribed: dict[str, Any] = {}  # topic -> the QoS profile its subscription asked for
         self.skipped_for_good: set[str] = set()  # types that cannot be recorded: not looked at again
         self.warned: set[tuple[str, str]] = set()  # (topic, kind): late-publisher warnings given
@@ -275,8 +277,14 @@ class _Recorder:
         if cls is None:
             return self._skip(topic, f"message type {msgtype} cannot be imported (install its ROS 2 message package)")
         if msgtype not in self.typestore.fielddefs:
-            return self._skip(topic, f"message type {msgtype} is not in rosbags' Jazzy typestore (its definition "
-                                     "is needed in the bag)")
+            # a robot's or a stack's own type: its installed .msg / .idl goes into the bag
+            try:
+                added = add_installed_types(self.typestore, msgtype, self.definition_dirs)
+            except Exception as exc:  # noqa: BLE001 - not installed, or a definition rosbags cannot parse
+                return self._skip(topic, f"message type {msgtype} is not in rosbags' Jazzy typestore and its "
+                                         f"definition could not be read ({exc})")
+            self.info(f"{topic}: {msgtype} is not a standard Jazzy type; its definition comes from the installed "
+                      f"package ({', '.join(added)})")
         offered = [p.qos_profile for p in publishers]
         conn = self.writer.add_connection(topic, msgtype, typestore=self.typestore,
                                           offered_qos_profiles=[_bag_qos(p) for p in offered])

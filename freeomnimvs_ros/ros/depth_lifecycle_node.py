@@ -6,7 +6,7 @@ The same work, parameters and topics as ``depth_node`` (:class:`DepthPipeline`),
 the ROS 2 node lifecycle:
 
 * **unconfigured** (at start, and after ``cleanup``): parameters declared, nothing loaded; any
-  parameter may be set, and is checked at ``configure``.
+  parameter but the read-only ``erp_*`` may be set, and is checked at ``configure``.
 * ``configure``: parameters read and checked, calibration and network loaded (the sweep table
   built), output publishers created. A bad value fails the transition with an error naming it, and
   the node stays unconfigured: set it and configure again.
@@ -49,8 +49,10 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
         # rclpy 7.1.6 raises out of the change_state service on a transition the current state does not
         # have (a manager deactivating an inactive node: nav2's reset after a pause), which ends the
         # process; such a request is answered "not done" instead
-        self._rclpy_change_state = self._service_change_state.callback
-        self._service_change_state.callback = self._on_change_state
+        service = getattr(self, "_service_change_state", None)  # absent without the communication interface
+        if service is not None:
+            self._rclpy_change_state = service.callback
+            service.callback = self._on_change_state
 
     def _on_change_state(self, request: Any, response: Any) -> Any:
         transition = request.transition
@@ -134,7 +136,7 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
 def main(args: list[str] | None = None) -> int:
     summary = ("A managed (lifecycle) node: it starts unconfigured; configure loads the network, activate "
                "starts it (nav2 lifecycle_manager, or ros2 lifecycle set <node> configure / activate).")
-    return run_node(DepthLifecycleNode, usage("depth_lifecycle_node", summary), args)
+    return run_node(DepthLifecycleNode, "depth_lifecycle_node", usage("depth_lifecycle_node", summary), args)
 
 
 if __name__ == "__main__":

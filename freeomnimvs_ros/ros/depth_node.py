@@ -1081,11 +1081,10 @@ def _colorize_depth(depth_m: np.ndarray, min_depth: float) -> np.ndarray:
     return colorize_depth(depth_m, min_depth)
 
 
-def run_node(make_node: Callable[[], Node], help_text: str, args: list[str] | None = None) -> int:
-    """An executable's main: ``--help``, rclpy up, the node spun on two threads until Ctrl-C, all down.
-    A :class:`StartupError` is logged as fatal (exit 1)."""
+def run_node(make_node: Callable[[], Node], name: str, help_text: str, args: list[str] | None = None) -> int:
+    """Executable ``name``'s main: ``--help``, rclpy up, the node spun on two threads until Ctrl-C,
+    all down. A :class:`StartupError` is logged as fatal (exit 1)."""
     argv = list(args if args is not None else sys.argv)
-    name = help_text.split()[1]  # "usage: <executable> ..."
     user_args = rclpy.utilities.remove_ros_args(argv)[1:]
     if {"-h", "--help"} & set(user_args):
         print(help_text)
@@ -1117,7 +1116,7 @@ def run_node(make_node: Callable[[], Node], help_text: str, args: list[str] | No
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(DepthNode, usage(), args)
+    return run_node(DepthNode, "depth_node", usage(), args)
 
 
 if __name__ == "__main__":
