@@ -3,6 +3,7 @@ lifecycle_manager or ``ros2 lifecycle set`` move it, it loads, runs and stops wh
 
 from __future__ import annotations
 
+import gc
 import os
 import threading
 import time
@@ -270,3 +271,23 @@ def test_shutdown_from_active_stops_everything(managed, images):
     assert manager.state() == "finalized"
     assert not worker.alive and node._inputs == [] and node.estimator is None
     assert node.count_publishers("/omni/depth") == 0 and node.count_subscribers(TOPICS[0]) == 0
+
+
+def test_a_destroyed_node_lets_go_of_its_name_at_once(managed):
+    """rclpy's lifecycle state machine keeps the node's handle, in a reference cycle: had destroy_node
+    left it to the garbage collector, the collector would later take down the /rosout of whichever
+    node then had the same name (the logs of test_depth_node's node went missing after this file ran)."""
+    _, manager = managed
+    context = manager.node.context
+    first = DepthLifecycleNode("lifecycle_name_check", context=context)
+    first.destroy_node()
+    del first
+    second = rclpy.create_node("lifecycle_name_check", context=context)
+    try:
+        second.get_logger().error("logged before the collector ran")
+        gc.collect()
+        second.get_logger().error("logged after the collector ran")
+        assert manager.logged("logged before the collector ran")
+        assert manager.logged("logged after the collector ran")
+    finally:
+        second.destroy_node()

@@ -42,8 +42,7 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
         try:
             self._declare_parameters()
         except Exception as exc:
-            self._teardown()
-            LifecycleNode.destroy_node(self)
+            self.destroy_node()
             raise StartupError(f"{type(exc).__name__}: {exc}") from exc
         self.add_on_set_parameters_callback(self._on_set_parameters)
         # rclpy 7.1.6 raises out of the change_state service on a transition the current state does not
@@ -131,6 +130,11 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
     def destroy_node(self) -> None:
         self._teardown()
         super().destroy_node()
+        # rclpy's state machine holds the node's handle, and the node sits in a reference cycle with
+        # its transition callbacks: without this the rcl node, and its /rosout publisher, lived on
+        # until the garbage collector ran, whose clean-up then cut off the /rosout of any later
+        # node of the same name in the process
+        self._state_machine.destroy_when_not_in_use()
 
 
 def main(args: list[str] | None = None) -> int:
