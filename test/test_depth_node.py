@@ -1215,8 +1215,9 @@ def test_lazy_runs_the_network_only_while_an_output_has_a_subscriber(ros, scene)
     /diagnostics says it idles, with no "no depth" warning); a subscriber to /omni/scan alone wakes
     it, and ``ros2 param set lazy false`` runs it without one."""
     _, harness, cache = ros
+    # camera_timeout 2 s: a stall on a loaded machine must not make the status "degraded" mid-check
     node, topics = _side_node("depth_node_lazy", "/lcheck", cache, checkpoint="none", iterations=1, lazy=True,
-                              publish_scan=True)
+                              publish_scan=True, camera_timeout=2.0)
     calls = []
     estimate = node.estimator.estimate
     node.estimator.estimate = lambda *a, **k: calls.append(time.monotonic()) or estimate(*a, **k)
@@ -1267,6 +1268,7 @@ def test_lazy_runs_the_network_only_while_an_output_has_a_subscriber(ros, scene)
         deadline = time.monotonic() + 5
         while node.scan_pub.get_subscription_count() and time.monotonic() < deadline:
             time.sleep(0.05)
+        assert node.scan_pub.get_subscription_count() == 0, "the listener's subscription is still matched"
         send_sets(1.0)
         idle_calls, idle_dropped = len(calls), sync_value("dropped_no_subscribers")
         send_sets(1.5)
@@ -1274,6 +1276,8 @@ def test_lazy_runs_the_network_only_while_an_output_has_a_subscriber(ros, scene)
         assert len(calls) <= idle_calls + 1  # at most the set already in the worker when the last one left
 
         node.set_parameters([Parameter("lazy", value=False)])
+        status = inference_status()  # no longer idle at once, before any set says so
+        assert "idle" not in status.message, status.message
         published = node.published
         deadline = time.monotonic() + WAIT
         while node.published == published and time.monotonic() < deadline:

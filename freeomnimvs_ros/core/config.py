@@ -439,8 +439,8 @@ class NodeConfig:
         PointCloudConfig.organized, "point cloud: true = ERP-shaped grid with NaN points, false = 1 x N valid points")
     lazy: bool = _param(
         False, "run the network only while a node subscribes to an output (/omni/depth, points, confidence, scan, "
-        "depth_colormap): the sets that come while none does are dropped (dropped_no_subscribers), the CPU stays "
-        "free; cameras, sync and /diagnostics go on")
+        "depth_colormap): the sets that come while none does are dropped (dropped_no_subscribers) and no network "
+        "runs; cameras, sync and /diagnostics go on")
     diagnostics_period: float = _param(1.0, "seconds between /diagnostics messages")
 
     def __post_init__(self) -> None:

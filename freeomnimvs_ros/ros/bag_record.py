@@ -286,8 +286,11 @@ class _Recorder:
             self.info(f"{topic}: {msgtype} is not a standard Jazzy type; its definition comes from the installed "
                       f"package ({', '.join(added)})")
         offered = [p.qos_profile for p in publishers]
-        conn = self.writer.add_connection(topic, msgtype, typestore=self.typestore,
-                                          offered_qos_profiles=[_bag_qos(p) for p in offered])
+        try:
+            conn = self.writer.add_connection(topic, msgtype, typestore=self.typestore,
+                                              offered_qos_profiles=[_bag_qos(p) for p in offered])
+        except Exception as exc:  # noqa: BLE001 - a definition rosbags cannot write: this topic only
+            return self._skip(topic, f"its {msgtype} definition cannot be written to the bag ({exc})")
         qos = _subscription_qos(offered)
         self.stats.skipped.pop(topic, None)
         self.stats.per_topic[topic] = 0

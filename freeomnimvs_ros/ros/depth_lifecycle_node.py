@@ -96,14 +96,16 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
         return result
 
     def _done(self, transition: str, *steps: Any) -> bool:
-        """Run the steps of a transition; a failure is logged with its cause (rclpy would keep it quiet)."""
-        try:
-            for step in steps:
+        """Run each step of a transition, the later ones also when an earlier one fails; a failure is
+        logged with its cause (rclpy would keep it quiet)."""
+        ok = True
+        for step in steps:
+            try:
                 step()
-        except Exception as exc:  # noqa: BLE001
-            self.get_logger().error(f"{transition} failed: {type(exc).__name__}: {exc}")
-            return False
-        return True
+            except Exception as exc:  # noqa: BLE001
+                self.get_logger().error(f"{transition} failed: {type(exc).__name__}: {exc}")
+                ok = False
+        return ok
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         # the set in progress is published before the publishers are disabled

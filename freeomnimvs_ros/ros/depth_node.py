@@ -249,6 +249,7 @@ class DepthPipeline:
     def _configure(self) -> None:
         """Read the parameters, load the calibration and the network, create the output publishers."""
         self._previous_worker_stopped()
+        self._release()  # publishers a failed clean-up left behind: one per topic
         self.cfg = cfg = self._read_config()
         self._check_topic_names(cfg)
         if cfg.torch_threads:
@@ -375,7 +376,7 @@ class DepthPipeline:
         must end before a new configuration or a new worker: it would write into their state."""
         worker = self.worker
         if worker is not None and worker.alive and not worker.stop(timeout=_WORKER_STOP_S):
-            raise StartupError(f"the previous inference worker is still busy after {2 * _WORKER_STOP_S:g} s; "
+            raise StartupError("the previous inference worker is still busy with its last set; "
                                "try again once it has finished")
 
     def _ready_message(self) -> str:
@@ -474,6 +475,9 @@ class DepthPipeline:
                 self.worker.set_min_period(cfg.min_output_period_s)
             # the last output may be one old period back: no "no depth" warning for that long
             self._stall_floor = (time.monotonic() + self._stall_s(old), self._stall_s(old))
+        if old.lazy and not cfg.lazy:
+            with self._lock:  # no longer idle, whether or not a set comes to say so
+                self._lazy_idle, self._lazy_woke_at = False, time.monotonic()
         self.cfg = cfg  # one reference: the worker reads it once per set
         if changes:
             self.get_logger().info("parameters changed: " + ", ".join(
@@ -688,8 +692,6 @@ class DepthPipeline:
             if idle:
                 self.dropped_no_subscribers += 1
                 return
-        elif self._lazy_idle:  # lazy turned off while idle
-            self._lazy_idle, self._lazy_woke_at = False, now
         if self.worker is not None:
             self.worker.submit(_Job(frames, stamp_ns, time.monotonic()))
 

@@ -18,7 +18,8 @@ from typing import Any, Iterable, Iterator
 
 __all__ = ["MissingDefinition", "add_installed_types", "definition_dirs"]
 
-_TYPE_NAME = re.compile(r"^[A-Za-z][\w]*/msg/[A-Za-z][\w]*$")
+# rosidl's .idl files #include the .idl of every type they use; rosbags' parser has no preprocessor
+_PREPROCESSOR_LINE = re.compile(r"(?m)^[ \t]*#.*$")
 
 
 class MissingDefinition(LookupError):
@@ -41,26 +42,32 @@ def _definition(msgtype: str, dirs: Iterable[Path]) -> dict[str, Any]:
     """The types one installed definition file gives, for ``msgtype`` (``pkg/msg/Name``)."""
     from rosbags.typesys import get_types_from_idl, get_types_from_msg
 
-    package, _, name = msgtype.split("/")
+    parts = msgtype.split("/")
+    if len(parts) != 3:
+        raise MissingDefinition(f"{msgtype} is not a package/kind/Name type name")
+    package, kind, name = parts
     searched = []
     for share in dirs:
-        folder = share / package / "msg"
+        folder = Path(share) / package / kind
         searched.append(str(folder))
         if (folder / f"{name}.msg").is_file():
-            return get_types_from_msg((folder / f"{name}.msg").read_text(), msgtype)
+            return get_types_from_msg((folder / f"{name}.msg").read_text(encoding="utf-8"), msgtype)
         if (folder / f"{name}.idl").is_file():
-            return get_types_from_idl((folder / f"{name}.idl").read_text())
-    raise MissingDefinition(f"no definition of {msgtype} ({name}.msg or .idl) in {', '.join(searched) or 'no folder'}")
+            text = _PREPROCESSOR_LINE.sub("", (folder / f"{name}.idl").read_text(encoding="utf-8"))
+            return get_types_from_idl(text)
+    # an action's or a service's inner types (Fibonacci_FeedbackMessage) live in its own file
+    raise MissingDefinition(f"no {name}.msg or {name}.idl in {', '.join(searched) or 'no folder'}")
 
 
-def _used_types(fielddef: Any) -> Iterator[str]:
-    """The message type names a parsed definition's fields refer to (nested in arrays and sequences)."""
-    if isinstance(fielddef, str):
-        if _TYPE_NAME.match(fielddef):
-            yield fielddef
-    elif isinstance(fielddef, (tuple, list)):
-        for item in fielddef:
-            yield from _used_types(item)
+def _used_types(desc: Any) -> Iterator[str]:
+    """The type names a parsed field description refers to, through arrays and sequences."""
+    from rosbags.typesys.base import Nodetype
+
+    kind, detail = desc
+    if kind == Nodetype.NAME:
+        yield detail
+    elif kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):
+        yield from _used_types(detail[0])
 
 
 def add_installed_types(typestore: Any, msgtype: str, dirs: Iterable[Path] | None = None) -> list[str]:
@@ -77,8 +84,10 @@ def add_installed_types(typestore: Any, msgtype: str, dirs: Iterable[Path] | Non
         types = _definition(name, dirs)
         if name not in types:
             raise MissingDefinition(f"the installed definition of {name} does not define it")
-        found.update(types)
-        for _consts, fields in types.values():
-            todo.extend(t for t in _used_types(fields) if t not in found and t not in typestore.fielddefs)
-    typestore.register(found)
+        new = {k: v for k, v in types.items() if k not in typestore.fielddefs}  # a file's siblings may be known
+        found.update(new)
+        for _consts, fields in new.values():
+            for _field, desc in fields:
+                todo.extend(t for t in _used_types(desc) if t not in found and t not in typestore.fielddefs)
+    typestore.register(found)  # every type they use is now defined: the bag's definition can be written
     return sorted(found)
