@@ -438,3 +438,36 @@ def test_invalid_mask_drawn_on_a_transparent_background(tmp_path):
     opaque[:100, :, :3] = 255  # no transparency: the colour decides, as for an RGB mask
     pixels = load_rig(_rig_with_masks(tmp_path, {1: opaque})).cameras[1].invalid_pixels
     assert pixels[:100].all() and not pixels[100:].any()
+
+
+def test_quaternions_and_the_transform_tree():
+    """TF-style transforms (core/geometry/transforms.py): quaternion <-> matrix both ways, chains
+    composed either way up or down the tree, a re-parented frame, and unconnected frames named."""
+    from freeomnimvs_ros.core.geometry.transforms import TransformTree, matrix_to_quaternion, quaternion_to_matrix
+
+    rng = np.random.default_rng(3)
+    for q in rng.normal(size=(200, 4)):
+        q = q / np.linalg.norm(q) * (1 if q[3] >= 0 else -1)
+        r = quaternion_to_matrix(q)
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(r) == pytest.approx(1.0)
+        np.testing.assert_allclose(matrix_to_quaternion(r), q, atol=1e-12)
+    np.testing.assert_allclose(matrix_to_quaternion(np.diag([1.0, -1.0, -1.0])), [1, 0, 0, 0], atol=1e-12)  # w = 0
+    with pytest.raises(ValueError, match="not a rotation"):
+        quaternion_to_matrix([0, 0, 0, 0])
+
+    half = np.sin(np.pi / 4), np.cos(np.pi / 4)
+    tree = TransformTree()
+    tree.add("base_link", "mount", [1.0, 0.0, 0.0], [0, 0, half[0], half[1]])  # 90 deg about z
+    tree.add("/mount", "cam", [0.0, 2.0, 0.0], [0, 0, 0, 1])  # a leading slash is no other frame
+    tree.add("base_link", "other", [0.0, 0.0, 3.0], [0, 0, 0, 1])
+    # cam's origin: 2 m along mount's y, which is base_link's -x, from mount at x = 1
+    np.testing.assert_allclose(tree.transform("base_link", "cam") @ [0, 0, 0, 1], [-1.0, 0.0, 0.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(tree.transform("other", "cam") @ [0, 0, 0, 1], [-1.0, 0.0, -3.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(tree.transform("cam", "other") @ tree.transform("other", "cam"), np.eye(4), atol=1e-12)
+    assert tree.root_of("cam") == "base_link" and tree.root_of("base_link") == "base_link"
+    tree.add("other", "cam", [0.0, 0.0, 1.0], [0, 0, 0, 1])  # a frame has one parent: the later one
+    np.testing.assert_allclose(tree.transform("base_link", "cam") @ [0, 0, 0, 1], [0.0, 0.0, 4.0, 1.0], atol=1e-12)
+    tree.add("world", "island", [0, 0, 0], [0, 0, 0, 1])
+    with pytest.raises(KeyError, match="no transform between 'cam' and 'island'"):
+        tree.transform("cam", "island")

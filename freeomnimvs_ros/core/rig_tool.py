@@ -152,7 +152,7 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    default_erp = ModelConfig().erp
+    default_erp = default_check_erp()
     p = argparse.ArgumentParser(prog="omni_rig", description=__doc__.splitlines()[0],
                                 epilog="The YAML format and the pose convention: docs/ros_interface.md, 'Calibration'.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -181,27 +181,39 @@ def _body(argv: Sequence[str] | None) -> int:
         raise ValueError(f"--phi-max must be in (0, 90] degrees, got {args.phi_max}")
     erp = ErpConfig(args.erp[0], args.erp[1], args.phi_max)
     if args.command == "check":
-        return _check(load_rig(args.rig), args.rig, erp, args.out)
-    import yaml
-
+        return print_rig_check(load_rig(args.rig), args.rig, erp, args.out)
     from .geometry.kalibr import rig_from_kalibr
     from .geometry.rig import read_calibration_yaml
 
     path = Path(args.camchain)
     rig, topics = rig_from_kalibr(read_calibration_yaml(path, "Kalibr camchain"), args.max_fov, args.min_depth, str(path))
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    content = rig.to_dict()
-    content.pop("dataset", None)  # no dataset here: a calibration for the node
-    out.write_text(f"# omni_rig from-kalibr {path.name} --max-fov {args.max_fov:g} --min-depth {args.min_depth:g}\n"
-                   + yaml.safe_dump(content, sort_keys=False))
-    print(f"wrote {out}")
-    _check(load_rig(out), str(out), erp, args.coverage)
+    out = write_rig_yaml(rig, args.out, f"omni_rig from-kalibr {path.name} --max-fov {args.max_fov:g} "
+                                        f"--min-depth {args.min_depth:g}")
+    print_rig_check(load_rig(out), str(out), erp, args.coverage)
     print("image_topics: [" + ", ".join(topics) + "]   # the node's parameter, in rig order")
     return 0
 
 
-def _check(rig: RigCalibration, name: str, erp: ErpConfig, picture: str | None) -> int:
+def write_rig_yaml(rig: RigCalibration, out: str | Path, command: str) -> Path:
+    """Write ``rig`` as the node's ``rig_calibration`` YAML, headed by the command that made it."""
+    import yaml
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    content = rig.to_dict()
+    content.pop("dataset", None)  # no dataset here: a calibration for the node
+    out.write_text(f"# {command}\n" + yaml.safe_dump(content, sort_keys=False))
+    print(f"wrote {out}")
+    return out
+
+
+def default_check_erp() -> ErpConfig:
+    """The ERP grid a rig is checked on by default: the shipped weights'."""
+    return ModelConfig().erp
+
+
+def print_rig_check(rig: RigCalibration, name: str, erp: ErpConfig, picture: str | None) -> int:
+    """Print ``omni_rig check``'s report of ``rig`` (and write its coverage picture to ``picture``)."""
     report = check_rig(rig, erp)
     print(f"rig: {Path(name)}: {rig.num_views} cameras, min depth {rig.min_depth:g} m")
     for line in report.cameras + report.pairs:

@@ -1102,6 +1102,17 @@ def _parser() -> argparse.ArgumentParser:
                      help="log times from /clock (a replay with omni_bag play --clock, a simulator), not the system clock")
     rec.add_argument("--quiet", action="store_true", help="no progress bar, no subscription lines")
 
+    rg = sub.add_parser("rig", help="a rig YAML from a bag's /tf_static (the URDF's camera poses) and CameraInfo")
+    rg.add_argument("bag")
+    rg.add_argument("--camera-info", nargs="+", required=True, metavar="TOPIC",
+                    help="each camera's CameraInfo topic, in rig order (equidistant; its frame_id is the camera's TF frame)")
+    rg.add_argument("--max-fov", type=float, required=True, help="the lenses' field of view, degrees, e.g. 220")
+    rg.add_argument("--min-depth", type=float, required=True,
+                    help="nearest depth of the sweep, metres (about 3x the cameras' distance from the rig centre)")
+    rg.add_argument("--out", required=True, help="the rig YAML to write (the node's rig_calibration)")
+    rg.add_argument("--parent-frame", default=None,
+                    help="TF frame to give omni_rig's pose in (default: the root of the cameras' tree)")
+    rg.add_argument("--coverage", default=None, help="also write the coverage picture (PNG) here")
     pl = sub.add_parser("play", help="publish a bag with rclpy at the recorded rate (for installs without ros2 bag)")
     pl.add_argument("bag")
     pl.add_argument("--rate", type=float, default=1.0,
@@ -1151,6 +1162,8 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     if args.command == "play":
         return _run_play(args)
+    if args.command == "rig":
+        return _run_rig(args)
     if args.command == "record":
         return _run_record(args)
     if args.command == "evaluate":
@@ -1186,6 +1199,24 @@ def _run(args: argparse.Namespace) -> int:
             return 1
         return 0
     raise AssertionError(args.command)
+
+
+def _run_rig(args: argparse.Namespace) -> int:
+    from ..core.geometry.rig import load_rig
+    from ..core.rig_tool import default_check_erp, print_rig_check, write_rig_yaml
+    from .bag_rig import rig_from_bag
+
+    made = rig_from_bag(args.bag, args.camera_info, args.max_fov, args.min_depth, args.parent_frame)
+    command = (f"omni_bag rig {Path(args.bag).name} --camera-info {' '.join(args.camera_info)} "
+               f"--max-fov {args.max_fov:g} --min-depth {args.min_depth:g}")
+    out = write_rig_yaml(made.rig, args.out, command)
+    print_rig_check(load_rig(out), str(out), default_check_erp(), args.coverage)
+    print("camera frames, in rig order: " + ", ".join(made.camera_frames))
+    print("camera_info_topics: [" + ", ".join(args.camera_info) + "]   # the node's parameter, in rig order")
+    print(f"omni_rig (the node's frame_id) in {made.parent_frame}, for the robot's TF tree:")
+    print(f"  {made.static_transform()}")
+    print(f"  {made.urdf_joint()}")
+    return 0
 
 
 def _run_play(args: argparse.Namespace) -> int:

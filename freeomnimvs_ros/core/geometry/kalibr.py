@@ -76,6 +76,22 @@ def rig_from_kalibr(
     # each camera in cam0's frame: rotation camera -> cam0 and its centre
     rotations = [t[:3, :3].T for t in cam0_to_cam]
     centres = [-t[:3, :3].T @ t[:3, 3] for t in cam0_to_cam]
+    rig, _, _ = rig_from_camera_poses(cameras, rotations, centres, max_fov_deg, min_depth, source)
+    return rig, topics
+
+
+def rig_from_camera_poses(
+    cameras: list[dict[str, Any]], rotations: list[np.ndarray], centres: list[np.ndarray],
+    max_fov_deg: float, min_depth: float, source: str,
+) -> tuple[RigCalibration, np.ndarray, np.ndarray]:
+    """The rig of cameras known in one reference frame (the first camera's, or any other).
+
+    ``cameras``: each camera's intrinsics as a rig-YAML camera mapping (``model``, its values,
+    ``image_size``); ``rotations``: each camera -> reference rotation (3x3); ``centres``: each
+    camera's centre in the reference frame (metres). The rig frame is chosen as the module says.
+    Returns the rig, the rotation reference -> rig (its rows: the rig's x, y, z in the reference
+    frame) and the rig's origin in the reference frame.
+    """
     down = np.mean([r[:, 1] for r in rotations], axis=0)
     if np.linalg.norm(down) < 0.5:  # cameras rolled (portrait) or upside down: a mean that is mostly noise
         raise RigCalibrationError(f"{source}: the cameras' image y axes do not agree on a 'down' (their mean has length "
@@ -84,15 +100,14 @@ def rig_from_kalibr(
     y = down / np.linalg.norm(down)
     forward = rotations[0][:, 2] - (rotations[0][:, 2] @ y) * y
     if np.linalg.norm(forward) < 1e-6:
-        raise RigCalibrationError(f"{source}: cam0 looks along the cameras' mean 'down': no forward direction")
+        raise RigCalibrationError(f"{source}: the first camera looks along the cameras' mean 'down': no forward direction")
     z = forward / np.linalg.norm(forward)
-    rig_from_cam0 = np.stack([np.cross(y, z), y, z])  # rows: the rig's x, y, z in cam0's frame
+    rig_from_ref = np.stack([np.cross(y, z), y, z])  # rows: the rig's x, y, z in the reference frame
     origin = np.mean(centres, axis=0)
-    for cam, rotation, centre in zip(cameras, rotations, centres):
-        cam["pose"] = [*rotation_to_rodrigues(rig_from_cam0 @ rotation), *(rig_from_cam0 @ (centre - origin))]
+    posed = [{**cam, "pose": [*rotation_to_rodrigues(rig_from_ref @ rotation), *(rig_from_ref @ (centre - origin))]}
+             for cam, rotation, centre in zip(cameras, rotations, centres)]
     rig = rig_from_dict({
         "config": {"omnimvs_sweep_min_depth": float(min_depth)},
-        "cameras": [{"cam_id": i + 1, "max_fov": float(max_fov_deg), **cam}
-                    for i, cam in enumerate(cameras)],
+        "cameras": [{"cam_id": i + 1, "max_fov": float(max_fov_deg), **cam} for i, cam in enumerate(posed)],
     }, source)
-    return rig, topics
+    return rig, rig_from_ref, origin

@@ -1,0 +1,133 @@
+"""``omni_bag rig``: a rig calibration from a bag's ``/tf_static`` and CameraInfo.
+
+A robot whose URDF holds the cameras' poses (robot_state_publisher sends them on ``/tf_static``)
+and whose drivers publish equidistant CameraInfo has its rig already; record a few seconds of
+both (``omni_bag record rig.bag /tf_static /omni/cam1/camera_info ...``) and this writes the rig
+YAML the node takes:
+
+* the intrinsics of each camera from its first CameraInfo (``equidistant`` only);
+* its pose from the TF chain to the CameraInfo's ``header.frame_id`` (an optical frame: x right,
+  y down, z forward, as the rig YAML's cameras);
+* the rig frame chosen as for Kalibr (:func:`~freeomnimvs_ros.core.geometry.kalibr.rig_from_camera_poses`):
+  at the cameras' centroid, y along their mean "down";
+* and the pose of ``omni_rig`` (the node's output frame, REP 103 axes) in a frame of the TF tree,
+  as a static transform to put in the URDF.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..core.geometry.erp import rig_to_ros
+from ..core.geometry.kalibr import rig_from_camera_poses
+from ..core.geometry.rig import RigCalibration
+from ..core.geometry.transforms import TransformTree, matrix_to_quaternion
+from .bag_tools import BagToolError, _open_reader, typestore
+
+__all__ = ["RigFromBag", "rig_from_bag"]
+
+TF_STATIC_TOPIC = "/tf_static"
+# omni_rig's REP 103 axes (x forward, y left, z up) as the columns, in the rig YAML's frame (x right,
+# y down, z forward): the transpose of rig_to_ros's rotation
+ROS_AXES_IN_RIG = rig_to_ros(np.eye(3))
+
+
+@dataclass
+class RigFromBag:
+    rig: RigCalibration
+    camera_frames: list[str]
+    parent_frame: str
+    rig_in_parent: np.ndarray  # 4x4: omni_rig (REP 103 axes) in parent_frame
+
+    def static_transform(self, child_frame: str = "omni_rig") -> str:
+        """The ``static_transform_publisher`` command that puts ``omni_rig`` in the TF tree."""
+        t = self.rig_in_parent[:3, 3]
+        q = matrix_to_quaternion(self.rig_in_parent[:3, :3])
+        return ("ros2 run tf2_ros static_transform_publisher "
+                f"--x {t[0]:.6f} --y {t[1]:.6f} --z {t[2]:.6f} "
+                f"--qx {q[0]:.6f} --qy {q[1]:.6f} --qz {q[2]:.6f} --qw {q[3]:.6f} "
+                f"--frame-id {self.parent_frame} --child-frame-id {child_frame}")
+
+    def urdf_joint(self, child_frame: str = "omni_rig") -> str:
+        """The same as a fixed URDF joint (roll, pitch, yaw about fixed x, y, z)."""
+        r, t = self.rig_in_parent[:3, :3], self.rig_in_parent[:3, 3]
+        pitch = float(np.arcsin(np.clip(-r[2, 0], -1.0, 1.0)))
+        roll, yaw = float(np.arctan2(r[2, 1], r[2, 2])), float(np.arctan2(r[1, 0], r[0, 0]))
+        return (f'<joint name="{child_frame}_joint" type="fixed"><parent link="{self.parent_frame}"/>'
+                f'<child link="{child_frame}"/><origin xyz="{t[0]:.6f} {t[1]:.6f} {t[2]:.6f}" '
+                f'rpy="{roll:.6f} {pitch:.6f} {yaw:.6f}"/></joint>')
+
+
+def rig_from_bag(
+    bag: str | Path, camera_info_topics: Sequence[str], max_fov_deg: float, min_depth: float,
+    parent_frame: str | None = None,
+) -> RigFromBag:
+    """The rig of the cameras whose CameraInfo topics are given (in rig order), posed by the bag's
+    ``/tf_static``. ``parent_frame``: where to give ``omni_rig``'s pose (default: the root of the
+    cameras' TF tree, e.g. ``base_link`` or ``base_footprint``)."""
+    if len(camera_info_topics) < 2:
+        raise BagToolError(f"need the CameraInfo topics of at least 2 cameras, got {list(camera_info_topics)}")
+    if not 0 < max_fov_deg <= 360 or not min_depth > 0:
+        raise BagToolError(f"--max-fov must be in (0, 360] degrees and --min-depth > 0 m, got {max_fov_deg}, {min_depth}")
+    ts = typestore()
+    tree = TransformTree()
+    infos: dict[str, Any] = {}
+    reader = _open_reader(bag)
+    try:
+        by_topic = {c.topic: c for c in reader.connections}
+        missing = [t for t in camera_info_topics if t not in by_topic]
+        if missing or TF_STATIC_TOPIC not in by_topic:
+            raise BagToolError(f"{bag} lacks {', '.join(missing + ([] if TF_STATIC_TOPIC in by_topic else [TF_STATIC_TOPIC]))} "
+                               f"(it has {', '.join(sorted(by_topic)) or 'no topic'})")
+        wanted = [by_topic[t] for t in camera_info_topics] + [by_topic[TF_STATIC_TOPIC]]
+        for conn, _, raw in reader.messages(connections=wanted):
+            if conn.topic == TF_STATIC_TOPIC:
+                for tf in ts.deserialize_cdr(raw, conn.msgtype).transforms:
+                    t, q = tf.transform.translation, tf.transform.rotation
+                    tree.add(tf.header.frame_id, tf.child_frame_id, (t.x, t.y, t.z), (q.x, q.y, q.z, q.w))
+            elif conn.topic not in infos:  # each camera's first CameraInfo
+                infos[conn.topic] = ts.deserialize_cdr(raw, conn.msgtype)
+    finally:
+        reader.close()
+    cameras, frames = [], []
+    for topic in camera_info_topics:
+        if topic not in infos:
+            raise BagToolError(f"{topic}: no CameraInfo message in {bag}")
+        cameras.append(_camera(topic, infos[topic]))
+        frames.append(str(infos[topic].header.frame_id).lstrip("/"))
+        if not frames[-1]:
+            raise BagToolError(f"{topic}: CameraInfo has no header.frame_id: its camera cannot be found in TF")
+    if len(set(frames)) != len(frames):
+        raise BagToolError(f"two cameras share a frame_id ({frames}): each needs its own optical frame")
+    try:
+        ref_from_cam = [tree.transform(frames[0], f) for f in frames]  # each camera in the first's frame
+        parent = parent_frame.lstrip("/") if parent_frame else tree.root_of(frames[0])
+        parent_from_ref = tree.transform(parent, frames[0])
+    except KeyError as exc:
+        raise BagToolError(f"{TF_STATIC_TOPIC}: {exc.args[0]}") from None
+    rig, rig_from_ref, origin = rig_from_camera_poses(
+        cameras, [t[:3, :3] for t in ref_from_cam], [t[:3, 3] for t in ref_from_cam], max_fov_deg, min_depth,
+        str(bag))
+    ref_from_rig = np.eye(4)
+    ref_from_rig[:3, :3] = rig_from_ref.T @ ROS_AXES_IN_RIG  # omni_rig's REP 103 axes in the reference frame
+    ref_from_rig[:3, 3] = origin
+    return RigFromBag(rig, frames, parent, parent_from_ref @ ref_from_rig)
+
+
+def _camera(topic: str, info: Any) -> dict[str, Any]:
+    """A rig-YAML camera mapping from an equidistant CameraInfo."""
+    model = str(info.distortion_model)
+    if model != "equidistant":
+        raise BagToolError(f"{topic}: distortion_model {model!r}; only 'equidistant' (Kannala-Brandt) CameraInfo "
+                           "gives the fisheye intrinsics (omni_rig from-kalibr takes Kalibr's other models)")
+    k, d = [float(v) for v in info.k], [float(v) for v in info.d]
+    if len(d) != 4 or not info.width or not info.height or not k[0] or not k[4]:
+        raise BagToolError(f"{topic}: CameraInfo needs width, height, K and D = [k1, k2, k3, k4]; got {info.width}x"
+                           f"{info.height}, K {k}, D {d}")
+    if info.roi.width or info.roi.height:
+        raise BagToolError(f"{topic}: a CameraInfo roi crops the sensor; give the full-sensor calibration")
+    return {"model": "equidistant", "K": k, "D": d, "image_size": [int(info.height), int(info.width)]}

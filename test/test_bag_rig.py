@@ -1,0 +1,153 @@
+"""omni_bag rig: a rig YAML from a bag's /tf_static and CameraInfo (ros/bag_rig.py; rosbags only).
+
+The bag is made from a known rig: the packaged Sunny poses with equidistant intrinsics, the rig
+placed on a robot's base_link at a known pose, each camera's optical frame hung from a mount link.
+What comes back must put every camera where the TF tree has it, with its CameraInfo's intrinsics."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("rosbags")
+
+from freeomnimvs_ros.core.geometry.erp import rig_to_ros  # noqa: E402
+from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig, rig_from_dict  # noqa: E402
+from freeomnimvs_ros.core.geometry.transforms import matrix_to_quaternion, quaternion_to_matrix  # noqa: E402
+from freeomnimvs_ros.ros.bag_tools import camera_info_msg, main, typestore  # noqa: E402
+
+INFO_TOPICS = [f"/omni/cam{i}/camera_info" for i in range(1, 5)]
+
+
+def _pose(rotation: np.ndarray, translation) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3], t[:3, 3] = rotation, translation
+    return t
+
+
+def _rot_z(deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rot_y(deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+@pytest.fixture(scope="module")
+def truth():
+    """(rig with equidistant cameras, base_link -> camera optical frame poses (4x4))."""
+    sunny = load_rig(default_rig_path())
+    h, w = 768, 800
+    f = 0.48 * min(w, h) / math.radians(110)
+    cameras = [{"cam_id": i + 1, "model": "equidistant", "image_size": [h, w], "max_fov": 220.0,
+                "K": [f + i, 0.0, (w - 1) / 2 + i, 0.0, f + i, (h - 1) / 2 - i, 0.0, 0.0, 1.0],
+                "D": [0.01 * i, -0.002, 0.0005, 0.0], "pose": cam.pose} for i, cam in enumerate(sunny.cameras)]
+    rig = rig_from_dict({"config": {"omnimvs_sweep_min_depth": 1.65}, "cameras": cameras}, "truth")
+    ros_from_rig = _pose(rig_to_ros(np.eye(3)).T, [0, 0, 0])  # rig YAML axes -> REP 103
+    base_from_rosrig = _pose(_rot_z(40.0) @ _rot_y(5.0), [0.3, -0.1, 1.2])
+    base_from_cam = [base_from_rosrig @ ros_from_rig @ _pose(c.rotation, c.translation) for c in rig.cameras]
+    return rig, base_from_rosrig, base_from_cam
+
+
+def _write_bag(path, rig, base_from_cam, distortion="equidistant", drop_frame=None):
+    from rosbags.rosbag2 import Writer
+
+    ts = typestore()
+    types = ts.types
+    header = lambda frame: types["std_msgs/msg/Header"](  # noqa: E731
+        stamp=types["builtin_interfaces/msg/Time"](sec=5, nanosec=0), frame_id=frame)
+
+    def tf(parent, child, pose):
+        q, t = matrix_to_quaternion(pose[:3, :3]), pose[:3, 3]
+        return types["geometry_msgs/msg/TransformStamped"](
+            header=header(parent), child_frame_id=child, transform=types["geometry_msgs/msg/Transform"](
+                translation=types["geometry_msgs/msg/Vector3"](x=t[0], y=t[1], z=t[2]),
+                rotation=types["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3])))
+
+    mount = _pose(_rot_z(-15.0), [0.05, 0.0, 0.9])  # base_link -> rig_mount: a chain of two per camera
+    transforms = [tf("base_link", "rig_mount", mount)]
+    for i, pose in enumerate(base_from_cam):
+        if f"cam{i + 1}_optical" != drop_frame:
+            transforms.append(tf("rig_mount", f"cam{i + 1}_optical", np.linalg.inv(mount) @ pose))
+    with Writer(path, version=9) as writer:
+        tf_conn = writer.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=ts)
+        writer.write(tf_conn, 1, ts.serialize_cdr(types["tf2_msgs/msg/TFMessage"](transforms=transforms),
+                                                  "tf2_msgs/msg/TFMessage"))
+        for i, (topic, cam) in enumerate(zip(INFO_TOPICS, rig.cameras)):
+            conn = writer.add_connection(topic, "sensor_msgs/msg/CameraInfo", typestore=ts)
+            info = camera_info_msg(cam.camera, 5 * 10**9, f"cam{i + 1}_optical")
+            info.distortion_model = distortion
+            for stamp in (2, 3):  # the first one counts
+                writer.write(conn, stamp, ts.serialize_cdr(info, "sensor_msgs/msg/CameraInfo"))
+
+
+def test_the_rig_of_a_bag_puts_every_camera_where_tf_has_it(truth, tmp_path, capsys):
+    rig, base_from_rosrig, base_from_cam = truth
+    _write_bag(tmp_path / "rig.bag", rig, base_from_cam)
+    out = tmp_path / "my_rig.yaml"
+    assert main(["rig", str(tmp_path / "rig.bag"), "--camera-info", *INFO_TOPICS, "--max-fov", "220",
+                 "--min-depth", "1.65", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    made = load_rig(out)
+    assert made.num_views == 4 and made.min_depth == pytest.approx(1.65)
+    for got, want in zip(made.cameras, rig.cameras):  # the intrinsics of the CameraInfo, as sent
+        g, w = got.camera.to_dict(), want.camera.to_dict()
+        assert g.keys() == w.keys() and g["model"] == "equidistant" and g["image_size"] == w["image_size"]
+        np.testing.assert_allclose(g["K"], w["K"], rtol=1e-12)
+        np.testing.assert_allclose(g["D"], w["D"], rtol=1e-12)
+        assert g["max_fov"] == pytest.approx(220.0)
+    # the pose printed for omni_rig, composed with the rig's cameras, gives TF's camera poses
+    line = next(ln for ln in printed.splitlines() if "static_transform_publisher" in ln).split()
+    value = {line[k][2:]: line[k + 1] for k in range(len(line) - 1) if line[k].startswith("--")}
+    assert value["frame-id"] == "base_link" and value["child-frame-id"] == "omni_rig"  # the tree's root
+    base_from_made = _pose(quaternion_to_matrix([float(value[k]) for k in ("qx", "qy", "qz", "qw")]),
+                           [float(value[k]) for k in ("x", "y", "z")])
+    ros_from_rig = _pose(rig_to_ros(np.eye(3)).T, [0, 0, 0])
+    for cam, want in zip(made.cameras, base_from_cam):
+        got = base_from_made @ ros_from_rig @ _pose(cam.rotation, cam.translation)
+        np.testing.assert_allclose(got, want, atol=2e-6)
+    # the rig frame is the cameras' centroid, level with them: here it is the Sunny rig's own
+    np.testing.assert_allclose(np.mean([c.translation for c in made.cameras], axis=0), 0, atol=1e-9)
+    assert "cam1_optical, cam2_optical, cam3_optical, cam4_optical" in printed
+    assert '<joint name="omni_rig_joint" type="fixed"><parent link="base_link"/>' in printed
+    # the URDF joint's rpy (fixed-axis roll, pitch, yaw: R = Rz(yaw) Ry(pitch) Rx(roll)) is the same pose
+    joint = next(ln for ln in printed.splitlines() if "<joint" in ln)
+    xyz = [float(v) for v in joint.split('xyz="')[1].split('"')[0].split()]
+    roll, pitch, yaw = (float(v) for v in joint.split('rpy="')[1].split('"')[0].split())
+    cr, sr = math.cos(roll), math.sin(roll)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    np.testing.assert_allclose(_rot_z(math.degrees(yaw)) @ _rot_y(math.degrees(pitch)) @ rx,
+                               base_from_made[:3, :3], atol=1e-5)
+    np.testing.assert_allclose(xyz, base_from_made[:3, 3], atol=1e-5)
+    header = out.read_text().splitlines()[0]
+    assert header.startswith("# omni_bag rig rig.bag --camera-info") and yaml.safe_load(out.read_text())["cameras"]
+
+
+def test_the_pose_is_given_in_the_frame_asked_for(truth, tmp_path, capsys):
+    rig, _, base_from_cam = truth
+    _write_bag(tmp_path / "rig.bag", rig, base_from_cam)
+    assert main(["rig", str(tmp_path / "rig.bag"), "--camera-info", *INFO_TOPICS, "--max-fov", "220",
+                 "--min-depth", "1.65", "--out", str(tmp_path / "r.yaml"), "--parent-frame", "rig_mount"]) == 0
+    assert "--frame-id rig_mount --child-frame-id omni_rig" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("problem, message", [
+    ("plumb_bob", "distortion_model 'plumb_bob'"),
+    ("no tf for cam3", "no transform between 'cam1_optical' and 'cam3_optical'"),
+    ("missing topic", "lacks /omni/cam5/camera_info"),
+])
+def test_a_bag_that_cannot_give_a_rig_is_a_named_error(truth, tmp_path, capsys, problem, message):
+    rig, _, base_from_cam = truth
+    _write_bag(tmp_path / "rig.bag", rig, base_from_cam, distortion="plumb_bob" if problem == "plumb_bob" else
+               "equidistant", drop_frame="cam3_optical" if problem == "no tf for cam3" else None)
+    topics = INFO_TOPICS + (["/omni/cam5/camera_info"] if problem == "missing topic" else [])
+    assert main(["rig", str(tmp_path / "rig.bag"), "--camera-info", *topics, "--max-fov", "220",
+                 "--min-depth", "1.65", "--out", str(tmp_path / "r.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert message in err, err
+    assert not (tmp_path / "r.yaml").exists()
