@@ -54,7 +54,35 @@ def truth():
     return rig, base_from_rosrig, base_from_cam
 
 
-def _write_bag(path, rig, base_from_cam, distortion="equidistant", drop_frame=None):
+MOUNT = _pose(_rot_z(-15.0), [0.05, 0.0, 0.9])  # base_link -> rig_mount: a chain of two per camera
+
+
+def _rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """URDF's rpy: about the fixed x, then y, then z axes."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return _rot_z(math.degrees(yaw)) @ _rot_y(math.degrees(pitch)) @ rx
+
+
+def _printed_poses(printed: str) -> tuple[str, np.ndarray, np.ndarray]:
+    """(parent frame, the static_transform_publisher pose, the URDF joint's pose) as printed."""
+    line = next(ln for ln in printed.splitlines() if "static_transform_publisher" in ln).split()
+    value = {line[k][2:]: line[k + 1] for k in range(len(line) - 1) if line[k].startswith("--")}
+    assert value["child-frame-id"] == "omni_rig"
+    static = _pose(quaternion_to_matrix([float(value[k]) for k in ("qx", "qy", "qz", "qw")]),
+                   [float(value[k]) for k in ("x", "y", "z")])
+    joint = next(ln for ln in printed.splitlines() if "<joint" in ln)
+    assert joint.strip().startswith('<link name="omni_rig"/><joint name="omni_rig_joint" type="fixed">')
+    assert f'<parent link="{value["frame-id"]}"/>' in joint
+    xyz = [float(v) for v in joint.split('xyz="')[1].split('"')[0].split()]
+    rpy = [float(v) for v in joint.split('rpy="')[1].split('"')[0].split()]
+    return value["frame-id"], static, _pose(_rpy_matrix(*rpy), xyz)
+
+
+def _write_bag(path, rig, base_from_cam, distortion="equidistant", drop_frame=None, extra_transforms=(),
+               info_topic_type="sensor_msgs/msg/CameraInfo", whole_sensor_roi=False):
+    """/tf_static as two latched publishers send it: the mount in one message (its parent written
+    with a leading slash), the cameras in another."""
     from rosbags.rosbag2 import Writer
 
     ts = typestore()
@@ -69,30 +97,38 @@ def _write_bag(path, rig, base_from_cam, distortion="equidistant", drop_frame=No
                 translation=types["geometry_msgs/msg/Vector3"](x=t[0], y=t[1], z=t[2]),
                 rotation=types["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3])))
 
-    mount = _pose(_rot_z(-15.0), [0.05, 0.0, 0.9])  # base_link -> rig_mount: a chain of two per camera
-    transforms = [tf("base_link", "rig_mount", mount)]
-    for i, pose in enumerate(base_from_cam):
-        if f"cam{i + 1}_optical" != drop_frame:
-            transforms.append(tf("rig_mount", f"cam{i + 1}_optical", np.linalg.inv(mount) @ pose))
+    cameras = [tf("rig_mount", f"cam{i + 1}_optical", np.linalg.inv(MOUNT) @ pose)
+               for i, pose in enumerate(base_from_cam) if f"cam{i + 1}_optical" != drop_frame]
     with Writer(path, version=9) as writer:
         tf_conn = writer.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=ts)
-        writer.write(tf_conn, 1, ts.serialize_cdr(types["tf2_msgs/msg/TFMessage"](transforms=transforms),
-                                                  "tf2_msgs/msg/TFMessage"))
+        for stamp, transforms in ((1, [tf("/base_link", "rig_mount", MOUNT), *extra_transforms]), (2, cameras)):
+            writer.write(tf_conn, stamp, ts.serialize_cdr(types["tf2_msgs/msg/TFMessage"](transforms=transforms),
+                                                          "tf2_msgs/msg/TFMessage"))
         for i, (topic, cam) in enumerate(zip(INFO_TOPICS, rig.cameras)):
+            if info_topic_type != "sensor_msgs/msg/CameraInfo" and i == 1:
+                conn = writer.add_connection(topic, info_topic_type, typestore=ts)
+                writer.write(conn, 2, ts.serialize_cdr(types[info_topic_type](data="not a CameraInfo"), info_topic_type))
+                continue
             conn = writer.add_connection(topic, "sensor_msgs/msg/CameraInfo", typestore=ts)
             info = camera_info_msg(cam.camera, 5 * 10**9, f"cam{i + 1}_optical")
             info.distortion_model = distortion
+            if whole_sensor_roi:  # some drivers give the whole sensor as its roi: no crop
+                info.roi.width, info.roi.height = info.width, info.height
             for stamp in (2, 3):  # the first one counts
                 writer.write(conn, stamp, ts.serialize_cdr(info, "sensor_msgs/msg/CameraInfo"))
 
 
 def test_the_rig_of_a_bag_puts_every_camera_where_tf_has_it(truth, tmp_path, capsys):
     rig, base_from_rosrig, base_from_cam = truth
-    _write_bag(tmp_path / "rig.bag", rig, base_from_cam)
+    junk = _quaternionless_transform()
+    _write_bag(tmp_path / "rig.bag", rig, base_from_cam, extra_transforms=[junk], whole_sensor_roi=True)
     out = tmp_path / "my_rig.yaml"
     assert main(["rig", str(tmp_path / "rig.bag"), "--camera-info", *INFO_TOPICS, "--max-fov", "220",
                  "--min-depth", "1.65", "--out", str(out)]) == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
+    # an unrelated transform tf2 would refuse is left out with a warning, not the whole tree
+    assert "'base_link' -> 'broken_sensor' left out" in captured.err and "not a rotation" in captured.err
     made = load_rig(out)
     assert made.num_views == 4 and made.min_depth == pytest.approx(1.65)
     for got, want in zip(made.cameras, rig.cameras):  # the intrinsics of the CameraInfo, as sent
@@ -102,52 +138,84 @@ def test_the_rig_of_a_bag_puts_every_camera_where_tf_has_it(truth, tmp_path, cap
         np.testing.assert_allclose(g["D"], w["D"], rtol=1e-12)
         assert g["max_fov"] == pytest.approx(220.0)
     # the pose printed for omni_rig, composed with the rig's cameras, gives TF's camera poses
-    line = next(ln for ln in printed.splitlines() if "static_transform_publisher" in ln).split()
-    value = {line[k][2:]: line[k + 1] for k in range(len(line) - 1) if line[k].startswith("--")}
-    assert value["frame-id"] == "base_link" and value["child-frame-id"] == "omni_rig"  # the tree's root
-    base_from_made = _pose(quaternion_to_matrix([float(value[k]) for k in ("qx", "qy", "qz", "qw")]),
-                           [float(value[k]) for k in ("x", "y", "z")])
+    parent, base_from_made, base_from_joint = _printed_poses(printed)
+    assert parent == "base_link"  # the tree's root
     ros_from_rig = _pose(rig_to_ros(np.eye(3)).T, [0, 0, 0])
     for cam, want in zip(made.cameras, base_from_cam):
         got = base_from_made @ ros_from_rig @ _pose(cam.rotation, cam.translation)
         np.testing.assert_allclose(got, want, atol=2e-6)
-    # the rig frame is the cameras' centroid, level with them: here it is the Sunny rig's own
-    np.testing.assert_allclose(np.mean([c.translation for c in made.cameras], axis=0), 0, atol=1e-9)
+    np.testing.assert_allclose(base_from_joint, base_from_made, atol=1e-5)  # the URDF joint: the same pose
+    # the rig frame chosen (the cameras' centroid, y their mean down, z the first camera's axis made
+    # level) is the Sunny rig's own, so the poses come back as they went in
+    np.testing.assert_allclose(base_from_made, base_from_rosrig, atol=2e-6)
+    for cam, want in zip(made.cameras, rig.cameras):
+        np.testing.assert_allclose(cam.rotation, want.rotation, atol=2e-6)
+        np.testing.assert_allclose(cam.translation, want.translation, atol=2e-6)
     assert "cam1_optical, cam2_optical, cam3_optical, cam4_optical" in printed
-    assert '<joint name="omni_rig_joint" type="fixed"><parent link="base_link"/>' in printed
-    # the URDF joint's rpy (fixed-axis roll, pitch, yaw: R = Rz(yaw) Ry(pitch) Rx(roll)) is the same pose
-    joint = next(ln for ln in printed.splitlines() if "<joint" in ln)
-    xyz = [float(v) for v in joint.split('xyz="')[1].split('"')[0].split()]
-    roll, pitch, yaw = (float(v) for v in joint.split('rpy="')[1].split('"')[0].split())
-    cr, sr = math.cos(roll), math.sin(roll)
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-    np.testing.assert_allclose(_rot_z(math.degrees(yaw)) @ _rot_y(math.degrees(pitch)) @ rx,
-                               base_from_made[:3, :3], atol=1e-5)
-    np.testing.assert_allclose(xyz, base_from_made[:3, 3], atol=1e-5)
     header = out.read_text().splitlines()[0]
     assert header.startswith("# omni_bag rig rig.bag --camera-info") and yaml.safe_load(out.read_text())["cameras"]
 
 
-def test_the_pose_is_given_in_the_frame_asked_for(truth, tmp_path, capsys):
-    rig, _, base_from_cam = truth
+@pytest.mark.parametrize("parent", ["rig_mount", "cam1_optical"])
+def test_the_pose_is_given_in_the_frame_asked_for(truth, tmp_path, capsys, parent):
+    """In the mount's frame; and in cam1's optical frame, where omni_rig's x (cam1's z) lies along the
+    frame's z: pitch -90 deg, the URDF rpy's gimbal lock, which must still give the pose."""
+    rig, base_from_rosrig, base_from_cam = truth
     _write_bag(tmp_path / "rig.bag", rig, base_from_cam)
     assert main(["rig", str(tmp_path / "rig.bag"), "--camera-info", *INFO_TOPICS, "--max-fov", "220",
-                 "--min-depth", "1.65", "--out", str(tmp_path / "r.yaml"), "--parent-frame", "rig_mount"]) == 0
-    assert "--frame-id rig_mount --child-frame-id omni_rig" in capsys.readouterr().out
+                 "--min-depth", "1.65", "--out", str(tmp_path / "r.yaml"), "--parent-frame", parent]) == 0
+    captured = capsys.readouterr()
+    frame, static, joint = _printed_poses(captured.out)
+    want = np.linalg.inv(MOUNT if parent == "rig_mount" else base_from_cam[0]) @ base_from_rosrig
+    assert frame == parent
+    np.testing.assert_allclose(static, want, atol=2e-6)
+    np.testing.assert_allclose(joint, want, atol=1e-5)
+    # up in an optical frame is -y, not z: the tilt warning says so (not for the level mount)
+    assert ("omni_rig's up (z) is 90 deg from cam1_optical's z" in captured.err) == (parent == "cam1_optical")
+
+
+def _quaternionless_transform():
+    from freeomnimvs_ros.ros.bag_tools import typestore
+
+    types = typestore().types
+    return types["geometry_msgs/msg/TransformStamped"](
+        header=types["std_msgs/msg/Header"](stamp=types["builtin_interfaces/msg/Time"](sec=1, nanosec=0),
+                                            frame_id="base_link"),
+        child_frame_id="broken_sensor", transform=types["geometry_msgs/msg/Transform"](
+            translation=types["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0),
+            rotation=types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=0.0)))
 
 
 @pytest.mark.parametrize("problem, message", [
     ("plumb_bob", "distortion_model 'plumb_bob'"),
     ("no tf for cam3", "no transform between 'cam1_optical' and 'cam3_optical'"),
     ("missing topic", "lacks /omni/cam5/camera_info"),
+    ("wrong type", "/omni/cam2/camera_info is std_msgs/msg/String, not sensor_msgs/msg/CameraInfo"),
 ])
 def test_a_bag_that_cannot_give_a_rig_is_a_named_error(truth, tmp_path, capsys, problem, message):
     rig, _, base_from_cam = truth
     _write_bag(tmp_path / "rig.bag", rig, base_from_cam, distortion="plumb_bob" if problem == "plumb_bob" else
-               "equidistant", drop_frame="cam3_optical" if problem == "no tf for cam3" else None)
+               "equidistant", drop_frame="cam3_optical" if problem == "no tf for cam3" else None,
+               info_topic_type="std_msgs/msg/String" if problem == "wrong type" else "sensor_msgs/msg/CameraInfo")
     topics = INFO_TOPICS + (["/omni/cam5/camera_info"] if problem == "missing topic" else [])
     assert main(["rig", str(tmp_path / "rig.bag"), "--camera-info", *topics, "--max-fov", "220",
                  "--min-depth", "1.65", "--out", str(tmp_path / "r.yaml")]) == 2
     err = capsys.readouterr().err
     assert message in err, err
     assert not (tmp_path / "r.yaml").exists()
+
+
+@pytest.mark.parametrize("pitch_deg, roll_deg, yaw_deg", [(-90, 17, 0), (90, -30, 0), (90, 0, 25), (20, 10, -70)])
+def test_the_urdf_rpy_gives_the_rotation_also_at_gimbal_lock(pitch_deg, roll_deg, yaw_deg):
+    """At pitch +-90 deg roll and yaw turn about one axis; the rpy printed must still rebuild R."""
+    from freeomnimvs_ros.ros.bag_rig import RigFromBag
+
+    cr, sr = math.cos(math.radians(roll_deg)), math.sin(math.radians(roll_deg))
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    ry = _rot_y(pitch_deg)
+    ry[np.abs(ry) < 1e-12] = 0.0  # cos(90 deg) exactly 0, as an exact optical-frame pose gives it
+    rotation = _rot_z(yaw_deg) @ ry @ rx
+    made = RigFromBag(rig=None, camera_frames=[], parent_frame="base_link", rig_in_parent=_pose(rotation, [1, 2, 3]))
+    joint = made.urdf_joint()
+    rpy = [float(v) for v in joint.split('rpy="')[1].split('"')[0].split()]
+    np.testing.assert_allclose(_rpy_matrix(*rpy), rotation, atol=1e-5)  # printed to 1e-6 rad

@@ -16,8 +16,10 @@ YAML the node takes:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, Sequence
 
 import numpy as np
@@ -27,10 +29,13 @@ from ..core.geometry.kalibr import rig_from_camera_poses
 from ..core.geometry.rig import RigCalibration
 from ..core.geometry.transforms import TransformTree, matrix_to_quaternion
 from .bag_tools import BagToolError, _open_reader, typestore
+from .camera_info import CameraInfoError, UnsupportedModel, camera_from_info
 
 __all__ = ["RigFromBag", "rig_from_bag"]
 
 TF_STATIC_TOPIC = "/tf_static"
+TF_TYPE, INFO_TYPE = "tf2_msgs/msg/TFMessage", "sensor_msgs/msg/CameraInfo"
+UP_WARN_DEG = 30.0  # omni_rig's up this far from the parent frame's +z: a body frame taken for an optical one?
 # omni_rig's REP 103 axes (x forward, y left, z up) as the columns, in the rig YAML's frame (x right,
 # y down, z forward): the transpose of rig_to_ros's rotation
 ROS_AXES_IN_RIG = rig_to_ros(np.eye(3))
@@ -42,6 +47,7 @@ class RigFromBag:
     camera_frames: list[str]
     parent_frame: str
     rig_in_parent: np.ndarray  # 4x4: omni_rig (REP 103 axes) in parent_frame
+    warnings: list[str] = field(default_factory=list)  # transforms skipped, a rig that looks tilted
 
     def static_transform(self, child_frame: str = "omni_rig") -> str:
         """The ``static_transform_publisher`` command that puts ``omni_rig`` in the TF tree."""
@@ -53,13 +59,18 @@ class RigFromBag:
                 f"--frame-id {self.parent_frame} --child-frame-id {child_frame}")
 
     def urdf_joint(self, child_frame: str = "omni_rig") -> str:
-        """The same as a fixed URDF joint (roll, pitch, yaw about fixed x, y, z)."""
+        """The same as a URDF link and fixed joint (rpy: roll, pitch, yaw about the fixed x, y, z axes,
+        R = Rz(yaw) Ry(pitch) Rx(roll))."""
         r, t = self.rig_in_parent[:3, :3], self.rig_in_parent[:3, 3]
-        pitch = float(np.arcsin(np.clip(-r[2, 0], -1.0, 1.0)))
-        roll, yaw = float(np.arctan2(r[2, 1], r[2, 2])), float(np.arctan2(r[1, 0], r[0, 0]))
-        return (f'<joint name="{child_frame}_joint" type="fixed"><parent link="{self.parent_frame}"/>'
-                f'<child link="{child_frame}"/><origin xyz="{t[0]:.6f} {t[1]:.6f} {t[2]:.6f}" '
-                f'rpy="{roll:.6f} {pitch:.6f} {yaw:.6f}"/></joint>')
+        cos_pitch = math.hypot(r[0, 0], r[1, 0])
+        pitch = math.atan2(-r[2, 0], cos_pitch)
+        if cos_pitch < 1e-9:  # x straight up or down: roll and yaw turn about one axis, put it all in roll
+            roll, yaw = math.atan2(-r[1, 2], r[1, 1]), 0.0
+        else:
+            roll, yaw = math.atan2(r[2, 1], r[2, 2]), math.atan2(r[1, 0], r[0, 0])
+        return (f'<link name="{child_frame}"/><joint name="{child_frame}_joint" type="fixed">'
+                f'<parent link="{self.parent_frame}"/><child link="{child_frame}"/>'
+                f'<origin xyz="{t[0]:.6f} {t[1]:.6f} {t[2]:.6f}" rpy="{roll:.6f} {pitch:.6f} {yaw:.6f}"/></joint>')
 
 
 def rig_from_bag(
@@ -76,19 +87,28 @@ def rig_from_bag(
     ts = typestore()
     tree = TransformTree()
     infos: dict[str, Any] = {}
+    warnings: list[str] = []
     reader = _open_reader(bag)
     try:
-        by_topic = {c.topic: c for c in reader.connections}
-        missing = [t for t in camera_info_topics if t not in by_topic]
-        if missing or TF_STATIC_TOPIC not in by_topic:
-            raise BagToolError(f"{bag} lacks {', '.join(missing + ([] if TF_STATIC_TOPIC in by_topic else [TF_STATIC_TOPIC]))} "
-                               f"(it has {', '.join(sorted(by_topic)) or 'no topic'})")
-        wanted = [by_topic[t] for t in camera_info_topics] + [by_topic[TF_STATIC_TOPIC]]
-        for conn, _, raw in reader.messages(connections=wanted):
+        types = {c.topic: c.msgtype for c in reader.connections}
+        missing = [t for t in [*camera_info_topics, TF_STATIC_TOPIC] if t not in types]
+        if missing:
+            raise BagToolError(f"{bag} lacks {', '.join(missing)} (it has {', '.join(sorted(types)) or 'no topic'})")
+        wrong = [f"{t} is {types[t]}, not {want}" for t, want in
+                 [*((t, INFO_TYPE) for t in camera_info_topics), (TF_STATIC_TOPIC, TF_TYPE)] if types[t] != want]
+        if wrong:
+            raise BagToolError("; ".join(wrong))
+        wanted_topics = {*camera_info_topics, TF_STATIC_TOPIC}
+        # every connection of a topic (a merged bag, one per publisher's QoS), in log-time order
+        for conn, _, raw in reader.messages(connections=[c for c in reader.connections if c.topic in wanted_topics]):
             if conn.topic == TF_STATIC_TOPIC:
                 for tf in ts.deserialize_cdr(raw, conn.msgtype).transforms:
                     t, q = tf.transform.translation, tf.transform.rotation
-                    tree.add(tf.header.frame_id, tf.child_frame_id, (t.x, t.y, t.z), (q.x, q.y, q.z, q.w))
+                    try:  # as tf2 does, a transform it cannot take is left out, not the whole tree
+                        tree.add(tf.header.frame_id, tf.child_frame_id, (t.x, t.y, t.z), (q.x, q.y, q.z, q.w))
+                    except ValueError as exc:
+                        warnings.append(f"{TF_STATIC_TOPIC}: {tf.header.frame_id!r} -> {tf.child_frame_id!r} "
+                                        f"left out: {exc}")
             elif conn.topic not in infos:  # each camera's first CameraInfo
                 infos[conn.topic] = ts.deserialize_cdr(raw, conn.msgtype)
     finally:
@@ -97,7 +117,7 @@ def rig_from_bag(
     for topic in camera_info_topics:
         if topic not in infos:
             raise BagToolError(f"{topic}: no CameraInfo message in {bag}")
-        cameras.append(_camera(topic, infos[topic]))
+        cameras.append(_camera(topic, infos[topic], max_fov_deg))
         frames.append(str(infos[topic].header.frame_id).lstrip("/"))
         if not frames[-1]:
             raise BagToolError(f"{topic}: CameraInfo has no header.frame_id: its camera cannot be found in TF")
@@ -115,19 +135,24 @@ def rig_from_bag(
     ref_from_rig = np.eye(4)
     ref_from_rig[:3, :3] = rig_from_ref.T @ ROS_AXES_IN_RIG  # omni_rig's REP 103 axes in the reference frame
     ref_from_rig[:3, 3] = origin
-    return RigFromBag(rig, frames, parent, parent_from_ref @ ref_from_rig)
+    rig_in_parent = parent_from_ref @ ref_from_rig
+    up_deg = math.degrees(math.acos(float(np.clip(rig_in_parent[2, 2], -1.0, 1.0))))
+    if up_deg > UP_WARN_DEG:
+        warnings.append(
+            f"omni_rig's up (z) is {up_deg:.0f} deg from {parent}'s z: is the rig mounted tilted, or is a CameraInfo "
+            f"frame_id ({', '.join(frames)}) a body frame (x forward, z up) instead of the camera's optical frame "
+            "(x right, y down, z forward)?")
+    return RigFromBag(rig, frames, parent, rig_in_parent, warnings)
 
 
-def _camera(topic: str, info: Any) -> dict[str, Any]:
-    """A rig-YAML camera mapping from an equidistant CameraInfo."""
-    model = str(info.distortion_model)
-    if model != "equidistant":
-        raise BagToolError(f"{topic}: distortion_model {model!r}; only 'equidistant' (Kannala-Brandt) CameraInfo "
-                           "gives the fisheye intrinsics (omni_rig from-kalibr takes Kalibr's other models)")
-    k, d = [float(v) for v in info.k], [float(v) for v in info.d]
-    if len(d) != 4 or not info.width or not info.height or not k[0] or not k[4]:
-        raise BagToolError(f"{topic}: CameraInfo needs width, height, K and D = [k1, k2, k3, k4]; got {info.width}x"
-                           f"{info.height}, K {k}, D {d}")
-    if info.roi.width or info.roi.height:
-        raise BagToolError(f"{topic}: a CameraInfo roi crops the sensor; give the full-sensor calibration")
-    return {"model": "equidistant", "K": k, "D": d, "image_size": [int(info.height), int(info.width)]}
+def _camera(topic: str, info: Any, max_fov_deg: float) -> dict[str, Any]:
+    """A rig-YAML camera mapping from an equidistant CameraInfo, read as the node reads it."""
+    try:
+        camera = camera_from_info(info, SimpleNamespace(max_fov_deg=max_fov_deg))
+    except UnsupportedModel:
+        raise BagToolError(f"{topic}: distortion_model {str(info.distortion_model)!r}; only 'equidistant' "
+                           "(Kannala-Brandt) CameraInfo gives the fisheye intrinsics (omni_rig from-kalibr takes "
+                           "Kalibr's other models)") from None
+    except CameraInfoError as exc:
+        raise BagToolError(f"{topic}: {exc}") from None
+    return camera.to_dict()

@@ -1207,6 +1207,8 @@ def _run_rig(args: argparse.Namespace) -> int:
     from .bag_rig import rig_from_bag
 
     made = rig_from_bag(args.bag, args.camera_info, args.max_fov, args.min_depth, args.parent_frame)
+    for warning in made.warnings:
+        print(f"omni_bag: warning: {warning}", file=sys.stderr)
     command = (f"omni_bag rig {Path(args.bag).name} --camera-info {' '.join(args.camera_info)} "
                f"--max-fov {args.max_fov:g} --min-depth {args.min_depth:g}")
     out = write_rig_yaml(made.rig, args.out, command)
