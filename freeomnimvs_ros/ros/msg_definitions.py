@@ -39,7 +39,8 @@ def definition_dirs() -> list[Path]:
 
 
 def _definition(msgtype: str, dirs: Iterable[Path]) -> dict[str, Any]:
-    """The types one installed definition file gives, for ``msgtype`` (``pkg/msg/Name``)."""
+    """The types one installed definition file gives, for ``msgtype`` (``pkg/msg/Name``: its
+    ``share/pkg/msg/Name.msg`` or ``.idl``)."""
     from rosbags.typesys import get_types_from_idl, get_types_from_msg
 
     parts = msgtype.split("/")
