@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -57,3 +59,16 @@ def test_check_output_filters_scores_every_filter_on_a_dataset(tmp_path):
         kept = [float(k) for k in re.findall(rf"^\s*{name}\s+[\d.]+\s+kept\s+([\d.]+) %", by_value, re.M)]
         assert len(kept) == 6 and kept == sorted(kept, reverse=True), (name, out)
     assert png.stat().st_size > 10_000 and (tmp_path / "frame.png").stat().st_size > 1_000
+
+
+def test_bench_node_idle_reports_each_mode(monkeypatch):
+    """The node as its own process in each mode, measured for a second (no CPU figure asserted: only
+    that each mode came up, was measured and is in the table)."""
+    pytest.importorskip("rclpy")
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("ROS_DOMAIN_ID", "83")
+    out = _run("bench_node_idle.py", "--seconds", "1", "--warmup", "0.5", "--size", "96x100", "--threads", "1",
+               "--modes", "lazy", "inactive")
+    rows = {mode: (cpu, rate) for mode, cpu, rate in re.findall(r"^\| (lazy|inactive) \| (\d+) \| ([\d.]+) \|$", out, re.M)}
+    assert set(rows) == {"lazy", "inactive"}, out
+    assert "4 cameras 100x96 mono8 at 10 Hz" in out

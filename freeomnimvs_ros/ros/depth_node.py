@@ -1110,6 +1110,11 @@ def run_node(make_node: Callable[[], Node], name: str, help_text: str, args: lis
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:  # noqa: BLE001
+        # SIGTERM / Ctrl-C can shut the context down while the executor builds its next wait set,
+        # which rclpy raises as an RCLError ("the given context is not valid"): a stop, not a crash
+        if rclpy.ok():
+            raise
     finally:
         executor.shutdown(timeout_sec=2.0)
         node.destroy_node()
