@@ -139,13 +139,18 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
         self._state_machine.destroy_when_not_in_use()
 
 
+def _make_node() -> DepthLifecycleNode:
+    # torch imported here, on the main thread, not by configure on an executor thread: that way a
+    # configured node missed SIGTERM in 2 of 12 runs (its executor never woke); this way in none of 40
+    import freeomnimvs_ros.core.inference  # noqa: F401
+
+    return DepthLifecycleNode()
+
+
 def main(args: list[str] | None = None) -> int:
     summary = ("A managed (lifecycle) node: it starts unconfigured; configure loads the network, activate "
                "starts it (nav2 lifecycle_manager, or ros2 lifecycle set <node> configure / activate).")
-    # torch imported here, on the main thread, not by configure on an executor thread: that way a
-    # configured node missed SIGTERM in 2 of 12 runs (its executor never woke); this way in none of 34
-    import freeomnimvs_ros.core.inference  # noqa: F401
-    return run_node(DepthLifecycleNode, "depth_lifecycle_node", usage("depth_lifecycle_node", summary), args)
+    return run_node(_make_node, "depth_lifecycle_node", usage("depth_lifecycle_node", summary), args)
 
 
 if __name__ == "__main__":
