@@ -38,6 +38,11 @@ def _rot_y(deg: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
+def _rot_x(deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
 @pytest.fixture(scope="module")
 def truth():
     """(rig with equidistant cameras, base_link -> camera optical frame poses (4x4))."""
@@ -59,9 +64,7 @@ MOUNT = _pose(_rot_z(-15.0), [0.05, 0.0, 0.9])  # base_link -> rig_mount: a chai
 
 def _rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """URDF's rpy: about the fixed x, then y, then z axes."""
-    cr, sr = math.cos(roll), math.sin(roll)
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-    return _rot_z(math.degrees(yaw)) @ _rot_y(math.degrees(pitch)) @ rx
+    return _rot_z(math.degrees(yaw)) @ _rot_y(math.degrees(pitch)) @ _rot_x(math.degrees(roll))
 
 
 def _printed_poses(printed: str) -> tuple[str, np.ndarray, np.ndarray]:
@@ -210,11 +213,9 @@ def test_the_urdf_rpy_gives_the_rotation_also_at_gimbal_lock(pitch_deg, roll_deg
     """At pitch +-90 deg roll and yaw turn about one axis; the rpy printed must still rebuild R."""
     from freeomnimvs_ros.ros.bag_rig import RigFromBag
 
-    cr, sr = math.cos(math.radians(roll_deg)), math.sin(math.radians(roll_deg))
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
     ry = _rot_y(pitch_deg)
     ry[np.abs(ry) < 1e-12] = 0.0  # cos(90 deg) exactly 0, as an exact optical-frame pose gives it
-    rotation = _rot_z(yaw_deg) @ ry @ rx
+    rotation = _rot_z(yaw_deg) @ ry @ _rot_x(roll_deg)
     made = RigFromBag(rig=None, camera_frames=[], parent_frame="base_link", rig_in_parent=_pose(rotation, [1, 2, 3]))
     joint = made.urdf_joint()
     rpy = [float(v) for v in joint.split('rpy="')[1].split('"')[0].split()]
