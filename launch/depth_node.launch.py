@@ -1,22 +1,32 @@
-"""Start ``depth_node`` with the packaged parameters file.
+"""Start ``depth_node`` (or its managed twin) with the packaged parameters file.
 
     ros2 launch freeomnimvs_ros depth_node.launch.py
     ros2 launch freeomnimvs_ros depth_node.launch.py params_file:=/path/robot.yaml use_sim_time:=true
+    ros2 launch freeomnimvs_ros depth_node.launch.py managed:=true              # waits for a lifecycle manager
+    ros2 launch freeomnimvs_ros depth_node.launch.py managed:=true autostart:=true
 
 Arguments: ``params_file`` (default: the installed ``config/depth_node.yaml``;
 copy it, set ``rig_calibration`` and the topics of your rig), ``use_sim_time``
-(``true`` when replaying a bag with ``omni_bag play --clock``) and
-``log_level``. Every node parameter is in the parameters file; the node's
-topics are absolute, so ``remappings`` or the ``image_topics`` parameter move
-them.
+(``true`` when replaying a bag with ``omni_bag play --clock``), ``log_level``,
+``managed`` (``true``: ``depth_lifecycle_node``, which starts unconfigured) and
+``autostart`` (with ``managed``: configure, then activate once configured,
+as nav2's bring-up does; leave it ``false`` when a lifecycle manager drives
+the node, which would otherwise find it already configured). Every node
+parameter is in the parameters file; the node's topics are absolute, so
+``remappings`` or the ``image_topics`` parameter move them.
 """
 
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument
-from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
-from launch_ros.actions import Node
+from launch.actions import DeclareLaunchArgument, EmitEvent, RegisterEventHandler
+from launch.conditions import IfCondition, UnlessCondition
+from launch.events import matches_action
+from launch.substitutions import AndSubstitution, LaunchConfiguration, PathJoinSubstitution
+from launch_ros.actions import LifecycleNode, Node
+from launch_ros.event_handlers import OnStateTransition
+from launch_ros.events.lifecycle import ChangeState
 from launch_ros.parameter_descriptions import ParameterValue
 from launch_ros.substitutions import FindPackageShare
+from lifecycle_msgs.msg import Transition
 
 PACKAGE = "freeomnimvs_ros"
 
@@ -35,10 +45,20 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument(
             "log_level", default_value="info", description="logger level: debug, info, warn, error or fatal",
         ),
+        DeclareLaunchArgument(
+            "managed", default_value="false",
+            description="true: run depth_lifecycle_node, the managed (lifecycle) node; it starts unconfigured",
+        ),
+        DeclareLaunchArgument(
+            "autostart", default_value="false",
+            description="with managed:=true, configure and then activate the node at launch "
+            "(leave false when a lifecycle manager drives it)",
+        ),
     ]
-    depth_node = Node(
+    managed = LaunchConfiguration("managed")
+    # One name for both, so parameters files under 'depth_node:' and the docs' commands fit either.
+    node_options = dict(
         package=PACKAGE,
-        executable="depth_node",
         name="depth_node",
         output="screen",
         emulate_tty=True,
@@ -48,4 +68,36 @@ def generate_launch_description() -> LaunchDescription:
         ],
         arguments=["--ros-args", "--log-level", LaunchConfiguration("log_level")],
     )
-    return LaunchDescription([*arguments, depth_node])
+    depth_node = Node(executable="depth_node", condition=UnlessCondition(managed), **node_options)
+    # launch_ros' LifecycleNode requires a namespace; "" is the root, as Node's default.
+    lifecycle_node = LifecycleNode(
+        executable="depth_lifecycle_node", namespace="", condition=IfCondition(managed), **node_options
+    )
+    autostart = IfCondition(AndSubstitution(managed, LaunchConfiguration("autostart")))
+    configure = EmitEvent(
+        event=ChangeState(
+            lifecycle_node_matcher=matches_action(lifecycle_node), transition_id=Transition.TRANSITION_CONFIGURE
+        ),
+        condition=autostart,
+    )
+    # Only the configuring -> inactive step activates: a later deactivate (active -> inactive,
+    # from `ros2 lifecycle set` or a manager's pause) must stay inactive.
+    activate_once_configured = RegisterEventHandler(
+        OnStateTransition(
+            target_lifecycle_node=lifecycle_node,
+            start_state="configuring",
+            goal_state="inactive",
+            entities=[
+                EmitEvent(
+                    event=ChangeState(
+                        lifecycle_node_matcher=matches_action(lifecycle_node),
+                        transition_id=Transition.TRANSITION_ACTIVATE,
+                    )
+                )
+            ],
+        ),
+        condition=autostart,
+    )
+    # The handler is registered before the configure event is emitted, so the transition it
+    # waits for cannot come first.
+    return LaunchDescription([*arguments, depth_node, lifecycle_node, activate_once_configured, configure])

@@ -31,13 +31,17 @@ class _Recorded:
 def _stand_in_modules() -> dict[str, types.ModuleType]:
     classes = {
         "launch": ["LaunchDescription"],
-        "launch.actions": ["DeclareLaunchArgument"],
-        "launch.substitutions": ["LaunchConfiguration", "PathJoinSubstitution"],
-        "launch_ros.actions": ["Node"],
+        "launch.actions": ["DeclareLaunchArgument", "EmitEvent", "RegisterEventHandler"],
+        "launch.conditions": ["IfCondition", "UnlessCondition"],
+        "launch.events": ["matches_action"],
+        "launch.substitutions": ["AndSubstitution", "LaunchConfiguration", "PathJoinSubstitution"],
+        "launch_ros.actions": ["LifecycleNode", "Node"],
+        "launch_ros.event_handlers": ["OnStateTransition"],
+        "launch_ros.events.lifecycle": ["ChangeState"],
         "launch_ros.parameter_descriptions": ["ParameterValue"],
         "launch_ros.substitutions": ["FindPackageShare"],
     }
-    modules = {"launch_ros": types.ModuleType("launch_ros")}
+    modules = {"launch_ros": types.ModuleType("launch_ros"), "launch_ros.events": types.ModuleType("launch_ros.events")}
     for name, members in classes.items():
         module = types.ModuleType(name)
         for member in members:
@@ -65,25 +69,90 @@ def _setup_constant(name: str):
     raise AssertionError(f"setup.py has no {name}")
 
 
+def _kind(action) -> str:
+    return type(action).__name__
+
+
+def _is_configuration(value, name: str) -> bool:
+    return _kind(value) == "LaunchConfiguration" and value.args == (name,)
+
+
+def _actions(description, kind: str) -> list:
+    return [a for a in description.args[0] if _kind(a) == kind]
+
+
 def test_launch_file_starts_the_packaged_depth_node_with_the_installed_params(description):
-    actions = description.args[0]
-    node = next(a for a in actions if type(a).__name__ == "Node")
+    (node,) = _actions(description, "Node")
     package = ET.parse(ROOT / "package.xml").getroot().findtext("name")
     assert node.kwargs["package"] == package
     scripts = dict(line.replace(" ", "").split("=") for line in _setup_constant("CONSOLE_SCRIPTS"))
     assert scripts[node.kwargs["executable"]] == "freeomnimvs_ros.ros.depth_node:main"
-    declared = {a.args[0]: a for a in actions if type(a).__name__ == "DeclareLaunchArgument"}
-    assert set(declared) == {"params_file", "use_sim_time", "log_level"}
+    declared = {a.args[0]: a for a in _actions(description, "DeclareLaunchArgument")}
+    assert set(declared) == {"params_file", "use_sim_time", "log_level", "managed", "autostart"}
     assert all(a.kwargs["description"] for a in declared.values())
     # every launch argument it reads is declared
     params_file, sim_time = node.kwargs["parameters"]
-    assert type(params_file).__name__ == "LaunchConfiguration" and params_file.args == ("params_file",)
+    assert _is_configuration(params_file, "params_file")
     value = sim_time["use_sim_time"]
-    assert value.args[0].args == ("use_sim_time",) and value.kwargs["value_type"] is bool
+    assert _is_configuration(value.args[0], "use_sim_time") and value.kwargs["value_type"] is bool
     assert node.kwargs["arguments"][:2] == ["--ros-args", "--log-level"]
-    assert node.kwargs["arguments"][2].args == ("log_level",)
+    assert _is_configuration(node.kwargs["arguments"][2], "log_level")
     # the default parameters file is the one setup.py installs into share/<package>/config
     share, *parts = declared["params_file"].kwargs["default_value"].args[0]
-    assert type(share).__name__ == "FindPackageShare" and share.args == (package,)
+    assert _kind(share) == "FindPackageShare" and share.args == (package,)
     assert parts == ["config", "depth_node.yaml"] and ROOT.joinpath(*parts).is_file()
     assert declared["use_sim_time"].kwargs["default_value"] == "false"
+    # the plain node is the one that runs unless managed:=true
+    condition = node.kwargs["condition"]
+    assert _kind(condition) == "UnlessCondition" and _is_configuration(condition.args[0], "managed")
+    assert declared["managed"].kwargs["default_value"] == "false"
+
+
+def test_managed_runs_the_lifecycle_node_with_the_same_options(description):
+    (node,) = _actions(description, "Node")
+    (lifecycle,) = _actions(description, "LifecycleNode")
+    scripts = dict(line.replace(" ", "").split("=") for line in _setup_constant("CONSOLE_SCRIPTS"))
+    assert scripts[lifecycle.kwargs["executable"]] == "freeomnimvs_ros.ros.depth_lifecycle_node:main"
+    condition = lifecycle.kwargs["condition"]
+    assert _kind(condition) == "IfCondition" and _is_configuration(condition.args[0], "managed")
+    # launch_ros' LifecycleNode has no default namespace
+    assert lifecycle.kwargs["namespace"] == ""
+    differing = {"executable", "condition", "namespace"}
+    assert {k: v for k, v in lifecycle.kwargs.items() if k not in differing} == {
+        k: v for k, v in node.kwargs.items() if k not in differing
+    }
+    assert lifecycle.kwargs["name"] == "depth_node"  # the docs' `ros2 lifecycle set /depth_node ...`
+
+
+def _autostart_condition(action) -> None:
+    condition = action.kwargs["condition"]
+    assert _kind(condition) == "IfCondition"
+    (both,) = condition.args
+    assert _kind(both) == "AndSubstitution"
+    assert [a.args for a in both.args] == [("managed",), ("autostart",)]
+
+
+def test_autostart_configures_then_activates_only_after_configuring(description):
+    from lifecycle_msgs.msg import Transition
+
+    actions = description.args[0]
+    (lifecycle,) = _actions(description, "LifecycleNode")
+    declared = {a.args[0]: a for a in _actions(description, "DeclareLaunchArgument")}
+    assert declared["autostart"].kwargs["default_value"] == "false"  # a manager may drive the node
+    (configure,) = _actions(description, "EmitEvent")
+    _autostart_condition(configure)
+    event = configure.kwargs["event"]
+    assert event.kwargs["transition_id"] == Transition.TRANSITION_CONFIGURE
+    assert event.kwargs["lifecycle_node_matcher"].args == (lifecycle,)
+    (register,) = _actions(description, "RegisterEventHandler")
+    _autostart_condition(register)
+    (handler,) = register.args
+    assert handler.kwargs["target_lifecycle_node"] is lifecycle
+    # configuring -> inactive only: a deactivate (active -> deactivating -> inactive) must stay inactive
+    assert (handler.kwargs["start_state"], handler.kwargs["goal_state"]) == ("configuring", "inactive")
+    (activate,) = handler.kwargs["entities"]
+    assert _kind(activate) == "EmitEvent"
+    assert activate.kwargs["event"].kwargs["transition_id"] == Transition.TRANSITION_ACTIVATE
+    assert activate.kwargs["event"].kwargs["lifecycle_node_matcher"].args == (lifecycle,)
+    # the handler is in place before the configure event goes out
+    assert actions.index(register) < actions.index(configure)
