@@ -13,6 +13,9 @@ Subcommands (usage: ``docs/bag_tools.md``):
 * ``record OUT_BAG TOPIC... | --all``: write live topics to a new bag with rclpy
   (``bag_record.py``). ``play`` and ``record`` are the subcommands that need
   rclpy, imported when they run.
+* ``rig BAG``: a rig YAML from ``/tf_static`` and CameraInfo (``bag_rig.py``).
+* ``mask BAG --rig RIG --out OUT``: each camera's self-occlusion mask, from
+  where its images stay still while the robot moves (``bag_mask.py``).
 
 Conventions of the bags written here
 ------------------------------------
@@ -1113,6 +1116,28 @@ def _parser() -> argparse.ArgumentParser:
     rg.add_argument("--parent-frame", default=None,
                     help="TF frame to give omni_rig's pose in (default: the root of the cameras' tree)")
     rg.add_argument("--coverage", default=None, help="also write the coverage picture (PNG) here")
+    mk = sub.add_parser("mask", help="each camera's self-occlusion mask (the robot's own body) from a bag of the robot moving")
+    mk.add_argument("bag")
+    mk.add_argument("--rig", required=True, help="the rig YAML of the cameras (the node's rig_calibration)")
+    mk.add_argument("--out", required=True,
+                    help="the rig YAML to write, with invalid_mask set; the mask PNGs go beside it")
+    mk.add_argument("--image-topics", nargs="+", default=None, metavar="TOPIC",
+                    help="one image topic per rig camera, in rig order (default: the bag's camera topics by number)")
+    mk.add_argument("--frames", type=int, default=60, metavar="N",
+                    help="frames per camera, spread evenly over the whole bag (default 60)")
+    from ..core.self_mask import SelfMaskConfig
+
+    mask_defaults = SelfMaskConfig()
+    mk.add_argument("--max-change", type=float, default=mask_defaults.max_change, metavar="STD",
+                    help="a pixel whose grey level (0..1, exposure matched) varies less than this over the frames "
+                         f"is still: the robot (default {mask_defaults.max_change:g})")
+    mk.add_argument("--margin", type=int, default=mask_defaults.margin_px, metavar="PX",
+                    help=f"grow each mask by this many pixels (default {mask_defaults.margin_px})")
+    mk.add_argument("--anywhere", action="store_true",
+                    help="keep still regions anywhere in the view (lens dirt), not only those reaching its rim")
+    mk.add_argument("--picture", default=None,
+                    help="the picture of the masks on each camera's mean image (default: <out stem>_masks.png beside --out)")
+    mk.add_argument("--quiet", action="store_true", help="no progress bar")
     pl = sub.add_parser("play", help="publish a bag with rclpy at the recorded rate (for installs without ros2 bag)")
     pl.add_argument("bag")
     pl.add_argument("--rate", type=float, default=1.0,
@@ -1164,6 +1189,8 @@ def _run(args: argparse.Namespace) -> int:
         return _run_play(args)
     if args.command == "rig":
         return _run_rig(args)
+    if args.command == "mask":
+        return _run_mask(args)
     if args.command == "record":
         return _run_record(args)
     if args.command == "evaluate":
@@ -1218,6 +1245,34 @@ def _run_rig(args: argparse.Namespace) -> int:
     print(f"omni_rig (the node's frame_id) in {made.parent_frame}, for the robot's TF tree:")
     print(f"  {made.static_transform()}")
     print(f"  {made.urdf_joint()}")
+    return 0
+
+
+def _run_mask(args: argparse.Namespace) -> int:
+    import cv2
+
+    from ..core.self_mask import SelfMaskConfig, SelfMaskError, mask_picture
+    from .bag_mask import describe, masks_from_bag, write_masked_rig
+
+    try:
+        cfg = SelfMaskConfig(max_change=args.max_change, margin_px=args.margin, border_only=not args.anywhere)
+    except SelfMaskError as exc:
+        raise BagToolError(str(exc).replace("max_change", "--max-change").replace("margin_px", "--margin")) from None
+    made = masks_from_bag(args.bag, args.rig, args.image_topics, args.frames, cfg, show_progress=not args.quiet)
+    for warning in made.warnings:
+        print(f"omni_bag: warning: {warning}", file=sys.stderr)
+    command = (f"omni_bag mask {Path(args.bag).name} --rig {Path(args.rig).name} --frames {args.frames} "
+               f"--max-change {args.max_change:g} --margin {args.margin}" + (" --anywhere" if args.anywhere else ""))
+    out, files = write_masked_rig(made, args.out, command)
+    for line in describe(made, files):
+        print(line)
+    picture = Path(args.picture) if args.picture else out.parent / f"{out.stem}_masks.png"
+    picture.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(picture), mask_picture(made.masks)):
+        raise OSError(f"cannot write {picture}")
+    print(f"picture: {picture} (red: masked)")
+    print("check the picture before use: a part of the scene that looked the same in every frame (a clear sky, "
+          "a ceiling, a wall the robot drove along) is taken for the robot too; edit the PNGs, or record a longer drive")
     return 0
 
 

@@ -56,6 +56,11 @@ class CameraModel(ABC):
         ys, xs = np.mgrid[0 : self.height, 0 : self.width].astype(np.float64)
         return np.stack([xs, ys], axis=-1)
 
+    def in_view(self) -> np.ndarray:
+        """bool (H, W): the pixels whose centre unprojects inside the field of view."""
+        _, valid = self.unproject(self.pixel_grid())
+        return np.asarray(valid, dtype=bool)
+
     def _scale_factors(self, height: int, width: int) -> tuple[float, float]:
         if height <= 0 or width <= 0:
             raise ValueError(f"cannot scale camera to {height}x{width}")

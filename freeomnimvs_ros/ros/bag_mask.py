@@ -1,0 +1,146 @@
+"""``omni_bag mask``: propose each camera's self-occlusion mask from a bag of the robot moving.
+
+Reads frames spread evenly over the whole bag from each camera topic, finds where each image stays
+still while the scene moves (:mod:`freeomnimvs_ros.core.self_mask`), and writes the rig YAML with
+one ``invalid_mask`` PNG per camera beside it, and a picture to check them on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..core.geometry.rig import RigCalibration, load_rig
+from ..core.self_mask import SelfMask, SelfMaskConfig, SelfMaskError, estimate_self_mask
+from .bag_tools import BagToolError, _choose_image_topics, _open_reader, bag_image_to_array, typestore
+from .camera_info import CameraInfoError, check_image_size
+from .image_conversion import ImageConversionError
+
+__all__ = ["MasksFromBag", "describe", "masks_from_bag", "write_masked_rig"]
+
+DEFAULT_FRAMES = 60
+
+
+@dataclass
+class MasksFromBag:
+    rig: RigCalibration  # as loaded: the masks are not in it yet (write_masked_rig puts them there)
+    topics: list[str]  # in rig order
+    masks: list[SelfMask]
+    kept_rig_mask: list[bool]  # per camera: the rig's own invalid_mask is in the mask too
+    warnings: list[str] = field(default_factory=list)
+
+
+def _chosen_indices(count: int, frames: int) -> set[int]:
+    """``frames`` message indices spread evenly over ``count`` messages, first and last included."""
+    return set(np.unique(np.linspace(0, count - 1, min(frames, count)).round().astype(int)).tolist())
+
+
+def masks_from_bag(bag: str | Path, rig_path: str | Path, image_topics: Sequence[str] | None = None,
+                   frames: int = DEFAULT_FRAMES, cfg: SelfMaskConfig = SelfMaskConfig(),
+                   show_progress: bool = False) -> MasksFromBag:
+    """Each rig camera's proposed self-occlusion mask from ``frames`` images spread over ``bag``."""
+    import cv2
+    from tqdm import tqdm
+
+    from ..core.data.samples import to_gray_unit
+
+    if frames < 2:
+        raise BagToolError(f"--frames must be >= 2, got {frames}")
+    rig = load_rig(rig_path)
+    ts = typestore()
+    warnings: list[str] = []
+    reader = _open_reader(bag)
+    try:
+        topics = _choose_image_topics(reader, image_topics)
+        if len(topics) != rig.num_views:
+            raise BagToolError(f"{len(topics)} image topics ({', '.join(topics)}) for the {rig.num_views} cameras of "
+                               f"{rig_path}: pass --image-topics, one per rig camera, in rig order")
+        conns = [c for c in reader.connections if c.topic in topics]
+        counts = {t: sum(c.msgcount for c in conns if c.topic == t) for t in topics}
+        chosen = {t: _chosen_indices(n, frames) for t, n in counts.items()}
+        seen = dict.fromkeys(topics, 0)
+        grays: dict[str, list[np.ndarray]] = {t: [] for t in topics}
+        unreadable: dict[str, int] = dict.fromkeys(topics, 0)
+        bar = tqdm(total=sum(len(c) for c in chosen.values()), desc="frames", unit="img", disable=not show_progress)
+        # one pass in log-time order over every connection of the topics (a merged bag has several)
+        for conn, _, raw in reader.messages(connections=conns):
+            index = seen[conn.topic]
+            seen[conn.topic] += 1
+            if index not in chosen[conn.topic]:
+                continue
+            bar.update()
+            try:
+                image = bag_image_to_array(ts.deserialize_cdr(raw, conn.msgtype), conn.topic)
+            except ImageConversionError as exc:
+                unreadable[conn.topic] += 1
+                if unreadable[conn.topic] == 1:
+                    warnings.append(f"{conn.topic}: {exc} (such frames are left out)")
+                continue
+            # kept as 8-bit grey: 60 frames of 4 cameras at 800x768 are 150 MB
+            grays[conn.topic].append((to_gray_unit(image) * 255).round().astype(np.uint8))
+        bar.close()
+    finally:
+        reader.close()
+
+    masks, kept = [], []
+    for topic, rig_cam in zip(topics, rig.cameras):
+        if unreadable[topic]:
+            warnings.append(f"{topic}: {unreadable[topic]} of {len(chosen[topic])} frames unreadable")
+        if not grays[topic]:
+            raise BagToolError(f"{topic}: no readable image among the {len(chosen[topic])} frames read")
+        height, width = grays[topic][0].shape
+        try:
+            check_image_size(height, width, rig_cam.camera.height, rig_cam.camera.width, f"{topic}: the image")
+        except CameraInfoError as exc:
+            raise BagToolError(f"{exc} of camera {rig_cam.cam_id} in {rig_path}") from None
+        in_view = rig_cam.camera.scaled(height, width).in_view()
+        try:
+            mask = estimate_self_mask(grays[topic], in_view, cfg)
+        except SelfMaskError as exc:
+            raise BagToolError(f"{topic} (camera {rig_cam.cam_id}): {exc}") from None
+        kept.append(rig_cam.invalid_pixels is not None)
+        if kept[-1]:  # the rig's own mask stays: what it marks was marked by someone on purpose
+            own = cv2.resize(rig_cam.invalid_pixels.astype(np.uint8), (width, height),
+                             interpolation=cv2.INTER_NEAREST) > 0
+            mask = dataclasses.replace(mask, invalid=mask.invalid | own)
+        masks.append(mask)
+    return MasksFromBag(rig, list(topics), masks, kept, warnings)
+
+
+def write_masked_rig(made: MasksFromBag, out: str | Path, command: str) -> tuple[Path, list[Path | None]]:
+    """The rig YAML at ``out`` with each camera's mask as ``<out stem>_cam<id>_mask.png`` beside it
+    (white = the robot); a camera without any masked pixel gets no file and no ``invalid_mask``."""
+    import cv2
+
+    from ..core.rig_tool import write_rig_yaml
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cameras, files = [], []
+    for rig_cam, mask in zip(made.rig.cameras, made.masks):
+        if not mask.invalid.any():
+            cameras.append(dataclasses.replace(rig_cam, invalid_mask=None, invalid_pixels=None))
+            files.append(None)
+            continue
+        path = out.parent / f"{out.stem}_cam{rig_cam.cam_id}_mask.png"
+        if not cv2.imwrite(str(path), mask.invalid.astype(np.uint8) * 255):
+            raise OSError(f"cannot write {path}")
+        cameras.append(dataclasses.replace(rig_cam, invalid_mask=path.name, invalid_pixels=mask.invalid))
+        files.append(path)
+    write_rig_yaml(dataclasses.replace(made.rig, cameras=cameras), out, command)
+    return out, files
+
+
+def describe(made: MasksFromBag, files: Sequence[Path | None]) -> list[str]:
+    """One line per camera: how much of its view is masked, in how many regions, and where."""
+    lines = []
+    for topic, rig_cam, mask, kept, path in zip(made.topics, made.rig.cameras, made.masks, made.kept_rig_mask, files):
+        where = path.name if path else "no mask"
+        own = " (with the rig's own mask)" if kept else ""
+        lines.append(f"camera {rig_cam.cam_id} {topic}: {100 * mask.share:.1f} % of its view masked, "
+                     f"{mask.regions} still region(s) over {mask.frames} frames{own} -> {where}")
+    return lines
