@@ -80,13 +80,15 @@ def generate_launch_description() -> LaunchDescription:
         ),
         condition=autostart,
     )
-    # Only the configuring -> inactive step activates: a later deactivate (active -> inactive,
-    # from `ros2 lifecycle set` or a manager's pause) must stay inactive.
+    # Only the configuring -> inactive step activates, so a later deactivate (active -> inactive,
+    # from `ros2 lifecycle set` or a manager's pause) stays inactive; and only the first one, so a
+    # configure after a cleanup leaves the node inactive as it would without autostart.
     activate_once_configured = RegisterEventHandler(
         OnStateTransition(
             target_lifecycle_node=lifecycle_node,
             start_state="configuring",
             goal_state="inactive",
+            handle_once=True,
             entities=[
                 EmitEvent(
                     event=ChangeState(

@@ -391,7 +391,8 @@ def test_record_frames_limit_mcap_and_cli_help(dataset, tmp_path):
                            "sys.argv[0] = 'omni_bag'; main(['--help'])"], cwd=ROOT, capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 0 and "record-dataset" in proc.stdout
-    heavy = subprocess.run([sys.executable, "-c", "import sys, freeomnimvs_ros.ros.bag_tools; "
+    # the parser too (every subcommand's options and defaults, --help): torch takes seconds to import
+    heavy = subprocess.run([sys.executable, "-c", "import sys, freeomnimvs_ros.ros.bag_tools as b; b._parser(); "
                             "print(sorted(m for m in ('torch', 'rclpy', 'cv2') if m in sys.modules))"],
                            cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert heavy.stdout.strip() == "[]"

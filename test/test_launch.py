@@ -150,6 +150,7 @@ def test_autostart_configures_then_activates_only_after_configuring(description)
     assert handler.kwargs["target_lifecycle_node"] is lifecycle
     # configuring -> inactive only: a deactivate (active -> deactivating -> inactive) must stay inactive
     assert (handler.kwargs["start_state"], handler.kwargs["goal_state"]) == ("configuring", "inactive")
+    assert handler.kwargs["handle_once"] is True  # a configure after a cleanup does not activate
     (activate,) = handler.kwargs["entities"]
     assert _kind(activate) == "EmitEvent"
     assert activate.kwargs["event"].kwargs["transition_id"] == Transition.TRANSITION_ACTIVATE

@@ -11,8 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
+from freeomnimvs_ros.core.config import ConfigError, SelfMaskConfig
 from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig, save_rig
-from freeomnimvs_ros.core.self_mask import SelfMaskConfig, SelfMaskError, estimate_self_mask, mask_picture
+from freeomnimvs_ros.core.self_mask import SelfMaskError, StillPixels, estimate_self_mask, mask_picture
 
 HEIGHT, WIDTH = 192, 200  # the Sunny rig's 768 x 800, scaled by 1/4
 
@@ -22,9 +23,10 @@ def _texture(rng: np.random.Generator, shape: tuple[int, int], low: float, high:
     return low + (noise - noise.min()) / (noise.max() - noise.min()) * (high - low)
 
 
-def _frames(rng, in_view, body, count=40, gain=0.3, static_scene=False):
+def _frames(rng, in_view, body, count=40, gain=0.3, static_scene=False, clipped=None, black=None):
     """uint8 fisheye frames: the scene shifted at random each frame, ``body`` fixed, all scaled by
-    one exposure gain per frame, outside the view black."""
+    one exposure gain per frame, outside the view black; ``clipped`` pixels over-exposed white in
+    every frame (a sky), ``black`` ones black (a lens circle smaller than the calibrated view)."""
     h, w = in_view.shape
     scene = _texture(rng, (3 * h, 3 * w), 0.1, 0.9)
     body_texture = _texture(rng, (h, w), 0.2, 0.6)
@@ -34,6 +36,10 @@ def _frames(rng, in_view, body, count=40, gain=0.3, static_scene=False):
         image = scene[dy:dy + h, dx:dx + w].copy()
         image[body] = body_texture[body]
         image = image * rng.uniform(1 - gain, 1 + gain) + rng.normal(0.0, 0.01, image.shape)
+        if clipped is not None:
+            image[clipped] = 1.0
+        if black is not None:
+            image[black] = 0.0
         image[~in_view] = 0.0
         frames.append((np.clip(image, 0, 1) * 255).round().astype(np.uint8))
     return frames
@@ -70,6 +76,33 @@ def test_the_still_body_is_found_under_auto_exposure(in_view, body, gain):
     assert mask.regions == 1  # chassis and arm touch: one region
     assert not (mask.invalid & ~in_view).any()  # outside the lens is not "the robot"
     assert mask.share == pytest.approx(body[in_view].mean(), abs=0.02)
+
+
+def test_clipped_and_black_pixels_do_not_gauge_the_exposure(in_view, body):
+    """Pixels that never change whatever the exposure (a clipped sky, the black ring of a lens
+    whose image circle is smaller than its calibrated view) must not set the gain: with them in
+    the gauge, the body under 30 % auto exposure looked as changing as the scene."""
+    yy, xx = np.mgrid[0:HEIGHT, 0:WIDTH]
+    sky = in_view & (yy < 0.25 * HEIGHT)  # clipped white in every frame
+    radius = np.hypot(yy - HEIGHT / 2, xx - WIDTH / 2)
+    ring = in_view & (radius > np.percentile(radius[in_view], 84))  # the outer 16 % of the view black
+    cfg = SelfMaskConfig(margin_px=0)
+    mask = estimate_self_mask(_frames(np.random.default_rng(9), in_view, body, clipped=sky & ~body), in_view, cfg)
+    assert _iou(mask.invalid, body) > 0.88
+    assert not (mask.invalid & sky).any()  # a clipped sky changes once the gain is undone: not the robot
+    # the ring holds no scene (masking it would be harmless); the body inside it is found
+    mask = estimate_self_mask(_frames(np.random.default_rng(9), in_view, body & ~ring, black=ring), in_view, cfg)
+    assert _iou(mask.invalid & ~ring, body & ~ring) > 0.85
+
+
+def test_frames_can_come_one_at_a_time(in_view, body):
+    frames = _frames(np.random.default_rng(2), in_view, body)
+    still = StillPixels(SelfMaskConfig(margin_px=0))
+    for frame in frames:
+        still.add(frame)
+    from_generator = estimate_self_mask((f for f in frames), in_view, SelfMaskConfig(margin_px=0))
+    np.testing.assert_array_equal(still.estimate(in_view).invalid, from_generator.invalid)
+    assert still.frames == 40 and still.size == (HEIGHT, WIDTH)
 
 
 def test_the_margin_covers_the_whole_body(in_view, body):
@@ -126,8 +159,12 @@ def test_bad_input_is_named(in_view, body):
         estimate_self_mask(frames[:3] + [frames[3][:-2]] + frames[4:], in_view)
     with pytest.raises(SelfMaskError, match="in_view is"):
         estimate_self_mask(frames, in_view[:-1])
-    with pytest.raises(SelfMaskError, match="max_change"):
+    with pytest.raises(SelfMaskError, match="did not move enough"):  # a generator: no len()
+        estimate_self_mask((f for f in [frames[0]] * 10), in_view)
+    with pytest.raises(ConfigError, match="max_change"):
         SelfMaskConfig(max_change=0.0)
+    with pytest.raises(ConfigError, match="frames must be >= 8"):
+        SelfMaskConfig(frames=5)
 
 
 def test_picture_tints_the_mask(in_view, body):
@@ -141,19 +178,28 @@ def test_picture_tints_the_mask(in_view, body):
 
 # ------------------------------------------------------------------ omni_bag mask
 
-def _write_bag(path, topics_frames, msgtype="sensor_msgs/msg/Image"):
+def _write_bag(path, topics_frames, msgtype="sensor_msgs/msg/Image", split_topic=None, corrupt=None):
+    """``split_topic``: its odd frames on a second connection (a merged bag: another publisher's
+    QoS); ``corrupt``: (topic, frame) whose message bytes are not CDR."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
     from rosbags.rosbag2 import Writer
 
     from freeomnimvs_ros.ros.bag_tools import array_to_bag_image, typestore
 
     ts = typestore()
+    never = QosTime(0, 0)
+    best_effort = Qos(QosHistory(1), 5, QosReliability(2), QosDurability(2), never, never, QosLiveliness(1), never,
+                      False)
     with Writer(path, version=9) as writer:
         conns = {topic: writer.add_connection(topic, msgtype, typestore=ts) for topic in topics_frames}
+        second = writer.add_connection(split_topic, msgtype, typestore=ts, offered_qos_profiles=[best_effort]) \
+            if split_topic else None
         for k in range(len(next(iter(topics_frames.values())))):
             stamp = 1_000_000_000 + k * 100_000_000
             for topic, frames in topics_frames.items():
                 msg = array_to_bag_image(frames[k], stamp, topic.split("/")[2])
-                writer.write(conns[topic], stamp, ts.serialize_cdr(msg, msgtype))
+                data = b"\x00\x01\x00\x00 not a message" if (topic, k) == corrupt else ts.serialize_cdr(msg, msgtype)
+                writer.write(second if topic == split_topic and k % 2 else conns[topic], stamp, data)
 
 
 @pytest.fixture(scope="module")
@@ -230,8 +276,9 @@ def test_omni_bag_mask_errors_are_named(robot_bag, tmp_path, capsys):
     cases = [
         (["--image-topics", "/omni/cam1/image_raw", "/omni/cam2/image_raw"], "2 image topics"),
         (["--image-topics", "/a", "/b", "/c", "/d"], "image topics not in the bag: /a"),
-        (["--frames", "5"], "at least 8 are needed"),
-        (["--max-change", "2"], "--max-change must be in"),
+        (["--frames", "5"], "self_mask.frames must be >= 8"),
+        (["--max-change", "2"], "self_mask.max_change must be in"),
+        (["--picture", str(tmp_path / "masks")], "not an image file name"),
     ]
     for extra, message in cases:
         assert main(["mask", bag, "--rig", str(rig_path), "--out", str(out), "--quiet", *extra]) == 2
@@ -242,3 +289,54 @@ def test_omni_bag_mask_errors_are_named(robot_bag, tmp_path, capsys):
     assert main(["mask", bag, "--rig", str(other), "--out", str(out), "--quiet"]) == 2
     assert "does not fit the calibration size" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_omni_bag_mask_merged_bag_corrupt_frame_and_another_image_size(robot_bag, in_view, tmp_path, capsys):
+    """A topic over two connections is read whole; a corrupt frame is left out with a warning; a
+    rig calibrated at twice the images' size gets masks at the images' size, which it loads."""
+    from freeomnimvs_ros.ros.bag_tools import main
+
+    root, rig_path, bodies = robot_bag
+    views = [cam.camera.in_view() for cam in load_rig(rig_path).cameras]
+    topics = {f"/omni/cam{v + 1}/image_raw": _frames(np.random.default_rng(20 + v), views[v], b, count=24)
+              for v, b in enumerate(bodies)}
+    _write_bag(tmp_path / "merged", topics, split_topic="/omni/cam1/image_raw", corrupt=("/omni/cam3/image_raw", 5))
+    big_rig = tmp_path / "rig_big.yaml"
+    save_rig(load_rig(default_rig_path()).scaled(2 * HEIGHT, 2 * WIDTH), big_rig)
+    out = tmp_path / "out.yaml"
+    assert main(["mask", str(tmp_path / "merged"), "--rig", str(big_rig), "--out", str(out), "--frames", "24",
+                 "--margin", "0", "--image-topics", *topics, "--quiet"]) == 0
+    captured = capsys.readouterr()
+    assert "/omni/cam3/image_raw: a frame cannot be read" in captured.err
+    assert "/omni/cam3/image_raw: 1 of 24 frames unreadable" in captured.err
+    assert "camera 1 /omni/cam1/image_raw: " in captured.out and "over 24 frames" in captured.out  # both connections
+    assert "camera 3 /omni/cam3/image_raw: " in captured.out and "over 23 frames" in captured.out
+    rig = load_rig(out)
+    for cam, truth in zip(rig.cameras, bodies):
+        if truth.any():
+            assert cam.invalid_pixels.shape == (HEIGHT, WIDTH)  # the file's size; the loader scales it
+            assert _iou(cam.invalid_pixels, truth) > 0.85
+            assert cam.camera.height == 2 * HEIGHT  # the rig's own calibration size is kept
+    assert out.read_text().splitlines()[0].startswith(
+        "# omni_bag mask merged --rig rig_big.yaml --image-topics /omni/cam1/image_raw")
+
+
+def test_omni_bag_mask_replace_drops_the_rigs_own_mask(robot_bag, tmp_path):
+    from freeomnimvs_ros.ros.bag_tools import main
+
+    root, rig_path, bodies = robot_bag
+    first = tmp_path / "first.yaml"
+    assert main(["mask", str(root / "bag"), "--rig", str(rig_path), "--out", str(first), "--quiet"]) == 0
+    import yaml
+
+    data = yaml.safe_load(first.read_text())
+    wrong = np.zeros((HEIGHT, WIDTH), dtype=np.uint8)
+    wrong[:20] = 255  # a false positive along the top, as a sky would give
+    cv2.imwrite(str(tmp_path / "first_cam1_mask.png"), wrong | cv2.imread(str(tmp_path / "first_cam1_mask.png"), 0))
+    merged, replaced = tmp_path / "merged.yaml", tmp_path / "replaced.yaml"
+    assert main(["mask", str(root / "bag"), "--rig", str(first), "--out", str(merged), "--quiet"]) == 0
+    assert main(["mask", str(root / "bag"), "--rig", str(first), "--out", str(replaced), "--replace", "--quiet"]) == 0
+    assert load_rig(merged).cameras[0].invalid_pixels[:20].all()  # merged: the edit stays
+    cam1 = load_rig(replaced).cameras[0]
+    assert not cam1.invalid_pixels[:20].any() and _iou(cam1.invalid_pixels, bodies[0]) > 0.8
+    assert data["cameras"][1].get("invalid_mask") is None

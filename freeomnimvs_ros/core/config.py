@@ -226,6 +226,37 @@ class SynthConfig:
             raise ConfigError("synth: noise_std, blur_sigma must be >= 0 and gamma > 0")
 
 
+SELF_MASK_MIN_FRAMES = 8  # fewer frames cannot tell a still body from a scene that happened to look alike
+
+
+@dataclass(frozen=True)
+class SelfMaskConfig:
+    """Self-occlusion masks from a recording (``core/self_mask.py``, ``omni_bag mask``): how still a
+    pixel must stay to be taken for the robot, and how its regions are cleaned."""
+
+    frames: int = 60  # frames per camera, spread evenly over the recording
+    max_change: float = 0.03  # temporal std of the gain-matched grey level (0..1) below which a pixel is still
+    scale: int = 4  # work at 1/scale of the image size: averages the sensor noise, and is fast
+    min_area: float = 0.002  # a still region smaller than this share of the view is noise, dropped
+    margin_px: int = 4  # grow the mask by this many image pixels: the body's outline blurs and moves a little
+    border_only: bool = True  # keep only regions touching the rim of the view (False: lens dirt too)
+    max_still_share: float = 0.5  # more of the view still than this: the scene did not move enough
+
+    def __post_init__(self) -> None:
+        if self.frames < SELF_MASK_MIN_FRAMES:
+            raise ConfigError(f"self_mask.frames must be >= {SELF_MASK_MIN_FRAMES}, got {self.frames}")
+        if not 0.0 < self.max_change < 1.0:
+            raise ConfigError(f"self_mask.max_change must be in (0, 1) (a grey-level std), got {self.max_change}")
+        if self.scale < 1:
+            raise ConfigError(f"self_mask.scale must be >= 1, got {self.scale}")
+        if not 0.0 <= self.min_area < 1.0:
+            raise ConfigError(f"self_mask.min_area must be in [0, 1) (a share of the view), got {self.min_area}")
+        if self.margin_px < 0:
+            raise ConfigError(f"self_mask.margin_px must be >= 0, got {self.margin_px}")
+        if not 0.0 < self.max_still_share <= 1.0:
+            raise ConfigError(f"self_mask.max_still_share must be in (0, 1], got {self.max_still_share}")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Training run options (``omni_train``). The model options live in :class:`ModelConfig`."""

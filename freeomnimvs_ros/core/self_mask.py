@@ -6,10 +6,10 @@ frames spread across a recording is therefore taken as "robot": its regions that
 the field of view (a body enters a fisheye from its rim) become the camera's ``invalid_mask``.
 
 Auto exposure changes the body's brightness with the scene's; the frames are first brought to one
-gain, measured on the pixels that look still before it (the body's own brightness follows the
+gain, measured on lit, unclipped pixels that look still (the body's own brightness follows the
 exposure, the scene's does not). What cannot be told apart from a still body is a scene part that
-looks the same in every frame (a clear sky, a ceiling, a wall the robot drove along): the mask is a
-proposal to check on its picture, not a calibration.
+looks the same in every frame (a clear sky, a ceiling, a wall the robot drove along, a dark corner):
+the mask is a proposal to check on its picture, not a calibration.
 """
 
 from __future__ import annotations
@@ -20,41 +20,17 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
-from .data.samples import to_gray_unit
+from .config import SELF_MASK_MIN_FRAMES, SelfMaskConfig
 
-__all__ = ["SelfMaskConfig", "SelfMaskError", "SelfMask", "estimate_self_mask", "mask_picture"]
+__all__ = ["SelfMask", "SelfMaskError", "StillPixels", "estimate_self_mask", "mask_picture"]
 
-MIN_FRAMES = 8
-DARK_LEVEL = 0.02  # a mean grey level below this has no gain to measure (noise, outside the lens)
+DARK_LEVEL = 0.02  # grey levels (0..1) below this carry no gain to measure (noise, outside the lens)
+CLIP_LEVEL = 0.98  # ... and above this, clipped (an over-exposed sky keeps its level whatever the gain)
 RIM_PX = 2  # at the working scale: how near the view's edge a region must come to count as entering from it
 
 
 class SelfMaskError(ValueError):
     """The frames cannot give a mask (too few, sizes that differ, a scene that did not move)."""
-
-
-@dataclass(frozen=True)
-class SelfMaskConfig:
-    """How still a pixel must stay to be taken for the robot, and how its regions are cleaned."""
-
-    max_change: float = 0.03  # temporal std of the gain-matched grey level (0..1) below which a pixel is still
-    scale: int = 4  # work at 1/scale of the image size: averages the sensor noise, and is fast
-    min_area: float = 0.002  # a still region smaller than this share of the view is noise, dropped
-    margin_px: int = 4  # grow the mask by this many image pixels: the body's outline blurs and moves a little
-    border_only: bool = True  # keep only regions touching the rim of the view (False: lens dirt too)
-    max_still_share: float = 0.5  # more of the view still than this: the scene did not move enough
-
-    def __post_init__(self) -> None:
-        if not 0.0 < self.max_change < 1.0:
-            raise SelfMaskError(f"max_change must be in (0, 1) (a grey-level std), got {self.max_change}")
-        if self.scale < 1:
-            raise SelfMaskError(f"scale must be >= 1, got {self.scale}")
-        if not 0.0 <= self.min_area < 1.0:
-            raise SelfMaskError(f"min_area must be in [0, 1) (a share of the view), got {self.min_area}")
-        if self.margin_px < 0:
-            raise SelfMaskError(f"margin_px must be >= 0, got {self.margin_px}")
-        if not 0.0 < self.max_still_share <= 1.0:
-            raise SelfMaskError(f"max_still_share must be in (0, 1], got {self.max_still_share}")
 
 
 @dataclass
@@ -74,11 +50,6 @@ class SelfMask:
         return float(self.invalid[self.in_view].mean()) if self.in_view.any() else 0.0
 
 
-def _small(image: np.ndarray, scale: int) -> np.ndarray:
-    h, w = image.shape
-    return cv2.resize(image, (max(1, w // scale), max(1, h // scale)), interpolation=cv2.INTER_AREA)
-
-
 def _gain_matched(stack_thw: np.ndarray, reference_hw: np.ndarray) -> np.ndarray:
     """Each frame divided by its exposure gain: the median ratio of its ``reference_hw`` pixels to
     their mean over time (no change where there is no reference pixel)."""
@@ -90,90 +61,115 @@ def _gain_matched(stack_thw: np.ndarray, reference_hw: np.ndarray) -> np.ndarray
     return stack_thw / np.maximum(gain_t, 1e-3)[:, None, None]
 
 
-def _touches(region_hw: np.ndarray, rim_hw: np.ndarray) -> bool:
-    return bool((region_hw & rim_hw).any())
+class StillPixels:
+    """One camera's frames, added one at a time (only a 1/scale copy and a running sum are kept),
+    then :meth:`estimate` gives its mask."""
+
+    def __init__(self, cfg: SelfMaskConfig = SelfMaskConfig()) -> None:
+        self.cfg = cfg
+        self._small: list[np.ndarray] = []  # float32 (H/scale, W/scale) per frame
+        self._sum_hw: np.ndarray | None = None
+        self.size: tuple[int, int] | None = None  # (H, W) of the first frame
+
+    @property
+    def frames(self) -> int:
+        return len(self._small)
+
+    def add(self, frame: np.ndarray) -> None:
+        """A grey or colour image (uint8, uint16 or float in [0, 1]) of this camera."""
+        from .data.samples import to_gray_unit  # the data package imports torch: only when used
+
+        gray = to_gray_unit(frame)
+        if self.size is None:
+            self.size, self._sum_hw = gray.shape, np.zeros(gray.shape, dtype=np.float64)
+        elif gray.shape != self.size:
+            raise SelfMaskError(f"frame {self.frames} is {gray.shape} (h, w), the first was {self.size}: "
+                                "one camera's images at one size are needed")
+        self._sum_hw += gray
+        h, w = gray.shape
+        small = (max(1, w // self.cfg.scale), max(1, h // self.cfg.scale))
+        self._small.append(cv2.resize(gray, small, interpolation=cv2.INTER_AREA))
+
+    def estimate(self, in_view: np.ndarray | None = None) -> SelfMask:
+        """The still regions, as a bool mask at the frames' size.
+
+        ``in_view``: bool (H, W), the camera's field of view (None: the whole image); pixels outside
+        it are never masked (they hold no scene anyway) and do not count in the shares."""
+        cfg = self.cfg
+        if self.frames < SELF_MASK_MIN_FRAMES:
+            raise SelfMaskError(f"{self.frames} frames: at least {SELF_MASK_MIN_FRAMES} are needed, "
+                                "spread over the robot's motion")
+        size = self.size
+        in_view = np.ones(size, dtype=bool) if in_view is None else np.asarray(in_view, dtype=bool)
+        if in_view.shape != size:
+            raise SelfMaskError(f"in_view is {in_view.shape}, the frames are {size} (h, w)")
+        if not in_view.any():
+            raise SelfMaskError("in_view marks no pixel: the camera has no field of view")
+
+        stack_thw = np.stack(self._small)
+        h, w = stack_thw.shape[1:]
+        view_hw = cv2.resize(in_view.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+        # Only lit, unclipped pixels measure the gain: black ones (a lens circle smaller than its
+        # calibration) and clipped ones (an over-exposed sky) stay put whatever the exposure.
+        mean_hw = stack_thw.mean(axis=0)
+        gauge_hw = view_hw & (mean_hw > DARK_LEVEL) & (stack_thw.max(axis=0) < CLIP_LEVEL)
+        # The gain is first measured on the pixels that change least relative to their level (a
+        # body's only change is the gain), then again on those still once matched to that gain.
+        relative_hw = stack_thw.std(axis=0) / np.maximum(mean_hw, 1e-3)
+        reference_hw = gauge_hw & (relative_hw <= np.percentile(relative_hw[gauge_hw], 5)) if gauge_hw.any() \
+            else gauge_hw
+        change_hw = _gain_matched(stack_thw, reference_hw).std(axis=0)
+        for _ in range(2):  # twice: the second gain comes from many more pixels than the first
+            reference_hw = (change_hw < cfg.max_change) & gauge_hw
+            if reference_hw.any():
+                change_hw = _gain_matched(stack_thw, reference_hw).std(axis=0)
+        still_hw = (change_hw < cfg.max_change) & view_hw
+        change_hw = change_hw.astype(np.float32)
+        still_share = float(still_hw[view_hw].mean())
+        if still_share > cfg.max_still_share:
+            raise SelfMaskError(
+                f"{100 * still_share:.0f}% of the view stayed still over {self.frames} frames (more than "
+                f"{100 * cfg.max_still_share:.0f}%): the scene did not move enough; record while the robot "
+                "drives and turns, and spread the frames over the whole recording")
+
+        # speckle out, small gaps closed, then regions by size and by contact with the view's rim
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+        still_u8 = cv2.morphologyEx(still_hw.astype(np.uint8), cv2.MORPH_OPEN, kernel)
+        still_u8 = cv2.morphologyEx(still_u8, cv2.MORPH_CLOSE, kernel) & view_hw.astype(np.uint8)
+        # the rim: a band RIM_PX wide inside the view's edge (the image's own border counts too)
+        view_u8 = np.pad(view_hw.astype(np.uint8), RIM_PX)
+        band = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * RIM_PX + 1, 2 * RIM_PX + 1))
+        rim_hw = (view_u8 - cv2.erode(view_u8, band))[RIM_PX:-RIM_PX, RIM_PX:-RIM_PX] > 0
+        count, labels = cv2.connectedComponents(still_u8, connectivity=8)
+        min_pixels = cfg.min_area * view_hw.sum()
+        kept_hw = np.zeros((h, w), dtype=bool)
+        regions = 0
+        for label in range(1, count):
+            region_hw = labels == label
+            if region_hw.sum() < min_pixels or (cfg.border_only and not (region_hw & rim_hw).any()):
+                continue
+            kept_hw |= region_hw
+            regions += 1
+
+        # bilinear, then halfway: the outline falls between the coarse pixels, not on their block edges
+        invalid = (cv2.resize(kept_hw.astype(np.float32), (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
+                   >= 0.5).astype(np.uint8)
+        if cfg.margin_px and regions:
+            grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.margin_px + 1, 2 * cfg.margin_px + 1))
+            invalid = cv2.dilate(invalid, grow)
+        mean_image = (self._sum_hw / self.frames).astype(np.float32)
+        return SelfMask(invalid=(invalid > 0) & in_view, change=change_hw, mean_image=mean_image,
+                        in_view=in_view, regions=regions, frames=self.frames)
 
 
 def estimate_self_mask(frames: Iterable[np.ndarray], in_view: np.ndarray | None = None,
                        cfg: SelfMaskConfig = SelfMaskConfig()) -> SelfMask:
     """The still regions of ``frames`` (one camera's images, spread over a recording of the robot
-    moving), as a bool mask at the images' size.
-
-    ``in_view``: bool (H, W), the camera's field of view (None: the whole image); pixels outside it
-    are never masked (they hold no scene anyway) and do not count in the shares. The frames are
-    read one at a time: only their 1/scale copies are kept."""
-    small_frames: list[np.ndarray] = []
-    sum_hw: np.ndarray | None = None
-    size: tuple[int, int] | None = None
-    for index, frame in enumerate(frames):
-        gray = to_gray_unit(frame)
-        if size is None:
-            size, sum_hw = gray.shape, np.zeros(gray.shape, dtype=np.float64)
-        elif gray.shape != size:
-            raise SelfMaskError(f"frame {index} is {gray.shape} (h, w), the first was {size}: "
-                                "one camera's images at one size are needed")
-        sum_hw += gray
-        small_frames.append(_small(gray, cfg.scale))
-    if len(small_frames) < MIN_FRAMES:
-        raise SelfMaskError(f"{len(small_frames)} frames: at least {MIN_FRAMES} are needed, "
-                            "spread over the robot's motion")
-    in_view = np.ones(size, dtype=bool) if in_view is None else np.asarray(in_view, dtype=bool)
-    if in_view.shape != size:
-        raise SelfMaskError(f"in_view is {in_view.shape}, the frames are {size} (h, w)")
-    if not in_view.any():
-        raise SelfMaskError("in_view marks no pixel: the camera has no field of view")
-
-    stack_thw = np.stack(small_frames)
-    h, w = stack_thw.shape[1:]
-    view_hw = cv2.resize(in_view.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
-    # The exposure gain is first measured on the pixels that change least relative to their level
-    # (a body's only change is the gain, so its relative change is the lowest), then again on the
-    # pixels still once the frames are matched to that gain.
-    mean_hw = stack_thw.mean(axis=0)
-    relative_hw = stack_thw.std(axis=0) / np.maximum(mean_hw, 1e-3)
-    lit_hw = view_hw & (mean_hw > DARK_LEVEL)
-    reference_hw = lit_hw & (relative_hw <= np.percentile(relative_hw[lit_hw], 5)) if lit_hw.any() else lit_hw
-    change_hw = _gain_matched(stack_thw, reference_hw).std(axis=0)
-    still_hw = (change_hw < cfg.max_change) & view_hw
-    if still_hw.any():
-        change_hw = _gain_matched(stack_thw, still_hw).std(axis=0)
-        still_hw = (change_hw < cfg.max_change) & view_hw
-    change_hw = change_hw.astype(np.float32)
-    still_share = float(still_hw[view_hw].mean())
-    if still_share > cfg.max_still_share:
-        raise SelfMaskError(
-            f"{100 * still_share:.0f}% of the view stayed still over {len(frames)} frames (more than "
-            f"{100 * cfg.max_still_share:.0f}%): the scene did not move enough; record while the robot "
-            "drives and turns, and spread the frames over the whole recording")
-
-    # speckle out, small gaps closed, then regions by size and by contact with the view's rim
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
-    still_u8 = cv2.morphologyEx(still_hw.astype(np.uint8), cv2.MORPH_OPEN, kernel)
-    still_u8 = cv2.morphologyEx(still_u8, cv2.MORPH_CLOSE, kernel) & view_hw.astype(np.uint8)
-    # the rim: a band two pixels wide inside the view's edge (the image's own border counts too)
-    view_u8 = np.pad(view_hw.astype(np.uint8), RIM_PX)
-    band = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * RIM_PX + 1, 2 * RIM_PX + 1))
-    rim_hw = (view_u8 - cv2.erode(view_u8, band))[RIM_PX:-RIM_PX, RIM_PX:-RIM_PX] > 0
-    count, labels = cv2.connectedComponents(still_u8, connectivity=8)
-    min_pixels = cfg.min_area * view_hw.sum()
-    kept_hw = np.zeros((h, w), dtype=bool)
-    regions = 0
-    for label in range(1, count):
-        region_hw = labels == label
-        if region_hw.sum() < min_pixels or (cfg.border_only and not _touches(region_hw, rim_hw)):
-            continue
-        kept_hw |= region_hw
-        regions += 1
-
-    # bilinear, then halfway: the outline falls between the coarse pixels, not on their block edges
-    invalid = (cv2.resize(kept_hw.astype(np.float32), (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
-               >= 0.5).astype(np.uint8)
-    if cfg.margin_px and regions:
-        grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.margin_px + 1, 2 * cfg.margin_px + 1))
-        invalid = cv2.dilate(invalid, grow)
-    mean_image = (sum_hw / len(small_frames)).astype(np.float32)
-    return SelfMask(invalid=(invalid > 0) & in_view, change=change_hw, mean_image=mean_image,
-                    in_view=in_view, regions=regions, frames=len(small_frames))
+    moving): :class:`StillPixels` fed every frame, then estimated."""
+    still = StillPixels(cfg)
+    for frame in frames:
+        still.add(frame)
+    return still.estimate(in_view)
 
 
 def mask_picture(masks: Sequence[SelfMask], width: int = 1600) -> np.ndarray:

@@ -14,15 +14,13 @@ from typing import Sequence
 
 import numpy as np
 
+from ..core.config import SelfMaskConfig
 from ..core.geometry.rig import RigCalibration, load_rig
-from ..core.self_mask import SelfMask, SelfMaskConfig, SelfMaskError, estimate_self_mask
+from ..core.self_mask import SelfMask, SelfMaskError, StillPixels
 from .bag_tools import BagToolError, _choose_image_topics, _open_reader, bag_image_to_array, typestore
 from .camera_info import CameraInfoError, check_image_size
-from .image_conversion import ImageConversionError
 
 __all__ = ["MasksFromBag", "describe", "masks_from_bag", "write_masked_rig"]
-
-DEFAULT_FRAMES = 60
 
 
 @dataclass
@@ -40,16 +38,14 @@ def _chosen_indices(count: int, frames: int) -> set[int]:
 
 
 def masks_from_bag(bag: str | Path, rig_path: str | Path, image_topics: Sequence[str] | None = None,
-                   frames: int = DEFAULT_FRAMES, cfg: SelfMaskConfig = SelfMaskConfig(),
+                   cfg: SelfMaskConfig = SelfMaskConfig(), keep_rig_masks: bool = True,
                    show_progress: bool = False) -> MasksFromBag:
-    """Each rig camera's proposed self-occlusion mask from ``frames`` images spread over ``bag``."""
+    """Each rig camera's proposed self-occlusion mask from ``cfg.frames`` images spread over ``bag``.
+
+    ``keep_rig_masks``: merge the rig's own ``invalid_mask`` into each camera's (False: replace it)."""
     import cv2
     from tqdm import tqdm
 
-    from ..core.data.samples import to_gray_unit
-
-    if frames < 2:
-        raise BagToolError(f"--frames must be >= 2, got {frames}")
     rig = load_rig(rig_path)
     ts = typestore()
     warnings: list[str] = []
@@ -61,9 +57,9 @@ def masks_from_bag(bag: str | Path, rig_path: str | Path, image_topics: Sequence
                                f"{rig_path}: pass --image-topics, one per rig camera, in rig order")
         conns = [c for c in reader.connections if c.topic in topics]
         counts = {t: sum(c.msgcount for c in conns if c.topic == t) for t in topics}
-        chosen = {t: _chosen_indices(n, frames) for t, n in counts.items()}
+        chosen = {t: _chosen_indices(n, cfg.frames) for t, n in counts.items()}
         seen = dict.fromkeys(topics, 0)
-        grays: dict[str, list[np.ndarray]] = {t: [] for t in topics}
+        still = {t: StillPixels(cfg) for t in topics}  # a 1/scale copy per frame, not the frames
         unreadable: dict[str, int] = dict.fromkeys(topics, 0)
         bar = tqdm(total=sum(len(c) for c in chosen.values()), desc="frames", unit="img", disable=not show_progress)
         # one pass in log-time order over every connection of the topics (a merged bag has several)
@@ -75,13 +71,13 @@ def masks_from_bag(bag: str | Path, rig_path: str | Path, image_topics: Sequence
             bar.update()
             try:
                 image = bag_image_to_array(ts.deserialize_cdr(raw, conn.msgtype), conn.topic)
-            except ImageConversionError as exc:
+                still[conn.topic].add(image)
+            except SelfMaskError as exc:  # a frame of another size
+                raise BagToolError(f"{conn.topic}: {exc}") from None
+            except Exception as exc:  # noqa: BLE001 - an encoding the node refuses too, corrupt message data
                 unreadable[conn.topic] += 1
                 if unreadable[conn.topic] == 1:
-                    warnings.append(f"{conn.topic}: {exc} (such frames are left out)")
-                continue
-            # kept as 8-bit grey: 60 frames of 4 cameras at 800x768 are 150 MB
-            grays[conn.topic].append((to_gray_unit(image) * 255).round().astype(np.uint8))
+                    warnings.append(f"{conn.topic}: a frame cannot be read ({exc}); such frames are left out")
         bar.close()
     finally:
         reader.close()
@@ -90,20 +86,19 @@ def masks_from_bag(bag: str | Path, rig_path: str | Path, image_topics: Sequence
     for topic, rig_cam in zip(topics, rig.cameras):
         if unreadable[topic]:
             warnings.append(f"{topic}: {unreadable[topic]} of {len(chosen[topic])} frames unreadable")
-        if not grays[topic]:
+        if still[topic].size is None:
             raise BagToolError(f"{topic}: no readable image among the {len(chosen[topic])} frames read")
-        height, width = grays[topic][0].shape
+        height, width = still[topic].size
         try:
             check_image_size(height, width, rig_cam.camera.height, rig_cam.camera.width, f"{topic}: the image")
         except CameraInfoError as exc:
             raise BagToolError(f"{exc} of camera {rig_cam.cam_id} in {rig_path}") from None
-        in_view = rig_cam.camera.scaled(height, width).in_view()
         try:
-            mask = estimate_self_mask(grays[topic], in_view, cfg)
+            mask = still[topic].estimate(rig_cam.camera.scaled(height, width).in_view())
         except SelfMaskError as exc:
             raise BagToolError(f"{topic} (camera {rig_cam.cam_id}): {exc}") from None
-        kept.append(rig_cam.invalid_pixels is not None)
-        if kept[-1]:  # the rig's own mask stays: what it marks was marked by someone on purpose
+        kept.append(keep_rig_masks and rig_cam.invalid_pixels is not None)
+        if kept[-1]:  # what the rig marks was marked on purpose: it stays
             own = cv2.resize(rig_cam.invalid_pixels.astype(np.uint8), (width, height),
                              interpolation=cv2.INTER_NEAREST) > 0
             mask = dataclasses.replace(mask, invalid=mask.invalid | own)
@@ -111,11 +106,20 @@ def masks_from_bag(bag: str | Path, rig_path: str | Path, image_topics: Sequence
     return MasksFromBag(rig, list(topics), masks, kept, warnings)
 
 
+def _imwrite(path: Path, image: np.ndarray) -> None:
+    import cv2
+
+    try:
+        written = cv2.imwrite(str(path), image)
+    except cv2.error as exc:
+        raise BagToolError(f"cannot write {path}: {exc}") from None
+    if not written:
+        raise BagToolError(f"cannot write {path}")
+
+
 def write_masked_rig(made: MasksFromBag, out: str | Path, command: str) -> tuple[Path, list[Path | None]]:
     """The rig YAML at ``out`` with each camera's mask as ``<out stem>_cam<id>_mask.png`` beside it
     (white = the robot); a camera without any masked pixel gets no file and no ``invalid_mask``."""
-    import cv2
-
     from ..core.rig_tool import write_rig_yaml
 
     out = Path(out)
@@ -127,12 +131,29 @@ def write_masked_rig(made: MasksFromBag, out: str | Path, command: str) -> tuple
             files.append(None)
             continue
         path = out.parent / f"{out.stem}_cam{rig_cam.cam_id}_mask.png"
-        if not cv2.imwrite(str(path), mask.invalid.astype(np.uint8) * 255):
-            raise OSError(f"cannot write {path}")
+        _imwrite(path, mask.invalid.astype(np.uint8) * 255)
         cameras.append(dataclasses.replace(rig_cam, invalid_mask=path.name, invalid_pixels=mask.invalid))
         files.append(path)
     write_rig_yaml(dataclasses.replace(made.rig, cameras=cameras), out, command)
     return out, files
+
+
+def write_picture(made: MasksFromBag, path: str | Path) -> Path:
+    """:func:`~freeomnimvs_ros.core.self_mask.mask_picture` of the masks, as a PNG (or JPEG) file."""
+    from ..core.self_mask import mask_picture
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _imwrite(path, mask_picture(made.masks))
+    return path
+
+
+def check_picture_path(path: str | Path) -> None:
+    """Fail before the bag is read when ``path`` names no image format OpenCV writes."""
+    import cv2
+
+    if not cv2.haveImageWriter(str(path)):
+        raise BagToolError(f"--picture {path}: not an image file name OpenCV can write (use .png or .jpg)")
 
 
 def describe(made: MasksFromBag, files: Sequence[Path | None]) -> list[str]:

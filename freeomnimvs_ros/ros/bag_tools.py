@@ -1116,6 +1116,9 @@ def _parser() -> argparse.ArgumentParser:
     rg.add_argument("--parent-frame", default=None,
                     help="TF frame to give omni_rig's pose in (default: the root of the cameras' tree)")
     rg.add_argument("--coverage", default=None, help="also write the coverage picture (PNG) here")
+
+    from ..core.config import SelfMaskConfig
+
     mk = sub.add_parser("mask", help="each camera's self-occlusion mask (the robot's own body) from a bag of the robot moving")
     mk.add_argument("bag")
     mk.add_argument("--rig", required=True, help="the rig YAML of the cameras (the node's rig_calibration)")
@@ -1123,11 +1126,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="the rig YAML to write, with invalid_mask set; the mask PNGs go beside it")
     mk.add_argument("--image-topics", nargs="+", default=None, metavar="TOPIC",
                     help="one image topic per rig camera, in rig order (default: the bag's camera topics by number)")
-    mk.add_argument("--frames", type=int, default=60, metavar="N",
-                    help="frames per camera, spread evenly over the whole bag (default 60)")
-    from ..core.self_mask import SelfMaskConfig
-
     mask_defaults = SelfMaskConfig()
+    mk.add_argument("--frames", type=int, default=mask_defaults.frames, metavar="N",
+                    help=f"frames per camera, spread evenly over the whole bag (default {mask_defaults.frames})")
     mk.add_argument("--max-change", type=float, default=mask_defaults.max_change, metavar="STD",
                     help="a pixel whose grey level (0..1, exposure matched) varies less than this over the frames "
                          f"is still: the robot (default {mask_defaults.max_change:g})")
@@ -1135,6 +1136,8 @@ def _parser() -> argparse.ArgumentParser:
                     help=f"grow each mask by this many pixels (default {mask_defaults.margin_px})")
     mk.add_argument("--anywhere", action="store_true",
                     help="keep still regions anywhere in the view (lens dirt), not only those reaching its rim")
+    mk.add_argument("--replace", action="store_true",
+                    help="the new masks replace the rig's own invalid_mask files (default: merged with them)")
     mk.add_argument("--picture", default=None,
                     help="the picture of the masks on each camera's mean image (default: <out stem>_masks.png beside --out)")
     mk.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -1249,30 +1252,37 @@ def _run_rig(args: argparse.Namespace) -> int:
 
 
 def _run_mask(args: argparse.Namespace) -> int:
-    import cv2
-
-    from ..core.self_mask import SelfMaskConfig, SelfMaskError, mask_picture
-    from .bag_mask import describe, masks_from_bag, write_masked_rig
+    from ..core.config import ConfigError, SelfMaskConfig
+    from .bag_mask import check_picture_path, describe, masks_from_bag, write_masked_rig, write_picture
 
     try:
-        cfg = SelfMaskConfig(max_change=args.max_change, margin_px=args.margin, border_only=not args.anywhere)
-    except SelfMaskError as exc:
-        raise BagToolError(str(exc).replace("max_change", "--max-change").replace("margin_px", "--margin")) from None
-    made = masks_from_bag(args.bag, args.rig, args.image_topics, args.frames, cfg, show_progress=not args.quiet)
+        cfg = SelfMaskConfig(frames=args.frames, max_change=args.max_change, margin_px=args.margin,
+                             border_only=not args.anywhere)
+    except ConfigError as exc:
+        raise BagToolError(str(exc)) from None
+    out = Path(args.out)
+    picture = Path(args.picture) if args.picture else out.parent / f"{out.stem}_masks.png"
+    check_picture_path(picture)
+    made = masks_from_bag(args.bag, args.rig, args.image_topics, cfg, keep_rig_masks=not args.replace,
+                          show_progress=not args.quiet)
     for warning in made.warnings:
         print(f"omni_bag: warning: {warning}", file=sys.stderr)
-    command = (f"omni_bag mask {Path(args.bag).name} --rig {Path(args.rig).name} --frames {args.frames} "
-               f"--max-change {args.max_change:g} --margin {args.margin}" + (" --anywhere" if args.anywhere else ""))
-    out, files = write_masked_rig(made, args.out, command)
+    command = " ".join([
+        f"omni_bag mask {Path(args.bag).name} --rig {Path(args.rig).name}",
+        *([f"--image-topics {' '.join(args.image_topics)}"] if args.image_topics else []),
+        f"--frames {args.frames} --max-change {args.max_change:g} --margin {args.margin}",
+        *(["--anywhere"] if args.anywhere else []), *(["--replace"] if args.replace else [])])
+    write_picture(made, picture)  # first: a picture that cannot be written leaves no half-written rig
+    out, files = write_masked_rig(made, out, command)
     for line in describe(made, files):
         print(line)
-    picture = Path(args.picture) if args.picture else out.parent / f"{out.stem}_masks.png"
-    picture.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(picture), mask_picture(made.masks)):
-        raise OSError(f"cannot write {picture}")
     print(f"picture: {picture} (red: masked)")
-    print("check the picture before use: a part of the scene that looked the same in every frame (a clear sky, "
-          "a ceiling, a wall the robot drove along) is taken for the robot too; edit the PNGs, or record a longer drive")
+    if any(files):
+        print("check the picture before use: a part of the scene that looked the same in every frame (a clear sky, "
+              "a ceiling, a wall the robot drove along, a dark corner) is taken for the robot too; edit the PNGs, "
+              "or record a longer drive")
+    else:
+        print("no camera has a still region: the rig needs no mask")
     return 0
 
 
