@@ -72,3 +72,26 @@ def test_bench_node_idle_reports_each_mode(monkeypatch):
     rows = {mode: (cpu, rate) for mode, cpu, rate in re.findall(r"^\| (lazy|inactive) \| (\d+) \| ([\d.]+) \|$", out, re.M)}
     assert set(rows) == {"lazy", "inactive"}, out
     assert "4 cameras 100x96 mono8 at 10 Hz" in out
+
+
+def test_check_self_mask_scores_each_camera(tmp_path):
+    """docs/bag_tools.md's mask table comes from this script: one row per camera, the pasted body found."""
+    import numpy as np
+
+    from freeomnimvs_ros.core.data.omnimvs import write_config, write_sample
+    from freeomnimvs_ros.core.geometry import default_rig_path, load_rig
+
+    root = tmp_path / "tiny"
+    write_config(root, load_rig(default_rig_path()).scaled(96, 100), 1, 12)
+    rng = np.random.default_rng(0)
+    gt = np.full((320, 640), 1 / 8.0, np.float32)
+    for i in range(1, 13):
+        write_sample(root, i, [rng.integers(0, 255, (96, 100), dtype=np.uint8) for _ in range(4)], gt)
+    png = tmp_path / "masks.png"
+    out = _run("check_self_mask.py", "--data", str(root), "--max-frames", "12", "--out", str(png))
+    rows = re.findall(r"^\s+(\d)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)$", out, re.M)
+    assert [r[0] for r in rows] == ["1", "2", "3", "4"], out
+    for _, body, iou, precision, recall, no_body in rows:
+        # at 96 x 100 (24 x 25 where it works) the outline costs much: the body is found, roughly
+        assert float(body) > 5 and float(iou) > 0.5 and float(recall) > 0.6 and float(no_body) == 0.0, out
+    assert png.stat().st_size > 1_000
