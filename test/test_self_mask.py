@@ -7,6 +7,8 @@ exposure that scales both, and sensor noise.
 
 from __future__ import annotations
 
+import re
+
 import cv2
 import numpy as np
 import pytest
@@ -237,6 +239,12 @@ def test_omni_bag_mask_writes_a_rig_the_node_loads(robot_bag, tmp_path, capsys):
             assert cam.invalid_mask is None and cam.invalid_pixels is None
             assert not (out.parent / f"my_rig_cam{cam.cam_id}_mask.png").exists()
     assert "over 40 frames" in printed and "no mask" in printed
+    # what the masks cost in two-view coverage, at the far, middle and near hypotheses
+    coverage = re.findall(r"two-view coverage of the ERP band at .* \((far|middle|near)\): ([\d.]+) % with the input "
+                          r"rig, ([\d.]+) % with the masks", printed)
+    assert [c[0] for c in coverage] == ["far", "middle", "near"], printed
+    assert all(float(after) <= float(before) for _, before, after in coverage)
+    assert float(coverage[-1][2]) < float(coverage[-1][1])  # the bodies hide some of the near band
     # the geometry is the input rig's
     source = load_rig(rig_path)
     for cam, src in zip(rig.cameras, source.cameras):

@@ -1253,6 +1253,8 @@ def _run_rig(args: argparse.Namespace) -> int:
 
 def _run_mask(args: argparse.Namespace) -> int:
     from ..core.config import ConfigError, SelfMaskConfig
+    from ..core.geometry.rig import load_rig
+    from ..core.rig_tool import check_rig, default_check_erp
     from .bag_mask import check_picture_path, describe, masks_from_bag, write_masked_rig, write_picture
 
     try:
@@ -1276,6 +1278,11 @@ def _run_mask(args: argparse.Namespace) -> int:
     out, files = write_masked_rig(made, out, command)
     for line in describe(made, files):
         print(line)
+    # what the masks cost: the ERP band two cameras still see, as omni_rig check counts it
+    erp = default_check_erp()
+    for before, after in zip(check_rig(made.rig, erp).coverage, check_rig(load_rig(out), erp).coverage):
+        print(f"two-view coverage of the ERP band at {before.depth_text} ({before.label}): "
+              f"{100 * before.share(2):.1f} % with the input rig, {100 * after.share(2):.1f} % with the masks")
     print(f"picture: {picture} (red: masked)")
     if any(files):
         print("check the picture before use: a part of the scene that looked the same in every frame (a clear sky, "
