@@ -348,8 +348,10 @@ def test_shipped_weights_depth_close_to_truth(ros, scene, tmp_path):
 def test_compressed_transport_png_and_jpeg_in_bad_payload_logged(ros, scene, monkeypatch):
     """image_transport: compressed subscribes to <topic>/compressed and decodes JPEG/PNG."""
     _, harness, cache = ros
+    # camera_timeout 5 s: answered() publishes a set every 2 s, so the default 0.5 s dropped every
+    # camera between sets, and a set could run before its last camera was back (3 of 4 views used)
     node, topics = _side_node("depth_node_compressed", "/ccheck", cache, image_transport="compressed",
-                              checkpoint="none", iterations=1)
+                              checkpoint="none", iterations=1, camera_timeout=5.0)
     assert [s.topic_name for s in node._inputs[:4]] == [t + "/compressed" for t in topics]
     tester = rclpy.create_node("compressed_tester")
     got = []

@@ -99,11 +99,11 @@ def test_clipped_and_black_pixels_do_not_gauge_the_exposure(in_view, body):
 
 def test_frames_can_come_one_at_a_time(in_view, body):
     frames = _frames(np.random.default_rng(2), in_view, body)
-    still = StillPixels(SelfMaskConfig(margin_px=0))
+    still = StillPixels(SelfMaskConfig(margin_px=0), in_view)
     for frame in frames:
         still.add(frame)
     from_generator = estimate_self_mask((f for f in frames), in_view, SelfMaskConfig(margin_px=0))
-    np.testing.assert_array_equal(still.estimate(in_view).invalid, from_generator.invalid)
+    np.testing.assert_array_equal(still.estimate().invalid, from_generator.invalid)
     assert still.frames == 40 and still.size == (HEIGHT, WIDTH)
 
 
@@ -141,11 +141,22 @@ def test_a_still_patch_inside_the_view_is_kept_only_when_asked(in_view):
     assert anywhere.regions == 1 and _iou(anywhere.invalid, spot) > 0.7  # a 30 px spot, found at 1/4 size
 
 
-def test_small_still_specks_are_dropped(in_view):
+def test_still_regions_under_min_area_are_dropped(in_view):
     yy, xx = np.mgrid[0:HEIGHT, 0:WIDTH]
-    rim_speck = in_view & (yy > HEIGHT - 40) & (abs(xx - WIDTH / 2) < 3)  # 6 px wide: under min_area
-    mask = estimate_self_mask(_frames(np.random.default_rng(5), in_view, rim_speck), in_view)
-    assert mask.regions == 0
+    speck = in_view & (yy > HEIGHT - 24) & (abs(xx - WIDTH / 2) < 6)  # a 12 px wide block at the rim
+    frames = _frames(np.random.default_rng(5), in_view, speck)
+    share = speck.sum() / in_view.sum()
+    assert estimate_self_mask(frames, in_view, SelfMaskConfig(min_area=2 * share)).regions == 0
+    assert estimate_self_mask(frames, in_view, SelfMaskConfig(min_area=share / 4)).regions == 1
+
+
+def test_a_thin_mast_is_kept(in_view):
+    """A mast 8 pixels wide is 2 pixels wide where the estimate works (a quarter of the size):
+    no morphological opening may erase it."""
+    yy, xx = np.mgrid[0:HEIGHT, 0:WIDTH]
+    mast = in_view & (yy > HEIGHT / 2) & (abs(xx - WIDTH / 2 - 0.5) < 4)
+    mask = estimate_self_mask(_frames(np.random.default_rng(6), in_view, mast), in_view, SelfMaskConfig(margin_px=0))
+    assert mask.regions == 1 and (mask.invalid & mast).sum() / mast.sum() > 0.6
 
 
 def test_a_scene_that_did_not_move_is_refused(in_view, body):
@@ -180,9 +191,9 @@ def test_picture_tints_the_mask(in_view, body):
 
 # ------------------------------------------------------------------ omni_bag mask
 
-def _write_bag(path, topics_frames, msgtype="sensor_msgs/msg/Image", split_topic=None, corrupt=None):
+def _write_bag(path, topics_frames, msgtype="sensor_msgs/msg/Image", split_topic=None, corrupt=()):
     """``split_topic``: its odd frames on a second connection (a merged bag: another publisher's
-    QoS); ``corrupt``: (topic, frame) whose message bytes are not CDR."""
+    QoS); ``corrupt``: the (topic, frame) pairs whose message bytes are not CDR."""
     from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
     from rosbags.rosbag2 import Writer
 
@@ -200,7 +211,7 @@ def _write_bag(path, topics_frames, msgtype="sensor_msgs/msg/Image", split_topic
             stamp = 1_000_000_000 + k * 100_000_000
             for topic, frames in topics_frames.items():
                 msg = array_to_bag_image(frames[k], stamp, topic.split("/")[2])
-                data = b"\x00\x01\x00\x00 not a message" if (topic, k) == corrupt else ts.serialize_cdr(msg, msgtype)
+                data = b"\x00\x01\x00\x00 not a message" if (topic, k) in corrupt else ts.serialize_cdr(msg, msgtype)
                 writer.write(second if topic == split_topic and k % 2 else conns[topic], stamp, data)
 
 
@@ -288,9 +299,15 @@ def test_omni_bag_mask_errors_are_named(robot_bag, tmp_path, capsys):
         (["--max-change", "2"], "self_mask.max_change must be in"),
         (["--picture", str(tmp_path / "masks")], "not an image file name"),
     ]
+    (tmp_path / "a_folder").mkdir()
+    cases += [
+        (["--out", str(tmp_path / "a_folder")], "is a folder: give a file name"),
+    ]
+    before = sorted(tmp_path.rglob("*"))
     for extra, message in cases:
         assert main(["mask", bag, "--rig", str(rig_path), "--out", str(out), "--quiet", *extra]) == 2
         assert message in capsys.readouterr().err
+        assert sorted(tmp_path.rglob("*")) == before, extra  # nothing written, not even the picture
     # images of another aspect ratio than the rig's cameras
     other = tmp_path / "rig_other.yaml"
     save_rig(load_rig(default_rig_path()).scaled(HEIGHT, WIDTH + 40), other)
@@ -308,15 +325,14 @@ def test_omni_bag_mask_merged_bag_corrupt_frame_and_another_image_size(robot_bag
     views = [cam.camera.in_view() for cam in load_rig(rig_path).cameras]
     topics = {f"/omni/cam{v + 1}/image_raw": _frames(np.random.default_rng(20 + v), views[v], b, count=24)
               for v, b in enumerate(bodies)}
-    _write_bag(tmp_path / "merged", topics, split_topic="/omni/cam1/image_raw", corrupt=("/omni/cam3/image_raw", 5))
+    _write_bag(tmp_path / "merged", topics, split_topic="/omni/cam1/image_raw", corrupt=[("/omni/cam3/image_raw", 5)])
     big_rig = tmp_path / "rig_big.yaml"
     save_rig(load_rig(default_rig_path()).scaled(2 * HEIGHT, 2 * WIDTH), big_rig)
     out = tmp_path / "out.yaml"
     assert main(["mask", str(tmp_path / "merged"), "--rig", str(big_rig), "--out", str(out), "--frames", "24",
                  "--margin", "0", "--image-topics", *topics, "--quiet"]) == 0
     captured = capsys.readouterr()
-    assert "/omni/cam3/image_raw: a frame cannot be read" in captured.err
-    assert "/omni/cam3/image_raw: 1 of 24 frames unreadable" in captured.err
+    assert "/omni/cam3/image_raw: 1 of 24 frames unreadable and left out, the first:" in captured.err
     assert "camera 1 /omni/cam1/image_raw: " in captured.out and "over 24 frames" in captured.out  # both connections
     assert "camera 3 /omni/cam3/image_raw: " in captured.out and "over 23 frames" in captured.out
     rig = load_rig(out)
@@ -348,3 +364,31 @@ def test_omni_bag_mask_replace_drops_the_rigs_own_mask(robot_bag, tmp_path):
     cam1 = load_rig(replaced).cameras[0]
     assert not cam1.invalid_pixels[:20].any() and _iou(cam1.invalid_pixels, bodies[0]) > 0.8
     assert data["cameras"][1].get("invalid_mask") is None
+
+
+def test_omni_bag_mask_12_bit_images_and_a_topic_never_readable(robot_bag, tmp_path, capsys):
+    """12-bit data in mono16 looks 16x too dark, so still everywhere: the error says to pass
+    --image-white-level, which then works; a topic none of whose frames reads names why."""
+    from freeomnimvs_ros.ros.bag_tools import main
+
+    root, rig_path, bodies = robot_bag
+    views = [cam.camera.in_view() for cam in load_rig(rig_path).cameras]
+    twelve_bit = {f"/omni/cam{v + 1}/image_raw": [(f.astype(np.uint32) * 4095 // 255).astype(np.uint16) for f in
+                                                   _frames(np.random.default_rng(30 + v), views[v], b, count=12)]
+                  for v, b in enumerate(bodies)}
+    _write_bag(tmp_path / "mono16", twelve_bit)
+    out = tmp_path / "out.yaml"
+    args = ["mask", str(tmp_path / "mono16"), "--rig", str(rig_path), "--out", str(out), "--quiet"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "did not move enough" in err and "a 12-bit sensor? If it is, pass --image-white-level 4095" in err
+    assert main([*args, "--image-white-level", "4095", "--margin", "0"]) == 0
+    assert _iou(load_rig(out).cameras[0].invalid_pixels, bodies[0]) > 0.85
+    assert "--image-white-level 4095" in out.read_text().splitlines()[0]
+
+    topics = {f"/omni/cam{v + 1}/image_raw": _frames(np.random.default_rng(40 + v), views[v], b, count=10)
+              for v, b in enumerate(bodies)}
+    _write_bag(tmp_path / "broken", topics, corrupt=[("/omni/cam4/image_raw", k) for k in range(10)])
+    assert main(["mask", str(tmp_path / "broken"), "--rig", str(rig_path), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "/omni/cam4/image_raw: no readable image among the 10 frames read; 10 of 10 frames unreadable, the first:" in err

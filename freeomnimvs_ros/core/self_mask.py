@@ -63,17 +63,29 @@ def _gain_matched(stack_thw: np.ndarray, reference_hw: np.ndarray) -> np.ndarray
 
 class StillPixels:
     """One camera's frames, added one at a time (only a 1/scale copy and a running sum are kept),
-    then :meth:`estimate` gives its mask."""
+    then :meth:`estimate` gives its mask.
 
-    def __init__(self, cfg: SelfMaskConfig = SelfMaskConfig()) -> None:
+    ``in_view``: bool (H, W), the camera's field of view (None: the whole image); pixels outside it
+    are never masked (they hold no scene anyway), do not count in the shares, and are left out of
+    the 1/scale copies (a working pixel on the rim averages the pixels inside the view only: with
+    the black outside mixed in, its change would look smaller than the scene's)."""
+
+    def __init__(self, cfg: SelfMaskConfig = SelfMaskConfig(), in_view: np.ndarray | None = None) -> None:
         self.cfg = cfg
+        self.in_view = None if in_view is None else np.asarray(in_view, dtype=bool)
         self._small: list[np.ndarray] = []  # float32 (H/scale, W/scale) per frame
         self._sum_hw: np.ndarray | None = None
+        self._view_share_hw: np.ndarray | None = None  # per working pixel, the share of it inside the view
         self.size: tuple[int, int] | None = None  # (H, W) of the first frame
 
     @property
     def frames(self) -> int:
         return len(self._small)
+
+    def _shrink(self, image: np.ndarray) -> np.ndarray:
+        h, w = image.shape
+        return cv2.resize(image, (max(1, w // self.cfg.scale), max(1, h // self.cfg.scale)),
+                          interpolation=cv2.INTER_AREA)
 
     def add(self, frame: np.ndarray) -> None:
         """A grey or colour image (uint8, uint16 or float in [0, 1]) of this camera."""
@@ -81,34 +93,32 @@ class StillPixels:
 
         gray = to_gray_unit(frame)
         if self.size is None:
+            if self.in_view is None:
+                self.in_view = np.ones(gray.shape, dtype=bool)
+            if self.in_view.shape != gray.shape:
+                raise SelfMaskError(f"in_view is {self.in_view.shape}, the frames are {gray.shape} (h, w)")
+            if not self.in_view.any():
+                raise SelfMaskError("in_view marks no pixel: the camera has no field of view")
             self.size, self._sum_hw = gray.shape, np.zeros(gray.shape, dtype=np.float64)
+            self._view_share_hw = self._shrink(self.in_view.astype(np.float32))
         elif gray.shape != self.size:
             raise SelfMaskError(f"frame {self.frames} is {gray.shape} (h, w), the first was {self.size}: "
                                 "one camera's images at one size are needed")
         self._sum_hw += gray
-        h, w = gray.shape
-        small = (max(1, w // self.cfg.scale), max(1, h // self.cfg.scale))
-        self._small.append(cv2.resize(gray, small, interpolation=cv2.INTER_AREA))
+        inside = self._shrink(np.where(self.in_view, gray, 0.0).astype(np.float32))
+        self._small.append(inside / np.maximum(self._view_share_hw, 1e-6))
 
-    def estimate(self, in_view: np.ndarray | None = None) -> SelfMask:
-        """The still regions, as a bool mask at the frames' size.
-
-        ``in_view``: bool (H, W), the camera's field of view (None: the whole image); pixels outside
-        it are never masked (they hold no scene anyway) and do not count in the shares."""
+    def estimate(self) -> SelfMask:
+        """The still regions, as a bool mask at the frames' size."""
         cfg = self.cfg
         if self.frames < SELF_MASK_MIN_FRAMES:
             raise SelfMaskError(f"{self.frames} frames: at least {SELF_MASK_MIN_FRAMES} are needed, "
                                 "spread over the robot's motion")
-        size = self.size
-        in_view = np.ones(size, dtype=bool) if in_view is None else np.asarray(in_view, dtype=bool)
-        if in_view.shape != size:
-            raise SelfMaskError(f"in_view is {in_view.shape}, the frames are {size} (h, w)")
-        if not in_view.any():
-            raise SelfMaskError("in_view marks no pixel: the camera has no field of view")
+        size, in_view = self.size, self.in_view
 
         stack_thw = np.stack(self._small)
         h, w = stack_thw.shape[1:]
-        view_hw = cv2.resize(in_view.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+        view_hw = self._view_share_hw >= 0.5  # working pixels mostly inside the view
         # Only lit, unclipped pixels measure the gain: black ones (a lens circle smaller than its
         # calibration) and clipped ones (an over-exposed sky) stay put whatever the exposure.
         mean_hw = stack_thw.mean(axis=0)
@@ -132,10 +142,10 @@ class StillPixels:
                 f"{100 * cfg.max_still_share:.0f}%): the scene did not move enough; record while the robot "
                 "drives and turns, and spread the frames over the whole recording")
 
-        # speckle out, small gaps closed, then regions by size and by contact with the view's rim
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
-        still_u8 = cv2.morphologyEx(still_hw.astype(np.uint8), cv2.MORPH_OPEN, kernel)
-        still_u8 = cv2.morphologyEx(still_u8, cv2.MORPH_CLOSE, kernel) & view_hw.astype(np.uint8)
+        # small gaps closed, then regions kept by size (speckle is small) and by contact with the
+        # view's rim; no opening, which would erase a mast one or two working pixels wide
+        kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
+        still_u8 = cv2.morphologyEx(still_hw.astype(np.uint8), cv2.MORPH_CLOSE, kernel) & view_hw.astype(np.uint8)
         # the rim: a band RIM_PX wide inside the view's edge (the image's own border counts too)
         view_u8 = np.pad(view_hw.astype(np.uint8), RIM_PX)
         band = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * RIM_PX + 1, 2 * RIM_PX + 1))
@@ -165,11 +175,11 @@ class StillPixels:
 def estimate_self_mask(frames: Iterable[np.ndarray], in_view: np.ndarray | None = None,
                        cfg: SelfMaskConfig = SelfMaskConfig()) -> SelfMask:
     """The still regions of ``frames`` (one camera's images, spread over a recording of the robot
-    moving): :class:`StillPixels` fed every frame, then estimated."""
-    still = StillPixels(cfg)
+    moving) inside ``in_view``: :class:`StillPixels` fed every frame, then estimated."""
+    still = StillPixels(cfg, in_view)
     for frame in frames:
         still.add(frame)
-    return still.estimate(in_view)
+    return still.estimate()
 
 
 def mask_picture(masks: Sequence[SelfMask], width: int = 1600) -> np.ndarray:

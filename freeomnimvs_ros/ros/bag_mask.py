@@ -8,6 +8,7 @@ one ``invalid_mask`` PNG per camera beside it, and a picture to check them on.
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -15,12 +16,12 @@ from typing import Sequence
 import numpy as np
 
 from ..core.config import SelfMaskConfig
-from ..core.geometry.rig import RigCalibration, load_rig
+from ..core.geometry.rig import RigCalibration, RigCamera, load_rig
 from ..core.self_mask import SelfMask, SelfMaskError, StillPixels
 from .bag_tools import BagToolError, _choose_image_topics, _open_reader, bag_image_to_array, typestore
 from .camera_info import CameraInfoError, check_image_size
 
-__all__ = ["MasksFromBag", "describe", "masks_from_bag", "write_masked_rig"]
+__all__ = ["MasksFromBag", "check_outputs", "describe", "masks_from_bag", "write_masked_rig", "write_picture"]
 
 
 @dataclass
@@ -39,13 +40,21 @@ def _chosen_indices(count: int, frames: int) -> set[int]:
 
 def masks_from_bag(bag: str | Path, rig_path: str | Path, image_topics: Sequence[str] | None = None,
                    cfg: SelfMaskConfig = SelfMaskConfig(), keep_rig_masks: bool = True,
-                   show_progress: bool = False) -> MasksFromBag:
+                   image_white_level: int = 0, show_progress: bool = False) -> MasksFromBag:
     """Each rig camera's proposed self-occlusion mask from ``cfg.frames`` images spread over ``bag``.
 
-    ``keep_rig_masks``: merge the rig's own ``invalid_mask`` into each camera's (False: replace it)."""
+    ``keep_rig_masks``: merge the rig's own ``invalid_mask`` into each camera's (False: replace it).
+    ``image_white_level``: full white of 16-bit images (4095: 12-bit data in ``mono16``), as the
+    node's parameter; 0 leaves them as they are (and a probe says when they look 10- or 12-bit)."""
     import cv2
     from tqdm import tqdm
 
+    from ..core.config import valid_image_white_level
+    from .camera_health import LowBitDepthProbe
+    from .image_conversion import scale_to_white_level
+
+    if not valid_image_white_level(image_white_level):  # the node parameter's range
+        raise BagToolError(f"--image-white-level must be 0 (off) or 2..65535, got {image_white_level}")
     rig = load_rig(rig_path)
     ts = typestore()
     warnings: list[str] = []
@@ -59,8 +68,12 @@ def masks_from_bag(bag: str | Path, rig_path: str | Path, image_topics: Sequence
         counts = {t: sum(c.msgcount for c in conns if c.topic == t) for t in topics}
         chosen = {t: _chosen_indices(n, cfg.frames) for t, n in counts.items()}
         seen = dict.fromkeys(topics, 0)
-        still = {t: StillPixels(cfg) for t in topics}  # a 1/scale copy per frame, not the frames
+        still: dict[str, StillPixels] = {}  # per topic, from its first readable frame: 1/scale copies
+        camera_of = dict(zip(topics, rig.cameras))
         unreadable: dict[str, int] = dict.fromkeys(topics, 0)
+        first_problem: dict[str, str] = {}  # why a topic's first unreadable frame could not be read
+        probes = {t: LowBitDepthProbe(max(1, min(10, len(chosen[t])))) for t in topics} if not image_white_level else {}
+        low_bits: dict[str, int] = {}
         bar = tqdm(total=sum(len(c) for c in chosen.values()), desc="frames", unit="img", disable=not show_progress)
         # one pass in log-time order over every connection of the topics (a merged bag has several)
         for conn, _, raw in reader.messages(connections=conns):
@@ -71,32 +84,43 @@ def masks_from_bag(bag: str | Path, rig_path: str | Path, image_topics: Sequence
             bar.update()
             try:
                 image = bag_image_to_array(ts.deserialize_cdr(raw, conn.msgtype), conn.topic)
-                still[conn.topic].add(image)
+                if conn.topic in probes and (bits := probes[conn.topic].observe(image)):
+                    low_bits[conn.topic] = bits
+                if conn.topic not in still:
+                    still[conn.topic] = _still_pixels(camera_of[conn.topic], image.shape[:2], conn.topic, rig_path, cfg)
+                still[conn.topic].add(scale_to_white_level(image, image_white_level))
+            except BagToolError:
+                raise
             except SelfMaskError as exc:  # a frame of another size
                 raise BagToolError(f"{conn.topic}: {exc}") from None
             except Exception as exc:  # noqa: BLE001 - an encoding the node refuses too, corrupt message data
                 unreadable[conn.topic] += 1
-                if unreadable[conn.topic] == 1:
-                    warnings.append(f"{conn.topic}: a frame cannot be read ({exc}); such frames are left out")
+                first_problem.setdefault(conn.topic, str(exc))
         bar.close()
     finally:
         reader.close()
 
+    low_bit_notes = {topic: f"{topic}: 16-bit images never exceeded {2**bits - 1}: "
+                     + LowBitDepthProbe.advice(bits, "pass --image-white-level") for topic, bits in low_bits.items()}
+    warnings.extend(low_bit_notes.values())
     masks, kept = [], []
     for topic, rig_cam in zip(topics, rig.cameras):
+        read = len(chosen[topic])
+        why = f"; {unreadable[topic]} of {read} frames unreadable, the first: {first_problem[topic]}" \
+            if unreadable[topic] else ""
         if unreadable[topic]:
-            warnings.append(f"{topic}: {unreadable[topic]} of {len(chosen[topic])} frames unreadable")
-        if still[topic].size is None:
-            raise BagToolError(f"{topic}: no readable image among the {len(chosen[topic])} frames read")
+            warnings.append(f"{topic}: {unreadable[topic]} of {read} frames unreadable and left out, "
+                            f"the first: {first_problem[topic]}")
+        if not counts[topic]:
+            raise BagToolError(f"{topic}: the bag has no message on it")
+        if topic not in still:
+            raise BagToolError(f"{topic}: no readable image among the {read} frames read{why}")
         height, width = still[topic].size
         try:
-            check_image_size(height, width, rig_cam.camera.height, rig_cam.camera.width, f"{topic}: the image")
-        except CameraInfoError as exc:
-            raise BagToolError(f"{exc} of camera {rig_cam.cam_id} in {rig_path}") from None
-        try:
-            mask = still[topic].estimate(rig_cam.camera.scaled(height, width).in_view())
+            mask = still[topic].estimate()
         except SelfMaskError as exc:
-            raise BagToolError(f"{topic} (camera {rig_cam.cam_id}): {exc}") from None
+            hint = f" ({low_bit_notes[topic]})" if topic in low_bit_notes else ""
+            raise BagToolError(f"{topic} (camera {rig_cam.cam_id}): {exc}{why}{hint}") from None
         kept.append(keep_rig_masks and rig_cam.invalid_pixels is not None)
         if kept[-1]:  # what the rig marks was marked on purpose: it stays
             own = cv2.resize(rig_cam.invalid_pixels.astype(np.uint8), (width, height),
@@ -104,6 +128,17 @@ def masks_from_bag(bag: str | Path, rig_path: str | Path, image_topics: Sequence
             mask = dataclasses.replace(mask, invalid=mask.invalid | own)
         masks.append(mask)
     return MasksFromBag(rig, list(topics), masks, kept, warnings)
+
+
+def _still_pixels(rig_cam: RigCamera, image_hw: tuple[int, int], topic: str, rig_path: str | Path,
+                  cfg: SelfMaskConfig) -> StillPixels:
+    """The accumulator of one camera's frames, its field of view at the bag's image size."""
+    height, width = image_hw
+    try:
+        check_image_size(height, width, rig_cam.camera.height, rig_cam.camera.width, f"{topic}: the image")
+    except CameraInfoError as exc:
+        raise BagToolError(f"{exc} of camera {rig_cam.cam_id} in {rig_path}") from None
+    return StillPixels(cfg, rig_cam.camera.scaled(height, width).in_view())
 
 
 def _imwrite(path: Path, image: np.ndarray) -> None:
@@ -148,19 +183,31 @@ def write_picture(made: MasksFromBag, path: str | Path) -> Path:
     return path
 
 
-def check_picture_path(path: str | Path) -> None:
-    """Fail before the bag is read when ``path`` names no image format OpenCV writes."""
+def check_outputs(out: str | Path, picture: str | Path) -> None:
+    """Fail before the bag is read, so that nothing is half written, when ``out`` or ``picture``
+    cannot be written: a folder in their place, a folder without write permission, a picture name
+    that names no image format OpenCV writes."""
     import cv2
 
-    if not cv2.haveImageWriter(str(path)):
-        raise BagToolError(f"--picture {path}: not an image file name OpenCV can write (use .png or .jpg)")
+    if not cv2.haveImageWriter(str(picture)):
+        raise BagToolError(f"--picture {picture}: not an image file name OpenCV can write (use .png or .jpg)")
+    for option, path in (("--out", Path(out)), ("--picture", Path(picture))):
+        if path.is_dir():
+            raise BagToolError(f"{option} {path} is a folder: give a file name")
+        folder = path.parent.resolve()
+        while not folder.exists():  # the nearest folder that exists is where the new ones are made
+            folder = folder.parent
+        if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+            raise BagToolError(f"{option} {path}: cannot write in {folder}")
 
 
-def describe(made: MasksFromBag, files: Sequence[Path | None]) -> list[str]:
+def describe(made: MasksFromBag, out: str | Path, files: Sequence[Path | None]) -> list[str]:
     """One line per camera: how much of its view is masked, in how many regions, and where."""
+    out = Path(out)
     lines = []
     for topic, rig_cam, mask, kept, path in zip(made.topics, made.rig.cameras, made.masks, made.kept_rig_mask, files):
-        where = path.name if path else "no mask"
+        stale = out.parent / f"{out.stem}_cam{rig_cam.cam_id}_mask.png"
+        where = path.name if path else "no mask" + (f" (the older {stale.name} there is not used)" if stale.exists() else "")
         own = " (with the rig's own mask)" if kept else ""
         lines.append(f"camera {rig_cam.cam_id} {topic}: {100 * mask.share:.1f} % of its view masked, "
                      f"{mask.regions} still region(s) over {mask.frames} frames{own} -> {where}")

@@ -1136,6 +1136,9 @@ def _parser() -> argparse.ArgumentParser:
                     help=f"grow each mask by this many pixels (default {mask_defaults.margin_px})")
     mk.add_argument("--anywhere", action="store_true",
                     help="keep still regions anywhere in the view (lens dirt), not only those reaching its rim")
+    mk.add_argument("--image-white-level", type=int, default=0, metavar="N",
+                    help="full white of 16-bit images, e.g. 4095 for 12-bit data in mono16, as the node's "
+                         "image_white_level (default 0: off)")
     mk.add_argument("--replace", action="store_true",
                     help="the new masks replace the rig's own invalid_mask files (default: merged with them)")
     mk.add_argument("--picture", default=None,
@@ -1255,7 +1258,7 @@ def _run_mask(args: argparse.Namespace) -> int:
     from ..core.config import ConfigError, SelfMaskConfig
     from ..core.geometry.rig import load_rig
     from ..core.rig_tool import check_rig, default_check_erp
-    from .bag_mask import check_picture_path, describe, masks_from_bag, write_masked_rig, write_picture
+    from .bag_mask import check_outputs, describe, masks_from_bag, write_masked_rig, write_picture
 
     try:
         cfg = SelfMaskConfig(frames=args.frames, max_change=args.max_change, margin_px=args.margin,
@@ -1264,19 +1267,20 @@ def _run_mask(args: argparse.Namespace) -> int:
         raise BagToolError(str(exc)) from None
     out = Path(args.out)
     picture = Path(args.picture) if args.picture else out.parent / f"{out.stem}_masks.png"
-    check_picture_path(picture)
+    check_outputs(out, picture)
     made = masks_from_bag(args.bag, args.rig, args.image_topics, cfg, keep_rig_masks=not args.replace,
-                          show_progress=not args.quiet)
+                          image_white_level=args.image_white_level, show_progress=not args.quiet)
     for warning in made.warnings:
         print(f"omni_bag: warning: {warning}", file=sys.stderr)
     command = " ".join([
         f"omni_bag mask {Path(args.bag).name} --rig {Path(args.rig).name}",
         *([f"--image-topics {' '.join(args.image_topics)}"] if args.image_topics else []),
         f"--frames {args.frames} --max-change {args.max_change:g} --margin {args.margin}",
-        *(["--anywhere"] if args.anywhere else []), *(["--replace"] if args.replace else [])])
+        *(["--anywhere"] if args.anywhere else []), *(["--replace"] if args.replace else []),
+        *([f"--image-white-level {args.image_white_level}"] if args.image_white_level else [])])
     write_picture(made, picture)  # first: a picture that cannot be written leaves no half-written rig
     out, files = write_masked_rig(made, out, command)
-    for line in describe(made, files):
+    for line in describe(made, out, files):
         print(line)
     # what the masks cost: the ERP band two cameras still see, as omni_rig check counts it
     erp = default_check_erp()
