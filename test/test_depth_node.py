@@ -12,6 +12,7 @@ import contextlib
 import dataclasses
 import math
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -690,14 +691,24 @@ def test_two_pairs_of_cameras_on_different_clocks_get_a_warning_not_a_guess(ros,
     """Cameras 1-2 on one host, 3-4 on another 100.5 s ahead: no majority tells which clock is off,
     so nobody is dropped; a warning names what is seen. Aligned stamps bring the depth back."""
     node, harness, _ = ros
+    started = time.time()  # the node's log stamps are on the system clock too
+
+    def warnings_here():  # only this test's: an earlier one may have logged the same warning
+        return [m for m in harness.error_logs("camera stamps disagree", level=Log.WARN)
+                if m.stamp.sec + m.stamp.nanosec * 1e-9 >= started]
+
     deadline = time.monotonic() + WAIT
-    while time.monotonic() < deadline and not harness.error_logs("camera stamps disagree", level=Log.WARN):
+    while time.monotonic() < deadline and not warnings_here():
         stamp = harness.publish_set(scene.images, cams=(0, 1))
         for cam in (2, 3):
             harness.pubs[cam].publish(harness.image_msg(scene.images[cam], stamp + 100, nanosec=500_000_000))
         time.sleep(0.02)
-    (log, *_) = harness.error_logs("camera stamps disagree", level=Log.WARN)
-    assert "no majority tells which clock is off" in log.msg and "from camera 3" in log.msg
+    (log, *_) = warnings_here()
+    assert "no majority tells which clock is off" in log.msg
+    # each pair named joins the two hosts: which pairs the first check sees depends on the stamps
+    # it has by then (a fresh-clone CI once named 1-4 and 2-4 only), so no particular pair is asserted
+    pairs = re.findall(r"camera (\d) [+-][\d.]+ s from camera (\d)", log.msg)
+    assert pairs and all(len({a, b} & {"1", "2"}) == 1 for a, b in pairs), log.msg
     assert all(h.clock_offset_s is None for h in node.health)
     stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
     assert node.views_used_at(stamp * 10**9) == [True] * 4
