@@ -25,16 +25,18 @@ def _texture(rng: np.random.Generator, shape: tuple[int, int], low: float, high:
     return low + (noise - noise.min()) / (noise.max() - noise.min()) * (high - low)
 
 
-def _frames(rng, in_view, body, count=40, gain=0.3, static_scene=False, clipped=None, black=None):
-    """uint8 fisheye frames: the scene shifted at random each frame, ``body`` fixed, all scaled by
-    one exposure gain per frame, outside the view black; ``clipped`` pixels over-exposed white in
-    every frame (a sky), ``black`` ones black (a lens circle smaller than the calibrated view)."""
+def _frames(rng, in_view, body, count=40, gain=0.3, max_shift=None, clipped=None, black=None):
+    """uint8 fisheye frames: the scene shifted at random each frame (up to ``max_shift`` pixels; by
+    default anywhere in a texture 3x the image), ``body`` fixed, all scaled by one exposure gain per
+    frame, outside the view black; ``clipped`` pixels over-exposed white in every frame (a sky),
+    ``black`` ones black (a lens circle smaller than the calibrated view)."""
     h, w = in_view.shape
     scene = _texture(rng, (3 * h, 3 * w), 0.1, 0.9)
     body_texture = _texture(rng, (h, w), 0.2, 0.6)
     frames = []
     for _ in range(count):
-        dy, dx = (0, 0) if static_scene else (rng.integers(0, 2 * h), rng.integers(0, 2 * w))
+        reach = (2 * h, 2 * w) if max_shift is None else (max_shift + 1, max_shift + 1)
+        dy, dx = rng.integers(0, reach[0]), rng.integers(0, reach[1])
         image = scene[dy:dy + h, dx:dx + w].copy()
         image[body] = body_texture[body]
         image = image * rng.uniform(1 - gain, 1 + gain) + rng.normal(0.0, 0.01, image.shape)
@@ -160,8 +162,25 @@ def test_a_thin_mast_is_kept(in_view):
 
 
 def test_a_scene_that_did_not_move_is_refused(in_view, body):
+    """A robot parked the whole time: every frame repeats the one before and is left out. One that
+    only shook (the scene a pixel this way or that): its frames differ, but most of the view stays."""
+    parked = _frames(np.random.default_rng(6), in_view, body, max_shift=0)
+    with pytest.raises(SelfMaskError, match=r"1 frames \(39 more left out: the same scene as the frame before"):
+        estimate_self_mask(parked, in_view)
+    shaking = _frames(np.random.default_rng(6), in_view, body, max_shift=1, gain=0.0)
     with pytest.raises(SelfMaskError, match="did not move enough"):
-        estimate_self_mask(_frames(np.random.default_rng(6), in_view, body, static_scene=True, gain=0.0), in_view)
+        estimate_self_mask(shaking, in_view)
+
+
+def test_frames_of_a_parked_robot_are_left_out(in_view, body):
+    """Half the bag parked (auto exposure drifting): those frames would make the scene look still;
+    they are left out, and the body is found from the drive."""
+    rng = np.random.default_rng(12)
+    drive = _frames(rng, in_view, body, count=20)
+    parked = [np.clip(drive[-1].astype(np.float32) * g, 0, 255).astype(np.uint8) for g in np.linspace(0.9, 1.1, 20)]
+    mask = estimate_self_mask(drive + parked, in_view, SelfMaskConfig(margin_px=0))
+    assert mask.frames == 20 and mask.repeats == 20
+    assert _iou(mask.invalid, body) > 0.85
 
 
 def test_bad_input_is_named(in_view, body):
@@ -172,7 +191,7 @@ def test_bad_input_is_named(in_view, body):
         estimate_self_mask(frames[:3] + [frames[3][:-2]] + frames[4:], in_view)
     with pytest.raises(SelfMaskError, match="in_view is"):
         estimate_self_mask(frames, in_view[:-1])
-    with pytest.raises(SelfMaskError, match="did not move enough"):  # a generator: no len()
+    with pytest.raises(SelfMaskError, match="the robot stood still"):  # a generator: no len()
         estimate_self_mask((f for f in [frames[0]] * 10), in_view)
     with pytest.raises(ConfigError, match="max_change"):
         SelfMaskConfig(max_change=0.0)
@@ -343,6 +362,22 @@ def test_omni_bag_mask_merged_bag_corrupt_frame_and_another_image_size(robot_bag
             assert cam.camera.height == 2 * HEIGHT  # the rig's own calibration size is kept
     assert out.read_text().splitlines()[0].startswith(
         "# omni_bag mask merged --rig rig_big.yaml --image-topics /omni/cam1/image_raw")
+
+
+def test_omni_bag_mask_says_how_many_frames_the_robot_stood_still(robot_bag, tmp_path, capsys):
+    from freeomnimvs_ros.ros.bag_tools import main
+
+    root, rig_path, bodies = robot_bag
+    views = [cam.camera.in_view() for cam in load_rig(rig_path).cameras]
+    topics = {}
+    for v, b in enumerate(bodies):
+        drive = _frames(np.random.default_rng(50 + v), views[v], b, count=12)
+        topics[f"/omni/cam{v + 1}/image_raw"] = drive + [drive[-1]] * 12  # then parked
+    _write_bag(tmp_path / "parked", topics)
+    out = tmp_path / "out.yaml"
+    assert main(["mask", str(tmp_path / "parked"), "--rig", str(rig_path), "--out", str(out), "--quiet"]) == 0
+    assert "over 12 frames (12 more left out: the robot stood still)" in capsys.readouterr().out
+    assert _iou(load_rig(out).cameras[0].invalid_pixels, bodies[0]) > 0.75
 
 
 def test_omni_bag_mask_replace_drops_the_rigs_own_mask(robot_bag, tmp_path):

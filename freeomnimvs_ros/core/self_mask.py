@@ -26,6 +26,7 @@ __all__ = ["SelfMask", "SelfMaskError", "StillPixels", "estimate_self_mask", "ma
 
 DARK_LEVEL = 0.02  # grey levels (0..1) below this carry no gain to measure (noise, outside the lens)
 CLIP_LEVEL = 0.98  # ... and above this, clipped (an over-exposed sky keeps its level whatever the gain)
+REPEAT_CHANGE = 0.02  # mean |change| over mean level (gain matched) below which a frame repeats the last one
 RIM_PX = 2  # at the working scale: how near the view's edge a region must come to count as entering from it
 
 
@@ -42,7 +43,8 @@ class SelfMask:
     mean_image: np.ndarray  # float32 (H, W) in [0, 1]: the frames' mean, for the picture
     in_view: np.ndarray  # bool (H, W): inside the camera's field of view
     regions: int  # connected regions kept
-    frames: int
+    frames: int  # used
+    repeats: int = 0  # left out: the scene had not changed since the frame before (the robot stood still)
 
     @property
     def share(self) -> float:
@@ -61,6 +63,16 @@ def _gain_matched(stack_thw: np.ndarray, reference_hw: np.ndarray) -> np.ndarray
     return stack_thw / np.maximum(gain_t, 1e-3)[:, None, None]
 
 
+def _change_between(before_hw: np.ndarray, after_hw: np.ndarray, view_hw: np.ndarray) -> float:
+    """Mean |change| over the view from one working-size frame to the next, relative to their mean
+    level (so dark images, 12-bit data without its white level, compare as bright ones), the
+    exposure gain between them matched first (a parked robot's auto exposure still drifts)."""
+    a, b = before_hw[view_hw], after_hw[view_hw]
+    lit = (a > 1e-4) & (b > 1e-4)
+    gain = float(np.median(b[lit] / a[lit])) if lit.any() else 1.0
+    return float(np.abs(b - gain * a).mean() / max(float(b.mean()), 1e-6))
+
+
 class StillPixels:
     """One camera's frames, added one at a time (only a 1/scale copy and a running sum are kept),
     then :meth:`estimate` gives its mask.
@@ -77,6 +89,8 @@ class StillPixels:
         self._sum_hw: np.ndarray | None = None
         self._view_share_hw: np.ndarray | None = None  # per working pixel, the share of it inside the view
         self.size: tuple[int, int] | None = None  # (H, W) of the first frame
+        self.repeats = 0  # frames left out: the same scene as the frame before
+        self._added = 0
 
     @property
     def frames(self) -> int:
@@ -102,17 +116,26 @@ class StillPixels:
             self.size, self._sum_hw = gray.shape, np.zeros(gray.shape, dtype=np.float64)
             self._view_share_hw = self._shrink(self.in_view.astype(np.float32))
         elif gray.shape != self.size:
-            raise SelfMaskError(f"frame {self.frames} is {gray.shape} (h, w), the first was {self.size}: "
+            raise SelfMaskError(f"frame {self._added} is {gray.shape} (h, w), the first was {self.size}: "
                                 "one camera's images at one size are needed")
+        self._added += 1
+        small = self._shrink(np.where(self.in_view, gray, 0.0).astype(np.float32))
+        small /= np.maximum(self._view_share_hw, 1e-6)
+        # While the robot stands still every pixel looks still: such frames would pass the scene
+        # for the robot, so a frame that repeats the last one kept is left out.
+        if self._small and _change_between(self._small[-1], small, self._view_share_hw >= 0.5) < REPEAT_CHANGE:
+            self.repeats += 1
+            return
         self._sum_hw += gray
-        inside = self._shrink(np.where(self.in_view, gray, 0.0).astype(np.float32))
-        self._small.append(inside / np.maximum(self._view_share_hw, 1e-6))
+        self._small.append(small)
 
     def estimate(self) -> SelfMask:
         """The still regions, as a bool mask at the frames' size."""
         cfg = self.cfg
         if self.frames < SELF_MASK_MIN_FRAMES:
-            raise SelfMaskError(f"{self.frames} frames: at least {SELF_MASK_MIN_FRAMES} are needed, "
+            stood = f" ({self.repeats} more left out: the same scene as the frame before, the robot stood " \
+                    "still)" if self.repeats else ""
+            raise SelfMaskError(f"{self.frames} frames{stood}: at least {SELF_MASK_MIN_FRAMES} are needed, "
                                 "spread over the robot's motion")
         size, in_view = self.size, self.in_view
 
@@ -169,7 +192,7 @@ class StillPixels:
             invalid = cv2.dilate(invalid, grow)
         mean_image = (self._sum_hw / self.frames).astype(np.float32)
         return SelfMask(invalid=(invalid > 0) & in_view, change=change_hw, mean_image=mean_image,
-                        in_view=in_view, regions=regions, frames=self.frames)
+                        in_view=in_view, regions=regions, frames=self.frames, repeats=self.repeats)
 
 
 def estimate_self_mask(frames: Iterable[np.ndarray], in_view: np.ndarray | None = None,

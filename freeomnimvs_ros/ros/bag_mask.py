@@ -209,6 +209,7 @@ def describe(made: MasksFromBag, out: str | Path, files: Sequence[Path | None]) 
         stale = out.parent / f"{out.stem}_cam{rig_cam.cam_id}_mask.png"
         where = path.name if path else "no mask" + (f" (the older {stale.name} there is not used)" if stale.exists() else "")
         own = " (with the rig's own mask)" if kept else ""
+        parked = f" ({mask.repeats} more left out: the robot stood still)" if mask.repeats else ""
         lines.append(f"camera {rig_cam.cam_id} {topic}: {100 * mask.share:.1f} % of its view masked, "
-                     f"{mask.regions} still region(s) over {mask.frames} frames{own} -> {where}")
+                     f"{mask.regions} still region(s) over {mask.frames} frames{parked}{own} -> {where}")
     return lines
