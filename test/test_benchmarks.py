@@ -95,3 +95,7 @@ def test_check_self_mask_scores_each_camera(tmp_path):
         # at 96 x 100 (24 x 25 where it works) the outline costs much: the body is found, roughly
         assert float(body) > 5 and float(iou) > 0.5 and float(recall) > 0.6 and float(no_body) == 0.0, out
     assert png.stat().st_size > 1_000
+    # the folder's own frames (nothing pasted), fewer than the tool's minimum when asked
+    own = _run("check_self_mask.py", "--data", str(root), "--max-frames", "3", "--own-frames", "--min-frames", "3")
+    rows = re.findall(r"^\s+(\d)\s+([\d.]+)\s+(\d+)$", own, re.M)
+    assert [r[0] for r in rows] == ["1", "2", "3", "4"] and "3 frames as they are" in own, own

@@ -82,8 +82,10 @@ class StillPixels:
     the 1/scale copies (a working pixel on the rim averages the pixels inside the view only: with
     the black outside mixed in, its change would look smaller than the scene's)."""
 
-    def __init__(self, cfg: SelfMaskConfig = SelfMaskConfig(), in_view: np.ndarray | None = None) -> None:
+    def __init__(self, cfg: SelfMaskConfig = SelfMaskConfig(), in_view: np.ndarray | None = None,
+                 min_frames: int = SELF_MASK_MIN_FRAMES) -> None:
         self.cfg = cfg
+        self.min_frames = min_frames  # lower only to look at a folder of a few frames (a rough estimate)
         self.in_view = None if in_view is None else np.asarray(in_view, dtype=bool)
         self._small: list[np.ndarray] = []  # float32 (H/scale, W/scale) per frame
         self._sum_hw: np.ndarray | None = None
@@ -132,10 +134,10 @@ class StillPixels:
     def estimate(self) -> SelfMask:
         """The still regions, as a bool mask at the frames' size."""
         cfg = self.cfg
-        if self.frames < SELF_MASK_MIN_FRAMES:
+        if self.frames < self.min_frames:
             stood = f" ({self.repeats} more left out: the same scene as the frame before, the robot stood " \
                     "still)" if self.repeats else ""
-            raise SelfMaskError(f"{self.frames} frames{stood}: at least {SELF_MASK_MIN_FRAMES} are needed, "
+            raise SelfMaskError(f"{self.frames} frames{stood}: at least {self.min_frames} are needed, "
                                 "spread over the robot's motion")
         size, in_view = self.size, self.in_view
 
