@@ -162,14 +162,42 @@ def test_a_thin_mast_is_kept(in_view):
 
 
 def test_a_scene_that_did_not_move_is_refused(in_view, body):
-    """A robot parked the whole time: every frame repeats the one before and is left out. One that
-    only shook (the scene a pixel this way or that): its frames differ, but most of the view stays."""
+    """A robot parked the whole time, or one that only shook (the scene a pixel this way or that):
+    every frame repeats the one kept before it and is left out. A parked robot with people walking
+    through a third of the view: its frames differ, but most of the view stays still."""
     parked = _frames(np.random.default_rng(6), in_view, body, max_shift=0)
     with pytest.raises(SelfMaskError, match=r"1 frames \(39 more left out: the same scene as the frame before"):
         estimate_self_mask(parked, in_view)
     shaking = _frames(np.random.default_rng(6), in_view, body, max_shift=1, gain=0.0)
-    with pytest.raises(SelfMaskError, match="did not move enough"):
+    with pytest.raises(SelfMaskError, match="the robot stood still"):
         estimate_self_mask(shaking, in_view)
+    yy = np.mgrid[0:HEIGHT, 0:WIDTH][0]
+    passers_by = yy < 0.35 * HEIGHT
+    moving = _frames(np.random.default_rng(7), in_view, body, gain=0.0)
+    watched = [np.where(passers_by, frame, parked[0]) for frame in moving]
+    with pytest.raises(SelfMaskError, match="did not move enough"):
+        estimate_self_mask(watched, in_view)
+
+
+def test_parked_frames_with_fresh_noise_a_dim_scene_or_a_clipped_sky_repeat(in_view, body):
+    """The repeat rule on what a parked robot really sends: new sensor noise in every frame, in a
+    dim scene (noise is large next to the level there), and an over-exposed sky under a gain step
+    (the sky keeps its level whatever the gain)."""
+    from freeomnimvs_ros.core.self_mask import REPEAT_SHARE, StillPixels as Still
+
+    rng = np.random.default_rng(13)
+    yy = np.mgrid[0:HEIGHT, 0:WIDTH][0]
+    sky = in_view & (yy < 0.3 * HEIGHT)
+    base = _texture(rng, (HEIGHT, WIDTH), 0.1, 0.9)
+    cases = {
+        "dim, 2 DN of noise": [base * 0.1 + rng.normal(0, 2 / 255, base.shape) for _ in range(10)],
+        "clipped sky, gain 1.0 to 1.1": [np.where(sky, 1.0, base * g) for g in np.linspace(1.0, 1.1, 10)],
+    }
+    for name, frames in cases.items():
+        still = Still(SelfMaskConfig(), in_view)
+        for frame in frames:
+            still.add(np.clip(frame, 0, 1).astype(np.float32))
+        assert still.frames == 1 and still.repeats == 9, (name, still.frames, REPEAT_SHARE)
 
 
 def test_frames_of_a_parked_robot_are_left_out(in_view, body):

@@ -26,7 +26,8 @@ __all__ = ["SelfMask", "SelfMaskError", "StillPixels", "estimate_self_mask", "ma
 
 DARK_LEVEL = 0.02  # grey levels (0..1) below this carry no gain to measure (noise, outside the lens)
 CLIP_LEVEL = 0.98  # ... and above this, clipped (an over-exposed sky keeps its level whatever the gain)
-REPEAT_CHANGE = 0.02  # mean |change| over mean level (gain matched) below which a frame repeats the last one
+REPEAT_TOLERANCE = 0.1  # a pixel changed from the last kept frame by more than this x (its level + the mean level)
+REPEAT_SHARE = 0.05  # ... in fewer than this share of the view: the frame repeats it (the robot stood still)
 RIM_PX = 2  # at the working scale: how near the view's edge a region must come to count as entering from it
 
 
@@ -63,14 +64,22 @@ def _gain_matched(stack_thw: np.ndarray, reference_hw: np.ndarray) -> np.ndarray
     return stack_thw / np.maximum(gain_t, 1e-3)[:, None, None]
 
 
-def _change_between(before_hw: np.ndarray, after_hw: np.ndarray, view_hw: np.ndarray) -> float:
-    """Mean |change| over the view from one working-size frame to the next, relative to their mean
-    level (so dark images, 12-bit data without its white level, compare as bright ones), the
-    exposure gain between them matched first (a parked robot's auto exposure still drifts)."""
+def _changed_share(before_hw: np.ndarray, after_hw: np.ndarray, view_hw: np.ndarray) -> float:
+    """Share of the view's unclipped pixels that changed from one working-size frame to the next,
+    the exposure gain between them matched first (a parked robot's auto exposure still drifts).
+
+    A pixel has changed when it moved by more than ``REPEAT_TOLERANCE`` x (its level + the frame's
+    mean level): relative, so dark images and 12-bit data without its white level compare as
+    bright ones do, and with the mean level added, so the noise of a dark pixel is not a change."""
     a, b = before_hw[view_hw], after_hw[view_hw]
+    unclipped = (a < CLIP_LEVEL) & (b < CLIP_LEVEL)  # a clipped sky keeps its level whatever the gain
+    a, b = a[unclipped], b[unclipped]
+    if not a.size:
+        return 1.0  # nothing to compare: keep the frame
     lit = (a > 1e-4) & (b > 1e-4)
     gain = float(np.median(b[lit] / a[lit])) if lit.any() else 1.0
-    return float(np.abs(b - gain * a).mean() / max(float(b.mean()), 1e-6))
+    tolerance = REPEAT_TOLERANCE * (gain * a + gain * float(a.mean()))
+    return float((np.abs(b - gain * a) > tolerance).mean())
 
 
 class StillPixels:
@@ -125,7 +134,7 @@ class StillPixels:
         small /= np.maximum(self._view_share_hw, 1e-6)
         # While the robot stands still every pixel looks still: such frames would pass the scene
         # for the robot, so a frame that repeats the last one kept is left out.
-        if self._small and _change_between(self._small[-1], small, self._view_share_hw >= 0.5) < REPEAT_CHANGE:
+        if self._small and _changed_share(self._small[-1], small, self._view_share_hw >= 0.5) < REPEAT_SHARE:
             self.repeats += 1
             return
         self._sum_hw += gray
