@@ -1557,6 +1557,11 @@ def test_rig_masks_apply_and_core_warnings_reach_rosout(ros, tmp_path):
             (m for m in harness.logs if "gone.png" in m.msg and m.name == "depth_node_masked"), None), 5)
         assert log is not None and log.level == Log.WARN
         assert log.msg.startswith("[freeomnimvs_ros.core.geometry.rig]") and "whole image" in log.msg
+        # the startup line names the calibration and the masks in use
+        ready = harness.wait_for(lambda: next(
+            (m for m in harness.logs if m.msg.startswith("ready:") and m.name == "depth_node_masked"), None), 5)
+        assert ready is not None and f"rig {rig_path}, invalid_mask on camera(s) 1 (48 % of its image)," in ready.msg
+        assert "rig packaged (Sunny), no invalid_mask," in base_node._ready_message()
     finally:
         node.destroy_node()
     assert handler not in logging.getLogger("freeomnimvs_ros").handlers  # nothing logs to a destroyed node

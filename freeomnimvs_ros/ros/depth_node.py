@@ -381,8 +381,13 @@ class DepthPipeline:
 
     def _ready_message(self) -> str:
         cfg, erp = self.cfg, self.estimator.erp
+        # which calibration and which masks: on a robot, the first thing to check when depth looks off
+        masked = [f"{c.cam_id} ({100 * float(c.invalid_pixels.mean()):.0f} % of its image)"
+                  for c in self.estimator.rig.cameras if c.invalid_pixels is not None]
+        rig = (f"rig {cfg.rig_calibration or 'packaged (Sunny)'}, "
+               + (f"invalid_mask on camera(s) {', '.join(masked)}" if masked else "no invalid_mask"))
         return (
-            f"{cfg.num_cameras} cameras {list(cfg.input_topics)} ({cfg.image_transport}), model "
+            f"{cfg.num_cameras} cameras {list(cfg.input_topics)} ({cfg.image_transport}), {rig}, model "
             f"{self.estimator.model_cfg.preset} on {self.estimator.device} ({self.estimator.precision}), checkpoint "
             f"{self.estimator.checkpoint or 'none (UNTRAINED, testing only)'}, ERP {erp.height}x{erp.width} "
             f"+-{erp.phi_max_deg:g} deg -> {DEPTH_TOPIC}, {POINTS_TOPIC}; allocator: {self.allocator or 'unchanged'}"
