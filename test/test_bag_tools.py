@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -123,6 +124,9 @@ def test_record_round_trip_images_stamps_camera_info_gt(dataset, recorded):
         np.testing.assert_allclose(bag_tools.depth_to_invdepth(depth), gt, rtol=1e-6)  # holes survive
     info = bag_info(recorded)
     assert info["topics"]["/omni/cam1/image_raw"]["count"] == 3 and info["rig_embedded"]
+    # camera topics say what their first image holds (for image_white_level, the rig's image size)
+    assert info["topics"]["/omni/cam1/image_raw"]["image"] == "mono8 50x48"
+    assert info["topics"]["/omni/cam1/camera_info"]["image"] == "" and info["topics"]["/omni/depth_gt"]["image"]
     assert math.isclose(info["duration_s"], 0.4, abs_tol=1e-6) and info["messages"] == 27
 
 
@@ -273,6 +277,8 @@ def test_compressed_bags_record_and_evaluate_like_raw_ones(dataset, recorded, ch
         for k, (_, msg) in enumerate(msgs[f"/omni/cam{v + 1}/image_raw/compressed"]):
             assert msg.format == "mono8; png compressed mono8"
             np.testing.assert_array_equal(bag_image_to_array(msg), ds.load_images(k + 1)[v])
+    # the size of a compressed one comes from its header, not a decode
+    assert bag_info(png_bag)["topics"]["/omni/cam2/image_raw/compressed"]["image"] == "png compressed mono8 50x48"
     raw = evaluate_bag(recorded, str(checkpoint), out_dir=tmp_path / "raw", images=0, show_progress=False)
     png = evaluate_bag(png_bag, str(checkpoint), out_dir=tmp_path / "png", images=0, show_progress=False)
     assert png.sets == raw.sets == 3 and not png.bad_messages
@@ -331,7 +337,9 @@ def test_user_errors_are_clear(dataset, recorded, checkpoint, tmp_path, capsys):
     assert main(["record-dataset", str(tmp_path), str(tmp_path / "x")]) == 2
     assert "not an OmniMVS dataset" in capsys.readouterr().err
     assert main(["info", str(recorded)]) == 0
-    assert "/omni/depth_gt" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "/omni/depth_gt" in printed
+    assert re.search(r"/omni/cam1/image_raw\s+3\s+sensor_msgs/msg/Image  first: mono8 50x48", printed), printed
 
 
 def test_evaluate_names_its_assumptions_and_refuses_guesses(dataset, recorded, checkpoint, tmp_path, capsys):

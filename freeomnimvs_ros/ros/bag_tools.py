@@ -399,11 +399,33 @@ def _close_partial(writer: Any, out_bag: Path, written: list[int], exc: BaseExce
 # ------------------------------------------------------------------ info
 
 
+def _first_image_text(reader: Any, connections: Sequence[Any]) -> str:
+    """What a camera topic's first message holds: ``mono16 1600x1532`` (Image) or ``jpeg 800x768``
+    (CompressedImage, the size read from the header); "" for an empty topic, "unreadable" for one
+    whose first message does not deserialize."""
+    import numpy as np
+
+    from .image_conversion import compressed_image_size
+
+    for conn, _, raw in reader.messages(connections=connections):
+        try:
+            msg = typestore().deserialize_cdr(raw, conn.msgtype)
+        except Exception:  # noqa: BLE001 - corrupt message data: info still lists the bag
+            return "unreadable"
+        if conn.msgtype == IMAGE_TYPE:
+            return f"{msg.encoding} {msg.width}x{msg.height}"
+        size = compressed_image_size(np.asarray(msg.data, dtype=np.uint8))
+        return str(msg.format).split(";")[-1].strip() + (f" {size[1]}x{size[0]}" if size else "")
+    return ""
+
+
 def bag_info(bag: str | Path) -> dict[str, Any]:
-    """Topics (type, count, offered QoS), message count, start/end/duration in seconds."""
+    """Topics (type, count, offered QoS; for camera topics the first image's encoding and size),
+    message count, start/end/duration in seconds."""
     reader = _open_reader(bag)
     try:
-        topics = {name: {"type": t.msgtype, "count": t.msgcount, "qos": _offered_qos_text(t.connections)}
+        topics = {name: {"type": t.msgtype, "count": t.msgcount, "qos": _offered_qos_text(t.connections),
+                         "image": _first_image_text(reader, t.connections) if t.msgtype in CAMERA_TYPES else ""}
                   for name, t in sorted(reader.topics.items())}
         count = reader.message_count
         start = reader.start_time if count else 0
@@ -442,7 +464,8 @@ def format_info(info: dict[str, Any], bag: str | Path) -> str:
              f"({info['start_s']:.3f} .. {info['end_s']:.3f} s)"]
     for name, t in info["topics"].items():
         qos = f"  ({t['qos']})" if t["qos"] else ""
-        lines.append(f"  {name:<{width}}  {t['count']:>6}  {t['type']}{qos}")
+        image = f"  first: {t['image']}" if t.get("image") else ""
+        lines.append(f"  {name:<{width}}  {t['count']:>6}  {t['type']}{image}{qos}")
     if info["rig_embedded"]:
         lines.append(f"rig calibration embedded (custom_data {RIG_KEY})"
                      + (f", {info['dataset_frames']} dataset frames" if info["dataset_frames"] else "")
