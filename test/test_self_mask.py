@@ -166,7 +166,7 @@ def test_a_scene_that_did_not_move_is_refused(in_view, body):
     every frame repeats the one kept before it and is left out. A parked robot with people walking
     through a third of the view: its frames differ, but most of the view stays still."""
     parked = _frames(np.random.default_rng(6), in_view, body, max_shift=0)
-    with pytest.raises(SelfMaskError, match=r"1 frames \(39 more left out: the same scene as the frame before"):
+    with pytest.raises(SelfMaskError, match=r"1 frames \(39 more left out: the same scene as the last frame kept"):
         estimate_self_mask(parked, in_view)
     shaking = _frames(np.random.default_rng(6), in_view, body, max_shift=1, gain=0.0)
     with pytest.raises(SelfMaskError, match="the robot stood still"):

@@ -45,7 +45,7 @@ class SelfMask:
     in_view: np.ndarray  # bool (H, W): inside the camera's field of view
     regions: int  # connected regions kept
     frames: int  # used
-    repeats: int = 0  # left out: the scene had not changed since the frame before (the robot stood still)
+    repeats: int = 0  # left out: the scene had not changed since the last frame kept (the robot stood still)
 
     @property
     def share(self) -> float:
@@ -100,7 +100,7 @@ class StillPixels:
         self._sum_hw: np.ndarray | None = None
         self._view_share_hw: np.ndarray | None = None  # per working pixel, the share of it inside the view
         self.size: tuple[int, int] | None = None  # (H, W) of the first frame
-        self.repeats = 0  # frames left out: the same scene as the frame before
+        self.repeats = 0  # frames left out: the same scene as the last frame kept
         self._added = 0
 
     @property
@@ -144,7 +144,7 @@ class StillPixels:
         """The still regions, as a bool mask at the frames' size."""
         cfg = self.cfg
         if self.frames < self.min_frames:
-            stood = f" ({self.repeats} more left out: the same scene as the frame before, the robot stood " \
+            stood = f" ({self.repeats} more left out: the same scene as the last frame kept, the robot stood " \
                     "still)" if self.repeats else ""
             raise SelfMaskError(f"{self.frames} frames{stood}: at least {self.min_frames} are needed, "
                                 "spread over the robot's motion")
