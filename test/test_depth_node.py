@@ -1562,6 +1562,10 @@ def test_rig_masks_apply_and_core_warnings_reach_rosout(ros, tmp_path):
             (m for m in harness.logs if m.msg.startswith("ready:") and m.name == "depth_node_masked"), None), 5)
         assert ready is not None and f"rig {rig_path}, invalid_mask on camera(s) 1 (48 % of its image)," in ready.msg
         assert "rig packaged (Sunny), no invalid_mask," in base_node._ready_message()
+        # and /diagnostics, per camera
+        shares = [{kv.key: kv.value for kv in status.values}["invalid_mask"]
+                  for status in node.diagnostics().status if ": camera " in status.name]
+        assert shares == ["48 % of its image", "none", "none", "none"]
     finally:
         node.destroy_node()
     assert handler not in logging.getLogger("freeomnimvs_ros").handlers  # nothing logs to a destroyed node

@@ -382,8 +382,8 @@ class DepthPipeline:
     def _ready_message(self) -> str:
         cfg, erp = self.cfg, self.estimator.erp
         # which calibration and which masks: on a robot, the first thing to check when depth looks off
-        masked = [f"{c.cam_id} ({100 * float(c.invalid_pixels.mean()):.0f} % of its image)"
-                  for c in self.estimator.rig.cameras if c.invalid_pixels is not None]
+        masked = [f"{c.cam_id} ({self._invalid_mask_text(i)})" for i, c in enumerate(self.estimator.rig.cameras)
+                  if c.invalid_pixels is not None]
         rig = (f"rig {cfg.rig_calibration or 'packaged (Sunny)'}, "
                + (f"invalid_mask on camera(s) {', '.join(masked)}" if masked else "no invalid_mask"))
         return (
@@ -392,6 +392,11 @@ class DepthPipeline:
             f"{self.estimator.checkpoint or 'none (UNTRAINED, testing only)'}, ERP {erp.height}x{erp.width} "
             f"+-{erp.phi_max_deg:g} deg -> {DEPTH_TOPIC}, {POINTS_TOPIC}; allocator: {self.allocator or 'unchanged'}"
         )
+
+    def _invalid_mask_text(self, i: int) -> str:
+        """How much of camera ``i``'s image its rig ``invalid_mask`` leaves out ("none" without one)."""
+        pixels = self.estimator.rig.cameras[i].invalid_pixels
+        return "none" if pixels is None else f"{100 * float(pixels.mean()):.0f} % of its image"
 
     def _load_rig(self, cfg: NodeConfig) -> RigCalibration:
         from freeomnimvs_ros.core.rig_tool import pose_warnings
@@ -892,6 +897,7 @@ class DepthPipeline:
                     _kv("corrupt_frames", dict(h.corrupt_verdicts)),
                     _kv("sync_dropped_unmatched", self.sync.dropped_unmatched[i]),
                     _kv("intrinsics", "camera_info" if i in self._info_cameras else "rig_calibration"),
+                    _kv("invalid_mask", self._invalid_mask_text(i)),
                 ]
                 statuses.append(status)
             sync = self.sync.stats()
