@@ -21,7 +21,8 @@ from ..core.self_mask import SelfMask, SelfMaskError, StillPixels
 from .bag_tools import BagToolError, _choose_image_topics, _open_reader, bag_image_to_array, typestore
 from .camera_info import CameraInfoError, check_image_size
 
-__all__ = ["MasksFromBag", "check_outputs", "describe", "masks_from_bag", "write_masked_rig", "write_picture"]
+__all__ = ["MasksFromBag", "check_outputs", "describe", "mask_path", "masks_from_bag", "write_masked_rig",
+           "write_picture"]
 
 
 @dataclass
@@ -152,6 +153,12 @@ def _imwrite(path: Path, image: np.ndarray) -> None:
         raise BagToolError(f"cannot write {path}")
 
 
+def mask_path(out: str | Path, cam_id: int) -> Path:
+    """Where ``write_masked_rig`` puts camera ``cam_id``'s mask: ``<out stem>_cam<id>_mask.png`` beside ``out``."""
+    out = Path(out)
+    return out.parent / f"{out.stem}_cam{cam_id}_mask.png"
+
+
 def write_masked_rig(made: MasksFromBag, out: str | Path, command: str) -> tuple[Path, list[Path | None]]:
     """The rig YAML at ``out`` with each camera's mask as ``<out stem>_cam<id>_mask.png`` beside it
     (white = the robot); a camera without any masked pixel gets no file and no ``invalid_mask``."""
@@ -165,7 +172,7 @@ def write_masked_rig(made: MasksFromBag, out: str | Path, command: str) -> tuple
             cameras.append(dataclasses.replace(rig_cam, invalid_mask=None, invalid_pixels=None))
             files.append(None)
             continue
-        path = out.parent / f"{out.stem}_cam{rig_cam.cam_id}_mask.png"
+        path = mask_path(out, rig_cam.cam_id)
         _imwrite(path, mask.invalid.astype(np.uint8) * 255)
         cameras.append(dataclasses.replace(rig_cam, invalid_mask=path.name, invalid_pixels=mask.invalid))
         files.append(path)
@@ -203,10 +210,9 @@ def check_outputs(out: str | Path, picture: str | Path) -> None:
 
 def describe(made: MasksFromBag, out: str | Path, files: Sequence[Path | None]) -> list[str]:
     """One line per camera: how much of its view is masked, in how many regions, and where."""
-    out = Path(out)
     lines = []
     for topic, rig_cam, mask, kept, path in zip(made.topics, made.rig.cameras, made.masks, made.kept_rig_mask, files):
-        stale = out.parent / f"{out.stem}_cam{rig_cam.cam_id}_mask.png"
+        stale = mask_path(out, rig_cam.cam_id)
         where = path.name if path else "no mask" + (f" (the older {stale.name} there is not used)" if stale.exists() else "")
         own = " (with the rig's own mask)" if kept else ""
         parked = f" ({mask.repeats} more left out: the robot stood still)" if mask.repeats else ""
