@@ -99,3 +99,106 @@ def test_check_self_mask_scores_each_camera(tmp_path):
     own = _run("check_self_mask.py", "--data", str(root), "--max-frames", "3", "--own-frames", "--min-frames", "3")
     rows = re.findall(r"^\s+(\d)\s+([\d.]+)\s+(\d+)$", own, re.M)
     assert [r[0] for r in rows] == ["1", "2", "3", "4"] and "3 frames as they are" in own, own
+
+
+def _calibration_error_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("check_calibration_error", ROOT / "benchmarks" / "check_calibration_error.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_calibration_errors_have_the_size_asked_for():
+    """Each kind of error the calibration benchmark hands the network is exactly as large as its row says."""
+    import numpy as np
+
+    from freeomnimvs_ros.core.geometry import default_rig_path, load_rig
+    from freeomnimvs_ros.core.geometry.rig import rotation_to_rodrigues
+
+    bench = _calibration_error_module()
+    rig = load_rig(default_rig_path()).scaled(96, 100)
+    cam = rig.cameras[1]
+    direction = np.array([0.6, -0.8, 0.0])
+    turned = bench.perturbed_camera(cam, "rotation", 0.5, direction)
+    angle = np.degrees(np.linalg.norm(rotation_to_rodrigues(cam.rotation.T @ turned.rotation)))
+    assert angle == pytest.approx(0.5, abs=1e-9)
+    moved = bench.perturbed_camera(cam, "translation", 20.0, direction)
+    assert np.linalg.norm(moved.translation - cam.translation) == pytest.approx(0.020, abs=1e-12)
+    # the principal point: the optical axis lands size px away, along the direction's image part
+    axis = np.array([0.0, 0.0, 1.0])
+    shifted = bench.perturbed_camera(cam, "center", 2.0, direction)
+    np.testing.assert_allclose(shifted.camera.project(axis)[0] - cam.camera.project(axis)[0], [1.2, -1.6], atol=1e-9)
+    # the focal length: a ray 60 degrees off the axis lands 1 % further out, and the model still
+    # maps its pixels back to the same rays (the direct polynomial was scaled to match)
+    ray = np.array([np.sin(np.radians(60)), 0.0, np.cos(np.radians(60))])
+    centre = cam.camera.project(axis)[0]
+    longer = bench.perturbed_camera(cam, "focal", 1.0, direction)
+    r_true = np.linalg.norm(cam.camera.project(ray)[0] - centre)
+    assert np.linalg.norm(longer.camera.project(ray)[0] - centre) == pytest.approx(1.01 * r_true, rel=1e-4)
+    px = longer.camera.pixel_grid()[::7, ::7]
+    back, valid = longer.camera.unproject(px)
+    again, valid2 = longer.camera.project(back)
+    assert np.abs(again - px)[valid & valid2].max() < 0.05
+    shorter = bench.perturbed_camera(cam, "focal", 1.0, -direction)  # the sign follows the direction
+    assert np.linalg.norm(shorter.camera.project(ray)[0] - centre) == pytest.approx(0.99 * r_true, rel=1e-4)
+    with pytest.raises(ValueError, match="unknown kind"):
+        bench.perturbed_camera(cam, "scale", 1.0, direction)
+
+
+def test_calibration_error_sweep_shift_is_the_pixel_error(tmp_path):
+    """The benchmark's x axis: a principal point moved by s px moves every sweep sample by s px,
+    an untouched rig by nothing; only the cameras named are changed and measured."""
+    import numpy as np
+
+    from freeomnimvs_ros.core.geometry import default_rig_path, load_rig
+    from freeomnimvs_ros.core.inference import DepthEstimator
+
+    bench = _calibration_error_module()
+    rig = load_rig(default_rig_path()).scaled(96, 100)
+    estimator = DepthEstimator(checkpoint=None, rig=rig, cache_dir=tmp_path)
+    directions = np.tile([1.0, 0.0, 0.0], (4, 1))
+    wrong = bench.perturbed_rig(rig, "center", 1.5, directions, [0])
+    assert wrong.cameras[1:] == rig.cameras[1:] and wrong.cameras[0] != rig.cameras[0]
+    assert bench.sweep_shift_px(rig, wrong, estimator, [0]) == pytest.approx(1.5, abs=1e-3)
+    assert bench.sweep_shift_px(rig, rig, estimator, [0, 1, 2, 3]) == 0.0
+    # a small turn moves the samples in proportion to its angle (about 0.3 px per degree at 96 x 100)
+    one_degree = bench.sweep_shift_px(rig, bench.perturbed_rig(rig, "rotation", 1.0, directions, [0, 1, 2, 3]),
+                                      estimator, [0, 1, 2, 3])
+    two_degrees = bench.sweep_shift_px(rig, bench.perturbed_rig(rig, "rotation", 2.0, directions, [0, 1, 2, 3]),
+                                       estimator, [0, 1, 2, 3])
+    assert 0.1 < one_degree < 1.0 and two_degrees == pytest.approx(2 * one_degree, rel=0.02)
+
+
+def test_check_calibration_error_prints_a_row_per_error(tmp_path):
+    """The bring-up guide's calibration table comes from this script: a row per kind, cameras and
+    size, the sweep shift growing with the size, and the plot."""
+    import numpy as np
+
+    from freeomnimvs_ros.core.data.omnimvs import write_config, write_sample
+    from freeomnimvs_ros.core.geometry import default_rig_path, load_rig
+
+    root = tmp_path / "tiny_things"
+    write_config(root, load_rig(default_rig_path()).scaled(48, 50), 1, 1)
+    rng = np.random.default_rng(0)
+    write_sample(root, 1, [rng.integers(0, 255, (48, 50), dtype=np.uint8) for _ in range(4)],
+                 np.full((320, 640), 1 / 8.0, np.float32))
+    png, rows_json = tmp_path / "calibration.png", tmp_path / "rows.json"
+    out = _run("check_calibration_error.py", "--data", str(root), "--split", "all", "--kinds", "rotation", "center",
+               "--levels", "0.5", "2", "--threads", "1", "--out", str(png), "--json", str(rows_json))
+    rows = re.findall(r"^\s*(\w+)\s+(all|one|-)\s+([\d.]+)\s+(\S*)\s+([\d.]+)\s+([\d.]+)", out, re.M)
+    assert [r[:3] for r in rows] == [("none", "-", "0")] + [
+        (kind, cameras, size) for cameras in ("all", "one") for kind in ("rotation", "center") for size in ("0.5", "2")
+    ], out
+    shifts = {r[:3]: float(r[4]) for r in rows}
+    assert shifts[("none", "-", "0")] == 0.0
+    for cameras in ("all", "one"):
+        assert 0 < shifts[("rotation", cameras, "0.5")] < shifts[("rotation", cameras, "2")]
+        # at 48 x 50 a few samples fall out of the image, so "about" the size
+        assert shifts[("center", cameras, "2")] == pytest.approx(2.0, abs=0.01)
+    import json
+
+    saved = json.loads(rows_json.read_text())
+    assert len(saved) == 9 and all(np.isfinite(r["mae"]) for r in saved)
+    assert png.stat().st_size > 5_000

@@ -33,6 +33,7 @@ from .cli import run_cli
 from .config import PRECISIONS
 from .data.omnimvs import DatasetError, OmniMVSDataset
 from .data.samples import ModelSampleSet, erp_nearest_lookup, erp_targets, gt_erp
+from .geometry.rig import RigCalibration
 from .inference import DepthEstimator
 from .metrics import (
     METRIC_NAMES, NUM_BINS, PUBLISHED_METRIC_NAMES, MetricAccumulator, format_table, invdepth_to_index, json_numbers,
@@ -47,15 +48,23 @@ EVAL_GRIDS = ("model", "gt")
 def evaluate_dataset(
     estimator: DepthEstimator, root: str, split: str | None, out_dir: Path | None, num_images: int = 3,
     max_frames: int | None = None, show_progress: bool = True, grid: str = "model",
+    rig: RigCalibration | None = None,
 ) -> dict[str, float]:
-    """Metrics of ``estimator`` on one dataset; ``grid``: the evaluation grid (module docstring)."""
+    """Metrics of ``estimator`` on one dataset; ``grid``: the evaluation grid (module docstring).
+
+    ``rig``: the calibration the estimator is given, by default the dataset's own; another one
+    (at any image size) measures what an error in the calibration costs
+    (``benchmarks/check_calibration_error.py``). The ground truth and the sweep's depth range
+    stay the dataset's."""
     if grid not in EVAL_GRIDS:
         raise ValueError(f"grid must be one of {EVAL_GRIDS}, got {grid!r}")
     if max_frames is not None and max_frames < 1:
         raise ValueError(f"--max-frames must be >= 1, got {max_frames}")
     dataset = OmniMVSDataset(root, split=split)
     samples = ModelSampleSet(dataset, estimator.model_cfg)
-    estimator.set_rig(dataset.rig)
+    if rig is not None and rig.num_views != dataset.rig.num_views:
+        raise ValueError(f"rig has {rig.num_views} cameras, {root} has {dataset.rig.num_views}")
+    estimator.set_rig(dataset.rig if rig is None else rig)
     min_depth = dataset.rig.min_depth
     acc = MetricAccumulator(min_depth=min_depth)
     n = len(samples) if max_frames is None else min(max_frames, len(samples))
