@@ -42,6 +42,7 @@ from freeomnimvs_ros.core.allocator import has_glibc_malloc  # noqa: E402
 from freeomnimvs_ros.core.config import NodeConfig, SynthConfig, to_dict  # noqa: E402
 from freeomnimvs_ros.core.data.samples import erp_targets  # noqa: E402
 from freeomnimvs_ros.core.data.synth.render import SynthRenderer  # noqa: E402
+from freeomnimvs_ros.core.geometry.accuracy import intrinsics_offset  # noqa: E402
 from freeomnimvs_ros.core.geometry.camera import EquidistantCamera  # noqa: E402
 from freeomnimvs_ros.core.geometry.erp import erp_rays  # noqa: E402
 from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig  # noqa: E402
@@ -1436,6 +1437,20 @@ def test_camera_info(ros, scene):
     assert node.calibration_rebuilds == rebuilds + 1
     intrinsics = {i: {kv.key: kv.value for kv in harness.camera_status(i).values}["intrinsics"] for i in range(4)}
     assert intrinsics == {0: "camera_info", 1: "rig_calibration", 2: "rig_calibration", 3: "rig_calibration"}
+    # the ideal lens of this CameraInfo is not the packaged rig's camera 1: a warning and /diagnostics
+    # say how far apart the two calibrations put its pixels
+    offset = intrinsics_offset(node.base_rig, 0, cam)
+    assert offset.over_a_step
+    assert harness.wait_for(lambda: harness.error_logs("camera 1's CameraInfo intrinsics put its pixels "
+                                                       f"{offset.offset_px:.2f} px", level=Log.WARN), 5)
+    assert harness.error_logs("if the rig YAML's are the calibration you trust, set use_camera_info: false",
+                              level=Log.WARN)
+
+    def offsets():
+        return [{kv.key: kv.value for kv in harness.camera_status(i).values}["camera_info_offset_px"] for i in range(4)]
+
+    assert harness.wait_for(lambda: offsets()[0] != "n/a", 5)
+    assert offsets() == [f"{offset.offset_px:.2f} (one depth step: {offset.step_px:.2f})", "n/a", "n/a", "n/a"]
     # a sweep table that cannot be built (out of memory) keeps the calibration in use, and the same
     # CameraInfo is applied when it comes again
     set_rig, rig_before = node.estimator.set_rig, node.estimator.rig

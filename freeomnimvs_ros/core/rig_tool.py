@@ -9,9 +9,9 @@ the baseline of every pair, and where on the ERP band the rig can give depth at 
 of it that at least two cameras see, at the sweep's farthest, middle and nearest hypotheses
 (the network needs two views of a point; its pair masking leaves the rest without an estimate),
 and how accurate the calibration must be: the parallax of one depth step on the shortest pair
-(:func:`depth_step_parallax`). It warns about what usually is a mistake: positions in millimetres, two cameras at one place, a
-rig frame whose "down" is not the cameras' down (DESIGN.md: x right, y down, z forward), a min
-depth inside the rig, little two-view coverage. ``--out`` writes the coverage as a picture.
+(:mod:`~freeomnimvs_ros.core.geometry.accuracy`). It warns about what usually is a mistake:
+positions in millimetres, two cameras at one place, a rig frame whose "down" is not the cameras'
+down (DESIGN.md: x right, y down, z forward), a min depth inside the rig, little two-view coverage. ``--out`` writes the coverage as a picture.
 Exit status 0 (warnings included), 2 for a rig that does not load.
 
 ``from-kalibr`` writes the rig of a Kalibr ``camchain.yaml`` (pinhole + equidistant or ds cameras; the
@@ -32,6 +32,7 @@ import numpy as np
 
 from .cli import run_cli
 from .config import ErpConfig, ModelConfig
+from .geometry.accuracy import SAME_PLACE_M, depth_step_parallax, pixels_per_degree_at_centre
 from .geometry.erp import InvDepthHypotheses, rig_to_ros
 from .geometry.rig import RigCalibration, load_rig
 from .geometry.sweep import build_sweep_grid
@@ -39,7 +40,6 @@ from .metrics import NUM_BINS
 
 COVERAGE_HYPOTHESES = 5  # inverse depths 0 (far), ..., 1 / min_depth (near): index 0, middle, last reported
 FAR_FROM_CENTRE_M = 5.0  # a camera farther than this from the rig centre: poses in millimetres?
-SAME_PLACE_M = 0.01  # two cameras closer than this: no baseline
 TILT_WARN_DEG = 30.0  # cameras' mean "down" axis this far off the rig's +y
 MIN_TWO_VIEW_SHARE = 0.5  # of the ERP band, at the far hypothesis
 
@@ -66,29 +66,9 @@ class RigReport:
     pairs: list[str]
     coverage: list[CoverageAt]
     warnings: list[str] = field(default_factory=list)
-    depth_step_deg: float = math.nan  # parallax of one index step on the shortest pair (:func:`depth_step_parallax`)
+    depth_step_deg: float = math.nan  # parallax of one depth step on the shortest pair (geometry.accuracy)
     depth_step_pair: str = ""
     depth_step_px: float = math.nan  # that angle in pixels near the image centre of the pair's first camera
-
-
-def depth_step_parallax(rig: RigCalibration) -> tuple[float, str]:
-    """The parallax (degrees) of one step of the 192-bin inverse-depth index on the rig's shortest
-    pair, and that pair (``"1-2"``); (nan, "") when no two cameras are apart.
-
-    Two cameras a baseline ``b`` apart see a point at inverse depth ``q`` under directions that
-    differ by up to ``b q`` rad (a point square to the baseline); the index spans 0 .. 1 / min_depth in
-    NUM_BINS - 1 steps. A calibration error of that angle in one camera's direction (a turned camera,
-    a principal point off by that many pixels' worth) moves this pair's depth by about one step:
-    the scale of ``benchmarks/check_calibration_error.py``'s table for another rig.
-    """
-    best = (math.inf, "")
-    for a, b in itertools.combinations(rig.cameras, 2):
-        baseline = float(np.linalg.norm(a.translation - b.translation))
-        if SAME_PLACE_M <= baseline < best[0]:
-            best = (baseline, f"{a.cam_id}-{b.cam_id}")
-    if math.isinf(best[0]):
-        return math.nan, ""
-    return math.degrees(best[0] / rig.min_depth / (NUM_BINS - 1)), best[1]
 
 
 def check_rig(rig: RigCalibration, erp: ErpConfig) -> RigReport:
@@ -119,17 +99,8 @@ def check_rig(rig: RigCalibration, erp: ErpConfig) -> RigReport:
     step_px = math.nan
     if step_pair:
         camera = next(c for c in rig.cameras if c.cam_id == int(step_pair.split("-")[0])).camera
-        step_px = _pixels_per_degree_at_centre(camera) * step_deg
+        step_px = pixels_per_degree_at_centre(camera) * step_deg
     return RigReport(cameras, pairs, coverage, warnings, step_deg, step_pair, step_px)
-
-
-def _pixels_per_degree_at_centre(camera) -> float:
-    """How far (px) a ray one degree off the optical axis lands from the axis' pixel."""
-    one_degree = math.radians(1.0)
-    rays = np.array([[0.0, 0.0, 1.0], [math.sin(one_degree), 0.0, math.cos(one_degree)],
-                     [0.0, math.sin(one_degree), math.cos(one_degree)]])
-    px, _ = camera.project(rays)
-    return float(np.mean([np.linalg.norm(px[1] - px[0]), np.linalg.norm(px[2] - px[0])]))
 
 
 def pose_warnings(rig: RigCalibration) -> list[str]:

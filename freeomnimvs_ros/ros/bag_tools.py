@@ -730,6 +730,7 @@ def evaluate_bag(
     from ..core.config import PRECISIONS, valid_image_white_level, valid_max_depth_ratio, valid_min_confidence
     from ..core.data.samples import erp_targets
     from ..core.evaluate import colorize_error
+    from ..core.geometry.accuracy import intrinsics_offset
     from ..core.inference import DepthEstimator
     from ..core.output_filter import filter_depth
     from ..core.metrics import (
@@ -837,7 +838,12 @@ def evaluate_bag(
                         continue
                     try:
                         seen_keys[i] = _info_key_or_marker(info)
-                        rig = rig.with_camera(i, camera_from_info(info, rig.cameras[i].camera, image_hw[i]))
+                        info_camera = camera_from_info(info, rig.cameras[i].camera, image_hw[i])
+                        offset = intrinsics_offset(rig, i, info_camera)
+                        if offset is not None and offset.over_a_step:  # the node warns about this too
+                            report.notes.append(f"{offset.text()}: the replay uses the CameraInfo's "
+                                                "(--no-camera-info: the rig YAML's)")
+                        rig = rig.with_camera(i, info_camera)
                         applied.append(i)
                     except CameraInfoError as exc:
                         count_bad(name, str(exc))

@@ -47,6 +47,7 @@ from std_msgs.msg import Header
 
 from freeomnimvs_ros.core.allocator import keep_large_blocks
 from freeomnimvs_ros.core.config import ConfigError, NodeConfig, model_preset
+from freeomnimvs_ros.core.geometry.accuracy import IntrinsicsOffset, intrinsics_offset
 from freeomnimvs_ros.core.geometry.rig import RigCalibration, default_rig_path, load_rig
 from freeomnimvs_ros.core.output_filter import filter_depth
 from freeomnimvs_ros.ros.camera_health import CameraHealth, FrameVerdict, HealthThresholds, LowBitDepthProbe, rate_hz
@@ -274,6 +275,7 @@ class DepthPipeline:
                     "change the ERP grid")
         self._calib_hw = [(c.camera.height, c.camera.width) for c in self.base_rig.cameras]
         self._info_cameras: dict[int, Any] = {}  # camera index -> model from CameraInfo (applied)
+        self._info_offsets: dict[int, IntrinsicsOffset | None] = {}  # how far each applied one is from the rig YAML's
         self.calibration_rebuilds = 0
         optional = {CONFIDENCE_TOPIC: cfg.publish_confidence, SCAN_TOPIC: cfg.publish_scan,
                     DEPTH_COLORMAP_TOPIC: cfg.publish_depth_colormap}
@@ -397,6 +399,16 @@ class DepthPipeline:
         """How much of camera ``i``'s image its rig ``invalid_mask`` leaves out ("none" without one)."""
         pixels = self.estimator.rig.cameras[i].invalid_pixels
         return "none" if pixels is None else f"{100 * float(pixels.mean()):.0f} % of its image"
+
+    def _info_offset_text(self, i: int) -> str:
+        """How far camera ``i``'s CameraInfo intrinsics put its pixels from the rig YAML's ("n/a" when
+        the rig's are in use). Called with the lock held."""
+        if i not in self._info_offsets:
+            return "n/a"
+        offset = self._info_offsets[i]
+        if offset is None:
+            return "not compared: the rig YAML's camera has another aspect ratio"
+        return f"{offset.offset_px:.2f} (one depth step: {offset.step_px:.2f})"
 
     def _load_rig(self, cfg: NodeConfig) -> RigCalibration:
         from freeomnimvs_ros.core.rig_tool import pose_warnings
@@ -756,12 +768,22 @@ class DepthPipeline:
             return
         self._info_cameras = info_cameras
         self.calibration_rebuilds += 1
+        # two calibrations of one camera that disagree by more than a depth step: the depth is only as
+        # good as the one in use, and a driver's factory CameraInfo next to a Kalibr rig YAML is common
+        offsets = {i: intrinsics_offset(self.base_rig, i, info_cameras[i]) for i in sorted(pending) if i in info_cameras}
         with self._lock:
             self._calib_hw = [(c.camera.height, c.camera.width) for c in rig.cameras]
+            self._info_offsets = {**self._info_offsets, **offsets}
         self.get_logger().info(
             f"CameraInfo intrinsics in use for camera(s) {[i + 1 for i in sorted(self._info_cameras)]}; "
             f"sweep table ready in {time.perf_counter() - start:.2f} s"
         )
+        for offset in offsets.values():
+            if offset is not None and offset.over_a_step:
+                self.get_logger().warn(
+                    f"{offset.text()}: the node uses the CameraInfo's; if the rig YAML's are the calibration you "
+                    "trust, set use_camera_info: false, else put the CameraInfo's into the rig YAML "
+                    "(docs/bringup.md, \"How accurate the calibration must be\")")
 
     def _full_images(self, job: _Job) -> list[np.ndarray | None]:
         """The set's images at full size, deferred JPEGs decoded now. A frame that cannot be decoded
@@ -897,6 +919,7 @@ class DepthPipeline:
                     _kv("corrupt_frames", dict(h.corrupt_verdicts)),
                     _kv("sync_dropped_unmatched", self.sync.dropped_unmatched[i]),
                     _kv("intrinsics", "camera_info" if i in self._info_cameras else "rig_calibration"),
+                    _kv("camera_info_offset_px", self._info_offset_text(i)),
                     _kv("invalid_mask", self._invalid_mask_text(i)),
                 ]
                 statuses.append(status)
