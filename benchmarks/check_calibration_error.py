@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from freeomnimvs_ros.core.checkpoint import default_checkpoint_path
+from freeomnimvs_ros.core.config import ModelConfig
 from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset
 from freeomnimvs_ros.core.evaluate import evaluate_dataset
 from freeomnimvs_ros.core.geometry.camera import OcamCamera
@@ -60,7 +61,7 @@ SHOWN = ("mae", "rmse", "bad1", "bad3", "pub_mae")
 def _ocam_moved(camera: OcamCamera, shift_xy: np.ndarray, radius_scale: float) -> OcamCamera:
     """``camera`` with its principal point moved by ``shift_xy`` px and its image radius scaled."""
     if not isinstance(camera, OcamCamera):
-        raise SystemExit(f"center and focal errors are written for ocam cameras, this rig has {camera.model_name}")
+        raise ValueError(f"center and focal errors are written for ocam cameras, this rig has {camera.model_name}")
     return OcamCamera(
         # the same ray at s times the radius: rho'(t) = s rho(t), and z'(r) = s z(r / s) keeps the
         # ray (v, u, -z) in proportion
@@ -95,11 +96,11 @@ def perturbed_rig(rig: RigCalibration, kind: str, size: float, directions: np.nd
     return dataclasses.replace(rig, cameras=cams)
 
 
-def sweep_shift_px(true_rig: RigCalibration, wrong_rig: RigCalibration, estimator: DepthEstimator,
+def sweep_shift_px(true_rig: RigCalibration, wrong_rig: RigCalibration, cfg: ModelConfig,
                    cameras: list[int]) -> float:
-    """Mean distance (px at the rig's image size) between where the sweep samples the cameras
-    ``cameras`` with the wrong calibration and with the true one, over samples in view in both."""
-    cfg = estimator.model_cfg
+    """Mean distance (px at the rig's image size) between where the sweep of a ``cfg`` network samples
+    the cameras ``cameras`` with the wrong calibration and with the true one, over samples in view
+    in both; nan when there is none."""
     true_grid = build_sweep_grid(true_rig, cfg.sweep_erp, cfg.sweep_num_invdepth)
     wrong_grid = build_sweep_grid(wrong_rig, cfg.sweep_erp, cfg.sweep_num_invdepth)
     dists = []
@@ -110,7 +111,8 @@ def sweep_shift_px(true_rig: RigCalibration, wrong_rig: RigCalibration, estimato
         px_wrong = (wrong_grid.grid[v] + 1) / 2 * size_xy - 0.5
         both = true_grid.valid[v] & wrong_grid.valid[v]
         dists.append(np.linalg.norm(px_wrong - px_true, axis=-1)[both])
-    return float(np.concatenate(dists).mean())
+    dists = np.concatenate(dists)
+    return float(dists.mean()) if dists.size else math.nan
 
 
 def _plot(rows: list[dict], path: str) -> None:
@@ -160,6 +162,10 @@ def main(argv: list[str] | None = None) -> int:
 
     dataset = OmniMVSDataset(args.data, split=args.split)
     true_rig = dataset.rig
+    not_ocam = sorted({c.camera.model_name for c in true_rig.cameras if not isinstance(c.camera, OcamCamera)})
+    if not_ocam and {"center", "focal"} & set(args.kinds):
+        p.error(f"center and focal errors are written for ocam cameras, {args.data} has {', '.join(not_ocam)}: "
+                "leave them out of --kinds")
     checkpoint = default_checkpoint_path() if args.checkpoint == "default" else args.checkpoint
     rng = np.random.default_rng(args.seed)
     directions = {kind: rng.normal(size=(true_rig.num_views, 3)) for kind in KINDS}
@@ -188,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
             for kind in args.kinds:
                 for size in args.levels or LEVELS[kind]:
                     rig = perturbed_rig(true_rig, kind, size, directions[kind], wrong)
-                    run(kind, cameras, size, rig, sweep_shift_px(true_rig, rig, estimator, wrong))
+                    run(kind, cameras, size, rig, sweep_shift_px(true_rig, rig, estimator.model_cfg, wrong))
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
         print(f"wrote {args.json}")

@@ -121,9 +121,9 @@ def test_calibration_errors_have_the_size_asked_for():
     rig = load_rig(default_rig_path()).scaled(96, 100)
     cam = rig.cameras[1]
     direction = np.array([0.6, -0.8, 0.0])
-    turned = bench.perturbed_camera(cam, "rotation", 0.5, direction)
-    angle = np.degrees(np.linalg.norm(rotation_to_rodrigues(cam.rotation.T @ turned.rotation)))
-    assert angle == pytest.approx(0.5, abs=1e-9)
+    turned = bench.perturbed_camera(cam, "rotation", 0.5, direction)  # about the axis in the camera's frame
+    np.testing.assert_allclose(rotation_to_rodrigues(cam.rotation.T @ turned.rotation), direction * np.radians(0.5),
+                               atol=1e-12)
     moved = bench.perturbed_camera(cam, "translation", 20.0, direction)
     assert np.linalg.norm(moved.translation - cam.translation) == pytest.approx(0.020, abs=1e-12)
     # the principal point: the optical axis lands size px away, along the direction's image part
@@ -152,22 +152,22 @@ def test_calibration_error_sweep_shift_is_the_pixel_error(tmp_path):
     an untouched rig by nothing; only the cameras named are changed and measured."""
     import numpy as np
 
+    from freeomnimvs_ros.core.config import ModelConfig
     from freeomnimvs_ros.core.geometry import default_rig_path, load_rig
-    from freeomnimvs_ros.core.inference import DepthEstimator
 
     bench = _calibration_error_module()
     rig = load_rig(default_rig_path()).scaled(96, 100)
-    estimator = DepthEstimator(checkpoint=None, rig=rig, cache_dir=tmp_path)
+    cfg = ModelConfig()
     directions = np.tile([1.0, 0.0, 0.0], (4, 1))
     wrong = bench.perturbed_rig(rig, "center", 1.5, directions, [0])
     assert wrong.cameras[1:] == rig.cameras[1:] and wrong.cameras[0] != rig.cameras[0]
-    assert bench.sweep_shift_px(rig, wrong, estimator, [0]) == pytest.approx(1.5, abs=1e-3)
-    assert bench.sweep_shift_px(rig, rig, estimator, [0, 1, 2, 3]) == 0.0
+    assert bench.sweep_shift_px(rig, wrong, cfg, [0]) == pytest.approx(1.5, abs=1e-3)
+    assert bench.sweep_shift_px(rig, rig, cfg, [0, 1, 2, 3]) == 0.0
     # a small turn moves the samples in proportion to its angle (about 0.3 px per degree at 96 x 100)
     one_degree = bench.sweep_shift_px(rig, bench.perturbed_rig(rig, "rotation", 1.0, directions, [0, 1, 2, 3]),
-                                      estimator, [0, 1, 2, 3])
+                                      cfg, [0, 1, 2, 3])
     two_degrees = bench.sweep_shift_px(rig, bench.perturbed_rig(rig, "rotation", 2.0, directions, [0, 1, 2, 3]),
-                                       estimator, [0, 1, 2, 3])
+                                       cfg, [0, 1, 2, 3])
     assert 0.1 < one_degree < 1.0 and two_degrees == pytest.approx(2 * one_degree, rel=0.02)
 
 
@@ -179,14 +179,26 @@ def test_check_calibration_error_prints_a_row_per_error(tmp_path):
     from freeomnimvs_ros.core.data.omnimvs import write_config, write_sample
     from freeomnimvs_ros.core.geometry import default_rig_path, load_rig
 
+    import torch
+
+    from freeomnimvs_ros.core.checkpoint import save_checkpoint
+    from freeomnimvs_ros.core.config import ErpConfig, ModelConfig
+    from freeomnimvs_ros.core.model import FreeOmniMVS
+
     root = tmp_path / "tiny_things"
     write_config(root, load_rig(default_rig_path()).scaled(48, 50), 1, 1)
     rng = np.random.default_rng(0)
     write_sample(root, 1, [rng.integers(0, 255, (48, 50), dtype=np.uint8) for _ in range(4)],
                  np.full((320, 640), 1 / 8.0, np.float32))
+    torch.manual_seed(0)  # a tiny untrained network: the rows, not the errors, are under test
+    tiny = ModelConfig(input_height=48, input_width=50, erp=ErpConfig(16, 64, 45.0), num_invdepth=8,
+                       feature_channels=8, encoder_width=8, encoder_dilations=(1,), hidden_channels=8,
+                       context_channels=8, iterations=2, corr_levels=1, corr_radius=1)
+    save_checkpoint(tmp_path / "tiny.pt", FreeOmniMVS(tiny))
     png, rows_json = tmp_path / "calibration.png", tmp_path / "rows.json"
     out = _run("check_calibration_error.py", "--data", str(root), "--split", "all", "--kinds", "rotation", "center",
-               "--levels", "0.5", "2", "--threads", "1", "--out", str(png), "--json", str(rows_json))
+               "--levels", "0.5", "2", "--threads", "1", "--checkpoint", str(tmp_path / "tiny.pt"),
+               "--out", str(png), "--json", str(rows_json))
     rows = re.findall(r"^\s*(\w+)\s+(all|one|-)\s+([\d.]+)\s+(\S*)\s+([\d.]+)\s+([\d.]+)", out, re.M)
     assert [r[:3] for r in rows] == [("none", "-", "0")] + [
         (kind, cameras, size) for cameras in ("all", "one") for kind in ("rotation", "center") for size in ("0.5", "2")

@@ -55,12 +55,12 @@ def test_pixels_per_degree_at_the_centre_of_an_equidistant_camera_is_its_focal_l
 def test_the_depth_step_is_the_shortest_baseline_over_min_depth_in_191_steps():
     rig = load_rig(default_rig_path())
     step, pair = depth_step_parallax(rig)
-    assert pair == "1-2" and step == pytest.approx(math.degrees(0.6 * math.sqrt(2) / 1.65 / 191))
+    assert [c.cam_id for c in pair] == [1, 2] and step == pytest.approx(math.degrees(0.6 * math.sqrt(2) / 1.65 / 191))
     nearer = dataclasses.replace(rig, min_depth=rig.min_depth / 2)
     assert depth_step_parallax(nearer)[0] == pytest.approx(2 * step)
     one_place = dataclasses.replace(rig, cameras=[dataclasses.replace(c, translation=np.zeros(3)) for c in rig.cameras])
     step, pair = depth_step_parallax(one_place)
-    assert math.isnan(step) and pair == ""
+    assert math.isnan(step) and pair is None
 
 
 def test_a_camera_info_is_compared_with_the_rig_camera_at_the_images_size():

@@ -160,7 +160,7 @@ def test_the_depth_step_parallax_scales_with_baseline_and_min_depth(capsys):
     """``omni_rig check``'s calibration line: one step of the 192-bin index is baseline / min depth / 191
     rad of parallax on the shortest pair, in degrees and in pixels near that camera's image centre."""
     sunny = check_rig(load_rig(default_rig_path()), ERP)
-    assert sunny.depth_step_pair == "1-2"
+    assert sunny.depth_step_pair == (1, 2)
     assert sunny.depth_step_deg == pytest.approx(math.degrees(0.6 * math.sqrt(2) / 1.65 / 191), rel=1e-6)
     assert 0.4 < sunny.depth_step_px < 0.7  # 768 x 800 images, 220 deg
     small = check_rig(_rig(), ERP)  # 0.3 m out, min depth 1 m
@@ -171,7 +171,7 @@ def test_the_depth_step_parallax_scales_with_baseline_and_min_depth(capsys):
     assert check_rig(_rig(min_depth=2.0), ERP).depth_step_deg == pytest.approx(small.depth_step_deg / 2)
     # camera 2 moved onto camera 1: their pair has no baseline and is passed over
     same = check_rig(_rig(same_place=True), ERP)
-    assert same.depth_step_pair == "1-4" and same.depth_step_deg == pytest.approx(small.depth_step_deg)
+    assert same.depth_step_pair == (1, 4) and same.depth_step_deg == pytest.approx(small.depth_step_deg)
     assert main(["check", str(default_rig_path()), "--erp", "24x96"]) == 0
     line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("calibration accuracy"))
     assert "0.154 deg of parallax on the shortest pair, cameras 1-2" in line and "px near camera 1's" in line

@@ -627,9 +627,10 @@ def test_evaluate_on_the_gt_grid_reads_each_gt_map_once(tiny_dataset, monkeypatc
     assert sorted(reads) == [1, 2, 3, 4]
 
 
-def test_evaluate_with_another_calibration_uses_it_and_the_datasets_depth_range(tiny_dataset):
+def test_evaluate_with_another_calibration_samples_with_it(tiny_dataset):
     """``evaluate_dataset(rig=)``: the estimator samples with the rig given (here every camera turned
-    by 2 degrees); the ground truth and the pixels scored stay the dataset's."""
+    by 2 degrees); the ground truth and the pixels scored stay the dataset's, and a rig of another
+    camera count or min depth (another index domain) is refused."""
     from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset
     from freeomnimvs_ros.core.evaluate import evaluate_dataset
     from freeomnimvs_ros.core.geometry.rig import rodrigues
@@ -639,18 +640,22 @@ def test_evaluate_with_another_calibration_uses_it_and_the_datasets_depth_range(
     turn = rodrigues([0.0, math.radians(2.0), 0.0])
     wrong = dataclasses.replace(true_rig, cameras=[dataclasses.replace(c, rotation=c.rotation @ turn)
                                                   for c in true_rig.cameras])
+    torch.manual_seed(0)  # some random tiny networks give inverse depth 0 everywhere, whatever the rig
     est = DepthEstimator(TINY, true_rig, checkpoint=None, device="cpu")
     right = evaluate_dataset(est, str(tiny_dataset), None, None, show_progress=False)
     assert est.rig.fingerprint() == true_rig.fingerprint()
     off = evaluate_dataset(est, str(tiny_dataset), None, None, show_progress=False, rig=wrong)
-    assert est.rig is wrong and not np.array_equal(est.sweep.grid, build_sweep_grid(true_rig, TINY.sweep_erp,
-                                                                                    TINY.sweep_num_invdepth).grid)
+    assert est.rig is wrong
+    np.testing.assert_array_equal(est.sweep.grid, build_sweep_grid(wrong, TINY.sweep_erp, TINY.sweep_num_invdepth).grid)
     assert off["n_valid"] == right["n_valid"] and off["mae"] != right["mae"]
     again = evaluate_dataset(est, str(tiny_dataset), None, None, show_progress=False, rig=true_rig)
     assert again["mae"] == pytest.approx(right["mae"], abs=1e-6)  # back to the dataset's own: the same result
     three = dataclasses.replace(true_rig, cameras=true_rig.cameras[:3])
     with pytest.raises(ValueError, match="rig has 3 cameras"):
         evaluate_dataset(est, str(tiny_dataset), None, None, show_progress=False, rig=three)
+    nearer = dataclasses.replace(true_rig, min_depth=true_rig.min_depth / 2)
+    with pytest.raises(ValueError, match="different index domains"):
+        evaluate_dataset(est, str(tiny_dataset), None, None, show_progress=False, rig=nearer)
 
 
 def test_evaluate_on_the_gt_grid_counts_gt_pixels_and_agrees_with_the_model_grid(tiny_dataset):

@@ -53,9 +53,8 @@ def evaluate_dataset(
     """Metrics of ``estimator`` on one dataset; ``grid``: the evaluation grid (module docstring).
 
     ``rig``: the calibration the estimator is given, by default the dataset's own; another one
-    (at any image size) measures what an error in the calibration costs
-    (``benchmarks/check_calibration_error.py``). The ground truth and the sweep's depth range
-    stay the dataset's."""
+    (at any image size of the same aspect ratio, with the dataset's min depth) measures what an
+    error in the calibration costs (``benchmarks/check_calibration_error.py``)."""
     if grid not in EVAL_GRIDS:
         raise ValueError(f"grid must be one of {EVAL_GRIDS}, got {grid!r}")
     if max_frames is not None and max_frames < 1:
@@ -64,6 +63,9 @@ def evaluate_dataset(
     samples = ModelSampleSet(dataset, estimator.model_cfg)
     if rig is not None and rig.num_views != dataset.rig.num_views:
         raise ValueError(f"rig has {rig.num_views} cameras, {root} has {dataset.rig.num_views}")
+    if rig is not None and rig.min_depth != dataset.rig.min_depth:  # the index domain of the metrics
+        raise ValueError(f"rig has min depth {rig.min_depth:g} m, {root} {dataset.rig.min_depth:g} m: the "
+                         "estimate and the ground truth would be in different index domains")
     estimator.set_rig(dataset.rig if rig is None else rig)
     min_depth = dataset.rig.min_depth
     acc = MetricAccumulator(min_depth=min_depth)

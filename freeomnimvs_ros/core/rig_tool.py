@@ -67,7 +67,7 @@ class RigReport:
     coverage: list[CoverageAt]
     warnings: list[str] = field(default_factory=list)
     depth_step_deg: float = math.nan  # parallax of one depth step on the shortest pair (geometry.accuracy)
-    depth_step_pair: str = ""
+    depth_step_pair: tuple[int, int] | None = None  # the shortest pair's cam_ids
     depth_step_px: float = math.nan  # that angle in pixels near the image centre of the pair's first camera
 
 
@@ -96,11 +96,10 @@ def check_rig(rig: RigCalibration, erp: ErpConfig) -> RigReport:
         warnings.append(f"only {100 * coverage[0].share(2):.0f} % of the ERP band is seen by two cameras or more, far "
                         "away: the rest gets no depth (poses or fields of view wrong?)")
     step_deg, step_pair = depth_step_parallax(rig)
-    step_px = math.nan
-    if step_pair:
-        camera = next(c for c in rig.cameras if c.cam_id == int(step_pair.split("-")[0])).camera
-        step_px = pixels_per_degree_at_centre(camera) * step_deg
-    return RigReport(cameras, pairs, coverage, warnings, step_deg, step_pair, step_px)
+    if step_pair is None:
+        return RigReport(cameras, pairs, coverage, warnings)
+    step_px = pixels_per_degree_at_centre(step_pair[0].camera) * step_deg
+    return RigReport(cameras, pairs, coverage, warnings, step_deg, (step_pair[0].cam_id, step_pair[1].cam_id), step_px)
 
 
 def pose_warnings(rig: RigCalibration) -> list[str]:
@@ -232,10 +231,11 @@ def print_rig_check(rig: RigCalibration, name: str, erp: ErpConfig, picture: str
     for c in report.coverage:
         print(f"  {c.label:>6} ({c.depth_text}): 2+ cameras {100 * c.share(2):5.1f} %, 3+ {100 * c.share(3):5.1f} %, "
               f"none {100 * (c.views == 0).mean():5.1f} %")
-    if not math.isnan(report.depth_step_deg):
+    if report.depth_step_pair is not None:
+        first, second = report.depth_step_pair
         print(f"calibration accuracy: one depth step (1/{NUM_BINS - 1} of the inverse-depth range) is "
-              f"{report.depth_step_deg:.3f} deg of parallax on the shortest pair, cameras {report.depth_step_pair} "
-              f"({report.depth_step_px:.2f} px near camera {report.depth_step_pair.split('-')[0]}'s image centre); a "
+              f"{report.depth_step_deg:.3f} deg of parallax on the shortest pair, cameras {first}-{second} "
+              f"({report.depth_step_px:.2f} px near camera {first}'s image centre); a "
               "camera's calibration off by that angle moves its depth by about a step (docs/bringup.md, "
               "\"How accurate the calibration must be\")")
     for warning in report.warnings:

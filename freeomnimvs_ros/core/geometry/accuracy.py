@@ -18,22 +18,22 @@ import numpy as np
 
 from ..metrics import NUM_BINS
 from .camera import CameraModel
-from .rig import RigCalibration
+from .rig import RigCalibration, RigCamera
 
 SAME_PLACE_M = 0.01  # two cameras closer than this have no baseline to speak of
 
 
-def depth_step_parallax(rig: RigCalibration) -> tuple[float, str]:
-    """The parallax (degrees) of one depth step on the rig's shortest pair, and that pair
-    (``"1-2"``); (nan, "") when no two cameras are ``SAME_PLACE_M`` apart."""
-    best = (math.inf, "")
+def depth_step_parallax(rig: RigCalibration) -> tuple[float, tuple[RigCamera, RigCamera] | None]:
+    """The parallax (degrees) of one depth step on the rig's shortest pair, and that pair;
+    (nan, None) when no two cameras are ``SAME_PLACE_M`` apart."""
+    shortest, pair = math.inf, None
     for a, b in itertools.combinations(rig.cameras, 2):
         baseline = float(np.linalg.norm(a.translation - b.translation))
-        if SAME_PLACE_M <= baseline < best[0]:
-            best = (baseline, f"{a.cam_id}-{b.cam_id}")
-    if math.isinf(best[0]):
-        return math.nan, ""
-    return math.degrees(best[0] / rig.min_depth / (NUM_BINS - 1)), best[1]
+        if SAME_PLACE_M <= baseline < shortest:
+            shortest, pair = baseline, (a, b)
+    if pair is None:
+        return math.nan, None
+    return math.degrees(shortest / rig.min_depth / (NUM_BINS - 1)), pair
 
 
 def pixels_per_degree_at_centre(camera: CameraModel) -> float:
