@@ -128,8 +128,9 @@ def _plot(rows: list[dict], path: str) -> None:
             for cameras, style in (("all", "-o"), ("one", "--s")):
                 sel = [r for r in rows if r["kind"] == kind and r["cameras"] == cameras]
                 if sel:
+                    label = f"{kind} ({'all cameras' if cameras == 'all' else 'one camera'})"
                     ax.plot([0.0] + [r["sweep_shift_px"] for r in sel], [base[metric]] + [r[metric] for r in sel],
-                            style, color=colour, ms=4, label=f"{kind} ({cameras} camera{'s' if cameras == 'all' else ''})")
+                            style, color=colour, ms=4, label=label)
         ax.set_xscale("symlog", linthresh=0.1)
         ax.set_xlabel("sweep shift in the wrong cameras (px at the calibration's size)")
         ax.set_ylabel(label)

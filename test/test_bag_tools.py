@@ -646,7 +646,8 @@ def test_camera_info_is_checked_against_the_bags_images_not_the_rig_yaml(checkpo
 
 def test_a_camera_info_that_disagrees_with_the_rig_yaml_is_named(checkpoint, tmp_path):
     """As the node warns: camera 2's CameraInfo puts its principal point 2 px from the rig YAML's,
-    over one depth step, and the report says so; camera 1's agrees and is not named."""
+    over one depth step, and the report says so; so does camera 3's from frame 1 on, a change in the
+    bag; camera 1's agrees and is not named."""
     from freeomnimvs_ros.core.geometry.rig import save_rig
 
     packaged = load_rig(default_rig_path())
@@ -658,14 +659,18 @@ def test_a_camera_info_that_disagrees_with_the_rig_yaml_is_named(checkpoint, tmp
     save_rig(rig, tmp_path / "rig.yaml")
     info_cams = list(cams)
     info_cams[1] = EquidistantCamera(16.0, 16.0, 33.5, 23.5, cams[1].k, (48, 64), cams[1].max_fov_deg)
+    later = list(info_cams)
+    later[2] = EquidistantCamera(16.0, 16.0, 31.5, 26.5, cams[2].k, (48, 64), cams[2].max_fov_deg)
     rng = np.random.default_rng(4)
-    frames = [[rng.integers(0, 255, (48, 64), dtype=np.uint8) for _ in range(4)] for _ in range(2)]
-    bag = _camera_bag(tmp_path / "two_calibrations", frames, info_cameras=info_cams)
+    frames = [[rng.integers(0, 255, (48, 64), dtype=np.uint8) for _ in range(4)] for _ in range(3)]
+    bag = _camera_bag(tmp_path / "two_calibrations", frames, info_cameras=info_cams, info_change=(1, later))
     report = evaluate_bag(bag, str(checkpoint), rig_path=str(tmp_path / "rig.yaml"), out_dir=tmp_path / "o",
                           images=0, show_progress=False)
+    assert report.calibration_changes == 1, report.notes
     named = [n for n in report.notes if "CameraInfo intrinsics put its pixels" in n]
-    assert len(named) == 1 and named[0].startswith("camera 2's CameraInfo intrinsics put its pixels 2.00 px (mean)")
-    assert "more than one depth step" in named[0] and "--no-camera-info" in named[0]
+    assert [n[:58] for n in named] == ["camera 2's CameraInfo intrinsics put its pixels 2.00 px (m",
+                                       "camera 3's CameraInfo intrinsics put its pixels 3.00 px (m"], report.notes
+    assert all("; one depth step is 0.04 px: the replay uses the CameraInfo's (--no-camera-info" in n for n in named)
 
 
 def test_a_camera_info_that_changes_during_the_bag_applies_from_then_on(checkpoint, tmp_path, estimator_calls):

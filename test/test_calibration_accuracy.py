@@ -70,14 +70,25 @@ def test_a_camera_info_is_compared_with_the_rig_camera_at_the_images_size():
     assert same.cam_id == 2 and same.offset_px < 1e-3 and not same.over_a_step  # ocam's round trip
     step_px = same.step_px
     assert step_px == pytest.approx(depth_step_parallax(rig)[0] * pixels_per_degree_at_centre(rig_camera))
-    assert "one depth step is" in same.text()
+    assert same.text().endswith(f"from where the rig YAML's do; one depth step is {step_px:.2f} px")
     # an equidistant CameraInfo of another lens at the images' size: pixels apart, over a step
     other = intrinsics_offset(rig, 1, _fisheye())
     assert other.offset_px > 0.5 and other.over_a_step
-    assert other.text().startswith("camera 2's CameraInfo intrinsics put its pixels ")
-    assert f"more than one depth step ({step_px:.2f} px)" in other.text()
+    assert other.text() == (f"camera 2's CameraInfo intrinsics put its pixels {other.offset_px:.2f} px (mean) from "
+                            f"where the rig YAML's do; one depth step is {step_px:.2f} px")
     # 4:3 images: the rig YAML's camera is another camera, nothing to compare
     assert intrinsics_offset(rig, 1, _fisheye(size=(480, 640))) is None
     # a rig without a baseline has no step: nothing is ever over it
     one_place = dataclasses.replace(rig, cameras=[dataclasses.replace(c, translation=np.zeros(3)) for c in rig.cameras])
-    assert not intrinsics_offset(one_place, 1, _fisheye()).over_a_step
+    no_baseline = intrinsics_offset(one_place, 1, _fisheye())
+    assert not no_baseline.over_a_step and no_baseline.text().endswith("; the rig has no baseline")
+    # no shared field of view: over any step, and said so
+    blind = dataclasses.replace(no_baseline, offset_px=math.inf, step_px=0.5)
+    assert blind.over_a_step and blind.text() == "camera 2's CameraInfo intrinsics and the rig YAML's share no field of view"
+
+
+def test_a_large_image_is_compared_on_its_strided_pixels_only():
+    """4000 x 3000 px: the offset of a 1 px shift is still 1 px, from every 8th pixel's ray."""
+    big = EquidistantCamera(900.0, 900.0, 1999.5, 1499.5, K, (3000, 4000), 220.0)
+    moved = EquidistantCamera(900.0, 900.0, 2000.5, 1499.5, K, (3000, 4000), 220.0)
+    assert projection_offset_px(big, moved) == pytest.approx(1.0, abs=1e-6)

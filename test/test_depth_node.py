@@ -1443,8 +1443,8 @@ def test_camera_info(ros, scene):
     assert offset.over_a_step
     assert harness.wait_for(lambda: harness.error_logs("camera 1's CameraInfo intrinsics put its pixels "
                                                        f"{offset.offset_px:.2f} px", level=Log.WARN), 5)
-    assert harness.error_logs("if the rig YAML's are the calibration you trust, set use_camera_info: false",
-                              level=Log.WARN)
+    assert harness.error_logs("the node uses the CameraInfo's. If the rig YAML's are the calibration you trust, "
+                              "set use_camera_info: false", level=Log.WARN)
 
     def offsets():
         return [{kv.key: kv.value for kv in harness.camera_status(i).values}["camera_info_offset_px"] for i in range(4)]

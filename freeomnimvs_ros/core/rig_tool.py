@@ -11,8 +11,9 @@ of it that at least two cameras see, at the sweep's farthest, middle and nearest
 and how accurate the calibration must be: the parallax of one depth step on the shortest pair
 (:mod:`~freeomnimvs_ros.core.geometry.accuracy`). It warns about what usually is a mistake:
 positions in millimetres, two cameras at one place, a rig frame whose "down" is not the cameras'
-down (DESIGN.md: x right, y down, z forward), a min depth inside the rig, little two-view coverage. ``--out`` writes the coverage as a picture.
-Exit status 0 (warnings included), 2 for a rig that does not load.
+down (DESIGN.md: x right, y down, z forward), a min depth inside the rig, little two-view coverage.
+``--out`` writes the coverage as a picture. Exit status 0 (warnings included), 2 for a rig that
+does not load.
 
 ``from-kalibr`` writes the rig of a Kalibr ``camchain.yaml`` (pinhole + equidistant or ds cameras; the
 rig frame it chooses: :mod:`~freeomnimvs_ros.core.geometry.kalibr`), checks it as ``check`` does,
@@ -98,8 +99,9 @@ def check_rig(rig: RigCalibration, erp: ErpConfig) -> RigReport:
     step_deg, step_pair = depth_step_parallax(rig)
     if step_pair is None:
         return RigReport(cameras, pairs, coverage, warnings)
-    step_px = pixels_per_degree_at_centre(step_pair[0].camera) * step_deg
-    return RigReport(cameras, pairs, coverage, warnings, step_deg, (step_pair[0].cam_id, step_pair[1].cam_id), step_px)
+    first, second = step_pair
+    step_px = pixels_per_degree_at_centre(first.camera) * step_deg
+    return RigReport(cameras, pairs, coverage, warnings, step_deg, (first.cam_id, second.cam_id), step_px)
 
 
 def pose_warnings(rig: RigCalibration) -> list[str]:

@@ -800,6 +800,13 @@ def evaluate_bag(
         # CameraInfo: the first 'equidistant' message of a camera replaces its intrinsics (as the node does),
         # before the replay; one that differs later is applied from the next set on, as the node applies it
         base_rig = rig  # the rig YAML's intrinsics: what a CameraInfo replaces
+
+        def note_intrinsics_offset(i: int, info_camera: Any) -> None:
+            """As the node warns: a CameraInfo whose intrinsics are more than a depth step from the YAML's."""
+            offset = intrinsics_offset(base_rig, i, info_camera)
+            if offset is not None and offset.over_a_step and len(report.notes) < 20:
+                report.notes.append(f"{offset.text()}: the replay uses the CameraInfo's (--no-camera-info: the "
+                                    "rig YAML's)")
         info_conns: dict[int, tuple[int, str]] = {}  # connection id -> (camera, topic)
         seen_keys: dict[int, tuple] = {}  # camera -> the last CameraInfo considered (info_key), as the node keeps
         handled: dict[int, int] = {}  # connection id -> its first messages judged before the replay (a prefix)
@@ -839,10 +846,7 @@ def evaluate_bag(
                     try:
                         seen_keys[i] = _info_key_or_marker(info)
                         info_camera = camera_from_info(info, rig.cameras[i].camera, image_hw[i])
-                        offset = intrinsics_offset(rig, i, info_camera)
-                        if offset is not None and offset.over_a_step:  # the node warns about this too
-                            report.notes.append(f"{offset.text()}: the replay uses the CameraInfo's "
-                                                "(--no-camera-info: the rig YAML's)")
+                        note_intrinsics_offset(i, info_camera)
                         rig = rig.with_camera(i, info_camera)
                         applied.append(i)
                     except CameraInfoError as exc:
@@ -936,9 +940,13 @@ def evaluate_bag(
             for i in sorted(i for i in info_pending if last_hw[i] is not None):
                 info, name = info_pending.pop(i), info_conns_by_camera[i]
                 try:
-                    new_rig = new_rig.with_camera(i, camera_from_info(info, base_rig.cameras[i].camera, last_hw[i]))
+                    info_camera = camera_from_info(info, base_rig.cameras[i].camera, last_hw[i])
                 except CameraInfoError as exc:
                     count_bad(name, f"CameraInfo rejected, camera {i + 1} keeps its intrinsics: {exc}")
+                    continue
+                if info_camera.to_dict() != rig.cameras[i].camera.to_dict():
+                    note_intrinsics_offset(i, info_camera)
+                new_rig = new_rig.with_camera(i, info_camera)
             if new_rig.fingerprint() != rig.fingerprint():
                 changed = [str(i + 1) for i in range(rig.num_views)
                            if new_rig.cameras[i].camera.to_dict() != rig.cameras[i].camera.to_dict()]

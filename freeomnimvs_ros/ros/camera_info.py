@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 from typing import Any, Sequence
 
-from freeomnimvs_ros.core.geometry.camera import CameraModel, EquidistantCamera
+from freeomnimvs_ros.core.geometry.camera import ASPECT_TOLERANCE, CameraModel, EquidistantCamera, aspect_matches
 
 __all__ = [
     "ASPECT_TOLERANCE",
@@ -36,9 +36,6 @@ __all__ = [
     "check_image_size",
     "info_key",
 ]
-
-ASPECT_TOLERANCE = 0.01  # relative difference of width / height
-
 
 class CameraInfoError(ValueError):
     """A CameraInfo (or an image size) cannot be used with the rig calibration."""
@@ -77,15 +74,11 @@ def _roi(info: Any) -> tuple[int, int, int, int] | None:
     return None if whole else box
 
 
-def _aspect_matches(h1: int, w1: int, h2: int, w2: int) -> bool:
-    return abs((w1 / h1) / (w2 / h2) - 1.0) <= ASPECT_TOLERANCE
-
-
 def check_image_size(height: int, width: int, calib_height: int, calib_width: int, what: str = "image") -> None:
     """Raise :class:`CameraInfoError` unless ``height x width`` is a uniform scaling of the calibration size."""
     if height <= 0 or width <= 0:
         raise CameraInfoError(f"{what} has zero size {width}x{height}")
-    if (height, width) != (calib_height, calib_width) and not _aspect_matches(
+    if (height, width) != (calib_height, calib_width) and not aspect_matches(
         height, width, calib_height, calib_width
     ):
         raise CameraInfoError(
@@ -128,7 +121,7 @@ def camera_from_info(
     if image_hw is not None:
         ih, iw = (int(v) for v in image_hw)
         if (ih, iw) != (height, width):
-            if ih <= 0 or iw <= 0 or not _aspect_matches(ih, iw, height, width):
+            if ih <= 0 or iw <= 0 or not aspect_matches(ih, iw, height, width):
                 raise CameraInfoError(
                     f"CameraInfo size {width}x{height} (w x h) does not match the images "
                     f"({iw}x{ih}) and is not a uniform scaling of them (aspect ratio "

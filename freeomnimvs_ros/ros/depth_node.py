@@ -407,8 +407,9 @@ class DepthPipeline:
             return "n/a"
         offset = self._info_offsets[i]
         if offset is None:
-            return "not compared: the rig YAML's camera has another aspect ratio"
-        return f"{offset.offset_px:.2f} (one depth step: {offset.step_px:.2f})"
+            return "not compared"  # a rig YAML camera of another aspect ratio
+        step = "no depth step: no baseline" if math.isnan(offset.step_px) else f"one depth step: {offset.step_px:.2f}"
+        return f"{offset.offset_px:.2f} ({step})"
 
     def _load_rig(self, cfg: NodeConfig) -> RigCalibration:
         from freeomnimvs_ros.core.rig_tool import pose_warnings
@@ -734,7 +735,7 @@ class DepthPipeline:
         if not pending:
             return
         info_cameras = dict(self._info_cameras)  # applied only once the sweep table is ready
-        changed = False
+        converted: list[int] = []
         for i, info in sorted(pending.items()):
             topic = self.cfg.camera_info_topics[i]
             try:
@@ -745,14 +746,17 @@ class DepthPipeline:
                 if self._throttle((topic, "reject", _problem_key(str(exc))), _ERROR_THROTTLE_S):
                     self.get_logger().error(f"{topic}: CameraInfo rejected, camera {i + 1} keeps its intrinsics: {exc}")
                 continue
-            changed = True
-        if not changed:
+            converted.append(i)
+        if not converted:
             return
         rig = self.base_rig
         for i, cam in sorted(info_cameras.items()):
             rig = rig.with_camera(i, cam)
-        if rig.fingerprint() == self.estimator.rig.fingerprint():
-            self._info_cameras = info_cameras
+        offsets = self._intrinsics_offsets(converted, info_cameras)
+        if rig.fingerprint() == self.estimator.rig.fingerprint():  # e.g. the rig YAML made from these CameraInfos
+            with self._lock:
+                self._info_cameras = info_cameras
+                self._info_offsets = {**self._info_offsets, **offsets}
             return
         start = time.perf_counter()
         try:
@@ -766,24 +770,39 @@ class DepthPipeline:
                 f"CameraInfo intrinsics for camera(s) {sorted(i + 1 for i in pending)} not applied, the "
                 f"calibration in use stays: its sweep table failed ({type(exc).__name__}: {exc})")
             return
-        self._info_cameras = info_cameras
         self.calibration_rebuilds += 1
-        # two calibrations of one camera that disagree by more than a depth step: the depth is only as
-        # good as the one in use, and a driver's factory CameraInfo next to a Kalibr rig YAML is common
-        offsets = {i: intrinsics_offset(self.base_rig, i, info_cameras[i]) for i in sorted(pending) if i in info_cameras}
         with self._lock:
             self._calib_hw = [(c.camera.height, c.camera.width) for c in rig.cameras]
+            self._info_cameras = info_cameras
             self._info_offsets = {**self._info_offsets, **offsets}
         self.get_logger().info(
-            f"CameraInfo intrinsics in use for camera(s) {[i + 1 for i in sorted(self._info_cameras)]}; "
+            f"CameraInfo intrinsics in use for camera(s) {[i + 1 for i in sorted(info_cameras)]}; "
             f"sweep table ready in {time.perf_counter() - start:.2f} s"
         )
         for offset in offsets.values():
             if offset is not None and offset.over_a_step:
                 self.get_logger().warn(
-                    f"{offset.text()}: the node uses the CameraInfo's; if the rig YAML's are the calibration you "
-                    "trust, set use_camera_info: false, else put the CameraInfo's into the rig YAML "
-                    "(docs/bringup.md, \"How accurate the calibration must be\")")
+                    f"{offset.text()}: the node uses the CameraInfo's. If the rig YAML's are the calibration you "
+                    "trust, set use_camera_info: false; if the CameraInfo's are, calibrate the rig's poses with "
+                    "them (docs/bringup.md, \"How accurate the calibration must be\")")
+
+    def _intrinsics_offsets(
+        self, indices: list[int], info_cameras: dict[int, Any],
+    ) -> dict[int, IntrinsicsOffset | None]:
+        """How far the CameraInfo intrinsics of cameras ``indices`` put their pixels from the rig YAML's.
+
+        Two calibrations of one camera that disagree by more than a depth step are a common
+        bring-up mistake (a driver's factory CameraInfo next to a rig YAML from Kalibr), and the
+        depth is only as good as the one in use. None: not compared."""
+        offsets: dict[int, IntrinsicsOffset | None] = {}
+        for i in indices:
+            try:
+                offsets[i] = intrinsics_offset(self.base_rig, i, info_cameras[i])
+            except Exception as exc:  # noqa: BLE001 - a diagnostic: never in the way of the calibration
+                self.get_logger().warn(f"camera {i + 1}: its CameraInfo intrinsics could not be compared with the "
+                                       f"rig YAML's ({type(exc).__name__}: {exc})")
+                offsets[i] = None
+        return offsets
 
     def _full_images(self, job: _Job) -> list[np.ndarray | None]:
         """The set's images at full size, deferred JPEGs decoded now. A frame that cannot be decoded

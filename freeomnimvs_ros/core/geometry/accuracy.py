@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..metrics import NUM_BINS
-from .camera import CameraModel
+from .camera import CameraModel, aspect_matches
 from .rig import RigCalibration, RigCamera
 
 SAME_PLACE_M = 0.01  # two cameras closer than this have no baseline to speak of
@@ -51,7 +51,9 @@ def projection_offset_px(reference: CameraModel, other: CameraModel, stride: int
     fields of view. inf when the two share no ray."""
     if (other.height, other.width) != (reference.height, reference.width):
         other = other.scaled(reference.height, reference.width)
-    px = reference.pixel_grid()[::stride, ::stride]
+    cols, rows = np.meshgrid(np.arange(0, reference.width, stride, dtype=np.float64),
+                             np.arange(0, reference.height, stride, dtype=np.float64))
+    px = np.stack([cols, rows], -1)  # (x, y) pixel centres; only these: a 4k image's full grid is 0.4 GB
     rays, valid = reference.unproject(px)
     px_other, valid_other = other.project(rays)
     both = valid & valid_other
@@ -72,21 +74,21 @@ class IntrinsicsOffset:
     def over_a_step(self) -> bool:
         return self.offset_px > self.step_px  # False for a nan step
 
-    def text(self, source: str = "CameraInfo") -> str:
-        return (f"camera {self.cam_id}'s {source} intrinsics put its pixels {self.offset_px:.2f} px (mean) from where "
-                f"the rig calibration's do, " + (f"more than one depth step ({self.step_px:.2f} px)"
-                                                 if self.over_a_step else f"one depth step is {self.step_px:.2f} px"))
+    def text(self) -> str:
+        if math.isinf(self.offset_px):
+            return f"camera {self.cam_id}'s CameraInfo intrinsics and the rig YAML's share no field of view"
+        step = "the rig has no baseline" if math.isnan(self.step_px) else f"one depth step is {self.step_px:.2f} px"
+        return (f"camera {self.cam_id}'s CameraInfo intrinsics put its pixels {self.offset_px:.2f} px (mean) from "
+                f"where the rig YAML's do; {step}")
 
 
-def intrinsics_offset(rig: RigCalibration, index: int, camera: CameraModel,
-                      aspect_tolerance: float = 0.01) -> IntrinsicsOffset | None:
+def intrinsics_offset(rig: RigCalibration, index: int, camera: CameraModel) -> IntrinsicsOffset | None:
     """:class:`IntrinsicsOffset` of ``camera`` replacing the intrinsics of ``rig``'s camera ``index``,
     in pixels at ``camera``'s image size. None when the rig's camera is not a uniform scaling of
-    that size (width / height within ``aspect_tolerance``): then the rig YAML describes another
-    camera (the packaged rig's), and there is nothing to compare."""
+    that size (:func:`aspect_matches`): then the rig YAML describes another camera (the packaged
+    rig's), and there is nothing to compare."""
     rig_camera = rig.cameras[index].camera
-    aspect, rig_aspect = camera.width / camera.height, rig_camera.width / rig_camera.height
-    if abs(aspect - rig_aspect) > aspect_tolerance * rig_aspect:
+    if not aspect_matches(camera.height, camera.width, rig_camera.height, rig_camera.width):
         return None
     rig_camera = rig_camera.scaled(camera.height, camera.width)
     step_deg, _ = depth_step_parallax(rig)

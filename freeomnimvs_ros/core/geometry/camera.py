@@ -18,6 +18,14 @@ from ._backend import Array, ops, polyval, to_float_array
 _EPS = 1e-12
 
 
+ASPECT_TOLERANCE = 0.01  # relative difference of width / height that still counts as one shape
+
+
+def aspect_matches(h1: int, w1: int, h2: int, w2: int) -> bool:
+    """Whether an ``h1 x w1`` image is a uniform scaling of an ``h2 x w2`` one (``ASPECT_TOLERANCE``)."""
+    return abs((w1 / h1) / (w2 / h2) - 1.0) <= ASPECT_TOLERANCE
+
+
 class CameraModel(ABC):
     """A calibrated camera: project camera-frame points, unproject pixels."""
 
