@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..metrics import NUM_BINS
-from .camera import CameraModel, aspect_matches
+from .camera import CameraModel, aspect_matches, reprojection_distances
 from .rig import RigCalibration, RigCamera
 
 SAME_PLACE_M = 0.01  # two cameras closer than this have no baseline to speak of
@@ -51,15 +51,8 @@ def projection_offset_px(reference: CameraModel, other: CameraModel, stride: int
     fields of view. inf when the two share no ray."""
     if (other.height, other.width) != (reference.height, reference.width):
         other = other.scaled(reference.height, reference.width)
-    cols, rows = np.meshgrid(np.arange(0, reference.width, stride, dtype=np.float64),
-                             np.arange(0, reference.height, stride, dtype=np.float64))
-    px = np.stack([cols, rows], -1)  # (x, y) pixel centres; only these: a 4k image's full grid is 0.4 GB
-    rays, valid = reference.unproject(px)
-    px_other, valid_other = other.project(rays)
-    both = valid & valid_other
-    if not both.any():
-        return math.inf
-    return float(np.linalg.norm(px_other - px, axis=-1)[both].mean())
+    dists = reprojection_distances(reference, other, stride)
+    return float(dists.mean()) if dists.size else math.inf
 
 
 @dataclass(frozen=True)

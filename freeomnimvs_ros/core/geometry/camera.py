@@ -159,13 +159,8 @@ class OcamCamera(CameraModel):
 
     def inverse_round_trip_error(self, stride: int = 8) -> float:
         """Max pixel -> ray -> pixel error (px) over the valid image: how well inv_poly inverts poly."""
-        px = self.pixel_grid()[::stride, ::stride]
-        ray, valid = self.unproject(px)
-        px2, valid2 = self.project(ray)
-        both = valid & valid2
-        if not both.any():
-            return math.inf
-        return float(np.linalg.norm(px2 - px, axis=-1)[both].max())
+        dists = reprojection_distances(self, self, stride)
+        return float(dists.max()) if dists.size else math.inf
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -343,3 +338,15 @@ class DoubleSphereCamera(CameraModel):
             "image_size": [self.height, self.width],
             "max_fov": self.max_fov_deg,
         }
+
+
+def reprojection_distances(reference: CameraModel, other: CameraModel, stride: int = 8) -> np.ndarray:
+    """How far (px) ``other`` puts the rays of every ``stride``-th pixel of ``reference`` from that
+    pixel, for the pixels whose ray is in both fields of view (1-D; empty when none is). Both
+    cameras at the same image size."""
+    cols, rows = np.meshgrid(np.arange(0, reference.width, stride, dtype=np.float64),
+                             np.arange(0, reference.height, stride, dtype=np.float64))
+    px = np.stack([cols, rows], -1)  # (x, y) pixel centres; only these: a 4k image's full grid is 0.4 GB
+    rays, valid = reference.unproject(px)
+    px_other, valid_other = other.project(rays)
+    return np.linalg.norm(px_other - px, axis=-1)[valid & valid_other]
