@@ -2,7 +2,8 @@
 
     python benchmarks/check_calibration_error.py --data /work/data_synth/synth_things [--split test]
         [--max-frames 50] [--checkpoint PATH] [--kinds rotation translation center focal]
-        [--cameras all one] [--seed 0] [--threads 2] [--out calibration_error.png] [--json results.json]
+        [--cameras all one] [--levels ...] [--topk keep|1|2|3|none] [--seed 0] [--threads 2]
+        [--out calibration_error.png] [--json results.json]
 
 The images and the ground truth come from the dataset's own calibration; the estimator is given a
 calibration with one kind of error (the shipped weights by default, fp32):
@@ -153,6 +154,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="the error on every camera, or on camera 1 only")
     p.add_argument("--levels", type=float, nargs="+", default=None,
                    help="sizes of the error, in each kind's unit (default: five per kind)")
+    p.add_argument("--topk", default="keep", choices=("keep", "1", "2", "3", "none"),
+                   help="the VCT's top-k at inference (keep: the checkpoint's): does the pair selection outvote "
+                        "a wrong camera?")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--out", default=None, help="write the plot here (PNG)")
@@ -176,17 +180,21 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as cache_dir:  # one sweep table per wrong rig: not the user's cache
         estimator = DepthEstimator(checkpoint=checkpoint, rig=true_rig, device="cpu", precision="fp32",
                                    cache_dir=cache_dir)
+        estimator.configure(topk=args.topk)
+        topk = estimator.model_cfg.topk
 
         def run(kind: str, cameras: str, size: float, rig: RigCalibration, shift: float) -> None:
             m = evaluate_dataset(estimator, args.data, args.split, None, 0, args.max_frames, show_progress=False,
                                  rig=rig)
             row = {"dataset": name, "frames": int(m["n_frames"]), "kind": kind, "cameras": cameras, "size": size,
-                   "unit": UNITS.get(kind, "-"), "sweep_shift_px": shift, **{k: float(m[k]) for k in SHOWN}}
+                   "unit": UNITS.get(kind, "-"), "topk": topk, "sweep_shift_px": shift,
+                   **{k: float(m[k]) for k in SHOWN}}
             rows.append(row)
             print(f"{kind:>11} {cameras:>7} {size:>7g} {row['unit']:<4} {shift:>8.3f}  "
                   + "  ".join(f"{row[k]:>7.3f}" for k in SHOWN), flush=True)
 
-        print(f"{name}: {args.split} split, up to {args.max_frames} frames, checkpoint {checkpoint}")
+        print(f"{name}: {args.split} split, up to {args.max_frames} frames, checkpoint {checkpoint}, "
+              f"{'no top-k' if topk is None else f'top-{topk}'}")
         print(f"{'kind':>11} {'cameras':>7} {'size':>7} {'':<4} {'shift px':>8}  "
               + "  ".join(f"{k:>7}" for k in ("MAE", "RMSE", ">1 %", ">3 %", "pub MAE")))
         run("none", "-", 0.0, true_rig, 0.0)

@@ -198,7 +198,8 @@ def test_check_calibration_error_prints_a_row_per_error(tmp_path):
     png, rows_json = tmp_path / "calibration.png", tmp_path / "rows.json"
     out = _run("check_calibration_error.py", "--data", str(root), "--split", "all", "--kinds", "rotation", "center",
                "--levels", "0.5", "2", "--threads", "1", "--checkpoint", str(tmp_path / "tiny.pt"),
-               "--out", str(png), "--json", str(rows_json))
+               "--topk", "none", "--out", str(png), "--json", str(rows_json))
+    assert "up to 50 frames, checkpoint " in out and out.splitlines()[0].endswith(", no top-k"), out
     rows = re.findall(r"^\s*(\w+)\s+(all|one|-)\s+([\d.]+)\s+(\S*)\s+([\d.]+)\s+([\d.]+)", out, re.M)
     assert [r[:3] for r in rows] == [("none", "-", "0")] + [
         (kind, cameras, size) for cameras in ("all", "one") for kind in ("rotation", "center") for size in ("0.5", "2")
@@ -212,5 +213,5 @@ def test_check_calibration_error_prints_a_row_per_error(tmp_path):
     import json
 
     saved = json.loads(rows_json.read_text())
-    assert len(saved) == 9 and all(np.isfinite(r["mae"]) for r in saved)
+    assert len(saved) == 9 and all(np.isfinite(r["mae"]) and r["topk"] is None for r in saved)
     assert png.stat().st_size > 5_000
