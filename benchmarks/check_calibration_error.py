@@ -2,7 +2,7 @@
 
     python benchmarks/check_calibration_error.py --data /work/data_synth/synth_things [--split test]
         [--max-frames 50] [--checkpoint PATH] [--kinds rotation translation center focal]
-        [--cameras all one] [--levels ...] [--topk keep|1|2|3|none] [--seed 0] [--threads 2]
+        [--cameras all one] [--levels ...] [--topk keep|1|2|3|none] [--fusion keep|mean] [--seed 0] [--threads 2]
         [--out calibration_error.png] [--json results.json]
 
 The images and the ground truth come from the dataset's own calibration; the estimator is given a
@@ -157,6 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--topk", default="keep", choices=("keep", "1", "2", "3", "none"),
                    help="the VCT's top-k at inference (keep: the checkpoint's): does the pair selection outvote "
                         "a wrong camera?")
+    p.add_argument("--fusion", default="keep", choices=("keep", "mean"),
+                   help="mean: the checkpoint's weights with a plain mean of the pair correlations instead of its "
+                        "VCT, at inference only: does the VCT outvote a wrong camera better than a mean would?")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--out", default=None, help="write the plot here (PNG)")
@@ -181,20 +184,27 @@ def main(argv: list[str] | None = None) -> int:
         estimator = DepthEstimator(checkpoint=checkpoint, rig=true_rig, device="cpu", precision="fp32",
                                    cache_dir=cache_dir)
         estimator.configure(topk=args.topk)
+        if args.fusion == "mean":
+            if estimator.model_cfg.fusion != "vct":
+                p.error(f"--fusion mean replaces a VCT; this checkpoint's fusion is {estimator.model_cfg.fusion}")
+            # the same network with the VCT's fused vector replaced by the mean of the pairs (the
+            # fusion has no weights but tau): an inference-only ablation, the updater was trained on VCT
+            estimator.model.cfg = dataclasses.replace(estimator.model_cfg, fusion="mean")
         topk = estimator.model_cfg.topk
+        fusion = estimator.model_cfg.fusion
 
         def run(kind: str, cameras: str, size: float, rig: RigCalibration, shift: float) -> None:
             m = evaluate_dataset(estimator, args.data, args.split, None, 0, args.max_frames, show_progress=False,
                                  rig=rig)
             row = {"dataset": name, "frames": int(m["n_frames"]), "kind": kind, "cameras": cameras, "size": size,
-                   "unit": UNITS.get(kind, "-"), "topk": topk, "sweep_shift_px": shift,
+                   "unit": UNITS.get(kind, "-"), "fusion": fusion, "topk": topk, "sweep_shift_px": shift,
                    **{k: float(m[k]) for k in SHOWN}}
             rows.append(row)
             print(f"{kind:>11} {cameras:>7} {size:>7g} {row['unit']:<4} {shift:>8.3f}  "
                   + "  ".join(f"{row[k]:>7.3f}" for k in SHOWN), flush=True)
 
         print(f"{name}: {args.split} split, up to {args.max_frames} frames, checkpoint {checkpoint}, "
-              f"{'no top-k' if topk is None else f'top-{topk}'}")
+              f"fusion {fusion}{'' if fusion != 'vct' else ', no top-k' if topk is None else f', top-{topk}'}")
         print(f"{'kind':>11} {'cameras':>7} {'size':>7} {'':<4} {'shift px':>8}  "
               + "  ".join(f"{k:>7}" for k in ("MAE", "RMSE", ">1 %", ">3 %", "pub MAE")))
         run("none", "-", 0.0, true_rig, 0.0)

@@ -199,7 +199,7 @@ def test_check_calibration_error_prints_a_row_per_error(tmp_path):
     out = _run("check_calibration_error.py", "--data", str(root), "--split", "all", "--kinds", "rotation", "center",
                "--levels", "0.5", "2", "--threads", "1", "--checkpoint", str(tmp_path / "tiny.pt"),
                "--topk", "none", "--out", str(png), "--json", str(rows_json))
-    assert "up to 50 frames, checkpoint " in out and out.splitlines()[0].endswith(", no top-k"), out
+    assert "up to 50 frames, checkpoint " in out and out.splitlines()[0].endswith(", fusion vct, no top-k"), out
     rows = re.findall(r"^\s*(\w+)\s+(all|one|-)\s+([\d.]+)\s+(\S*)\s+([\d.]+)\s+([\d.]+)", out, re.M)
     assert [r[:3] for r in rows] == [("none", "-", "0")] + [
         (kind, cameras, size) for cameras in ("all", "one") for kind in ("rotation", "center") for size in ("0.5", "2")
@@ -215,3 +215,10 @@ def test_check_calibration_error_prints_a_row_per_error(tmp_path):
     saved = json.loads(rows_json.read_text())
     assert len(saved) == 9 and all(np.isfinite(r["mae"]) and r["topk"] is None for r in saved)
     assert png.stat().st_size > 5_000
+    # the same rows with a plain mean of the pairs in place of the VCT: another consistency volume
+    mean = _run("check_calibration_error.py", "--data", str(root), "--split", "all", "--kinds", "rotation",
+                "--levels", "2", "--cameras", "one", "--threads", "1", "--checkpoint", str(tmp_path / "tiny.pt"),
+                "--fusion", "mean", "--json", str(rows_json))
+    assert mean.splitlines()[0].endswith(", fusion mean"), mean
+    mean_rows = json.loads(rows_json.read_text())
+    assert [r["fusion"] for r in mean_rows] == ["mean", "mean"] and mean_rows[0]["mae"] != saved[0]["mae"]
