@@ -407,7 +407,7 @@ class DepthPipeline:
             return "n/a"
         offset = self._info_offsets[i]
         if offset is None:
-            return "not compared"  # a rig YAML camera of another aspect ratio
+            return "not compared"  # a rig YAML camera of another aspect ratio (or a failed comparison, logged)
         step = "no depth step: no baseline" if math.isnan(offset.step_px) else f"one depth step: {offset.step_px:.2f}"
         return f"{offset.offset_px:.2f} ({step})"
 
