@@ -190,8 +190,8 @@ def main(argv: list[str] | None = None) -> int:
             # the same network with the VCT's fused vector replaced by the mean of the pairs (the
             # fusion has no weights but tau): an inference-only ablation, the updater was trained on VCT
             estimator.model.cfg = dataclasses.replace(estimator.model_cfg, fusion="mean")
-        topk = estimator.model_cfg.topk
         fusion = estimator.model_cfg.fusion
+        topk = estimator.model_cfg.topk if fusion == "vct" else None  # the mean has no pair selection
 
         def run(kind: str, cameras: str, size: float, rig: RigCalibration, shift: float) -> None:
             m = evaluate_dataset(estimator, args.data, args.split, None, 0, args.max_frames, show_progress=False,

@@ -218,7 +218,7 @@ def test_check_calibration_error_prints_a_row_per_error(tmp_path):
     # the same rows with a plain mean of the pairs in place of the VCT: another consistency volume
     mean = _run("check_calibration_error.py", "--data", str(root), "--split", "all", "--kinds", "rotation",
                 "--levels", "2", "--cameras", "one", "--threads", "1", "--checkpoint", str(tmp_path / "tiny.pt"),
-                "--fusion", "mean", "--json", str(rows_json))
+                "--topk", "none", "--fusion", "mean", "--json", str(rows_json))
     assert mean.splitlines()[0].endswith(", fusion mean"), mean
     mean_rows = json.loads(rows_json.read_text())
-    assert [r["fusion"] for r in mean_rows] == ["mean", "mean"] and mean_rows[0]["mae"] != saved[0]["mae"]
+    assert [r["fusion"] for r in mean_rows] == ["mean", "mean"] and abs(mean_rows[0]["mae"] - saved[0]["mae"]) > 1e-5
