@@ -119,7 +119,15 @@ def _measure(mode: str, cameras: Cameras, args, cache: str) -> tuple[float, floa
         cpu1, depth1, t1 = _cpu_s(proc.pid), cameras.depth, time.monotonic()
     finally:
         proc.terminate()
-        proc.wait(timeout=60)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            # a configured depth_lifecycle_node has missed SIGTERM now and then (once in 3 runs of the
+            # smoke test, session 35; not reproduced in 6 stops outside this script): the numbers are
+            # taken by then, so say so and stop it hard rather than lose them
+            print(f"warning: {module} did not stop within 30 s of SIGTERM: killed", file=sys.stderr)
+            proc.kill()
+            proc.wait(timeout=30)
     return 100 * (cpu1 - cpu0) / (t1 - t0), (depth1 - depth0) / (t1 - t0)
 
 
