@@ -101,7 +101,6 @@ class StillPixels:
         self._view_share_hw: np.ndarray | None = None  # per working pixel, the share of it inside the view
         self.size: tuple[int, int] | None = None  # (H, W) of the first frame
         self.repeats = 0  # frames left out: the same scene as the last frame kept
-        self._added = 0
 
     @property
     def frames(self) -> int:
@@ -127,9 +126,8 @@ class StillPixels:
             self.size, self._sum_hw = gray.shape, np.zeros(gray.shape, dtype=np.float64)
             self._view_share_hw = self._shrink(self.in_view.astype(np.float32))
         elif gray.shape != self.size:
-            raise SelfMaskError(f"frame {self._added} is {gray.shape} (h, w), the first was {self.size}: "
-                                "one camera's images at one size are needed")
-        self._added += 1
+            raise SelfMaskError(f"frame {self.frames + self.repeats} is {gray.shape} (h, w), the first was "
+                                f"{self.size}: one camera's images at one size are needed")
         small = self._shrink(np.where(self.in_view, gray, 0.0).astype(np.float32))
         small /= np.maximum(self._view_share_hw, 1e-6)
         # While the robot stands still every pixel looks still: such frames would pass the scene
