@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a sourc
 from freeomnimvs_ros.core.config import SELF_MASK_MIN_FRAMES, SelfMaskConfig  # noqa: E402
 from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset  # noqa: E402
 from freeomnimvs_ros.core.data.samples import to_gray_unit  # noqa: E402
-from freeomnimvs_ros.core.self_mask import StillPixels, mask_picture  # noqa: E402
+from freeomnimvs_ros.core.self_mask import estimate_self_mask, mask_picture  # noqa: E402
 
 
 def pasted_body(in_view: np.ndarray, view: int) -> np.ndarray:
@@ -61,10 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     def estimate(frames, in_view):
-        still = StillPixels(cfg, in_view, min_frames=args.min_frames)
-        for frame in frames:
-            still.add(np.clip(frame, 0, 1))
-        return still.estimate()
+        return estimate_self_mask((np.clip(f, 0, 1) for f in frames), in_view, cfg, args.min_frames)
 
     data = OmniMVSDataset(args.data, split=args.split)
     indices = list(data.indices)[: args.max_frames]

@@ -205,10 +205,10 @@ class StillPixels:
 
 
 def estimate_self_mask(frames: Iterable[np.ndarray], in_view: np.ndarray | None = None,
-                       cfg: SelfMaskConfig = SelfMaskConfig()) -> SelfMask:
+                       cfg: SelfMaskConfig = SelfMaskConfig(), min_frames: int = SELF_MASK_MIN_FRAMES) -> SelfMask:
     """The still regions of ``frames`` (one camera's images, spread over a recording of the robot
     moving) inside ``in_view``: :class:`StillPixels` fed every frame, then estimated."""
-    still = StillPixels(cfg, in_view)
+    still = StillPixels(cfg, in_view, min_frames)
     for frame in frames:
         still.add(frame)
     return still.estimate()
