@@ -7,8 +7,9 @@ Each mode starts the node as its own process (``python -m ...``, localhost-only 
 private domain; the packaged weights when present, else ``checkpoint: none``: the same network
 cost), while this process publishes four synchronised fisheye streams at ``--rate`` Hz. Over
 ``--seconds`` after a warm-up it reads the node process's CPU time (``/proc/<pid>/stat``: user +
-system, all threads) and counts the ``/omni/depth`` messages, and prints per mode the CPU in % of
-one core and the depth rate. Linux only (``/proc``).
+system, all threads) and counts the ``/omni/depth`` messages, then sends SIGTERM (what systemd,
+``docker stop`` or a launch file's shutdown send) and times the exit. It prints per mode the CPU in
+% of one core, the depth rate and the stop time. Linux only (``/proc``).
 
 * ``running``: ``depth_node``, a subscriber to ``/omni/depth`` (this process).
 * ``lazy``: ``depth_node`` with ``lazy: true`` and no subscriber: images are received, checked and
@@ -20,6 +21,7 @@ one core and the depth rate. Linux only (``/proc``).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import subprocess
 import sys
@@ -87,7 +89,11 @@ class Cameras:
             time.sleep(max(0.0, next_at - time.monotonic()))
 
 
-def _measure(mode: str, cameras: Cameras, args, cache: str) -> tuple[float, float]:
+STOP_WAIT_S = 30.0  # a node still running this long after SIGTERM is killed, and the row says so
+
+
+def _measure(mode: str, cameras: Cameras, args, cache: str) -> tuple[float, float, float]:
+    """(CPU % of one core, /omni/depth per s, seconds from SIGTERM to exit; inf when it was killed)."""
     module = "depth_lifecycle_node" if mode == "inactive" else "depth_node"
     checkpoint = "default" if WEIGHTS.is_file() else "none"
     params = {"checkpoint": checkpoint, "torch_threads": args.threads, "use_camera_info": "false",
@@ -118,17 +124,24 @@ def _measure(mode: str, cameras: Cameras, args, cache: str) -> tuple[float, floa
         time.sleep(args.seconds)
         cpu1, depth1, t1 = _cpu_s(proc.pid), cameras.depth, time.monotonic()
     finally:
+        stop_at = time.monotonic()
         proc.terminate()
         try:
-            proc.wait(timeout=30)
+            proc.wait(timeout=STOP_WAIT_S)
+            stop_s = time.monotonic() - stop_at
         except subprocess.TimeoutExpired:
-            # a configured depth_lifecycle_node has missed SIGTERM now and then (once in 3 runs of the
-            # smoke test, session 35; not reproduced in 6 stops outside this script): the numbers are
-            # taken by then, so say so and stop it hard rather than lose them
-            print(f"warning: {module} did not stop within 30 s of SIGTERM: killed", file=sys.stderr)
+            # until run_node spun in slices, a configured depth_lifecycle_node missed 1 SIGTERM in 10
+            # (rclpy wakes the executor before it shuts the context down): the numbers are taken by
+            # then, so keep them, and say so
+            print(f"warning: {module} did not stop within {STOP_WAIT_S:g} s of SIGTERM: killed", file=sys.stderr)
             proc.kill()
             proc.wait(timeout=30)
-    return 100 * (cpu1 - cpu0) / (t1 - t0), (depth1 - depth0) / (t1 - t0)
+            stop_s = math.inf
+    return 100 * (cpu1 - cpu0) / (t1 - t0), (depth1 - depth0) / (t1 - t0), stop_s
+
+
+def _stop_text(stop_s: float) -> str:
+    return f"{stop_s:.1f} s" if math.isfinite(stop_s) else f"not at all: killed {STOP_WAIT_S:g} s"
 
 
 def main() -> int:
@@ -160,16 +173,19 @@ def main() -> int:
                     node.destroy_subscription(cameras.depth_sub)
                     cameras.depth_sub = None
                 results[mode] = _measure(mode, cameras, args, cache)
-                print(f"{mode}: {results[mode][0]:.0f} % of one core, {results[mode][1]:.2f} depth/s", flush=True)
+                cpu, rate, stop_s = results[mode]
+                print(f"{mode}: {cpu:.0f} % of one core, {rate:.2f} depth/s, stopped {_stop_text(stop_s)} after SIGTERM",
+                      flush=True)
     finally:
         cameras.stop.set()
         executor.shutdown(timeout_sec=5)
         node.destroy_node()
         rclpy.try_shutdown()
     print(f"\n4 cameras {w}x{h} mono8 at {args.rate:g} Hz, torch_threads {args.threads}, {args.seconds:g} s per mode")
-    print("| mode | node CPU (% of one core) | /omni/depth per s |\n|---|---|---|")
-    for mode, (cpu, rate) in results.items():
-        print(f"| {mode} | {cpu:.0f} | {rate:.2f} |")
+    print("| mode | node CPU (% of one core) | /omni/depth per s | exit after SIGTERM (s) |\n|---|---|---|---|")
+    for mode, (cpu, rate, stop_s) in results.items():
+        print(f"| {mode} | {cpu:.0f} | {rate:.2f} | {stop_s:.1f} |" if math.isfinite(stop_s)
+              else f"| {mode} | {cpu:.0f} | {rate:.2f} | none: killed after {STOP_WAIT_S:g} |")
     return 0
 
 

@@ -63,15 +63,33 @@ def test_check_output_filters_scores_every_filter_on_a_dataset(tmp_path):
 
 def test_bench_node_idle_reports_each_mode(monkeypatch):
     """The node as its own process in each mode, measured for a second (no CPU figure asserted: only
-    that each mode came up, was measured and is in the table)."""
+    that each mode came up, was measured, stopped on SIGTERM and is in the table)."""
     pytest.importorskip("rclpy")
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     monkeypatch.setenv("ROS_DOMAIN_ID", "83")
     out = _run("bench_node_idle.py", "--seconds", "1", "--warmup", "0.5", "--size", "96x100", "--threads", "1",
                "--modes", "lazy", "inactive")
-    rows = {mode: (cpu, rate) for mode, cpu, rate in re.findall(r"^\| (lazy|inactive) \| (\d+) \| ([\d.]+) \|$", out, re.M)}
+    rows = {mode: (cpu, rate, stop) for mode, cpu, rate, stop
+            in re.findall(r"^\| (lazy|inactive) \| (\d+) \| ([\d.]+) \| (.+) \|$", out, re.M)}
     assert set(rows) == {"lazy", "inactive"}, out
+    # each stopped on SIGTERM (an inactive managed node missed 1 SIGTERM in 10 before run_node spun in
+    # slices: then this said "none: killed after 30")
+    for mode, (_, _, stop) in rows.items():
+        assert re.fullmatch(r"[\d.]+", stop) and float(stop) < 15, (mode, out)
     assert "4 cameras 100x96 mono8 at 10 Hz" in out
+
+
+def test_check_node_stop_counts_the_stops(monkeypatch, tmp_path):
+    """The node configured (inactive: the state that missed SIGTERMs) and stopped once; each cycle's
+    output is kept in --logs."""
+    pytest.importorskip("rclpy")
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("ROS_DOMAIN_ID", "84")
+    out = _run("check_node_stop.py", "--cycles", "1", "--wait", "0.5", "--size", "96x100", "--threads", "1",
+               "--logs", str(tmp_path))
+    assert re.search(r"^cycle 0: exited [\d.]+ s after SIGTERM$", out, re.M), out
+    assert "depth_lifecycle_node inactive, 4 cameras 100x96 at 10 Hz" in out and "missed: 0 of 1" in out
+    assert "configured (inactive until activated)" in (tmp_path / "cycle_0.log").read_text()
 
 
 def test_check_self_mask_scores_each_camera(tmp_path):

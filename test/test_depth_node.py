@@ -1685,3 +1685,32 @@ def test_a_recorded_dataset_played_with_clock_gives_depth_in_a_sim_time_node(ros
         assert answered and answered <= stamps, (answered, stamps)
         now_ns = node.get_clock().now().nanoseconds  # sim time: the bag's /clock, not the wall clock
         assert 1_000_000_000 <= now_ns <= 2_000_000_000, now_ns
+
+
+def test_spin_until_shutdown_notices_a_shutdown_that_woke_no_one():
+    """rclpy's signal thread shuts the context down after it has woken the executors; a node with
+    nothing to wake it (a managed node, inactive) then slept on in rcl_wait. The context is shut down
+    here the same way, in rcl only (no Python on_shutdown callback wakes the executor): the spin ends
+    within a slice."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    from freeomnimvs_ros.ros.depth_node import spin_until_shutdown
+
+    context = rclpy.Context()
+    context.init(initialize_logging=False)
+    node = rclpy.create_node("spin_probe", context=context, start_parameter_services=False)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    stopped = threading.Event()
+    thread = threading.Thread(target=lambda: (spin_until_shutdown(executor, context, slice_s=0.2), stopped.set()),
+                              daemon=True)
+    thread.start()
+    try:
+        assert not stopped.wait(0.6)  # nothing to do: it waits
+        with context.handle:
+            context.handle.shutdown()  # what the signal thread does, after its wake-up has been spent
+        assert stopped.wait(5.0), "the spin slept through the shutdown"
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        context.try_shutdown()

@@ -140,8 +140,9 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
 
 
 def _make_node() -> DepthLifecycleNode:
-    # torch imported here, on the main thread, not by configure on an executor thread: that way a
-    # configured node missed SIGTERM in 2 of 12 runs (its executor never woke); this way in none of 40
+    # torch imported here, on the main thread, rather than by configure on an executor thread. (This
+    # was once credited with curing missed SIGTERMs; their cause was rclpy waking the executor before
+    # it shut the context down, which run_node's spin_until_shutdown works around.)
     import freeomnimvs_ros.core.inference  # noqa: F401
 
     return DepthLifecycleNode()

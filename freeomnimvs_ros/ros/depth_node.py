@@ -38,7 +38,8 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.context import Context
+from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
@@ -72,7 +73,7 @@ from freeomnimvs_ros.ros.sync import ApproximateTimeSync, MatchedSet, SyncError,
 
 __all__ = [
     "DEPTH_TOPIC", "DepthNode", "POINTS_TOPIC", "CONFIDENCE_TOPIC", "DEPTH_COLORMAP_TOPIC", "SCAN_TOPIC",
-    "StartupError", "main",
+    "StartupError", "main", "spin_until_shutdown",
 ]
 
 DEPTH_TOPIC = "/omni/depth"
@@ -1136,6 +1137,27 @@ def _colorize_depth(depth_m: np.ndarray, min_depth: float) -> np.ndarray:
     return colorize_depth(depth_m, min_depth)
 
 
+SPIN_SLICE_S = 0.5  # the longest a stop can go unnoticed: see spin_until_shutdown
+
+
+def spin_until_shutdown(executor: Executor, context: Context | None = None, slice_s: float = SPIN_SLICE_S) -> None:
+    """Spin ``executor`` until ``context`` (the default one) is shut down, waiting at most ``slice_s`` at a time.
+
+    ``executor.spin()`` can sleep through a SIGTERM: rclpy 7.1.6's signal thread wakes the executors
+    *before* it shuts the contexts down, so a wait woken in between finds the context still valid and
+    sleeps again, and nothing wakes it if the node has no subscription or timer (a managed node,
+    unconfigured or inactive): a configured ``depth_lifecycle_node`` missed 2 of 20 SIGTERMs that way.
+    (Ctrl-C also raises KeyboardInterrupt on the main thread, which ends the spin anyway.) Each slice
+    here ends by itself, and the loop sees the shutdown.
+    """
+    context = context if context is not None else rclpy.get_default_context()
+    try:
+        while context.ok():
+            executor.spin_once(timeout_sec=slice_s)
+    except ExternalShutdownException:  # a SingleThreadedExecutor raises it, a MultiThreadedExecutor returns
+        pass
+
+
 def run_node(make_node: Callable[[], Node], name: str, help_text: str, args: list[str] | None = None) -> int:
     """Executable ``name``'s main: ``--help``, rclpy up, the node spun on two threads until Ctrl-C,
     all down. A :class:`StartupError` is logged as fatal (exit 1)."""
@@ -1160,7 +1182,7 @@ def run_node(make_node: Callable[[], Node], name: str, help_text: str, args: lis
     executor = MultiThreadedExecutor(num_threads=2)
     executor.add_node(node)
     try:
-        executor.spin()
+        spin_until_shutdown(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:  # noqa: BLE001

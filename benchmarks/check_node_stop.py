@@ -1,0 +1,143 @@
+"""Does the node stop on SIGTERM, every time? Starts and stops it ``--cycles`` times and counts.
+
+    python benchmarks/check_node_stop.py [--cycles 25] [--state inactive] [--rate 10] [--size 384x400]
+
+Each cycle starts ``depth_lifecycle_node`` as its own process (localhost-only discovery on a private
+domain; the packaged weights when present, else ``checkpoint: none``), brings it to ``--state``
+(``unconfigured``; ``inactive``: configured; ``active``: configured and activated) while this
+process publishes four synchronised fisheye streams at ``--rate`` Hz, waits ``--wait`` seconds,
+sends SIGTERM (what systemd, ``docker stop`` or a launch file's shutdown send) and times the exit. A
+node still running ``--timeout`` seconds later is a miss: it gets SIGABRT, which makes Python print
+every thread's stack (it runs with ``-X faulthandler``) into ``--logs``, and the count goes on.
+
+An inactive managed node is the case that used to hang: it has no subscription and no timer, so
+nothing but the signal can wake its executor (before ``spin_until_shutdown``, 2 misses in 20).
+Linux only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("ROS_DOMAIN_ID", "74")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # run from a source checkout
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import rclpy  # noqa: E402
+from lifecycle_msgs.msg import Transition  # noqa: E402
+from lifecycle_msgs.srv import ChangeState  # noqa: E402
+from rclpy.executors import MultiThreadedExecutor  # noqa: E402
+
+from bench_node_idle import WEIGHTS, Cameras  # noqa: E402
+from freeomnimvs_ros.core.config import SynthConfig  # noqa: E402
+from freeomnimvs_ros.core.data.synth.render import SynthRenderer  # noqa: E402
+from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig  # noqa: E402
+
+STATES = ("unconfigured", "inactive", "active")
+
+
+def _transition(client, transition_id: int, timeout_s: float) -> bool:
+    future = client.call_async(ChangeState.Request(transition=Transition(id=transition_id)))
+    deadline = time.monotonic() + timeout_s
+    while not future.done() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return future.done() and future.result().success
+
+
+def _cycle(k: int, node, args, cache: str, logs: Path) -> float | None:
+    """One start, bring-up and SIGTERM: seconds to exit, or None for a miss."""
+    checkpoint = "default" if WEIGHTS.is_file() else "none"
+    cmd = [sys.executable, "-X", "faulthandler", "-m", "freeomnimvs_ros.ros.depth_lifecycle_node", "--ros-args",
+           "-p", f"checkpoint:={checkpoint}", "-p", f"torch_threads:={args.threads}", "-p", "use_camera_info:=false",
+           "-p", f"sweep_cache_dir:={cache}"]
+    log = logs / f"cycle_{k}.log"
+    with log.open("w") as out:
+        proc = subprocess.Popen(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=out,
+                                stderr=subprocess.STDOUT)
+        client = node.create_client(ChangeState, "/depth_node/change_state")
+        try:
+            if not client.wait_for_service(timeout_sec=60):
+                raise RuntimeError(f"cycle {k}: the node did not come up (see {log})")
+            steps = {"unconfigured": [], "inactive": [Transition.TRANSITION_CONFIGURE],
+                     "active": [Transition.TRANSITION_CONFIGURE, Transition.TRANSITION_ACTIVATE]}[args.state]
+            for step in steps:
+                if not _transition(client, step, 120):
+                    raise RuntimeError(f"cycle {k}: transition {step} failed (see {log})")
+            time.sleep(args.wait)
+            stop_at = time.monotonic()
+            proc.terminate()
+            try:
+                proc.wait(timeout=args.timeout)
+                return time.monotonic() - stop_at
+            except subprocess.TimeoutExpired:
+                proc.send_signal(signal.SIGABRT)  # faulthandler: every thread's stack into the log
+                proc.wait(timeout=30)
+                return None
+        finally:
+            node.destroy_client(client)
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=30)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cycles", type=int, default=25, help="starts and stops")
+    parser.add_argument("--state", choices=STATES, default="inactive", help="the state SIGTERM finds the node in")
+    parser.add_argument("--wait", type=float, default=3.0, help="seconds in that state before SIGTERM")
+    parser.add_argument("--timeout", type=float, default=15.0, help="seconds after SIGTERM that count as a miss")
+    parser.add_argument("--rate", type=float, default=10.0, help="camera frame rate, Hz")
+    parser.add_argument("--size", default="384x400", help="fisheye image size HxW")
+    parser.add_argument("--threads", type=int, default=2, help="the node's torch_threads")
+    parser.add_argument("--logs", type=Path, default=None, help="folder for each cycle's node output (default: a temp one)")
+    args = parser.parse_args()
+    h, w = (int(v) for v in args.size.lower().split("x"))
+    frame = SynthRenderer(load_rig(default_rig_path()), SynthConfig(
+        image_height=h, image_width=w, gt_height=32, gt_width=64, texture_size=64, num_procedural=3,
+        max_objects=16)).render(0, 0)
+    logs = args.logs or Path(tempfile.mkdtemp(prefix="node_stop_"))
+    logs.mkdir(parents=True, exist_ok=True)
+    rclpy.init()
+    node = rclpy.create_node("check_node_stop")
+    cameras = Cameras(node, frame.images, args.rate)
+    executor = MultiThreadedExecutor(num_threads=2)
+    executor.add_node(node)
+    threading.Thread(target=executor.spin, daemon=True).start()
+    stops: list[float] = []
+    misses: list[int] = []
+    try:
+        with tempfile.TemporaryDirectory() as cache:
+            for k in range(args.cycles):
+                stop_s = _cycle(k, node, args, cache, logs)
+                if stop_s is None:
+                    misses.append(k)
+                    print(f"cycle {k}: MISSED SIGTERM (still running after {args.timeout:g} s; stacks in "
+                          f"{logs / f'cycle_{k}.log'})", flush=True)
+                else:
+                    stops.append(stop_s)
+                    print(f"cycle {k}: exited {stop_s:.2f} s after SIGTERM", flush=True)
+    finally:
+        cameras.stop.set()
+        executor.shutdown(timeout_sec=5)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    print(f"\ndepth_lifecycle_node {args.state}, 4 cameras {w}x{h} at {args.rate:g} Hz, SIGTERM after {args.wait:g} s")
+    print(f"missed: {len(misses)} of {args.cycles}" + (f" (cycles {misses})" if misses else ""))
+    if stops:
+        print(f"exit after SIGTERM: median {statistics.median(stops):.2f} s, min {min(stops):.2f}, max {max(stops):.2f}")
+    return 1 if misses else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
