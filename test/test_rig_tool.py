@@ -175,3 +175,118 @@ def test_the_depth_step_parallax_scales_with_baseline_and_min_depth(capsys):
     assert main(["check", str(default_rig_path()), "--erp", "24x96"]) == 0
     line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("calibration accuracy"))
     assert "0.154 deg of parallax on the shortest pair, cameras 1-2" in line and "px near camera 1's" in line
+
+
+def _changed(rig, index: int, turn_deg: float = 0.0, move_m=(0.0, 0.0, 0.0), centre_px=(0.0, 0.0)):
+    """``rig`` with camera ``index`` turned about its own x axis, moved in the rig frame, and its
+    principal point shifted (px)."""
+    import dataclasses
+
+    cams = list(rig.cameras)
+    cam = cams[index]
+    camera = cam.camera
+    if any(centre_px):  # equidistant cameras only
+        camera = type(camera)(camera.fx, camera.fy, camera.cx + centre_px[0], camera.cy + centre_px[1], camera.k,
+                              (camera.height, camera.width), camera.max_fov_deg)
+    cams[index] = dataclasses.replace(cam, camera=camera, rotation=cam.rotation @ rodrigues([math.radians(turn_deg), 0, 0]),
+                                      translation=cam.translation + np.asarray(move_m, float))
+    return dataclasses.replace(rig, cameras=cams)
+
+
+def test_compare_measures_each_kind_of_difference_in_its_unit_and_in_depth_steps():
+    from freeomnimvs_ros.core.geometry.accuracy import compare_rigs, depth_step_parallax
+
+    rig = _rig()
+    same = compare_rigs(rig, rig)
+    assert all(c.rotation_deg < 1e-9 and c.position_mm < 1e-9 and c.intrinsics_px < 1e-6 and c.direction_px < 1e-6
+               and not c.over_a_step for c in same.cameras)
+    assert same.frame_rotation_deg < 1e-9 and same.frame_translation_mm < 1e-9 and not same.notes
+    step_deg, _ = depth_step_parallax(rig)
+    f = (W / 2) / math.radians(110)
+    step_px = f * math.radians(step_deg)  # equidistant: r = f theta near the axis
+    # a principal point 1 px off: 1 px of intrinsics, and of direction
+    centre = compare_rigs(rig, _changed(rig, 2, centre_px=(0.6, 0.8))).cameras
+    assert centre[2].intrinsics_px == pytest.approx(1.0, abs=1e-6) and centre[2].direction_px == pytest.approx(1.0, abs=1e-6)
+    assert centre[2].rotation_deg < 1e-9 and centre[2].direction_steps == pytest.approx(1.0 / step_px, rel=0.01)
+    assert [c.over_a_step for c in centre] == [False, False, 1.0 / step_px > 1, False]
+    # a turn: its angle; near the centre it moves the pixels f * angle, less towards the rim
+    turned = compare_rigs(rig, _changed(rig, 1, turn_deg=0.2)).cameras[1]
+    assert turned.rotation_deg == pytest.approx(0.2, rel=1e-6) and turned.intrinsics_px < 1e-6
+    assert 0.5 * f * math.radians(0.2) < turned.direction_px < 1.01 * f * math.radians(0.2)
+    # a move: its length, and its parallax at the min depth in steps
+    moved = compare_rigs(rig, _changed(rig, 3, move_m=(0.003, 0.0, 0.004))).cameras[3]
+    assert moved.position_mm == pytest.approx(5.0) and moved.rotation_deg < 1e-9 and moved.direction_px < 1e-6
+    assert moved.position_steps == pytest.approx(0.005 / rig.min_depth / math.radians(step_deg))
+    # 4 steps of position count as one (most points are farther than the min depth)
+    assert compare_rigs(rig, _changed(rig, 3, move_m=(0.0, 0.0, 0.003))).cameras[3].position_steps > 1
+    far = 4.2 * math.radians(step_deg) * rig.min_depth
+    assert not compare_rigs(rig, _changed(rig, 3, move_m=(0.0, 0.0, 0.9 * far))).cameras[3].over_a_step
+    assert compare_rigs(rig, _changed(rig, 3, move_m=(0.0, 0.0, far))).cameras[3].over_a_step
+
+
+def test_compare_fits_another_rig_frame_without_spreading_one_cameras_change():
+    """--align: a rig frame defined another way (turned 10 deg, moved) is fitted away, and camera 3's own
+    0.3 deg and 5 mm stay camera 3's: a least-squares fit would have given every camera a share."""
+    from freeomnimvs_ros.core.geometry.accuracy import compare_rigs, fit_rig_frame
+
+    rig = _rig()
+    frame = rodrigues(np.radians([3.0, -2.0, 10.0]))
+    other = _rig(frame=frame)
+    other = _changed(other, 2, turn_deg=0.3, move_m=frame @ np.array([0.003, 0.0, 0.004]))
+    a_rot, a_shift = fit_rig_frame(rig, other)
+    assert np.allclose(a_rot, frame.T, atol=1e-9) and np.allclose(a_shift, 0.0, atol=1e-9)
+    aligned = compare_rigs(rig, other, align=True)
+    assert aligned.frame_rotation_deg == pytest.approx(math.degrees(np.linalg.norm(np.radians([3.0, -2.0, 10.0]))))
+    assert [round(c.rotation_deg, 6) for c in aligned.cameras] == [0.0, 0.0, 0.3, 0.0]
+    assert [round(c.position_mm, 6) for c in aligned.cameras] == [0.0, 0.0, 5.0, 0.0]
+    as_written = compare_rigs(rig, other)  # every camera turned with the frame
+    assert all(c.rotation_deg > 9 for c in as_written.cameras) and all(c.over_a_step for c in as_written.cameras)
+    assert as_written.frame_rotation_deg == pytest.approx(aligned.frame_rotation_deg)
+
+
+def test_compare_scales_the_other_rig_to_the_reference_size_and_refuses_another_rig():
+    import dataclasses
+
+    from freeomnimvs_ros.core.geometry.accuracy import compare_rigs
+
+    rig = _rig()
+    twice = compare_rigs(rig, rig.scaled(2 * H, 2 * W))
+    assert all(c.intrinsics_px < 1e-6 and c.direction_px < 1e-6 for c in twice.cameras)
+    with pytest.raises(ValueError, match="4 and 3 cameras"):
+        compare_rigs(rig, dataclasses.replace(rig, cameras=rig.cameras[:3]))
+    notes = compare_rigs(rig, _rig(min_depth=2.0)).notes
+    assert len(notes) == 1 and "min depths differ (1 and 2 m)" in notes[0]
+    cams = list(rig.cameras)
+    wide = cams[0].camera.scaled(H, 2 * W)  # another aspect: another camera
+    cams[0] = dataclasses.replace(cams[0], camera=wide)
+    other = compare_rigs(rig, dataclasses.replace(rig, cameras=cams))
+    assert math.isnan(other.cameras[0].intrinsics_px) and not other.cameras[0].over_a_step
+    assert "not a scaling" in other.notes[0]
+
+
+def test_omni_rig_compare_prints_a_row_per_camera_and_names_what_differs(tmp_path, capsys):
+    from freeomnimvs_ros.core.rig_tool import write_rig_yaml
+
+    reference = write_rig_yaml(load_rig(default_rig_path()), tmp_path / "ref.yaml", "test")
+    same = write_rig_yaml(load_rig(default_rig_path()), tmp_path / "same.yaml", "test")
+    capsys.readouterr()
+    assert main(["compare", str(reference), str(same)]) == 0
+    out = capsys.readouterr().out
+    assert "pixels at the reference's image size (800 wide, 768 high)" in out
+    assert "one depth step is 0.154 deg" in out and "every camera within a depth step" in out
+    assert len([x for x in out.splitlines() if x.strip().split(" ")[0] in "1234" and x.startswith("  ")]) == 4
+    turned = write_rig_yaml(_changed(load_rig(default_rig_path()), 1, turn_deg=0.5), tmp_path / "turned.yaml", "test")
+    capsys.readouterr()
+    assert main(["compare", str(reference), str(turned), "--align"]) == 0
+    out = capsys.readouterr().out
+    row = next(x for x in out.splitlines() if x.strip().startswith("2 "))
+    assert row.split()[1] == "0.500", out
+    assert "warning: camera(s) 2 differ by more than a depth step" in out and "after that fit (--align)" in out
+    three = tmp_path / "three.yaml"
+    data = load_rig(default_rig_path()).to_dict()
+    data["cameras"] = data["cameras"][:3]
+    import yaml
+
+    three.write_text(yaml.safe_dump(data))
+    assert main(["compare", str(reference), str(three)]) == 2
+    assert "4 and 3 cameras" in capsys.readouterr().err

@@ -1,6 +1,7 @@
 """Check a rig calibration before a robot uses it, or make one from Kalibr's (``omni_rig``).
 
     omni_rig check RIG.yaml [--out coverage.png] [--erp HxW] [--phi-max DEG]
+    omni_rig compare REFERENCE.yaml OTHER.yaml [--align]
     omni_rig from-kalibr CAMCHAIN.yaml --max-fov DEG --min-depth M --out RIG.yaml
 
 ``check`` loads and validates an OmniMVS rig YAML (the node's ``rig_calibration``) and prints each camera
@@ -14,6 +15,12 @@ positions in millimetres, two cameras at one place, a rig frame whose "down" is 
 down (DESIGN.md: x right, y down, z forward), a min depth inside the rig, little two-view coverage.
 ``--out`` writes the coverage as a picture. Exit status 0 (warnings included), 2 for a rig that
 does not load.
+
+``compare`` says how far two calibrations of one rig are apart (a new calibration against the one
+in use, a driver's factory intrinsics against a Kalibr run), camera by camera: rotation, position,
+intrinsics, and what matters, in depth steps of the reference
+(:func:`~freeomnimvs_ros.core.geometry.accuracy.compare_rigs`). ``--align`` first fits the other
+rig frame onto the reference's, for calibrations whose rig frames are meant to differ.
 
 ``from-kalibr`` writes the rig of a Kalibr ``camchain.yaml`` (pinhole + equidistant or ds cameras; the
 rig frame it chooses: :mod:`~freeomnimvs_ros.core.geometry.kalibr`), checks it as ``check`` does,
@@ -33,7 +40,14 @@ import numpy as np
 
 from .cli import run_cli
 from .config import ErpConfig, ModelConfig
-from .geometry.accuracy import SAME_PLACE_M, depth_step_parallax, pixels_per_degree_at_centre
+from .geometry.accuracy import (
+    POSITION_STEPS_AS_ONE,
+    SAME_PLACE_M,
+    RigDifference,
+    compare_rigs,
+    depth_step_parallax,
+    pixels_per_degree_at_centre,
+)
 from .geometry.erp import InvDepthHypotheses, rig_to_ros
 from .geometry.rig import RigCalibration, load_rig
 from .geometry.sweep import build_sweep_grid
@@ -170,6 +184,12 @@ def _parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check", help="cameras, baselines and two-view coverage of a rig YAML, with warnings")
     check.add_argument("rig", help="OmniMVS rig YAML (what the node's rig_calibration names)")
     check.add_argument("--out", default=None, help="write the coverage picture (PNG) here")
+    compare = sub.add_parser("compare", help="how far two calibrations of one rig are apart, camera by camera")
+    compare.add_argument("reference", help="the rig YAML compared against (the one in use); pixels at its image size")
+    compare.add_argument("other", help="the other rig YAML (a new calibration)")
+    compare.add_argument("--align", action="store_true",
+                         help="fit the other rig frame onto the reference's first: compare only the cameras' "
+                              "relative poses and intrinsics (for rig frames that are meant to differ)")
     kalibr = sub.add_parser("from-kalibr", help="a Kalibr camchain.yaml (pinhole + equidistant, or ds) as a rig YAML")
     kalibr.add_argument("camchain", help="Kalibr's camchain.yaml (or camchain-imucam.yaml)")
     kalibr.add_argument("--out", required=True, help="the rig YAML to write")
@@ -188,6 +208,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def _body(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
+    if args.command == "compare":
+        reference, other = load_rig(args.reference), load_rig(args.other)
+        print_rig_difference(compare_rigs(reference, other, align=args.align), args.reference, args.other, reference)
+        return 0
     if not 0 < args.phi_max <= 90:
         raise ValueError(f"--phi-max must be in (0, 90] degrees, got {args.phi_max}")
     erp = ErpConfig(args.erp[0], args.erp[1], args.phi_max)
@@ -250,6 +274,44 @@ def print_rig_check(rig: RigCalibration, name: str, erp: ErpConfig, picture: str
             raise OSError(f"cannot write {picture}")
         print(f"coverage picture: {picture}")
     return 0
+
+
+def _num(value: float, digits: int) -> str:
+    return "-" if math.isnan(value) else ("no shared view" if math.isinf(value) else f"{value:.{digits}f}")
+
+
+def print_rig_difference(diff: RigDifference, reference_name: str, other_name: str, reference: RigCalibration) -> None:
+    """Print ``omni_rig compare``'s report."""
+    first = reference.cameras[0].camera
+    print(f"{other_name} against {reference_name}: {len(diff.cameras)} cameras; pixels at the reference's "
+          f"image size ({first.width} wide, {first.height} high)")
+    frames = (f"the rig frames are {diff.frame_rotation_deg:.3f} deg and {diff.frame_translation_mm:.1f} mm apart "
+              "(the fit of the cameras' orientations and centres that the most of them agree with)")
+    if diff.aligned:
+        print(f"{frames}; the cameras are compared after that fit (--align)")
+    else:
+        print(f"{frames}; the cameras are compared as written, and the depth's ERP and point cloud turn and move "
+              "with the frame (--align compares them after the fit)")
+    if math.isnan(diff.step_deg):
+        print("one depth step: the reference has no baseline, so no steps")
+    else:
+        print(f"one depth step is {diff.step_deg:.3f} deg of parallax on the reference's shortest pair")
+    print("  camera  rotation deg  position mm  intrinsics px  direction px (steps)  position steps at min depth")
+    for c in diff.cameras:
+        direction = f"{_num(c.direction_px, 2)} ({_num(c.direction_steps, 1)})"
+        print(f"  {c.cam_id:>6}  {c.rotation_deg:12.3f}  {c.position_mm:11.1f}  {_num(c.intrinsics_px, 2):>13}  "
+              f"{direction:>20}  {_num(c.position_steps, 1):>27}")
+    print("(direction: how far the rotation and the intrinsics together move a far point's pixel, mean over the "
+          "image; position steps: the parallax of the position change for a point at the min depth, less farther, "
+          f"so {POSITION_STEPS_AS_ONE:g} of them count as one)")
+    for note in diff.notes:
+        print(f"note: {note}")
+    over = [c.cam_id for c in diff.cameras if c.over_a_step]
+    if over:
+        print(f"warning: camera(s) {', '.join(map(str, over))} differ by more than a depth step: the two calibrations "
+              "give the network different depths (docs/bringup.md, \"How accurate the calibration must be\")")
+    elif not math.isnan(diff.step_deg):
+        print("every camera within a depth step: the two calibrations give the network about the same depths")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,4 +1,5 @@
-"""How accurate a rig's calibration must be, and how far two calibrations of one camera disagree.
+"""How accurate a rig's calibration must be, and how far two calibrations of one camera, or of one
+rig, disagree.
 
 The unit is the *depth step*: one step of the 192-bin inverse-depth index (DESIGN.md section 5).
 Two cameras a baseline ``b`` apart see a point at inverse depth ``q`` under directions that differ
@@ -21,6 +22,10 @@ from .camera import CameraModel, aspect_matches, reprojection_distances
 from .rig import RigCalibration, RigCamera
 
 SAME_PLACE_M = 0.01  # two cameras closer than this have no baseline to speak of
+# A position error's parallax is a step only for the nearest points; most are farther.
+# benchmarks/check_calibration_error.py: every camera 20 mm off (4.5 steps at the min depth) cost
+# 0.27 bin of MAE, 0.2 deg of rotation (1.3 steps) 0.42: so 4 steps of position count as one
+POSITION_STEPS_AS_ONE = 4.0
 
 
 def depth_step_parallax(rig: RigCalibration) -> tuple[float, tuple[RigCamera, RigCamera] | None]:
@@ -87,3 +92,120 @@ def intrinsics_offset(rig: RigCalibration, index: int, camera: CameraModel) -> I
     step_deg, _ = depth_step_parallax(rig)
     return IntrinsicsOffset(rig.cameras[index].cam_id, projection_offset_px(rig_camera, camera),
                             step_deg * pixels_per_degree_at_centre(rig_camera))
+
+
+def rotation_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle (degrees) of the rotation between two rotation matrices; exact for small angles,
+    where an arccos of the trace is not (||a - b||_F = 2 sqrt(2) sin(angle / 2))."""
+    return math.degrees(2.0 * math.asin(min(1.0, float(np.linalg.norm(a - b)) / (2.0 * math.sqrt(2.0)))))
+
+
+def fit_rig_frame(reference: RigCalibration, other: RigCalibration, iterations: int = 100) -> tuple[np.ndarray, np.ndarray]:
+    """The rigid motion (A, a) that best puts ``other``'s rig frame onto ``reference``'s: a point of
+    ``other``'s frame is at ``A x + a`` in ``reference``'s.
+
+    A minimises the sum of the angles between each camera's orientation and its counterpart's, a the
+    sum of the distances between the centres (least absolute deviations, by reweighted Kabsch and
+    Weiszfeld steps). Not least squares: one camera that moved would drag a least-squares fit, and
+    the others with it; this way it comes out as that camera's difference alone.
+    """
+    weights = np.ones(reference.num_views)
+    for _ in range(iterations):
+        m = sum(w * r.rotation @ o.rotation.T for w, r, o in zip(weights, reference.cameras, other.cameras))
+        u, _, vt = np.linalg.svd(m)
+        a_rot = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+        angles = np.array([math.radians(rotation_angle_deg(r.rotation, a_rot @ o.rotation))
+                           for r, o in zip(reference.cameras, other.cameras)])
+        weights = 1.0 / np.maximum(angles, 1e-12)
+    offsets = np.array([r.translation - a_rot @ o.translation for r, o in zip(reference.cameras, other.cameras)])
+    a_shift = offsets.mean(axis=0)
+    for _ in range(iterations):  # the geometric median of the offsets
+        weights = 1.0 / np.maximum(np.linalg.norm(offsets - a_shift, axis=1), 1e-12)
+        a_shift = (weights[:, None] * offsets).sum(axis=0) / weights.sum()
+    return a_rot, a_shift
+
+
+@dataclass(frozen=True)
+class CameraDifference:
+    """How one camera's calibration differs between two rig YAMLs (``reference`` and ``other``)."""
+
+    cam_id: int
+    rotation_deg: float  # between the camera -> rig rotations
+    position_mm: float  # between the camera centres
+    intrinsics_px: float  # :func:`projection_offset_px` at the reference's size; nan: another aspect, inf: no shared ray
+    direction_px: float  # rotation and intrinsics together: how far a far point's pixel moves (mean, px)
+    direction_steps: float  # that, in depth steps near the reference camera's image centre
+    position_steps: float  # the parallax of the position change at the min depth, in depth steps (at most)
+
+    @property
+    def over_a_step(self) -> bool:
+        """Whether the network would see about a depth step's difference (False for nan)."""
+        return self.direction_steps > 1.0 or self.position_steps > POSITION_STEPS_AS_ONE
+
+
+@dataclass(frozen=True)
+class RigDifference:
+    """:func:`compare_rigs`'s result."""
+
+    cameras: list[CameraDifference]
+    frame_rotation_deg: float  # of :func:`fit_rig_frame`: how far apart the two rig frames are
+    frame_translation_mm: float
+    aligned: bool  # the cameras compared after that fit (else in each YAML's frame as written)
+    step_deg: float  # one depth step of the reference (:func:`depth_step_parallax`); nan without a baseline
+    notes: list[str]
+
+
+def compare_rigs(reference: RigCalibration, other: RigCalibration, align: bool = False,
+                 stride: int = 8) -> RigDifference:
+    """How far ``other``'s calibration is from ``reference``'s, camera by camera (in rig order), in
+    degrees, millimetres, pixels at the reference's image size, and depth steps of the reference.
+
+    ``align`` first moves ``other``'s rig frame onto ``reference``'s (:func:`fit_rig_frame`): for two
+    calibrations whose rig frames are meant to differ, so that only what the network sees (the
+    cameras' poses relative to each other, and their intrinsics) is compared. Without it the poses
+    are compared as written, which also counts a turned rig frame: the ERP depth and the point
+    cloud turn with it.
+    """
+    if other.num_views != reference.num_views:
+        raise ValueError(f"the rigs have {reference.num_views} and {other.num_views} cameras: they are not one rig")
+    a_rot, a_shift = fit_rig_frame(reference, other)
+    frame_rotation = rotation_angle_deg(np.eye(3), a_rot)
+    frame_translation = 1000.0 * float(np.linalg.norm(a_shift))
+    if not align:
+        a_rot, a_shift = np.eye(3), np.zeros(3)
+    step_deg, _ = depth_step_parallax(reference)
+    step_rad = math.radians(step_deg)
+    notes = []
+    if not math.isclose(other.min_depth, reference.min_depth, rel_tol=1e-6):
+        notes.append(f"the min depths differ ({reference.min_depth:g} and {other.min_depth:g} m): the two "
+                     "index the same depth by different bins")
+    cameras = []
+    for ref, oth in zip(reference.cameras, other.cameras):
+        if ref.cam_id != oth.cam_id:
+            notes.append(f"camera {ref.cam_id} of the reference is compared with camera {oth.cam_id}, the other's "
+                         "in the same place in rig order")
+        rotation = a_rot @ oth.rotation
+        position_m = float(np.linalg.norm(ref.translation - (a_rot @ oth.translation + a_shift)))
+        intrinsics_px = direction_px = math.nan
+        ref_cam = ref.camera
+        if aspect_matches(oth.camera.height, oth.camera.width, ref_cam.height, ref_cam.width):
+            oth_cam = oth.camera.scaled(ref_cam.height, ref_cam.width)
+            intrinsics_px = projection_offset_px(ref_cam, oth_cam, stride)
+            cols, rows = np.meshgrid(np.arange(0, ref_cam.width, stride, dtype=np.float64),
+                                     np.arange(0, ref_cam.height, stride, dtype=np.float64))
+            px = np.stack([cols, rows], -1)
+            rays, valid = ref_cam.unproject(px)
+            # a far point along each ray: into the rig frame by the reference's pose, out by the other's
+            rays_other = np.einsum("ji,...j->...i", rotation, np.einsum("ij,...j->...i", ref.rotation, rays))
+            px_other, valid_other = oth_cam.project(rays_other)
+            dists = np.linalg.norm(px_other - px, axis=-1)[valid & valid_other]
+            direction_px = float(dists.mean()) if dists.size else math.inf
+        else:
+            notes.append(f"camera {ref.cam_id}'s images are {ref_cam.width}x{ref_cam.height} in one and "
+                         f"{oth.camera.width}x{oth.camera.height} in the other, not a scaling: its intrinsics "
+                         "are not compared")
+        step_px = step_deg * pixels_per_degree_at_centre(ref_cam)
+        cameras.append(CameraDifference(
+            ref.cam_id, rotation_angle_deg(ref.rotation, rotation), 1000.0 * position_m, intrinsics_px,
+            direction_px, direction_px / step_px, position_m / reference.min_depth / step_rad))
+    return RigDifference(cameras, frame_rotation, frame_translation, align, step_deg, notes)
