@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import cv2
 import numpy as np
@@ -177,9 +178,10 @@ def test_the_depth_step_parallax_scales_with_baseline_and_min_depth(capsys):
     assert "0.154 deg of parallax on the shortest pair, cameras 1-2" in line and "px near camera 1's" in line
 
 
-def _changed(rig, index: int, turn_deg: float = 0.0, move_m=(0.0, 0.0, 0.0), centre_px=(0.0, 0.0)):
-    """``rig`` with camera ``index`` turned about its own x axis, moved in the rig frame, and its
-    principal point shifted (px)."""
+def _changed(rig, index: int, turn_deg: float = 0.0, move_m=(0.0, 0.0, 0.0), centre_px=(0.0, 0.0),
+             turn_axis=(1.0, 0.0, 0.0)):
+    """``rig`` with camera ``index`` turned about an axis of its own frame, moved in the rig frame,
+    and its principal point shifted (px)."""
     import dataclasses
 
     cams = list(rig.cameras)
@@ -188,7 +190,7 @@ def _changed(rig, index: int, turn_deg: float = 0.0, move_m=(0.0, 0.0, 0.0), cen
     if any(centre_px):  # equidistant cameras only
         camera = type(camera)(camera.fx, camera.fy, camera.cx + centre_px[0], camera.cy + centre_px[1], camera.k,
                               (camera.height, camera.width), camera.max_fov_deg)
-    cams[index] = dataclasses.replace(cam, camera=camera, rotation=cam.rotation @ rodrigues([math.radians(turn_deg), 0, 0]),
+    cams[index] = dataclasses.replace(cam, camera=camera, rotation=cam.rotation @ rodrigues(math.radians(turn_deg) * np.asarray(turn_axis, float)),
                                       translation=cam.translation + np.asarray(move_m, float))
     return dataclasses.replace(rig, cameras=cams)
 
@@ -198,30 +200,33 @@ def test_compare_measures_each_kind_of_difference_in_its_unit_and_in_depth_steps
 
     rig = _rig()
     same = compare_rigs(rig, rig)
-    assert all(c.rotation_deg < 1e-9 and c.position_mm < 1e-9 and c.intrinsics_px < 1e-6 and c.direction_px < 1e-6
+    assert all(c.rotation_deg < 1e-9 and c.position_mm < 1e-9 and c.intrinsics_px < 1e-6 and c.direction_deg < 1e-6
                and not c.over_a_step for c in same.cameras)
     assert same.frame_rotation_deg < 1e-9 and same.frame_translation_mm < 1e-9 and not same.notes
-    step_deg, _ = depth_step_parallax(rig)
-    f = (W / 2) / math.radians(110)
-    step_px = f * math.radians(step_deg)  # equidistant: r = f theta near the axis
-    # a principal point 1 px off: 1 px of intrinsics, and of direction
+    step_deg, _ = depth_step_parallax(rig)  # 0.127 deg for this rig (0.3 m out, min depth 1 m)
+    f = (W / 2) / math.radians(110)  # equidistant: r = f theta
+    # a principal point 1 px off: 1 px of intrinsics; its rays turn by about 1 / f rad
     centre = compare_rigs(rig, _changed(rig, 2, centre_px=(0.6, 0.8))).cameras
-    assert centre[2].intrinsics_px == pytest.approx(1.0, abs=1e-6) and centre[2].direction_px == pytest.approx(1.0, abs=1e-6)
-    assert centre[2].rotation_deg < 1e-9 and centre[2].direction_steps == pytest.approx(1.0 / step_px, rel=0.01)
-    assert [c.over_a_step for c in centre] == [False, False, 1.0 / step_px > 1, False]
-    # a turn: its angle; near the centre it moves the pixels f * angle, less towards the rim
-    turned = compare_rigs(rig, _changed(rig, 1, turn_deg=0.2)).cameras[1]
-    assert turned.rotation_deg == pytest.approx(0.2, rel=1e-6) and turned.intrinsics_px < 1e-6
-    assert 0.5 * f * math.radians(0.2) < turned.direction_px < 1.01 * f * math.radians(0.2)
+    assert centre[2].intrinsics_px == pytest.approx(1.0, abs=1e-6) and centre[2].rotation_deg < 1e-9
+    assert 0.8 / f < math.radians(centre[2].direction_deg) < 1.05 / f
+    assert [c.over_a_step for c in centre] == [False, False, True, False]  # 2 deg: 16 steps of this small rig
+    # a turn about any axis: its angle, in direction too (90 % of the rays: those not near its axis)
+    for axis in ([1.0, 0.0, 0.0], [0.0, 0.0, 1.0]):
+        turned = compare_rigs(rig, _changed(rig, 1, turn_deg=0.2, turn_axis=axis)).cameras[1]
+        assert turned.rotation_deg == pytest.approx(0.2, rel=1e-6) and turned.intrinsics_px < 1e-6
+        assert turned.direction_deg == pytest.approx(0.2, rel=0.02)
+        assert turned.direction_steps == pytest.approx(turned.direction_deg / step_deg)
+    half_step = compare_rigs(rig, _changed(rig, 1, turn_deg=0.5 * step_deg)).cameras[1]
+    two_steps = compare_rigs(rig, _changed(rig, 1, turn_deg=2.0 * step_deg)).cameras[1]
+    assert not half_step.over_a_step and two_steps.over_a_step
     # a move: its length, and its parallax at the min depth in steps
     moved = compare_rigs(rig, _changed(rig, 3, move_m=(0.003, 0.0, 0.004))).cameras[3]
-    assert moved.position_mm == pytest.approx(5.0) and moved.rotation_deg < 1e-9 and moved.direction_px < 1e-6
+    assert moved.position_mm == pytest.approx(5.0) and moved.rotation_deg < 1e-9 and moved.direction_deg < 1e-6
     assert moved.position_steps == pytest.approx(0.005 / rig.min_depth / math.radians(step_deg))
     # 4 steps of position count as one (most points are farther than the min depth)
-    assert compare_rigs(rig, _changed(rig, 3, move_m=(0.0, 0.0, 0.003))).cameras[3].position_steps > 1
-    far = 4.2 * math.radians(step_deg) * rig.min_depth
-    assert not compare_rigs(rig, _changed(rig, 3, move_m=(0.0, 0.0, 0.9 * far))).cameras[3].over_a_step
-    assert compare_rigs(rig, _changed(rig, 3, move_m=(0.0, 0.0, far))).cameras[3].over_a_step
+    one_step_m = math.radians(step_deg) * rig.min_depth
+    assert not compare_rigs(rig, _changed(rig, 3, move_m=(0.0, 0.0, 3.8 * one_step_m))).cameras[3].over_a_step
+    assert compare_rigs(rig, _changed(rig, 3, move_m=(0.0, 0.0, 4.2 * one_step_m))).cameras[3].over_a_step
 
 
 def test_compare_fits_another_rig_frame_without_spreading_one_cameras_change():
@@ -242,26 +247,60 @@ def test_compare_fits_another_rig_frame_without_spreading_one_cameras_change():
     as_written = compare_rigs(rig, other)  # every camera turned with the frame
     assert all(c.rotation_deg > 9 for c in as_written.cameras) and all(c.over_a_step for c in as_written.cameras)
     assert as_written.frame_rotation_deg == pytest.approx(aligned.frame_rotation_deg)
+    # two cameras: no majority to go by, and the result says so
+    import dataclasses
+
+    pair = dataclasses.replace(rig, cameras=rig.cameras[:2])
+    notes = compare_rigs(pair, _changed(pair, 1, turn_deg=1.0), align=True).notes
+    assert any("no majority" in n for n in notes)
 
 
-def test_compare_scales_the_other_rig_to_the_reference_size_and_refuses_another_rig():
+def test_compare_pairs_cameras_by_id_scales_sizes_and_refuses_another_rig():
     import dataclasses
 
     from freeomnimvs_ros.core.geometry.accuracy import compare_rigs
 
     rig = _rig()
     twice = compare_rigs(rig, rig.scaled(2 * H, 2 * W))
-    assert all(c.intrinsics_px < 1e-6 and c.direction_px < 1e-6 for c in twice.cameras)
+    assert all(c.intrinsics_px < 1e-6 and c.direction_deg < 1e-6 for c in twice.cameras)
+    # the other YAML lists its cameras in another order: paired by cam_id
+    swapped = dataclasses.replace(rig, cameras=[rig.cameras[1], rig.cameras[0], *rig.cameras[2:]])
+    by_id = compare_rigs(rig, swapped)
+    assert all(c.rotation_deg < 1e-9 and c.position_mm < 1e-9 for c in by_id.cameras) and not by_id.notes
+    renumbered = dataclasses.replace(rig, cameras=[dataclasses.replace(c, cam_id=c.cam_id + 10) for c in rig.cameras])
+    assert "paired in rig order" in compare_rigs(rig, renumbered).notes[0]
     with pytest.raises(ValueError, match="4 and 3 cameras"):
         compare_rigs(rig, dataclasses.replace(rig, cameras=rig.cameras[:3]))
     notes = compare_rigs(rig, _rig(min_depth=2.0)).notes
     assert len(notes) == 1 and "min depths differ (1 and 2 m)" in notes[0]
-    cams = list(rig.cameras)
-    wide = cams[0].camera.scaled(H, 2 * W)  # another aspect: another camera
-    cams[0] = dataclasses.replace(cams[0], camera=wide)
+    # another aspect ratio: another camera; its intrinsics are not compared, its rotation still is
+    cams = list(_changed(rig, 0, turn_deg=3.0).cameras)
+    cams[0] = dataclasses.replace(cams[0], camera=cams[0].camera.scaled(H, 2 * W))
     other = compare_rigs(rig, dataclasses.replace(rig, cameras=cams))
-    assert math.isnan(other.cameras[0].intrinsics_px) and not other.cameras[0].over_a_step
-    assert "not a scaling" in other.notes[0]
+    assert math.isnan(other.cameras[0].intrinsics_px) and other.cameras[0].direction_deg == pytest.approx(3.0)
+    assert other.cameras[0].over_a_step and "not a scaling" in other.notes[0] and "96x200" in other.notes[0]
+
+
+def test_compare_leaves_masked_pixels_out_and_notes_a_mask_that_differs():
+    import dataclasses
+
+    from freeomnimvs_ros.core.geometry.accuracy import compare_rigs
+
+    rig = _rig()
+    body = np.zeros((H, W), bool)
+    body[H // 2:] = True  # the lower half: the robot
+    masked = dataclasses.replace(rig, cameras=[dataclasses.replace(rig.cameras[0], invalid_pixels=body),
+                                               *rig.cameras[1:]])
+    assert re.search(r"camera 1's invalid_mask differs between the two on 5\d\.\d %", compare_rigs(rig, masked).notes[0])
+    assert not compare_rigs(masked, masked).notes
+    both = compare_rigs(masked, _changed(masked, 0, centre_px=(1.0, 0.0))).cameras[0]
+    assert both.intrinsics_px == pytest.approx(1.0, abs=1e-6)
+    # every pixel masked: no ray left to compare, which is not a difference
+    blind = dataclasses.replace(rig, cameras=[dataclasses.replace(rig.cameras[0], invalid_pixels=np.ones((H, W), bool)),
+                                              *rig.cameras[1:]])
+    gone = compare_rigs(blind, blind)
+    assert math.isnan(gone.cameras[0].intrinsics_px) and math.isnan(gone.cameras[0].direction_deg)
+    assert not gone.cameras[0].over_a_step and "masked everywhere" in gone.notes[0]
 
 
 def test_omni_rig_compare_prints_a_row_per_camera_and_names_what_differs(tmp_path, capsys):
@@ -273,14 +312,16 @@ def test_omni_rig_compare_prints_a_row_per_camera_and_names_what_differs(tmp_pat
     assert main(["compare", str(reference), str(same)]) == 0
     out = capsys.readouterr().out
     assert "pixels at the reference's image size (800 wide, 768 high)" in out
-    assert "one depth step is 0.154 deg" in out and "every camera within a depth step" in out
-    assert len([x for x in out.splitlines() if x.strip().split(" ")[0] in "1234" and x.startswith("  ")]) == 4
+    assert "one depth step is 0.154 deg" in out and "every camera within a depth step:" in out
+    rows = [x.split() for x in out.splitlines() if x.startswith("  ") and x.split()[0] in {"1", "2", "3", "4"}]
+    assert [r[0] for r in rows] == ["1", "2", "3", "4"] and all(r[1] == "0.000" for r in rows), out
     turned = write_rig_yaml(_changed(load_rig(default_rig_path()), 1, turn_deg=0.5), tmp_path / "turned.yaml", "test")
     capsys.readouterr()
     assert main(["compare", str(reference), str(turned), "--align"]) == 0
     out = capsys.readouterr().out
     row = next(x for x in out.splitlines() if x.strip().startswith("2 "))
-    assert row.split()[1] == "0.500", out
+    cells = row.split()
+    assert cells[1] == "0.500" and 0.48 <= float(cells[4]) <= 0.5 and cells[5] == "(3.2)", out
     assert "warning: camera(s) 2 differ by more than a depth step" in out and "after that fit (--align)" in out
     three = tmp_path / "three.yaml"
     data = load_rig(default_rig_path()).to_dict()

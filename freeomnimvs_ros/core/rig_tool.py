@@ -20,7 +20,8 @@ does not load.
 in use, a driver's factory intrinsics against a Kalibr run), camera by camera: rotation, position,
 intrinsics, and what matters, in depth steps of the reference
 (:func:`~freeomnimvs_ros.core.geometry.accuracy.compare_rigs`). ``--align`` first fits the other
-rig frame onto the reference's, for calibrations whose rig frames are meant to differ.
+rig frame onto the reference's, for calibrations whose rig frames are meant to differ. Exit status
+0 (a warning included), 2 for a rig that does not load or two rigs of different camera counts.
 
 ``from-kalibr`` writes the rig of a Kalibr ``camchain.yaml`` (pinhole + equidistant or ds cameras; the
 rig frame it chooses: :mod:`~freeomnimvs_ros.core.geometry.kalibr`), checks it as ``check`` does,
@@ -282,11 +283,12 @@ def _num(value: float, digits: int) -> str:
 
 def print_rig_difference(diff: RigDifference, reference_name: str, other_name: str, reference: RigCalibration) -> None:
     """Print ``omni_rig compare``'s report."""
-    first = reference.cameras[0].camera
-    print(f"{other_name} against {reference_name}: {len(diff.cameras)} cameras; pixels at the reference's "
-          f"image size ({first.width} wide, {first.height} high)")
+    sizes = {(c.camera.height, c.camera.width) for c in reference.cameras}
+    size = (f"image size ({next(iter(sizes))[1]} wide, {next(iter(sizes))[0]} high)" if len(sizes) == 1
+            else "image sizes, camera by camera")
+    print(f"{other_name} against {reference_name}: {len(diff.cameras)} cameras; pixels at the reference's {size}")
     frames = (f"the rig frames are {diff.frame_rotation_deg:.3f} deg and {diff.frame_translation_mm:.1f} mm apart "
-              "(the fit of the cameras' orientations and centres that the most of them agree with)")
+              "(the fit of the cameras' orientations and centres that most of them agree with)")
     if diff.aligned:
         print(f"{frames}; the cameras are compared after that fit (--align)")
     else:
@@ -296,22 +298,28 @@ def print_rig_difference(diff: RigDifference, reference_name: str, other_name: s
         print("one depth step: the reference has no baseline, so no steps")
     else:
         print(f"one depth step is {diff.step_deg:.3f} deg of parallax on the reference's shortest pair")
-    print("  camera  rotation deg  position mm  intrinsics px  direction px (steps)  position steps at min depth")
+    print("  camera  rotation deg  position mm  intrinsics px  direction deg (steps)  position steps at min depth")
     for c in diff.cameras:
-        direction = f"{_num(c.direction_px, 2)} ({_num(c.direction_steps, 1)})"
+        direction = (_num(c.direction_deg, 3) if math.isinf(c.direction_deg)
+                     else f"{_num(c.direction_deg, 3)} ({_num(c.direction_steps, 1)})")
         print(f"  {c.cam_id:>6}  {c.rotation_deg:12.3f}  {c.position_mm:11.1f}  {_num(c.intrinsics_px, 2):>13}  "
-              f"{direction:>20}  {_num(c.position_steps, 1):>27}")
-    print("(direction: how far the rotation and the intrinsics together move a far point's pixel, mean over the "
-          "image; position steps: the parallax of the position change for a point at the min depth, less farther, "
-          f"so {POSITION_STEPS_AS_ONE:g} of them count as one)")
+              f"{direction:>21}  {_num(c.position_steps, 1):>27}")
+    print("(direction: the angle between the rays the two calibrations give a pixel, rotation and intrinsics "
+          "together, that 90 % of the image stays under; position steps: the parallax of the position change for "
+          f"a point at the min depth, less farther, so {POSITION_STEPS_AS_ONE:g} of them count as one)")
     for note in diff.notes:
         print(f"note: {note}")
     over = [c.cam_id for c in diff.cameras if c.over_a_step]
     if over:
         print(f"warning: camera(s) {', '.join(map(str, over))} differ by more than a depth step: the two calibrations "
               "give the network different depths (docs/bringup.md, \"How accurate the calibration must be\")")
+        if not diff.aligned and diff.frame_rotation_deg > diff.step_deg:
+            print("  the rig frames themselves are apart by more than a step: if they are meant to differ (another "
+                  "rig frame convention), --align compares only what the network sees")
     elif not math.isnan(diff.step_deg):
-        print("every camera within a depth step: the two calibrations give the network about the same depths")
+        uncompared = [str(c.cam_id) for c in diff.cameras if math.isnan(c.intrinsics_px)]
+        unsure = f" (but camera(s) {', '.join(uncompared)}: intrinsics not compared)" if uncompared else ""
+        print(f"every camera within a depth step{unsure}: the two calibrations give the network about the same depths")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

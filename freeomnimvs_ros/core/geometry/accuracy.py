@@ -11,6 +11,7 @@ principal point off by that angle's pixels) moves the pair's depth by about one 
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from dataclasses import dataclass
@@ -22,10 +23,13 @@ from .camera import CameraModel, aspect_matches, reprojection_distances
 from .rig import RigCalibration, RigCamera
 
 SAME_PLACE_M = 0.01  # two cameras closer than this have no baseline to speak of
-# A position error's parallax is a step only for the nearest points; most are farther.
-# benchmarks/check_calibration_error.py: every camera 20 mm off (4.5 steps at the min depth) cost
-# 0.27 bin of MAE, 0.2 deg of rotation (1.3 steps) 0.42: so 4 steps of position count as one
+# A position error's parallax is a step only for the nearest points; most are farther. By
+# benchmarks/check_calibration_error.py, a step of position at the min depth costs the network
+# about a fifth of a step of direction with every camera off (20 mm, 4.5 steps: 0.27 bin of MAE;
+# 0.2 deg, 1.3 steps: 0.42), about a third with one camera off (0.07 against 0.06 bin): 4 between
 POSITION_STEPS_AS_ONE = 4.0
+DIRECTION_QUANTILE = 0.9  # of the per-pixel ray angles: CameraDifference.direction_deg
+MASK_DIFF_NOTE = 0.005  # a share of a camera's image masked in one calibration and not the other
 
 
 def depth_step_parallax(rig: RigCalibration) -> tuple[float, tuple[RigCamera, RigCamera] | None]:
@@ -133,8 +137,12 @@ class CameraDifference:
     rotation_deg: float  # between the camera -> rig rotations
     position_mm: float  # between the camera centres
     intrinsics_px: float  # :func:`projection_offset_px` at the reference's size; nan: another aspect, inf: no shared ray
-    direction_px: float  # rotation and intrinsics together: how far a far point's pixel moves (mean, px)
-    direction_steps: float  # that, in depth steps near the reference camera's image centre
+    # rotation and intrinsics together: the angle between the rays the two give one pixel, in the rig
+    # frame, that 90 % of the pixels stay under (a turn by x deg moves the rays square to its axis by
+    # x, those along it not at all: a mean would undercount it); the rotation alone where the
+    # intrinsics cannot be compared; inf: no shared ray
+    direction_deg: float
+    direction_steps: float  # that, in depth steps of the reference
     position_steps: float  # the parallax of the position change at the min depth, in depth steps (at most)
 
     @property
@@ -155,10 +163,26 @@ class RigDifference:
     notes: list[str]
 
 
+def _paired(reference: RigCalibration, other: RigCalibration) -> tuple[RigCalibration, list[str]]:
+    """``other`` with its cameras in the reference's order: by ``cam_id`` where both rigs have the
+    same ids, else in rig order (with a note)."""
+    if other.num_views != reference.num_views:
+        raise ValueError(f"the rigs have {reference.num_views} and {other.num_views} cameras: they are not one rig")
+    ids, other_ids = [c.cam_id for c in reference.cameras], [c.cam_id for c in other.cameras]
+    if ids == other_ids:
+        return other, []
+    if sorted(ids) == sorted(other_ids) and len(set(ids)) == len(ids):
+        by_id = {c.cam_id: c for c in other.cameras}
+        return dataclasses.replace(other, cameras=[by_id[i] for i in ids]), []
+    return other, [f"the cameras' ids differ ({ids} and {other_ids}): they are paired in rig order"]
+
+
 def compare_rigs(reference: RigCalibration, other: RigCalibration, align: bool = False,
                  stride: int = 8) -> RigDifference:
-    """How far ``other``'s calibration is from ``reference``'s, camera by camera (in rig order), in
-    degrees, millimetres, pixels at the reference's image size, and depth steps of the reference.
+    """How far ``other``'s calibration is from ``reference``'s, camera by camera (paired by
+    ``cam_id``), in degrees, millimetres, pixels at the reference's image size, and depth steps of
+    the reference. Pixels masked (``invalid_mask``) in either are left out; a mask that differs is
+    noted.
 
     ``align`` first moves ``other``'s rig frame onto ``reference``'s (:func:`fit_rig_frame`): for two
     calibrations whose rig frames are meant to differ, so that only what the network sees (the
@@ -166,46 +190,56 @@ def compare_rigs(reference: RigCalibration, other: RigCalibration, align: bool =
     are compared as written, which also counts a turned rig frame: the ERP depth and the point
     cloud turn with it.
     """
-    if other.num_views != reference.num_views:
-        raise ValueError(f"the rigs have {reference.num_views} and {other.num_views} cameras: they are not one rig")
+    other, notes = _paired(reference, other)
     a_rot, a_shift = fit_rig_frame(reference, other)
     frame_rotation = rotation_angle_deg(np.eye(3), a_rot)
     frame_translation = 1000.0 * float(np.linalg.norm(a_shift))
     if not align:
         a_rot, a_shift = np.eye(3), np.zeros(3)
+    elif reference.num_views < 3:
+        notes.append("with two cameras the frame fit has no majority to go by: one camera's change is shared by both")
     step_deg, _ = depth_step_parallax(reference)
     step_rad = math.radians(step_deg)
-    notes = []
     if not math.isclose(other.min_depth, reference.min_depth, rel_tol=1e-6):
         notes.append(f"the min depths differ ({reference.min_depth:g} and {other.min_depth:g} m): the two "
                      "index the same depth by different bins")
     cameras = []
     for ref, oth in zip(reference.cameras, other.cameras):
-        if ref.cam_id != oth.cam_id:
-            notes.append(f"camera {ref.cam_id} of the reference is compared with camera {oth.cam_id}, the other's "
-                         "in the same place in rig order")
         rotation = a_rot @ oth.rotation
+        rotation_deg = rotation_angle_deg(ref.rotation, rotation)
         position_m = float(np.linalg.norm(ref.translation - (a_rot @ oth.translation + a_shift)))
-        intrinsics_px = direction_px = math.nan
         ref_cam = ref.camera
         if aspect_matches(oth.camera.height, oth.camera.width, ref_cam.height, ref_cam.width):
             oth_cam = oth.camera.scaled(ref_cam.height, ref_cam.width)
-            intrinsics_px = projection_offset_px(ref_cam, oth_cam, stride)
             cols, rows = np.meshgrid(np.arange(0, ref_cam.width, stride, dtype=np.float64),
                                      np.arange(0, ref_cam.height, stride, dtype=np.float64))
-            px = np.stack([cols, rows], -1)
+            px = np.stack([cols, rows], -1)  # (x, y) pixel centres at the reference's size
             rays, valid = ref_cam.unproject(px)
-            # a far point along each ray: into the rig frame by the reference's pose, out by the other's
-            rays_other = np.einsum("ji,...j->...i", rotation, np.einsum("ij,...j->...i", ref.rotation, rays))
-            px_other, valid_other = oth_cam.project(rays_other)
-            dists = np.linalg.norm(px_other - px, axis=-1)[valid & valid_other]
-            direction_px = float(dists.mean()) if dists.size else math.inf
+            rays_other, valid_other = oth_cam.unproject(px)
+            masked, masked_other = ref.invalid_at(px), oth.invalid_at(
+                (px + 0.5) * (oth.camera.width / ref_cam.width) - 0.5)  # the mask at the other's own size
+            differ = float((masked != masked_other)[valid].mean()) if valid.any() else 0.0
+            if differ > MASK_DIFF_NOTE:
+                notes.append(f"camera {ref.cam_id}'s invalid_mask differs between the two on "
+                             f"{100 * differ:.1f} % of its image")
+            keep = valid & valid_other & ~masked & ~masked_other
+            # each pixel's ray in the rig frame, by the one calibration and by the other
+            dirs = np.einsum("ij,...j->...i", ref.rotation, rays)[keep]
+            dirs_other = np.einsum("ij,...j->...i", rotation, rays_other)[keep]
+            angles = np.arctan2(np.linalg.norm(np.cross(dirs, dirs_other), axis=-1), np.sum(dirs * dirs_other, -1))
+            direction_deg = math.degrees(float(np.quantile(angles, DIRECTION_QUANTILE))) if angles.size else math.inf
+            px_other, projected = oth_cam.project(rays)  # the intrinsics alone: where the other puts each ray
+            shift_px = np.linalg.norm(px_other - px, axis=-1)[keep & projected]
+            intrinsics_px = float(shift_px.mean()) if shift_px.size else math.inf
+            if not keep.any() and (valid & valid_other).any():  # a view masked everywhere: nothing to go by
+                intrinsics_px = direction_deg = math.nan
+                notes.append(f"camera {ref.cam_id} is masked everywhere: only its pose is compared")
         else:
-            notes.append(f"camera {ref.cam_id}'s images are {ref_cam.width}x{ref_cam.height} in one and "
-                         f"{oth.camera.width}x{oth.camera.height} in the other, not a scaling: its intrinsics "
-                         "are not compared")
-        step_px = step_deg * pixels_per_degree_at_centre(ref_cam)
+            intrinsics_px, direction_deg = math.nan, rotation_deg
+            notes.append(f"camera {ref.cam_id}'s images are {ref_cam.height}x{ref_cam.width} (HxW) in one and "
+                         f"{oth.camera.height}x{oth.camera.width} in the other, not a scaling: its intrinsics are "
+                         "not compared, its direction is its rotation alone")
         cameras.append(CameraDifference(
-            ref.cam_id, rotation_angle_deg(ref.rotation, rotation), 1000.0 * position_m, intrinsics_px,
-            direction_px, direction_px / step_px, position_m / reference.min_depth / step_rad))
+            ref.cam_id, rotation_deg, 1000.0 * position_m, intrinsics_px, direction_deg,
+            math.radians(direction_deg) / step_rad, position_m / reference.min_depth / step_rad))
     return RigDifference(cameras, frame_rotation, frame_translation, align, step_deg, notes)
