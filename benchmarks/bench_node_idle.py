@@ -100,7 +100,8 @@ def _measure(mode: str, cameras: Cameras, args, cache: str) -> tuple[float, floa
               "sweep_cache_dir": cache, "lazy": "true" if mode == "lazy" else "false"}
     cmd = [sys.executable, "-m", f"freeomnimvs_ros.ros.{module}", "--ros-args",
            *[arg for k, v in params.items() for arg in ("-p", f"{k}:={v}")]]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
+    paths = [str(ROOT), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]  # a sourced ROS kept
+    proc = subprocess.Popen(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": os.pathsep.join(paths)},
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         if mode == "inactive":
@@ -127,8 +128,10 @@ def _measure(mode: str, cameras: Cameras, args, cache: str) -> tuple[float, floa
         stop_at = time.monotonic()
         proc.terminate()
         try:
-            proc.wait(timeout=STOP_WAIT_S)
+            return_code = proc.wait(timeout=STOP_WAIT_S)
             stop_s = time.monotonic() - stop_at
+            if return_code != 0:
+                print(f"warning: {module} exited with status {return_code} on SIGTERM", file=sys.stderr)
         except subprocess.TimeoutExpired:
             # until run_node spun in slices, a configured depth_lifecycle_node missed 1 SIGTERM in 10
             # (rclpy wakes the executor before it shuts the context down): the numbers are taken by

@@ -8,7 +8,9 @@ domain; the packaged weights when present, else ``checkpoint: none``), brings it
 process publishes four synchronised fisheye streams at ``--rate`` Hz, waits ``--wait`` seconds,
 sends SIGTERM (what systemd, ``docker stop`` or a launch file's shutdown send) and times the exit. A
 node still running ``--timeout`` seconds later is a miss: it gets SIGABRT, which makes Python print
-every thread's stack (it runs with ``-X faulthandler``) into ``--logs``, and the count goes on.
+every Python thread's stack (it runs with ``-X faulthandler``; no core file) into ``--logs``, and
+the count goes on. An exit status other than 0 is a failure too. Each cycle's node has a name of
+its own, so a node of an earlier cycle still known to discovery answers no request.
 
 An inactive managed node is the case that used to hang: it has no subscription and no timer, so
 nothing but the signal can wake its executor (before ``spin_until_shutdown``, 2 misses in 20).
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import signal
 import statistics
 import subprocess
@@ -52,23 +55,37 @@ def _transition(client, transition_id: int, timeout_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
     while not future.done() and time.monotonic() < deadline:
         time.sleep(0.05)
-    return future.done() and future.result().success
+    return future.done() and future.exception() is None and future.result().success
 
 
-def _cycle(k: int, node, args, cache: str, logs: Path) -> float | None:
-    """One start, bring-up and SIGTERM: seconds to exit, or None for a miss."""
+def _no_core_file() -> None:
+    resource.setrlimit(resource.RLIMIT_CORE, (0, 0))  # SIGABRT on a miss: the stacks, not a core dump
+
+
+def _env() -> dict[str, str]:
+    """This environment with the checkout first on PYTHONPATH (kept: a sourced ROS install's rclpy)."""
+    paths = [str(ROOT), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(paths)}
+
+
+def _cycle(k: int, node, args, cache: str, logs: Path) -> tuple[float | None, int]:
+    """One start, bring-up and SIGTERM: (seconds to exit, or None for a miss; the exit status)."""
     checkpoint = "default" if WEIGHTS.is_file() else "none"
+    name = f"depth_node_c{k}"
     cmd = [sys.executable, "-X", "faulthandler", "-m", "freeomnimvs_ros.ros.depth_lifecycle_node", "--ros-args",
-           "-p", f"checkpoint:={checkpoint}", "-p", f"torch_threads:={args.threads}", "-p", "use_camera_info:=false",
-           "-p", f"sweep_cache_dir:={cache}"]
+           "-r", f"__node:={name}", "-p", f"checkpoint:={checkpoint}", "-p", f"torch_threads:={args.threads}",
+           "-p", "use_camera_info:=false", "-p", f"sweep_cache_dir:={cache}"]
     log = logs / f"cycle_{k}.log"
-    with log.open("w") as out:
-        proc = subprocess.Popen(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=out,
-                                stderr=subprocess.STDOUT)
-        client = node.create_client(ChangeState, "/depth_node/change_state")
-        try:
-            if not client.wait_for_service(timeout_sec=60):
-                raise RuntimeError(f"cycle {k}: the node did not come up (see {log})")
+    client = node.create_client(ChangeState, f"/{name}/change_state")
+    proc = None
+    try:
+        with log.open("w") as out:
+            proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=out, stderr=subprocess.STDOUT,
+                                    preexec_fn=_no_core_file)
+            deadline = time.monotonic() + 60
+            while not client.wait_for_service(timeout_sec=0.5):
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"cycle {k}: the node did not come up (exit status {proc.poll()}; see {log})")
             steps = {"unconfigured": [], "inactive": [Transition.TRANSITION_CONFIGURE],
                      "active": [Transition.TRANSITION_CONFIGURE, Transition.TRANSITION_ACTIVATE]}[args.state]
             for step in steps:
@@ -78,17 +95,20 @@ def _cycle(k: int, node, args, cache: str, logs: Path) -> float | None:
             stop_at = time.monotonic()
             proc.terminate()
             try:
-                proc.wait(timeout=args.timeout)
-                return time.monotonic() - stop_at
+                return_code = proc.wait(timeout=args.timeout)
+                return time.monotonic() - stop_at, return_code
             except subprocess.TimeoutExpired:
-                proc.send_signal(signal.SIGABRT)  # faulthandler: every thread's stack into the log
-                proc.wait(timeout=30)
-                return None
-        finally:
-            node.destroy_client(client)
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(timeout=30)
+                proc.send_signal(signal.SIGABRT)  # faulthandler: every Python thread's stack into the log
+                try:
+                    return None, proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    return None, proc.wait(timeout=30)
+    finally:
+        node.destroy_client(client)
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
 
 
 def main() -> int:
@@ -102,12 +122,15 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=2, help="the node's torch_threads")
     parser.add_argument("--logs", type=Path, default=None, help="folder for each cycle's node output (default: a temp one)")
     args = parser.parse_args()
+    if args.cycles < 1 or args.timeout <= 0 or args.wait < 0:
+        parser.error("--cycles must be at least 1, --timeout over 0 and --wait 0 or more")
     h, w = (int(v) for v in args.size.lower().split("x"))
     frame = SynthRenderer(load_rig(default_rig_path()), SynthConfig(
         image_height=h, image_width=w, gt_height=32, gt_width=64, texture_size=64, num_procedural=3,
         max_objects=16)).render(0, 0)
     logs = args.logs or Path(tempfile.mkdtemp(prefix="node_stop_"))
     logs.mkdir(parents=True, exist_ok=True)
+    print(f"each cycle's node output: {logs}", flush=True)
     rclpy.init()
     node = rclpy.create_node("check_node_stop")
     cameras = Cameras(node, frame.images, args.rate)
@@ -116,27 +139,36 @@ def main() -> int:
     threading.Thread(target=executor.spin, daemon=True).start()
     stops: list[float] = []
     misses: list[int] = []
+    failed: list[tuple[int, int]] = []  # (cycle, exit status) of the stops that were not clean
+    error = None
     try:
         with tempfile.TemporaryDirectory() as cache:
             for k in range(args.cycles):
-                stop_s = _cycle(k, node, args, cache, logs)
+                stop_s, return_code = _cycle(k, node, args, cache, logs)
                 if stop_s is None:
                     misses.append(k)
                     print(f"cycle {k}: MISSED SIGTERM (still running after {args.timeout:g} s; stacks in "
                           f"{logs / f'cycle_{k}.log'})", flush=True)
-                else:
-                    stops.append(stop_s)
-                    print(f"cycle {k}: exited {stop_s:.2f} s after SIGTERM", flush=True)
+                    continue
+                stops.append(stop_s)
+                if return_code != 0:
+                    failed.append((k, return_code))
+                print(f"cycle {k}: exited {stop_s:.2f} s after SIGTERM, exit status {return_code}", flush=True)
+    except RuntimeError as exc:  # a node that did not come up: the cycles so far still count
+        error = exc
+        print(f"stopped early: {exc}", flush=True)
     finally:
         cameras.stop.set()
         executor.shutdown(timeout_sec=5)
         node.destroy_node()
         rclpy.try_shutdown()
+    cycles = len(stops) + len(misses)
     print(f"\ndepth_lifecycle_node {args.state}, 4 cameras {w}x{h} at {args.rate:g} Hz, SIGTERM after {args.wait:g} s")
-    print(f"missed: {len(misses)} of {args.cycles}" + (f" (cycles {misses})" if misses else ""))
+    print(f"missed: {len(misses)} of {cycles}" + (f" (cycles {misses})" if misses else ""))
+    print(f"exit status other than 0: {len(failed)} of {cycles}" + (f" (cycle, status: {failed})" if failed else ""))
     if stops:
         print(f"exit after SIGTERM: median {statistics.median(stops):.2f} s, min {min(stops):.2f}, max {max(stops):.2f}")
-    return 1 if misses else 0
+    return 2 if error else (1 if misses or failed else 0)
 
 
 if __name__ == "__main__":

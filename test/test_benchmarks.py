@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _run(script: str, *args: str) -> str:
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *args], capture_output=True,
                           text=True, timeout=300, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.returncode == 0, (proc.stdout[-2000:], proc.stderr[-2000:])
     return proc.stdout
 
 
@@ -73,7 +73,7 @@ def test_bench_node_idle_reports_each_mode(monkeypatch):
             in re.findall(r"^\| (lazy|inactive) \| (\d+) \| ([\d.]+) \| (.+) \|$", out, re.M)}
     assert set(rows) == {"lazy", "inactive"}, out
     # each stopped on SIGTERM (an inactive managed node missed 1 SIGTERM in 10 before run_node spun in
-    # slices: then this said "none: killed after 30")
+    # slices; such a miss fills the column with "none: killed after 30")
     for mode, (_, _, stop) in rows.items():
         assert re.fullmatch(r"[\d.]+", stop) and float(stop) < 15, (mode, out)
     assert "4 cameras 100x96 mono8 at 10 Hz" in out
@@ -87,8 +87,9 @@ def test_check_node_stop_counts_the_stops(monkeypatch, tmp_path):
     monkeypatch.setenv("ROS_DOMAIN_ID", "84")
     out = _run("check_node_stop.py", "--cycles", "1", "--wait", "0.5", "--size", "96x100", "--threads", "1",
                "--logs", str(tmp_path))
-    assert re.search(r"^cycle 0: exited [\d.]+ s after SIGTERM$", out, re.M), out
+    assert re.search(r"^cycle 0: exited [\d.]+ s after SIGTERM, exit status 0$", out, re.M), out
     assert "depth_lifecycle_node inactive, 4 cameras 100x96 at 10 Hz" in out and "missed: 0 of 1" in out
+    assert "exit status other than 0: 0 of 1" in out
     assert "configured (inactive until activated)" in (tmp_path / "cycle_0.log").read_text()
 
 

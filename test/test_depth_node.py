@@ -1687,30 +1687,62 @@ def test_a_recorded_dataset_played_with_clock_gives_depth_in_a_sim_time_node(ros
         assert 1_000_000_000 <= now_ns <= 2_000_000_000, now_ns
 
 
-def test_spin_until_shutdown_notices_a_shutdown_that_woke_no_one():
+@pytest.mark.parametrize("executor_type", ["SingleThreadedExecutor", "MultiThreadedExecutor"])
+def test_spin_until_shutdown_notices_a_shutdown_that_woke_no_one(executor_type):
     """rclpy's signal thread shuts the context down after it has woken the executors; a node with
     nothing to wake it (a managed node, inactive) then slept on in rcl_wait. The context is shut down
     here the same way, in rcl only (no Python on_shutdown callback wakes the executor): the spin ends
-    within a slice."""
-    from rclpy.executors import SingleThreadedExecutor
+    within a slice. (The Single executor ends by an exception, the Multi by the loop's check.)"""
+    import rclpy.executors
 
     from freeomnimvs_ros.ros.depth_node import spin_until_shutdown
 
     context = rclpy.Context()
     context.init(initialize_logging=False)
     node = rclpy.create_node("spin_probe", context=context, start_parameter_services=False)
-    executor = SingleThreadedExecutor(context=context)
+    kwargs = {"num_threads": 2} if executor_type == "MultiThreadedExecutor" else {}
+    executor = getattr(rclpy.executors, executor_type)(context=context, **kwargs)
     executor.add_node(node)
-    stopped = threading.Event()
-    thread = threading.Thread(target=lambda: (spin_until_shutdown(executor, context, slice_s=0.2), stopped.set()),
-                              daemon=True)
+    stopped, failed = threading.Event(), []
+
+    def spin() -> None:
+        try:
+            spin_until_shutdown(executor, slice_s=0.2)
+        except Exception as exc:  # noqa: BLE001 - reported below, not lost in the thread
+            failed.append(exc)
+        stopped.set()
+
+    thread = threading.Thread(target=spin, daemon=True)
     thread.start()
     try:
         assert not stopped.wait(0.6)  # nothing to do: it waits
         with context.handle:
             context.handle.shutdown()  # what the signal thread does, after its wake-up has been spent
         assert stopped.wait(5.0), "the spin slept through the shutdown"
+        assert not failed, failed
     finally:
         executor.shutdown(timeout_sec=1.0)
+        thread.join(2.0)
         node.destroy_node()
+        context.try_shutdown()
+
+
+def test_spin_until_shutdown_ends_when_the_executor_is_shut_down():
+    """As rclpy's spin() does: a shut-down executor with a valid context is not spun on (its
+    spin_once would return at once, a busy loop)."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    from freeomnimvs_ros.ros.depth_node import spin_until_shutdown
+
+    context = rclpy.Context()
+    context.init(initialize_logging=False)
+    executor = SingleThreadedExecutor(context=context)
+    thread = threading.Thread(target=spin_until_shutdown, args=(executor, 0.2), daemon=True)
+    thread.start()
+    try:
+        time.sleep(0.3)
+        executor.shutdown(timeout_sec=1.0)
+        thread.join(3.0)
+        assert not thread.is_alive() and context.ok()
+    finally:
         context.try_shutdown()

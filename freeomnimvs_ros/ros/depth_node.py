@@ -1140,8 +1140,9 @@ def _colorize_depth(depth_m: np.ndarray, min_depth: float) -> np.ndarray:
 SPIN_SLICE_S = 0.5  # the longest a stop can go unnoticed: see spin_until_shutdown
 
 
-def spin_until_shutdown(executor: Executor, context: Context | None = None, slice_s: float = SPIN_SLICE_S) -> None:
-    """Spin ``executor`` until ``context`` (the default one) is shut down, waiting at most ``slice_s`` at a time.
+def spin_until_shutdown(executor: Executor, slice_s: float = SPIN_SLICE_S) -> None:
+    """Spin ``executor`` until its context is shut down (or the executor is), waiting at most
+    ``slice_s`` at a time.
 
     ``executor.spin()`` can sleep through a SIGTERM: rclpy 7.1.6's signal thread wakes the executors
     *before* it shuts the contexts down, so a wait woken in between finds the context still valid and
@@ -1150,17 +1151,23 @@ def spin_until_shutdown(executor: Executor, context: Context | None = None, slic
     (Ctrl-C also raises KeyboardInterrupt on the main thread, which ends the spin anyway.) Each slice
     here ends by itself, and the loop sees the shutdown.
     """
-    context = context if context is not None else rclpy.get_default_context()
+    context = executor.context
     try:
-        while context.ok():
+        # rclpy's spin() checks the private flag too: a shut-down executor's spin_once returns at once
+        while context.ok() and not getattr(executor, "_is_shutdown", False):
             executor.spin_once(timeout_sec=slice_s)
     except ExternalShutdownException:  # a SingleThreadedExecutor raises it, a MultiThreadedExecutor returns
         pass
+    except Exception:  # noqa: BLE001
+        # a shutdown between the check and the slice's timer or wait set: RCLError "the given
+        # context is not valid", a stop like the others
+        if context.ok():
+            raise
 
 
 def run_node(make_node: Callable[[], Node], name: str, help_text: str, args: list[str] | None = None) -> int:
-    """Executable ``name``'s main: ``--help``, rclpy up, the node spun on two threads until Ctrl-C,
-    all down. A :class:`StartupError` is logged as fatal (exit 1)."""
+    """Executable ``name``'s main: ``--help``, rclpy up, the node spun on two threads until Ctrl-C or
+    SIGTERM, all down. A :class:`StartupError` is logged as fatal (exit 1)."""
     argv = list(args if args is not None else sys.argv)
     user_args = rclpy.utilities.remove_ros_args(argv)[1:]
     if {"-h", "--help"} & set(user_args):
@@ -1186,8 +1193,9 @@ def run_node(make_node: Callable[[], Node], name: str, help_text: str, args: lis
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:  # noqa: BLE001
-        # SIGTERM / Ctrl-C can shut the context down while the executor builds its next wait set,
-        # which rclpy raises as an RCLError ("the given context is not valid"): a stop, not a crash
+        # SIGTERM / Ctrl-C can shut the context down while the executor builds its next wait set or
+        # a slice's timer, which rclpy raises as an RCLError ("the given context is not valid"): a
+        # stop, not a crash (spin_until_shutdown lets it through only while the context is valid)
         if rclpy.ok():
             raise
     finally:
