@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..metrics import NUM_BINS
-from .camera import CameraModel, aspect_matches, reprojection_distances
+from .camera import CameraModel, aspect_matches, reprojection_distances, strided_pixels
 from .rig import RigCalibration, RigCamera
 
 SAME_PLACE_M = 0.01  # two cameras closer than this have no baseline to speak of
@@ -136,7 +136,9 @@ class CameraDifference:
     cam_id: int
     rotation_deg: float  # between the camera -> rig rotations
     position_mm: float  # between the camera centres
-    intrinsics_px: float  # :func:`projection_offset_px` at the reference's size; nan: another aspect, inf: no shared ray
+    # mean distance between where the two put a ray (the other scaled to the reference's size; as
+    # :func:`projection_offset_px`, masked pixels left out); nan: not compared, inf: no shared ray
+    intrinsics_px: float
     # rotation and intrinsics together: the angle between the rays the two give one pixel, in the rig
     # frame, that 90 % of the pixels stay under (a turn by x deg moves the rays square to its axis by
     # x, those along it not at all: a mean would undercount it); the rotation alone where the
@@ -177,6 +179,34 @@ def _paired(reference: RigCalibration, other: RigCalibration) -> tuple[RigCalibr
     return other, [f"the cameras' ids differ ({ids} and {other_ids}): they are paired in rig order"]
 
 
+def _ray_differences(ref: RigCamera, oth: RigCamera, oth_rotation: np.ndarray, stride: int,
+                     notes: list[str]) -> tuple[float, float]:
+    """(intrinsics px, direction deg) of :class:`CameraDifference` for one camera in two calibrations
+    (``oth_rotation``: the other's camera -> rig rotation, after any frame fit), on every
+    ``stride``-th pixel of the reference's image, leaving out those masked in either."""
+    ref_cam, oth_cam = ref.camera, oth.camera.scaled(ref.camera.height, ref.camera.width)
+    px = strided_pixels(ref_cam, stride)  # (h', w', 2) (x, y) at the reference's size
+    rays, valid = ref_cam.unproject(px)
+    rays_other, valid_other = oth_cam.unproject(px)
+    masked = ref.invalid_at(px)
+    masked_other = oth.invalid_at((px + 0.5) * (oth.camera.width / ref_cam.width) - 0.5)  # at the other's own size
+    differ = float((masked != masked_other)[valid].mean()) if valid.any() else 0.0
+    if differ > MASK_DIFF_NOTE:
+        notes.append(f"camera {ref.cam_id}'s invalid_mask differs between the two on {100 * differ:.1f} % of its image")
+    keep = valid & valid_other & ~masked & ~masked_other
+    if not keep.any() and (valid & valid_other).any():  # a view masked everywhere: nothing to go by
+        notes.append(f"camera {ref.cam_id} is masked everywhere: only its pose is compared")
+        return math.nan, math.nan
+    # each pixel's ray in the rig frame, by the one calibration and by the other
+    dirs = np.einsum("ij,...j->...i", ref.rotation, rays)[keep]
+    dirs_other = np.einsum("ij,...j->...i", oth_rotation, rays_other)[keep]
+    angles = np.arctan2(np.linalg.norm(np.cross(dirs, dirs_other), axis=-1), np.sum(dirs * dirs_other, -1))
+    direction_deg = math.degrees(float(np.quantile(angles, DIRECTION_QUANTILE))) if angles.size else math.inf
+    px_other, projected = oth_cam.project(rays)  # the intrinsics alone: where the other puts each ray
+    shift_px = np.linalg.norm(px_other - px, axis=-1)[keep & projected]
+    return (float(shift_px.mean()) if shift_px.size else math.inf), direction_deg
+
+
 def compare_rigs(reference: RigCalibration, other: RigCalibration, align: bool = False,
                  stride: int = 8) -> RigDifference:
     """How far ``other``'s calibration is from ``reference``'s, camera by camera (paired by
@@ -208,35 +238,11 @@ def compare_rigs(reference: RigCalibration, other: RigCalibration, align: bool =
         rotation = a_rot @ oth.rotation
         rotation_deg = rotation_angle_deg(ref.rotation, rotation)
         position_m = float(np.linalg.norm(ref.translation - (a_rot @ oth.translation + a_shift)))
-        ref_cam = ref.camera
-        if aspect_matches(oth.camera.height, oth.camera.width, ref_cam.height, ref_cam.width):
-            oth_cam = oth.camera.scaled(ref_cam.height, ref_cam.width)
-            cols, rows = np.meshgrid(np.arange(0, ref_cam.width, stride, dtype=np.float64),
-                                     np.arange(0, ref_cam.height, stride, dtype=np.float64))
-            px = np.stack([cols, rows], -1)  # (x, y) pixel centres at the reference's size
-            rays, valid = ref_cam.unproject(px)
-            rays_other, valid_other = oth_cam.unproject(px)
-            masked, masked_other = ref.invalid_at(px), oth.invalid_at(
-                (px + 0.5) * (oth.camera.width / ref_cam.width) - 0.5)  # the mask at the other's own size
-            differ = float((masked != masked_other)[valid].mean()) if valid.any() else 0.0
-            if differ > MASK_DIFF_NOTE:
-                notes.append(f"camera {ref.cam_id}'s invalid_mask differs between the two on "
-                             f"{100 * differ:.1f} % of its image")
-            keep = valid & valid_other & ~masked & ~masked_other
-            # each pixel's ray in the rig frame, by the one calibration and by the other
-            dirs = np.einsum("ij,...j->...i", ref.rotation, rays)[keep]
-            dirs_other = np.einsum("ij,...j->...i", rotation, rays_other)[keep]
-            angles = np.arctan2(np.linalg.norm(np.cross(dirs, dirs_other), axis=-1), np.sum(dirs * dirs_other, -1))
-            direction_deg = math.degrees(float(np.quantile(angles, DIRECTION_QUANTILE))) if angles.size else math.inf
-            px_other, projected = oth_cam.project(rays)  # the intrinsics alone: where the other puts each ray
-            shift_px = np.linalg.norm(px_other - px, axis=-1)[keep & projected]
-            intrinsics_px = float(shift_px.mean()) if shift_px.size else math.inf
-            if not keep.any() and (valid & valid_other).any():  # a view masked everywhere: nothing to go by
-                intrinsics_px = direction_deg = math.nan
-                notes.append(f"camera {ref.cam_id} is masked everywhere: only its pose is compared")
+        if aspect_matches(oth.camera.height, oth.camera.width, ref.camera.height, ref.camera.width):
+            intrinsics_px, direction_deg = _ray_differences(ref, oth, rotation, stride, notes)
         else:
             intrinsics_px, direction_deg = math.nan, rotation_deg
-            notes.append(f"camera {ref.cam_id}'s images are {ref_cam.height}x{ref_cam.width} (HxW) in one and "
+            notes.append(f"camera {ref.cam_id}'s images are {ref.camera.height}x{ref.camera.width} (HxW) in one and "
                          f"{oth.camera.height}x{oth.camera.width} in the other, not a scaling: its intrinsics are "
                          "not compared, its direction is its rotation alone")
         cameras.append(CameraDifference(

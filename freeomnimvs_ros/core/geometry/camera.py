@@ -340,13 +340,19 @@ class DoubleSphereCamera(CameraModel):
         }
 
 
+def strided_pixels(camera: CameraModel, stride: int = 8) -> np.ndarray:
+    """(x, y) centres of every ``stride``-th pixel of ``camera``'s image, (h', w', 2) float64: what
+    two calibrations are compared on (a 4k image's full grid is 0.4 GB)."""
+    cols, rows = np.meshgrid(np.arange(0, camera.width, stride, dtype=np.float64),
+                             np.arange(0, camera.height, stride, dtype=np.float64))
+    return np.stack([cols, rows], -1)
+
+
 def reprojection_distances(reference: CameraModel, other: CameraModel, stride: int = 8) -> np.ndarray:
     """How far (px) ``other`` puts the rays of every ``stride``-th pixel of ``reference`` from that
     pixel, for the pixels whose ray is in both fields of view (1-D; empty when none is). Both
     cameras at the same image size."""
-    cols, rows = np.meshgrid(np.arange(0, reference.width, stride, dtype=np.float64),
-                             np.arange(0, reference.height, stride, dtype=np.float64))
-    px = np.stack([cols, rows], -1)  # (x, y) pixel centres; only these: a 4k image's full grid is 0.4 GB
+    px = strided_pixels(reference, stride)
     rays, valid = reference.unproject(px)
     px_other, valid_other = other.project(rays)
     return np.linalg.norm(px_other - px, axis=-1)[valid & valid_other]
