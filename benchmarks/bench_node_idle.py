@@ -89,6 +89,35 @@ class Cameras:
             time.sleep(max(0.0, next_at - time.monotonic()))
 
 
+def start_cameras(node_name: str, size: str, rate: float) -> tuple[object, Cameras, MultiThreadedExecutor]:
+    """rclpy up, a node ``node_name`` publishing a synthetic frame of ``size`` (HxW) on the four camera
+    topics at ``rate`` Hz, spun on a thread of its own: (node, cameras, executor)."""
+    h, w = (int(v) for v in size.lower().split("x"))
+    frame = SynthRenderer(load_rig(default_rig_path()), SynthConfig(
+        image_height=h, image_width=w, gt_height=32, gt_width=64, texture_size=64, num_procedural=3,
+        max_objects=16)).render(0, 0)
+    rclpy.init()
+    node = rclpy.create_node(node_name)
+    cameras = Cameras(node, frame.images, rate)
+    executor = MultiThreadedExecutor(num_threads=2)
+    executor.add_node(node)
+    threading.Thread(target=executor.spin, daemon=True).start()
+    return node, cameras, executor
+
+
+def stop_cameras(node, cameras: Cameras, executor: MultiThreadedExecutor) -> None:
+    cameras.stop.set()
+    executor.shutdown(timeout_sec=5)
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+def node_env() -> dict[str, str]:
+    """This environment with the checkout first on PYTHONPATH (a sourced ROS install's paths kept)."""
+    paths = [str(ROOT), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(paths)}
+
+
 STOP_WAIT_S = 30.0  # a node still running this long after SIGTERM is killed, and the row says so
 
 
@@ -100,9 +129,7 @@ def _measure(mode: str, cameras: Cameras, args, cache: str) -> tuple[float, floa
               "sweep_cache_dir": cache, "lazy": "true" if mode == "lazy" else "false"}
     cmd = [sys.executable, "-m", f"freeomnimvs_ros.ros.{module}", "--ros-args",
            *[arg for k, v in params.items() for arg in ("-p", f"{k}:={v}")]]
-    paths = [str(ROOT), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]  # a sourced ROS kept
-    proc = subprocess.Popen(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": os.pathsep.join(paths)},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=node_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         if mode == "inactive":
             client = cameras.node.create_client(ChangeState, "/depth_node/change_state")
@@ -157,15 +184,7 @@ def main() -> int:
     parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
     args = parser.parse_args()
     h, w = (int(v) for v in args.size.lower().split("x"))
-    frame = SynthRenderer(load_rig(default_rig_path()), SynthConfig(
-        image_height=h, image_width=w, gt_height=32, gt_width=64, texture_size=64, num_procedural=3,
-        max_objects=16)).render(0, 0)
-    rclpy.init()
-    node = rclpy.create_node("bench_idle_cameras")
-    cameras = Cameras(node, frame.images, args.rate)
-    executor = MultiThreadedExecutor(num_threads=2)
-    executor.add_node(node)
-    threading.Thread(target=executor.spin, daemon=True).start()
+    node, cameras, executor = start_cameras("bench_idle_cameras", args.size, args.rate)
     results = {}
     try:
         with tempfile.TemporaryDirectory() as cache:
@@ -180,10 +199,7 @@ def main() -> int:
                 print(f"{mode}: {cpu:.0f} % of one core, {rate:.2f} depth/s, stopped {_stop_text(stop_s)} after SIGTERM",
                       flush=True)
     finally:
-        cameras.stop.set()
-        executor.shutdown(timeout_sec=5)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        stop_cameras(node, cameras, executor)
     print(f"\n4 cameras {w}x{h} mono8 at {args.rate:g} Hz, torch_threads {args.threads}, {args.seconds:g} s per mode")
     print("| mode | node CPU (% of one core) | /omni/depth per s | exit after SIGTERM (s) |\n|---|---|---|---|")
     for mode, (cpu, rate, stop_s) in results.items():

@@ -27,7 +27,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -37,15 +36,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a source checkout
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import rclpy  # noqa: E402
 from lifecycle_msgs.msg import Transition  # noqa: E402
 from lifecycle_msgs.srv import ChangeState  # noqa: E402
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 
-from bench_node_idle import WEIGHTS, Cameras  # noqa: E402
-from freeomnimvs_ros.core.config import SynthConfig  # noqa: E402
-from freeomnimvs_ros.core.data.synth.render import SynthRenderer  # noqa: E402
-from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig  # noqa: E402
+from bench_node_idle import WEIGHTS, node_env, start_cameras, stop_cameras  # noqa: E402
 
 STATES = ("unconfigured", "inactive", "active")
 
@@ -62,12 +56,6 @@ def _no_core_file() -> None:
     resource.setrlimit(resource.RLIMIT_CORE, (0, 0))  # SIGABRT on a miss: the stacks, not a core dump
 
 
-def _env() -> dict[str, str]:
-    """This environment with the checkout first on PYTHONPATH (kept: a sourced ROS install's rclpy)."""
-    paths = [str(ROOT), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
-    return {**os.environ, "PYTHONPATH": os.pathsep.join(paths)}
-
-
 def _cycle(k: int, node, args, cache: str, logs: Path) -> tuple[float | None, int]:
     """One start, bring-up and SIGTERM: (seconds to exit, or None for a miss; the exit status)."""
     checkpoint = "default" if WEIGHTS.is_file() else "none"
@@ -80,7 +68,7 @@ def _cycle(k: int, node, args, cache: str, logs: Path) -> tuple[float | None, in
     proc = None
     try:
         with log.open("w") as out:
-            proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=out, stderr=subprocess.STDOUT,
+            proc = subprocess.Popen(cmd, cwd=ROOT, env=node_env(), stdout=out, stderr=subprocess.STDOUT,
                                     preexec_fn=_no_core_file)
             deadline = time.monotonic() + 60
             while not client.wait_for_service(timeout_sec=0.5):
@@ -125,18 +113,10 @@ def main() -> int:
     if args.cycles < 1 or args.timeout <= 0 or args.wait < 0:
         parser.error("--cycles must be at least 1, --timeout over 0 and --wait 0 or more")
     h, w = (int(v) for v in args.size.lower().split("x"))
-    frame = SynthRenderer(load_rig(default_rig_path()), SynthConfig(
-        image_height=h, image_width=w, gt_height=32, gt_width=64, texture_size=64, num_procedural=3,
-        max_objects=16)).render(0, 0)
     logs = args.logs or Path(tempfile.mkdtemp(prefix="node_stop_"))
     logs.mkdir(parents=True, exist_ok=True)
     print(f"each cycle's node output: {logs}", flush=True)
-    rclpy.init()
-    node = rclpy.create_node("check_node_stop")
-    cameras = Cameras(node, frame.images, args.rate)
-    executor = MultiThreadedExecutor(num_threads=2)
-    executor.add_node(node)
-    threading.Thread(target=executor.spin, daemon=True).start()
+    node, cameras, executor = start_cameras("check_node_stop", args.size, args.rate)
     stops: list[float] = []
     misses: list[int] = []
     failed: list[tuple[int, int]] = []  # (cycle, exit status) of the stops that were not clean
@@ -158,10 +138,7 @@ def main() -> int:
         error = exc
         print(f"stopped early: {exc}", flush=True)
     finally:
-        cameras.stop.set()
-        executor.shutdown(timeout_sec=5)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        stop_cameras(node, cameras, executor)
     cycles = len(stops) + len(misses)
     print(f"\ndepth_lifecycle_node {args.state}, 4 cameras {w}x{h} at {args.rate:g} Hz, SIGTERM after {args.wait:g} s")
     print(f"missed: {len(misses)} of {cycles}" + (f" (cycles {misses})" if misses else ""))
