@@ -1471,6 +1471,46 @@ def test_camera_info(ros, scene):
     assert isinstance(node.estimator.rig.cameras[3].camera, EquidistantCamera)
 
 
+def test_a_camera_info_giving_the_rig_yamls_own_camera_rebuilds_nothing_and_reports_zero(ros, scene, tmp_path):
+    """The common case of a rig YAML made from the drivers' CameraInfo (omni_bag rig): the CameraInfo
+    gives the geometry in use, so no sweep table is rebuilt, and /diagnostics says the CameraInfo's
+    intrinsics are in use, 0.00 px from the YAML's (not "n/a")."""
+    from freeomnimvs_ros.core.rig_tool import write_rig_yaml
+    from freeomnimvs_ros.ros.camera_info import camera_from_info
+
+    _, harness, cache = ros
+    base = load_rig(default_rig_path()).scaled(H, W)
+    info = _equidistant_info(W, H)
+    rig_path = write_rig_yaml(base.with_camera(0, camera_from_info(info, base.cameras[0].camera, (H, W))),
+                              tmp_path / "from_camera_info.yaml", "test")
+    infos = [f"/isame/cam{i}/camera_info" for i in range(1, 5)]
+    node, topics = _side_node("depth_node_info_same", "/isame", cache, checkpoint="none", iterations=1,
+                              use_camera_info=True, camera_info_topics=infos, rig_calibration=str(rig_path))
+    tester = rclpy.create_node("info_same_tester")
+    info_pub = tester.create_publisher(CameraInfo, infos[0], 10)
+    pubs = [tester.create_publisher(Image, t, 10) for t in topics]
+
+    def camera_1() -> dict:
+        status = next(st for st in node.diagnostics().status if st.name.endswith(": camera 1"))
+        return {kv.key: kv.value for kv in status.values}
+
+    with _spinning(node, tester):
+        _wait_connected(harness, [info_pub, *pubs], [])
+        assert camera_1()["camera_info_offset_px"] == "n/a"  # no CameraInfo yet
+        deadline = time.monotonic() + WAIT
+        while time.monotonic() < deadline and 0 not in node._info_cameras:
+            stamp = harness.next_stamp()
+            for cam, pub in enumerate(pubs):
+                pub.publish(harness.image_msg(scene.images[cam], stamp))
+            info_pub.publish(info)
+            time.sleep(0.3)
+        assert 0 in node._info_cameras, "the CameraInfo was not taken up"
+        assert node.calibration_rebuilds == 0  # the geometry in use already
+        step_px = intrinsics_offset(node.base_rig, 0, node._info_cameras[0]).step_px
+        assert camera_1()["intrinsics"] == "camera_info"
+        assert camera_1()["camera_info_offset_px"] == f"0.00 (one depth step: {step_px:.2f})"
+
+
 def test_camera_info_before_any_image_is_checked_against_the_images(ros, scene):
     """At startup a driver's CameraInfo often comes before its first image. It is checked against
     the images all the same, once they come: a fitting one is scaled to them, a wrong aspect ratio
