@@ -52,10 +52,6 @@ def _transition(client, transition_id: int, timeout_s: float) -> bool:
     return future.done() and future.exception() is None and future.result().success
 
 
-def _no_core_file() -> None:
-    resource.setrlimit(resource.RLIMIT_CORE, (0, 0))  # SIGABRT on a miss: the stacks, not a core dump
-
-
 def _cycle(k: int, node, args, cache: str, logs: Path) -> tuple[float | None, int]:
     """One start, bring-up and SIGTERM: (seconds to exit, or None for a miss; the exit status)."""
     checkpoint = "default" if WEIGHTS.is_file() else "none"
@@ -68,12 +64,14 @@ def _cycle(k: int, node, args, cache: str, logs: Path) -> tuple[float | None, in
     proc = None
     try:
         with log.open("w") as out:
-            proc = subprocess.Popen(cmd, cwd=ROOT, env=node_env(), stdout=out, stderr=subprocess.STDOUT,
-                                    preexec_fn=_no_core_file)
+            proc = subprocess.Popen(cmd, cwd=ROOT, env=node_env(), stdout=out, stderr=subprocess.STDOUT)
             deadline = time.monotonic() + 60
             while not client.wait_for_service(timeout_sec=0.5):
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"cycle {k}: the node did not come up (exit status {proc.poll()}; see {log})")
+                if proc.poll() is not None:
+                    raise RuntimeError(f"cycle {k}: the node exited with status {proc.returncode} before it came up "
+                                       f"(see {log})")
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"cycle {k}: the node did not come up within 60 s (see {log})")
             steps = {"unconfigured": [], "inactive": [Transition.TRANSITION_CONFIGURE],
                      "active": [Transition.TRANSITION_CONFIGURE, Transition.TRANSITION_ACTIVATE]}[args.state]
             for step in steps:
@@ -116,6 +114,9 @@ def main() -> int:
     logs = args.logs or Path(tempfile.mkdtemp(prefix="node_stop_"))
     logs.mkdir(parents=True, exist_ok=True)
     print(f"each cycle's node output: {logs}", flush=True)
+    # SIGABRT on a miss: the stacks, not a core file. Set here, before any thread, for the nodes to
+    # inherit (a preexec_fn is not safe in a process with threads)
+    resource.setrlimit(resource.RLIMIT_CORE, (0, resource.getrlimit(resource.RLIMIT_CORE)[1]))
     node, cameras, executor = start_cameras("check_node_stop", args.size, args.rate)
     stops: list[float] = []
     misses: list[int] = []

@@ -1767,6 +1767,35 @@ def test_spin_until_shutdown_notices_a_shutdown_that_woke_no_one(executor_type):
         context.try_shutdown()
 
 
+def test_a_stop_during_startup_is_a_stop_not_a_failed_start():
+    """SIGTERM while the node loads its weights shuts rclpy's context down; the node's next publisher
+    then fails, which surfaces as a StartupError. That is exit 0 ("stopped during startup"), while a
+    real startup error with rclpy up stays exit 1. (In a subprocess: run_node owns rclpy's default
+    context.)"""
+    program = """
+import sys
+import rclpy
+from freeomnimvs_ros.ros.depth_node import StartupError, run_node
+
+def make_node():
+    if sys.argv[1] == "stopped":
+        handle = rclpy.get_default_context().handle
+        with handle:
+            handle.shutdown()  # what rclpy's SIGTERM handler does (no Python callbacks)
+    raise StartupError("RCLError: failed to create publisher: the given context is not valid")
+
+sys.exit(run_node(make_node, "depth_node", "help", ["depth_node"]))
+"""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "ROS_DOMAIN_ID": "79"}
+    stopped = subprocess.run([sys.executable, "-c", program, "stopped"], capture_output=True, text=True, timeout=60,
+                             env=env, cwd=ROOT)
+    assert stopped.returncode == 0, stopped.stderr[-2000:]
+    assert "stopped during startup" in stopped.stderr and "startup failed" not in stopped.stderr
+    failed = subprocess.run([sys.executable, "-c", program, "failed"], capture_output=True, text=True, timeout=60,
+                            env=env, cwd=ROOT)
+    assert failed.returncode == 1 and "startup failed: RCLError" in failed.stderr, failed.stderr[-2000:]
+
+
 def test_spin_until_shutdown_ends_when_the_executor_is_shut_down():
     """As rclpy's spin() does: a shut-down executor with a valid context is not spun on (its
     spin_once would return at once, a busy loop)."""

@@ -209,7 +209,7 @@ def test_compare_measures_each_kind_of_difference_in_its_unit_and_in_depth_steps
     centre = compare_rigs(rig, _changed(rig, 2, centre_px=(0.6, 0.8))).cameras
     assert centre[2].intrinsics_px == pytest.approx(1.0, abs=1e-6) and centre[2].rotation_deg < 1e-9
     assert 0.8 / f < math.radians(centre[2].direction_deg) < 1.05 / f
-    assert [c.over_a_step for c in centre] == [False, False, True, False]  # 2 deg: 16 steps of this small rig
+    assert [c.over_a_step for c in centre] == [False, False, True, False]  # about 2 deg: 17 steps of this small rig
     # a turn about any axis: its angle, in direction too (90 % of the rays: those not near its axis)
     for axis in ([1.0, 0.0, 0.0], [0.0, 0.0, 1.0]):
         turned = compare_rigs(rig, _changed(rig, 1, turn_deg=0.2, turn_axis=axis)).cameras[1]
@@ -287,20 +287,53 @@ def test_compare_leaves_masked_pixels_out_and_notes_a_mask_that_differs():
     from freeomnimvs_ros.core.geometry.accuracy import compare_rigs
 
     rig = _rig()
+
+    def with_mask(r, mask):
+        return dataclasses.replace(r, cameras=[dataclasses.replace(r.cameras[0], invalid_pixels=mask), *r.cameras[1:]])
+
     body = np.zeros((H, W), bool)
     body[H // 2:] = True  # the lower half: the robot
-    masked = dataclasses.replace(rig, cameras=[dataclasses.replace(rig.cameras[0], invalid_pixels=body),
-                                               *rig.cameras[1:]])
+    masked = with_mask(rig, body)
     assert re.search(r"camera 1's invalid_mask differs between the two on 5\d\.\d %", compare_rigs(rig, masked).notes[0])
     assert not compare_rigs(masked, masked).notes
-    both = compare_rigs(masked, _changed(masked, 0, centre_px=(1.0, 0.0))).cameras[0]
-    assert both.intrinsics_px == pytest.approx(1.0, abs=1e-6)
-    # every pixel masked: no ray left to compare, which is not a difference
-    blind = dataclasses.replace(rig, cameras=[dataclasses.replace(rig.cameras[0], invalid_pixels=np.ones((H, W), bool)),
-                                              *rig.cameras[1:]])
-    gone = compare_rigs(blind, blind)
-    assert math.isnan(gone.cameras[0].intrinsics_px) and math.isnan(gone.cameras[0].direction_deg)
-    assert not gone.cameras[0].over_a_step and "masked everywhere" in gone.notes[0]
+    assert not compare_rigs(masked, masked.scaled(2 * H, 2 * W)).notes  # the mask scales with the image
+    # a focal length 2 % longer moves pixels in proportion to their distance from the centre: with the
+    # centre masked out, the pixels that count are the outer ones, and their mean is larger
+    cam = rig.cameras[0].camera
+    longer = type(cam)(1.02 * cam.fx, 1.02 * cam.fy, cam.cx, cam.cy, cam.k, (cam.height, cam.width), cam.max_fov_deg)
+    centre = np.zeros((H, W), bool)
+    centre[H // 4: 3 * H // 4, W // 4: 3 * W // 4] = True
+    plain = compare_rigs(rig, rig.with_camera(0, longer)).cameras[0].intrinsics_px
+    outer = compare_rigs(with_mask(rig, centre), with_mask(rig.with_camera(0, longer), centre)).cameras[0]
+    assert outer.intrinsics_px > 1.1 * plain  # 0.79 against 0.66 px; the same without the masks left out
+    # every pixel masked: the intrinsics are not compared, and the rotation still counts
+    everywhere = np.ones((H, W), bool)
+    blind = with_mask(rig, everywhere)
+    turned = with_mask(_changed(rig, 0, turn_deg=5.0), everywhere)
+    gone = compare_rigs(blind, turned)
+    assert math.isnan(gone.cameras[0].intrinsics_px) and gone.cameras[0].direction_deg == pytest.approx(5.0)
+    assert gone.cameras[0].over_a_step and "masked everywhere" in gone.notes[0]
+    assert not compare_rigs(blind, blind).cameras[0].over_a_step
+
+
+def test_compare_names_a_camera_whose_two_calibrations_share_no_view(capsys):
+    """Camera 1's other calibration is a narrow lens whose image centre lies far off the image: no
+    pixel of it is a pixel of the reference's. That is said as such, not as a camera a step apart."""
+    from freeomnimvs_ros.core.geometry.accuracy import compare_rigs
+    from freeomnimvs_ros.core.geometry.camera import EquidistantCamera
+    from freeomnimvs_ros.core.rig_tool import print_rig_difference
+
+    rig = _rig()
+    cam = rig.cameras[0]
+    narrow = EquidistantCamera(cam.camera.fx, cam.camera.fy, cam.camera.cx + 3 * W, cam.camera.cy, cam.camera.k,
+                               (H, W), 60.0)
+    other = rig.with_camera(0, narrow)
+    diff = compare_rigs(rig, other)
+    assert not diff.cameras[0].shares_view and not diff.cameras[0].over_a_step
+    print_rig_difference(diff, "ref.yaml", "other.yaml", rig)
+    out = capsys.readouterr().out
+    assert "warning: camera(s) 1: the two calibrations share no ray at all" in out
+    assert "every camera within a depth step" not in out
 
 
 def test_omni_rig_compare_prints_a_row_per_camera_and_names_what_differs(tmp_path, capsys):
@@ -321,7 +354,7 @@ def test_omni_rig_compare_prints_a_row_per_camera_and_names_what_differs(tmp_pat
     out = capsys.readouterr().out
     row = next(x for x in out.splitlines() if x.strip().startswith("2 "))
     cells = row.split()
-    assert cells[1] == "0.500" and 0.48 <= float(cells[4]) <= 0.5 and cells[5] == "(3.2)", out
+    assert cells[1] == "0.500" and 0.48 <= float(cells[4]) <= 0.5 and 3.0 <= float(cells[5].strip("()")) <= 3.3, out
     assert "warning: camera(s) 2 differ by more than a depth step" in out and "after that fit (--align)" in out
     three = tmp_path / "three.yaml"
     data = load_rig(default_rig_path()).to_dict()

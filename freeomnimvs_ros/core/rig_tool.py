@@ -42,6 +42,7 @@ import numpy as np
 from .cli import run_cli
 from .config import ErpConfig, ModelConfig
 from .geometry.accuracy import (
+    DIRECTION_QUANTILE,
     POSITION_STEPS_AS_ONE,
     SAME_PLACE_M,
     RigDifference,
@@ -305,10 +306,15 @@ def print_rig_difference(diff: RigDifference, reference_name: str, other_name: s
         print(f"  {c.cam_id:>6}  {c.rotation_deg:12.3f}  {c.position_mm:11.1f}  {_num(c.intrinsics_px, 2):>13}  "
               f"{direction:>21}  {_num(c.position_steps, 1):>27}")
     print("(direction: the angle between the rays the two calibrations give a pixel, rotation and intrinsics "
-          "together, that 90 % of the image stays under; position steps: the parallax of the position change for "
-          f"a point at the min depth, less farther, so {POSITION_STEPS_AS_ONE:g} of them count as one)")
+          f"together, that {100 * DIRECTION_QUANTILE:g} % of the image stays under; position steps: the parallax of "
+          f"the position change for a point at the min depth, less farther, so {POSITION_STEPS_AS_ONE:g} of them "
+          "count as one)")
     for note in diff.notes:
         print(f"note: {note}")
+    apart = [str(c.cam_id) for c in diff.cameras if not c.shares_view]
+    if apart:
+        print(f"warning: camera(s) {', '.join(apart)}: the two calibrations share no ray at all (another lens, "
+              "another image, a camera out of order?)")
     over = [c.cam_id for c in diff.cameras if c.over_a_step]
     if over:
         print(f"warning: camera(s) {', '.join(map(str, over))} differ by more than a depth step: the two calibrations "
@@ -316,7 +322,7 @@ def print_rig_difference(diff: RigDifference, reference_name: str, other_name: s
         if not diff.aligned and diff.frame_rotation_deg > diff.step_deg:
             print("  the rig frames themselves are apart by more than a step: if they are meant to differ (another "
                   "rig frame convention), --align compares only what the network sees")
-    elif not math.isnan(diff.step_deg):
+    elif not math.isnan(diff.step_deg) and not apart:
         uncompared = [str(c.cam_id) for c in diff.cameras if math.isnan(c.intrinsics_px)]
         unsure = f" (but camera(s) {', '.join(uncompared)}: intrinsics not compared)" if uncompared else ""
         print(f"every camera within a depth step{unsure}: the two calibrations give the network about the same depths")

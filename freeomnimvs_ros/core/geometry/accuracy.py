@@ -140,17 +140,25 @@ class CameraDifference:
     # :func:`projection_offset_px`, masked pixels left out); nan: not compared, inf: no shared ray
     intrinsics_px: float
     # rotation and intrinsics together: the angle between the rays the two give one pixel, in the rig
-    # frame, that 90 % of the pixels stay under (a turn by x deg moves the rays square to its axis by
-    # x, those along it not at all: a mean would undercount it); the rotation alone where the
-    # intrinsics cannot be compared; inf: no shared ray
+    # frame, that DIRECTION_QUANTILE of the pixels stay under (a turn by x deg moves the rays square
+    # to its axis by x, those along it not at all: a mean would undercount it); the rotation alone
+    # where the intrinsics cannot be compared (another aspect, a view masked everywhere); inf: the
+    # two share no ray
     direction_deg: float
     direction_steps: float  # that, in depth steps of the reference
     position_steps: float  # the parallax of the position change at the min depth, in depth steps (at most)
 
     @property
+    def shares_view(self) -> bool:
+        """False when the two calibrations give this camera no ray in common (another lens or image)."""
+        return not (math.isinf(self.direction_deg) or math.isinf(self.intrinsics_px))
+
+    @property
     def over_a_step(self) -> bool:
-        """Whether the network would see about a depth step's difference (False for nan)."""
-        return self.direction_steps > 1.0 or self.position_steps > POSITION_STEPS_AS_ONE
+        """Whether the network would see about a depth step's difference (False for nan, and for two
+        calibrations that share no view: :attr:`shares_view` says that)."""
+        direction_over = math.isfinite(self.direction_steps) and self.direction_steps > 1.0
+        return direction_over or self.position_steps > POSITION_STEPS_AS_ONE
 
 
 @dataclass(frozen=True)
@@ -189,13 +197,16 @@ def _ray_differences(ref: RigCamera, oth: RigCamera, oth_rotation: np.ndarray, s
     rays, valid = ref_cam.unproject(px)
     rays_other, valid_other = oth_cam.unproject(px)
     masked = ref.invalid_at(px)
-    masked_other = oth.invalid_at((px + 0.5) * (oth.camera.width / ref_cam.width) - 0.5)  # at the other's own size
+    scale = np.array([oth.camera.width / ref_cam.width, oth.camera.height / ref_cam.height])
+    masked_other = oth.invalid_at((px + 0.5) * scale - 0.5)  # the pixels at the other's own size
     differ = float((masked != masked_other)[valid].mean()) if valid.any() else 0.0
     if differ > MASK_DIFF_NOTE:
-        notes.append(f"camera {ref.cam_id}'s invalid_mask differs between the two on {100 * differ:.1f} % of its image")
+        notes.append(f"camera {ref.cam_id}'s invalid_mask differs between the two on {100 * differ:.1f} % of its "
+                     "field of view")
     keep = valid & valid_other & ~masked & ~masked_other
     if not keep.any() and (valid & valid_other).any():  # a view masked everywhere: nothing to go by
-        notes.append(f"camera {ref.cam_id} is masked everywhere: only its pose is compared")
+        notes.append(f"camera {ref.cam_id} is masked everywhere: its intrinsics are not compared, its direction "
+                     "is its rotation alone")
         return math.nan, math.nan
     # each pixel's ray in the rig frame, by the one calibration and by the other
     dirs = np.einsum("ij,...j->...i", ref.rotation, rays)[keep]
@@ -240,6 +251,8 @@ def compare_rigs(reference: RigCalibration, other: RigCalibration, align: bool =
         position_m = float(np.linalg.norm(ref.translation - (a_rot @ oth.translation + a_shift)))
         if aspect_matches(oth.camera.height, oth.camera.width, ref.camera.height, ref.camera.width):
             intrinsics_px, direction_deg = _ray_differences(ref, oth, rotation, stride, notes)
+            if math.isnan(direction_deg):  # masked everywhere
+                direction_deg = rotation_deg
         else:
             intrinsics_px, direction_deg = math.nan, rotation_deg
             notes.append(f"camera {ref.cam_id}'s images are {ref.camera.height}x{ref.camera.width} (HxW) in one and "
