@@ -291,3 +291,33 @@ def test_a_destroyed_node_lets_go_of_its_name_at_once(managed):
         assert manager.logged("logged after the collector ran")
     finally:
         second.destroy_node()
+
+
+def test_a_stop_during_configure_is_not_reported_as_a_failed_configure(sweep_cache, capfd):
+    """SIGTERM while configure loads the network shuts the context down, and the first publisher
+    made after the load fails. The transition fails (the process is stopping), without an error
+    telling the user a parameter was wrong."""
+    from lifecycle_msgs.msg import State
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    context = Context()
+    rclpy.init(context=context, domain_id=DOMAIN)
+    node = DepthLifecycleNode("lifecycle_stop_probe", context=context, parameter_overrides=[
+        Parameter("checkpoint", value="none"), Parameter("sweep_cache_dir", value=str(sweep_cache))])
+    configure = node._configure
+
+    def stopped_while_loading():
+        configure()  # the load ends, then the context is gone (what rclpy's SIGTERM handler does)
+        with context.handle:
+            context.handle.shutdown()
+        node.create_publisher(Image, "/late", 1)
+
+    node._configure = stopped_while_loading
+    try:
+        capfd.readouterr()
+        assert node.on_configure(State(id=State.PRIMARY_STATE_UNCONFIGURED)) == TransitionCallbackReturn.FAILURE
+        assert node.estimator is None and node.cfg is None  # let go, as a failed configure does
+        assert "configure failed" not in capfd.readouterr().err
+    finally:
+        node.destroy_node()
+        context.try_shutdown()

@@ -76,9 +76,13 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
         try:
             self._configure()
         except Exception as exc:  # noqa: BLE001 - a bad parameter, calibration or checkpoint
+            self._unload()
+            if not self.context.ok():
+                # SIGTERM while the network loaded: its first publisher failed on the shut-down
+                # context. A stop, not a bad parameter, and /rosout is gone: nothing to say
+                return TransitionCallbackReturn.FAILURE
             text = str(exc) if isinstance(exc, StartupError) else f"{type(exc).__name__}: {exc}"
             self.get_logger().error(f"configure failed, the node stays unconfigured: {text}")
-            self._unload()
             return TransitionCallbackReturn.FAILURE
         self.get_logger().info(f"configured (inactive until activated): {self._ready_message()}")
         return super().on_configure(state)
