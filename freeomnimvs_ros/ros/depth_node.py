@@ -1166,7 +1166,8 @@ def spin_until_shutdown(executor: Executor, slice_s: float = SPIN_SLICE_S) -> No
 
 def run_node(make_node: Callable[[], Node], name: str, help_text: str, args: list[str] | None = None) -> int:
     """Executable ``name``'s main: ``--help``, rclpy up, the node spun on two threads until Ctrl-C or
-    SIGTERM, all down. A :class:`StartupError` is logged as fatal (exit 1)."""
+    SIGTERM, all down. A :class:`StartupError` is logged as fatal (exit 1), unless a SIGTERM shut
+    rclpy down during the load (exit 0, "stopped during startup")."""
     argv = list(args if args is not None else sys.argv)
     user_args = rclpy.utilities.remove_ros_args(argv)[1:]
     if {"-h", "--help"} & set(user_args):
