@@ -356,6 +356,9 @@ def test_omni_rig_compare_prints_a_row_per_camera_and_names_what_differs(tmp_pat
     cells = row.split()
     assert cells[1] == "0.500" and 0.48 <= float(cells[4]) <= 0.5 and 3.0 <= float(cells[5].strip("()")) <= 3.3, out
     assert "warning: camera(s) 2 differ by more than a depth step" in out and "after that fit (--align)" in out
+    # --strict: the same as an exit status, for a script that checks a new calibration
+    assert main(["compare", str(reference), str(turned), "--align", "--strict"]) == 1
+    assert main(["compare", str(reference), str(same), "--strict"]) == 0
     three = tmp_path / "three.yaml"
     data = load_rig(default_rig_path()).to_dict()
     data["cameras"] = data["cameras"][:3]

@@ -1,7 +1,7 @@
 """Check a rig calibration before a robot uses it, or make one from Kalibr's (``omni_rig``).
 
     omni_rig check RIG.yaml [--out coverage.png] [--erp HxW] [--phi-max DEG]
-    omni_rig compare REFERENCE.yaml OTHER.yaml [--align]
+    omni_rig compare REFERENCE.yaml OTHER.yaml [--align] [--strict]
     omni_rig from-kalibr CAMCHAIN.yaml --max-fov DEG --min-depth M --out RIG.yaml
 
 ``check`` loads and validates an OmniMVS rig YAML (the node's ``rig_calibration``) and prints each camera
@@ -21,7 +21,8 @@ in use, a driver's factory intrinsics against a Kalibr run), camera by camera: r
 intrinsics, and what matters, in depth steps of the reference
 (:func:`~freeomnimvs_ros.core.geometry.accuracy.compare_rigs`). ``--align`` first fits the other
 rig frame onto the reference's, for calibrations whose rig frames are meant to differ. Exit status
-0 (a warning included), 2 for a rig that does not load or two rigs of different camera counts.
+0 (a warning included; with ``--strict`` 1 when a camera is more than a depth step apart or shares
+no view), 2 for a rig that does not load or two rigs of different camera counts.
 
 ``from-kalibr`` writes the rig of a Kalibr ``camchain.yaml`` (pinhole + equidistant or ds cameras; the
 rig frame it chooses: :mod:`~freeomnimvs_ros.core.geometry.kalibr`), checks it as ``check`` does,
@@ -189,6 +190,8 @@ def _parser() -> argparse.ArgumentParser:
     compare = sub.add_parser("compare", help="how far two calibrations of one rig are apart, camera by camera")
     compare.add_argument("reference", help="the rig YAML compared against (the one in use); pixels at its image size")
     compare.add_argument("other", help="the other rig YAML (a new calibration)")
+    compare.add_argument("--strict", action="store_true",
+                         help="exit 1 when a camera differs by more than a depth step or shares no view (for scripts)")
     compare.add_argument("--align", action="store_true",
                          help="fit the other rig frame onto the reference's first: compare only the cameras' "
                               "relative poses and intrinsics (for rig frames that are meant to differ)")
@@ -212,8 +215,10 @@ def _body(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "compare":
         reference, other = load_rig(args.reference), load_rig(args.other)
-        print_rig_difference(compare_rigs(reference, other, align=args.align), args.reference, args.other, reference)
-        return 0
+        diff = compare_rigs(reference, other, align=args.align)
+        print_rig_difference(diff, args.reference, args.other, reference)
+        differs = any(c.over_a_step or not c.shares_view for c in diff.cameras)
+        return 1 if args.strict and differs else 0
     if not 0 < args.phi_max <= 90:
         raise ValueError(f"--phi-max must be in (0, 90] degrees, got {args.phi_max}")
     erp = ErpConfig(args.erp[0], args.erp[1], args.phi_max)
