@@ -49,7 +49,7 @@ from freeomnimvs_ros.core.geometry.rig import default_rig_path, load_rig  # noqa
 from freeomnimvs_ros.core.visualize import colorize_depth  # noqa: E402
 from freeomnimvs_ros.ros.depth_io import image_to_depth  # noqa: E402
 from freeomnimvs_ros.ros.depth_node import READ_ONLY_PARAMETERS, RUNTIME_PARAMETERS, DepthNode, StartupError  # noqa: E402
-from freeomnimvs_ros.ros.image_conversion import array_to_compressed, array_to_image, image_to_array  # noqa: E402
+from freeomnimvs_ros.ros.image_conversion import array_to_compressed, array_to_image  # noqa: E402
 from freeomnimvs_ros.ros.camera_health import FrameVerdict, HealthThresholds, classify_image  # noqa: E402
 from freeomnimvs_ros.ros.pointcloud import unpack_pointcloud2  # noqa: E402
 

@@ -330,6 +330,7 @@ def test_compare_names_a_camera_whose_two_calibrations_share_no_view(capsys):
     other = rig.with_camera(0, narrow)
     diff = compare_rigs(rig, other)
     assert not diff.cameras[0].shares_view and not diff.cameras[0].over_a_step
+    assert [c.cam_id for c in diff.differing_cameras] == [cam.cam_id]  # what --strict exits 1 on
     print_rig_difference(diff, "ref.yaml", "other.yaml", rig)
     out = capsys.readouterr().out
     assert "warning: camera(s) 1: the two calibrations share no ray at all" in out

@@ -217,8 +217,7 @@ def _body(argv: Sequence[str] | None) -> int:
         reference, other = load_rig(args.reference), load_rig(args.other)
         diff = compare_rigs(reference, other, align=args.align)
         print_rig_difference(diff, args.reference, args.other, reference)
-        differs = any(c.over_a_step or not c.shares_view for c in diff.cameras)
-        return 1 if args.strict and differs else 0
+        return 1 if args.strict and diff.differing_cameras else 0
     if not 0 < args.phi_max <= 90:
         raise ValueError(f"--phi-max must be in (0, 90] degrees, got {args.phi_max}")
     erp = ErpConfig(args.erp[0], args.erp[1], args.phi_max)

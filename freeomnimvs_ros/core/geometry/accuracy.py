@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..metrics import NUM_BINS
-from .camera import CameraModel, aspect_matches, reprojection_distances, strided_pixels
+from .camera import CameraModel, aspect_matches, reprojection_distances, reprojection_offsets, strided_pixels
 from .rig import RigCalibration, RigCamera
 
 SAME_PLACE_M = 0.01  # two cameras closer than this have no baseline to speak of
@@ -160,6 +160,11 @@ class CameraDifference:
         direction_over = math.isfinite(self.direction_steps) and self.direction_steps > 1.0
         return direction_over or self.position_steps > POSITION_STEPS_AS_ONE
 
+    @property
+    def differs(self) -> bool:
+        """Whether the two calibrations give this camera different depths: over a step, or no shared view."""
+        return self.over_a_step or not self.shares_view
+
 
 @dataclass(frozen=True)
 class RigDifference:
@@ -171,6 +176,11 @@ class RigDifference:
     aligned: bool  # the cameras compared after that fit (else in each YAML's frame as written)
     step_deg: float  # one depth step of the reference (:func:`depth_step_parallax`); nan without a baseline
     notes: list[str]
+
+    @property
+    def differing_cameras(self) -> list[CameraDifference]:
+        """The cameras the two calibrations give different depths (:attr:`CameraDifference.differs`)."""
+        return [c for c in self.cameras if c.differs]
 
 
 def _paired(reference: RigCalibration, other: RigCalibration) -> tuple[RigCalibration, list[str]]:
@@ -213,8 +223,8 @@ def _ray_differences(ref: RigCamera, oth: RigCamera, oth_rotation: np.ndarray, s
     dirs_other = np.einsum("ij,...j->...i", oth_rotation, rays_other)[keep]
     angles = np.arctan2(np.linalg.norm(np.cross(dirs, dirs_other), axis=-1), np.sum(dirs * dirs_other, -1))
     direction_deg = math.degrees(float(np.quantile(angles, DIRECTION_QUANTILE))) if angles.size else math.inf
-    px_other, projected = oth_cam.project(rays)  # the intrinsics alone: where the other puts each ray
-    shift_px = np.linalg.norm(px_other - px, axis=-1)[keep & projected]
+    shift_px, projected = reprojection_offsets(ref_cam, oth_cam, px)  # the intrinsics alone
+    shift_px = shift_px[keep & projected]
     return (float(shift_px.mean()) if shift_px.size else math.inf), direction_deg
 
 

@@ -348,11 +348,18 @@ def strided_pixels(camera: CameraModel, stride: int = 8) -> np.ndarray:
     return np.stack([cols, rows], -1)
 
 
-def reprojection_distances(reference: CameraModel, other: CameraModel, stride: int = 8) -> np.ndarray:
-    """How far (px) ``other`` puts the rays of every ``stride``-th pixel of ``reference`` from that
-    pixel, for the pixels whose ray is in both fields of view (1-D; empty when none is). Both
-    cameras at the same image size."""
-    px = strided_pixels(reference, stride)
+def reprojection_offsets(reference: CameraModel, other: CameraModel,
+                         px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For pixels ``px`` (..., 2) (x, y) of ``reference``: how far (px) ``other`` puts each pixel's
+    ray from it (...), and whether that ray is in both fields of view (...) bool; the distance is
+    meaningless where it is not. Both cameras at the same image size."""
     rays, valid = reference.unproject(px)
     px_other, valid_other = other.project(rays)
-    return np.linalg.norm(px_other - px, axis=-1)[valid & valid_other]
+    return np.linalg.norm(px_other - px, axis=-1), valid & valid_other
+
+
+def reprojection_distances(reference: CameraModel, other: CameraModel, stride: int = 8) -> np.ndarray:
+    """:func:`reprojection_offsets` on every ``stride``-th pixel of ``reference``, for the pixels
+    whose ray is in both fields of view (1-D; empty when none is)."""
+    dists, valid = reprojection_offsets(reference, other, strided_pixels(reference, stride))
+    return dists[valid]
