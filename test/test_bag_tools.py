@@ -670,7 +670,8 @@ def test_a_camera_info_that_disagrees_with_the_rig_yaml_is_named(checkpoint, tmp
     named = [n for n in report.notes if "CameraInfo intrinsics put its pixels" in n]
     assert [n[:58] for n in named] == ["camera 2's CameraInfo intrinsics put its pixels 2.00 px (m",
                                        "camera 3's CameraInfo intrinsics put its pixels 3.00 px (m"], report.notes
-    assert all("; one depth step is 0.04 px: the replay uses the CameraInfo's (--no-camera-info" in n for n in named)
+    assert all(" depth steps (one step is 0.04 px near the image centre): the replay uses the CameraInfo's "
+               "(--no-camera-info" in n for n in named)
 
 
 def test_a_camera_info_that_changes_during_the_bag_applies_from_then_on(checkpoint, tmp_path, estimator_calls):

@@ -70,12 +70,17 @@ def test_a_camera_info_is_compared_with_the_rig_camera_at_the_images_size():
     assert same.cam_id == 2 and same.offset_px < 1e-3 and not same.over_a_step  # ocam's round trip
     step_px = same.step_px
     assert step_px == pytest.approx(depth_step_parallax(rig)[0] * pixels_per_degree_at_centre(rig_camera))
-    assert same.text().endswith(f"from where the rig YAML's do; one depth step is {step_px:.2f} px")
+    assert same.step_deg == depth_step_parallax(rig)[0] and same.direction_deg < 1e-3
+    assert same.text().endswith(f"from where the rig YAML's do, and turn the rays of 90 % of the image by up to "
+                                f"{same.direction_deg:.3f} deg: 0.0 depth steps (one step is {step_px:.2f} px near "
+                                "the image centre)")
     # an equidistant CameraInfo of another lens at the images' size: pixels apart, over a step
     other = intrinsics_offset(rig, 1, _fisheye())
-    assert other.offset_px > 0.5 and other.over_a_step
+    assert other.offset_px > 0.5 and other.over_a_step and other.direction_steps > 1
     assert other.text() == (f"camera 2's CameraInfo intrinsics put its pixels {other.offset_px:.2f} px (mean) from "
-                            f"where the rig YAML's do; one depth step is {step_px:.2f} px")
+                            f"where the rig YAML's do, and turn the rays of 90 % of the image by up to "
+                            f"{other.direction_deg:.3f} deg: {other.direction_steps:.1f} depth steps (one step is "
+                            f"{step_px:.2f} px near the image centre)")
     # 4:3 images: the rig YAML's camera is another camera, nothing to compare
     assert intrinsics_offset(rig, 1, _fisheye(size=(480, 640))) is None
     # a rig without a baseline has no step: nothing is ever over it
@@ -83,7 +88,7 @@ def test_a_camera_info_is_compared_with_the_rig_camera_at_the_images_size():
     no_baseline = intrinsics_offset(one_place, 1, _fisheye())
     assert not no_baseline.over_a_step and no_baseline.text().endswith("; the rig has no baseline")
     # no shared field of view: over any step, and said so
-    blind = dataclasses.replace(no_baseline, offset_px=math.inf, step_px=0.5)
+    blind = dataclasses.replace(no_baseline, offset_px=math.inf, direction_deg=math.inf, step_deg=0.02, step_px=0.5)
     assert blind.over_a_step and blind.text() == "camera 2's CameraInfo intrinsics and the rig YAML's share no field of view"
 
 
@@ -92,3 +97,43 @@ def test_a_large_image_is_compared_on_its_strided_pixels_only():
     big = EquidistantCamera(900.0, 900.0, 1999.5, 1499.5, K, (3000, 4000), 220.0)
     moved = EquidistantCamera(900.0, 900.0, 2000.5, 1499.5, K, (3000, 4000), 220.0)
     assert projection_offset_px(big, moved) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_a_camera_info_is_judged_as_omni_rig_compare_judges_the_same_intrinsics():
+    """A longer focal length moves the rim's rays most: the mean pixel shift stays under a step
+    while 10 % of the image is off by more. The node's CameraInfo warning and ``omni_rig compare``
+    go by the same angle, so they say the same of one calibration, and by the rig's unmasked
+    pixels only."""
+    from freeomnimvs_ros.core.geometry.accuracy import compare_rigs
+
+    rig = load_rig(default_rig_path())
+    cam = rig.cameras[1]
+    base = EquidistantCamera(96.0, 96.0, 199.5, 191.5, K, (384, 400), 220.0)
+    rig = rig.with_camera(1, base)
+    step_deg = depth_step_parallax(rig)[0]
+    # the shortest growth of the focal length that puts the 90th-percentile ray 1.1 steps off
+    longer = None
+    for grow in np.linspace(1e-4, 0.02, 400):
+        candidate = EquidistantCamera(96.0 * (1 + grow), 96.0 * (1 + grow), 199.5, 191.5, K, (384, 400), 220.0)
+        offset = intrinsics_offset(rig, 1, candidate)
+        if offset.direction_steps > 1.1:
+            longer = candidate
+            break
+    assert longer is not None
+    offset = intrinsics_offset(rig, 1, longer)
+    assert offset.over_a_step and offset.offset_px < offset.step_px  # the mean alone would have passed it
+    compared = compare_rigs(rig, rig.with_camera(1, longer)).cameras[1]
+    assert compared.over_a_step and compared.cam_id == cam.cam_id
+    assert offset.direction_deg == pytest.approx(compared.direction_deg, rel=1e-9)
+    assert offset.offset_px == pytest.approx(compared.intrinsics_px, rel=1e-9)
+    assert offset.direction_steps == pytest.approx(compared.direction_steps, rel=1e-9)
+    assert step_deg == offset.step_deg
+    # the rim masked in the rig (a robot's body there): only the centre, which moved less, counts
+    yy, xx = np.mgrid[0:384, 0:400]
+    rim = np.hypot(xx - 199.5, yy - 191.5) > 120
+    masked = dataclasses.replace(rig, cameras=[dataclasses.replace(c, invalid_pixels=rim) if i == 1 else c
+                                               for i, c in enumerate(rig.cameras)])
+    centre = intrinsics_offset(masked, 1, longer)
+    assert centre.direction_deg < 0.8 * offset.direction_deg and centre.offset_px < offset.offset_px
+    assert centre.direction_deg == pytest.approx(
+        compare_rigs(masked, masked.with_camera(1, longer)).cameras[1].direction_deg, rel=1e-9)

@@ -1450,7 +1450,8 @@ def test_camera_info(ros, scene):
         return [{kv.key: kv.value for kv in harness.camera_status(i).values}["camera_info_offset_px"] for i in range(4)]
 
     assert harness.wait_for(lambda: offsets()[0] != "n/a", 5)
-    assert offsets() == [f"{offset.offset_px:.2f} (one depth step: {offset.step_px:.2f})", "n/a", "n/a", "n/a"]
+    assert offsets() == [f"{offset.offset_px:.2f} ({offset.direction_steps:.1f} depth steps; one step: "
+                         f"{offset.step_px:.2f})", "n/a", "n/a", "n/a"]
     # a sweep table that cannot be built (out of memory) keeps the calibration in use, and the same
     # CameraInfo is applied when it comes again
     set_rig, rig_before = node.estimator.set_rig, node.estimator.rig
@@ -1508,7 +1509,7 @@ def test_a_camera_info_giving_the_rig_yamls_own_camera_rebuilds_nothing_and_repo
         assert node.calibration_rebuilds == 0  # the geometry in use already
         step_px = intrinsics_offset(node.base_rig, 0, node._info_cameras[0]).step_px
         assert camera_1()["intrinsics"] == "camera_info"
-        assert camera_1()["camera_info_offset_px"] == f"0.00 (one depth step: {step_px:.2f})"
+        assert camera_1()["camera_info_offset_px"] == f"0.00 (0.0 depth steps; one step: {step_px:.2f})"
 
 
 def test_camera_info_before_any_image_is_checked_against_the_images(ros, scene):

@@ -408,8 +408,9 @@ class DepthPipeline:
         offset = self._info_offsets[i]
         if offset is None:
             return "not compared"  # a rig YAML camera of another aspect ratio (or a failed comparison, logged)
-        step = "no depth step: no baseline" if math.isnan(offset.step_px) else f"one depth step: {offset.step_px:.2f}"
-        return f"{offset.offset_px:.2f} ({step})"
+        if math.isnan(offset.step_deg):
+            return f"{offset.offset_px:.2f} (no depth step: no baseline)"
+        return f"{offset.offset_px:.2f} ({offset.direction_steps:.1f} depth steps; one step: {offset.step_px:.2f})"
 
     def _load_rig(self, cfg: NodeConfig) -> RigCalibration:
         from freeomnimvs_ros.core.rig_tool import pose_warnings

@@ -64,37 +64,86 @@ def projection_offset_px(reference: CameraModel, other: CameraModel, stride: int
     return float(dists.mean()) if dists.size else math.inf
 
 
+def _shift_and_direction(reference: CameraModel, reference_rotation: np.ndarray, other: CameraModel,
+                         other_rotation: np.ndarray, px: np.ndarray, keep: np.ndarray) -> tuple[float, float]:
+    """Two calibrations of one camera (``other`` at ``reference``'s image size; each rotation its
+    camera -> rig), over the pixels ``px`` (..., 2) where ``keep`` (...) and both see a ray:
+
+    - the mean distance (px) between where the two put a ray: the intrinsics alone;
+    - the angle (deg) between the rays the two give a pixel, in the rig frame, that
+      DIRECTION_QUANTILE of the pixels stay under: rotation and intrinsics together. A quantile,
+      not a mean: a turn by x moves the rays square to its axis by x, those along it not at all.
+
+    inf for both where the two share no ray."""
+    rays, valid = reference.unproject(px)
+    rays_other, valid_other = other.unproject(px)
+    keep = keep & valid & valid_other
+    dirs = np.einsum("ij,...j->...i", reference_rotation, rays)[keep]
+    dirs_other = np.einsum("ij,...j->...i", other_rotation, rays_other)[keep]
+    angles = np.arctan2(np.linalg.norm(np.cross(dirs, dirs_other), axis=-1), np.sum(dirs * dirs_other, -1))
+    direction_deg = math.degrees(float(np.quantile(angles, DIRECTION_QUANTILE))) if angles.size else math.inf
+    shift_px, projected = reprojection_offsets(reference, other, px)
+    shift_px = shift_px[keep & projected]
+    return (float(shift_px.mean()) if shift_px.size else math.inf), direction_deg
+
+
+def _invalid_at_size(camera: RigCamera, px: np.ndarray, height: int, width: int) -> np.ndarray:
+    """:meth:`RigCamera.invalid_at` for pixels ``px`` (..., 2) of an image of ``height`` x ``width``,
+    a scaling of the camera's own."""
+    scale = np.array([camera.camera.width / width, camera.camera.height / height])
+    return camera.invalid_at((px + 0.5) * scale - 0.5)  # pixel centres: the same place at both sizes
+
+
 @dataclass(frozen=True)
 class IntrinsicsOffset:
     """How far other intrinsics (a CameraInfo's) put a rig camera's pixels from the rig's own."""
 
     cam_id: int
-    offset_px: float  # mean, at the images' size (:func:`projection_offset_px`)
-    step_px: float  # one depth step of the rig near that camera's image centre; nan without a baseline
+    offset_px: float  # mean, at the images' size (the rig's masked pixels left out); inf: no shared ray
+    # the angle between the rays the two give a pixel that DIRECTION_QUANTILE of the image stays under:
+    # the measure omni_rig compare judges by (CameraDifference.direction_deg), so the two agree
+    direction_deg: float
+    step_deg: float  # one depth step of the rig (:func:`depth_step_parallax`); nan without a baseline
+    step_px: float  # that near the camera's image centre, at the images' size, for the reader
+
+    @property
+    def direction_steps(self) -> float:
+        return self.direction_deg / self.step_deg  # nan without a baseline
 
     @property
     def over_a_step(self) -> bool:
-        return self.offset_px > self.step_px  # False for a nan step
+        return self.direction_deg > self.step_deg  # False for a nan step; True for no shared ray
 
     def text(self) -> str:
         if math.isinf(self.offset_px):
             return f"camera {self.cam_id}'s CameraInfo intrinsics and the rig YAML's share no field of view"
-        step = "the rig has no baseline" if math.isnan(self.step_px) else f"one depth step is {self.step_px:.2f} px"
-        return (f"camera {self.cam_id}'s CameraInfo intrinsics put its pixels {self.offset_px:.2f} px (mean) from "
-                f"where the rig YAML's do; {step}")
+        where = (f"camera {self.cam_id}'s CameraInfo intrinsics put its pixels {self.offset_px:.2f} px (mean) from "
+                 f"where the rig YAML's do")
+        if math.isnan(self.step_deg):
+            return f"{where}; the rig has no baseline"
+        return (f"{where}, and turn the rays of {100 * DIRECTION_QUANTILE:g} % of the image by up to "
+                f"{self.direction_deg:.3f} deg: {self.direction_steps:.1f} depth steps (one step is "
+                f"{self.step_px:.2f} px near the image centre)")
 
 
-def intrinsics_offset(rig: RigCalibration, index: int, camera: CameraModel) -> IntrinsicsOffset | None:
+def intrinsics_offset(rig: RigCalibration, index: int, camera: CameraModel,
+                      stride: int = 8) -> IntrinsicsOffset | None:
     """:class:`IntrinsicsOffset` of ``camera`` replacing the intrinsics of ``rig``'s camera ``index``,
     in pixels at ``camera``'s image size. None when the rig's camera is not a uniform scaling of
     that size (:func:`aspect_matches`): then the rig YAML describes another camera (the packaged
     rig's), and there is nothing to compare."""
-    rig_camera = rig.cameras[index].camera
-    if not aspect_matches(camera.height, camera.width, rig_camera.height, rig_camera.width):
+    rig_cam = rig.cameras[index]
+    if not aspect_matches(camera.height, camera.width, rig_cam.camera.height, rig_cam.camera.width):
         return None
-    rig_camera = rig_camera.scaled(camera.height, camera.width)
+    rig_camera = rig_cam.camera.scaled(camera.height, camera.width)
+    px = strided_pixels(rig_camera, stride)  # (h', w', 2) at the images' size
+    unmasked = ~_invalid_at_size(rig_cam, px, camera.height, camera.width)
+    if not unmasked.any():  # a camera masked everywhere gives no depth anyway: compare its whole image
+        unmasked[...] = True
+    eye = np.eye(3)
+    offset_px, direction_deg = _shift_and_direction(rig_camera, eye, camera, eye, px, unmasked)
     step_deg, _ = depth_step_parallax(rig)
-    return IntrinsicsOffset(rig.cameras[index].cam_id, projection_offset_px(rig_camera, camera),
+    return IntrinsicsOffset(rig_cam.cam_id, offset_px, direction_deg, step_deg,
                             step_deg * pixels_per_degree_at_centre(rig_camera))
 
 
@@ -204,11 +253,10 @@ def _ray_differences(ref: RigCamera, oth: RigCamera, oth_rotation: np.ndarray, s
     ``stride``-th pixel of the reference's image, leaving out those masked in either."""
     ref_cam, oth_cam = ref.camera, oth.camera.scaled(ref.camera.height, ref.camera.width)
     px = strided_pixels(ref_cam, stride)  # (h', w', 2) (x, y) at the reference's size
-    rays, valid = ref_cam.unproject(px)
-    rays_other, valid_other = oth_cam.unproject(px)
+    _, valid = ref_cam.unproject(px)
+    _, valid_other = oth_cam.unproject(px)
     masked = ref.invalid_at(px)
-    scale = np.array([oth.camera.width / ref_cam.width, oth.camera.height / ref_cam.height])
-    masked_other = oth.invalid_at((px + 0.5) * scale - 0.5)  # the pixels at the other's own size
+    masked_other = _invalid_at_size(oth, px, ref_cam.height, ref_cam.width)
     differ = float((masked != masked_other)[valid].mean()) if valid.any() else 0.0
     if differ > MASK_DIFF_NOTE:
         notes.append(f"camera {ref.cam_id}'s invalid_mask differs between the two on {100 * differ:.1f} % of its "
@@ -218,14 +266,7 @@ def _ray_differences(ref: RigCamera, oth: RigCamera, oth_rotation: np.ndarray, s
         notes.append(f"camera {ref.cam_id} is masked everywhere: its intrinsics are not compared, its direction "
                      "is its rotation alone")
         return math.nan, math.nan
-    # each pixel's ray in the rig frame, by the one calibration and by the other
-    dirs = np.einsum("ij,...j->...i", ref.rotation, rays)[keep]
-    dirs_other = np.einsum("ij,...j->...i", oth_rotation, rays_other)[keep]
-    angles = np.arctan2(np.linalg.norm(np.cross(dirs, dirs_other), axis=-1), np.sum(dirs * dirs_other, -1))
-    direction_deg = math.degrees(float(np.quantile(angles, DIRECTION_QUANTILE))) if angles.size else math.inf
-    shift_px, projected = reprojection_offsets(ref_cam, oth_cam, px)  # the intrinsics alone
-    shift_px = shift_px[keep & projected]
-    return (float(shift_px.mean()) if shift_px.size else math.inf), direction_deg
+    return _shift_and_direction(ref_cam, ref.rotation, oth_cam, oth_rotation, px, keep)
 
 
 def compare_rigs(reference: RigCalibration, other: RigCalibration, align: bool = False,
