@@ -10,7 +10,7 @@ import pytest
 
 from freeomnimvs_ros.core.geometry import default_rig_path, load_rig
 from freeomnimvs_ros.core.geometry.accuracy import (
-    depth_step_parallax, intrinsics_offset, pixels_per_degree_at_centre, projection_offset_px,
+    depth_step_parallax, intrinsics_offset, pixels_per_degree_at_centre,
 )
 from freeomnimvs_ros.core.geometry.camera import EquidistantCamera
 
@@ -21,6 +21,12 @@ def _fisheye(cx: float = 99.5, cy: float = 95.5, f: float = 48.0, size=(192, 200
     return EquidistantCamera(f, f, cx, cy, K, size, 220.0)
 
 
+def projection_offset_px(cam: EquidistantCamera, other: EquidistantCamera) -> float:
+    """The mean px of a CameraInfo ``other`` against a rig YAML whose camera 2 is ``cam``."""
+    rig = load_rig(default_rig_path()).with_camera(1, cam)
+    return intrinsics_offset(rig, 1, other).offset_px
+
+
 def test_the_same_intrinsics_are_zero_pixels_apart_and_a_moved_centre_is_its_shift():
     cam = _fisheye()
     assert projection_offset_px(cam, cam) == pytest.approx(0.0, abs=1e-9)  # up to the model's round trip
@@ -29,12 +35,12 @@ def test_the_same_intrinsics_are_zero_pixels_apart_and_a_moved_centre_is_its_shi
     # a focal length 1 % longer: rays land 1 % further out, on average a fraction of the image radius
     longer = projection_offset_px(cam, _fisheye(f=48.48))
     assert 0.2 < longer < 1.5
-    # compared at the reference's size: the same camera at twice the size is the same camera, and a
-    # 2 px shift there is 1 px here
+    # reported at the CameraInfo's size: the same camera at twice the size is the same camera, and a
+    # 2 px shift there is 2 px there (1 px at the rig YAML's size)
     double = cam.scaled(384, 400)
     assert projection_offset_px(cam, double) == pytest.approx(0.0, abs=1e-9)
     shifted = EquidistantCamera(double.fx, double.fy, double.cx + 2.0, double.cy, K, (384, 400), 220.0)
-    assert projection_offset_px(cam, shifted) == pytest.approx(1.0, abs=1e-6)
+    assert projection_offset_px(cam, shifted) == pytest.approx(2.0, abs=1e-6)
 
 
 def test_no_shared_ray_is_infinitely_far():
@@ -68,6 +74,7 @@ def test_a_camera_info_is_compared_with_the_rig_camera_at_the_images_size():
     rig_camera = rig.cameras[1].camera.scaled(192, 200)
     same = intrinsics_offset(rig, 1, rig_camera)
     assert same.cam_id == 2 and same.offset_px < 1e-3 and not same.over_a_step  # ocam's round trip
+    assert same.shares_view
     step_px = same.step_px
     assert step_px == pytest.approx(depth_step_parallax(rig)[0] * pixels_per_degree_at_centre(rig_camera))
     assert same.step_deg == depth_step_parallax(rig)[0] and same.direction_deg < 1e-3
@@ -90,6 +97,12 @@ def test_a_camera_info_is_compared_with_the_rig_camera_at_the_images_size():
     # no shared field of view: over any step, and said so
     blind = dataclasses.replace(no_baseline, offset_px=math.inf, direction_deg=math.inf, step_deg=0.02, step_px=0.5)
     assert blind.over_a_step and blind.text() == "camera 2's CameraInfo intrinsics and the rig YAML's share no field of view"
+    # that also without a baseline: omni_rig compare --strict fails it too
+    assert dataclasses.replace(blind, step_deg=math.nan).over_a_step
+    # a rig camera masked everywhere gives no depth: nothing to compare (compare goes by its rotation)
+    blank = dataclasses.replace(rig, cameras=[dataclasses.replace(c, invalid_pixels=np.ones((96, 100), bool))
+                                              if i == 1 else c for i, c in enumerate(rig.cameras)])
+    assert intrinsics_offset(blank, 1, _fisheye()) is None
 
 
 def test_a_large_image_is_compared_on_its_strided_pixels_only():
@@ -137,3 +150,13 @@ def test_a_camera_info_is_judged_as_omni_rig_compare_judges_the_same_intrinsics(
     assert centre.direction_deg < 0.8 * offset.direction_deg and centre.offset_px < offset.offset_px
     assert centre.direction_deg == pytest.approx(
         compare_rigs(masked, masked.with_camera(1, longer)).cameras[1].direction_deg, rel=1e-9)
+    # a CameraInfo at half the rig YAML's size, the mask at yet another: the same angle as compare's,
+    # the pixels at the CameraInfo's size
+    small_mask = dataclasses.replace(masked, cameras=[
+        dataclasses.replace(c, invalid_pixels=rim[::4, ::4]) if i == 1 else c for i, c in enumerate(masked.cameras)])
+    half = intrinsics_offset(small_mask, 1, longer.scaled(192, 200))
+    compared = compare_rigs(small_mask, small_mask.with_camera(1, longer)).cameras[1]
+    assert half.direction_deg == pytest.approx(compared.direction_deg, rel=1e-6)
+    assert half.offset_px == pytest.approx(compared.intrinsics_px / 2, rel=1e-6)
+    assert half.direction_deg == pytest.approx(centre.direction_deg, rel=0.02)  # the mask a little coarser
+    assert half.step_px == pytest.approx(offset.step_px / 2, rel=1e-6)

@@ -407,7 +407,8 @@ class DepthPipeline:
             return "n/a"
         offset = self._info_offsets[i]
         if offset is None:
-            return "not compared"  # a rig YAML camera of another aspect ratio (or a failed comparison, logged)
+            # a rig YAML camera of another aspect ratio or masked everywhere (or a failed comparison, logged)
+            return "not compared"
         if math.isnan(offset.step_deg):
             return f"{offset.offset_px:.2f} (no depth step: no baseline)"
         return f"{offset.offset_px:.2f} ({offset.direction_steps:.1f} depth steps; one step: {offset.step_px:.2f})"

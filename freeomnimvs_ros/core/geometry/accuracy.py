@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..metrics import NUM_BINS
-from .camera import CameraModel, aspect_matches, reprojection_distances, reprojection_offsets, strided_pixels
+from .camera import CameraModel, aspect_matches, reprojection_offsets, strided_pixels
 from .rig import RigCalibration, RigCamera
 
 SAME_PLACE_M = 0.01  # two cameras closer than this have no baseline to speak of
@@ -54,16 +54,6 @@ def pixels_per_degree_at_centre(camera: CameraModel) -> float:
     return float(np.mean([np.linalg.norm(px[1] - px[0]), np.linalg.norm(px[2] - px[0])]))
 
 
-def projection_offset_px(reference: CameraModel, other: CameraModel, stride: int = 8) -> float:
-    """Mean distance (px at ``reference``'s size) between where ``reference`` and ``other`` (scaled
-    to that size) put the same rays: those of every ``stride``-th pixel of ``reference`` inside both
-    fields of view. inf when the two share no ray."""
-    if (other.height, other.width) != (reference.height, reference.width):
-        other = other.scaled(reference.height, reference.width)
-    dists = reprojection_distances(reference, other, stride)
-    return float(dists.mean()) if dists.size else math.inf
-
-
 def _shift_and_direction(reference: CameraModel, reference_rotation: np.ndarray, other: CameraModel,
                          other_rotation: np.ndarray, px: np.ndarray, keep: np.ndarray) -> tuple[float, float]:
     """Two calibrations of one camera (``other`` at ``reference``'s image size; each rotation its
@@ -87,21 +77,17 @@ def _shift_and_direction(reference: CameraModel, reference_rotation: np.ndarray,
     return (float(shift_px.mean()) if shift_px.size else math.inf), direction_deg
 
 
-def _invalid_at_size(camera: RigCamera, px: np.ndarray, height: int, width: int) -> np.ndarray:
-    """:meth:`RigCamera.invalid_at` for pixels ``px`` (..., 2) of an image of ``height`` x ``width``,
-    a scaling of the camera's own."""
-    scale = np.array([camera.camera.width / width, camera.camera.height / height])
-    return camera.invalid_at((px + 0.5) * scale - 0.5)  # pixel centres: the same place at both sizes
-
-
 @dataclass(frozen=True)
 class IntrinsicsOffset:
-    """How far other intrinsics (a CameraInfo's) put a rig camera's pixels from the rig's own."""
+    """How far other intrinsics (a CameraInfo's) turn a rig camera's rays from the rig's own, and
+    move its pixels. Judged by the angle, as ``omni_rig compare`` judges (the same number as its
+    ``direction_deg`` for that camera); the pixels are for the reader."""
 
     cam_id: int
-    offset_px: float  # mean, at the images' size (the rig's masked pixels left out); inf: no shared ray
-    # the angle between the rays the two give a pixel that DIRECTION_QUANTILE of the image stays under:
-    # the measure omni_rig compare judges by (CameraDifference.direction_deg), so the two agree
+    # the mean distance between where the two put a ray, at the CameraInfo's image size; inf: no shared ray
+    offset_px: float
+    # the angle between the rays the two give a pixel that DIRECTION_QUANTILE of the image stays under
+    # (the rig's masked pixels left out); inf: no shared ray
     direction_deg: float
     step_deg: float  # one depth step of the rig (:func:`depth_step_parallax`); nan without a baseline
     step_px: float  # that near the camera's image centre, at the images' size, for the reader
@@ -111,11 +97,16 @@ class IntrinsicsOffset:
         return self.direction_deg / self.step_deg  # nan without a baseline
 
     @property
+    def shares_view(self) -> bool:
+        return not (math.isinf(self.direction_deg) or math.isinf(self.offset_px))
+
+    @property
     def over_a_step(self) -> bool:
-        return self.direction_deg > self.step_deg  # False for a nan step; True for no shared ray
+        """Over a depth step, or no shared ray at all (False for a rig without a baseline that shares one)."""
+        return not self.shares_view or self.direction_deg > self.step_deg
 
     def text(self) -> str:
-        if math.isinf(self.offset_px):
+        if not self.shares_view:
             return f"camera {self.cam_id}'s CameraInfo intrinsics and the rig YAML's share no field of view"
         where = (f"camera {self.cam_id}'s CameraInfo intrinsics put its pixels {self.offset_px:.2f} px (mean) from "
                  f"where the rig YAML's do")
@@ -128,23 +119,27 @@ class IntrinsicsOffset:
 
 def intrinsics_offset(rig: RigCalibration, index: int, camera: CameraModel,
                       stride: int = 8) -> IntrinsicsOffset | None:
-    """:class:`IntrinsicsOffset` of ``camera`` replacing the intrinsics of ``rig``'s camera ``index``,
-    in pixels at ``camera``'s image size. None when the rig's camera is not a uniform scaling of
-    that size (:func:`aspect_matches`): then the rig YAML describes another camera (the packaged
-    rig's), and there is nothing to compare."""
+    """:class:`IntrinsicsOffset` of ``camera`` (a CameraInfo's) replacing the intrinsics of ``rig``'s
+    camera ``index``: measured as :func:`compare_rigs` measures that camera, on every ``stride``-th
+    pixel of the rig YAML's image, the pixels its ``invalid_mask`` leaves out not counted; the
+    pixels reported at ``camera``'s size. None when there is nothing to compare: the rig's camera is
+    not a uniform scaling of that size (:func:`aspect_matches`; the rig YAML describes another
+    camera, the packaged rig's), or it is masked everywhere (it gives no depth)."""
     rig_cam = rig.cameras[index]
-    if not aspect_matches(camera.height, camera.width, rig_cam.camera.height, rig_cam.camera.width):
+    rig_camera = rig_cam.camera
+    if not aspect_matches(camera.height, camera.width, rig_camera.height, rig_camera.width):
         return None
-    rig_camera = rig_cam.camera.scaled(camera.height, camera.width)
-    px = strided_pixels(rig_camera, stride)  # (h', w', 2) at the images' size
-    unmasked = ~_invalid_at_size(rig_cam, px, camera.height, camera.width)
-    if not unmasked.any():  # a camera masked everywhere gives no depth anyway: compare its whole image
-        unmasked[...] = True
+    px = strided_pixels(rig_camera, stride)  # (h', w', 2) at the rig YAML's size
+    unmasked = ~rig_cam.invalid_at(px)
+    if not unmasked.any():
+        return None
     eye = np.eye(3)
-    offset_px, direction_deg = _shift_and_direction(rig_camera, eye, camera, eye, px, unmasked)
+    offset_px, direction_deg = _shift_and_direction(
+        rig_camera, eye, camera.scaled(rig_camera.height, rig_camera.width), eye, px, unmasked)
+    to_images = camera.width / rig_camera.width
     step_deg, _ = depth_step_parallax(rig)
-    return IntrinsicsOffset(rig_cam.cam_id, offset_px, direction_deg, step_deg,
-                            step_deg * pixels_per_degree_at_centre(rig_camera))
+    return IntrinsicsOffset(rig_cam.cam_id, offset_px * to_images, direction_deg, step_deg,
+                            step_deg * pixels_per_degree_at_centre(rig_camera) * to_images)
 
 
 def rotation_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -185,8 +180,8 @@ class CameraDifference:
     cam_id: int
     rotation_deg: float  # between the camera -> rig rotations
     position_mm: float  # between the camera centres
-    # mean distance between where the two put a ray (the other scaled to the reference's size; as
-    # :func:`projection_offset_px`, masked pixels left out); nan: not compared, inf: no shared ray
+    # mean distance between where the two put a ray (the other scaled to the reference's size, masked
+    # pixels left out); nan: not compared, inf: no shared ray
     intrinsics_px: float
     # rotation and intrinsics together: the angle between the rays the two give one pixel, in the rig
     # frame, that DIRECTION_QUANTILE of the pixels stay under (a turn by x deg moves the rays square
@@ -256,7 +251,8 @@ def _ray_differences(ref: RigCamera, oth: RigCamera, oth_rotation: np.ndarray, s
     _, valid = ref_cam.unproject(px)
     _, valid_other = oth_cam.unproject(px)
     masked = ref.invalid_at(px)
-    masked_other = _invalid_at_size(oth, px, ref_cam.height, ref_cam.width)
+    scale = np.array([oth.camera.width / ref_cam.width, oth.camera.height / ref_cam.height])
+    masked_other = oth.invalid_at((px + 0.5) * scale - 0.5)  # the pixels at the other's own size
     differ = float((masked != masked_other)[valid].mean()) if valid.any() else 0.0
     if differ > MASK_DIFF_NOTE:
         notes.append(f"camera {ref.cam_id}'s invalid_mask differs between the two on {100 * differ:.1f} % of its "
