@@ -4,6 +4,7 @@
     ros2 launch freeomnimvs_ros depth_node.launch.py params_file:=/path/robot.yaml use_sim_time:=true
     ros2 launch freeomnimvs_ros depth_node.launch.py managed:=true              # waits for a lifecycle manager
     ros2 launch freeomnimvs_ros depth_node.launch.py managed:=true autostart:=true
+    ros2 launch freeomnimvs_ros depth_node.launch.py namespace:=robot1 params_file:=/path/robot1.yaml
 
 Arguments: ``params_file`` (default: the installed ``config/depth_node.yaml``;
 copy it, set ``rig_calibration`` and the topics of your rig), ``use_sim_time``
@@ -11,9 +12,12 @@ copy it, set ``rig_calibration`` and the topics of your rig), ``use_sim_time``
 ``managed`` (``true``: ``depth_lifecycle_node``, which starts unconfigured) and
 ``autostart`` (with ``managed``: configure, then activate once configured,
 as nav2's bring-up does; leave it ``false`` when a lifecycle manager drives
-the node, which would otherwise find it already configured). Every node
-parameter is in the parameters file; the node's topics are absolute, so
-``remappings`` or the ``image_topics`` parameter move them.
+the node, which would otherwise find it already configured) and
+``namespace`` (default: the root; the outputs, ``omni/depth`` and the rest,
+are relative names and move with it, as does the node: ``/robot1/depth_node``;
+``/diagnostics`` stays global). Every node parameter is in the parameters file;
+the input topics are its ``image_topics`` and ``camera_info_topics``: absolute
+names stay where they are, relative ones resolve in the namespace.
 """
 
 from launch import LaunchDescription
@@ -50,6 +54,10 @@ def generate_launch_description() -> LaunchDescription:
             description="true: run depth_lifecycle_node, the managed (lifecycle) node; it starts unconfigured",
         ),
         DeclareLaunchArgument(
+            "namespace", default_value="",
+            description="namespace of the node and its outputs (omni/depth, ...); empty: the root",
+        ),
+        DeclareLaunchArgument(
             "autostart", default_value="false",
             description="with managed:=true, configure and then activate the node at launch "
             "(leave false when a lifecycle manager drives it)",
@@ -60,6 +68,7 @@ def generate_launch_description() -> LaunchDescription:
     node_options = dict(
         package=PACKAGE,
         name="depth_node",
+        namespace=LaunchConfiguration("namespace"),
         output="screen",
         emulate_tty=True,
         parameters=[
@@ -69,10 +78,7 @@ def generate_launch_description() -> LaunchDescription:
         arguments=["--ros-args", "--log-level", LaunchConfiguration("log_level")],
     )
     depth_node = Node(executable="depth_node", condition=UnlessCondition(managed), **node_options)
-    # launch_ros' LifecycleNode requires a namespace; "" is the root, as Node's default.
-    lifecycle_node = LifecycleNode(
-        executable="depth_lifecycle_node", namespace="", condition=IfCondition(managed), **node_options
-    )
+    lifecycle_node = LifecycleNode(executable="depth_lifecycle_node", condition=IfCondition(managed), **node_options)
     autostart = IfCondition(AndSubstitution(managed, LaunchConfiguration("autostart")))
     configure = EmitEvent(
         event=ChangeState(

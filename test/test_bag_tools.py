@@ -622,8 +622,9 @@ def test_bag_tools_output_topics_are_the_nodes():
     pytest.importorskip("rclpy")
     from freeomnimvs_ros.ros import depth_node
 
-    assert (bag_tools.DEPTH_TOPIC, bag_tools.CONFIDENCE_TOPIC, bag_tools.DEPTH_COLORMAP_TOPIC) == (
-        depth_node.DEPTH_TOPIC, depth_node.CONFIDENCE_TOPIC, depth_node.DEPTH_COLORMAP_TOPIC)
+    # the node's, resolved at the root namespace
+    assert (bag_tools.DEPTH_TOPIC, bag_tools.CONFIDENCE_TOPIC, bag_tools.DEPTH_COLORMAP_TOPIC) == tuple(
+        "/" + t for t in (depth_node.DEPTH_TOPIC, depth_node.CONFIDENCE_TOPIC, depth_node.DEPTH_COLORMAP_TOPIC))
 
 
 def test_camera_info_is_checked_against_the_bags_images_not_the_rig_yaml(checkpoint, tmp_path, estimator_calls):

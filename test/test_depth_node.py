@@ -1672,6 +1672,31 @@ def test_float_parameters_take_integer_values(ros):
         node.destroy_node()
 
 
+def test_the_outputs_and_relative_inputs_move_with_the_nodes_namespace(ros):
+    """Two rigs on one graph: ``-r __ns:=/robot1`` (or the launch file's ``namespace``) puts the
+    node and its outputs under /robot1, and relative camera topics with them; absolute ones stay,
+    as does /diagnostics."""
+    _, _, cache = ros
+    params = {"checkpoint": "none", "torch_threads": 1, "sweep_cache_dir": str(cache), "use_camera_info": True,
+              "publish_scan": True, "publish_confidence": True, "publish_depth_colormap": True,
+              "image_topics": ["cams/left/image_raw", "/cams/right/image_raw", "cams/back/image_raw", "c4"],
+              "camera_info_topics": [f"cams/c{i}/camera_info" for i in range(4)]}
+    node = DepthNode("depth_node_ns", namespace="robot1", parameter_overrides=[Parameter(k, value=v)
+                                                                               for k, v in params.items()])
+    try:
+        assert node.get_fully_qualified_name() == "/robot1/depth_node_ns"
+        assert sorted(p.topic_name for p in node._outputs) == [
+            "/diagnostics", "/robot1/omni/confidence", "/robot1/omni/depth", "/robot1/omni/depth_colormap",
+            "/robot1/omni/points", "/robot1/omni/scan"]
+        assert [s.topic_name for s in node._inputs[:8]] == [
+            "/robot1/cams/left/image_raw", "/cams/right/image_raw", "/robot1/cams/back/image_raw", "/robot1/c4",
+            *(f"/robot1/cams/c{i}/camera_info" for i in range(4))]
+        # and the QoS overrides are keyed by the resolved name, as ROS 2 keys them
+        assert node.has_parameter("qos_overrides./robot1/omni/points.publisher.depth")
+    finally:
+        node.destroy_node()
+
+
 def test_params_file_loads_in_rclpy(ros):
     _, _, cache = ros
     context = rclpy.Context()

@@ -88,7 +88,7 @@ def test_launch_file_starts_the_packaged_depth_node_with_the_installed_params(de
     scripts = dict(line.replace(" ", "").split("=") for line in _setup_constant("CONSOLE_SCRIPTS"))
     assert scripts[node.kwargs["executable"]] == "freeomnimvs_ros.ros.depth_node:main"
     declared = {a.args[0]: a for a in _actions(description, "DeclareLaunchArgument")}
-    assert set(declared) == {"params_file", "use_sim_time", "log_level", "managed", "autostart"}
+    assert set(declared) == {"params_file", "use_sim_time", "log_level", "managed", "autostart", "namespace"}
     assert all(a.kwargs["description"] for a in declared.values())
     # every launch argument it reads is declared
     params_file, sim_time = node.kwargs["parameters"]
@@ -115,9 +115,12 @@ def test_managed_runs_the_lifecycle_node_with_the_same_options(description):
     assert scripts[lifecycle.kwargs["executable"]] == "freeomnimvs_ros.ros.depth_lifecycle_node:main"
     condition = lifecycle.kwargs["condition"]
     assert _kind(condition) == "IfCondition" and _is_configuration(condition.args[0], "managed")
-    # launch_ros' LifecycleNode has no default namespace
-    assert lifecycle.kwargs["namespace"] == ""
-    differing = {"executable", "condition", "namespace"}
+    # launch_ros' LifecycleNode has no default namespace: both take the launch argument's, the root by default
+    assert _is_configuration(lifecycle.kwargs["namespace"], "namespace")
+    assert _is_configuration(node.kwargs["namespace"], "namespace")
+    declared = {a.args[0]: a for a in _actions(description, "DeclareLaunchArgument")}
+    assert declared["namespace"].kwargs["default_value"] == ""
+    differing = {"executable", "condition"}
     assert {k: v for k, v in lifecycle.kwargs.items() if k not in differing} == {
         k: v for k, v in node.kwargs.items() if k not in differing
     }

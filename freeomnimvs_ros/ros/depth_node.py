@@ -75,11 +75,14 @@ __all__ = [
     "StartupError", "main", "spin_until_shutdown",
 ]
 
-DEPTH_TOPIC = "/omni/depth"
-POINTS_TOPIC = "/omni/points"
-CONFIDENCE_TOPIC = "/omni/confidence"
-DEPTH_COLORMAP_TOPIC = "/omni/depth_colormap"
-SCAN_TOPIC = "/omni/scan"
+# The outputs' names are relative, so they resolve in the node's namespace: /omni/depth at the root,
+# /robot1/omni/depth under `-r __ns:=/robot1` (two rigs on one ROS graph). /diagnostics is global,
+# as diagnostic aggregators expect.
+DEPTH_TOPIC = "omni/depth"
+POINTS_TOPIC = "omni/points"
+CONFIDENCE_TOPIC = "omni/confidence"
+DEPTH_COLORMAP_TOPIC = "omni/depth_colormap"
+SCAN_TOPIC = "omni/scan"
 DIAGNOSTICS_TOPIC = "/diagnostics"
 # what ros2 param set may change while the node runs: how each set is run and what is published
 RUNTIME_PARAMETERS = frozenset({
@@ -392,7 +395,8 @@ class DepthPipeline:
             f"{cfg.num_cameras} cameras {list(cfg.input_topics)} ({cfg.image_transport}), {rig}, model "
             f"{self.estimator.model_cfg.preset} on {self.estimator.device} ({self.estimator.precision}), checkpoint "
             f"{self.estimator.checkpoint or 'none (UNTRAINED, testing only)'}, ERP {erp.height}x{erp.width} "
-            f"+-{erp.phi_max_deg:g} deg -> {DEPTH_TOPIC}, {POINTS_TOPIC}; allocator: {self.allocator or 'unchanged'}"
+            f"+-{erp.phi_max_deg:g} deg -> {self.resolve_topic_name(DEPTH_TOPIC)}, "
+            f"{self.resolve_topic_name(POINTS_TOPIC)}; allocator: {self.allocator or 'unchanged'}"
         )
 
     def _invalid_mask_text(self, i: int) -> str:
@@ -1104,7 +1108,8 @@ def usage(executable: str = "depth_node", summary: str = "") -> str:
         f"usage: {executable} [-h] [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] [-r FROM:=TO ...]]",
         "",
         f"FreeOmniMVS 360-degree ERP depth from fisheye cameras -> {DEPTH_TOPIC}, {POINTS_TOPIC}, "
-        f"{CONFIDENCE_TOPIC}, {DIAGNOSTICS_TOPIC}.",
+        f"{CONFIDENCE_TOPIC}, {DEPTH_COLORMAP_TOPIC}, {SCAN_TOPIC} (each when enabled; in the node's namespace, "
+        f"/omni/... at the root) and {DIAGNOSTICS_TOPIC}.",
         *([summary] if summary else []),
         "Defaults: config/depth_node.yaml; reference: docs/ros_interface.md.",
         "",
