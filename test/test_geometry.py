@@ -315,6 +315,19 @@ def test_rig_validation_names_the_bad_field(mutate, field):
         rig_from_dict(data, source="rig")
 
 
+def test_a_rig_without_a_min_depth_takes_the_omnimvs_default_and_says_so(caplog):
+    from freeomnimvs_ros.core.geometry.rig import DEFAULT_MIN_DEPTH_M
+
+    data = _sunny_dict()
+    with caplog.at_level("WARNING", logger="freeomnimvs_ros.core.geometry.rig"):
+        assert rig_from_dict(data, source="given").min_depth == 1.65
+    assert "omnimvs_sweep_min_depth" not in caplog.text
+    del data["config"]
+    with caplog.at_level("WARNING", logger="freeomnimvs_ros.core.geometry.rig"):
+        assert rig_from_dict(data, source="bare.yaml").min_depth == DEFAULT_MIN_DEPTH_M == 0.5
+    assert "bare.yaml: no config.omnimvs_sweep_min_depth, so the sweep starts at 0.5 m" in caplog.text
+
+
 def test_rig_round_trips_through_dict_and_equidistant_yaml():
     rig = load_rig(default_rig_path())
     again = rig_from_dict(rig.to_dict())

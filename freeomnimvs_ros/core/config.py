@@ -34,23 +34,6 @@ class ErpConfig:
             raise ConfigError(f"erp.phi_max_deg must be in (0, 90], got {self.phi_max_deg}")
 
 
-@dataclass(frozen=True)
-class HypothesisConfig:
-    """Inverse-depth hypotheses: evenly spaced in 1/depth."""
-
-    num_invdepth: int = 48  # hypotheses at full ERP resolution
-    min_depth: float = 0.5  # metres; the rig config's omnimvs_sweep_min_depth overrides it
-    max_depth: float = math.inf  # inf -> first hypothesis is inverse depth 0
-
-    def __post_init__(self) -> None:
-        if self.num_invdepth < 2:
-            raise ConfigError(f"num_invdepth must be >= 2, got {self.num_invdepth}")
-        if not (self.min_depth > 0 and self.max_depth > self.min_depth):
-            raise ConfigError(
-                f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}"
-            )
-
-
 FusionKind = Literal["vct", "mean", "romni"]
 Precision = Literal["auto", "fp32", "bf16", "fp16"]  # inference precision (core/precision.py)
 PRECISIONS: tuple[str, ...] = get_args(Precision)
@@ -592,7 +575,7 @@ def from_dict(cls: type[T], data: Mapping[str, Any] | None, where: str = "") -> 
 
 
 def _resolve(type_name: str) -> Any:
-    return {"ErpConfig": ErpConfig, "HypothesisConfig": HypothesisConfig}.get(type_name, type_name)
+    return {"ErpConfig": ErpConfig}.get(type_name, type_name)
 
 
 def to_dict(obj: Any) -> dict[str, Any]:

@@ -24,6 +24,9 @@ from .camera import CameraModel, DoubleSphereCamera, EquidistantCamera, OcamCame
 _LOG = logging.getLogger(__name__)
 # A published inverse polynomial worse than this (pixel -> ray -> pixel, px) is re-fitted from the direct one.
 INV_POLY_REFIT_TOL_PX = 0.02
+# the OmniMVS sets' min depth, taken (with a warning) when a rig YAML gives none: the nearest depth
+# the sweep covers, and the unit of its depth steps
+DEFAULT_MIN_DEPTH_M = 0.5
 
 
 class RigCalibrationError(ValueError):
@@ -356,7 +359,11 @@ def rig_from_dict(d: Mapping[str, Any], source: str = "<dict>",
         _LOG.warning("%s: invalid_mask files not found, so those cameras use their whole image: %s",
                      source, ", ".join(missing_masks))
     config = d.get("config") or {}
-    min_depth = _numbers([config.get("omnimvs_sweep_min_depth", 0.5)], f"{source}.config.omnimvs_sweep_min_depth", 1)[0]
+    if "omnimvs_sweep_min_depth" not in config:
+        _LOG.warning("%s: no config.omnimvs_sweep_min_depth, so the sweep starts at %g m: set it to the nearest "
+                     "depth the robot must see (docs/ros_interface.md, \"Calibration\")", source, DEFAULT_MIN_DEPTH_M)
+    min_depth = _numbers([config.get("omnimvs_sweep_min_depth", DEFAULT_MIN_DEPTH_M)],
+                         f"{source}.config.omnimvs_sweep_min_depth", 1)[0]
     if min_depth <= 0:
         raise RigCalibrationError(f"{source}.config.omnimvs_sweep_min_depth: must be > 0, got {min_depth}")
     dataset = dict(d.get("dataset") or {})
