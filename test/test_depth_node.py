@@ -1641,6 +1641,7 @@ def test_a_rig_with_a_likely_mistake_starts_with_a_warning_naming_it(ros, tmp_pa
         log = harness.wait_for(lambda: next((m for m in harness.logs if m.name == "depth_node_rig_warning"
                                              and "inside the rig" in m.msg), None), 5)
         assert log is not None and log.level == Log.WARN and "omni_rig check" in log.msg and str(rig_path) in log.msg
+        assert not any(m.name == "depth_node_rig_warning" and "packaged Sunny rig" in m.msg for m in harness.logs)
     finally:
         node.destroy_node()
 
@@ -1676,7 +1677,7 @@ def test_the_outputs_and_relative_inputs_move_with_the_nodes_namespace(ros):
     """Two rigs on one graph: ``-r __ns:=/robot1`` (or the launch file's ``namespace``) puts the
     node and its outputs under /robot1, and relative camera topics with them; absolute ones stay,
     as does /diagnostics."""
-    _, _, cache = ros
+    _, harness, cache = ros
     params = {"checkpoint": "none", "torch_threads": 1, "sweep_cache_dir": str(cache), "use_camera_info": True,
               "publish_scan": True, "publish_confidence": True, "publish_depth_colormap": True,
               "image_topics": ["cams/left/image_raw", "/cams/right/image_raw", "cams/back/image_raw", "c4"],
@@ -1693,6 +1694,10 @@ def test_the_outputs_and_relative_inputs_move_with_the_nodes_namespace(ros):
             *(f"/robot1/cams/c{i}/camera_info" for i in range(4))]
         # and the QoS overrides are keyed by the resolved name, as ROS 2 keys them
         assert node.has_parameter("qos_overrides./robot1/omni/points.publisher.depth")
+        # no rig_calibration: the packaged rig, said loudly (a robot's own rig is never that one)
+        log = harness.wait_for(lambda: next((m for m in harness.logs if m.name == "robot1.depth_node_ns"
+                                             and "packaged Sunny rig" in m.msg), None), 5)
+        assert log is not None and log.level == Log.WARN and "Set rig_calibration" in log.msg
     finally:
         node.destroy_node()
 

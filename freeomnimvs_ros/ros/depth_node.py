@@ -421,6 +421,11 @@ class DepthPipeline:
         from freeomnimvs_ros.core.rig_tool import pose_warnings
 
         path = cfg.rig_calibration or default_rig_path()
+        if not cfg.rig_calibration:  # right for the demo and the OmniMVS sets' bags, wrong on any other rig
+            self.get_logger().warn(
+                "rig_calibration is empty, so the packaged Sunny rig is in use (four 220 deg fisheyes 0.6 m from "
+                "the centre, the OmniMVS sets' rig): on any other rig the depth is wrong. Set rig_calibration "
+                "to your rig's YAML (docs/bringup.md)")
         rig = load_rig(path)
         if rig.num_views != cfg.num_cameras:
             raise StartupError(
