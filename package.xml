@@ -42,7 +42,8 @@
   <!-- Keys not verified against rosdistro: tifffile (Debian package
        python3-tifffile) and rosbags (PyPI only; no Debian package).
        `rosdep check` reports them if a key is missing; install them with
-       pip install tifffile==2026.3.3 rosbags==0.11.9. -->
+       pip install (with break-system-packages on Ubuntu 24.04, PEP 668)
+       tifffile==2026.3.3 rosbags==0.11.9. -->
   <exec_depend>python3-tifffile</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
 
