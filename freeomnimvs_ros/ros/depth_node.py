@@ -1112,9 +1112,9 @@ def usage(executable: str = "depth_node", summary: str = "") -> str:
     lines = [
         f"usage: {executable} [-h] [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] [-r FROM:=TO ...]]",
         "",
-        f"FreeOmniMVS 360-degree ERP depth from fisheye cameras -> {DEPTH_TOPIC}, {POINTS_TOPIC}, "
-        f"{CONFIDENCE_TOPIC}, {DEPTH_COLORMAP_TOPIC}, {SCAN_TOPIC} (each when enabled; in the node's namespace, "
-        f"/omni/... at the root) and {DIAGNOSTICS_TOPIC}.",
+        f"FreeOmniMVS 360-degree ERP depth from fisheye cameras -> {DEPTH_TOPIC}, {POINTS_TOPIC}, when enabled "
+        f"{CONFIDENCE_TOPIC}, {DEPTH_COLORMAP_TOPIC} and {SCAN_TOPIC} (in the node's namespace: /omni/... at the "
+        f"root), and {DIAGNOSTICS_TOPIC}.",
         *([summary] if summary else []),
         "Defaults: config/depth_node.yaml; reference: docs/ros_interface.md.",
         "",
