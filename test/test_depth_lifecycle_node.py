@@ -175,6 +175,9 @@ def test_the_lifecycle_loads_runs_pauses_and_unloads_when_told(managed, images):
     assert node.estimator is None and _subscribers(manager) == 0
     assert node.count_publishers("/omni/depth") == 0
     assert manager.set("sync_slop", -1.0)[0]  # checked at configure, not here
+    # but none may be deleted (ros2 param delete): rclpy would undeclare it, and no configure could read it
+    ok, reason = manager.set("sync_slop", None)
+    assert not ok and "cannot be deleted (sync_slop)" in reason and node.has_parameter("sync_slop")
 
     # a bad value fails configure, naming it; the node stays unconfigured and can be configured once fixed
     assert not manager.transition(Transition.TRANSITION_CONFIGURE)

@@ -1,6 +1,7 @@
 """LatestWorker (ros/inference_worker.py): newest item wins, bounded, survives errors."""
 
 import threading
+import time
 
 import pytest
 
@@ -154,3 +155,21 @@ def test_lifting_the_rate_cap_while_an_item_waits_starts_it_at_once():
             w.set_min_period(float("nan"))
     finally:
         w.stop(5)
+
+
+def test_a_rate_cap_longer_than_a_thread_can_wait_holds_without_ending_the_worker():
+    """A period past threading.TIMEOUT_MAX once raised OverflowError in the worker thread, which
+    ended it for good: no more depth until a restart. The cap now holds the item, and a lifted cap
+    starts it."""
+    done = []
+    w = LatestWorker(done.append, min_period_s=2 * threading.TIMEOUT_MAX)
+    try:
+        w.submit(1)
+        assert w.wait_idle(5) and done == [1]  # the first item starts at once
+        w.submit(2)  # held by the cap
+        time.sleep(0.3)
+        assert w.alive and done == [1] and w.busy
+        w.set_min_period(0.0)
+        assert w.wait_idle(5) and done == [1, 2] and w.alive
+    finally:
+        assert w.stop(5)

@@ -30,6 +30,7 @@ FOUR = [f"/c{i}/image_raw" for i in range(1, 5)]
     ("max_output_rate", -1.0),
     ("max_output_rate", math.inf),
     ("max_output_rate", 1e-320),  # its period would be infinite
+    ("max_output_rate", 1e-12),  # a period longer than a thread can wait
     ("min_confidence", 1.5),
     ("min_confidence", math.nan),
     ("max_depth_ratio", 0.5),  # a ratio: 0 (off) or > 1
@@ -44,10 +45,26 @@ FOUR = [f"/c{i}/image_raw" for i in range(1, 5)]
     ("cloud_stride", 0),
     ("cloud_max_range", -1.0),
     ("diagnostics_period", 0.0),
+    ("diagnostics_period", 1e-12),  # a timer of 0 ns: a busy loop
+    ("diagnostics_period", 1e12),
+    ("camera_timeout", 1e-12),
+    ("iterations", 1_000_000),  # a set that never ends
 ])
 def test_out_of_range_parameter_is_named(field, value):
-    with pytest.raises(ConfigError, match=rf"out of range: {field}="):
+    with pytest.raises(ConfigError, match=rf"out of range: {field}=.* \(must be [^)]+\)"):
         NodeConfig(**{field: value})
+
+
+def test_the_bounds_themselves_are_in_range():
+    from freeomnimvs_ros.core.config import (
+        MAX_DIAGNOSTICS_PERIOD_S, MAX_ITERATIONS, MIN_OUTPUT_RATE_HZ, MIN_PERIOD_S,
+    )
+
+    cfg = NodeConfig(iterations=MAX_ITERATIONS, max_output_rate=MIN_OUTPUT_RATE_HZ, camera_timeout=MIN_PERIOD_S,
+                     diagnostics_period=MAX_DIAGNOSTICS_PERIOD_S)
+    assert cfg.min_output_period_s == pytest.approx(1000.0)
+    with pytest.raises(ConfigError, match=r"iterations=65 \(must be 0 \(the checkpoint's\) to 64\)"):
+        NodeConfig(iterations=MAX_ITERATIONS + 1)
 
 
 @pytest.mark.parametrize("changes, message", [

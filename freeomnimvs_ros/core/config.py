@@ -348,6 +348,13 @@ def _param(default: Any, description: str, **kwargs: Any) -> Any:
 
 
 _RIG_CAMERAS = (1, 2, 3, 4)
+# Bounds of node parameters that would otherwise stall the node without failing: a million
+# iterations never end a set, a rate of 1e-12 Hz waits longer than a thread can, and periods of
+# nanoseconds busy-loop a timer.
+MAX_ITERATIONS = 64  # the shipped weights were trained with 12
+MIN_OUTPUT_RATE_HZ = 1e-3  # one output in about 17 minutes
+MIN_PERIOD_S = 0.01  # camera_timeout, diagnostics_period
+MAX_DIAGNOSTICS_PERIOD_S = 3600.0
 
 
 @dataclass(frozen=True)
@@ -386,7 +393,8 @@ class NodeConfig:
     precision: str = _param(
         "auto", "inference precision: auto = bf16 where the hardware runs it natively (CUDA, CPUs with "
         "AMX / AVX512-BF16), else fp32 | fp32 | bf16 | fp16 (CUDA only)")
-    iterations: int = _param(0, "recurrent refinement iterations; 0 = the checkpoint's value")
+    iterations: int = _param(
+        0, f"recurrent refinement iterations, at most {MAX_ITERATIONS}; 0 = the checkpoint's value")
     topk: int = _param(-1, "VCT top-k pairs per voxel; -1 = the checkpoint's value, 0 = no top-k")
     torch_threads: int = _param(0, "torch CPU threads (torch.set_num_threads); 0 = torch's default")
     malloc_tuning: bool = _param(
@@ -408,7 +416,8 @@ class NodeConfig:
         "majority of at least two cameras that agree) until they agree again; false for rigs whose "
         "cameras run at rates too different to judge")
     camera_timeout: float = _param(
-        0.5, "a camera silent for longer than this (s, wall clock) is dropped from the view set until it returns")
+        0.5, f"a camera silent for longer than this (s, wall clock, >= {MIN_PERIOD_S:g}) is dropped from the view set "
+        "until it returns")
     image_white_level: int = _param(
         0, "16-bit images (mono16, 16UC1, bayer_*16): the value of full white, e.g. 4095 for a 12-bit sensor "
         "unpacked into mono16 (1023 for 10-bit); images are scaled to full range with it (for the network and "
@@ -427,7 +436,7 @@ class NodeConfig:
         3, "consecutive black/saturated frames, or messages that cannot be used (bad encoding, size "
         "or stamp), before a camera is dropped, and consecutive good frames before it is taken back")
     max_output_rate: float = _param(
-        0.0, "most depth outputs per second (0 = as fast as the network runs): a cap leaves CPU to other nodes; between outputs the newest set waits, older ones are dropped (dropped_stale_sets)")
+        0.0, f"most depth outputs per second (0 = as fast as the network runs, else >= {MIN_OUTPUT_RATE_HZ:g}): a cap leaves CPU to other nodes; between outputs the newest set waits, older ones are dropped (dropped_stale_sets)")
     min_confidence: float = _param(
         0.0, "depth pixels with confidence below this are published as NaN (no estimate); 0 = off")
     max_depth_ratio: float = _param(
@@ -455,7 +464,8 @@ class NodeConfig:
         False, "run the network only while a node subscribes to an output (/omni/depth, points, confidence, scan, "
         "depth_colormap): the sets that come while none does are dropped (dropped_no_subscribers) and no network "
         "runs; cameras, sync and /diagnostics go on")
-    diagnostics_period: float = _param(1.0, "seconds between /diagnostics messages")
+    diagnostics_period: float = _param(
+        1.0, f"seconds between /diagnostics messages ({MIN_PERIOD_S:g} to {MAX_DIAGNOSTICS_PERIOD_S:g})")
 
     def __post_init__(self) -> None:
         for name in ("image_topics", "camera_info_topics"):
@@ -477,36 +487,39 @@ class NodeConfig:
             raise ConfigError(f"device must be auto|cpu|cuda[:N], got {self.device!r}")
         if not self.checkpoint:
             raise ConfigError("checkpoint must be 'default', 'none' or a path")
+        # name -> (in range, the range, for the message)
         checks = {
-            "qos_depth": self.qos_depth >= 1,
-            "iterations": self.iterations >= 0,
-            "topk": self.topk >= -1,
-            "torch_threads": self.torch_threads >= 0,
-            "sync_queue_size": self.sync_queue_size >= 1,
-            "sync_slop": math.isfinite(self.sync_slop) and self.sync_slop >= 0,
-            "sync_jump_back": math.isfinite(self.sync_jump_back) and self.sync_jump_back >= 0,
-            "camera_timeout": math.isfinite(self.camera_timeout) and self.camera_timeout > 0,
-            "image_white_level": valid_image_white_level(self.image_white_level),
-            "black_level": 0.0 <= self.black_level < 1.0,
-            "saturated_fraction": 0.0 < self.saturated_fraction <= 1.0,
-            "frozen_frames": self.frozen_frames >= 0 and self.frozen_frames != 1,
-            "corrupt_frames": self.corrupt_frames >= 1,
-            # 0 = off, else its period must be finite too (1e-320 Hz would be an infinite one)
-            "max_output_rate": self.max_output_rate == 0 or (
-                math.isfinite(self.max_output_rate) and self.max_output_rate > 0
-                and math.isfinite(1.0 / self.max_output_rate)),
-            "min_confidence": valid_min_confidence(self.min_confidence),
-            "max_depth_ratio": valid_max_depth_ratio(self.max_depth_ratio),
-            "scan_min_height": math.isfinite(self.scan_min_height),
-            "scan_max_height": math.isfinite(self.scan_max_height),
-            "scan_max_range": math.isfinite(self.scan_max_range) and self.scan_max_range >= 0,
-            "cloud_stride": self.cloud_stride >= 1,
-            "cloud_max_range": self.cloud_max_range >= 0,
-            "diagnostics_period": self.diagnostics_period > 0,
+            "qos_depth": (self.qos_depth >= 1, ">= 1"),
+            "iterations": (0 <= self.iterations <= MAX_ITERATIONS, f"0 (the checkpoint's) to {MAX_ITERATIONS}"),
+            "topk": (self.topk >= -1, ">= -1"),
+            "torch_threads": (self.torch_threads >= 0, ">= 0"),
+            "sync_queue_size": (self.sync_queue_size >= 1, ">= 1"),
+            "sync_slop": (math.isfinite(self.sync_slop) and self.sync_slop >= 0, "finite, >= 0"),
+            "sync_jump_back": (math.isfinite(self.sync_jump_back) and self.sync_jump_back >= 0, "finite, >= 0"),
+            "camera_timeout": (math.isfinite(self.camera_timeout) and self.camera_timeout >= MIN_PERIOD_S,
+                               f"finite, >= {MIN_PERIOD_S:g} s"),
+            "image_white_level": (valid_image_white_level(self.image_white_level), "0 (off) or 2 to 65535"),
+            "black_level": (0.0 <= self.black_level < 1.0, "0 to below 1"),
+            "saturated_fraction": (0.0 < self.saturated_fraction <= 1.0, "above 0 to 1"),
+            "frozen_frames": (self.frozen_frames >= 0 and self.frozen_frames != 1, "0 (off) or >= 2"),
+            "corrupt_frames": (self.corrupt_frames >= 1, ">= 1"),
+            "max_output_rate": (self.max_output_rate == 0 or (
+                math.isfinite(self.max_output_rate) and self.max_output_rate >= MIN_OUTPUT_RATE_HZ),
+                f"0 (no cap) or >= {MIN_OUTPUT_RATE_HZ:g} Hz"),
+            "min_confidence": (valid_min_confidence(self.min_confidence), "0 (off) to 1"),
+            "max_depth_ratio": (valid_max_depth_ratio(self.max_depth_ratio), "0 (off) or a finite ratio > 1"),
+            "scan_min_height": (math.isfinite(self.scan_min_height), "finite"),
+            "scan_max_height": (math.isfinite(self.scan_max_height), "finite"),
+            "scan_max_range": (math.isfinite(self.scan_max_range) and self.scan_max_range >= 0, "finite, >= 0"),
+            "cloud_stride": (self.cloud_stride >= 1, ">= 1"),
+            "cloud_max_range": (self.cloud_max_range >= 0, ">= 0"),
+            "diagnostics_period": (MIN_PERIOD_S <= self.diagnostics_period <= MAX_DIAGNOSTICS_PERIOD_S,
+                                   f"{MIN_PERIOD_S:g} to {MAX_DIAGNOSTICS_PERIOD_S:g} s"),
         }
-        bad = [name for name, ok in checks.items() if not ok]
+        bad = [(name, rule) for name, (ok, rule) in checks.items() if not ok]
         if bad:
-            raise ConfigError("depth_node: out of range: " + ", ".join(f"{n}={getattr(self, n)!r}" for n in bad))
+            raise ConfigError("depth_node: out of range: " + ", ".join(
+                f"{n}={getattr(self, n)!r} (must be {rule})" for n, rule in bad))
         if not self.scan_min_height < self.scan_max_height:
             raise ConfigError(f"scan_min_height ({self.scan_min_height}) must be below scan_max_height "
                               f"({self.scan_max_height}); with ros2 param set, move the bound that leads first, "

@@ -40,6 +40,7 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, LaserScan, PointCloud2
@@ -476,7 +477,12 @@ class DepthPipeline:
     def _on_set_parameters(self, params: Sequence[Any]) -> SetParametersResult:
         """``ros2 param set``: :data:`RUNTIME_PARAMETERS` change from the next set the network starts,
         checked as at startup; the others are read at startup, and refused unless set to their value.
-        A managed node not configured yet takes any value: :meth:`_configure` checks them all."""
+        A managed node not configured yet takes any value: :meth:`_configure` checks them all. No
+        parameter may be deleted: rclpy would undeclare it, and no configure could read it again."""
+        deleted = [p.name for p in params if p.type_ == Parameter.Type.NOT_SET]
+        if deleted:
+            return SetParametersResult(
+                successful=False, reason=f"depth_node parameters cannot be deleted ({', '.join(deleted)}): set a value")
         if self.cfg is None:
             return SetParametersResult(successful=True)
         # a fixed parameter set to its current value is no change (ros2 param load of the whole YAML);

@@ -29,6 +29,7 @@ from typing import Callable, Generic, TypeVar
 __all__ = ["LatestWorker"]
 
 T = TypeVar("T")
+_WAIT_SLICE_S = 60.0  # the longest single wait for a rate-capped item (any cap still holds: it loops)
 
 
 class LatestWorker(Generic[T]):
@@ -142,7 +143,10 @@ class LatestWorker(Generic[T]):
                     has_item = self._has_pending and time.monotonic() >= self._next_start()
                     if has_item or self._poked:  # a poke is not held back by the rate cap
                         break
-                    self._cond.wait(self._next_start() - time.monotonic() if self._has_pending else None)
+                    # in slices: a rate cap's period may exceed the longest wait a thread can make
+                    # (threading.TIMEOUT_MAX), and a wait past it raises and would end the worker
+                    self._cond.wait(min(self._next_start() - time.monotonic(), _WAIT_SLICE_S)
+                                    if self._has_pending else None)
                 item = self._pending if has_item else None
                 if has_item:
                     self._pending, self._has_pending = None, False
