@@ -350,6 +350,32 @@ def test_compressed_header_size_is_read_and_a_huge_claim_refused_before_decoding
         compressed_to_array(f"mono8; {codec} compressed mono8", huge, topic="/cam1")
 
 
+def test_a_jpeg_frame_header_after_large_app_segments_is_still_read(monkeypatch) -> None:
+    """An EXIF thumbnail or ICC profile can put the frame header far past the first 64 KiB: the
+    size is still read from it (a huge claim refused), and the preview path still taken."""
+    from freeomnimvs_ros.ros.image_conversion import compressed_image_size
+
+    def with_app_segments(jpeg: bytes) -> bytes:
+        app = b"\xff\xe1" + (65533).to_bytes(2, "big") + bytes(65531)  # APP1 at its longest, twice
+        return jpeg[:2] + app + app + jpeg[2:]
+
+    image = np.full((40, 56), 120, np.uint8)
+    padded = with_app_segments(bytes(array_to_compressed(image, "jpeg").data))
+    assert len(padded) > 2 * 65536 and compressed_image_size(np.frombuffer(padded, np.uint8)) == (40, 56)
+    previewed = preview_jpeg("mono8; jpeg compressed mono8", padded)
+    assert previewed is not None and previewed[1].shape == (10, 14, 3)
+    np.testing.assert_array_equal(compressed_to_array("jpeg", padded), image)
+    huge = with_app_segments(_with_claimed_size("jpeg", 65535, 65535))
+    import cv2
+
+    def must_not_decode(*args):
+        raise AssertionError("decoded despite the header")
+
+    monkeypatch.setattr(cv2, "imdecode", must_not_decode)
+    with pytest.raises(ImageConversionError, match="claims 65535 x 65535 pixels.*not decoded"):
+        compressed_to_array("mono8; jpeg compressed mono8", huge, topic="/cam1")
+
+
 def test_opencv_decoder_errors_become_image_conversion_errors(monkeypatch) -> None:
     import cv2
 

@@ -306,11 +306,13 @@ def compressed_image_size(buf: np.ndarray) -> tuple[int, int] | None:
     return _header_size(_head(buf))
 
 
-def _head(buf: np.ndarray) -> bytes:
-    return buf[:65536].tobytes()  # the headers are at the start: no copy of a whole large payload
+def _head(buf: np.ndarray) -> memoryview:
+    """The payload as bytes without a copy: a JPEG's frame header may come after any amount of EXIF
+    thumbnail or ICC profile, so the search for it may not stop at a fixed number of bytes."""
+    return memoryview(np.ascontiguousarray(buf)).cast("B")
 
 
-def _header_size(head: bytes) -> tuple[int, int] | None:
+def _header_size(head: bytes | memoryview) -> tuple[int, int] | None:
     """:func:`compressed_image_size` of a payload's first bytes."""
     if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24 and head[12:16] == b"IHDR":
         return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
@@ -318,12 +320,16 @@ def _header_size(head: bytes) -> tuple[int, int] | None:
     return None if frame is None else frame[1:]
 
 
-def _jpeg_frame_header(data: bytes) -> tuple[int, int, int] | None:
+_JPEG_MAX_SEGMENTS = 4096  # before the frame header; real files have tens (a hostile one: not searched on)
+
+
+def _jpeg_frame_header(data: bytes | memoryview) -> tuple[int, int, int] | None:
     """(sample precision in bits, height, width) from a JPEG's start-of-frame segment; None if not found."""
     if data[:2] != b"\xff\xd8":
         return None
-    pos = 2
-    while pos + 4 <= len(data):  # JPEG segments: FF <marker> <length, 2 bytes big-endian> ...
+    pos, segments = 2, 0
+    while pos + 4 <= len(data) and segments < _JPEG_MAX_SEGMENTS:  # FF <marker> <length, 2 bytes big-endian> ...
+        segments += 1
         if data[pos] != 0xFF:
             return None
         marker = data[pos + 1]
@@ -344,7 +350,7 @@ def _jpeg_frame_header(data: bytes) -> tuple[int, int, int] | None:
     return None
 
 
-def _checked_payload(fmt: str, data: Any, topic: str | None) -> tuple[np.ndarray, bytes]:
+def _checked_payload(fmt: str, data: Any, topic: str | None) -> tuple[np.ndarray, memoryview]:
     """A CompressedImage payload as ``uint8`` (no copy) and its first bytes (the headers), refused
     when it is no camera image or its header claims more than :data:`MAX_COMPRESSED_PIXELS`."""
     if "compresseddepth" in str(fmt).lower():
