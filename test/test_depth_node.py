@@ -1471,6 +1471,28 @@ def test_camera_info(ros, scene):
     assert harness.wait_for(lambda: node.calibration_rebuilds == rebuilds + 2, 10)
     assert isinstance(node.estimator.rig.cameras[3].camera, EquidistantCamera)
 
+    # a CameraInfo that keeps changing (two publishers on one topic): said as such once, and its
+    # changes are no longer logged one by one
+    def changes():
+        return harness.camera_status(3) and {kv.key: kv.value for kv in harness.camera_status(3).values}.get(
+            "camera_info_changes")
+
+    assert harness.wait_for(lambda: changes() == "1", 5)  # the retry after the failed sweep table is no change
+    longer = _equidistant_info(W, H)
+    longer.k = [1.01 * v if j in (0, 4) else v for j, v in enumerate(longer.k)]
+    harness.info_pubs[3].publish(longer)
+    assert harness.wait_for(lambda: node.calibration_rebuilds == rebuilds + 3, 10)
+    in_use = len(harness.error_logs("CameraInfo intrinsics in use", level=Log.INFO))
+    assert not harness.error_logs("its CameraInfo changed", level=Log.WARN)
+    harness.info_pubs[3].publish(_equidistant_info(W, H))
+    assert harness.wait_for(lambda: node.calibration_rebuilds == rebuilds + 4, 10)
+    flapping = harness.wait_for(lambda: harness.error_logs(f"{INFO_TOPICS[3]}: its CameraInfo changed 3 times within "
+                                                           "30 s: two publishers on one topic", level=Log.WARN), 5)
+    assert len(flapping) == 1
+    time.sleep(0.3)
+    assert len(harness.error_logs("CameraInfo intrinsics in use", level=Log.INFO)) == in_use
+    assert harness.wait_for(lambda: changes() == "3", 5)
+
 
 def test_a_camera_info_giving_the_rig_yamls_own_camera_rebuilds_nothing_and_reports_zero(ros, scene, tmp_path):
     """The common case of a rig YAML made from the drivers' CameraInfo (omni_bag rig): the CameraInfo

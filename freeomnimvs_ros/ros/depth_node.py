@@ -100,6 +100,10 @@ CHECKPOINT_NONE = "none"
 _ERROR_THROTTLE_S = 5.0
 _WARN_THROTTLE_S = 10.0
 _WORKER_STOP_S = 10.0  # destroy_node waits this long for a set in progress
+# A camera whose CameraInfo changes this often is "flapping": two publishers on one topic (a driver
+# and a bag), or a driver whose calibration drifts. Each change rebuilds the sweep table.
+_INFO_FLAP_CHANGES = 3
+_INFO_FLAP_WINDOW_S = 30.0
 _CLOCK_CHECK_PERIOD_S = 0.5  # how often the cameras' clocks are compared (a few ms each time)
 _REASON_CHARS = 160  # a bad-input reason in /diagnostics and the log: the problem, not a whole traceback
 _FROZEN_HINT = (": bit-identical frames, a driver repeating its buffer or a simulated camera without noise "
@@ -333,6 +337,10 @@ class DepthPipeline:
         # CameraInfo is judged afresh (the same one again rebuilds nothing: the rig's fingerprint is kept)
         self._info_keys: list[tuple | None] = [None] * n
         self._pending_info: dict[int, CameraInfo] = {}
+        self._info_changes = [0] * n  # CameraInfo changes taken up per camera (the first one included)
+        self._info_counted: list[tuple | None] = [None] * n  # the last one counted (kept when a rebuild fails)
+        self._info_change_times: list[collections.deque[float]] = [
+            collections.deque(maxlen=_INFO_FLAP_CHANGES) for _ in range(n)]
         self._started_at = now
         self._last_set_at: float | None = None  # monotonic time of the last matched set
         self._sets_since = now  # when the current run of sets began (after startup or a pause)
@@ -635,13 +643,32 @@ class DepthPipeline:
             if self._throttle((topic, "info"), _ERROR_THROTTLE_S):
                 self.get_logger().error(f"{topic}: unusable CameraInfo: {exc}")
             return
+        now = time.monotonic()
         with self._lock:
             if key == self._info_keys[i]:
                 return  # the usual case: the same CameraInfo at the camera rate
             self._info_keys[i] = key
             self._pending_info[i] = msg
+            flapping = False
+            if key != self._info_counted[i]:  # not the retry of one whose sweep table failed
+                self._info_counted[i] = key
+                self._info_changes[i] += 1
+                self._info_change_times[i].append(now)
+                flapping = self._info_flapping(i, now)
+        if flapping and self._throttle((topic, "flapping"), _INFO_FLAP_WINDOW_S):
+            self.get_logger().warn(
+                f"{topic}: its CameraInfo changed {_INFO_FLAP_CHANGES} times within {_INFO_FLAP_WINDOW_S:g} s: two "
+                "publishers on one topic (a driver and a bag?), or a driver whose calibration drifts. Each change "
+                f"rebuilds the sweep table and the depth follows the latest; camera {i + 1}'s changes are not logged "
+                "one by one while this lasts (/diagnostics: camera_info_changes)")
         if self.worker is not None:
             self.worker.poke()  # the rig is rebuilt on the worker thread
+
+    def _info_flapping(self, i: int, now: float) -> bool:
+        """Whether camera ``i``'s CameraInfo changed :data:`_INFO_FLAP_CHANGES` times within the last
+        :data:`_INFO_FLAP_WINDOW_S` (called with the lock held)."""
+        times = self._info_change_times[i]
+        return len(times) == _INFO_FLAP_CHANGES and now - times[0] <= _INFO_FLAP_WINDOW_S
 
     def _check_liveness(self) -> None:
         now = time.monotonic()
@@ -788,16 +815,19 @@ class DepthPipeline:
                 f"calibration in use stays: its sweep table failed ({type(exc).__name__}: {exc})")
             return
         self.calibration_rebuilds += 1
+        now = time.monotonic()
         with self._lock:
             self._calib_hw = [(c.camera.height, c.camera.width) for c in rig.cameras]
             self._info_cameras = info_cameras
             self._info_offsets = {**self._info_offsets, **offsets}
-        self.get_logger().info(
-            f"CameraInfo intrinsics in use for camera(s) {[i + 1 for i in sorted(info_cameras)]}; "
-            f"sweep table ready in {time.perf_counter() - start:.2f} s"
-        )
-        for offset in offsets.values():
-            if offset is not None and offset.over_a_step:
+            flapping = {i for i in converted if self._info_flapping(i, now)}  # warned about as such
+        if not set(converted) <= flapping:
+            self.get_logger().info(
+                f"CameraInfo intrinsics in use for camera(s) {[i + 1 for i in sorted(info_cameras)]}; "
+                f"sweep table ready in {time.perf_counter() - start:.2f} s"
+            )
+        for i, offset in offsets.items():
+            if i not in flapping and offset is not None and offset.over_a_step:
                 self.get_logger().warn(
                     f"{offset.text()}: the node uses the CameraInfo's. If the rig YAML's are the calibration you "
                     "trust, set use_camera_info: false; if the CameraInfo's are, calibrate the rig's poses with "
@@ -956,6 +986,7 @@ class DepthPipeline:
                     _kv("sync_dropped_unmatched", self.sync.dropped_unmatched[i]),
                     _kv("intrinsics", "camera_info" if i in self._info_cameras else "rig_calibration"),
                     _kv("camera_info_offset_px", self._info_offset_text(i)),
+                    _kv("camera_info_changes", self._info_changes[i]),
                     _kv("invalid_mask", self._invalid_mask_text(i)),
                 ]
                 statuses.append(status)
