@@ -238,6 +238,34 @@ def test_sweep_cache_hit_and_rebuild_on_change(tmp_path, monkeypatch):
     assert len(calls) == 2
 
 
+def test_the_sweep_cache_keeps_the_most_recently_used_tables(tmp_path, monkeypatch):
+    """A CameraInfo that drifts writes a table per change: the cache keeps the newest used ones."""
+    import os
+
+    import freeomnimvs_ros.core.geometry.sweep as sweep_mod
+
+    rig = load_rig(default_rig_path())
+    erp = ErpConfig(8, 16, 45.0)
+    monkeypatch.setattr(sweep_mod, "SWEEP_CACHE_MAX_FILES", 2)
+    old, writing = tmp_path / "sweep_old.npz", tmp_path / "sweep_new.123.tmp.npz"
+    for n, path in enumerate((old, writing)):
+        path.write_bytes(b"x")
+        os.utime(path, (1000 + n, 1000 + n))
+    used = load_or_build_sweep_grid(rig, erp, 4, cache_dir=tmp_path)
+    used_path = tmp_path / f"sweep_{used.key}.npz"
+    os.utime(used_path, (2000, 2000))
+    load_or_build_sweep_grid(rig, erp, 6, cache_dir=tmp_path)  # a third table: the oldest goes
+    assert not old.exists() and used_path.exists() and writing.exists()  # another writer's file is left
+    load_or_build_sweep_grid(rig, erp, 4, cache_dir=tmp_path)  # a hit: now the most recently used
+    assert used_path.stat().st_mtime > 2000
+    load_or_build_sweep_grid(rig, erp, 5, cache_dir=tmp_path)
+    names = sorted(p.name for p in tmp_path.glob("sweep_*.npz") if ".tmp." not in p.name)
+    five = load_or_build_sweep_grid(rig, erp, 5, cache_dir=tmp_path).key
+    assert names == sorted([used_path.name, f"sweep_{five}.npz"])  # the 6-hypothesis table, least used, went
+    assert len(sweep_mod.prune_sweep_cache(tmp_path, 0)) == 2
+    assert [p.name for p in tmp_path.glob("sweep_*.npz")] == [writing.name]
+
+
 @pytest.mark.parametrize("damage", ["truncated", "foreign", "empty"])
 def test_unreadable_sweep_cache_is_rebuilt(tmp_path, damage, caplog):
     rig = load_rig(default_rig_path())

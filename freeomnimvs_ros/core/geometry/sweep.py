@@ -71,6 +71,11 @@ def build_sweep_grid(rig: RigCalibration, erp: ErpConfig, num_invdepth: int) -> 
     )
 
 
+# Tables kept in the cache, the most recently used: each is several MB (8 MB at the packaged
+# preset), and a CameraInfo that drifts would otherwise write a new one at every change, for good.
+SWEEP_CACHE_MAX_FILES = 32
+
+
 def default_cache_dir() -> Path:
     env = os.environ.get("FREEOMNIMVS_CACHE")
     if env:
@@ -89,7 +94,9 @@ def load_or_build_sweep_grid(
     if path.is_file():
         try:
             with np.load(path) as data:
-                return SweepGrid(data["grid"], data["valid"], erp, hyps, key)
+                sweep = SweepGrid(data["grid"], data["valid"], erp, hyps, key)
+            _touch(path)  # used now: the last to be pruned
+            return sweep
         # a truncated (BadZipFile), empty (EOFError) or foreign file: rebuild it
         except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
             _LOG.warning("ignoring unreadable sweep cache %s (%s)", path, exc)
@@ -101,4 +108,35 @@ def load_or_build_sweep_grid(
         os.replace(tmp, path)  # atomic: concurrent readers never see a partial file
     except OSError as exc:  # a read-only home must not stop the node
         _LOG.warning("cannot write sweep cache %s (%s); continuing without it", path, exc)
+    else:
+        prune_sweep_cache(directory, SWEEP_CACHE_MAX_FILES)
     return sweep
+
+
+def _touch(path: Path) -> None:
+    try:
+        os.utime(path)
+    except OSError:  # a read-only cache still serves
+        pass
+
+
+def prune_sweep_cache(directory: str | os.PathLike[str], keep: int) -> list[Path]:
+    """Delete all but the ``keep`` most recently used (modified) sweep tables in ``directory``;
+    returns those deleted. Files it cannot delete are left (another user's, a read-only disk)."""
+    tables = []
+    for path in Path(directory).glob("sweep_*.npz"):
+        if ".tmp." in path.name:  # another process's table being written
+            continue
+        try:
+            tables.append((path.stat().st_mtime, path))
+        except OSError:  # deleted meanwhile by another process
+            continue
+    tables.sort(reverse=True)
+    deleted = []
+    for _, path in tables[keep:]:
+        try:
+            path.unlink()
+            deleted.append(path)
+        except OSError:
+            continue
+    return deleted
