@@ -280,6 +280,18 @@ def test_depth_points_confidence_of_one_set(ros, scene):
     assert node.views_used_at(stamp * 10**9) == [True] * 4
     assert node.views_used_at(1) is None  # never published
     assert node.last_output_stamp_ns >= stamp * 10**9
+    # the harness stamps by its own count of seconds, far from this node's system clock: named once
+    offset = time.time() - stamp
+    warned = harness.wait_for(lambda: harness.error_logs("s from this node's clock (system time)", level=Log.WARN), 5)
+    assert warned and "a bag plays without --clock" in warned[0].msg
+    assert float(re.search(r"the images' stamps are \+(\d+) s", warned[0].msg).group(1)) == pytest.approx(offset, abs=60)
+
+    def stamp_offset():
+        status = harness.inference_status()
+        return status and {kv.key: kv.value for kv in status.values}["stamp_offset_s"]
+
+    assert harness.wait_for(lambda: stamp_offset() not in (None, "nan"), 5)
+    assert float(stamp_offset()) == pytest.approx(offset, abs=60)
     assert depth_msg.header.frame_id == "omni_rig"
     assert (depth_msg.height, depth_msg.width, depth_msg.encoding) == (erp.height, erp.width, "32FC1")
     assert depth_msg.header.stamp.nanosec == 0

@@ -104,6 +104,7 @@ _WORKER_STOP_S = 10.0  # destroy_node waits this long for a set in progress
 # and a bag), or a driver whose calibration drifts. Each change rebuilds the sweep table.
 _INFO_FLAP_CHANGES = 3
 _INFO_FLAP_WINDOW_S = 30.0
+_STAMP_OFFSET_WARN_S = 60.0  # the images' stamps this far from the node's clock: another clock
 _CLOCK_CHECK_PERIOD_S = 0.5  # how often the cameras' clocks are compared (a few ms each time)
 _REASON_CHARS = 160  # a bad-input reason in /diagnostics and the log: the problem, not a whole traceback
 _FROZEN_HINT = (": bit-identical frames, a driver repeating its buffer or a simulated camera without noise "
@@ -317,6 +318,7 @@ class DepthPipeline:
         self.dropped_too_few_cameras = 0
         self.dropped_no_subscribers = 0
         self.published = 0
+        self._stamp_offset_s = math.nan  # the node's clock minus the last output's stamp
         self._published_at: collections.deque[float] = collections.deque(maxlen=32)  # monotonic
         self.timings: collections.deque[dict[str, float]] = collections.deque(maxlen=200)
         thresholds = HealthThresholds(cfg.black_level, cfg.saturated_fraction, cfg.frozen_frames, cfg.corrupt_frames)
@@ -918,7 +920,16 @@ class DepthPipeline:
         t3 = time.perf_counter()
         end = time.monotonic()
         last_arrival = max(f.arrival for f in job.frames if f is not None)
+        stamp_offset_s = (self.get_clock().now().nanoseconds - job.stamp_ns) / 1e9
+        if abs(stamp_offset_s) > _STAMP_OFFSET_WARN_S and self._throttle(("stamp_offset",), _STAMP_OFFSET_WARN_S):
+            sim = self.get_parameter("use_sim_time").value
+            self.get_logger().warn(
+                f"the images' stamps are {stamp_offset_s:+.0f} s from this node's clock ({'sim' if sim else 'system'} "
+                "time): the cameras stamp by another clock (a camera computer without time sync, chrony or PTP), "
+                "or a bag plays without --clock (omni_bag play --clock, and use_sim_time: true). The outputs keep "
+                "the images' stamps, so TF lookups at them may fail (/diagnostics: stamp_offset_s)")
         with self._lock:
+            self._stamp_offset_s = stamp_offset_s
             self.published += 1
             self._published_at.append(end)
             self.timings.append({
@@ -992,7 +1003,7 @@ class DepthPipeline:
                 statuses.append(status)
             sync = self.sync.stats()
             timings = list(self.timings)[-20:]
-            published = self.published
+            published, stamp_offset_s = self.published, self._stamp_offset_s
             output_rate = rate_hz(self._published_at, now, window_s=5.0)
             too_few = self.dropped_too_few_cameras
             bad = self.dropped_bad_input
@@ -1058,6 +1069,7 @@ class DepthPipeline:
         inference.values = [
             _kv("cameras_alive", f"{n_usable}/{len(usable)}"),
             _kv("published", published),
+            _kv("stamp_offset_s", f"{stamp_offset_s:.3f}"),  # in full: a clock years off is one to see
             _kv("output_rate_hz", output_rate),
             _kv("latency_model_ms", 1e3 * mean_of("model_s")),
             _kv("latency_end_to_end_ms", 1e3 * mean_of("end_to_end_s")),
