@@ -350,13 +350,16 @@ def test_bad_requests_are_named_errors_and_nothing_is_left_behind(tmp_path, caps
     assert "no publisher ever offered /rec/nobody" in err and "no message was recorded" in err
 
 
-def _recording_process(out: Path, topic: str) -> tuple[subprocess.Popen, list[str]]:
+def _recording_process(out: Path, topic: str, background: bool = False) -> tuple[subprocess.Popen, list[str]]:
     """``omni_bag record out topic`` in a separate process, returned once it has subscribed; the
-    stderr lines it printed so far (and later ones, read on a thread)."""
+    stderr lines it printed so far (and later ones, read on a thread). ``background``: started as a
+    shell starts ``... &``, with SIGINT ignored."""
     env = {**os.environ, "PYTHONPATH": str(ROOT), "ROS_DOMAIN_ID": str(DOMAIN), "PYTHONFAULTHANDLER": "1",
            "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "freeomnimvs_ros.ros.bag_tools", "record", str(out), topic],
-                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    command = [sys.executable, "-m", "freeomnimvs_ros.ros.bag_tools", "record", str(out), topic]
+    if background:  # the ignored disposition survives exec
+        command = ["sh", "-c", 'trap "" INT; exec "$@"', "sh", *command]
+    proc = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True).start()
     deadline = time.monotonic() + 60
@@ -413,13 +416,16 @@ def test_cli_duration_and_max_messages(chatter, tmp_path, capsys, monkeypatch):
     assert len(_bag(out)["/rec/cli"][2]) == 5
 
 
-@pytest.mark.parametrize("signals", [(signal.SIGINT, signal.SIGINT), (signal.SIGTERM,)], ids=["ctrl-c-twice", "sigterm"])
-def test_a_stop_signal_ends_the_recording_with_a_whole_bag(chatter, tmp_path, signals):
+@pytest.mark.parametrize("signals, background", [((signal.SIGINT, signal.SIGINT), False), ((signal.SIGTERM,), False),
+                                                 ((signal.SIGINT,), True)],
+                         ids=["ctrl-c-twice", "sigterm", "kill-int-of-a-background-job"])
+def test_a_stop_signal_ends_the_recording_with_a_whole_bag(chatter, tmp_path, signals, background):
     """Ctrl-C (twice, as people do) or SIGTERM (systemd, docker stop): exit 0, the bag closed with
     its metadata. Without the handler, SIGTERM killed the process and left no metadata; a second
-    Ctrl-C landing in the interpreter's exit ended it with status -2."""
+    Ctrl-C landing in the interpreter's exit ended it with status -2. A background job (``&``)
+    starts with SIGINT ignored, which once made ``kill -INT`` do nothing."""
     out = tmp_path / "signal_bag"
-    proc, lines = _recording_process(out, "/rec/cli")
+    proc, lines = _recording_process(out, "/rec/cli", background=background)
     try:
         time.sleep(1.0)  # some messages recorded
         for sig in signals:
@@ -434,9 +440,9 @@ def test_a_stop_signal_ends_the_recording_with_a_whole_bag(chatter, tmp_path, si
     assert len(_bag(out)["/rec/cli"][2]) > 0  # rosbags reads it: the metadata was written
 
 
-def test_a_killed_recording_keeps_what_it_had_committed(chatter, tmp_path):
+def test_a_killed_recording_keeps_what_it_had_committed(chatter, tmp_path, capsys):
     """SIGKILL (the OOM killer, a power cut of the process): no metadata, but the sqlite3 database
-    holds the messages of all but the last second (ros2 bag reindex rebuilds the metadata)."""
+    holds the messages of all but the last second, and the tools read the folder through it."""
     out = tmp_path / "killed_bag"
     proc, _ = _recording_process(out, "/rec/cli")
     try:
@@ -448,6 +454,10 @@ def test_a_killed_recording_keeps_what_it_had_committed(chatter, tmp_path):
             proc.kill()
     assert not (out / "metadata.yaml").exists()
     assert _bag_rows(out) > 0
+    assert main(["info", str(out)]) == 0
+    printed = capsys.readouterr()
+    assert "has no metadata.yaml (a recording that was killed?): reading killed_bag.db3 directly" in printed.err
+    assert "/rec/cli" in printed.out
 
 
 class _SimClock:

@@ -119,8 +119,8 @@ def record_bag(
     (``ROS_DOMAIN_ID`` etc. from the environment), shut down at the end. Called on the main thread,
     SIGINT, SIGTERM and SIGHUP end the recording between two messages, and a second one does not
     break the closing. The bag is closed with its metadata however the recording ends (sqlite3
-    bags are also committed every second, so even a killed recording keeps what it had: ``ros2 bag
-    reindex`` rebuilds the metadata). ``warn`` gets the topics that cannot be (fully) recorded,
+    bags are also committed every second, so even a killed recording keeps what it had, up to the
+    last second: without its metadata.yaml, give the tools the bag's ``.db3`` file itself). ``warn`` gets the topics that cannot be (fully) recorded,
     ``info`` each subscription as it is made.
 
     ``use_sim_time``: log times from ``/clock`` (a replay with ``omni_bag play --clock``, a
@@ -172,9 +172,11 @@ def install_stop_signals(stop: threading.Event, warn: Callable[[str], None]) -> 
     (for :func:`stop_signals` to put back; ``omni_bag record`` keeps its own to the process's end,
     so that a late second Ctrl-C cannot cut the summary or the exit short).
 
-    Left alone: a signal the process ignores (``nohup`` ignores SIGHUP: the recording goes on when
-    the ssh session closes), and all of them where rclpy's own handlers are installed (a program
-    that called ``rclpy.init()``: its Ctrl-C then ends the recording as a KeyboardInterrupt).
+    Left alone: an ignored SIGHUP (``nohup``: the recording goes on when the ssh session closes), and
+    all of them where rclpy's own handlers are installed (a program that called ``rclpy.init()``: its
+    Ctrl-C then ends the recording as a KeyboardInterrupt). An ignored SIGINT is not left alone: a
+    shell starts a background job (``omni_bag record ... &``) with SIGINT ignored, and ``kill -INT``
+    must still stop it, as it stops ``ros2 bag record``.
     """
     from rclpy.signals import SignalHandlerOptions, get_current_signal_handlers_options
 
@@ -187,7 +189,8 @@ def install_stop_signals(stop: threading.Event, warn: Callable[[str], None]) -> 
             warn("closing the bag, a moment")
         stop.set()
 
-    return {sig: signal.signal(sig, handler) for sig in _STOP_SIGNALS if signal.getsignal(sig) is not signal.SIG_IGN}
+    return {sig: signal.signal(sig, handler) for sig in _STOP_SIGNALS
+            if sig != signal.SIGHUP or signal.getsignal(sig) is not signal.SIG_IGN}
 
 
 @contextlib.contextmanager

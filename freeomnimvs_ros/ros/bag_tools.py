@@ -241,11 +241,20 @@ def depth_to_invdepth(depth: Any):
 
 
 def _open_reader(path: str | Path):
+    """A rosbags Reader of the bag folder (or storage file) ``path``, opened. A folder without its
+    metadata.yaml (a recording that was killed) is read through its one storage file, which rosbags
+    reads without metadata, with a warning."""
     from rosbags.rosbag2 import Reader
 
     path = Path(path)
     if not path.exists():
         raise BagToolError(f"bag not found: {path}")
+    if path.is_dir() and not (path / "metadata.yaml").exists():
+        storage = sorted(path.glob("*.db3")) + sorted(path.glob("*.mcap"))
+        if len(storage) == 1:
+            print(f"omni_bag: warning: {path} has no metadata.yaml (a recording that was killed?): reading "
+                  f"{storage[0].name} directly", file=sys.stderr)
+            path = storage[0]
     reader = Reader(path)
     reader.open()
     return reader
