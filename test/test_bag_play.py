@@ -267,6 +267,24 @@ def test_unimportable_type_is_skipped_with_a_warning(tmp_path, ros):
         play_bag(path, topics=["/weird"], context=player_ctx, start_delay=0, warn=warnings.append)
 
 
+def test_an_empty_bag_is_said_to_be_empty(tmp_path, ros):
+    """No topics once read as "every selected topic has a message type that cannot be imported";
+    topics without messages played nothing and exited 0."""
+    player_ctx, _ = ros
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    empty, silent = tmp_path / "empty_bag", tmp_path / "silent_bag"
+    with Writer(empty, version=8):
+        pass
+    with Writer(silent, version=8) as writer:
+        writer.add_connection("/chatter", "std_msgs/msg/String", typestore=ts)
+    with pytest.raises(BagToolError, match="the bag is empty \\(no topics\\): nothing to play"):
+        play_bag(empty, context=player_ctx, start_delay=0)
+    with pytest.raises(BagToolError, match="no messages on any of its topics: nothing to play"):
+        play_bag(silent, context=player_ctx, start_delay=0)
+    with pytest.raises(BagToolError, match="no messages on the selected topics"):
+        play_bag(silent, topics=["/chatter"], context=player_ctx, start_delay=0)
+
+
 def test_latched_topics_are_played_transient_local(tmp_path, ros):
     """A robot bag's /tf_static-like topic, recorded from transient_local publishers: its
     transient_local subscribers match the player (a volatile one they refuse) and get every message."""

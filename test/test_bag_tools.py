@@ -740,3 +740,63 @@ def test_evaluate_matches_cameras_whose_stamps_are_a_few_milliseconds_apart(data
     report = evaluate_bag(bag, str(checkpoint), rig_path=str(dataset / "config.yaml"), out_dir=tmp_path / "o",
                           images=0, show_progress=False)
     assert report.sets == 3 and report.dropped_unmatched == 0
+
+
+def test_an_output_bag_that_cannot_be_written_is_named_not_an_assertion(recorded, checkpoint, tmp_path, monkeypatch,
+                                                                          capsys):
+    """A read-only or gone mount under --write-bag: rosbags' open raises OSError, and closing the
+    unopened writer then raised a bare AssertionError that hid it. Refused, naming the bag."""
+    from rosbags.rosbag2 import Writer
+
+    def read_only(self):
+        raise PermissionError(13, "Read-only file system")
+
+    monkeypatch.setattr(Writer, "open", read_only)
+    target = tmp_path / "depth_bag"
+    with pytest.raises(BagToolError, match=f"cannot write the bag {target}: .*Read-only file system"):
+        evaluate_bag(recorded, str(checkpoint), out_dir=tmp_path / "o", images=0, show_progress=False,
+                     write_bag=target)
+    rc = main(["evaluate", str(recorded), "--checkpoint", str(checkpoint), "--out", str(tmp_path / "o2"),
+               "--images", "0", "--write-bag", str(tmp_path / "depth_bag2"), "--quiet"])
+    assert rc == 2 and "omni_bag: error: cannot write the bag" in capsys.readouterr().err
+    # a folder that is not there is refused before the model loads
+    with pytest.raises(BagToolError, match="output folder .*missing does not exist"):
+        evaluate_bag(recorded, "no-such-checkpoint.pt", out_dir=tmp_path / "o3", images=0, show_progress=False,
+                     write_bag=tmp_path / "missing" / "bag")
+
+
+def test_record_without_rclpy_is_a_one_line_error(tmp_path, monkeypatch, capsys):
+    for name in [m for m in sys.modules if m == "rclpy" or m.startswith("rclpy.")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "rclpy", None)  # import rclpy raises ImportError
+    assert main(["record", str(tmp_path / "bag"), "/t"]) == 2
+    assert "omni_bag: error: omni_bag record needs rclpy" in capsys.readouterr().err
+    assert not (tmp_path / "bag").exists()
+
+
+def test_ground_truth_of_another_type_is_named_not_skipped_in_silence(checkpoint, tmp_path):
+    """/omni/depth_gt as anything but an Image gave no metrics and no word why."""
+    from freeomnimvs_ros.core.geometry.rig import save_rig
+
+    packaged = load_rig(default_rig_path())
+    rig = packaged
+    for v in range(4):
+        rig = rig.with_camera(v, EquidistantCamera(16.0, 16.0, 31.5, 23.5, [0.0] * 4, (48, 64),
+                                                   packaged.cameras[v].camera.max_fov_deg))
+    save_rig(rig, tmp_path / "rig.yaml")
+    string_type = "std_msgs/msg/String"
+    rng = np.random.default_rng(5)
+    path = tmp_path / "string_gt"
+    with Writer(path, version=8) as writer:
+        cams = [writer.add_connection(f"/omni/cam{v}/image_raw", bag_tools.IMAGE_TYPE, typestore=TS) for v in range(1, 5)]
+        gt = writer.add_connection(bag_tools.GT_TOPIC, string_type, typestore=TS)
+        for k in range(2):
+            stamp = NS + k * NS // 5
+            for v in range(4):
+                msg = array_to_bag_image(rng.integers(0, 255, (48, 64), dtype=np.uint8), stamp, f"cam{v + 1}")
+                writer.write(cams[v], stamp, TS.serialize_cdr(msg, bag_tools.IMAGE_TYPE))
+            writer.write(gt, stamp, TS.serialize_cdr(TS.types[string_type](data="depth"), string_type))
+    report = evaluate_bag(path, str(checkpoint), rig_path=str(tmp_path / "rig.yaml"), out_dir=tmp_path / "o",
+                          images=0, show_progress=False)
+    assert report.sets == 2 and report.metrics is None
+    assert any(n.startswith(f"{bag_tools.GT_TOPIC} is {string_type}, not sensor_msgs/msg/Image") for n in report.notes)

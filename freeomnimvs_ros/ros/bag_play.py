@@ -136,6 +136,11 @@ def play_bag(
     reader = _open_reader(bag)
     try:
         conns = _select_connections(reader, topics)
+        if not conns:
+            raise BagToolError(f"{bag}: the bag is empty (no topics): nothing to play")
+        if not any(c.msgcount for c in conns):
+            raise BagToolError(f"{bag}: no messages on {'the selected topics' if topics else 'any of its topics'}: "
+                               "nothing to play")
         if clock and any(c.topic == CLOCK_TOPIC for c in conns):
             raise BagToolError(f"the bag has its own {CLOCK_TOPIC} topic; play it without --clock")
         rclpy = _import_rclpy()

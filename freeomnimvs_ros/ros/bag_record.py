@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
 from .bag_play import _import_rclpy, _stderr_warning, message_class
-from .bag_tools import BagToolError, _new_writer
+from .bag_tools import BagToolError, _new_writer, _opened
 from .msg_definitions import add_installed_types, definition_dirs
 
 if TYPE_CHECKING:
@@ -153,7 +153,7 @@ def record_bag(
             node = rclpy.create_node(NODE_NAME, context=context, start_parameter_services=False,
                                      parameter_overrides=overrides)
             try:
-                writer.open()
+                _opened(writer)
                 try:
                     return _record(node, writer, wanted, all_topics, duration, max_messages, show_progress,
                                    stop, warn, info, node.get_clock() if use_sim_time else None)

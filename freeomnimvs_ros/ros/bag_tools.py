@@ -52,6 +52,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import os
 import re
 import sys
 from dataclasses import dataclass, field
@@ -286,15 +287,33 @@ def _storage_plugin(name: str):
     return plugins[name]
 
 
-def _new_writer(path: str | Path, storage: str):
-    from rosbags.rosbag2 import Writer
-
+def _check_new_bag_path(path: str | Path) -> Path:
+    """``path`` as a new bag's folder: refused, naming why, if it exists or cannot be made there."""
     path = Path(path)
     if path.exists():
         raise BagToolError(f"{path} exists already; choose a new output bag path")
     if not path.parent.is_dir():
         raise BagToolError(f"output folder {path.parent} does not exist")
-    return Writer(path, version=BAG_VERSION, storage_plugin=_storage_plugin(storage))
+    if not os.access(path.parent, os.W_OK | os.X_OK):
+        raise BagToolError(f"output folder {path.parent} is not writable")
+    return path
+
+
+def _new_writer(path: str | Path, storage: str):
+    """A rosbags Writer of the new bag ``path``, not opened yet (:func:`_opened` opens it)."""
+    from rosbags.rosbag2 import Writer
+
+    return Writer(_check_new_bag_path(path), version=BAG_VERSION, storage_plugin=_storage_plugin(storage))
+
+
+def _opened(writer: Any) -> Any:
+    """``writer`` opened; a folder that cannot be written after all (a full disk, a read-only mount)
+    is a :class:`BagToolError` naming it."""
+    try:
+        writer.open()
+    except OSError as exc:
+        raise BagToolError(f"cannot write the bag {writer.path}: {exc}") from None
+    return writer
 
 
 # ------------------------------------------------------------------ record-dataset
@@ -344,7 +363,7 @@ def record_dataset(
     start_ns, period_ns = round(start * _NS), _NS / rate
     counts = {"frames": 0, "images": 0, "gt": 0}
     written: list[int] = []
-    writer.open()
+    _opened(writer)
     try:
         img_type = COMPRESSED_TYPE if compress else IMAGE_TYPE
         img_conns = [writer.add_connection(image_topic(v) + ("/compressed" if compress else ""), img_type, typestore=ts)
@@ -776,8 +795,8 @@ def evaluate_bag(
     try:
         topics = _choose_image_topics(reader, image_topics)
         rig, rig_source = _load_rig(rig_path, bag)
-        if write_bag is not None and Path(write_bag).exists():
-            raise BagToolError(f"{write_bag} exists already; choose a new output bag path")
+        if write_bag is not None:  # before the model loads
+            _check_new_bag_path(write_bag)
         if len(topics) != rig.num_views:
             raise BagToolError(
                 f"the bag has {len(topics)} camera image topics ({', '.join(topics)}) but the rig "
@@ -798,7 +817,11 @@ def evaluate_bag(
             report.notes.append(f"--slop {slop:g} s is at least half the frame period ({period:.4f} s): a set "
                                 "may join a camera's frame with a neighbour of the right one: for triggered cameras use a slop well "
                                 "below half the period (free-running ones need this much, up to 3/4 of it for four)")
-        gt_conn = conns.get(GT_TOPIC) if conns.get(GT_TOPIC) is not None and conns[GT_TOPIC].msgtype == IMAGE_TYPE else None
+        gt_conn = conns.get(GT_TOPIC)
+        if gt_conn is not None and gt_conn.msgtype != IMAGE_TYPE:
+            report.notes.append(f"{GT_TOPIC} is {gt_conn.msgtype}, not {IMAGE_TYPE} (32FC1 inverse depth, as "
+                                "record-dataset writes it): no ground truth read, no metrics")
+            gt_conn = None
         bad = report.bad_messages
 
         def count_bad(topic: str, problem: str) -> None:
@@ -881,8 +904,7 @@ def evaluate_bag(
 
         out_dir.mkdir(parents=True, exist_ok=True)  # before the output bag: a bad --out leaves nothing behind
         if write_bag is not None:
-            writer = _new_writer(write_bag, storage)
-            writer.open()
+            writer = _opened(_new_writer(write_bag, storage))  # assigned once open: close() needs an opened one
             depth_conn = writer.add_connection(DEPTH_TOPIC, IMAGE_TYPE, typestore=ts)
             conf_conn = writer.add_connection(CONFIDENCE_TOPIC, IMAGE_TYPE, typestore=ts)
 
@@ -1357,7 +1379,10 @@ def _run_record(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
+    from .bag_play import _import_rclpy
     from .bag_record import install_stop_signals, record_bag, stop_signals  # imports rclpy when it records
+
+    _import_rclpy("record")  # without it, a one-line error here, not a traceback from the signal set-up
 
     def note(text: str) -> None:  # above the progress bar, not through it
         tqdm.write(f"omni_bag: {text}", file=sys.stderr)
