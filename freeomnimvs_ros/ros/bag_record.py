@@ -119,9 +119,9 @@ def record_bag(
     (``ROS_DOMAIN_ID`` etc. from the environment), shut down at the end. Called on the main thread,
     SIGINT, SIGTERM and SIGHUP end the recording between two messages, and a second one does not
     break the closing. The bag is closed with its metadata however the recording ends (sqlite3
-    bags are also committed every second, so even a killed recording keeps what it had, up to the
-    last second: without its metadata.yaml, give the tools the bag's ``.db3`` file itself). ``warn`` gets the topics that cannot be (fully) recorded,
-    ``info`` each subscription as it is made.
+    bags are also committed every second, so even a killed recording keeps what it had up to the
+    last second, and ``omni_bag`` reads such a folder through its ``.db3`` file). ``warn`` gets the
+    topics that cannot be (fully) recorded, ``info`` each subscription as it is made.
 
     ``use_sim_time``: log times from ``/clock`` (a replay with ``omni_bag play --clock``, a
     simulator), so the new bag lines up with the bag being played. Messages that come before the
