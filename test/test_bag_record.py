@@ -456,7 +456,8 @@ def test_a_killed_recording_keeps_what_it_had_committed(chatter, tmp_path, capsy
     assert _bag_rows(out) > 0
     assert main(["info", str(out)]) == 0
     printed = capsys.readouterr()
-    assert "has no metadata.yaml (a recording that was killed?): reading killed_bag.db3 directly" in printed.err
+    assert "has no metadata.yaml (a recording that was killed, or one still going?): reading killed_bag.db3 " \
+           "directly" in printed.err
     assert "/rec/cli" in printed.out
 
 

@@ -763,6 +763,11 @@ def test_an_output_bag_that_cannot_be_written_is_named_not_an_assertion(recorded
     with pytest.raises(BagToolError, match="output folder .*missing does not exist"):
         evaluate_bag(recorded, "no-such-checkpoint.pt", out_dir=tmp_path / "o3", images=0, show_progress=False,
                      write_bag=tmp_path / "missing" / "bag")
+    # but a bag inside a new --out is written once --out is made
+    monkeypatch.undo()
+    report = evaluate_bag(recorded, str(checkpoint), out_dir=tmp_path / "o4", images=0, show_progress=False,
+                          write_bag=tmp_path / "o4" / "depth_bag")
+    assert report.sets == 3 and (tmp_path / "o4" / "depth_bag" / "metadata.yaml").is_file()
 
 
 def test_record_without_rclpy_is_a_one_line_error(tmp_path, monkeypatch, capsys):

@@ -1728,6 +1728,11 @@ def test_the_outputs_and_relative_inputs_move_with_the_nodes_namespace(ros):
             *(f"/robot1/cams/c{i}/camera_info" for i in range(4))]
         # and the QoS overrides are keyed by the resolved name, as ROS 2 keys them
         assert node.has_parameter("qos_overrides./robot1/omni/points.publisher.depth")
+        # /diagnostics is global: each rig's status names carry its namespace, and the full topic names
+        statuses = node.diagnostics().status
+        assert [s.name for s in statuses[:2]] == ["robot1/depth_node_ns: camera 1", "robot1/depth_node_ns: camera 2"]
+        assert [s.hardware_id for s in statuses[:2]] == ["/robot1/cams/left/image_raw", "/cams/right/image_raw"]
+        assert statuses[-1].name == "robot1/depth_node_ns: inference"
         # no rig_calibration: the packaged rig, said loudly (a robot's own rig is never that one)
         log = harness.wait_for(lambda: next((m for m in harness.logs if m.name == "robot1.depth_node_ns"
                                              and "packaged Sunny rig" in m.msg), None), 5)
@@ -1763,7 +1768,7 @@ def test_a_recorded_dataset_played_with_clock_gives_depth_in_a_sim_time_node(ros
     from freeomnimvs_ros.ros.bag_play import play_bag
     from freeomnimvs_ros.ros.bag_tools import record_dataset
 
-    _, _, cache = ros
+    _, harness, cache = ros
     data = tmp_path / "set"
     write_config(data, load_rig(default_rig_path()).scaled(H, W), 1, 3)
     gt = np.full((64, 128), 0.1, np.float32)
@@ -1790,6 +1795,9 @@ def test_a_recorded_dataset_played_with_clock_gives_depth_in_a_sim_time_node(ros
         assert answered and answered <= stamps, (answered, stamps)
         now_ns = node.get_clock().now().nanoseconds  # sim time: the bag's /clock, not the wall clock
         assert 1_000_000_000 <= now_ns <= 2_000_000_000, now_ns
+        # the stamps are the node's "now": no clock warning (nor one for a set before the first /clock)
+        assert math.isnan(node._stamp_offset_s) or abs(node._stamp_offset_s) < 5, node._stamp_offset_s
+        assert not [m for m in harness.logs if m.name == "depth_node_replay" and "node's clock" in m.msg]
 
 
 @pytest.mark.parametrize("executor_type", ["SingleThreadedExecutor", "MultiThreadedExecutor"])

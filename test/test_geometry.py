@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -248,9 +249,9 @@ def test_the_sweep_cache_keeps_the_most_recently_used_tables(tmp_path, monkeypat
     erp = ErpConfig(8, 16, 45.0)
     monkeypatch.setattr(sweep_mod, "SWEEP_CACHE_MAX_FILES", 2)
     old, writing = tmp_path / "sweep_old.npz", tmp_path / "sweep_new.123.tmp.npz"
-    for n, path in enumerate((old, writing)):
-        path.write_bytes(b"x")
-        os.utime(path, (1000 + n, 1000 + n))
+    old.write_bytes(b"x")
+    os.utime(old, (1000, 1000))
+    writing.write_bytes(b"x")  # written now
     used = load_or_build_sweep_grid(rig, erp, 4, cache_dir=tmp_path)
     used_path = tmp_path / f"sweep_{used.key}.npz"
     os.utime(used_path, (2000, 2000))
@@ -264,6 +265,9 @@ def test_the_sweep_cache_keeps_the_most_recently_used_tables(tmp_path, monkeypat
     assert names == sorted([used_path.name, f"sweep_{five}.npz"])  # the 6-hypothesis table, least used, went
     assert len(sweep_mod.prune_sweep_cache(tmp_path, 0)) == 2
     assert [p.name for p in tmp_path.glob("sweep_*.npz")] == [writing.name]
+    # a temporary file an hour old was left by a writer that died: it goes too
+    os.utime(writing, (time.time() - 2 * sweep_mod.STALE_TMP_S,) * 2)
+    assert sweep_mod.prune_sweep_cache(tmp_path, 0) == [writing]
 
 
 @pytest.mark.parametrize("damage", ["truncated", "foreign", "empty"])

@@ -307,7 +307,8 @@ def test_compressed_jpeg_decodes_close_and_in_rgb_order() -> None:
     ("fmt", "data", "words"),
     [
         ("jpeg", b"", ["empty data", "/cam1"]),
-        ("jpeg", b"\xff\xd8 not really a jpeg", ["cannot decode", "not a JPEG or PNG", "/cam1"]),
+        ("jpeg", b"\xff\xd8 not really a jpeg", ["cannot decode", "a JPEG without a readable frame header", "/cam1"]),
+        ("jpeg", b"\x00\x01 not an image", ["cannot decode", "not a JPEG or PNG", "/cam1"]),
         ("16UC1; compressedDepth png", b"\x00" * 20, ["compressedDepth", "/cam1"]),
     ],
 )
@@ -374,6 +375,13 @@ def test_a_jpeg_frame_header_after_large_app_segments_is_still_read(monkeypatch)
     monkeypatch.setattr(cv2, "imdecode", must_not_decode)
     with pytest.raises(ImageConversionError, match="claims 65535 x 65535 pixels.*not decoded"):
         compressed_to_array("mono8; jpeg compressed mono8", huge, topic="/cam1")
+    # a header the search gives up on (4096 fill bytes before it) is refused, not decoded unchecked
+    filled = padded[:2] + b"\xff" * 5000 + padded[2:]
+    with pytest.raises(ImageConversionError, match="/cam1: cannot decode .*: a JPEG without a readable frame header "
+                                                   "in its first 4096 segments"):
+        compressed_to_array("jpeg", filled, topic="/cam1")
+    with pytest.raises(ImageConversionError, match="a JPEG without a readable frame header"):
+        preview_jpeg("jpeg", b"\xff\xd8\x00garbage")
 
 
 def test_opencv_decoder_errors_become_image_conversion_errors(monkeypatch) -> None:

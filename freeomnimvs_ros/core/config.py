@@ -444,12 +444,12 @@ class NodeConfig:
         "far / near > this marks a depth edge, with its flying pixels and the sides the network mixes) are "
         "published as NaN; drops about one pixel each side of every edge and objects thinner than 3 pixels; "
         "0 = off, else > 1, e.g. 2.0")
-    publish_confidence: bool = _param(False, "also publish the confidence map (32FC1, [0, 1]) on /omni/confidence")
+    publish_confidence: bool = _param(False, "also publish the confidence map (32FC1, [0, 1]) on omni/confidence")
     publish_depth_colormap: bool = _param(
-        False, "also publish a colour-mapped view of the depth on /omni/depth_colormap (bgr8 for "
+        False, "also publish a colour-mapped view of the depth on omni/depth_colormap (bgr8 for "
         "rqt_image_view/RViz: inverse depth, near = warm, far and sky = dark blue, no estimate = black)")
     publish_scan: bool = _param(
-        False, "also publish a 360-degree sensor_msgs/LaserScan on /omni/scan (2-D SLAM, AMCL): per ERP column, "
+        False, "also publish a 360-degree sensor_msgs/LaserScan on omni/scan (2-D SLAM, AMCL): per ERP column, "
         "the horizontal range of the nearest point between scan_min_height and scan_max_height")
     scan_min_height: float = _param(-0.3, "scan: lowest point counted, metres above the rig centre (z up)")
     scan_max_height: float = _param(0.3, "scan: highest point counted, metres above the rig centre; when the "

@@ -253,8 +253,8 @@ def _open_reader(path: str | Path):
     if path.is_dir() and not (path / "metadata.yaml").exists():
         storage = sorted(path.glob("*.db3")) + sorted(path.glob("*.mcap"))
         if len(storage) == 1:
-            print(f"omni_bag: warning: {path} has no metadata.yaml (a recording that was killed?): reading "
-                  f"{storage[0].name} directly", file=sys.stderr)
+            print(f"omni_bag: warning: {path} has no metadata.yaml (a recording that was killed, or one still "
+                  f"going?): reading {storage[0].name} directly", file=sys.stderr)
             path = storage[0]
     reader = Reader(path)
     reader.open()
@@ -795,8 +795,10 @@ def evaluate_bag(
     try:
         topics = _choose_image_topics(reader, image_topics)
         rig, rig_source = _load_rig(rig_path, bag)
-        if write_bag is not None:  # before the model loads
-            _check_new_bag_path(write_bag)
+        if write_bag is not None and Path(write_bag).parent.resolve() != out_dir.resolve():  # before the model
+            _check_new_bag_path(write_bag)  # loads; one inside --out is checked once --out is made
+        elif write_bag is not None and Path(write_bag).exists():
+            raise BagToolError(f"{write_bag} exists already; choose a new output bag path")
         if len(topics) != rig.num_views:
             raise BagToolError(
                 f"the bag has {len(topics)} camera image topics ({', '.join(topics)}) but the rig "

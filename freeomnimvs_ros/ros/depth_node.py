@@ -206,6 +206,7 @@ class DepthPipeline:
     def _init_state(self) -> None:
         """What every phase and callback may look at, before any of them runs."""
         self.cfg: NodeConfig | None = None
+        self._input_names: list[str] = []  # the image topics' full names, once configured
         self.estimator = None
         self.worker: LatestWorker[_Job] | None = None
         self._lock = threading.RLock()
@@ -262,6 +263,8 @@ class DepthPipeline:
         self._release()  # publishers a failed clean-up left behind: one per topic
         self.cfg = cfg = self._read_config()
         self._check_topic_names(cfg)
+        # their full names, as subscribed (in the node's namespace, remapped), for /diagnostics
+        self._input_names = [self.resolve_topic_name(t) for t in cfg.input_topics]
         if cfg.torch_threads:
             import torch
 
@@ -920,7 +923,9 @@ class DepthPipeline:
         t3 = time.perf_counter()
         end = time.monotonic()
         last_arrival = max(f.arrival for f in job.frames if f is not None)
-        stamp_offset_s = (self.get_clock().now().nanoseconds - job.stamp_ns) / 1e9
+        now_ns = self.get_clock().now().nanoseconds
+        # sim time before the first /clock reads 0: no clock to compare with yet
+        stamp_offset_s = (now_ns - job.stamp_ns) / 1e9 if now_ns else math.nan
         if abs(stamp_offset_s) > _STAMP_OFFSET_WARN_S and self._throttle(("stamp_offset",), _STAMP_OFFSET_WARN_S):
             sim = self.get_parameter("use_sim_time").value
             self.get_logger().warn(
@@ -975,7 +980,8 @@ class DepthPipeline:
         """The current /diagnostics message (also used by tests), while the node runs (configured and
         its inputs started)."""
         now = time.monotonic()
-        name = self.get_name()
+        # the namespace in it (robot1/depth_node): two rigs share the one global /diagnostics topic
+        name = self.get_fully_qualified_name().lstrip("/")
         statuses = []
         with self._lock:
             usable = [h.usable for h in self.health]
@@ -983,11 +989,11 @@ class DepthPipeline:
                 status = DiagnosticStatus(
                     level=DiagnosticStatus.OK if h.usable else DiagnosticStatus.WARN,
                     name=f"{name}: camera {i + 1}",
-                    hardware_id=self.cfg.input_topics[i],
+                    hardware_id=self._input_names[i],
                     message="ok" if h.usable else h.reason_at(now) or "not usable",
                 )
                 status.values = [
-                    _kv("topic", self.cfg.input_topics[i]),
+                    _kv("topic", self._input_names[i]),
                     _kv("rate_hz", h.rate_hz(now)),
                     _kv("alive", h.alive),
                     _kv("usable", h.usable),

@@ -365,6 +365,11 @@ def _checked_payload(fmt: str, data: Any, topic: str | None) -> tuple[np.ndarray
         raise ImageConversionError(f"{_where(topic)}empty data in a CompressedImage (format {fmt!r})")
     head = _head(buf)
     size = _header_size(head)
+    if size is None and head[:2] == b"\xff\xd8":  # unreadable, or hiding its size from the cap below
+        raise ImageConversionError(
+            f"{_where(topic)}cannot decode CompressedImage data (format {fmt!r}): a JPEG without a readable frame "
+            f"header in its first {_JPEG_MAX_SEGMENTS} segments, not decoded"
+        )
     if size is not None and size[0] * size[1] > MAX_COMPRESSED_PIXELS:
         raise ImageConversionError(
             f"{_where(topic)}CompressedImage header claims {size[1]} x {size[0]} pixels (format {fmt!r}): "

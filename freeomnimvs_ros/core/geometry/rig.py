@@ -24,8 +24,8 @@ from .camera import CameraModel, DoubleSphereCamera, EquidistantCamera, OcamCame
 _LOG = logging.getLogger(__name__)
 # A published inverse polynomial worse than this (pixel -> ray -> pixel, px) is re-fitted from the direct one.
 INV_POLY_REFIT_TOL_PX = 0.02
-# the OmniMVS sets' min depth, taken (with a warning) when a rig YAML gives none: the nearest depth
-# the sweep covers, and the unit of its depth steps
+# the min depth taken (with a warning) when a rig YAML gives none (DESIGN.md's example value): the
+# nearest depth the sweep covers, and the unit of its depth steps
 DEFAULT_MIN_DEPTH_M = 0.5
 
 

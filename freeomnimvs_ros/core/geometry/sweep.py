@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import time
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,6 +75,7 @@ def build_sweep_grid(rig: RigCalibration, erp: ErpConfig, num_invdepth: int) -> 
 # Tables kept in the cache, the most recently used: each is several MB (8 MB at the packaged
 # preset), and a CameraInfo that drifts would otherwise write a new one at every change, for good.
 SWEEP_CACHE_MAX_FILES = 32
+STALE_TMP_S = 3600.0  # a table being written for longer than this was left by a writer that died
 
 
 def default_cache_dir() -> Path:
@@ -97,6 +99,8 @@ def load_or_build_sweep_grid(
                 sweep = SweepGrid(data["grid"], data["valid"], erp, hyps, key)
             _touch(path)  # used now: the last to be pruned
             return sweep
+        except FileNotFoundError:  # pruned by another process meanwhile: a plain miss
+            pass
         # a truncated (BadZipFile), empty (EOFError) or foreign file: rebuild it
         except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
             _LOG.warning("ignoring unreadable sweep cache %s (%s)", path, exc)
@@ -123,17 +127,20 @@ def _touch(path: Path) -> None:
 def prune_sweep_cache(directory: str | os.PathLike[str], keep: int) -> list[Path]:
     """Delete all but the ``keep`` most recently used (modified) sweep tables in ``directory``;
     returns those deleted. Files it cannot delete are left (another user's, a read-only disk)."""
-    tables = []
+    tables, stale = [], []
+    now = time.time()
     for path in Path(directory).glob("sweep_*.npz"):
-        if ".tmp." in path.name:  # another process's table being written
-            continue
         try:
-            tables.append((path.stat().st_mtime, path))
+            mtime = path.stat().st_mtime
         except OSError:  # deleted meanwhile by another process
             continue
+        if ".tmp." not in path.name:
+            tables.append((mtime, path))
+        elif now - mtime > STALE_TMP_S:  # else another process's table, being written
+            stale.append((mtime, path))
     tables.sort(reverse=True)
     deleted = []
-    for _, path in tables[keep:]:
+    for _, path in tables[keep:] + stale:
         try:
             path.unlink()
             deleted.append(path)
