@@ -1492,9 +1492,13 @@ def test_camera_info(ros, scene):
     assert harness.wait_for(lambda: changes() == "1", 5)  # the retry after the failed sweep table is no change
     longer = _equidistant_info(W, H)
     longer.k = [1.01 * v if j in (0, 4) else v for j, v in enumerate(longer.k)]
+    def in_use_logs():
+        return len(harness.error_logs("CameraInfo intrinsics in use", level=Log.INFO))
+
+    in_use = in_use_logs() + 1
     harness.info_pubs[3].publish(longer)
     assert harness.wait_for(lambda: node.calibration_rebuilds == rebuilds + 3, 10)
-    in_use = len(harness.error_logs("CameraInfo intrinsics in use", level=Log.INFO))
+    assert harness.wait_for(lambda: in_use_logs() == in_use, 5)  # logged after the rebuild is counted
     assert not harness.error_logs("its CameraInfo changed", level=Log.WARN)
     harness.info_pubs[3].publish(_equidistant_info(W, H))
     assert harness.wait_for(lambda: node.calibration_rebuilds == rebuilds + 4, 10)
@@ -1502,7 +1506,7 @@ def test_camera_info(ros, scene):
                                                            "30 s: two publishers on one topic", level=Log.WARN), 5)
     assert len(flapping) == 1
     time.sleep(0.3)
-    assert len(harness.error_logs("CameraInfo intrinsics in use", level=Log.INFO)) == in_use
+    assert in_use_logs() == in_use
     assert harness.wait_for(lambda: changes() == "3", 5)
 
 
