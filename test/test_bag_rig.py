@@ -83,9 +83,10 @@ def _printed_poses(printed: str) -> tuple[str, np.ndarray, np.ndarray]:
 
 
 def _write_bag(path, rig, base_from_cam, distortion="equidistant", drop_frame=None, extra_transforms=(),
-               info_topic_type="sensor_msgs/msg/CameraInfo", whole_sensor_roi=False):
+               info_topic_type="sensor_msgs/msg/CameraInfo", whole_sensor_roi=False, damaged=False):
     """/tf_static as two latched publishers send it: the mount in one message (its parent written
-    with a leading slash), the cameras in another."""
+    with a leading slash), the cameras in another. ``damaged``: first a cut-off /tf_static message
+    and a cut-off CameraInfo of camera 1."""
     from rosbags.rosbag2 import Writer
 
     ts = typestore()
@@ -104,6 +105,14 @@ def _write_bag(path, rig, base_from_cam, distortion="equidistant", drop_frame=No
                for i, pose in enumerate(base_from_cam) if f"cam{i + 1}_optical" != drop_frame]
     with Writer(path, version=9) as writer:
         tf_conn = writer.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=ts)
+        conns = {}
+        if damaged:
+            whole = ts.serialize_cdr(types["tf2_msgs/msg/TFMessage"](transforms=[tf("a", "b", MOUNT)]),
+                                     "tf2_msgs/msg/TFMessage")
+            writer.write(tf_conn, 0, bytes(whole[:10]))
+            conns[INFO_TOPICS[0]] = writer.add_connection(INFO_TOPICS[0], "sensor_msgs/msg/CameraInfo", typestore=ts)
+            info = camera_info_msg(rig.cameras[0].camera, 5 * 10**9, "cam1_optical")
+            writer.write(conns[INFO_TOPICS[0]], 1, bytes(ts.serialize_cdr(info, "sensor_msgs/msg/CameraInfo")[:30]))
         for stamp, transforms in ((1, [tf("/base_link", "rig_mount", MOUNT), *extra_transforms]), (2, cameras)):
             writer.write(tf_conn, stamp, ts.serialize_cdr(types["tf2_msgs/msg/TFMessage"](transforms=transforms),
                                                           "tf2_msgs/msg/TFMessage"))
@@ -112,7 +121,7 @@ def _write_bag(path, rig, base_from_cam, distortion="equidistant", drop_frame=No
                 conn = writer.add_connection(topic, info_topic_type, typestore=ts)
                 writer.write(conn, 2, ts.serialize_cdr(types[info_topic_type](data="not a CameraInfo"), info_topic_type))
                 continue
-            conn = writer.add_connection(topic, "sensor_msgs/msg/CameraInfo", typestore=ts)
+            conn = conns.get(topic) or writer.add_connection(topic, "sensor_msgs/msg/CameraInfo", typestore=ts)
             info = camera_info_msg(cam.camera, 5 * 10**9, f"cam{i + 1}_optical")
             info.distortion_model = distortion
             if whole_sensor_roi:  # some drivers give the whole sensor as its roi: no crop
@@ -124,7 +133,8 @@ def _write_bag(path, rig, base_from_cam, distortion="equidistant", drop_frame=No
 def test_the_rig_of_a_bag_puts_every_camera_where_tf_has_it(truth, tmp_path, capsys):
     rig, base_from_rosrig, base_from_cam = truth
     junk = _quaternionless_transform()
-    _write_bag(tmp_path / "rig.bag", rig, base_from_cam, extra_transforms=[junk], whole_sensor_roi=True)
+    _write_bag(tmp_path / "rig.bag", rig, base_from_cam, extra_transforms=[junk], whole_sensor_roi=True,
+               damaged=True)
     out = tmp_path / "my_rig.yaml"
     assert main(["rig", str(tmp_path / "rig.bag"), "--camera-info", *INFO_TOPICS, "--max-fov", "220",
                  "--min-depth", "1.65", "--out", str(out)]) == 0
@@ -132,6 +142,9 @@ def test_the_rig_of_a_bag_puts_every_camera_where_tf_has_it(truth, tmp_path, cap
     printed = captured.out
     # an unrelated transform tf2 would refuse is left out with a warning, not the whole tree
     assert "'base_link' -> 'broken_sensor' left out" in captured.err and "not a rotation" in captured.err
+    # a damaged message is left out, naming it; the next CameraInfo of that camera is the one taken
+    assert "/tf_static: a message at 0.000 s cannot be read" in captured.err
+    assert f"{INFO_TOPICS[0]}: a message at 0.000 s cannot be read" in captured.err and "left out" in captured.err
     made = load_rig(out)
     assert made.num_views == 4 and made.min_depth == pytest.approx(1.65)
     for got, want in zip(made.cameras, rig.cameras):  # the intrinsics of the CameraInfo, as sent

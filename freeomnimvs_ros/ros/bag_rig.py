@@ -100,17 +100,26 @@ def rig_from_bag(
             raise BagToolError("; ".join(wrong))
         wanted_topics = {*camera_info_topics, TF_STATIC_TOPIC}
         # every connection of a topic (a merged bag, one per publisher's QoS), in log-time order
-        for conn, _, raw in reader.messages(connections=[c for c in reader.connections if c.topic in wanted_topics]):
+        for conn, stamp_ns, raw in reader.messages(
+                connections=[c for c in reader.connections if c.topic in wanted_topics]):
+            if conn.topic in infos:
+                continue  # each camera's first CameraInfo is the one
+            try:
+                msg = ts.deserialize_cdr(raw, conn.msgtype)
+            except Exception as exc:  # noqa: BLE001 - a damaged message is left out, as the node leaves it out
+                warnings.append(f"{conn.topic}: a message at {stamp_ns / 1e9:.3f} s cannot be read "
+                                f"({type(exc).__name__}: {exc}): left out")
+                continue
             if conn.topic == TF_STATIC_TOPIC:
-                for tf in ts.deserialize_cdr(raw, conn.msgtype).transforms:
+                for tf in msg.transforms:
                     t, q = tf.transform.translation, tf.transform.rotation
                     try:  # as tf2 does, a transform it cannot take is left out, not the whole tree
                         tree.add(tf.header.frame_id, tf.child_frame_id, (t.x, t.y, t.z), (q.x, q.y, q.z, q.w))
                     except ValueError as exc:
                         warnings.append(f"{TF_STATIC_TOPIC}: {tf.header.frame_id!r} -> {tf.child_frame_id!r} "
                                         f"left out: {exc}")
-            elif conn.topic not in infos:  # each camera's first CameraInfo
-                infos[conn.topic] = ts.deserialize_cdr(raw, conn.msgtype)
+            else:
+                infos[conn.topic] = msg
     finally:
         reader.close()
     cameras, frames = [], []
