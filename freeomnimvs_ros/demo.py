@@ -40,8 +40,9 @@ def _parser() -> argparse.ArgumentParser:
                         help="FreeOmniMVS checkpoint (.pt); 'default': the weights shipped in the package")
     parser.add_argument("--data", default=None, help="OmniMVS-format dataset folder to run on instead of the synthetic frame")
     parser.add_argument("--split", default=None,
-                        help="with --data: the split to take frames from (splits.yaml or the published table: "
-                             "train, val, test); default: every frame that has images")
+                        help="with --data: the split to take frames from (the folder's splits.yaml, e.g. train, "
+                             "val, test, or for a published set's folder its table: train, test); default: every "
+                             "frame that has images")
     parser.add_argument("--frames", type=int, default=1,
                         help="with --data: number of frames (from the first of the split; default 1)")
     parser.add_argument("--out", default="omni_demo_out", help="output folder (default: ./omni_demo_out)")

@@ -278,6 +278,14 @@ def test_published_splits_by_name(tmp_path):
         assert (len(ds), ds.indices[0], ds.indices[-1]) == (count, first, last), name
     train = set(OmniMVSDataset(tmp_path / "omnithings", split="train").indices)
     assert 4097 not in train and 5120 not in train and 5121 in train
+    # a folder only named like a published set is not one: its frames are its own
+    for name in ("sunny_mine", "Sunny-2", "omnithings_small"):
+        root = tmp_path / name
+        write_config(root, _rig(), 1, 10)
+        with pytest.raises(DatasetError, match=f"unknown split 'train' \\(published splits for this name: none"):
+            OmniMVSDataset(root, split="train")
+    write_config(tmp_path / "Sunny", _rig(), 1, 10)
+    assert len(OmniMVSDataset(tmp_path / "Sunny", split="test")) == 300  # the name's case does not matter
 
 
 def test_default_split_file_and_explicit_indices(tmp_path):

@@ -63,6 +63,7 @@ GT_DIR_FMT = "omnidepth_gt_%d"
 GT_FILE_FMT = "%05d.tiff"
 CONFIG_FILE = "config.yaml"
 SPLITS_FILE = "splits.yaml"
+OCC_SUFFIX = "-occ"  # the folder of an occluded copy (DESIGN.md section 6): the same frames, the same splits
 
 
 class DatasetError(ValueError):
@@ -351,11 +352,12 @@ def _parse_split_entry(value: Any, where: str) -> list[int]:
 
 
 def _published_name(name: str) -> str | None:
+    """The published set a folder is, by its exact name or that name's occluded copy (``sunny``,
+    ``Sunny``, ``sunny-occ``); a folder only named like one (``sunny_mine``, ``sunny_single``) is
+    not: its frames are not the published ones, and their table would be a silent wrong split."""
     name = name.lower()
-    for key in PUBLISHED_SPLITS:
-        if name == key or re.match(rf"{key}[^a-z0-9]", name):
-            return key
-    return None
+    base = name[: -len(OCC_SUFFIX)] if name.endswith(OCC_SUFFIX) else name
+    return base if base in PUBLISHED_SPLITS else None
 
 
 def _config_range(rig: RigCalibration, where: str) -> list[int]:
@@ -373,7 +375,7 @@ def _config_range(rig: RigCalibration, where: str) -> list[int]:
 
 def resolve_split(root: str | os.PathLike[str], split: str | None, rig: RigCalibration, name: str | None = None) -> list[int]:
     """Frame indices of ``split``: ``splits.yaml`` first, then the published table for
-    ``name`` (default: the root's folder name, e.g. ``sunny`` or ``sunny-occ``); ``None``
+    ``name`` (default: the root's folder name, exactly ``sunny`` or ``sunny-occ``, ...); ``None``
     or ``"all"`` without an entry means every frame of the config's start..end range."""
     root = Path(root)
     splits_file = root / SPLITS_FILE
@@ -394,7 +396,7 @@ def resolve_split(root: str | os.PathLike[str], split: str | None, rig: RigCalib
     known = sorted(PUBLISHED_SPLITS[published]) if published else []
     raise DatasetError(
         f"{root}: unknown split {split!r} (published splits for this name: {known or 'none'}; "
-        f"add it to {SPLITS_FILE} or pass indices)"
+        f"add it to {SPLITS_FILE})"
     )
 
 
