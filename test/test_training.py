@@ -189,7 +189,9 @@ def test_resume_ignores_another_init_weights_and_says_so(tiny_dataset, tmp_path,
     # a new run from the folder's own final.pt: loaded before the earlier run's files are moved aside
     train(dataclasses.replace(cfg, init_weights=str(first)), TINY, resume=False, show_progress=False)
     out = capsys.readouterr().out
-    assert f"new run from the weights of {first}" in out and (tmp_path / "run" / "final.pt.previous").is_file()
+    moved = tmp_path / "run" / "previous-1" / "final.pt"
+    assert f"new run from the weights of {first}" in out and moved.is_file()
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["train"]["init_weights"] == str(moved)
 
 
 def test_logged_training_mae_ignores_nan_ground_truth(tmp_path):
@@ -239,10 +241,18 @@ def test_a_new_run_in_a_used_folder_moves_the_earlier_runs_files_aside(tiny_data
     first = read_checkpoint(run / "final_ema.pt")
     train(dataclasses.replace(cfg, ema_decay=0.0), TINY, resume=False, show_progress=False)
     out = capsys.readouterr().out
-    assert "moved the earlier run's last.pt to last.pt.previous" in out
-    assert not (run / "final_ema.pt").exists() and (run / "final_ema.pt.previous").is_file()
-    assert torch.equal(*(next(iter(c["state_dict"].values())) for c in (read_checkpoint(run / "final_ema.pt.previous"), first)))
+    assert f"moved the earlier run's last.pt, final.pt, final_ema.pt, log.csv, config.json, loss_curve.png to " \
+           f"{run / 'previous-1'}" in out
+    assert not (run / "final_ema.pt").exists() and (run / "previous-1" / "final_ema.pt").is_file()
+    assert torch.equal(*(next(iter(c["state_dict"].values())) for c in (read_checkpoint(run / "previous-1" /
+                                                                                        "final_ema.pt"), first)))
     assert read_checkpoint(run / "last.pt")["step"] == 2  # the new run's own
+    # its log, config and curve are kept too, and a third run does not overwrite the first's
+    assert json.loads((run / "previous-1" / "config.json").read_text())["train"]["ema_decay"] == 0.5
+    assert len(list(csv.DictReader((run / "previous-1" / "log.csv").open()))) == 2
+    train(cfg, TINY, resume=False, show_progress=False)
+    assert (run / "previous-2" / "last.pt").is_file() and (run / "previous-1" / "final_ema.pt").is_file()
+    assert json.loads((run / "previous-2" / "config.json").read_text())["train"]["ema_decay"] == 0.0
     with pytest.raises(ValueError, match="checkpoint_every"):
         TrainConfig(checkpoint_every=0)
     # user mistakes on the command line: one line, exit status 2
@@ -669,3 +679,38 @@ def test_evaluate_on_the_gt_grid_counts_gt_pixels_and_agrees_with_the_model_grid
     assert on_gt["mae"] == pytest.approx(on_model["mae"], rel=0.05)
     with pytest.raises(ValueError, match="grid"):
         evaluate_dataset(est, str(tiny_dataset), None, None, show_progress=False, grid="full")
+
+
+def test_a_non_finite_step_is_skipped_and_a_diverged_run_stops_with_its_last_good_checkpoint(
+        tiny_dataset, tmp_path, monkeypatch, capsys):
+    """A NaN loss made every weight NaN, and the next checkpoint overwrote the last good one."""
+    import freeomnimvs_ros.core.train as train_mod
+
+    real_loss, calls = train_mod.sequence_loss, []
+
+    def nan_at(bad_steps):
+        def loss(*args, **kwargs):
+            calls.append(1)
+            value = real_loss(*args, **kwargs)
+            return value * float("nan") if len(calls) in bad_steps else value
+        return loss
+
+    cfg = TrainConfig(datasets=(str(tiny_dataset),), split=None, out_dir=str(tmp_path / "run"), epochs=2,
+                      max_steps=3, batch_size=2, checkpoint_every=1, device="cpu")
+    monkeypatch.setattr(train_mod, "sequence_loss", nan_at({2}))
+    model, _ = load_model(train(cfg, TINY, show_progress=False))
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+    assert "step 2: non-finite loss or gradient (nan); the step is skipped (1 so far)" in capsys.readouterr().out
+    rows = list(csv.DictReader((tmp_path / "run" / "log.csv").open()))
+    assert [r["step"] for r in rows] == ["1", "2", "3"] and rows[1]["loss"] == "nan"
+    # one after another: stopped, the last good checkpoint kept
+    calls.clear()
+    monkeypatch.setattr(train_mod, "MAX_NONFINITE_STEPS", 2)
+    monkeypatch.setattr(train_mod, "sequence_loss", nan_at({2, 3, 4}))
+    run = dataclasses.replace(cfg, out_dir=str(tmp_path / "diverging"), max_steps=4)
+    with pytest.raises(train_mod.TrainingDiverged,
+                       match=r"2 steps in a row had a non-finite loss or gradient \(the last at step 3\)"):
+        train(run, TINY, show_progress=False)
+    assert read_checkpoint(tmp_path / "diverging" / "last.pt")["step"] == 2  # the skipped step 2 saved, not 3
+    good, _ = load_model(tmp_path / "diverging" / "last.pt")
+    assert all(torch.isfinite(p).all() for p in good.parameters())

@@ -14,7 +14,6 @@ import csv
 import dataclasses
 import json
 import logging
-import math
 import random
 import sys
 import time
@@ -27,7 +26,7 @@ import torch
 from tqdm import tqdm
 
 from .allocator import keep_large_blocks
-from .checkpoint import load_model, read_checkpoint, save_checkpoint
+from .checkpoint import load_model, save_checkpoint
 from .cli import run_cli
 from .config import ModelConfig, TrainConfig, model_preset, to_dict
 from .data.corruption import corrupt_images
@@ -162,6 +161,34 @@ def _changed_options(saved: dict[str, Any], train_cfg: TrainConfig) -> list[str]
     return [f"{k} {saved[k]!r} -> {now[k]!r}" for k in now if k in saved and k not in _RESUME_SAME and saved[k] != now[k]]
 
 
+MAX_NONFINITE_STEPS = 20  # skipped steps in a row before the run is stopped as diverged
+
+
+class TrainingDiverged(RuntimeError):
+    """Training stopped: one non-finite loss or gradient after another."""
+
+
+RUN_FILES = ("last.pt", "final.pt", "final_ema.pt", "log.csv", "config.json", "loss_curve.png")
+
+
+def _move_earlier_run_aside(out: Path) -> Path | None:
+    """Move an earlier run's files in ``out`` (checkpoints, log, config, curve) into a folder of their
+    own, ``previous-N`` (the first N free), so that a new run neither resumes them nor overwrites its
+    record; returns that folder (None when there was nothing to move)."""
+    present = [name for name in RUN_FILES if (out / name).is_file()]
+    if not present:
+        return None
+    n = 1
+    while (out / f"previous-{n}").exists():
+        n += 1
+    aside = out / f"previous-{n}"
+    aside.mkdir()
+    for name in present:
+        (out / name).rename(aside / name)
+    print(f"moved the earlier run's {', '.join(present)} to {aside}")
+    return aside
+
+
 def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, show_progress: bool = True) -> Path:
     """Run (or resume) a training job; returns the path of the final checkpoint."""
     out = Path(train_cfg.out_dir)
@@ -175,10 +202,11 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
     # loaded before an earlier run's files are moved aside: --init-weights may name this folder's final.pt
     model, payload = load_model(source) if source else (FreeOmniMVS(model_cfg), {})
     if not resuming:  # a new run: an earlier run's files in this folder would be taken for its own
-        for stale in ("last.pt", "final.pt", "final_ema.pt"):
-            if (out / stale).is_file():
-                (out / stale).rename(out / f"{stale}.previous")
-                print(f"moved the earlier run's {stale} to {stale}.previous")
+        aside = _move_earlier_run_aside(out)
+        init = Path(train_cfg.init_weights) if train_cfg.init_weights else None
+        if aside is not None and init is not None and init.resolve().parent == out.resolve() \
+                and (aside / init.name).is_file():  # started from a file just moved: config.json says where it is
+            train_cfg = dataclasses.replace(train_cfg, init_weights=str(aside / init.name))
     if source:
         if to_dict(model.cfg) != to_dict(model_cfg):
             _LOG.warning("using the model config of %s, not the one given", source)
@@ -264,6 +292,7 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
     rng, order, next_batch = _data_streams(state, train_cfg, len(items), steps_per_epoch, step, device)
     start = time.time()
     progress = tqdm(total=total_steps, initial=step, desc="train", disable=not show_progress, dynamic_ncols=True)
+    skipped_steps = nonfinite_run = 0
 
     def checkpoint(path: Path) -> None:
         save_checkpoint(path, model, {
@@ -304,10 +333,26 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
             loss = loss + train_cfg.volume_loss_weight * vol_loss
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
-        optimizer.step()
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
+        # a non-finite loss or gradient (a bad sample, an fp16/bf16 overflow) would make every weight
+        # NaN, and the next checkpoint would overwrite the last good one: the step is skipped instead
+        finite = bool(torch.isfinite(loss)) and bool(torch.isfinite(grad_norm))
+        if finite:
+            optimizer.step()
+            nonfinite_run = 0
+        else:
+            optimizer.zero_grad(set_to_none=True)
+            skipped_steps += 1
+            nonfinite_run += 1
+            progress.write(f"step {step + 1}: non-finite loss or gradient ({loss.item():.4g}); the step is skipped "
+                           f"({skipped_steps} so far)")
+            if nonfinite_run >= MAX_NONFINITE_STEPS:
+                raise TrainingDiverged(
+                    f"{nonfinite_run} steps in a row had a non-finite loss or gradient (the last at step {step + 1}): "
+                    f"training stopped; {last_path} holds the last good checkpoint, resume from it with a lower "
+                    "--lr or in fp32")
         scheduler.step()
-        if ema is not None:
+        if ema is not None and finite:
             ema.update(model)
         step += 1
         with torch.no_grad():
@@ -404,7 +449,11 @@ def _main(argv: Sequence[str] | None) -> int:
         occlusion_prob=args.occlusion_prob, view_dropout_prob=args.view_dropout, iterations=args.iterations,
         mixed_precision=not args.no_mixed_precision, ema_decay=args.ema_decay,
     )
-    final = train(train_cfg, model_cfg, resume=not args.no_resume)
+    try:
+        final = train(train_cfg, model_cfg, resume=not args.no_resume)
+    except TrainingDiverged as exc:
+        print(f"omni_train: stopped: {exc}", file=sys.stderr)
+        return 1
     print(f"final checkpoint: {final}")
     return 0
 
