@@ -401,6 +401,34 @@ def test_train_cli_passes_augmentation_shares_and_refuses_bad_ones(monkeypatch, 
     assert "omni_train: error: train: occlusion_prob must be in [0, 1], got 1.5" in capsys.readouterr().err
 
 
+def test_a_resume_keeps_the_runs_own_options_unless_given(monkeypatch, tmp_path, capsys):
+    """A resume that left out --ema-decay dropped the run's moving average for good, and one that left
+    out --lr or --volume-loss changed the schedule or the loss: the options not given are the run's."""
+    import freeomnimvs_ros.core.train as train_module
+
+    seen: list[TrainConfig] = []
+    monkeypatch.setattr(train_module, "train", lambda cfg, model_cfg, resume: seen.append(cfg) or tmp_path / "f.pt")
+    run = tmp_path / "run"
+    run.mkdir()
+    first = TrainConfig(datasets=(str(tmp_path),), out_dir=str(run), max_lr=3e-4, volume_loss_weight=1.0,
+                        ema_decay=0.998, max_steps=2000, seed=31, iterations=12)
+    save_checkpoint(run / "last.pt", FreeOmniMVS(TINY), {"step": 500, "train_config": json.loads(json.dumps(
+        dataclasses.asdict(first), default=str))})
+    base = ["--data", str(tmp_path), "--out", str(run)]
+    assert train_module.main(base) == 0
+    kept = seen[-1]
+    assert (kept.max_lr, kept.volume_loss_weight, kept.ema_decay, kept.max_steps, kept.seed, kept.iterations) == (
+        3e-4, 1.0, 0.998, 2000, 31, 12)
+    out = capsys.readouterr().out
+    assert f"resuming {run} with the run's own ema_decay 0.998, iterations 12, max_lr 0.0003, max_steps 2000, " \
+           "seed 31, volume_loss_weight 1.0 (give an option to change it)" in out
+    # an option given is the one used; --no-resume is a new run with the defaults
+    assert train_module.main(base + ["--ema-decay", "0", "--lr", "1e-4"]) == 0
+    assert (seen[-1].ema_decay, seen[-1].max_lr, seen[-1].volume_loss_weight) == (0.0, 1e-4, 1.0)
+    assert train_module.main(base + ["--no-resume"]) == 0
+    assert (seen[-1].ema_decay, seen[-1].max_lr, seen[-1].max_steps) == (0.0, TrainConfig.max_lr, None)
+
+
 def test_training_reduces_loss_on_a_fixed_batch():
     """Sanity of the loss/gradient path: a few AdamW steps on one batch lower the sequence loss."""
     from freeomnimvs_ros.core.geometry import build_sweep_grid

@@ -396,31 +396,61 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--fusion", choices=["vct", "mean", "romni"], help="override the preset's fusion")
     p.add_argument("--topk", help="override top-k (1|2|3|none)")
     p.add_argument("--no-context-fuser", action="store_true", help="plain mean context instead of the fuser")
-    p.add_argument("--epochs", type=int, default=TrainConfig.epochs)
-    p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
-    p.add_argument("--lr", type=float, default=TrainConfig.max_lr, help="OneCycle max learning rate")
-    p.add_argument("--seed", type=int, default=TrainConfig.seed)
+    # Options marked UNSET are the run's own on a resume unless given again (the checkpoint's
+    # train_config), TrainConfig's defaults on a new run: a resume that forgot --ema-decay or --lr
+    # would otherwise drop the average or change the schedule.
+    p.add_argument("--epochs", type=int, default=UNSET, help=f"(default {TrainConfig.epochs})")
+    p.add_argument("--max-steps", type=int, default=UNSET, help="stop after this many steps in all (default: none)")
+    p.add_argument("--batch-size", type=int, default=UNSET, help=f"(default {TrainConfig.batch_size})")
+    p.add_argument("--lr", type=float, default=UNSET, help=f"OneCycle max learning rate (default {TrainConfig.max_lr:g})")
+    p.add_argument("--seed", type=int, default=UNSET, help=f"(default {TrainConfig.seed})")
     p.add_argument("--device", default="auto")
-    p.add_argument("--checkpoint-every", type=int, default=TrainConfig.checkpoint_every)
+    p.add_argument("--checkpoint-every", type=int, default=UNSET, help=f"(default {TrainConfig.checkpoint_every})")
     p.add_argument("--no-resume", action="store_true", help="start afresh even if <out>/last.pt exists")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    p.add_argument("--volume-loss", type=float, default=TrainConfig.volume_loss_weight,
-                   help="weight of the auxiliary cross-entropy on the consistency volume (0: off)")
-    p.add_argument("--occlusion-prob", type=float, default=TrainConfig.occlusion_prob,
-                   help="share of samples corrupted by the DESIGN.md section 6 protocol (noise and blur circles)")
-    p.add_argument("--view-dropout", type=float, default=TrainConfig.view_dropout_prob,
-                   help="share of samples with one camera marked absent")
+    p.add_argument("--volume-loss", type=float, default=UNSET,
+                   help="weight of the auxiliary cross-entropy on the consistency volume (0: off; default "
+                        f"{TrainConfig.volume_loss_weight:g})")
+    p.add_argument("--occlusion-prob", type=float, default=UNSET,
+                   help="share of samples corrupted by the DESIGN.md section 6 protocol (noise and blur circles; "
+                        f"default {TrainConfig.occlusion_prob:g})")
+    p.add_argument("--view-dropout", type=float, default=UNSET,
+                   help=f"share of samples with one camera marked absent (default {TrainConfig.view_dropout_prob:g})")
     p.add_argument("--init-weights", default=None,
                    help="checkpoint whose weights (and model config) start a new run; fresh optimiser/schedule")
-    p.add_argument("--iterations", type=int, default=None,
+    p.add_argument("--iterations", type=int, default=UNSET,
                    help="recurrent iterations to train with (default: the model's); also overrides --init-weights' config")
-    p.add_argument("--ema-decay", type=float, default=TrainConfig.ema_decay,
+    p.add_argument("--ema-decay", type=float, default=UNSET,
                    help="also keep an exponential moving average of the weights with this decay per step "
-                        "(e.g. 0.999), written as <out>/final_ema.pt; 0: off")
+                        "(e.g. 0.999), written as <out>/final_ema.pt; 0: off (the default)")
     p.add_argument("--no-mixed-precision", action="store_true",
                    help="train in fp32 even where bf16 autocast is native (CUDA, CPUs with AMX / AVX512-BF16)")
     return p.parse_args(argv)
+
+
+UNSET = object()  # an option not given on the command line
+# omni_train option (argparse dest) -> TrainConfig field, for those a resume keeps unless given
+_RUN_OPTIONS = {
+    "epochs": "epochs", "max_steps": "max_steps", "batch_size": "batch_size", "lr": "max_lr", "seed": "seed",
+    "checkpoint_every": "checkpoint_every", "volume_loss": "volume_loss_weight", "occlusion_prob": "occlusion_prob",
+    "view_dropout": "view_dropout_prob", "iterations": "iterations", "ema_decay": "ema_decay",
+}
+
+
+def _run_options(last_path: Path | None, given: dict[str, Any]) -> dict[str, Any]:
+    """The :data:`_RUN_OPTIONS` fields for TrainConfig: those ``given``, the rest from the run that
+    ``last_path`` resumes (its checkpoint's train_config) or, for a new run, TrainConfig's defaults."""
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in _RUN_OPTIONS.values()}
+    saved: dict[str, Any] = {}
+    if last_path is not None and last_path.is_file():
+        from .checkpoint import read_checkpoint
+
+        saved = {k: v for k, v in (read_checkpoint(last_path).get("train_config") or {}).items() if k in defaults}
+    kept = {k: v for k, v in saved.items() if k not in given and v != defaults[k]}
+    if kept:
+        print(f"resuming {last_path.parent} with the run's own " + ", ".join(f"{k} {v!r}" for k, v in sorted(kept.items()))
+              + " (give an option to change it)")
+    return {**defaults, **saved, **given}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -441,13 +471,11 @@ def _main(argv: Sequence[str] | None) -> int:
     if args.no_context_fuser:
         overrides["context_fuser"] = False
     model_cfg = model_preset(args.preset, **overrides)
+    given = {field: getattr(args, arg) for arg, field in _RUN_OPTIONS.items() if getattr(args, arg) is not UNSET}
     train_cfg = TrainConfig(
         datasets=tuple(args.data), split=None if args.split == "all" else args.split, out_dir=args.out,
-        epochs=args.epochs, max_steps=args.max_steps, batch_size=args.batch_size, max_lr=args.lr, seed=args.seed,
-        device=args.device, checkpoint_every=args.checkpoint_every,
-        volume_loss_weight=args.volume_loss, init_weights=args.init_weights,
-        occlusion_prob=args.occlusion_prob, view_dropout_prob=args.view_dropout, iterations=args.iterations,
-        mixed_precision=not args.no_mixed_precision, ema_decay=args.ema_decay,
+        device=args.device, init_weights=args.init_weights, mixed_precision=not args.no_mixed_precision,
+        **_run_options(Path(args.out) / "last.pt" if not args.no_resume else None, given),
     )
     try:
         final = train(train_cfg, model_cfg, resume=not args.no_resume)
