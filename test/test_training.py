@@ -470,6 +470,12 @@ def test_checkpoint_safe_load_and_config_mismatch(tmp_path):
         load_model(tmp_path / "bad_shape.pt")
     with pytest.raises(CheckpointError, match="not found"):
         load_model(tmp_path / "missing.pt")
+    for key in ("model_config", "state_dict"):  # e.g. a training state written by other code
+        payload = torch.load(path, weights_only=True)
+        del payload[key]
+        torch.save(payload, tmp_path / f"no_{key}.pt")
+        with pytest.raises(CheckpointError, match=f"not a model checkpoint \\(no {key}\\)"):
+            load_model(tmp_path / f"no_{key}.pt")
 
 
 def test_grow_checkpoint_preserves_the_function_and_trains_the_new_inputs(tmp_path, capsys):
@@ -651,6 +657,14 @@ def test_evaluate_cli_writes_metrics_and_pictures(tiny_dataset, tmp_path, capsys
         assert main([*common, *args]) == 2
         err = capsys.readouterr().err
         assert err.startswith("omni_evaluate: error: ") and message in err and "Traceback" not in err, err
+    # a picture that cannot be written (OpenCV says False and went unheard): named, not a traceback
+    import cv2
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(cv2, "imwrite", lambda *args, **kwargs: False)
+        assert main([*common, "--data", str(tiny_dataset), "--split", "all", "--images", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "\nomni_evaluate: error: cannot write " in err and "a full disk, a read-only folder?" in err
 
 
 def test_evaluate_on_the_gt_grid_reads_each_gt_map_once(tiny_dataset, monkeypatch):

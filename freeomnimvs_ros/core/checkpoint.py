@@ -77,6 +77,10 @@ def load_model(path: str | os.PathLike[str], **overrides: Any) -> tuple[FreeOmni
         cfg = model_config_from_dict(cfg_dict)
     except (ConfigError, TypeError) as exc:
         raise CheckpointError(f"{path}: model config does not match this code: {exc}") from None
+    except KeyError as exc:
+        raise CheckpointError(f"{path}: not a model checkpoint (no {exc.args[0]})") from None
+    if "state_dict" not in payload:
+        raise CheckpointError(f"{path}: not a model checkpoint (no state_dict)")
     model = FreeOmniMVS(cfg)
     try:
         model.load_state_dict(payload["state_dict"], strict=True)

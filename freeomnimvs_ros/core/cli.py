@@ -19,8 +19,9 @@ def input_errors() -> tuple[type[BaseException], ...]:
     from .data.omnimvs import DatasetError
     from .geometry.rig import RigCalibrationError
 
-    return (CheckpointError, DatasetError, RigCalibrationError, FileNotFoundError, FileExistsError,
-            NotADirectoryError, IsADirectoryError, PermissionError)
+    # OSError: a missing file, and also an output that cannot be written (a full disk, a read-only
+    # mount): a message naming the path, not a traceback
+    return (CheckpointError, DatasetError, RigCalibrationError, OSError)
 
 
 def user_errors() -> tuple[type[BaseException], ...]:

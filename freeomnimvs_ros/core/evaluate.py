@@ -92,7 +92,9 @@ def evaluate_dataset(
             err = np.abs(invdepth_to_index(pred, min_depth) - invdepth_to_index(gt, min_depth))
             panel = frame_panel(sample.images_u8, pred, gt, colorize_error(err, valid), 1.0 / min_depth)
             out_dir.mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(out_dir / f"{Path(root).name}_{sample.frame:05d}.png"), panel)
+            picture = out_dir / f"{Path(root).name}_{sample.frame:05d}.png"
+            if not cv2.imwrite(str(picture), panel):  # OpenCV says False, it does not raise
+                raise OSError(f"cannot write {picture} (a full disk, a read-only folder?)")
     if too_near_frames:
         # Such ground truth lies beyond the 192-bin index range (index > 191): its errors are
         # unbounded and can dominate MAE/RMSE, so a user should know before comparing numbers.
