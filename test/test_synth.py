@@ -246,7 +246,16 @@ def test_a_folder_takes_no_frames_of_another_recipe_or_split(tmp_path):
     other_scene = SynthRenderer(renderer.rig, dataclasses.replace(renderer.cfg, scene="indoor"))
     with pytest.raises(ValueError, match="scene 'things', not 'indoor'"):
         generate(other_scene, out, seed=0, indices=[3])
+    bigger = SynthRenderer(renderer.rig, dataclasses.replace(renderer.cfg, image_height=2 * renderer.cfg.image_height,
+                                                                 image_width=2 * renderer.cfg.image_width))
+    with pytest.raises(ValueError, match=f"image_height {renderer.cfg.image_height}, not "
+                                         f"{2 * renderer.cfg.image_height}; image_width"):
+        generate(bigger, out, seed=0, indices=[1, 2], resume=True)  # once rewrote config.yaml for the old frames
+    quiet = SynthRenderer(renderer.rig, dataclasses.replace(renderer.cfg, noise_std=0.0))
+    with pytest.raises(ValueError, match="noise_std 1.5, not 0.0"):
+        generate(quiet, out, seed=0, indices=[3])
     assert not (out / "cam1" / "00003.png").exists()  # refused before anything was written
+    assert load_rig(out / "config.yaml").cameras[0].camera.height == renderer.cfg.image_height  # untouched
     assert generate(renderer, out, seed=0, indices=[3], split_name="test") == [3]  # a new frame is fine
 
 

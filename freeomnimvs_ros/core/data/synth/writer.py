@@ -73,13 +73,25 @@ def _merged_range(ds: Mapping[str, Any], start: int, end: int) -> tuple[int, int
     return start, end
 
 
-def _check_same_recipe(root: Path, ds: Mapping[str, Any], seed: int, scene: str) -> None:
-    """Refuse to add frames of another seed or scene to a folder (its dataset block ``ds``): frame
-    ``i`` of one recipe is not frame ``i`` of the other, and ``config.yaml`` could name only one."""
-    for key, value in (("seed", int(seed)), ("scene", scene)):
+def _recipe(renderer: SynthRenderer) -> dict[str, Any]:
+    """What frame ``i`` of a seed depends on beyond the seed: the generator's options and the rig."""
+    return {**dataclasses.asdict(renderer.cfg), "rig": renderer.rig.fingerprint()}
+
+
+def _check_same_recipe(root: Path, ds: Mapping[str, Any], seed: int, renderer: SynthRenderer) -> None:
+    """Refuse to add frames of another seed, scene or recipe (image size, rig, noise, ...) to a folder
+    (its dataset block ``ds``): frame ``i`` of one is not frame ``i`` of the other, and
+    ``config.yaml`` could describe only one (a resume at another --size rewrote it for the old frames)."""
+    for key, value in (("seed", int(seed)), ("scene", renderer.cfg.scene)):
         if key in ds and ds[key] != value:
             raise ValueError(f"{root} holds frames rendered with {key} {ds[key]!r}, not {value!r}: writing "
                              "these there would mix two datasets (choose another --out)")
+    recipe, held = _recipe(renderer), ds.get("synth_recipe")
+    if isinstance(held, Mapping):
+        differ = [f"{k} {held.get(k)!r}, not {v!r}" for k, v in recipe.items() if held.get(k) != v]
+        if differ:
+            raise ValueError(f"{root} holds frames rendered with {'; '.join(differ)}: writing these there would "
+                             "mix two datasets (choose another --out, or the options it was made with)")
 
 
 def _split_table(root: Path) -> dict[str, Any]:
@@ -217,12 +229,12 @@ def generate(
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
     existing = _dataset_block(root)
-    _check_same_recipe(root, existing, seed, renderer.cfg.scene)
+    _check_same_recipe(root, existing, seed, renderer)
     if split_name:  # checked before anything is written
         _check_split_is_new(root, split_name, indices)
     start, end = _merged_range(existing, min(indices), max(indices))
     write_config(root, dataset_rig(renderer), start, end, generator="freeomnimvs_ros synth",
-                 scene=renderer.cfg.scene, seed=int(seed))
+                 scene=renderer.cfg.scene, seed=int(seed), synth_recipe=_recipe(renderer))
     if split_name:
         _record_split(root, split_name, indices)
     views, gt_width = renderer.rig.num_views, renderer.cfg.gt_width
