@@ -793,7 +793,8 @@ def test_ground_truth_of_another_type_is_named_not_skipped_in_silence(checkpoint
     rng = np.random.default_rng(5)
     path = tmp_path / "string_gt"
     with Writer(path, version=8) as writer:
-        cams = [writer.add_connection(f"/omni/cam{v}/image_raw", bag_tools.IMAGE_TYPE, typestore=TS) for v in range(1, 5)]
+        cams = [writer.add_connection(f"/omni/cam{v}/image_raw", bag_tools.IMAGE_TYPE, typestore=TS)
+                for v in range(1, 5)]
         gt = writer.add_connection(bag_tools.GT_TOPIC, string_type, typestore=TS)
         for k in range(2):
             stamp = NS + k * NS // 5

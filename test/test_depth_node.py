@@ -284,7 +284,8 @@ def test_depth_points_confidence_of_one_set(ros, scene):
     offset = time.time() - stamp
     warned = harness.wait_for(lambda: harness.error_logs("s from this node's clock (system time)", level=Log.WARN), 5)
     assert warned and "a bag plays without --clock" in warned[0].msg
-    assert float(re.search(r"the images' stamps are \+(\d+) s", warned[0].msg).group(1)) == pytest.approx(offset, abs=60)
+    claimed = float(re.search(r"the images' stamps are \+(\d+) s", warned[0].msg).group(1))
+    assert claimed == pytest.approx(offset, abs=60)
 
     def stamp_offset():
         status = harness.inference_status()

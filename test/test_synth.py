@@ -231,6 +231,13 @@ def test_cli_is_byte_deterministic_loads_and_resumes(tmp_path, capsys):
     _run_cli(a, "--resume")
     assert "rendered 1 frames" in capsys.readouterr().out
     assert missing.read_bytes() == before
+    # a resume with another --size is one line, not a traceback, and changes nothing
+    config = (a / "config.yaml").read_bytes()
+    assert cli.main(["--scene", "mixed", "--frames", "2", "--seed", "5", "--size", str(2 * H), str(2 * W),
+                     "--out", str(a), "--quiet", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("omni_synth: error: ") and f"image_height {H}, not {2 * H}" in err and "Traceback" not in err
+    assert (a / "config.yaml").read_bytes() == config
 
 
 def test_a_folder_takes_no_frames_of_another_recipe_or_split(tmp_path):

@@ -402,7 +402,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--epochs", type=int, default=UNSET, help=f"(default {TrainConfig.epochs})")
     p.add_argument("--max-steps", type=int, default=UNSET, help="stop after this many steps in all (default: none)")
     p.add_argument("--batch-size", type=int, default=UNSET, help=f"(default {TrainConfig.batch_size})")
-    p.add_argument("--lr", type=float, default=UNSET, help=f"OneCycle max learning rate (default {TrainConfig.max_lr:g})")
+    p.add_argument("--lr", type=float, default=UNSET,
+                   help=f"OneCycle max learning rate (default {TrainConfig.max_lr:g})")
     p.add_argument("--seed", type=int, default=UNSET, help=f"(default {TrainConfig.seed})")
     p.add_argument("--device", default="auto")
     p.add_argument("--checkpoint-every", type=int, default=UNSET, help=f"(default {TrainConfig.checkpoint_every})")
@@ -448,8 +449,8 @@ def _run_options(last_path: Path | None, given: dict[str, Any]) -> dict[str, Any
         saved = {k: v for k, v in (read_checkpoint(last_path).get("train_config") or {}).items() if k in defaults}
     kept = {k: v for k, v in saved.items() if k not in given and v != defaults[k]}
     if kept:
-        print(f"resuming {last_path.parent} with the run's own " + ", ".join(f"{k} {v!r}" for k, v in sorted(kept.items()))
-              + " (give an option to change it)")
+        own = ", ".join(f"{k} {v!r}" for k, v in sorted(kept.items()))
+        print(f"resuming {last_path.parent} with the run's own {own} (give an option to change it)")
     return {**defaults, **saved, **given}
 
 

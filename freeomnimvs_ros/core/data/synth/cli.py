@@ -1,6 +1,6 @@
 """Command line: render a synthetic OmniMVS-format dataset.
 
-python -m freeomnimvs_ros.core.data.synth.cli --scene things --frames 100 --seed 0 \
+omni_synth --scene things --frames 100 --seed 0 \
     --size 384 400 --out /work/data_synth/synth_things [--occlusion] [--preview] [--resume] [--workers N]
 
 --workers N renders in N processes (0: one per available CPU) with files byte-identical to
@@ -23,7 +23,7 @@ from .writer import generate, resolve_workers
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m freeomnimvs_ros.core.data.synth.cli", description=__doc__,
+    p = argparse.ArgumentParser(prog="omni_synth", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scene", choices=["things", "indoor", "outdoor", "mixed"], default="things")
     p.add_argument("--frames", type=int, required=True, help="number of frames")
@@ -60,6 +60,13 @@ def config_from_args(args: argparse.Namespace) -> SynthConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``omni_synth``: user mistakes (another recipe in --out, a missing --rig) are one line, exit 2."""
+    from ...cli import run_cli
+
+    return run_cli("omni_synth", _body, argv)
+
+
+def _body(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     if args.frames < 1:
         raise SystemExit("--frames must be >= 1")
