@@ -356,3 +356,20 @@ def test_a_writer_killed_midway_leaves_no_truncated_file(tmp_path, monkeypatch, 
         else:
             omnimvs.write_gt(target, np.zeros((4, 8), np.float32))
     assert not target.exists() and list(target.parent.iterdir()) == []
+
+
+def test_the_ground_truth_width_is_the_folders_own_when_it_has_one(tmp_path):
+    """omni_synth --gt-size 32 64 writes omnidepth_gt_64: read as the GT, where 640 was assumed and
+    the set had "no ground truth"; the error for a set without the width asked names those it has."""
+    from freeomnimvs_ros.core.config import model_preset
+    from freeomnimvs_ros.core.data.samples import ModelSampleSet
+
+    root = tmp_path / "small_gt"
+    write_config(root, _rig(), 1, 1)
+    write_sample(root, 1, [np.full((H, W), 100, np.uint8)] * 4, np.full((32, 64), 0.1, np.float32))
+    ds = OmniMVSDataset(root)
+    assert ds.has_gt and ds.gt_width == 64 and ds[0].invdepth_gt is not None
+    asked = OmniMVSDataset(root, gt_width=640)
+    assert not asked.has_gt
+    with pytest.raises(ValueError, match=r"no ground truth \(omnidepth_gt_640\).*it has omnidepth_gt_ of widths \[64\]"):
+        ModelSampleSet(asked, model_preset("cpu"))

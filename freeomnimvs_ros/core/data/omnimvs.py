@@ -60,6 +60,7 @@ HOLE_WINDOW = 5  # closing window of the hole mask
 GT_PHI_MAX_DEG = 90.0  # latitude range of the GT files
 DEFAULT_IMG_FMT = "cam%d/%05d.png"
 GT_DIR_FMT = "omnidepth_gt_%d"
+DEFAULT_GT_WIDTH = 640  # the OmniMVS sets' ground truth
 GT_FILE_FMT = "%05d.tiff"
 CONFIG_FILE = "config.yaml"
 SPLITS_FILE = "splits.yaml"
@@ -420,8 +421,8 @@ class OmniMVSDataset:
 
     ``indices`` (explicit frame numbers) or ``split`` (see :func:`resolve_split`)
     choose the frames; ``phi_max_deg`` the GT latitude band; ``gt_width`` the
-    ``omnidepth_gt_<w>`` folder. Without that folder ``has_gt`` is False and the
-    samples' GT fields are None.
+    ``omnidepth_gt_<w>`` folder (None: 640, the OmniMVS sets', or the folder's one other width).
+    Without that folder ``has_gt`` is False and the samples' GT fields are None.
     """
 
     def __init__(
@@ -430,7 +431,7 @@ class OmniMVSDataset:
         split: str | None = None,
         indices: Sequence[int] | None = None,
         phi_max_deg: float = 45.0,
-        gt_width: int = 640,
+        gt_width: int | None = None,
         name: str | None = None,
     ) -> None:
         self.root = Path(root)
@@ -438,6 +439,9 @@ class OmniMVSDataset:
         if not config_path.is_file():
             raise FileNotFoundError(f"dataset config not found: {config_path}")
         self.rig: RigCalibration = load_rig(config_path)
+        if gt_width is None:
+            widths = gt_widths(self.root)
+            gt_width = widths[0] if len(widths) == 1 else DEFAULT_GT_WIDTH
         if gt_width < 2 or gt_width % 2:
             raise ValueError(f"gt_width must be even and >= 2, got {gt_width}")
         latitude_rows(gt_width // 2, phi_max_deg)  # validates phi_max_deg

@@ -139,7 +139,11 @@ class ModelSampleSet:
         if dataset.rig.num_views < 2:
             raise ValueError(f"{dataset.root}: need at least 2 cameras")
         if not dataset.has_gt:
-            raise ValueError(f"{dataset.root}: no ground truth (omnidepth_gt_{dataset.gt_width}) for training/evaluation")
+            from .omnimvs import gt_widths
+
+            others = gt_widths(dataset.root)
+            raise ValueError(f"{dataset.root}: no ground truth (omnidepth_gt_{dataset.gt_width}) for training/"
+                             "evaluation" + (f"; it has omnidepth_gt_ of widths {others}" if others else ""))
         self.dataset = dataset
         self.cfg = cfg
         self.rig = dataset.rig
