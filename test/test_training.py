@@ -14,7 +14,7 @@ import torch
 
 from freeomnimvs_ros.core.checkpoint import CheckpointError, load_model, read_checkpoint, save_checkpoint
 from freeomnimvs_ros.core.config import ErpConfig, ModelConfig, TrainConfig
-from freeomnimvs_ros.core.data.omnimvs import write_config, write_sample
+from freeomnimvs_ros.core.data.omnimvs import DatasetError, write_config, write_sample
 from freeomnimvs_ros.core.data.samples import erp_nearest_lookup, erp_targets, gt_erp, prepare_images
 from freeomnimvs_ros.core.ema import WeightEma
 from freeomnimvs_ros.core.geometry import default_rig_path, erp_lonlat, load_rig
@@ -756,3 +756,16 @@ def test_a_non_finite_step_is_skipped_and_a_diverged_run_stops_with_its_last_goo
     assert read_checkpoint(tmp_path / "diverging" / "last.pt")["step"] == 2  # the skipped step 2 saved, not 3
     good, _ = load_model(tmp_path / "diverging" / "last.pt")
     assert all(torch.isfinite(p).all() for p in good.parameters())
+
+
+def test_a_missing_file_stops_training_before_the_first_step(tiny_dataset, tmp_path):
+    """A frame's missing image once stopped the run at whatever step drew it."""
+    data = tmp_path / "holey"
+    shutil.copytree(tiny_dataset, data)
+    gone = next(iter(sorted((data / "cam3").glob("*.png"))))
+    gone.unlink()
+    cfg = TrainConfig(datasets=(str(data),), split=None, out_dir=str(tmp_path / "run"), epochs=1, batch_size=2,
+                      device="cpu")
+    with pytest.raises(DatasetError, match=rf"1 file\(s\) of split None missing, e\.g\. {gone}"):
+        train(cfg, TINY, show_progress=False)
+    assert not (tmp_path / "run" / "last.pt").exists()

@@ -30,7 +30,7 @@ from .checkpoint import load_model, save_checkpoint
 from .cli import run_cli
 from .config import ModelConfig, TrainConfig, model_preset, to_dict
 from .data.corruption import corrupt_images
-from .data.omnimvs import OmniMVSDataset
+from .data.omnimvs import DatasetError, OmniMVSDataset
 from .data.samples import ModelSample, ModelSampleSet
 from .ema import WeightEma
 from .geometry.sweep import load_or_build_sweep_grid
@@ -81,7 +81,20 @@ def build_sample_sets(datasets: Sequence[str], split: str | None, model_cfg: Mod
     keys = {s.rig.fingerprint() for s in sets}
     if len(keys) > 1:
         raise ValueError("all training datasets must share one rig calibration (the sweep table is per rig)")
+    for s in sets:
+        check_files(s.dataset)
     return sets
+
+
+def check_files(dataset: OmniMVSDataset) -> None:
+    """Every image and GT file of the dataset's frames there, before the first step: a missing one
+    otherwise stops the run at whatever step draws it, hours in. (Sizes are checked when read.)"""
+    missing = [path for index in dataset.indices
+               for path in [*(dataset.image_path(v, index) for v in range(dataset.rig.num_views)), dataset.gt_path(index)]
+               if not path.is_file()]
+    if missing:
+        raise DatasetError(f"{dataset.root}: {len(missing)} file(s) of split {dataset.split!r} missing, e.g. "
+                           + ", ".join(str(p) for p in missing[:3]))
 
 
 def _complete_row(row: dict[str, str | None]) -> bool:
