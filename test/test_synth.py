@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import yaml
 
 from freeomnimvs_ros.core.config import ErpConfig, SynthConfig
 from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset
@@ -264,6 +265,17 @@ def test_a_folder_takes_no_frames_of_another_recipe_or_split(tmp_path):
     assert not (out / "cam1" / "00003.png").exists()  # refused before anything was written
     assert load_rig(out / "config.yaml").cameras[0].camera.height == renderer.cfg.image_height  # untouched
     assert generate(renderer, out, seed=0, indices=[3], split_name="test") == [3]  # a new frame is fine
+    # a folder written before its recipe was kept: its rig (at its size) and its GT width are checked
+    config = yaml.safe_load((out / "config.yaml").read_text())
+    del config["dataset"]["synth_recipe"]
+    (out / "config.yaml").write_text(yaml.safe_dump(config))
+    with pytest.raises(ValueError, match="another rig or image size"):
+        generate(bigger, out, seed=0, indices=[4])
+    wider = SynthRenderer(renderer.rig, dataclasses.replace(renderer.cfg, gt_height=160, gt_width=320))
+    with pytest.raises(ValueError, match=f"ground truth \\[{renderer.cfg.gt_width}\\] wide, not 320"):
+        generate(wider, out, seed=0, indices=[4])
+    assert generate(renderer, out, seed=0, indices=[4]) == [4]  # the same recipe: fine, and kept from now on
+    assert "synth_recipe" in yaml.safe_load((out / "config.yaml").read_text())["dataset"]
 
 
 def test_different_seeds_and_frames_differ(sunny_rig):

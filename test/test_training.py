@@ -333,6 +333,10 @@ def test_train_writes_the_weight_average_and_resumes_it(tiny_dataset, tmp_path, 
     assert any(not torch.equal(averaged["state_dict"][k], weights_4[k]) for k in weights_4)
     model, _ = load_model(tmp_path / "run" / "final_ema.pt")  # a model checkpoint like final.pt
     assert model.cfg == TINY
+    # a further segment without an average: the earlier final_ema.pt goes aside, not beside this run's final.pt
+    train(dataclasses.replace(cfg, max_steps=None, epochs=3, ema_decay=0.0), TINY, show_progress=False)
+    assert not (tmp_path / "run" / "final_ema.pt").exists()
+    assert read_checkpoint(tmp_path / "run" / "previous-1" / "final_ema.pt")["step"] == 4
 
 
 @pytest.mark.parametrize("native", [True, False])
@@ -427,6 +431,14 @@ def test_a_resume_keeps_the_runs_own_options_unless_given(monkeypatch, tmp_path,
     assert (seen[-1].ema_decay, seen[-1].max_lr, seen[-1].volume_loss_weight) == (0.0, 1e-4, 1.0)
     assert train_module.main(base + ["--no-resume"]) == 0
     assert (seen[-1].ema_decay, seen[-1].max_lr, seen[-1].max_steps) == (0.0, TrainConfig.max_lr, None)
+    # 0 lifts a cap the run had (max steps, iterations); the split and fp32 are kept too
+    assert train_module.main(base + ["--max-steps", "0", "--iterations", "0"]) == 0
+    assert (seen[-1].max_steps, seen[-1].iterations, seen[-1].max_lr) == (None, None, 3e-4)
+    save_checkpoint(run / "last.pt", FreeOmniMVS(TINY), {"step": 500, "train_config": json.loads(json.dumps(
+        dataclasses.asdict(dataclasses.replace(first, split="val", mixed_precision=False)), default=str))})
+    assert train_module.main(base) == 0 and (seen[-1].split, seen[-1].mixed_precision) == ("val", False)
+    assert train_module.main(base + ["--split", "all", "--mixed-precision"]) == 0
+    assert (seen[-1].split, seen[-1].mixed_precision) == (None, True)
 
 
 def test_training_reduces_loss_on_a_fixed_batch():
@@ -751,7 +763,8 @@ def test_a_non_finite_step_is_skipped_and_a_diverged_run_stops_with_its_last_goo
     monkeypatch.setattr(train_mod, "sequence_loss", nan_at({2, 3, 4}))
     run = dataclasses.replace(cfg, out_dir=str(tmp_path / "diverging"), max_steps=4)
     with pytest.raises(train_mod.TrainingDiverged,
-                       match=r"2 steps in a row had a non-finite loss or gradient \(the last at step 3\)"):
+                       match=r"2 steps in a row had a non-finite loss or gradient \(the last at step 3\): training "
+                             r"stopped; .*last.pt holds the last good checkpoint"):
         train(run, TINY, show_progress=False)
     assert read_checkpoint(tmp_path / "diverging" / "last.pt")["step"] == 2  # the skipped step 2 saved, not 3
     good, _ = load_model(tmp_path / "diverging" / "last.pt")

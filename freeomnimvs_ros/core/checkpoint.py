@@ -12,6 +12,7 @@ from typing import Any
 
 import torch
 
+from .cli import OutputError
 from .config import ConfigError, ErpConfig, ModelConfig, from_dict, to_dict
 from .model import FreeOmniMVS
 
@@ -52,8 +53,12 @@ def save_checkpoint(path: str | os.PathLike[str], model: FreeOmniMVS, extra: dic
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as exc:  # torch says RuntimeError for a full disk: the path was kept
+        tmp.unlink(missing_ok=True)
+        raise OutputError(f"cannot write the checkpoint {path} (a full disk, a read-only folder?): {exc}") from None
 
 
 def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:

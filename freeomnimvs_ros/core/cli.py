@@ -9,32 +9,43 @@ or split that does not exist, a checkpoint that does not fit, an option value ou
 
 from __future__ import annotations
 
+import errno
 import sys
 from typing import Callable, Sequence
 
+# an OSError with one of these is about the disk a command writes to, not a bug
+_DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EROFS, errno.EDQUOT})
+
+
+class OutputError(OSError):
+    """An output the command cannot write (a full disk, a read-only folder), naming it."""
+
 
 def input_errors() -> tuple[type[BaseException], ...]:
-    """Errors about the files a command was given (omni_bag adds its own to these)."""
+    """Errors about the files a command was given or writes (omni_bag adds its own to these)."""
     from .checkpoint import CheckpointError
     from .data.omnimvs import DatasetError
     from .geometry.rig import RigCalibrationError
 
-    # OSError: a missing file, and also an output that cannot be written (a full disk, a read-only
-    # mount): a message naming the path, not a traceback
-    return (CheckpointError, DatasetError, RigCalibrationError, OSError)
+    return (CheckpointError, DatasetError, RigCalibrationError, OutputError, FileNotFoundError, FileExistsError,
+            NotADirectoryError, IsADirectoryError, PermissionError)
 
 
-def user_errors() -> tuple[type[BaseException], ...]:
-    """:func:`input_errors` and the ``ValueError`` of option checks."""
-    return (*input_errors(), ValueError)
+def is_input_error(exc: BaseException) -> bool:
+    """:func:`input_errors`, or an OSError of a full or read-only disk. Not any OSError: a broken
+    pipe, a socket or a device error is not the user's input, and keeps its traceback."""
+    return isinstance(exc, input_errors()) or (isinstance(exc, OSError) and exc.errno in _DISK_ERRNOS)
 
 
-def run_cli(prog: str, body: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None) -> int:
-    """``body(argv)``, with user errors printed as one line (exit status 2)."""
+def run_cli(prog: str, body: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None,
+            option_errors: tuple[type[BaseException], ...] = (ValueError,)) -> int:
+    """``body(argv)``, with user errors printed as one line (exit status 2): :func:`is_input_error`
+    and ``option_errors`` (the ``ValueError`` of option checks; a command whose own code could
+    raise ValueError for a bug names narrower ones)."""
     try:
         return body(argv)
     except Exception as exc:  # not SystemExit (--help) or KeyboardInterrupt; the types load only now
-        if not isinstance(exc, user_errors()):
+        if not (is_input_error(exc) or isinstance(exc, option_errors)):
             raise
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2

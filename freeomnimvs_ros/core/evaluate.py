@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from .allocator import keep_large_blocks
 from .checkpoint import default_checkpoint_path
-from .cli import run_cli
+from .cli import OutputError, run_cli
 from .config import PRECISIONS
 from .data.omnimvs import DatasetError, OmniMVSDataset
 from .data.samples import ModelSampleSet, erp_nearest_lookup, erp_targets, gt_erp
@@ -94,7 +94,7 @@ def evaluate_dataset(
             out_dir.mkdir(parents=True, exist_ok=True)
             picture = out_dir / f"{Path(root).name}_{sample.frame:05d}.png"
             if not cv2.imwrite(str(picture), panel):  # OpenCV says False, it does not raise
-                raise OSError(f"cannot write {picture} (a full disk, a read-only folder?)")
+                raise OutputError(f"cannot write {picture} (a full disk, a read-only folder?)")
     if too_near_frames:
         # Such ground truth lies beyond the 192-bin index range (index > 191): its errors are
         # unbounded and can dominate MAE/RMSE, so a user should know before comparing numbers.

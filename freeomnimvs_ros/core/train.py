@@ -184,11 +184,14 @@ class TrainingDiverged(RuntimeError):
 RUN_FILES = ("last.pt", "final.pt", "final_ema.pt", "log.csv", "config.json", "loss_curve.png")
 
 
-def _move_earlier_run_aside(out: Path) -> Path | None:
-    """Move an earlier run's files in ``out`` (checkpoints, log, config, curve) into a folder of their
-    own, ``previous-N`` (the first N free), so that a new run neither resumes them nor overwrites its
-    record; returns that folder (None when there was nothing to move)."""
-    present = [name for name in RUN_FILES if (out / name).is_file()]
+def _move_earlier_run_aside(out: Path, names: Sequence[str] = RUN_FILES) -> Path | None:
+    """Move an earlier run's files in ``out`` (checkpoints, log, config, curve; and the
+    ``*.previous`` files older code left) into a folder of their own, ``previous-N`` (the first N
+    free), so that a new run neither resumes them nor overwrites its record; returns that folder
+    (None when there was nothing to move)."""
+    present = [name for name in names if (out / name).is_file()]
+    if names is RUN_FILES:
+        present += sorted(p.name for p in out.glob("*.previous") if p.is_file())
     if not present:
         return None
     n = 1
@@ -323,68 +326,70 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
             **({"cuda_rng": torch.cuda.get_rng_state_all()} if device.type == "cuda" else {}),
         })
 
-    while step < total_steps:
-        if order is None or next_batch >= steps_per_epoch:  # a new epoch
-            order, next_batch = rng.permutation(len(items)), 0
-        b = next_batch
-        next_batch += 1
-        chosen = [items[k] for k in order[b * train_cfg.batch_size : (b + 1) * train_cfg.batch_size]]
-        loaded = [sets[si].load(i) for si, i in chosen]
-        batch = collate([(*augment(s, train_cfg, rng), s) for s in loaded])
-        images = batch["images"].to(device)
-        present = batch["present"].to(device)
-        gt = batch["gt_index"].to(device)
-        mask = batch["mask"].to(device)
-        with autocast(device, precision):
-            output = model(images, grid, grid_valid, view_present=present)
-        predictions = [p.float() for p in output.index_predictions]
-        loss = sequence_loss(predictions, gt, mask, gamma=train_cfg.gamma)
-        vol_loss = None
-        if train_cfg.volume_loss_weight > 0:
-            vol_loss = volume_loss(output.consistency, output.voxel_valid, gt, mask, model_cfg.num_invdepth,
-                                   train_cfg.volume_loss_temperature)
-            loss = loss + train_cfg.volume_loss_weight * vol_loss
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
-        # a non-finite loss or gradient (a bad sample, an fp16/bf16 overflow) would make every weight
-        # NaN, and the next checkpoint would overwrite the last good one: the step is skipped instead
-        finite = bool(torch.isfinite(loss)) and bool(torch.isfinite(grad_norm))
-        if finite:
-            optimizer.step()
-            nonfinite_run = 0
-        else:
+    try:
+        while step < total_steps:
+            if order is None or next_batch >= steps_per_epoch:  # a new epoch
+                order, next_batch = rng.permutation(len(items)), 0
+            b = next_batch
+            next_batch += 1
+            chosen = [items[k] for k in order[b * train_cfg.batch_size : (b + 1) * train_cfg.batch_size]]
+            loaded = [sets[si].load(i) for si, i in chosen]
+            batch = collate([(*augment(s, train_cfg, rng), s) for s in loaded])
+            images = batch["images"].to(device)
+            present = batch["present"].to(device)
+            gt = batch["gt_index"].to(device)
+            mask = batch["mask"].to(device)
+            with autocast(device, precision):
+                output = model(images, grid, grid_valid, view_present=present)
+            predictions = [p.float() for p in output.index_predictions]
+            loss = sequence_loss(predictions, gt, mask, gamma=train_cfg.gamma)
+            vol_loss = None
+            if train_cfg.volume_loss_weight > 0:
+                vol_loss = volume_loss(output.consistency, output.voxel_valid, gt, mask, model_cfg.num_invdepth,
+                                       train_cfg.volume_loss_temperature)
+                loss = loss + train_cfg.volume_loss_weight * vol_loss
             optimizer.zero_grad(set_to_none=True)
-            skipped_steps += 1
-            nonfinite_run += 1
-            progress.write(f"step {step + 1}: non-finite loss or gradient ({loss.item():.4g}); the step is skipped "
-                           f"({skipped_steps} so far)")
-            if nonfinite_run >= MAX_NONFINITE_STEPS:
-                raise TrainingDiverged(
-                    f"{nonfinite_run} steps in a row had a non-finite loss or gradient (the last at step {step + 1}): "
-                    f"training stopped; {last_path} holds the last good checkpoint, resume from it with a lower "
-                    "--lr or in fp32")
-        scheduler.step()
-        if ema is not None and finite:
-            ema.update(model)
-        step += 1
-        with torch.no_grad():
-            err = torch.where(mask, (predictions[-1] - gt).abs(), 0.0)  # gt may be NaN outside the mask
-            mae = err.sum() / mask.sum().clamp_min(1)
-        writer.writerow({
-            "step": step, "epoch": step // steps_per_epoch, "loss": f"{loss.item():.5f}",
-            "mae_last": f"{mae.item():.4f}", "lr": f"{scheduler.get_last_lr()[0]:.3e}",
-            "seconds": f"{time.time() - start:.1f}",
-            "volume_loss": "" if vol_loss is None else f"{vol_loss.item():.4f}",
-        })
-        progress.update(1)
-        progress.set_postfix(loss=f"{loss.item():.3f}", mae=f"{mae.item():.2f}")
-        if step % train_cfg.checkpoint_every == 0:
-            log_file.flush()
-            checkpoint(last_path)
-            plot_loss_curve(log_path, out / "loss_curve.png")
-    progress.close()
-    log_file.close()
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
+            # a non-finite loss or gradient (a bad sample, an fp16/bf16 overflow) would make every weight
+            # NaN, and the next checkpoint would overwrite the last good one: the step is skipped instead
+            finite = bool(torch.isfinite(loss)) and bool(torch.isfinite(grad_norm))
+            if finite:
+                optimizer.step()
+                nonfinite_run = 0
+            else:
+                optimizer.zero_grad(set_to_none=True)
+                skipped_steps += 1
+                nonfinite_run += 1
+                progress.write(f"step {step + 1}: non-finite loss or gradient ({loss.item():.4g}); the step is skipped "
+                               f"({skipped_steps} so far)")
+                if nonfinite_run >= MAX_NONFINITE_STEPS:
+                    kept = (f"{last_path} holds the last good checkpoint: resume from it with a lower --lr or "
+                            "--no-mixed-precision" if last_path.is_file() else "no checkpoint was written yet")
+                    raise TrainingDiverged(f"{nonfinite_run} steps in a row had a non-finite loss or gradient (the "
+                                           f"last at step {step + 1}): training stopped; {kept}")
+            scheduler.step()
+            if ema is not None and finite:
+                ema.update(model)
+            step += 1
+            with torch.no_grad():
+                err = torch.where(mask, (predictions[-1] - gt).abs(), 0.0)  # gt may be NaN outside the mask
+                mae = err.sum() / mask.sum().clamp_min(1)
+            writer.writerow({
+                "step": step, "epoch": step // steps_per_epoch, "loss": f"{loss.item():.5f}",
+                "mae_last": f"{mae.item():.4f}", "lr": f"{scheduler.get_last_lr()[0]:.3e}",
+                "seconds": f"{time.time() - start:.1f}",
+                "volume_loss": "" if vol_loss is None else f"{vol_loss.item():.4f}",
+            })
+            progress.update(1)
+            progress.set_postfix(loss=f"{loss.item():.3f}", mae=f"{mae.item():.2f}")
+            if step % train_cfg.checkpoint_every == 0:
+                log_file.flush()
+                checkpoint(last_path)
+                plot_loss_curve(log_path, out / "loss_curve.png")
+    finally:  # also when a diverged run stops: the log flushed and closed
+        progress.close()
+        log_file.close()
     checkpoint(last_path)
     final = out / "final.pt"
     save_checkpoint(final, model, {"step": step})  # weights + config only: what gets shipped
@@ -394,8 +399,8 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
         save_checkpoint(out / "final_ema.pt", averaged,
                         {"step": step, "ema_decay": ema.decay, "ema_start_step": ema.start_step})
     elif (out / "final_ema.pt").is_file():  # an average of an earlier segment's weights, not of these
-        (out / "final_ema.pt").rename(out / "final_ema.pt.previous")
-        print("moved the earlier final_ema.pt to final_ema.pt.previous (this run keeps no average)")
+        aside = _move_earlier_run_aside(out, ("final_ema.pt",))
+        print(f"(this run keeps no average: the earlier final_ema.pt is in {aside})")
     plot_loss_curve(log_path, out / "loss_curve.png")
     return final
 
@@ -403,7 +408,7 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
 def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="omni_train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", nargs="+", required=True, help="OmniMVS-format dataset folders")
-    p.add_argument("--split", default="train", help="split of each dataset ('all' for every frame)")
+    p.add_argument("--split", default=UNSET, help="split of each dataset ('all' for every frame; default train)")
     p.add_argument("--out", default=TrainConfig.out_dir, help="run directory (checkpoints, log, loss curve)")
     p.add_argument("--preset", default="cpu", help="model preset: cpu | paper")
     p.add_argument("--fusion", choices=["vct", "mean", "romni"], help="override the preset's fusion")
@@ -413,7 +418,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     # train_config), TrainConfig's defaults on a new run: a resume that forgot --ema-decay or --lr
     # would otherwise drop the average or change the schedule.
     p.add_argument("--epochs", type=int, default=UNSET, help=f"(default {TrainConfig.epochs})")
-    p.add_argument("--max-steps", type=int, default=UNSET, help="stop after this many steps in all (default: none)")
+    p.add_argument("--max-steps", type=int, default=UNSET,
+                   help="stop after this many steps in all (0: no cap, the default)")
     p.add_argument("--batch-size", type=int, default=UNSET, help=f"(default {TrainConfig.batch_size})")
     p.add_argument("--lr", type=float, default=UNSET,
                    help=f"OneCycle max learning rate (default {TrainConfig.max_lr:g})")
@@ -433,18 +439,28 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--init-weights", default=None,
                    help="checkpoint whose weights (and model config) start a new run; fresh optimiser/schedule")
     p.add_argument("--iterations", type=int, default=UNSET,
-                   help="recurrent iterations to train with (default: the model's); also overrides --init-weights' config")
+                   help="recurrent iterations to train with (0: the model's, the default); also overrides "
+                        "--init-weights' config")
     p.add_argument("--ema-decay", type=float, default=UNSET,
                    help="also keep an exponential moving average of the weights with this decay per step "
                         "(e.g. 0.999), written as <out>/final_ema.pt; 0: off (the default)")
-    p.add_argument("--no-mixed-precision", action="store_true",
-                   help="train in fp32 even where bf16 autocast is native (CUDA, CPUs with AMX / AVX512-BF16)")
-    return p.parse_args(argv)
+    p.add_argument("--mixed-precision", action=argparse.BooleanOptionalAction, default=UNSET,
+                   help="bf16 autocast where it is native (CUDA, CPUs with AMX / AVX512-BF16; the default); "
+                        "--no-mixed-precision: fp32")
+    args = p.parse_args(argv)
+    # 0 asks for "none" where the option's own value is None (a resume keeps the run's otherwise)
+    for name in ("max_steps", "iterations"):
+        if getattr(args, name) == 0:
+            setattr(args, name, None)
+    if args.split == "all":
+        args.split = None
+    return args
 
 
 UNSET = object()  # an option not given on the command line
 # omni_train option (argparse dest) -> TrainConfig field, for those a resume keeps unless given
 _RUN_OPTIONS = {
+    "split": "split", "mixed_precision": "mixed_precision",
     "epochs": "epochs", "max_steps": "max_steps", "batch_size": "batch_size", "lr": "max_lr", "seed": "seed",
     "checkpoint_every": "checkpoint_every", "volume_loss": "volume_loss_weight", "occlusion_prob": "occlusion_prob",
     "view_dropout": "view_dropout_prob", "iterations": "iterations", "ema_decay": "ema_decay",
@@ -487,8 +503,7 @@ def _main(argv: Sequence[str] | None) -> int:
     model_cfg = model_preset(args.preset, **overrides)
     given = {field: getattr(args, arg) for arg, field in _RUN_OPTIONS.items() if getattr(args, arg) is not UNSET}
     train_cfg = TrainConfig(
-        datasets=tuple(args.data), split=None if args.split == "all" else args.split, out_dir=args.out,
-        device=args.device, init_weights=args.init_weights, mixed_precision=not args.no_mixed_precision,
+        datasets=tuple(args.data), out_dir=args.out, device=args.device, init_weights=args.init_weights,
         **_run_options(Path(args.out) / "last.pt" if not args.no_resume else None, given),
     )
     try:

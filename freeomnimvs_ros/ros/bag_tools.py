@@ -1246,9 +1246,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _is_user_error(exc: BaseException) -> bool:
     from rosbags.rosbag2 import ReaderError, WriterError
 
-    from ..core.cli import input_errors
+    from ..core.cli import is_input_error
 
-    return isinstance(exc, (BagToolError, ReaderError, WriterError, *input_errors()))
+    return isinstance(exc, (BagToolError, ReaderError, WriterError)) or is_input_error(exc)
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -439,8 +439,8 @@ class OmniMVSDataset:
         if not config_path.is_file():
             raise FileNotFoundError(f"dataset config not found: {config_path}")
         self.rig: RigCalibration = load_rig(config_path)
-        if gt_width is None:
-            widths = gt_widths(self.root)
+        if gt_width is None:  # a single folder of a width a GT map can have (h = w / 2)
+            widths = [w for w in gt_widths(self.root) if w >= 2 and w % 2 == 0]
             gt_width = widths[0] if len(widths) == 1 else DEFAULT_GT_WIDTH
         if gt_width < 2 or gt_width % 2:
             raise ValueError(f"gt_width must be even and >= 2, got {gt_width}")

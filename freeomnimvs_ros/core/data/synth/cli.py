@@ -62,8 +62,10 @@ def config_from_args(args: argparse.Namespace) -> SynthConfig:
 def main(argv: list[str] | None = None) -> int:
     """``omni_synth``: user mistakes (another recipe in --out, a missing --rig) are one line, exit 2."""
     from ...cli import run_cli
+    from ...config import ConfigError
 
-    return run_cli("omni_synth", _body, argv)
+    # option checks raise ConfigError; a ValueError of the renderer is a bug and keeps its traceback
+    return run_cli("omni_synth", _body, argv, option_errors=(ConfigError,))
 
 
 def _body(argv: list[str] | None) -> int:

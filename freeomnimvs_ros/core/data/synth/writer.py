@@ -23,7 +23,8 @@ import yaml
 
 from ...config import SynthConfig
 from ...geometry import RigCalibration
-from ..omnimvs import DEFAULT_IMG_FMT, gt_path, write_config, write_sample, write_splits
+from ...geometry.rig import load_rig
+from ..omnimvs import CONFIG_FILE, DEFAULT_IMG_FMT, DatasetError, gt_path, gt_widths, write_config, write_sample, write_splits
 from .render import SynthRenderer
 
 SPLITS_FILE = "splits.yaml"
@@ -84,14 +85,23 @@ def _check_same_recipe(root: Path, ds: Mapping[str, Any], seed: int, renderer: S
     ``config.yaml`` could describe only one (a resume at another --size rewrote it for the old frames)."""
     for key, value in (("seed", int(seed)), ("scene", renderer.cfg.scene)):
         if key in ds and ds[key] != value:
-            raise ValueError(f"{root} holds frames rendered with {key} {ds[key]!r}, not {value!r}: writing "
-                             "these there would mix two datasets (choose another --out)")
+            raise DatasetError(f"{root} holds frames rendered with {key} {ds[key]!r}, not {value!r}: writing "
+                               "these there would mix two datasets (choose another --out)")
     recipe, held = _recipe(renderer), ds.get("synth_recipe")
-    if isinstance(held, Mapping):
-        differ = [f"{k} {held.get(k)!r}, not {v!r}" for k, v in recipe.items() if held.get(k) != v]
-        if differ:
-            raise ValueError(f"{root} holds frames rendered with {'; '.join(differ)}: writing these there would "
-                             "mix two datasets (choose another --out, or the options it was made with)")
+    if isinstance(held, Mapping):  # only what the folder holds: an option added later is no difference
+        differ = [f"{k} {held[k]!r}, not {recipe[k]!r}" for k in held if k in recipe and held[k] != recipe[k]]
+    elif ds:  # a folder written before the recipe was kept: its rig (at its size) and its GT folder
+        differ = []
+        if load_rig(root / CONFIG_FILE).fingerprint() != dataset_rig(renderer).fingerprint():
+            differ.append("another rig or image size (its config.yaml)")
+        widths = gt_widths(root)
+        if widths and renderer.cfg.gt_width not in widths:
+            differ.append(f"ground truth {widths} wide, not {renderer.cfg.gt_width}")
+    else:
+        differ = []
+    if differ:
+        raise DatasetError(f"{root} holds frames rendered with {'; '.join(differ)}: writing these there would "
+                           "mix two datasets (choose another --out, or the options it was made with)")
 
 
 def _split_table(root: Path) -> dict[str, Any]:
@@ -106,7 +116,7 @@ def _check_split_is_new(root: Path, name: str, indices: Sequence[int]) -> None:
     for other, listed in _split_table(root).items():
         shared = sorted(new & set(int(i) for i in (listed or [])))
         if other != name and shared:
-            raise ValueError(f"frames {shared[0]}..{shared[-1]} ({len(shared)}) of split {name!r} are in split "
+            raise DatasetError(f"frames {shared[0]}..{shared[-1]} ({len(shared)}) of split {name!r} are in split "
                              f"{other!r} of {root / SPLITS_FILE} already: the two splits would share frames")
 
 
