@@ -482,6 +482,19 @@ def test_checkpoint_safe_load_and_config_mismatch(tmp_path):
         load_model(tmp_path / "bad_shape.pt")
     with pytest.raises(CheckpointError, match="not found"):
         load_model(tmp_path / "missing.pt")
+    # a full disk: torch raises RuntimeError; named with the path, the old file kept, no .tmp left
+    from freeomnimvs_ros.core.cli import OutputError
+
+    def full(obj, f, *args, **kwargs):
+        open(f, "wb").write(b"partial")
+        raise RuntimeError("PytorchStreamWriter failed writing file data/0: file write failed")
+
+    before = path.read_bytes()
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(torch, "save", full)
+        with pytest.raises(OutputError, match=f"cannot write the checkpoint {path} \\(a full disk"):
+            save_checkpoint(path, model)
+    assert path.read_bytes() == before and not path.with_suffix(".pt.tmp").exists()
     for key in ("model_config", "state_dict"):  # e.g. a training state written by other code
         payload = torch.load(path, weights_only=True)
         del payload[key]
