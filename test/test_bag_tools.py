@@ -806,3 +806,33 @@ def test_ground_truth_of_another_type_is_named_not_skipped_in_silence(checkpoint
                           images=0, show_progress=False)
     assert report.sets == 2 and report.metrics is None
     assert any(n.startswith(f"{bag_tools.GT_TOPIC} is {string_type}, not sensor_msgs/msg/Image") for n in report.notes)
+
+
+def test_a_topic_on_several_connections_is_read_whole(dataset, recorded, checkpoint, tmp_path):
+    """A merged bag, or an MCAP with a channel per publisher, has several connections on one topic:
+    evaluate used to read only the last of each, losing the others' images, CameraInfo and GT."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    never = QosTime(0, 0)
+    best_effort = Qos(QosHistory(1), 5, QosReliability(2), QosDurability(2), never, never, QosLiveliness(1), never,
+                      False)
+    split = tmp_path / "split_bag"
+    with Reader(recorded) as reader, Writer(split, version=9) as writer:
+        for key, value in bag_tools.bag_custom_data(recorded).items():
+            writer.set_custom_data(key, value)
+        first = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=TS) for c in reader.connections}
+        second = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=TS, offered_qos_profiles=[best_effort])
+                  for c in reader.connections}
+        written: dict[int, int] = {}
+        for conn, t, raw in reader.messages():
+            k = written[conn.id] = written.get(conn.id, 0) + 1
+            writer.write((second if k % 2 == 0 else first)[conn.id], t, raw)  # each topic's 2nd frame elsewhere
+    with Reader(split) as reader:
+        assert len(reader.connections) == 2 * len(reader.topics)
+    whole = evaluate_bag(recorded, str(checkpoint), out_dir=tmp_path / "whole", images=0, show_progress=False)
+    report = evaluate_bag(split, str(checkpoint), out_dir=tmp_path / "split", images=0, show_progress=False)
+    assert report.sets == whole.sets == 3 and report.dropped_unmatched == 0
+    assert report.metrics["n_frames"] == 3
+    for key in ("mae", "rmse", "n_valid"):
+        assert report.metrics[key] == pytest.approx(whole.metrics[key], rel=1e-6), key
+    assert report.notes == whole.notes  # the same CameraInfo taken up, nothing named as missing

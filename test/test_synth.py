@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import multiprocessing
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -13,14 +15,14 @@ import pytest
 import yaml
 
 from freeomnimvs_ros.core.config import ErpConfig, SynthConfig
-from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset
+from freeomnimvs_ros.core.data.omnimvs import DatasetError, OmniMVSDataset
 from freeomnimvs_ros.core.data.synth import cli
 from freeomnimvs_ros.core.data.synth.primitives import Kind, Material, Primitive, Scene
 from freeomnimvs_ros.core.data.synth.raycast import cast
 from freeomnimvs_ros.core.data.synth.render import SynthRenderer
 from freeomnimvs_ros.core.data.synth.scene import _contains_origin, random_scene
 from freeomnimvs_ros.core.data.synth.textures import make_bank
-from freeomnimvs_ros.core.data.synth.writer import FrameRenderError, generate, resolve_workers
+from freeomnimvs_ros.core.data.synth.writer import LOCK_FILE, FrameRenderError, generate, resolve_workers
 from freeomnimvs_ros.core.geometry import default_rig_path, erp_rays, load_rig, rig_from_dict
 
 H, W = 96, 100  # fisheye images in tests
@@ -278,6 +280,34 @@ def test_a_folder_takes_no_frames_of_another_recipe_or_split(tmp_path):
     assert "synth_recipe" in yaml.safe_load((out / "config.yaml").read_text())["dataset"]
 
 
+@pytest.mark.skipif(sys.platform == "win32", reason="the lock is POSIX flock")
+def test_a_second_omni_synth_on_one_folder_is_refused_while_the_first_runs(tmp_path):
+    """Two writers would each merge their frame range and split into config.yaml / splits.yaml
+    from what they read first, and one of the records would be lost."""
+    renderer = _renderer(_equidistant_rig())
+    out = tmp_path / "set"
+    generate(renderer, out, seed=0, indices=[1], split_name="train")
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import fcntl, os, sys, time\n"
+         f"f = open({str(out / LOCK_FILE)!r}, 'a+'); fcntl.flock(f, fcntl.LOCK_EX)\n"
+         "f.seek(0); f.truncate(); f.write(f'pid {os.getpid()}'); f.flush(); print('held', flush=True)\n"
+         "time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(DatasetError, match=f"being written by another omni_synth \\(pid {holder.pid}\\)"):
+            generate(renderer, out, seed=0, indices=[2], split_name="test")
+        assert not (out / "cam1" / "00002.png").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    assert generate(renderer, out, seed=0, indices=[2], split_name="test") == [2]  # freed when its holder ended
+    assert yaml.safe_load((out / "splits.yaml").read_text()).keys() >= {"train", "test"}
+    from freeomnimvs_ros.core.data.corruption import corrupt_dataset
+
+    corrupt_dataset(out, tmp_path / "set-occ", seed=0)
+    assert not (tmp_path / "set-occ" / LOCK_FILE).exists()  # no part of the dataset
+
+
 def test_different_seeds_and_frames_differ(sunny_rig):
     r = _renderer(sunny_rig)
     f1, f2, f3 = r.render(0, 1), r.render(0, 2), r.render(1, 1)
@@ -310,7 +340,7 @@ def test_parallel_render_is_byte_identical_and_resumes(tmp_path, capsys):
         files = _files(b)
         assert {Path("config.yaml"), Path("splits.yaml"), Path("cam4/00004.png")} <= set(files)
         assert _files(a) == files  # images, GT, config.yaml, splits.yaml, preview.png
-    assert len(_files(par)) == 4 * 5 + 3
+    assert len(_files(par)) == 4 * 5 + 4  # and omni_synth's lock file, left empty
     # resume: only the two incomplete frames are rendered again, to the same bytes
     before = _files(par)
     (par / "cam2" / "00002.png").unlink()

@@ -18,7 +18,7 @@ import numpy as np
 from ..core.config import SelfMaskConfig
 from ..core.geometry.rig import RigCalibration, RigCamera, load_rig
 from ..core.self_mask import SelfMask, SelfMaskError, StillPixels
-from .bag_tools import BagToolError, _choose_image_topics, _open_reader, bag_image_to_array, typestore
+from .bag_tools import CAMERA_TYPES, BagToolError, _choose_image_topics, _open_reader, bag_image_to_array, typestore
 from .camera_info import CameraInfoError, check_image_size
 
 __all__ = ["MasksFromBag", "check_outputs", "describe", "mask_path", "masks_from_bag", "write_masked_rig",
@@ -65,7 +65,7 @@ def masks_from_bag(bag: str | Path, rig_path: str | Path, image_topics: Sequence
         if len(topics) != rig.num_views:
             raise BagToolError(f"{len(topics)} image topics ({', '.join(topics)}) for the {rig.num_views} cameras of "
                                f"{rig_path}: pass --image-topics, one per rig camera, in rig order")
-        conns = [c for c in reader.connections if c.topic in topics]
+        conns = [c for c in reader.connections if c.topic in topics and c.msgtype in CAMERA_TYPES]
         counts = {t: sum(c.msgcount for c in conns if c.topic == t) for t in topics}
         chosen = {t: _chosen_indices(n, cfg.frames) for t, n in counts.items()}
         seen = dict.fromkeys(topics, 0)

@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import importlib
 import math
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
-from .bag_tools import BagToolError, _open_reader, offered_qos_profiles
+from .bag_tools import BagToolError, _open_reader, offered_qos_profiles, stderr_warning
 
 if TYPE_CHECKING:
     from rclpy.context import Context
@@ -104,10 +103,6 @@ def _wait_until(deadline: float, stop: threading.Event) -> bool:
             return False
 
 
-def _stderr_warning(text: str) -> None:
-    print(f"omni_bag: warning: {text}", file=sys.stderr)
-
-
 def play_bag(
     bag: str | Path,
     rate: float = 1.0,
@@ -118,7 +113,7 @@ def play_bag(
     context: Context | None = None,
     show_progress: bool = False,
     stop: threading.Event | None = None,
-    warn: Callable[[str], None] = _stderr_warning,
+    warn: Callable[[str], None] = stderr_warning,
 ) -> PlayStats:
     """Publish the messages of ``bag`` in log-time order; returns what was published.
 
@@ -133,7 +128,7 @@ def play_bag(
     if not (math.isfinite(start_delay) and start_delay >= 0):
         raise BagToolError(f"--start-delay must be >= 0 seconds, got {start_delay}")
     stop = stop if stop is not None else threading.Event()
-    reader = _open_reader(bag)
+    reader = _open_reader(bag, warn)
     try:
         conns = _select_connections(reader, topics)
         if not conns:

@@ -57,7 +57,7 @@ import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 __all__ = [
     "BagToolError",
@@ -241,10 +241,15 @@ def depth_to_invdepth(depth: Any):
 # ------------------------------------------------------------------ bag access
 
 
-def _open_reader(path: str | Path):
+def stderr_warning(text: str) -> None:
+    """The bag tools' default ``warn``: one line on stderr."""
+    print(f"omni_bag: warning: {text}", file=sys.stderr)
+
+
+def _open_reader(path: str | Path, warn: Callable[[str], None] = stderr_warning):
     """A rosbags Reader of the bag folder (or storage file) ``path``, opened. A folder without its
     metadata.yaml (a recording that was killed) is read through its one storage file, which rosbags
-    reads without metadata, with a warning."""
+    reads without metadata, with a warning to ``warn``."""
     from rosbags.rosbag2 import Reader
 
     path = Path(path)
@@ -253,8 +258,8 @@ def _open_reader(path: str | Path):
     if path.is_dir() and not (path / "metadata.yaml").exists():
         storage = sorted(path.glob("*.db3")) + sorted(path.glob("*.mcap"))
         if len(storage) == 1:
-            print(f"omni_bag: warning: {path} has no metadata.yaml (a recording that was killed, or one still "
-                  f"going?): reading {storage[0].name} directly", file=sys.stderr)
+            warn(f"{path} has no metadata.yaml (a recording that was killed, or one still going?): reading "
+                 f"{storage[0].name} directly")
             path = storage[0]
     reader = Reader(path)
     reader.open()
@@ -566,24 +571,30 @@ def _natural_key(text: str) -> list[Any]:
 
 
 def _choose_image_topics(reader: Any, image_topics: Sequence[str] | None) -> list[str]:
-    available = {c.topic: c.msgtype for c in reader.connections}
+    available: dict[str, set[str]] = {}  # topic -> its connections' types (a topic may have several)
+    for c in reader.connections:
+        available.setdefault(c.topic, set()).add(c.msgtype)
+
+    def types(topic: str) -> str:
+        return ", ".join(sorted(available[topic]))
+
     if image_topics:
         missing = [t for t in image_topics if t not in available]
         if missing:
             raise BagToolError(f"image topics not in the bag: {', '.join(missing)} (bag topics: {', '.join(sorted(available))})")
-        wrong = [t for t in image_topics if available[t] not in CAMERA_TYPES]
+        wrong = [t for t in image_topics if not available[t] & set(CAMERA_TYPES)]
         if wrong:
             raise BagToolError(
-                f"not sensor_msgs/Image or CompressedImage topics: {', '.join(f'{t} ({available[t]})' for t in wrong)}")
+                f"not sensor_msgs/Image or CompressedImage topics: {', '.join(f'{t} ({types(t)})' for t in wrong)}")
         return list(image_topics)
     # raw images when the bag has them, else compressed ones (a bag may hold both for the same camera)
     for msgtype in CAMERA_TYPES:
-        topics = sorted((t for t, m in available.items() if m == msgtype and t not in NOT_CAMERA_TOPICS),
+        topics = sorted((t for t, m in available.items() if msgtype in m and t not in NOT_CAMERA_TOPICS),
                         key=_natural_key)
         if topics:
             break
     if not topics:
-        listed = ", ".join(f"{t} ({m})" for t, m in sorted(available.items())) or "none"
+        listed = ", ".join(f"{t} ({types(t)})" for t in sorted(available)) or "none"
         raise BagToolError(f"the bag has no camera image topics (sensor_msgs/Image other than "
                            f"{', '.join(NOT_CAMERA_TOPICS)}, or CompressedImage); topics: {listed}")
     # the rig order is read from the camera numbers in the names (cam1..cam4, camera_0..): names
@@ -645,18 +656,20 @@ def _mask_entries(custom: dict[str, str]) -> dict[int, str]:
             if key.startswith(prefix) and key[len(prefix):].isdigit()}
 
 
-def _frame_period_s(reader: Any, img_conns: Sequence[Any]) -> float | None:
-    """Shortest mean message period of the camera topics over the bag (log time), None if unknown."""
+def _frame_period_s(reader: Any, image_counts: Sequence[int]) -> float | None:
+    """Shortest mean message period of the cameras (``image_counts``: each one's images) over the bag
+    (log time), None if unknown."""
     span_s = (reader.end_time - 1 - reader.start_time) / _NS if reader.message_count else 0.0  # end: one past
-    periods = [span_s / (c.msgcount - 1) for c in img_conns if c.msgcount > 1]
+    periods = [span_s / (count - 1) for count in image_counts if count > 1]
     return min(periods) if periods and span_s > 0 else None
 
 
-def _first_image_sizes(reader: Any, img_conns: Sequence[Any]) -> list[tuple[int, int] | None]:
-    """(height, width) of each camera's first usable image (decodable, stamp set), None if it has none."""
+def _first_image_sizes(reader: Any, img_conns: Sequence[Any], stream_of: dict[int, int],
+                       num_views: int) -> list[tuple[int, int] | None]:
+    """(height, width) of each camera's first usable image (decodable, stamp set), None if it has none
+    (``stream_of``: connection id -> camera)."""
     ts = typestore()
-    stream_of = {c.id: i for i, c in enumerate(img_conns)}
-    sizes: list[tuple[int, int] | None] = [None] * len(img_conns)
+    sizes: list[tuple[int, int] | None] = [None] * num_views
     for conn, _, raw in reader.messages(img_conns):
         i = stream_of[conn.id]
         if sizes[i] is not None:
@@ -804,9 +817,13 @@ def evaluate_bag(
                 f"the bag has {len(topics)} camera image topics ({', '.join(topics)}) but the rig "
                 f"({rig_source}) has {rig.num_views} cameras; pass --image-topics (one per rig camera, in rig order) or --rig"
             )
-        conns = {c.topic: c for c in reader.connections}
-        img_conns = [conns[t] for t in topics]
-        stream_of = {c.id: i for i, c in enumerate(img_conns)}
+        # a topic may have several connections (an MCAP channel per publisher, a merged bag): all are read
+        conns: dict[str, list[Any]] = {}
+        for c in reader.connections:
+            conns.setdefault(c.topic, []).append(c)
+        stream_of = {c.id: i for i, t in enumerate(topics) for c in conns[t] if c.msgtype in CAMERA_TYPES}
+        img_conns = [c for c in reader.connections if c.id in stream_of]
+        image_counts = [sum(c.msgcount for c in img_conns if stream_of[c.id] == i) for i in range(len(topics))]
         report.notes.append("rig order: " + ", ".join(f"camera {i + 1} = {t}" for i, t in enumerate(topics)))
         if rig_source == "packaged":
             report.notes.append("no rig in the bag and no --rig: the packaged Sunny rig's calibration and "
@@ -814,16 +831,19 @@ def evaluate_bag(
         masked = [str(c.cam_id) for c in rig.cameras if c.invalid_pixels is not None]
         if masked:
             report.notes.append(f"invalid_mask applied to camera{'s' if len(masked) > 1 else ''} {', '.join(masked)}")
-        period = _frame_period_s(reader, img_conns)
+        period = _frame_period_s(reader, image_counts)
         if period is not None and slop >= period / 2:
             report.notes.append(f"--slop {slop:g} s is at least half the frame period ({period:.4f} s): a set "
                                 "may join a camera's frame with a neighbour of the right one: for triggered cameras use a slop well "
                                 "below half the period (free-running ones need this much, up to 3/4 of it for four)")
-        gt_conn = conns.get(GT_TOPIC)
-        if gt_conn is not None and gt_conn.msgtype != IMAGE_TYPE:
-            report.notes.append(f"{GT_TOPIC} is {gt_conn.msgtype}, not {IMAGE_TYPE} (32FC1 inverse depth, as "
-                                "record-dataset writes it): no ground truth read, no metrics")
-            gt_conn = None
+        gt_conns = [c for c in conns.get(GT_TOPIC, []) if c.msgtype == IMAGE_TYPE]
+        gt_ids = {c.id for c in gt_conns}
+        other_gt_types = sorted({c.msgtype for c in conns.get(GT_TOPIC, []) if c.msgtype != IMAGE_TYPE})
+        if other_gt_types:
+            report.notes.append(f"{GT_TOPIC} is {', '.join(other_gt_types)}, not {IMAGE_TYPE} (32FC1 inverse depth, "
+                                "as record-dataset writes it): " + (
+                                    "no ground truth read, no metrics" if not gt_conns else
+                                    f"only its {IMAGE_TYPE} messages are read"))
         bad = report.bad_messages
 
         def count_bad(topic: str, problem: str) -> None:
@@ -848,8 +868,10 @@ def evaluate_bag(
             for i, t in enumerate(topics):
                 base = t.removesuffix("/compressed")  # <camera>/image_raw/compressed -> <camera>/camera_info
                 name = base.rsplit("/", 1)[0] + "/camera_info"
-                if name in conns and conns[name].msgtype == INFO_TYPE:
-                    info_conns[conns[name].id] = (i, name)
+                for c in conns.get(name, []):
+                    if c.msgtype == INFO_TYPE:
+                        info_conns[c.id] = (i, name)
+            info_cameras = {i for i, _ in info_conns.values()}
             done: set[int] = set()
             applied: list[int] = []  # cameras whose intrinsics came from their CameraInfo
             if info_conns:
@@ -858,9 +880,9 @@ def evaluate_bag(
                 # when the YAML is another camera's (the packaged rig). The estimator is built once,
                 # before the replay, so the sizes are read up front from each camera's first usable
                 # image; a camera without one keeps the YAML, as the node would (it never applies it).
-                image_hw = _first_image_sizes(reader, img_conns)
+                image_hw = _first_image_sizes(reader, img_conns, stream_of, len(topics))
                 read: dict[int, int] = {}  # connection id -> messages read
-                for conn, _, raw in reader.messages([conns[n] for _, n in info_conns.values()]):
+                for conn, _, raw in reader.messages([c for c in reader.connections if c.id in info_conns]):
                     i, name = info_conns[conn.id]
                     read[conn.id] = read.get(conn.id, 0) + 1
                     if i in done:
@@ -886,7 +908,7 @@ def evaluate_bag(
                     except CameraInfoError as exc:
                         count_bad(name, str(exc))
                     done.add(i)
-                    if len(done) == len(info_conns):
+                    if len(done) == len(info_cameras):
                         break
             if applied:
                 which = ", ".join(str(i + 1) for i in sorted(applied))
@@ -902,7 +924,7 @@ def evaluate_bag(
             report.notes.append(f"precision {estimator.precision} (asked: {precision}): depth and metrics differ "
                                 "slightly from fp32's (--precision fp32, the default)")
         max_inv = 1.0 / rig.min_depth
-        acc = MetricAccumulator(min_depth=rig.min_depth) if gt_conn is not None else None
+        acc = MetricAccumulator(min_depth=rig.min_depth) if gt_conns else None
 
         out_dir.mkdir(parents=True, exist_ok=True)  # before the output bag: a bad --out leaves nothing behind
         if write_bag is not None:
@@ -918,7 +940,7 @@ def evaluate_bag(
         metrics_frames: list[dict[str, Any]] = []
         # as the node: without a white level, say once per camera when 16-bit images look like 10/12-bit
         # data; judged after 30 images as the node does, or after all of a shorter bag's
-        probes = None if image_white_level else [LowBitDepthProbe(max(1, min(30, c.msgcount))) for c in img_conns]
+        probes = None if image_white_level else [LowBitDepthProbe(max(1, min(30, count))) for count in image_counts]
         low_bits: dict[int, list[str]] = {}  # bits -> topics
 
         def finish(entry: dict[str, Any], gt_full: Any | None) -> None:
@@ -992,7 +1014,7 @@ def evaluate_bag(
 
         info_conns_by_camera = {i: name for i, name in info_conns.values()}
         info_read: dict[int, int] = {}  # connection id -> CameraInfo messages read in the replay
-        wanted = img_conns + ([gt_conn] if gt_conn is not None else []) + [conns[n] for n in info_conns_by_camera.values()]
+        wanted = img_conns + gt_conns + [c for c in reader.connections if c.id in info_conns]
         total = sum(c.msgcount for c in wanted)
         for conn, log_time, raw in tqdm(reader.messages(wanted), total=total, desc=f"evaluate {bag.name}",
                                         disable=not show_progress):
@@ -1014,7 +1036,7 @@ def evaluate_bag(
                 count_bad(conn.topic, f"undecodable ({exc})")
                 continue
             stamp = header_stamp_ns(msg)
-            if gt_conn is not None and conn.id == gt_conn.id:
+            if conn.id in gt_ids:
                 try:
                     depth = bag_image_to_array(msg, conn.topic)
                     if msg.encoding != "32FC1" or depth.shape[1] != 2 * depth.shape[0]:
@@ -1077,7 +1099,7 @@ def evaluate_bag(
             entry = {"n": report.sets, "stamp": set_stamp, "invdepth": result.invdepth, "kept": ~dropped,
                      "picture": list(matched.items) if report.sets < images else None}
             report.sets += 1
-            if gt_conn is None:
+            if not gt_conns:
                 finish(entry, None)
                 continue
             match = nearest(gts, set_stamp)
@@ -1311,7 +1333,7 @@ def _run_rig(args: argparse.Namespace) -> int:
 
     made = rig_from_bag(args.bag, args.camera_info, args.max_fov, args.min_depth, args.parent_frame)
     for warning in made.warnings:
-        print(f"omni_bag: warning: {warning}", file=sys.stderr)
+        stderr_warning(warning)
     command = (f"omni_bag rig {Path(args.bag).name} --camera-info {' '.join(args.camera_info)} "
                f"--max-fov {args.max_fov:g} --min-depth {args.min_depth:g}")
     out = write_rig_yaml(made.rig, args.out, command)
@@ -1341,7 +1363,7 @@ def _run_mask(args: argparse.Namespace) -> int:
     made = masks_from_bag(args.bag, args.rig, args.image_topics, cfg, keep_rig_masks=not args.replace,
                           image_white_level=args.image_white_level, show_progress=not args.quiet)
     for warning in made.warnings:
-        print(f"omni_bag: warning: {warning}", file=sys.stderr)
+        stderr_warning(warning)
     command = " ".join([
         f"omni_bag mask {Path(args.bag).name} --rig {Path(args.rig).name}",
         *([f"--image-topics {' '.join(args.image_topics)}"] if args.image_topics else []),

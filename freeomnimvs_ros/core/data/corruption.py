@@ -171,8 +171,9 @@ def corrupt_dataset(
     dataset = OmniMVSDataset(src, indices=indices)
     dst.mkdir(parents=True, exist_ok=True)
     for entry in src.iterdir():
-        # preview.png shows a clean frame of the source (a training one): in the copy it would mislead
-        if entry.is_file() and entry.name not in (SPLITS_FILE, "preview.png"):
+        # preview.png shows a clean frame of the source (a training one): in the copy it would mislead;
+        # hidden files (omni_synth's lock) are no part of the dataset
+        if entry.is_file() and entry.name not in (SPLITS_FILE, "preview.png") and not entry.name.startswith("."):
             shutil.copy2(entry, dst / entry.name)
     for cam in dataset.rig.cameras:  # invalid masks in subfolders (masks/cam1.png) too: the copy masks alike
         mask = Path(cam.invalid_mask).expanduser() if cam.invalid_mask else None

@@ -54,10 +54,20 @@ def pixels_per_degree_at_centre(camera: CameraModel) -> float:
     return float(np.mean([np.linalg.norm(px[1] - px[0]), np.linalg.norm(px[2] - px[0])]))
 
 
+def _both_rays(reference: CameraModel, other: CameraModel,
+               px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The rays (..., 3) and validity (...) that each of two cameras gives the pixels ``px`` (..., 2)."""
+    rays, valid = reference.unproject(px)
+    rays_other, valid_other = other.unproject(px)
+    return rays, valid, rays_other, valid_other
+
+
 def _shift_and_direction(reference: CameraModel, reference_rotation: np.ndarray, other: CameraModel,
-                         other_rotation: np.ndarray, px: np.ndarray, keep: np.ndarray) -> tuple[float, float]:
+                         other_rotation: np.ndarray, px: np.ndarray, keep: np.ndarray,
+                         both_rays: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> tuple[float, float]:
     """Two calibrations of one camera (``other`` at ``reference``'s image size; each rotation its
-    camera -> rig), over the pixels ``px`` (..., 2) where ``keep`` (...) and both see a ray:
+    camera -> rig), over the pixels ``px`` (..., 2) where ``keep`` (...) and both see a ray
+    (``both_rays``: :func:`_both_rays` of those pixels):
 
     - the mean distance (px) between where the two put a ray: the intrinsics alone;
     - the angle (deg) between the rays the two give a pixel, in the rig frame, that
@@ -65,8 +75,7 @@ def _shift_and_direction(reference: CameraModel, reference_rotation: np.ndarray,
       not a mean: a turn by x moves the rays square to its axis by x, those along it not at all.
 
     inf for both where the two share no ray."""
-    rays, valid = reference.unproject(px)
-    rays_other, valid_other = other.unproject(px)
+    rays, valid, rays_other, valid_other = both_rays
     keep = keep & valid & valid_other
     dirs = np.einsum("ij,...j->...i", reference_rotation, rays)[keep]
     dirs_other = np.einsum("ij,...j->...i", other_rotation, rays_other)[keep]
@@ -134,8 +143,9 @@ def intrinsics_offset(rig: RigCalibration, index: int, camera: CameraModel,
     if not unmasked.any():
         return None
     eye = np.eye(3)
-    offset_px, direction_deg = _shift_and_direction(
-        rig_camera, eye, camera.scaled(rig_camera.height, rig_camera.width), eye, px, unmasked)
+    scaled = camera.scaled(rig_camera.height, rig_camera.width)
+    offset_px, direction_deg = _shift_and_direction(rig_camera, eye, scaled, eye, px, unmasked,
+                                                    _both_rays(rig_camera, scaled, px))
     to_images = camera.width / rig_camera.width
     step_deg, _ = depth_step_parallax(rig)
     return IntrinsicsOffset(rig_cam.cam_id, offset_px * to_images, direction_deg, step_deg,
@@ -248,8 +258,8 @@ def _ray_differences(ref: RigCamera, oth: RigCamera, oth_rotation: np.ndarray, s
     ``stride``-th pixel of the reference's image, leaving out those masked in either."""
     ref_cam, oth_cam = ref.camera, oth.camera.scaled(ref.camera.height, ref.camera.width)
     px = strided_pixels(ref_cam, stride)  # (h', w', 2) (x, y) at the reference's size
-    _, valid = ref_cam.unproject(px)
-    _, valid_other = oth_cam.unproject(px)
+    both_rays = _both_rays(ref_cam, oth_cam, px)
+    _, valid, _, valid_other = both_rays
     masked = ref.invalid_at(px)
     scale = np.array([oth.camera.width / ref_cam.width, oth.camera.height / ref_cam.height])
     masked_other = oth.invalid_at((px + 0.5) * scale - 0.5)  # the pixels at the other's own size
@@ -262,7 +272,7 @@ def _ray_differences(ref: RigCamera, oth: RigCamera, oth_rotation: np.ndarray, s
         notes.append(f"camera {ref.cam_id} is masked everywhere: its intrinsics are not compared, its direction "
                      "is its rotation alone")
         return math.nan, math.nan
-    return _shift_and_direction(ref_cam, ref.rotation, oth_cam, oth_rotation, px, keep)
+    return _shift_and_direction(ref_cam, ref.rotation, oth_cam, oth_rotation, px, keep, both_rays)
 
 
 def compare_rigs(reference: RigCalibration, other: RigCalibration, align: bool = False,
