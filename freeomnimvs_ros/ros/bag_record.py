@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
-from .bag_play import _import_rclpy, _stderr_warning, message_class
-from .bag_tools import BagToolError, _new_writer, _opened
+from .bag_play import _import_rclpy, message_class
+from .bag_tools import BagToolError, _new_writer, _opened, stderr_warning
 from .msg_definitions import add_installed_types, definition_dirs
 
 if TYPE_CHECKING:
@@ -108,7 +108,7 @@ def record_bag(
     context: Context | None = None,
     show_progress: bool = False,
     stop: threading.Event | None = None,
-    warn: Callable[[str], None] = _stderr_warning,
+    warn: Callable[[str], None] = stderr_warning,
     info: Callable[[str], None] = lambda text: None,
     use_sim_time: bool = False,
 ) -> RecordStats:
