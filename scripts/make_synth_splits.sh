@@ -11,15 +11,18 @@
 #   ROOT/synth_outdoor     test 1-50                                    seed 2
 #   ROOT/synth_outdoor-occ
 #   ROOT/synth_mixed       train 1-600 (MIXED_TRAIN; none if 0)           seed 3
+#   ROOT/synth_things2     train 1-1600 (THINGS2_TRAIN; none if 0)        seed 4: more things scenes,
+#                          rendered for run 32 (earlier runs trained on synth_things + synth_mixed)
 # The val split picks between training runs, so the test split stays unseen until the end.
-# About 2550 frames: ~17 min at the measured 140 frames/min on one core (~25 min under load; the
-# shipped weights' last runs, 19 and 21-27, trained on these sets; runs 1-18 on those of commit a655bc8, before
-# the things enclosure fix). Re-running resumes (complete frames are skipped).
+# About 4150 frames: ~30 min at the measured 140 frames/min on one core (~45 min under load; the
+# shipped weights' last runs, 19 and 21-31, trained on these sets but synth_things2; runs 1-18 on those of
+# commit a655bc8, before the things enclosure fix). Re-running resumes (complete frames are skipped).
 # JOBS=N renders with N worker processes (--workers N, one thread each; 0 = every available CPU):
 # byte-identical output, speed-up about linear in free cores (expected ~17 min / JOBS plus a few
 # seconds of worker start-up per call, e.g. JOBS=16 on a 16-core box: ~1-2 min).
 # Env: PYTHON (default: the checkout's .venv/bin/python, as .ci/run creates it), JOBS (1), SIZE ("384 400"), THINGS_TRAIN (1600),
-#      THINGS_TEST (100), THINGS_TEST_START (2001), THINGS_VAL (150), THINGS_VAL_START (1801), INDOOR_TEST (50), OUTDOOR_TEST (50), MIXED_TRAIN (600).
+#      THINGS_TEST (100), THINGS_TEST_START (2001), THINGS_VAL (150), THINGS_VAL_START (1801), INDOOR_TEST (50), OUTDOOR_TEST (50), MIXED_TRAIN (600),
+#      THINGS2_TRAIN (1600).
 set -euo pipefail
 
 here="$(cd "$(dirname "$0")/.." && pwd)"
@@ -35,6 +38,7 @@ THINGS_VAL="${THINGS_VAL:-150}"
 INDOOR_TEST="${INDOOR_TEST:-50}"
 OUTDOOR_TEST="${OUTDOOR_TEST:-50}"
 MIXED_TRAIN="${MIXED_TRAIN:-600}"
+THINGS2_TRAIN="${THINGS2_TRAIN:-1600}"
 
 cd "$here"
 export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1  # one thread per process
@@ -50,5 +54,8 @@ synth --scene indoor --seed 1 --frames "$INDOOR_TEST" --split-name test --out "$
 synth --scene outdoor --seed 2 --frames "$OUTDOOR_TEST" --split-name test --out "$ROOT/synth_outdoor" --occlusion --preview
 if [ "$MIXED_TRAIN" -gt 0 ]; then
   synth --scene mixed --seed 3 --frames "$MIXED_TRAIN" --split-name train --out "$ROOT/synth_mixed" --preview
+fi
+if [ "$THINGS2_TRAIN" -gt 0 ]; then
+  synth --scene things --seed 4 --frames "$THINGS2_TRAIN" --split-name train --out "$ROOT/synth_things2" --preview
 fi
 echo "synthetic splits ready under $ROOT"
