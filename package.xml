@@ -11,7 +11,10 @@
   <maintainer email="maintainer@example.com">FreeOmniMVS ROS maintainers</maintainer>
   <license>Apache-2.0</license>
 
-  <buildtool_depend>ament_python</buildtool_depend>
+  <!-- colcon builds an ament_python package with setuptools (setup.py). No buildtool_depend on
+       ament_python: it is no rosdep key, and `rosdep install` stops at it (ros2cli#428 removed it
+       from `ros2 pkg create`'s template); the build type is the export below. -->
+  <buildtool_depend>python3-setuptools</buildtool_depend>
 
   <exec_depend>rclpy</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>

@@ -40,7 +40,8 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument(
             "params_file",
             default_value=PathJoinSubstitution([FindPackageShare(PACKAGE), "config", "depth_node.yaml"]),
-            description="YAML parameters file of depth_node (ros__parameters under '/**' or 'depth_node')",
+            description="YAML parameters file of depth_node (ros__parameters under '/**', or 'depth_node' at the root "
+                        "and '/<namespace>/depth_node' in a namespace)",
         ),
         DeclareLaunchArgument(
             "use_sim_time", default_value="false",

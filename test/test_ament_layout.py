@@ -160,7 +160,8 @@ def test_package_xml_is_format3_ament_python_with_runtime_deps():
     maintainer = root.find("maintainer")
     assert maintainer is not None and maintainer.get("email") and maintainer.text.strip()
     assert root.findtext("export/build_type") == "ament_python"
-    assert "ament_python" in {e.text for e in root.findall("buildtool_depend")}
+    # every key must resolve for `rosdep install` without -r: ament_python is no rosdep key
+    assert {e.text for e in root.findall("buildtool_depend")} == {"python3-setuptools"}
     exec_depends = {e.text for e in root.findall("exec_depend")}
     assert REQUIRED_EXEC_DEPENDS <= exec_depends, REQUIRED_EXEC_DEPENDS - exec_depends
     assert "python3-pytest" in {e.text for e in root.findall("test_depend")}

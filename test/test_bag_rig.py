@@ -83,10 +83,12 @@ def _printed_poses(printed: str) -> tuple[str, np.ndarray, np.ndarray]:
 
 
 def _write_bag(path, rig, base_from_cam, distortion="equidistant", drop_frame=None, extra_transforms=(),
-               info_topic_type="sensor_msgs/msg/CameraInfo", whole_sensor_roi=False, damaged=False):
+               info_topic_type="sensor_msgs/msg/CameraInfo", whole_sensor_roi=False, damaged=False,
+               foreign_on_cam2=False):
     """/tf_static as two latched publishers send it: the mount in one message (its parent written
     with a leading slash), the cameras in another. ``damaged``: first a cut-off /tf_static message
-    and a cut-off CameraInfo of camera 1."""
+    and a cut-off CameraInfo of camera 1. ``foreign_on_cam2``: camera 2's CameraInfo topic also
+    has a connection of another type, with a message before its first CameraInfo (a merged bag)."""
     from rosbags.rosbag2 import Writer
 
     ts = typestore()
@@ -113,6 +115,9 @@ def _write_bag(path, rig, base_from_cam, distortion="equidistant", drop_frame=No
             conns[INFO_TOPICS[0]] = writer.add_connection(INFO_TOPICS[0], "sensor_msgs/msg/CameraInfo", typestore=ts)
             info = camera_info_msg(rig.cameras[0].camera, 5 * 10**9, "cam1_optical")
             writer.write(conns[INFO_TOPICS[0]], 1, bytes(ts.serialize_cdr(info, "sensor_msgs/msg/CameraInfo")[:30]))
+        if foreign_on_cam2:
+            other = writer.add_connection(INFO_TOPICS[1], "std_msgs/msg/String", typestore=ts)
+            writer.write(other, 1, ts.serialize_cdr(types["std_msgs/msg/String"](data="x"), "std_msgs/msg/String"))
         for stamp, transforms in ((1, [tf("/base_link", "rig_mount", MOUNT), *extra_transforms]), (2, cameras)):
             writer.write(tf_conn, stamp, ts.serialize_cdr(types["tf2_msgs/msg/TFMessage"](transforms=transforms),
                                                           "tf2_msgs/msg/TFMessage"))
@@ -134,7 +139,7 @@ def test_the_rig_of_a_bag_puts_every_camera_where_tf_has_it(truth, tmp_path, cap
     rig, base_from_rosrig, base_from_cam = truth
     junk = _quaternionless_transform()
     _write_bag(tmp_path / "rig.bag", rig, base_from_cam, extra_transforms=[junk], whole_sensor_roi=True,
-               damaged=True)
+               damaged=True, foreign_on_cam2=True)
     out = tmp_path / "my_rig.yaml"
     assert main(["rig", str(tmp_path / "rig.bag"), "--camera-info", *INFO_TOPICS, "--max-fov", "220",
                  "--min-depth", "1.65", "--out", str(out)]) == 0

@@ -826,6 +826,8 @@ def test_a_topic_on_several_connections_is_read_whole(dataset, recorded, checkpo
         written: dict[int, int] = {}
         for conn, t, raw in reader.messages():
             k = written[conn.id] = written.get(conn.id, 0) + 1
+            if conn.topic == "/omni/cam1/camera_info" and k == 2:
+                raw = b"\x00\x01 not a CameraInfo"  # on the second connection, after the one judged first
             writer.write((second if k % 2 == 0 else first)[conn.id], t, raw)  # each topic's 2nd frame elsewhere
     with Reader(split) as reader:
         assert len(reader.connections) == 2 * len(reader.topics)
@@ -835,4 +837,7 @@ def test_a_topic_on_several_connections_is_read_whole(dataset, recorded, checkpo
     assert report.metrics["n_frames"] == 3
     for key in ("mae", "rmse", "n_valid"):
         assert report.metrics[key] == pytest.approx(whole.metrics[key], rel=1e-6), key
-    assert report.notes == whole.notes  # the same CameraInfo taken up, nothing named as missing
+    assert report.bad_messages == {"/omni/cam1/camera_info": 1} and not whole.bad_messages  # read once, counted once
+    damaged = [n for n in report.notes if n.startswith("/omni/cam1/camera_info: undecodable")]
+    assert len(damaged) == 1 and [n for n in report.notes if n not in damaged] == whole.notes  # else the same
+    assert report.calibration_changes == whole.calibration_changes == 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import multiprocessing
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -15,14 +16,14 @@ import pytest
 import yaml
 
 from freeomnimvs_ros.core.config import ErpConfig, SynthConfig
-from freeomnimvs_ros.core.data.omnimvs import DatasetError, OmniMVSDataset
+from freeomnimvs_ros.core.data.omnimvs import WRITER_LOCK_FILE, DatasetError, OmniMVSDataset
 from freeomnimvs_ros.core.data.synth import cli
 from freeomnimvs_ros.core.data.synth.primitives import Kind, Material, Primitive, Scene
 from freeomnimvs_ros.core.data.synth.raycast import cast
 from freeomnimvs_ros.core.data.synth.render import SynthRenderer
 from freeomnimvs_ros.core.data.synth.scene import _contains_origin, random_scene
 from freeomnimvs_ros.core.data.synth.textures import make_bank
-from freeomnimvs_ros.core.data.synth.writer import LOCK_FILE, FrameRenderError, generate, resolve_workers
+from freeomnimvs_ros.core.data.synth.writer import FrameRenderError, generate, resolve_workers
 from freeomnimvs_ros.core.geometry import default_rig_path, erp_rays, load_rig, rig_from_dict
 
 H, W = 96, 100  # fisheye images in tests
@@ -289,12 +290,13 @@ def test_a_second_omni_synth_on_one_folder_is_refused_while_the_first_runs(tmp_p
     generate(renderer, out, seed=0, indices=[1], split_name="train")
     holder = subprocess.Popen(
         [sys.executable, "-c", "import fcntl, os, sys, time\n"
-         f"f = open({str(out / LOCK_FILE)!r}, 'a+'); fcntl.flock(f, fcntl.LOCK_EX)\n"
-         "f.seek(0); f.truncate(); f.write(f'pid {os.getpid()}'); f.flush(); print('held', flush=True)\n"
+         f"f = open({str(out / WRITER_LOCK_FILE)!r}, 'a+'); fcntl.flock(f, fcntl.LOCK_EX)\n"
+         "f.seek(0); f.truncate(); f.write(f'omni_synth (pid {os.getpid()} on here)'); f.flush()\n"
+         "print('held', flush=True)\n"
          "time.sleep(60)"], stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
-        with pytest.raises(DatasetError, match=f"being written by another omni_synth \\(pid {holder.pid}\\)"):
+        with pytest.raises(DatasetError, match=f"being written by another omni_synth \\(pid {holder.pid} on here\\)"):
             generate(renderer, out, seed=0, indices=[2], split_name="test")
         assert not (out / "cam1" / "00002.png").exists()
     finally:
@@ -305,7 +307,32 @@ def test_a_second_omni_synth_on_one_folder_is_refused_while_the_first_runs(tmp_p
     from freeomnimvs_ros.core.data.corruption import corrupt_dataset
 
     corrupt_dataset(out, tmp_path / "set-occ", seed=0)
-    assert not (tmp_path / "set-occ" / LOCK_FILE).exists()  # no part of the dataset
+    assert not (tmp_path / "set-occ" / WRITER_LOCK_FILE).read_text()  # its own lock, released (empty) ...
+    corrupt_dataset(out, tmp_path / "set-occ", seed=0)  # ... so the copy can be made again
+    # what a writer leaves in the file names it: its command, process and host
+    import socket
+
+    from freeomnimvs_ros.core.data.omnimvs import dataset_writer_lock
+
+    with dataset_writer_lock(out, "a test"):
+        assert (out / WRITER_LOCK_FILE).read_text() == f"a test (pid {os.getpid()} on {socket.gethostname()})\n"
+        with pytest.raises(DatasetError, match="being written by another a test"):  # one writer, this process too
+            corrupt_dataset(tmp_path / "set-occ", out, seed=0)
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="the lock is POSIX flock")
+def test_a_folder_that_cannot_be_locked_is_written_with_a_warning(tmp_path, monkeypatch, caplog):
+    """Some NFS mounts refuse flock (ENOLCK): omni_synth must still run there, as before the lock."""
+    import errno
+    import fcntl
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    with caplog.at_level("WARNING"):
+        assert generate(_renderer(_equidistant_rig()), tmp_path / "set", seed=0, indices=[1]) == [1]
+    assert "cannot be locked (No locks available): writing it unlocked" in caplog.text
 
 
 def test_different_seeds_and_frames_differ(sunny_rig):
@@ -340,7 +367,7 @@ def test_parallel_render_is_byte_identical_and_resumes(tmp_path, capsys):
         files = _files(b)
         assert {Path("config.yaml"), Path("splits.yaml"), Path("cam4/00004.png")} <= set(files)
         assert _files(a) == files  # images, GT, config.yaml, splits.yaml, preview.png
-    assert len(_files(par)) == 4 * 5 + 4  # and omni_synth's lock file, left empty
+    assert len(_files(par)) == 4 * 5 + 4  # and the writer lock file, left empty
     # resume: only the two incomplete frames are rendered again, to the same bytes
     before = _files(par)
     (par / "cam2" / "00002.png").unlink()

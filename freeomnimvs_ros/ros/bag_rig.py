@@ -90,18 +90,21 @@ def rig_from_bag(
     warnings: list[str] = []
     reader = _open_reader(bag)
     try:
-        types = {c.topic: c.msgtype for c in reader.connections}
+        types: dict[str, set[str]] = {}  # topic -> its connections' types (a topic may have several)
+        for c in reader.connections:
+            types.setdefault(c.topic, set()).add(c.msgtype)
         missing = [t for t in [*camera_info_topics, TF_STATIC_TOPIC] if t not in types]
         if missing:
             raise BagToolError(f"{bag} lacks {', '.join(missing)} (it has {', '.join(sorted(types)) or 'no topic'})")
-        wrong = [f"{t} is {types[t]}, not {want}" for t, want in
-                 [*((t, INFO_TYPE) for t in camera_info_topics), (TF_STATIC_TOPIC, TF_TYPE)] if types[t] != want]
+        want_type = {**{t: INFO_TYPE for t in camera_info_topics}, TF_STATIC_TOPIC: TF_TYPE}
+        wrong = [f"{t} is {', '.join(sorted(types[t]))}, not {want}" for t, want in want_type.items()
+                 if want not in types[t]]
         if wrong:
             raise BagToolError("; ".join(wrong))
-        wanted_topics = {*camera_info_topics, TF_STATIC_TOPIC}
-        # every connection of a topic (a merged bag, one per publisher's QoS), in log-time order
+        # every connection of a topic of the type wanted (a merged bag, one per publisher's QoS), in
+        # log-time order
         for conn, stamp_ns, raw in reader.messages(
-                connections=[c for c in reader.connections if c.topic in wanted_topics]):
+                connections=[c for c in reader.connections if want_type.get(c.topic) == c.msgtype]):
             if conn.topic in infos:
                 continue  # each camera's first CameraInfo is the one
             try:

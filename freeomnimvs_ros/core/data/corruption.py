@@ -23,13 +23,16 @@ import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import TYPE_CHECKING, Literal, Sequence
 
 import cv2
 import numpy as np
 import yaml
 
 from ..config import CorruptionConfig
+
+if TYPE_CHECKING:
+    from .omnimvs import OmniMVSDataset
 
 OcclusionKind = Literal["noise", "blur"]
 
@@ -160,9 +163,7 @@ def corrupt_dataset(
     Returns the indices written. Only those frames exist in the copy: its
     splits and "all" name them and no others.
     """
-    from .omnimvs import (  # local: avoid an import cycle
-        SPLITS_FILE, OmniMVSDataset, gt_path, gt_widths, resolve_split, write_image, write_splits,
-    )
+    from .omnimvs import OmniMVSDataset, dataset_writer_lock  # local: avoid an import cycle
 
     src = Path(src_root)
     dst = Path(dst_root)
@@ -170,9 +171,18 @@ def corrupt_dataset(
         raise ValueError(f"corrupt_dataset: destination {dst} is the source itself")
     dataset = OmniMVSDataset(src, indices=indices)
     dst.mkdir(parents=True, exist_ok=True)
+    with dataset_writer_lock(dst, "corrupted copy"):
+        return _write_corrupted_copy(dataset, src, dst, seed, config)
+
+
+def _write_corrupted_copy(dataset: OmniMVSDataset, src: Path, dst: Path, seed: int,
+                          config: CorruptionConfig | None) -> list[int]:
+    """:func:`corrupt_dataset`'s writing, with ``dst``'s writer lock held."""
+    from .omnimvs import SPLITS_FILE, gt_path, gt_widths, resolve_split, write_image, write_splits
+
     for entry in src.iterdir():
         # preview.png shows a clean frame of the source (a training one): in the copy it would mislead;
-        # hidden files (omni_synth's lock) are no part of the dataset
+        # hidden files (the writer's lock) are no part of the dataset
         if entry.is_file() and entry.name not in (SPLITS_FILE, "preview.png") and not entry.name.startswith("."):
             shutil.copy2(entry, dst / entry.name)
     for cam in dataset.rig.cameras:  # invalid masks in subfolders (masks/cam1.png) too: the copy masks alike

@@ -289,6 +289,53 @@ def write_sample(
     return paths
 
 
+WRITER_LOCK_FILE = ".writer.lock"  # held by the one process writing a dataset folder (omni_synth, an -occ copy)
+
+
+@contextlib.contextmanager
+def dataset_writer_lock(root: str | os.PathLike[str], writer: str) -> Iterator[None]:
+    """Hold ``root``'s :data:`WRITER_LOCK_FILE` while ``writer`` (a name for the messages) writes
+    it: a second writer would merge its frame range and splits into config.yaml / splits.yaml
+    from a stale read, and one of the two records would be lost. The OS frees the lock when the
+    process ends, however it ends. Where the file system cannot lock (some NFS mounts), or off
+    POSIX, the folder is written unlocked, with a warning."""
+    import logging
+    import socket
+
+    root = Path(root)
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        yield
+        return
+    try:
+        handle = open(root / WRITER_LOCK_FILE, "a+")
+    except OSError as exc:
+        raise DatasetError(f"cannot write into {root}: {exc.strerror or exc}") from None
+    with handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            raise DatasetError(f"{root} is being written by another {holder}: run one writer per folder, "
+                               "or wait for it to finish") from None
+        except OSError as exc:  # ENOLCK, EOPNOTSUPP, EINVAL: no locks on this file system
+            logging.getLogger(__name__).warning("%s: the folder cannot be locked (%s): writing it unlocked; run "
+                                                "one writer per folder", root, exc.strerror or exc)
+            yield
+            return
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{writer} (pid {os.getpid()} on {socket.gethostname()})\n")
+        handle.flush()
+        try:
+            yield
+        finally:
+            handle.truncate(0)
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def write_config(
     root: str | os.PathLike[str],
     rig: RigCalibration,

@@ -24,11 +24,13 @@ import yaml
 from ...config import SynthConfig
 from ...geometry import RigCalibration
 from ...geometry.rig import load_rig
-from ..omnimvs import CONFIG_FILE, DEFAULT_IMG_FMT, DatasetError, gt_path, gt_widths, write_config, write_sample, write_splits
+from ..omnimvs import (
+    CONFIG_FILE, DEFAULT_IMG_FMT, DatasetError, dataset_writer_lock, gt_path, gt_widths, write_config, write_sample,
+    write_splits,
+)
 from .render import SynthRenderer
 
 SPLITS_FILE = "splits.yaml"
-LOCK_FILE = ".omni_synth.lock"  # held while an omni_synth writes the folder
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -219,35 +221,6 @@ def _render_parallel(
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-@contextlib.contextmanager
-def _folder_lock(root: Path) -> Iterator[None]:
-    """Hold ``root``'s :data:`LOCK_FILE` for one writer: a second omni_synth on the same folder would
-    merge its frame range and splits into config.yaml / splits.yaml from a stale read, and one
-    of the two records would be lost. The OS frees the lock when the process ends, however it ends."""
-    try:
-        import fcntl
-    except ImportError:  # not POSIX: no lock, as documented (one omni_synth per folder)
-        yield
-        return
-    with open(root / LOCK_FILE, "a+") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.seek(0)
-            holder = handle.read().strip() or "another process"
-            raise DatasetError(f"{root} is being written by another omni_synth ({holder}): run one per folder, "
-                               "or wait for it to finish") from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"pid {os.getpid()}\n")
-        handle.flush()
-        try:
-            yield
-        finally:
-            handle.truncate(0)
-            fcntl.flock(handle, fcntl.LOCK_UN)
-
-
 def generate(
     renderer: SynthRenderer,
     out: str | os.PathLike[str],
@@ -268,7 +241,7 @@ def generate(
     workers = resolve_workers(workers)
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
-    with _folder_lock(root):
+    with dataset_writer_lock(root, "omni_synth"):
         return _generate_locked(renderer, root, seed, indices, resume, split_name, progress, workers)
 
 
