@@ -841,3 +841,18 @@ def test_a_topic_on_several_connections_is_read_whole(dataset, recorded, checkpo
     damaged = [n for n in report.notes if n.startswith("/omni/cam1/camera_info: undecodable")]
     assert len(damaged) == 1 and [n for n in report.notes if n not in damaged] == whole.notes  # else the same
     assert report.calibration_changes == whole.calibration_changes == 0
+    # two overlapping recordings merged: every message on both connections; each frame counts once
+    doubled = tmp_path / "doubled_bag"
+    with Reader(recorded) as reader, Writer(doubled, version=9) as writer:
+        for key, value in bag_tools.bag_custom_data(recorded).items():
+            writer.set_custom_data(key, value)
+        first = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=TS) for c in reader.connections}
+        second = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=TS, offered_qos_profiles=[best_effort])
+                  for c in reader.connections}
+        for conn, t, raw in reader.messages():
+            writer.write(first[conn.id], t, raw)
+            writer.write(second[conn.id], t + 1, raw)
+    twice = evaluate_bag(doubled, str(checkpoint), out_dir=tmp_path / "twice", images=0, show_progress=False)
+    assert twice.sets == 3 and twice.duplicates == 12 + 3 and twice.metrics["n_frames"] == 3  # images and GT
+    assert twice.metrics["mae"] == pytest.approx(whole.metrics["mae"], rel=1e-6)
+    assert "15 duplicate messages read once" in twice.summary() and whole.duplicates == 0

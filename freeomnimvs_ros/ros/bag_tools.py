@@ -50,6 +50,7 @@ Conventions of the bags written here
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import math
 import os
@@ -522,6 +523,7 @@ class EvalReport:
     inference_errors: int = 0
     dropped_unmatched: int = 0  # images that found no complete set
     gt_unmatched: int = 0  # GT messages without an estimated set within the slop
+    duplicates: int = 0  # images / GT a topic held twice (two overlapping recordings merged): read once
     sets_without_gt: int = 0
     gt_too_near: int = 0  # frames whose GT is nearer than the rig's min depth (outside the sweep)
     written: int = 0  # /omni/depth messages in --write-bag
@@ -540,6 +542,8 @@ class EvalReport:
             parts.append(f"{bad} bad messages skipped ({', '.join(f'{t}: {n}' for t, n in self.bad_messages.items())})")
         if self.dropped_unmatched:
             parts.append(f"{self.dropped_unmatched} images without a complete set")
+        if self.duplicates:
+            parts.append(f"{self.duplicates} duplicate messages read once")
         if self.inference_errors:
             parts.append(f"{self.inference_errors} inference errors")
         if self.metrics is not None:
@@ -564,6 +568,9 @@ class EvalReport:
         if self.written:
             parts.append(f"{self.written} depth maps written")
         return "; ".join(parts)
+
+
+_DUPLICATE_WINDOW = 64  # latest stamps per camera (and GT) a repeated stamp is looked for among
 
 
 def _natural_key(text: str) -> list[Any]:
@@ -1016,6 +1023,8 @@ def evaluate_bag(
         info_read: dict[int, int] = {}  # connection id -> CameraInfo messages read in the replay
         wanted = img_conns + gt_conns + [c for c in reader.connections if c.id in info_conns]
         total = sum(c.msgcount for c in wanted)
+        # camera or "gt" -> its latest (stamp, connection id)
+        recent_stamps: dict[int | str, collections.deque[tuple[int, int]]] = {}
         for conn, log_time, raw in tqdm(reader.messages(wanted), total=total, desc=f"evaluate {bag.name}",
                                         disable=not show_progress):
             if conn.id in info_conns:
@@ -1036,6 +1045,14 @@ def evaluate_bag(
                 count_bad(conn.topic, f"undecodable ({exc})")
                 continue
             stamp = header_stamp_ns(msg)
+            stream = "gt" if conn.id in gt_ids else stream_of[conn.id]
+            recent = recent_stamps.setdefault(stream, collections.deque(maxlen=_DUPLICATE_WINDOW))
+            if stamp > 0 and any(s == stamp and c != conn.id for s, c in recent):
+                # the same frame on another connection of its topic (overlapping recordings merged): one
+                # frame, not two sets; a repeat on one connection (a looped replay recorded) stays
+                report.duplicates += 1
+                continue
+            recent.append((stamp, conn.id))
             if conn.id in gt_ids:
                 try:
                     depth = bag_image_to_array(msg, conn.topic)
