@@ -808,29 +808,43 @@ def test_ground_truth_of_another_type_is_named_not_skipped_in_silence(checkpoint
     assert any(n.startswith(f"{bag_tools.GT_TOPIC} is {string_type}, not sensor_msgs/msg/Image") for n in report.notes)
 
 
-def test_a_topic_on_several_connections_is_read_whole(dataset, recorded, checkpoint, tmp_path):
-    """A merged bag, or an MCAP with a channel per publisher, has several connections on one topic:
-    evaluate used to read only the last of each, losing the others' images, CameraInfo and GT."""
+def _two_connections_per_topic(src: Path, dst: Path, route) -> Path:
+    """``src`` copied with each topic on two connections (the second offers another QoS, as a
+    merged bag's publishers can): ``route(conn, k, raw)`` gives each message's (to_first,
+    to_second, raw) by its topic's count k (1 = first)."""
     from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 
     never = QosTime(0, 0)
     best_effort = Qos(QosHistory(1), 5, QosReliability(2), QosDurability(2), never, never, QosLiveliness(1), never,
                       False)
-    split = tmp_path / "split_bag"
-    with Reader(recorded) as reader, Writer(split, version=9) as writer:
-        for key, value in bag_tools.bag_custom_data(recorded).items():
+    with Reader(src) as reader, Writer(dst, version=9) as writer:
+        for key, value in bag_tools.bag_custom_data(src).items():
             writer.set_custom_data(key, value)
         first = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=TS) for c in reader.connections}
         second = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=TS, offered_qos_profiles=[best_effort])
                   for c in reader.connections}
-        written: dict[int, int] = {}
+        counts: dict[int, int] = {}
         for conn, t, raw in reader.messages():
-            k = written[conn.id] = written.get(conn.id, 0) + 1
-            if conn.topic == "/omni/cam1/camera_info" and k == 2:
-                raw = b"\x00\x01 not a CameraInfo"  # on the second connection, after the one judged first
-            writer.write((second if k % 2 == 0 else first)[conn.id], t, raw)  # each topic's 2nd frame elsewhere
-    with Reader(split) as reader:
+            counts[conn.id] = counts.get(conn.id, 0) + 1
+            to_first, to_second, raw = route(conn, counts[conn.id], raw)
+            if to_first:
+                writer.write(first[conn.id], t, raw)
+            if to_second:
+                writer.write(second[conn.id], t + 1, raw)
+    with Reader(dst) as reader:
         assert len(reader.connections) == 2 * len(reader.topics)
+    return dst
+
+
+def test_a_topic_on_several_connections_is_read_whole(dataset, recorded, checkpoint, tmp_path):
+    """A merged bag, or an MCAP with a channel per publisher, has several connections on one topic:
+    evaluate used to read only the last of each, losing the others' images, CameraInfo and GT."""
+    def alternate(conn, k, raw):  # each topic's 2nd message on the second connection
+        if conn.topic == "/omni/cam1/camera_info" and k == 2:
+            raw = b"\x00\x01 not a CameraInfo"  # on the second connection, after the one judged first
+        return k % 2 == 1, k % 2 == 0, raw
+
+    split = _two_connections_per_topic(recorded, tmp_path / "split_bag", alternate)
     whole = evaluate_bag(recorded, str(checkpoint), out_dir=tmp_path / "whole", images=0, show_progress=False)
     report = evaluate_bag(split, str(checkpoint), out_dir=tmp_path / "split", images=0, show_progress=False)
     assert report.sets == whole.sets == 3 and report.dropped_unmatched == 0
@@ -842,16 +856,7 @@ def test_a_topic_on_several_connections_is_read_whole(dataset, recorded, checkpo
     assert len(damaged) == 1 and [n for n in report.notes if n not in damaged] == whole.notes  # else the same
     assert report.calibration_changes == whole.calibration_changes == 0
     # two overlapping recordings merged: every message on both connections; each frame counts once
-    doubled = tmp_path / "doubled_bag"
-    with Reader(recorded) as reader, Writer(doubled, version=9) as writer:
-        for key, value in bag_tools.bag_custom_data(recorded).items():
-            writer.set_custom_data(key, value)
-        first = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=TS) for c in reader.connections}
-        second = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=TS, offered_qos_profiles=[best_effort])
-                  for c in reader.connections}
-        for conn, t, raw in reader.messages():
-            writer.write(first[conn.id], t, raw)
-            writer.write(second[conn.id], t + 1, raw)
+    doubled = _two_connections_per_topic(recorded, tmp_path / "doubled_bag", lambda conn, k, raw: (True, True, raw))
     twice = evaluate_bag(doubled, str(checkpoint), out_dir=tmp_path / "twice", images=0, show_progress=False)
     assert twice.sets == 3 and twice.duplicates == 12 + 3 and twice.metrics["n_frames"] == 3  # images and GT
     assert twice.metrics["mae"] == pytest.approx(whole.metrics["mae"], rel=1e-6)
