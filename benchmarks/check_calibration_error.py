@@ -43,13 +43,12 @@ from freeomnimvs_ros.core.checkpoint import default_checkpoint_path
 from freeomnimvs_ros.core.config import ModelConfig
 from freeomnimvs_ros.core.data.omnimvs import OmniMVSDataset
 from freeomnimvs_ros.core.evaluate import evaluate_dataset
-from freeomnimvs_ros.core.geometry.camera import OcamCamera
-from freeomnimvs_ros.core.geometry.rig import RigCalibration, RigCamera, rodrigues
+from freeomnimvs_ros.core.geometry.camera import DoubleSphereCamera, EquidistantCamera, OcamCamera
+from freeomnimvs_ros.core.geometry.perturb import KINDS, UNITS, perturbed_camera, perturbed_rig  # noqa: F401 (tests)
+from freeomnimvs_ros.core.geometry.rig import RigCalibration
 from freeomnimvs_ros.core.geometry.sweep import build_sweep_grid
 from freeomnimvs_ros.core.inference import DepthEstimator
 
-KINDS = ("rotation", "translation", "center", "focal")
-UNITS = {"rotation": "deg", "translation": "mm", "center": "px", "focal": "%"}
 LEVELS = {
     "rotation": (0.05, 0.1, 0.2, 0.5, 1.0),
     "translation": (2.0, 5.0, 10.0, 20.0, 50.0),
@@ -57,44 +56,6 @@ LEVELS = {
     "focal": (0.1, 0.25, 0.5, 1.0, 2.0),
 }
 SHOWN = ("mae", "rmse", "bad1", "bad3", "pub_mae")
-
-
-def _ocam_moved(camera: OcamCamera, shift_xy: np.ndarray, radius_scale: float) -> OcamCamera:
-    """``camera`` with its principal point moved by ``shift_xy`` px and its image radius scaled."""
-    if not isinstance(camera, OcamCamera):
-        raise ValueError(f"center and focal errors are written for ocam cameras, this rig has {camera.model_name}")
-    return OcamCamera(
-        # the same ray at s times the radius: rho'(t) = s rho(t), and z'(r) = s z(r / s) keeps the
-        # ray (v, u, -z) in proportion
-        poly=[a * radius_scale ** (1 - k) for k, a in enumerate(camera.poly)],
-        inv_poly=[b * radius_scale for b in camera.inv_poly],
-        center_rowcol=[camera.xc + shift_xy[1], camera.yc + shift_xy[0]],
-        affine=[camera.c, camera.d, camera.e],
-        image_size_hw=[camera.height, camera.width],
-        max_fov_deg=camera.max_fov_deg,
-    )
-
-
-def perturbed_camera(cam: RigCamera, kind: str, size: float, direction: np.ndarray) -> RigCamera:
-    """``cam`` with an error of ``kind`` and ``size`` (in UNITS) along the unit 3-vector ``direction``."""
-    if kind == "rotation":  # about an axis of the camera's own frame: X_rig = R (R_err X_cam) + t
-        return dataclasses.replace(cam, rotation=cam.rotation @ rodrigues(direction * math.radians(size)))
-    if kind == "translation":
-        return dataclasses.replace(cam, translation=cam.translation + direction * size / 1000.0)
-    if kind == "center":
-        shift_xy = direction[:2] / np.linalg.norm(direction[:2]) * size
-        return dataclasses.replace(cam, camera=_ocam_moved(cam.camera, shift_xy, 1.0))
-    if kind == "focal":
-        scale = 1.0 + math.copysign(size / 100.0, direction[0])
-        return dataclasses.replace(cam, camera=_ocam_moved(cam.camera, np.zeros(2), scale))
-    raise ValueError(f"unknown kind {kind!r}; choose one of {KINDS}")
-
-
-def perturbed_rig(rig: RigCalibration, kind: str, size: float, directions: np.ndarray,
-                  cameras: list[int]) -> RigCalibration:
-    """``rig`` with the error on the camera indices ``cameras``; ``directions``: (V, 3) unit vectors."""
-    cams = [perturbed_camera(c, kind, size, directions[v]) if v in cameras else c for v, c in enumerate(rig.cameras)]
-    return dataclasses.replace(rig, cameras=cams)
 
 
 def sweep_shift_px(true_rig: RigCalibration, wrong_rig: RigCalibration, cfg: ModelConfig,
@@ -170,9 +131,10 @@ def main(argv: list[str] | None = None) -> int:
 
     dataset = OmniMVSDataset(args.data, split=args.split)
     true_rig = dataset.rig
-    not_ocam = sorted({c.camera.model_name for c in true_rig.cameras if not isinstance(c.camera, OcamCamera)})
-    if not_ocam and {"center", "focal"} & set(args.kinds):
-        p.error(f"center and focal errors are written for ocam cameras, {args.data} has {', '.join(not_ocam)}: "
+    unmovable = sorted({c.camera.model_name for c in true_rig.cameras
+                        if not isinstance(c.camera, (OcamCamera, EquidistantCamera, DoubleSphereCamera))})
+    if unmovable and {"center", "focal"} & set(args.kinds):
+        p.error(f"center and focal errors are not written for {', '.join(unmovable)} cameras ({args.data}): "
                 "leave them out of --kinds")
     checkpoint = default_checkpoint_path() if args.checkpoint == "default" else args.checkpoint
     rng = np.random.default_rng(args.seed)

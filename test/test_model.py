@@ -374,7 +374,7 @@ def test_sweep_backward_by_sparse_products_equals_grid_sample_backward():
         expected, = torch.autograd.grad((ref * weights).sum(), feats)
         torch.testing.assert_close(got, expected, atol=1e-12, rtol=0)
         assert got.abs().max() > 0 and got[1, 1].abs().max() == 0
-        matrices = cache._matrices
+        matrices = cache.matrices(grid, grid_valid, hf, wf, torch.float64)  # what the backward used
         if step == 0:
             first = matrices
         elif step == 1:
@@ -406,6 +406,27 @@ def test_sweep_cache_keeps_the_masked_grid_until_the_grid_changes():
     feats = torch.randn(2, v, 4, 7, 8, generator=g)
     with torch.inference_mode():
         assert torch.equal(sweep_features(feats, grid, grid_valid, None, cache), sweep_features(feats, grid, grid_valid))
+
+
+def test_sweep_cache_keeps_the_last_grids_it_can_hold():
+    """Training with calibration jitter sweeps with a few grids in turn: a cache that holds them all
+    builds each grid's matrices once; one grid fewer and every change rebuilds."""
+    from freeomnimvs_ros.core.model.extractor import SweepCache
+
+    g = torch.Generator().manual_seed(8)
+    grids = [(torch.rand(2, 3, 4, 5, 2, generator=g) * 2 - 1, torch.rand(2, 3, 4, 5, generator=g) > 0.3)
+             for _ in range(3)]
+    for capacity, rebuilt in ((3, 3), (2, 9)):
+        cache, built = SweepCache(capacity), 0
+        seen: dict[int, list] = {}
+        for k in range(9):  # 0, 1, 2, 0, 1, 2, ...
+            grid, valid = grids[k % 3]
+            matrices = cache.matrices(grid, valid, 6, 7, torch.float32)
+            built += matrices is not seen.get(k % 3)
+            seen[k % 3] = matrices
+        assert built == rebuilt, capacity
+    with pytest.raises(ValueError, match="capacity must be >= 1"):
+        SweepCache(0)
 
 
 def test_inference_path_equals_the_autograd_path_in_eval():

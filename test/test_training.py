@@ -386,6 +386,58 @@ def test_iterations_override_trains_and_saves_that_many_iterations(tiny_dataset,
         TrainConfig(iterations=0)
 
 
+def test_calibration_jitter_sweeps_some_steps_with_wrong_calibrations(tiny_dataset, tmp_path, monkeypatch, capsys):
+    """--calibration-jitter P: a share P of the steps sweep with one of a few wrong calibrations of the
+    rig, drawn from the seed (a resume sweeps with the same ones), each table's matrices kept."""
+    import freeomnimvs_ros.core.train as train_module
+    from freeomnimvs_ros.core.geometry.sweep import build_sweep_grid
+
+    grids: list[torch.Tensor] = []
+    real_forward = FreeOmniMVS.forward
+
+    def recording_forward(self, images, grid, *args, **kwargs):
+        grids.append(grid)
+        return real_forward(self, images, grid, *args, **kwargs)
+
+    monkeypatch.setattr(FreeOmniMVS, "forward", recording_forward)
+    monkeypatch.setattr(train_module, "JITTER_GRIDS", 3)
+    true_grid = torch.from_numpy(build_sweep_grid(load_rig(tiny_dataset / "config.yaml"), TINY.sweep_erp,
+                                                  TINY.sweep_num_invdepth).grid)
+
+    def run(name: str, share: float) -> list[torch.Tensor]:
+        grids.clear()
+        cfg = TrainConfig(datasets=(str(tiny_dataset),), split=None, out_dir=str(tmp_path / name), epochs=6,
+                          batch_size=1, checkpoint_every=100, device="cpu", calibration_jitter=share, seed=5)
+        train(cfg, TINY, show_progress=False)
+        return list(grids)
+
+    always = run("always", 1.0)
+    assert len(always) == 24 and "calibration jitter: 100 % of the steps sweep with one of 3" in capsys.readouterr().out
+    assert not any(torch.equal(g, true_grid) for g in always)  # every step: a wrong calibration
+    distinct = {id(g) for g in always}
+    assert len(distinct) == 3  # the few drawn, in turn
+    moved = max(float((g - true_grid).abs().max()) for g in always)
+    assert 0 < moved < 0.05  # a tenth of a pixel or so in normalised image coordinates, not another rig
+    again = run("again", 1.0)
+    assert all(torch.equal(a, b) for a, b in zip(always, again))  # the seed draws the same tables and order
+    capsys.readouterr()
+    never = run("never", 0.0)
+    assert all(torch.equal(g, true_grid) for g in never) and "calibration jitter" not in capsys.readouterr().out
+    import freeomnimvs_ros.core.model.extractor as extractor
+
+    built: list[int] = []
+    real_sampling = extractor._transposed_sampling
+    monkeypatch.setattr(extractor, "_transposed_sampling", lambda *a: built.append(1) or real_sampling(*a))
+    some = run("some", 0.5)
+    switches = sum(a is not b for a, b in zip(some, some[1:]))
+    assert 0 < sum(torch.equal(g, true_grid) for g in some) < len(some) and switches > 4
+    assert len(built) == 4 * len({id(g) for g in some})  # each table's 4 views once, however often it comes back
+    with pytest.raises(ValueError, match="calibration_jitter must be in"):
+        TrainConfig(calibration_jitter=1.5)
+    with pytest.raises(ValueError, match="calibration_jitter_scale must be >= 0"):
+        TrainConfig(calibration_jitter_scale=-1.0)
+
+
 def test_train_cli_passes_augmentation_shares_and_refuses_bad_ones(monkeypatch, tmp_path, capsys):
     """--occlusion-prob / --view-dropout / --iterations reach TrainConfig; a share outside [0, 1] is refused by name."""
     import freeomnimvs_ros.core.train as train_module
@@ -400,6 +452,9 @@ def test_train_cli_passes_augmentation_shares_and_refuses_bad_ones(monkeypatch, 
     assert train_module.main(base + ["--iterations", "8"]) == 0 and seen[2].iterations == 8
     assert seen[1].iterations is None and seen[1].ema_decay == 0.0
     assert train_module.main(base + ["--ema-decay", "0.999"]) == 0 and seen[3].ema_decay == 0.999
+    assert train_module.main(base + ["--calibration-jitter", "0.3", "--calibration-jitter-scale", "2"]) == 0
+    assert (seen[4].calibration_jitter, seen[4].calibration_jitter_scale) == (0.3, 2.0)
+    assert (seen[3].calibration_jitter, seen[3].calibration_jitter_scale) == (0.0, 1.0)
     capsys.readouterr()
     assert train_module.main(base + ["--occlusion-prob", "1.5"]) == 2
     assert "omni_train: error: train: occlusion_prob must be in [0, 1], got 1.5" in capsys.readouterr().err

@@ -273,6 +273,10 @@ class TrainConfig:
     iterations: int | None = None
     # per-step decay of a moving average of the weights, saved as final_ema.pt (0 = off)
     ema_decay: float = 0.0
+    # share of steps that sweep with a wrong calibration of the rig (one of a few drawn at the
+    # start, geometry/perturb.py), so the network learns to tolerate a real rig's errors; 0 = off
+    calibration_jitter: float = 0.0
+    calibration_jitter_scale: float = 1.0  # the largest errors drawn, in units of perturb.JITTER_SIZES
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.epochs < 1:
@@ -282,7 +286,9 @@ class TrainConfig:
                               f"and {self.max_steps}")
         if self.volume_loss_weight < 0 or self.volume_loss_temperature <= 0:
             raise ConfigError("train: volume_loss_weight must be >= 0 and volume_loss_temperature > 0")
-        for name in ("occlusion_prob", "view_dropout_prob"):
+        if not self.calibration_jitter_scale >= 0:
+            raise ConfigError(f"train: calibration_jitter_scale must be >= 0, got {self.calibration_jitter_scale}")
+        for name in ("occlusion_prob", "view_dropout_prob", "calibration_jitter"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"train: {name} must be in [0, 1], got {getattr(self, name)}")
         if self.iterations is not None and self.iterations < 1:

@@ -4,7 +4,8 @@ AdamW + OneCycle (max lr 5e-4) on the gamma = 0.9 sequence loss (DESIGN.md secti
 optionally plus an auxiliary cross-entropy on the consistency volume (``--volume-loss``),
 resumable from ``<out>/last.pt`` or started from other weights (``--init-weights``),
 logging to ``<out>/log.csv`` with a loss-curve PNG; optionally keeping a moving average of
-the weights (``--ema-decay``), written as ``<out>/final_ema.pt`` beside ``<out>/final.pt``.
+the weights (``--ema-decay``), written as ``<out>/final_ema.pt`` beside ``<out>/final.pt``;
+optionally sweeping some steps with a wrong calibration of the rig (``--calibration-jitter``).
 """
 
 from __future__ import annotations
@@ -33,9 +34,11 @@ from .data.corruption import corrupt_images
 from .data.omnimvs import DatasetError, OmniMVSDataset
 from .data.samples import ModelSample, ModelSampleSet
 from .ema import WeightEma
-from .geometry.sweep import load_or_build_sweep_grid
+from .geometry.perturb import jittered_rig
+from .geometry.sweep import build_sweep_grid, load_or_build_sweep_grid
 from .inference import resolve_device
 from .model import FreeOmniMVS, sequence_loss, volume_loss
+from .model.extractor import SweepCache
 from .precision import autocast, resolve_precision
 
 _LOG = logging.getLogger("freeomnimvs_ros.train")
@@ -175,6 +178,25 @@ def _changed_options(saved: dict[str, Any], train_cfg: TrainConfig) -> list[str]
 
 
 MAX_NONFINITE_STEPS = 20  # skipped steps in a row before the run is stopped as diverged
+JITTER_GRIDS = 8  # wrong calibrations drawn for --calibration-jitter (each sweep table kept: ~40 MB on CPU)
+
+
+def _jitter_grids(rig: Any, model_cfg: ModelConfig, train_cfg: TrainConfig,
+                  device: torch.device) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """The (grid, valid) sweep tables of :data:`JITTER_GRIDS` wrong calibrations of ``rig`` for
+    ``--calibration-jitter`` ([] when off), drawn from the run's seed: a resumed run sweeps with
+    the same ones."""
+    if train_cfg.calibration_jitter <= 0:
+        return []
+    rng = np.random.default_rng([train_cfg.seed, 0x0CA1])  # apart from the data stream's draws
+    tables = []
+    for _ in range(JITTER_GRIDS):
+        wrong = build_sweep_grid(jittered_rig(rig, train_cfg.calibration_jitter_scale, rng), model_cfg.sweep_erp,
+                                 model_cfg.sweep_num_invdepth)
+        tables.append((torch.from_numpy(wrong.grid).to(device), torch.from_numpy(wrong.valid).to(device)))
+    print(f"calibration jitter: {100 * train_cfg.calibration_jitter:g} % of the steps sweep with one of "
+          f"{JITTER_GRIDS} wrong calibrations (scale {train_cfg.calibration_jitter_scale:g})")
+    return tables
 
 
 class TrainingDiverged(RuntimeError):
@@ -250,6 +272,9 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
     sweep = load_or_build_sweep_grid(sets[0].rig, model_cfg.sweep_erp, model_cfg.sweep_num_invdepth)
     grid = torch.from_numpy(sweep.grid).to(device)
     grid_valid = torch.from_numpy(sweep.valid).to(device)
+    jitter_grids = _jitter_grids(sets[0].rig, model_cfg, train_cfg, device)
+    if jitter_grids:  # every table's sweep matrices kept, not rebuilt (0.8 s) at each change
+        model.sweep_cache = SweepCache(capacity=len(jitter_grids) + 1)
 
     steps_per_epoch = max(1, len(items) // train_cfg.batch_size)
     total_steps = steps_per_epoch * train_cfg.epochs
@@ -339,8 +364,11 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
             present = batch["present"].to(device)
             gt = batch["gt_index"].to(device)
             mask = batch["mask"].to(device)
+            step_grid, step_valid = grid, grid_valid
+            if jitter_grids and rng.random() < train_cfg.calibration_jitter:  # the images keep the true rig's
+                step_grid, step_valid = jitter_grids[int(rng.integers(len(jitter_grids)))]
             with autocast(device, precision):
-                output = model(images, grid, grid_valid, view_present=present)
+                output = model(images, step_grid, step_valid, view_present=present)
             predictions = [p.float() for p in output.index_predictions]
             loss = sequence_loss(predictions, gt, mask, gamma=train_cfg.gamma)
             vol_loss = None
@@ -444,6 +472,13 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--ema-decay", type=float, default=UNSET,
                    help="also keep an exponential moving average of the weights with this decay per step "
                         "(e.g. 0.999), written as <out>/final_ema.pt; 0: off (the default)")
+    p.add_argument("--calibration-jitter", type=float, default=UNSET,
+                   help="share of steps that sweep with one of a few wrong calibrations of the rig (each camera "
+                        "turned, moved, its principal point and focal length off), so the network learns to "
+                        f"tolerate a real rig's calibration errors; 0: off (default {TrainConfig.calibration_jitter:g})")
+    p.add_argument("--calibration-jitter-scale", type=float, default=UNSET,
+                   help="the largest errors drawn, as a multiple of 0.2 deg, 2 mm, 0.25 px and 0.25 %% (default "
+                        f"{TrainConfig.calibration_jitter_scale:g})")
     p.add_argument("--mixed-precision", action=argparse.BooleanOptionalAction, default=UNSET,
                    help="bf16 autocast where it is native (CUDA, CPUs with AMX / AVX512-BF16; the default); "
                         "--no-mixed-precision: fp32")
@@ -464,6 +499,7 @@ _RUN_OPTIONS = {
     "epochs": "epochs", "max_steps": "max_steps", "batch_size": "batch_size", "lr": "max_lr", "seed": "seed",
     "checkpoint_every": "checkpoint_every", "volume_loss": "volume_loss_weight", "occlusion_prob": "occlusion_prob",
     "view_dropout": "view_dropout_prob", "iterations": "iterations", "ema_decay": "ema_decay",
+    "calibration_jitter": "calibration_jitter", "calibration_jitter_scale": "calibration_jitter_scale",
 }
 
 

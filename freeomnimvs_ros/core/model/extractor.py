@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import collections
 import warnings
-from typing import Sequence
+from typing import Any, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -125,25 +126,34 @@ class SweepCache:
       ``grid_sample``'s own backward.
 
     The sweep table is fixed for a rig, so both are rebuilt only when ``grid`` or ``grid_valid``
-    is another tensor or was modified (or the dtype or map size changes). The keyed tensors are
-    kept alive, so their ids cannot be reused by other tensors.
+    is another tensor or was modified (or the dtype or map size changes). Those of the last
+    ``capacity`` grids are kept (training with calibration jitter sweeps with a few grids in
+    turn; a matrix set of the cpu preset is about 40 MB). The keyed tensors are kept alive, so
+    their ids cannot be reused by other tensors.
     """
 
-    def __init__(self) -> None:
-        self._grid_key: tuple | None = None
-        self._masked: torch.Tensor | None = None
-        self._key: tuple | None = None
-        self._refs: tuple[torch.Tensor, torch.Tensor] | None = None  # the keyed tensors, kept alive
-        self._matrices: list[torch.Tensor] = []
+    def __init__(self, capacity: int = 1) -> None:
+        if capacity < 1:
+            raise ValueError(f"SweepCache capacity must be >= 1, got {capacity}")
+        self.capacity = capacity
+        # key -> (the value, the keyed tensors kept alive); the most recently used last
+        self._masked: collections.OrderedDict[tuple, tuple[torch.Tensor, tuple]] = collections.OrderedDict()
+        self._matrices: collections.OrderedDict[tuple, tuple[list[torch.Tensor], tuple]] = collections.OrderedDict()
+
+    def _kept(self, table: collections.OrderedDict, key: tuple, build: Any, refs: tuple) -> Any:
+        if key in table:
+            table.move_to_end(key)
+            return table[key][0]
+        value = build()
+        table[key] = (value, refs)
+        while len(table) > self.capacity:
+            table.popitem(last=False)
+        return value
 
     def masked_grid(self, grid: torch.Tensor, grid_valid: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
         """The (V, D*h, w, 2) grid as :func:`sweep_features` samples it, in ``dtype``."""
         key = (id(grid), grid._version, id(grid_valid), grid_valid._version, dtype, grid.device)
-        if key != self._grid_key or self._masked is None:
-            self._masked = _masked_grid(grid, grid_valid, dtype)
-            self._grid_key = key
-            self._refs = (grid, grid_valid)
-        return self._masked
+        return self._kept(self._masked, key, lambda: _masked_grid(grid, grid_valid, dtype), (grid, grid_valid))
 
     def matrices(
         self, grid: torch.Tensor, grid_valid: torch.Tensor, hf: int, wf: int, dtype: torch.dtype
@@ -151,11 +161,11 @@ class SweepCache:
         """S_v^T (Hf*Wf, N) in CSR for each view of the masked grid (feature maps Hf x Wf)."""
         dtype = torch.float64 if dtype == torch.float64 else torch.float32  # sparse products: no bf16
         key = (id(grid), grid._version, id(grid_valid), grid_valid._version, hf, wf, dtype)
-        if key != self._key:
-            masked = self.masked_grid(grid, grid_valid, dtype)
-            self._matrices = [_transposed_sampling(view_grid, hf, wf) for view_grid in masked]
-            self._key = key
-        return self._matrices
+
+        def build() -> list[torch.Tensor]:
+            return [_transposed_sampling(view_grid, hf, wf) for view_grid in self.masked_grid(grid, grid_valid, dtype)]
+
+        return self._kept(self._matrices, key, build, (grid, grid_valid))
 
 
 def _transposed_sampling(grid: torch.Tensor, hf: int, wf: int) -> torch.Tensor:
