@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -45,6 +47,19 @@ def test_a_jittered_rig_is_off_by_at_most_the_sizes_drawn_and_repeats_by_seed():
         ratio = (np.linalg.norm(off.camera.project(OFF_AXIS)[0] - centre_off)
                  / np.linalg.norm(true.camera.project(OFF_AXIS)[0] - centre_true))
         assert 0 < abs(ratio - 1) <= 2.0 * JITTER_SIZES["focal"] / 100 + 1e-6
+    # the principal point's error is the same in the scene at any resolution: px scale with the width
+    big = load_rig(default_rig_path())  # 768x800: 0.25 px at 400 wide is 0.5 px here
+    shifts = [np.linalg.norm(off.camera.project(AXIS)[0] - true.camera.project(AXIS)[0])
+              for k in range(20) for true, off in zip(big.cameras, jittered_rig(big, 1.0,
+                                                                               np.random.default_rng(k)).cameras)]
+    assert JITTER_SIZES["center"] < max(shifts) <= 2 * JITTER_SIZES["center"] + 1e-6
+    # a camera's mask is the rig's own: the body is where it was
+    body = np.zeros((96, 100), bool)
+    body[80:] = True
+    masked = dataclasses.replace(rig, cameras=[dataclasses.replace(rig.cameras[0], invalid_mask="body.png",
+                                                                   invalid_pixels=body), *rig.cameras[1:]])
+    kept = jittered_rig(masked, 1.0, np.random.default_rng(3)).cameras[0]
+    assert kept.invalid_mask == "body.png" and kept.invalid_pixels is body
     untouched = jittered_rig(rig, 0.0, np.random.default_rng(3))  # scale 0: no error at all
     for true, off in zip(rig.cameras, untouched.cameras):
         np.testing.assert_allclose(off.rotation, true.rotation, atol=1e-15)

@@ -404,10 +404,11 @@ def test_calibration_jitter_sweeps_some_steps_with_wrong_calibrations(tiny_datas
     true_grid = torch.from_numpy(build_sweep_grid(load_rig(tiny_dataset / "config.yaml"), TINY.sweep_erp,
                                                   TINY.sweep_num_invdepth).grid)
 
-    def run(name: str, share: float) -> list[torch.Tensor]:
+    def run(name: str, share: float, max_steps: int | None = None) -> list[torch.Tensor]:
         grids.clear()
         cfg = TrainConfig(datasets=(str(tiny_dataset),), split=None, out_dir=str(tmp_path / name), epochs=6,
-                          batch_size=1, checkpoint_every=100, device="cpu", calibration_jitter=share, seed=5)
+                          batch_size=1, checkpoint_every=100, device="cpu", calibration_jitter=share, seed=5,
+                          max_steps=max_steps)
         train(cfg, TINY, show_progress=False)
         return list(grids)
 
@@ -420,6 +421,11 @@ def test_calibration_jitter_sweeps_some_steps_with_wrong_calibrations(tiny_datas
     assert 0 < moved < 0.05  # a tenth of a pixel or so in normalised image coordinates, not another rig
     again = run("again", 1.0)
     assert all(torch.equal(a, b) for a, b in zip(always, again))  # the seed draws the same tables and order
+    half = run("resumed", 0.5, max_steps=10)  # stopped at step 10 (last.pt), then resumed to the end
+    rest = run("resumed", 0.5)
+    whole = run("whole", 0.5)
+    assert len(half) + len(rest) == len(whole) == 24
+    assert all(torch.equal(a, b) for a, b in zip(half + rest, whole))  # a resume sweeps as an unbroken run
     capsys.readouterr()
     never = run("never", 0.0)
     assert all(torch.equal(g, true_grid) for g in never) and "calibration jitter" not in capsys.readouterr().out

@@ -178,7 +178,9 @@ def _changed_options(saved: dict[str, Any], train_cfg: TrainConfig) -> list[str]
 
 
 MAX_NONFINITE_STEPS = 20  # skipped steps in a row before the run is stopped as diverged
-JITTER_GRIDS = 8  # wrong calibrations drawn for --calibration-jitter (each sweep table kept: ~40 MB on CPU)
+# wrong calibrations drawn for --calibration-jitter, at every start and resume (0.25 s each for the cpu
+# preset; each table's CPU matrices kept, ~40 MB; the paper preset's tables take ~1.4 GB on a GPU)
+JITTER_GRIDS = 8
 
 
 def _jitter_grids(rig: Any, model_cfg: ModelConfig, train_cfg: TrainConfig,
@@ -188,7 +190,7 @@ def _jitter_grids(rig: Any, model_cfg: ModelConfig, train_cfg: TrainConfig,
     the same ones."""
     if train_cfg.calibration_jitter <= 0:
         return []
-    rng = np.random.default_rng([train_cfg.seed, 0x0CA1])  # apart from the data stream's draws
+    rng = np.random.default_rng([train_cfg.seed, 0x0CA1, 1])  # three words: never a data stream's [seed, step]
     tables = []
     for _ in range(JITTER_GRIDS):
         wrong = build_sweep_grid(jittered_rig(rig, train_cfg.calibration_jitter_scale, rng), model_cfg.sweep_erp,

@@ -21,15 +21,17 @@ import numpy as np
 from .camera import CameraModel, DoubleSphereCamera, EquidistantCamera, OcamCamera
 from .rig import RigCalibration, RigCamera, rodrigues
 
-__all__ = ["JITTER_SIZES", "KINDS", "UNITS", "jittered_rig", "moved_intrinsics", "perturbed_camera",
+__all__ = ["JITTER_SIZES", "JITTER_WIDTH_PX", "KINDS", "UNITS", "jittered_rig", "moved_intrinsics", "perturbed_camera",
            "perturbed_rig"]
 
 KINDS = ("rotation", "translation", "center", "focal")
 UNITS = {"rotation": "deg", "translation": "mm", "center": "px", "focal": "%"}
 # the largest error of each kind that --calibration-jitter draws at scale 1: about what a good
-# calibration of a 384x400 fisheye leaves, and each alone costs the shipped weights 0.02-0.5 MAE
-# (docs/bringup.md, "How accurate the calibration must be")
+# calibration of a 384x400 fisheye leaves, and each alone costs the shipped weights 0-0.5 MAE
+# (docs/bringup.md, "How accurate the calibration must be"); "center" in px of a 400 px wide image,
+# scaled with the camera's width (the same error in the scene at any resolution)
 JITTER_SIZES = {"rotation": 0.2, "translation": 2.0, "center": 0.25, "focal": 0.25}
+JITTER_WIDTH_PX = 400
 
 
 def moved_intrinsics(camera: CameraModel, shift_xy: np.ndarray, radius_scale: float) -> CameraModel:
@@ -82,13 +84,15 @@ def perturbed_rig(rig: RigCalibration, kind: str, size: float, directions: np.nd
 
 def jittered_rig(rig: RigCalibration, scale: float, rng: np.random.Generator) -> RigCalibration:
     """``rig`` with every camera off by all four kinds at once, each of a size drawn uniformly up to
-    ``scale`` x :data:`JITTER_SIZES` and along its own random direction: one calibration a real
-    rig could have. The images stay those of ``rig``; only the sweep is computed from this."""
+    ``scale`` x :data:`JITTER_SIZES` (the principal point's in px at :data:`JITTER_WIDTH_PX`, scaled
+    to the camera's width) and along its own random direction: one calibration a real rig could
+    have. The images stay those of ``rig``; only the sweep is computed from this."""
     cams = []
     for cam in rig.cameras:
         for kind in KINDS:
             direction = rng.normal(size=3)
             direction /= np.linalg.norm(direction)
-            cam = perturbed_camera(cam, kind, float(rng.uniform(0.0, scale * JITTER_SIZES[kind])), direction)
+            largest = scale * JITTER_SIZES[kind] * (cam.camera.width / JITTER_WIDTH_PX if kind == "center" else 1.0)
+            cam = perturbed_camera(cam, kind, float(rng.uniform(0.0, largest)), direction)
         cams.append(cam)
     return dataclasses.replace(rig, cameras=cams)
