@@ -856,3 +856,14 @@ def test_a_missing_file_stops_training_before_the_first_step(tiny_dataset, tmp_p
     with pytest.raises(DatasetError, match=rf"1 file\(s\) of split None missing, e\.g\. {gone}"):
         train(cfg, TINY, show_progress=False)
     assert not (tmp_path / "run" / "last.pt").exists()
+    # GT on a grid that is no +-90 deg ERP (w/2, w): refused before the first step, not when drawn
+    from freeomnimvs_ros.core.data.omnimvs import write_gt
+
+    squashed = tmp_path / "squashed"
+    shutil.copytree(tiny_dataset, squashed)
+    first = sorted((squashed / "omnidepth_gt_640").glob("*.tiff"))[0]
+    write_gt(first, np.full((200, 640), 0.2, np.float32))
+    with pytest.raises(DatasetError, match=r"GT shape \(200, 640\) != expected \(320, 640\)"):
+        train(dataclasses.replace(cfg, datasets=(str(squashed),), out_dir=str(tmp_path / "run2")), TINY,
+              show_progress=False)
+    assert not (tmp_path / "run2" / "log.csv").exists()

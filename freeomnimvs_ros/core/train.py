@@ -91,13 +91,17 @@ def build_sample_sets(datasets: Sequence[str], split: str | None, model_cfg: Mod
 
 def check_files(dataset: OmniMVSDataset) -> None:
     """Every image and GT file of the dataset's frames there, before the first step: a missing one
-    otherwise stops the run at whatever step draws it, hours in. (Sizes are checked when read.)"""
+    otherwise stops the run at whatever step draws it, hours in. The first frame is read whole, so
+    that images of another size than the rig's, or GT that is no (w/2, w) ERP, stop it here too
+    (every frame's sizes are checked when it is read)."""
     missing = [path for index in dataset.indices
                for path in [*(dataset.image_path(v, index) for v in range(dataset.rig.num_views)), dataset.gt_path(index)]
                if not path.is_file()]
     if missing:
         raise DatasetError(f"{dataset.root}: {len(missing)} file(s) of split {dataset.split!r} missing, e.g. "
                            + ", ".join(str(p) for p in missing[:3]))
+    if dataset.indices:
+        dataset.load(dataset.indices[0])
 
 
 def _complete_row(row: dict[str, str | None]) -> bool:
