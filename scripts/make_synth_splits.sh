@@ -18,7 +18,7 @@
 # shipped weights' last runs, 19 and 21-31, trained on these sets but synth_things2; runs 1-18 on those of
 # commit a655bc8, before the things enclosure fix). Re-running resumes (complete frames are skipped).
 # JOBS=N renders with N worker processes (--workers N, one thread each; 0 = every available CPU):
-# byte-identical output, speed-up about linear in free cores (expected ~17 min / JOBS plus a few
+# byte-identical output, speed-up about linear in free cores (expected ~30 min / JOBS plus a few
 # seconds of worker start-up per call, e.g. JOBS=16 on a 16-core box: ~1-2 min).
 # Env: PYTHON (default: the checkout's .venv/bin/python, as .ci/run creates it), JOBS (1), SIZE ("384 400"), THINGS_TRAIN (1600),
 #      THINGS_TEST (100), THINGS_TEST_START (2001), THINGS_VAL (150), THINGS_VAL_START (1801), INDOOR_TEST (50), OUTDOOR_TEST (50), MIXED_TRAIN (600),

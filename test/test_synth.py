@@ -285,6 +285,13 @@ def test_a_folder_takes_no_frames_of_another_recipe_or_split(tmp_path):
 def test_a_second_omni_synth_on_one_folder_is_refused_while_the_first_runs(tmp_path):
     """Two writers would each merge their frame range and split into config.yaml / splits.yaml
     from what they read first, and one of the records would be lost."""
+    import fcntl
+
+    with open(tmp_path / "probe", "w") as probe:
+        try:
+            fcntl.flock(probe, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            pytest.skip(f"the file system of {tmp_path} cannot lock ({exc})")
     renderer = _renderer(_equidistant_rig())
     out = tmp_path / "set"
     generate(renderer, out, seed=0, indices=[1], split_name="train")
@@ -302,6 +309,7 @@ def test_a_second_omni_synth_on_one_folder_is_refused_while_the_first_runs(tmp_p
     finally:
         holder.kill()
         holder.wait()
+        holder.stdout.close()
     assert generate(renderer, out, seed=0, indices=[2], split_name="test") == [2]  # freed when its holder ended
     assert yaml.safe_load((out / "splits.yaml").read_text()).keys() >= {"train", "test"}
     from freeomnimvs_ros.core.data.corruption import corrupt_dataset

@@ -306,6 +306,8 @@ def dataset_writer_lock(root: str | os.PathLike[str], writer: str) -> Iterator[N
     try:
         import fcntl
     except ImportError:  # not POSIX
+        fcntl = None
+    if fcntl is None:
         yield
         return
     try:
@@ -313,6 +315,7 @@ def dataset_writer_lock(root: str | os.PathLike[str], writer: str) -> Iterator[N
     except OSError as exc:
         raise DatasetError(f"cannot write into {root}: {exc.strerror or exc}") from None
     with handle:
+        unlockable = None  # the file system's reason, where it cannot lock
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -321,8 +324,10 @@ def dataset_writer_lock(root: str | os.PathLike[str], writer: str) -> Iterator[N
             raise DatasetError(f"{root} is being written by another {holder}: run one writer per folder, "
                                "or wait for it to finish") from None
         except OSError as exc:  # ENOLCK, EOPNOTSUPP, EINVAL: no locks on this file system
+            unlockable = exc.strerror or str(exc)
+        if unlockable is not None:  # outside the except: the writer's own errors are not "during" this one
             logging.getLogger(__name__).warning("%s: the folder cannot be locked (%s): writing it unlocked; run "
-                                                "one writer per folder", root, exc.strerror or exc)
+                                                "one writer per folder", root, unlockable)
             yield
             return
         handle.seek(0)
