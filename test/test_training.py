@@ -444,6 +444,20 @@ def test_calibration_jitter_sweeps_some_steps_with_wrong_calibrations(tiny_datas
         TrainConfig(calibration_jitter_scale=-1.0)
 
 
+def test_jitter_scale_help_states_the_sizes_drawn(monkeypatch, capsys):
+    """--calibration-jitter-scale's help gives the sizes perturb.JITTER_SIZES holds, not a copy that can drift."""
+    import freeomnimvs_ros.core.train as train_module
+
+    def help_text() -> str:
+        with pytest.raises(SystemExit):
+            train_module.main(["--help"])
+        return " ".join(capsys.readouterr().out.split())
+
+    assert "multiple of 0.2 deg, 2 mm, 0.25 px at 400 px wide and 0.25 % (default 1)" in help_text()
+    monkeypatch.setitem(train_module.JITTER_SIZES, "rotation", 0.5)
+    assert "multiple of 0.5 deg, 2 mm" in help_text()
+
+
 def test_train_cli_passes_augmentation_shares_and_refuses_bad_ones(monkeypatch, tmp_path, capsys):
     """--occlusion-prob / --view-dropout / --iterations reach TrainConfig; a share outside [0, 1] is refused by name."""
     import freeomnimvs_ros.core.train as train_module

@@ -34,7 +34,7 @@ from .data.corruption import corrupt_images
 from .data.omnimvs import DatasetError, OmniMVSDataset
 from .data.samples import ModelSample, ModelSampleSet
 from .ema import WeightEma
-from .geometry.perturb import jittered_rig
+from .geometry.perturb import JITTER_SIZES, JITTER_WIDTH_PX, KINDS, UNITS, jittered_rig
 from .geometry.sweep import build_sweep_grid, load_or_build_sweep_grid
 from .inference import resolve_device
 from .model import FreeOmniMVS, sequence_loss, volume_loss
@@ -439,6 +439,14 @@ def train(train_cfg: TrainConfig, model_cfg: ModelConfig, resume: bool = True, s
     return final
 
 
+def _jitter_sizes_text() -> str:
+    """The sizes --calibration-jitter draws at scale 1, for the help ("0.2 deg, 2 mm, ...")."""
+    parts = [f"{JITTER_SIZES[kind]:g} {UNITS[kind]}" for kind in KINDS]
+    parts[KINDS.index("center")] += f" at {JITTER_WIDTH_PX} px wide"
+    # argparse formats help with %, so a literal percent sign is doubled
+    return (", ".join(parts[:-1]) + " and " + parts[-1]).replace("%", "%%")
+
+
 def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="omni_train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", nargs="+", required=True, help="OmniMVS-format dataset folders")
@@ -483,7 +491,7 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                         "turned, moved, its principal point and focal length off), so the network learns to "
                         f"tolerate a real rig's calibration errors; 0: off (default {TrainConfig.calibration_jitter:g})")
     p.add_argument("--calibration-jitter-scale", type=float, default=UNSET,
-                   help="the largest errors drawn, as a multiple of 0.2 deg, 2 mm, 0.25 px and 0.25 %% (default "
+                   help=f"the largest errors drawn, as a multiple of {_jitter_sizes_text()} (default "
                         f"{TrainConfig.calibration_jitter_scale:g})")
     p.add_argument("--mixed-precision", action=argparse.BooleanOptionalAction, default=UNSET,
                    help="bf16 autocast where it is native (CUDA, CPUs with AMX / AVX512-BF16; the default); "

@@ -28,7 +28,7 @@ from ..core.geometry.erp import rig_to_ros
 from ..core.geometry.kalibr import rig_from_camera_poses
 from ..core.geometry.rig import RigCalibration
 from ..core.geometry.transforms import TransformTree, matrix_to_quaternion
-from .bag_tools import BagToolError, _open_reader, typestore
+from .bag_tools import BagToolError, _open_reader, _topic_types, typestore
 from .camera_info import CameraInfoError, UnsupportedModel, camera_from_info
 
 __all__ = ["RigFromBag", "rig_from_bag"]
@@ -90,9 +90,7 @@ def rig_from_bag(
     warnings: list[str] = []
     reader = _open_reader(bag)
     try:
-        types: dict[str, set[str]] = {}  # topic -> its connections' types (a topic may have several)
-        for c in reader.connections:
-            types.setdefault(c.topic, set()).add(c.msgtype)
+        types = _topic_types(reader)
         missing = [t for t in [*camera_info_topics, TF_STATIC_TOPIC] if t not in types]
         if missing:
             raise BagToolError(f"{bag} lacks {', '.join(missing)} (it has {', '.join(sorted(types)) or 'no topic'})")

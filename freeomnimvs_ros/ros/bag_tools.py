@@ -577,10 +577,16 @@ def _natural_key(text: str) -> list[Any]:
     return [int(tok) if tok.isdigit() else tok for tok in re.split(r"(\d+)", text)]
 
 
-def _choose_image_topics(reader: Any, image_topics: Sequence[str] | None) -> list[str]:
-    available: dict[str, set[str]] = {}  # topic -> its connections' types (a topic may have several)
+def _topic_types(reader: Any) -> dict[str, set[str]]:
+    """Topic -> the types of its connections: a merged bag can hold one topic under several."""
+    types: dict[str, set[str]] = {}
     for c in reader.connections:
-        available.setdefault(c.topic, set()).add(c.msgtype)
+        types.setdefault(c.topic, set()).add(c.msgtype)
+    return types
+
+
+def _choose_image_topics(reader: Any, image_topics: Sequence[str] | None) -> list[str]:
+    available = _topic_types(reader)
 
     def types(topic: str) -> str:
         return ", ".join(sorted(available[topic]))
