@@ -166,6 +166,99 @@ def test_all_records_late_topics_but_not_hidden_ones(contexts, tmp_path):
         String(data=f"late {k}") for k in range(3)]
 
 
+def test_messages_the_recording_fell_behind_on_are_counted_as_lost(contexts, tmp_path, monkeypatch):
+    """A recorder slower than its publisher: its keep-last queue drops the oldest messages, and the
+    gaps in the publisher's sequence numbers say how many, in the stats and a warning."""
+    from freeomnimvs_ros.ros import bag_record
+
+    node, rec_ctx = contexts
+    monkeypatch.setattr(bag_record, "QUEUE_DEPTH", 2)
+    real_put = bag_record._Recorder._put
+    monkeypatch.setattr(bag_record._Recorder, "_put", lambda self, *a: (time.sleep(0.05), real_put(self, *a)))
+    burst = node.create_publisher(String, "/rec/burst", 100)
+    out = tmp_path / "lossy_bag"
+    rec = _Recording(out, topics=["/rec/burst"], context=rec_ctx)
+    try:
+        _wait_subscribed([burst])
+        burst.publish(String(data="first"))
+        assert burst.wait_for_all_acked(Duration(seconds=WAIT))
+        time.sleep(1.0)  # written before the burst: the count starts from it
+        for k in range(40):
+            burst.publish(String(data=f"burst {k}"))
+        assert burst.wait_for_all_acked(Duration(seconds=WAIT))
+        time.sleep(1.5)  # what the queue kept is written
+    finally:
+        stats = rec.finish()
+        node.destroy_publisher(burst)
+    written = stats.per_topic["/rec/burst"]
+    assert written < 41 and stats.lost == {"/rec/burst": 41 - written}
+    assert any(f"/rec/burst: {41 - written} of 41 messages its publisher sent never reached the bag" in w
+               for w in rec.warnings)
+    assert f"{41 - written} lost before they reached the bag" in stats.summary()
+    assert [deserialize_message(raw, String) for raw in _bag(out)["/rec/burst"][2]][-1] == String(data="burst 39")
+
+
+def test_two_publishers_numbering_is_no_loss(contexts, tmp_path):
+    """Two publishers on one topic number their messages each from its own count: interleaved, their
+    sequences jump, and none of it is a loss."""
+    node, rec_ctx = contexts
+    first = node.create_publisher(String, "/rec/two", 10)
+    for k in range(25):  # heard by no one, but numbered: its count is ahead of the second's
+        first.publish(String(data=f"early {k}"))
+    second = node.create_publisher(String, "/rec/two", 10)
+    rec = _Recording(tmp_path / "two_bag", topics=["/rec/two"], context=rec_ctx)
+    try:
+        _wait_subscribed([first, second])
+        time.sleep(0.6)  # the recorder has looked at the graph since
+        for k in range(10):
+            first.publish(String(data=f"first {k}"))
+            second.publish(String(data=f"second {k}"))
+            time.sleep(0.02)
+        for pub in (first, second):
+            assert pub.wait_for_all_acked(Duration(seconds=WAIT))
+        time.sleep(0.5)
+    finally:
+        stats = rec.finish()
+        for pub in (first, second):
+            node.destroy_publisher(pub)
+    assert stats.per_topic["/rec/two"] == 20 and stats.lost == {}
+
+
+def test_loss_counter_counts_one_publishers_gaps_once_the_graph_confirms_them():
+    """The counting rules, deterministically: gaps of a lone publisher count at the next look at the
+    graph; a second publisher seen then, or a number going back, drops them; no numbers, no count."""
+    from freeomnimvs_ros.ros.bag_record import LossCounter
+
+    losses = LossCounter()
+    losses.publishers("/a", 1)
+    for seq in (7, 8, 11, 12):  # 7: the first received, whatever came before it; 9 and 10 lost
+        losses.message("/a", seq)
+    assert losses.lost == {}
+    losses.publishers("/a", 1)
+    assert losses.lost == {"/a": 2}
+    losses.message("/a", 20)  # 13..19
+    losses.publishers("/a", 2)  # a second publisher: its numbering, not a loss
+    losses.publishers("/a", 2)
+    losses.message("/a", 30)
+    losses.message("/a", 1)
+    assert losses.lost == {"/a": 2}
+    losses.publishers("/a", 1)
+    for seq in (40, 41, 45, 3):  # a number going back: another publisher the graph did not show yet
+        losses.message("/a", seq)
+    losses.message("/a", 9)  # not counted until the next look
+    losses.publishers("/a", 1)
+    assert losses.lost == {"/a": 2}
+    for seq in (50, 52, None, 54):
+        losses.message("/a", seq)  # None (no numbers from the middleware): skipped, not a gap
+    losses.publishers("/a", 0, final=True)  # the publisher left before the end: its gaps stand
+    assert losses.lost == {"/a": 4}
+    losses.publishers("/b", 3)
+    for seq in (1, 5, 9):
+        losses.message("/b", seq)
+    losses.publishers("/b", 3, final=True)
+    assert "/b" not in losses.lost
+
+
 def _log_times(path: Path, topic: str) -> list[int]:
     with Reader(path) as reader:
         return [t for conn, t, _ in reader.messages() if conn.topic == topic]

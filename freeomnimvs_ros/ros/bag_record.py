@@ -30,7 +30,7 @@ from .msg_definitions import add_installed_types, definition_dirs
 if TYPE_CHECKING:
     from rclpy.context import Context
 
-__all__ = ["RecordStats", "install_stop_signals", "record_bag", "stop_signals"]
+__all__ = ["LossCounter", "RecordStats", "install_stop_signals", "record_bag", "stop_signals"]
 
 NODE_NAME = "omni_bag_recorder"
 QUEUE_DEPTH = 100  # keep-last depth of every subscription: bursts wait here while the bag is written
@@ -52,13 +52,64 @@ class RecordStats:
     types: dict[str, str] = field(default_factory=dict)  # topic -> message type recorded
     skipped: dict[str, str] = field(default_factory=dict)  # topic -> why it could not be recorded
     never_seen: list[str] = field(default_factory=list)  # requested topics no publisher ever offered
+    lost: dict[str, int] = field(default_factory=dict)  # topic -> messages published that never reached the bag
     duration_s: float = 0.0  # from the start of recording to its end
     interrupted: bool = False  # stopped by Ctrl-C or the ``stop`` event (not by duration or max messages)
 
     def summary(self) -> str:
         state = ", interrupted" if self.interrupted else ""
+        lost = sum(self.lost.values())
+        lost_text = f", {lost} lost before they reached the bag" if lost else ""
         return (f"wrote {self.written} messages on {sum(1 for n in self.per_topic.values() if n)} topics "
-                f"in {self.duration_s:.3f} s{state}")
+                f"in {self.duration_s:.3f} s{lost_text}{state}")
+
+
+class LossCounter:
+    """Messages a topic's publisher sent that never reached the bag: the gaps in its publication
+    sequence numbers (the recording fell behind and its keep-last queue dropped the oldest, or a
+    best-effort network dropped them), which DDS reports nowhere else.
+
+    Counted only while the topic has one publisher: a message's info does not say which publisher
+    sent it, and two publishers' sequences interleave. A gap counts once a later look at the graph
+    still shows that one publisher: discovery puts a new publisher in the graph before its first
+    message can arrive, so a "gap" that was really a second publisher's numbering is dropped.
+    What was sent before the first message received is not counted (before the subscription
+    matched, a volatile topic delivers nothing by design)."""
+
+    def __init__(self) -> None:
+        self.lost: dict[str, int] = {}  # topic -> gaps confirmed
+        self._pending: dict[str, int] = {}  # topic -> gaps since the last look at the graph
+        self._last: dict[str, int] = {}  # topic -> its publisher's last sequence number received
+        self._single: set[str] = set()  # topics with one publisher at the last look (and no sign of another since)
+
+    def publishers(self, topic: str, count: int, final: bool = False) -> None:
+        """After each look at the graph: ``topic`` has ``count`` publishers. ``final``: the recording
+        ends; a publisher that has left (0) was the one whose gaps are pending."""
+        if topic in self._single and (count == 1 or final and count == 0):
+            if pending := self._pending.pop(topic, 0):
+                self.lost[topic] = self.lost.get(topic, 0) + pending
+        else:
+            self._pending.pop(topic, None)
+            self._last.pop(topic, None)
+        if count == 1:
+            self._single.add(topic)
+        else:
+            self._single.discard(topic)
+
+    def message(self, topic: str, sequence: int | None) -> None:
+        """A message on ``topic`` with its publication sequence number (None: the middleware gives none)."""
+        if sequence is None or topic not in self._single:
+            return
+        last = self._last.get(topic)
+        self._last[topic] = sequence
+        if last is None:
+            return
+        if sequence > last + 1:
+            self._pending[topic] = self._pending.get(topic, 0) + sequence - last - 1
+        elif sequence <= last:  # another publisher's numbering (or one restarted): nothing until the next look
+            self._single.discard(topic)
+            self._pending.pop(topic, None)
+            self._last.pop(topic, None)
 
 
 def _absolute(topic: str) -> str:
@@ -223,6 +274,7 @@ class _Recorder:
         self.subscribed: dict[str, Any] = {}  # topic -> the QoS profile its subscription asked for
         self.skipped_for_good: set[str] = set()  # types that cannot be recorded: not looked at again
         self.warned: set[tuple[str, str]] = set()  # (topic, kind): late-publisher warnings given
+        self.losses = LossCounter()
 
     def poll(self, wanted: Sequence[str] | None) -> None:
         """Subscribe to the wanted topics (every topic if None) that the graph now shows with a
@@ -236,6 +288,7 @@ class _Recorder:
             # the publishers' types and QoS (the graph's list of types has its subscribers' too)
             publishers = self.node.get_publishers_info_by_topic(topic)
             if topic in self.subscribed:
+                self.losses.publishers(topic, len(publishers))
                 self._check_late_publishers(topic, publishers)
             elif publishers:  # none yet (a node waiting for it): their QoS is not known
                 self._subscribe(topic, publishers)
@@ -299,6 +352,7 @@ class _Recorder:
         self.stats.per_topic[topic] = 0
         self.stats.types[topic] = msgtype
         self.subscribed[topic] = qos
+        self.losses.publishers(topic, len(publishers))
         self.node.create_subscription(cls, topic, lambda data, msg_info, conn=conn: self._write(conn, data, msg_info),
                                       qos, raw=True)
         self.info(f"recording {topic} ({msgtype}, {qos.reliability.name.lower()}, {qos.durability.name.lower()})")
@@ -306,6 +360,7 @@ class _Recorder:
     def _write(self, conn: Any, data: bytes, msg_info: dict[str, int]) -> None:
         # when the middleware received it (system clock, as ros2 bag record stamps), not when its turn came
         received = msg_info.get("received_timestamp") or time.time_ns()
+        self.losses.message(conn.topic, msg_info.get("publication_sequence_number"))
         if self.sim_clock is None:
             self._put(conn, received, data)
             return
@@ -362,10 +417,17 @@ class _Recorder:
                 self.release_held(sim_now)
 
     def finish(self) -> None:
-        """Write what is still held when the recording ends."""
+        """Write what is still held when the recording ends; count the losses a last look confirms."""
         self.tick()
         if self.held:
             self.without_sim_time("no /clock came during the recording")
+        for topic in self.subscribed:
+            try:
+                publishers = self.node.get_publishers_info_by_topic(topic)
+            except Exception:  # noqa: BLE001 - the context already shut down: its gaps stay unconfirmed
+                continue
+            self.losses.publishers(topic, len(publishers), final=True)
+        self.stats.lost = {t: n for t, n in self.losses.lost.items() if n}
 
     def _put(self, conn: Any, stamp: int, data: bytes) -> None:
         self.writer.write(conn, stamp, data)
@@ -427,4 +489,9 @@ def _record(node: Any, writer: Any, wanted: list[str], all_topics: bool, duratio
             stats.never_seen = [t for t in wanted if t not in stats.per_topic and t not in stats.skipped]
     if stats.never_seen:
         warn(f"no publisher ever offered {', '.join(stats.never_seen)}: not in the bag")
+    for topic, lost in sorted(stats.lost.items()):
+        written = stats.per_topic.get(topic, 0)
+        warn(f"{topic}: {lost} of {lost + written} messages its publisher sent never reached the bag (the "
+             f"recording fell behind, or the network dropped them): record fewer or compressed topics, to a "
+             f"faster disk")
     return stats

@@ -1448,7 +1448,8 @@ def _run_record(args: argparse.Namespace) -> int:
                            stop=stop, warn=warn, info=(lambda text: None) if args.quiet else note,
                            use_sim_time=args.use_sim_time)
         for topic, count in sorted(stats.per_topic.items()):
-            print(f"  {topic} ({stats.types[topic]}): {count} messages")
+            lost = f", {stats.lost[topic]} lost" if stats.lost.get(topic) else ""
+            print(f"  {topic} ({stats.types[topic]}): {count} messages{lost}")
         print(stats.summary())
         print(f"wrote {args.out_bag}", flush=True)
     if args.owns_process:
