@@ -241,3 +241,49 @@ def test_check_calibration_error_prints_a_row_per_error(tmp_path):
     assert mean.splitlines()[0].endswith(", fusion mean"), mean
     mean_rows = json.loads(rows_json.read_text())
     assert [r["fusion"] for r in mean_rows] == ["mean", "mean"] and abs(mean_rows[0]["mae"] - saved[0]["mae"]) > 1e-5
+
+
+def test_choose_checkpoint_scores_each_checkpoint_on_every_set_and_picks_the_lowest(tmp_path):
+    """TRAINING.md's choice between runs comes from this script: every checkpoint on every val set,
+    the score the sum of MAE + RMSE / 10, the lowest chosen; a damaged copy of the weights loses."""
+    import json
+
+    import numpy as np
+    import torch
+
+    from freeomnimvs_ros.core.checkpoint import default_checkpoint_path, load_model, save_checkpoint
+    from freeomnimvs_ros.core.data.omnimvs import write_config, write_sample
+    from freeomnimvs_ros.core.geometry import default_rig_path, load_rig
+
+    rig = load_rig(default_rig_path()).scaled(48, 50)
+    rng = np.random.default_rng(0)
+    for name in ("things", "indoor"):
+        root = tmp_path / "data" / name
+        write_config(root, rig, 1, 2)
+        gt = np.full((320, 640), 1 / 4.0, np.float32)
+        gt[:, :320] = 1 / 12.0
+        for i in (1, 2):
+            write_sample(root, i, [rng.integers(0, 255, (48, 50), dtype=np.uint8) for _ in range(4)], gt)
+    model, _ = load_model(default_checkpoint_path())
+    with torch.no_grad():  # every weight negated: a network that no longer sees depth
+        for p in model.parameters():
+            p.mul_(-1.0)
+    damaged = tmp_path / "damaged" / "final.pt"
+    damaged.parent.mkdir()
+    save_checkpoint(damaged, model)
+    out = tmp_path / "choose"
+    printed = _run("choose_checkpoint.py", "default", str(damaged), "--data-root", str(tmp_path / "data"),
+                   "--sets", "things", "indoor", "--split", "all", "--max-frames", "1", "--threads", "1",
+                   "--out", str(out))
+    report = json.loads((out / "choose.json").read_text())
+    assert set(report["checkpoints"]) == {"default", "damaged/final.pt"}
+    for entry in report["checkpoints"].values():
+        metrics, parts = entry["metrics"], entry["parts"]
+        assert set(metrics) == set(parts) == {"things", "indoor"}
+        for name in parts:
+            assert parts[name] == pytest.approx(metrics[name]["mae"] + metrics[name]["rmse"] / 10)
+        assert entry["score"] == pytest.approx(sum(parts.values()))
+    scores = {label: entry["score"] for label, entry in report["checkpoints"].items()}
+    assert report["chosen"] == min(scores, key=scores.get) == "default", scores
+    assert re.search(r"default\s+[\d.]+ \+ [\d.]+ = [\d.]+\s+<- chosen", printed), printed
+    assert (out / "choose.png").stat().st_size > 5_000

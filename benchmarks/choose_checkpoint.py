@@ -1,0 +1,112 @@
+"""Choose between checkpoints as the shipped weights are chosen: on the val splits of three scene kinds.
+
+    python benchmarks/choose_checkpoint.py CKPT [CKPT ...] [--data-root /work/data_synth] [--out runs/choose]
+
+Each checkpoint ('default': the packaged weights) is evaluated on the val split of
+synth_things, synth_indoor and synth_outdoor (scripts/make_synth_splits.sh renders them) on
+the ground truth's own grid in fp32, and scored by the sum over the sets of MAE + RMSE / 10 in
+bins: lower is better. Things val alone chose until run 31, and could not see run 32 losing
+indoors (freeomnimvs_ros/weights/TRAINING.md, run 32). Prints each checkpoint's metrics per set,
+its score and the choice; writes OUT/choose.json and a bar chart of the score's parts,
+OUT/choose.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout
+
+from freeomnimvs_ros.core.checkpoint import default_checkpoint_path  # noqa: E402
+from freeomnimvs_ros.core.evaluate import evaluate_dataset  # noqa: E402
+from freeomnimvs_ros.core.inference import DepthEstimator  # noqa: E402
+from freeomnimvs_ros.core.metrics import format_table, json_numbers  # noqa: E402
+
+SETS = ("synth_things", "synth_indoor", "synth_outdoor")
+RMSE_WEIGHT = 0.1  # MAE + RMSE / 10: RMSE (about 4x MAE here) counts, without drowning MAE
+
+
+def score_parts(results: dict[str, dict[str, float]]) -> dict[str, float]:
+    """Each set's part of the score: MAE + RMSE_WEIGHT x RMSE (bins)."""
+    return {name: m["mae"] + RMSE_WEIGHT * m["rmse"] for name, m in results.items()}
+
+
+def plot_scores(scores: dict[str, dict[str, float]], path: Path) -> None:
+    """Stacked bars: one per checkpoint, one segment per set."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = list(scores)
+    fig, ax = plt.subplots(figsize=(2.0 + 1.4 * len(labels), 4.0))
+    bottom = [0.0] * len(labels)
+    for set_name in next(iter(scores.values())):
+        part = [scores[label][set_name] for label in labels]
+        ax.bar(labels, part, bottom=bottom, label=set_name)
+        bottom = [b + p for b, p in zip(bottom, part)]
+    for x, total in enumerate(bottom):
+        ax.text(x, total, f"{total:.3f}", ha="center", va="bottom")
+    ax.set_ylabel("MAE + RMSE / 10 (bins), summed over the val sets")
+    ax.set_title("lower is better")
+    ax.legend(loc="lower right")
+    ax.tick_params(axis="x", labelrotation=15)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoints", nargs="+", help="checkpoint files ('default': the packaged weights)")
+    ap.add_argument("--data-root", default="/work/data_synth", help="the folder holding the recipe's datasets")
+    ap.add_argument("--sets", nargs="+", default=list(SETS), help="dataset folders under --data-root")
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--max-frames", type=int, default=None, help="per set (default: the whole split)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", default="runs/choose")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    paths = [default_checkpoint_path() if c == "default" else Path(c) for c in args.checkpoints]
+    labels = [c if c == "default" else f"{Path(c).parent.name}/{Path(c).name}" for c in args.checkpoints]
+    if len(set(labels)) < len(labels):
+        labels = [str(p) for p in paths]
+    missing = [str(p) for p in paths if not p.is_file()] + [
+        s for s in args.sets if not (Path(args.data_root) / s).is_dir()]
+    if missing:
+        sys.exit(f"choose_checkpoint: not found: {', '.join(missing)}")
+    results: dict[str, dict[str, dict[str, float]]] = {}
+    scores: dict[str, dict[str, float]] = {}
+    for label, path in zip(labels, paths):
+        est = DepthEstimator(checkpoint=path, device="cpu", precision="fp32")
+        results[label] = {s: evaluate_dataset(est, str(Path(args.data_root) / s), args.split, None,
+                                              max_frames=args.max_frames, show_progress=False, grid="gt")
+                          for s in args.sets}
+        scores[label] = score_parts(results[label])
+        print(f"{label} ({args.split}, GT grid, fp32): score {sum(scores[label].values()):.3f}")
+        print(format_table(results[label]))
+    totals = {label: sum(parts.values()) for label, parts in scores.items()}
+    chosen = min(totals, key=totals.get)
+    print("\nscore = sum over " + ", ".join(args.sets) + " of MAE + RMSE / 10 (bins; lower is better):")
+    for label in sorted(totals, key=totals.get):
+        parts = " + ".join(f"{scores[label][s]:.3f}" for s in args.sets)
+        print(f"  {label:40s} {parts} = {totals[label]:.3f}{'   <- chosen' if label == chosen else ''}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "choose.json").write_text(json.dumps({
+        "split": args.split, "sets": args.sets, "max_frames": args.max_frames, "chosen": chosen,
+        "checkpoints": {label: {"path": str(path), "score": totals[label], "parts": scores[label],
+                                "metrics": {s: json_numbers(m) for s, m in results[label].items()}}
+                        for label, path in zip(labels, paths)},
+    }, indent=2))
+    plot_scores(scores, out / "choose.png")
+    print(f"wrote {out / 'choose.json'} and {out / 'choose.png'}")
+
+
+if __name__ == "__main__":
+    main()
