@@ -44,7 +44,7 @@ def plot_scores(scores: dict[str, dict[str, float]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     labels = list(scores)
-    fig, ax = plt.subplots(figsize=(2.0 + 1.4 * len(labels), 4.0))
+    fig, ax = plt.subplots(figsize=(3.5 + 1.4 * len(labels), 4.0))
     bottom = [0.0] * len(labels)
     for set_name in next(iter(scores.values())):
         part = [scores[label][set_name] for label in labels]
@@ -52,9 +52,10 @@ def plot_scores(scores: dict[str, dict[str, float]], path: Path) -> None:
         bottom = [b + p for b, p in zip(bottom, part)]
     for x, total in enumerate(bottom):
         ax.text(x, total, f"{total:.3f}", ha="center", va="bottom")
-    ax.set_ylabel("MAE + RMSE / 10 (bins), summed over the val sets")
-    ax.set_title("lower is better")
-    ax.legend(loc="lower right")
+    ax.set_ylabel("MAE + RMSE / 10 (bins), summed")
+    ax.set_title("score on the val sets: lower is better")
+    ax.margins(y=0.1)  # room for the totals above the bars
+    ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0))  # beside the bars, not over them
     ax.tick_params(axis="x", labelrotation=15)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
