@@ -1,4 +1,4 @@
-"""Choose between checkpoints as the shipped weights are chosen: on the val splits of three scene kinds.
+"""Choose between checkpoints as training runs are chosen from run 32 on: on three scene kinds' val splits.
 
     python benchmarks/choose_checkpoint.py CKPT [CKPT ...] [--data-root /work/data_synth] [--out runs/choose]
 
@@ -28,7 +28,7 @@ from freeomnimvs_ros.core.inference import DepthEstimator  # noqa: E402
 from freeomnimvs_ros.core.metrics import format_table, json_numbers  # noqa: E402
 
 SETS = ("synth_things", "synth_indoor", "synth_outdoor")
-RMSE_WEIGHT = 0.1  # MAE + RMSE / 10: RMSE (about 4x MAE here) counts, without drowning MAE
+RMSE_WEIGHT = 0.1  # MAE + RMSE / 10: RMSE (3-4x MAE on these sets) counts, without drowning MAE
 
 
 def score_parts(results: dict[str, dict[str, float]]) -> dict[str, float]:
@@ -70,6 +70,7 @@ def main() -> None:
     ap.add_argument("--split", default="val")
     ap.add_argument("--max-frames", type=int, default=None, help="per set (default: the whole split)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu", help="cpu (as TRAINING.md's numbers), cuda or auto")
     ap.add_argument("--out", default="runs/choose")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -77,6 +78,8 @@ def main() -> None:
     labels = [c if c == "default" else f"{Path(c).parent.name}/{Path(c).name}" for c in args.checkpoints]
     if len(set(labels)) < len(labels):
         labels = [str(p) for p in paths]
+    if len(set(labels)) < len(labels):
+        sys.exit("choose_checkpoint: a checkpoint is given twice")
     missing = [str(p) for p in paths if not p.is_file()] + [
         s for s in args.sets if not (Path(args.data_root) / s).is_dir()]
     if missing:
@@ -84,7 +87,7 @@ def main() -> None:
     results: dict[str, dict[str, dict[str, float]]] = {}
     scores: dict[str, dict[str, float]] = {}
     for label, path in zip(labels, paths):
-        est = DepthEstimator(checkpoint=path, device="cpu", precision="fp32")
+        est = DepthEstimator(checkpoint=path, device=args.device, precision="fp32")
         results[label] = {s: evaluate_dataset(est, str(Path(args.data_root) / s), args.split, None,
                                               max_frames=args.max_frames, show_progress=False, grid="gt")
                           for s in args.sets}

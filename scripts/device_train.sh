@@ -12,11 +12,11 @@
 #      TRAIN_MINUTES (5), BATCH (8), LR (5e-4), INIT (weights to start from; empty = from scratch),
 #      VOLUME_LOSS (0), PRESET (cpu), MAX_STEPS (cap on the chosen steps; empty = none), PROBE_STEPS (40);
 #      the data recipe's own variables (SIZE, THINGS_TRAIN, ...) pass through to make_synth_splits.sh;
-#      THINGS2_TRAIN, MIXED2_TRAIN, INDOOR_VAL and OUTDOOR_VAL default to 0 here (this script trains on
-#      synth_things + synth_mixed and reads no val: rendering those would spend the device's minutes
-#      on frames it does not use).
+#      THINGS2_TRAIN and MIXED2_TRAIN default to 0 here (this script trains on synth_things +
+#      synth_mixed: rendering those would spend the device's minutes on frames it does not use); the
+#      val splits of things, indoor and outdoor, on which runs are chosen, are rendered and evaluated.
 # CPU smoke test of the whole flow (a few minutes):
-#   THINGS_TRAIN=4 THINGS_TEST=2 THINGS_VAL=2 INDOOR_TEST=2 OUTDOOR_TEST=2 MIXED_TRAIN=2 SIZE="96 100" \
+#   THINGS_TRAIN=4 THINGS_TEST=2 THINGS_VAL=2 INDOOR_TEST=2 OUTDOOR_TEST=2 INDOOR_VAL=2 OUTDOOR_VAL=2 MIXED_TRAIN=2 SIZE="96 100" \
 #   PYTHON=/work/venv/bin/python BATCH=2 PROBE_STEPS=12 MAX_STEPS=4 OUT=/tmp/dt DATA=/tmp/dt_data scripts/device_train.sh
 set -euo pipefail
 
@@ -37,8 +37,8 @@ export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 mkdir -p "$OUT"
 
 t0=$(date +%s)
-THINGS2_TRAIN="${THINGS2_TRAIN:-0}" MIXED2_TRAIN="${MIXED2_TRAIN:-0}" INDOOR_VAL="${INDOOR_VAL:-0}" \
-  OUTDOOR_VAL="${OUTDOOR_VAL:-0}" JOBS="$JOBS" PYTHON="$PYTHON" scripts/make_synth_splits.sh "$DATA"
+THINGS2_TRAIN="${THINGS2_TRAIN:-0}" MIXED2_TRAIN="${MIXED2_TRAIN:-0}" JOBS="$JOBS" PYTHON="$PYTHON" \
+  scripts/make_synth_splits.sh "$DATA"
 echo "data: $(( $(date +%s) - t0 )) s"
 
 train() {  # train OUT_DIR STEPS [extra args]
@@ -77,5 +77,5 @@ rm -f "$OUT/run/last.pt"  # optimiser state: not needed to ship, and large
 "$PYTHON" -m freeomnimvs_ros.core.evaluate --checkpoint "$OUT/run/final.pt" --split test --out "$OUT/eval" \
   --data "$DATA"/synth_{things,things-occ,indoor,indoor-occ,outdoor,outdoor-occ}
 "$PYTHON" -m freeomnimvs_ros.core.evaluate --checkpoint "$OUT/run/final.pt" --split val --out "$OUT/eval_val" \
-  --data "$DATA/synth_things" --images 0
+  --data "$DATA"/synth_{things,indoor,outdoor} --grid gt --precision fp32 --images 0  # the choice's sets
 echo "total: $(( $(date +%s) - t0 )) s"

@@ -18,13 +18,13 @@
 # with runs 32 and 33; the shipped weights' last runs, 19 and 21-31, trained on synth_things and
 # synth_mixed only (runs 1-18 on those of commit a655bc8, before the things enclosure fix), and
 # were chosen on things val alone.
-# About 5250 frames: ~38 min at the measured 140 frames/min on one core (~55 min under load). Re-running resumes (complete frames are skipped).
+# About 5250 frames: ~38 min at the measured 140 frames/min on one core (~55-90 min under load). Re-running resumes (complete frames are skipped).
 # JOBS=N renders with N worker processes (--workers N, one thread each; 0 = every available CPU):
 # byte-identical output, speed-up about linear in free cores (expected ~38 min / JOBS plus a few
-# seconds of worker start-up per call, e.g. JOBS=16 on a 16-core box: ~1-2 min).
+# seconds of worker start-up per call, e.g. JOBS=16 on a 16-core box: ~3 min).
 # Env: PYTHON (default: the checkout's .venv/bin/python, as .ci/run creates it), JOBS (1), SIZE ("384 400"), THINGS_TRAIN (1600),
 #      THINGS_TEST (100), THINGS_TEST_START (2001), THINGS_VAL (150), THINGS_VAL_START (1801), INDOOR_TEST (50), OUTDOOR_TEST (50),
-#      INDOOR_VAL (50), OUTDOOR_VAL (50), VAL_START (201: indoor and outdoor val), MIXED_TRAIN (600),
+#      INDOOR_VAL (50), OUTDOOR_VAL (50), SCENE_VAL_START (201: indoor and outdoor val), MIXED_TRAIN (600),
 #      THINGS2_TRAIN (1600), MIXED2_TRAIN (1000).
 set -euo pipefail
 
@@ -42,7 +42,7 @@ INDOOR_TEST="${INDOOR_TEST:-50}"
 OUTDOOR_TEST="${OUTDOOR_TEST:-50}"
 INDOOR_VAL="${INDOOR_VAL:-50}"
 OUTDOOR_VAL="${OUTDOOR_VAL:-50}"
-VAL_START="${VAL_START:-201}"
+SCENE_VAL_START="${SCENE_VAL_START:-201}"
 MIXED_TRAIN="${MIXED_TRAIN:-600}"
 THINGS2_TRAIN="${THINGS2_TRAIN:-1600}"
 MIXED2_TRAIN="${MIXED2_TRAIN:-1000}"
@@ -61,10 +61,10 @@ synth --scene indoor --seed 1 --frames "$INDOOR_TEST" --split-name test --out "$
 synth --scene outdoor --seed 2 --frames "$OUTDOOR_TEST" --split-name test --out "$ROOT/synth_outdoor" --occlusion --preview
 # val after test in the same folders (indices far from the test frames', each frame its own scene)
 if [ "$INDOOR_VAL" -gt 0 ]; then
-  synth --scene indoor --seed 1 --frames "$INDOOR_VAL" --start-index "$VAL_START" --split-name val --out "$ROOT/synth_indoor"
+  synth --scene indoor --seed 1 --frames "$INDOOR_VAL" --start-index "$SCENE_VAL_START" --split-name val --out "$ROOT/synth_indoor"
 fi
 if [ "$OUTDOOR_VAL" -gt 0 ]; then
-  synth --scene outdoor --seed 2 --frames "$OUTDOOR_VAL" --start-index "$VAL_START" --split-name val --out "$ROOT/synth_outdoor"
+  synth --scene outdoor --seed 2 --frames "$OUTDOOR_VAL" --start-index "$SCENE_VAL_START" --split-name val --out "$ROOT/synth_outdoor"
 fi
 if [ "$MIXED_TRAIN" -gt 0 ]; then
   synth --scene mixed --seed 3 --frames "$MIXED_TRAIN" --split-name train --out "$ROOT/synth_mixed" --preview

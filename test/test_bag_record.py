@@ -192,24 +192,26 @@ def test_messages_the_recording_fell_behind_on_are_counted_as_lost(contexts, tmp
         node.destroy_publisher(burst)
     written = stats.per_topic["/rec/burst"]
     assert written < 41 and stats.lost == {"/rec/burst": 41 - written}
-    assert any(f"/rec/burst: {41 - written} of 41 messages its publisher sent never reached the bag" in w
-               for w in rec.warnings)
+    assert any(f"/rec/burst: {41 - written} messages its publisher sent never reached the bag ({written} were "
+               "written)" in w for w in rec.warnings)
     assert f"{41 - written} lost before they reached the bag" in stats.summary()
     assert [deserialize_message(raw, String) for raw in _bag(out)["/rec/burst"][2]][-1] == String(data="burst 39")
 
 
 def test_two_publishers_numbering_is_no_loss(contexts, tmp_path):
-    """Two publishers on one topic number their messages each from its own count: interleaved, their
-    sequences jump, and none of it is a loss."""
+    """A second publisher joins a topic the recorder counts losses on: each numbers its messages
+    from its own count, interleaved their sequences jump, and none of it is a loss."""
     node, rec_ctx = contexts
     first = node.create_publisher(String, "/rec/two", 10)
     for k in range(25):  # heard by no one, but numbered: its count is ahead of the second's
         first.publish(String(data=f"early {k}"))
-    second = node.create_publisher(String, "/rec/two", 10)
+    second = None
     rec = _Recording(tmp_path / "two_bag", topics=["/rec/two"], context=rec_ctx)
     try:
-        _wait_subscribed([first, second])
-        time.sleep(0.6)  # the recorder has looked at the graph since
+        _wait_subscribed([first])
+        time.sleep(0.6)  # the recorder has seen the one publisher: it counts
+        second = node.create_publisher(String, "/rec/two", 10)
+        _wait_subscribed([second])
         for k in range(10):
             first.publish(String(data=f"first {k}"))
             second.publish(String(data=f"second {k}"))
@@ -220,7 +222,8 @@ def test_two_publishers_numbering_is_no_loss(contexts, tmp_path):
     finally:
         stats = rec.finish()
         for pub in (first, second):
-            node.destroy_publisher(pub)
+            if pub is not None:
+                node.destroy_publisher(pub)
     assert stats.per_topic["/rec/two"] == 20 and stats.lost == {}
 
 
@@ -250,12 +253,17 @@ def test_loss_counter_counts_one_publishers_gaps_once_the_graph_confirms_them():
     assert losses.lost == {"/a": 2}
     for seq in (50, 52, None, 54):
         losses.message("/a", seq)  # None (no numbers from the middleware): skipped, not a gap
-    losses.publishers("/a", 0, final=True)  # the publisher left before the end: its gaps stand
+    losses.publishers("/a", 0)  # the publisher has left: its gaps stand
     assert losses.lost == {"/a": 4}
+    losses.publishers("/a", 1)  # a new one: numbered from its own count
+    for seq in (3, 4, 6):
+        losses.message("/a", seq)
+    losses.publishers("/a", 1)
+    assert losses.lost == {"/a": 5}
     losses.publishers("/b", 3)
     for seq in (1, 5, 9):
         losses.message("/b", seq)
-    losses.publishers("/b", 3, final=True)
+    losses.publishers("/b", 3)
     assert "/b" not in losses.lost
 
 

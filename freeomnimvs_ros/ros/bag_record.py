@@ -82,14 +82,15 @@ class LossCounter:
         self._last: dict[str, int] = {}  # topic -> its publisher's last sequence number received
         self._single: set[str] = set()  # topics with one publisher at the last look (and no sign of another since)
 
-    def publishers(self, topic: str, count: int, final: bool = False) -> None:
-        """After each look at the graph: ``topic`` has ``count`` publishers. ``final``: the recording
-        ends; a publisher that has left (0) was the one whose gaps are pending."""
-        if topic in self._single and (count == 1 or final and count == 0):
-            if pending := self._pending.pop(topic, 0):
-                self.lost[topic] = self.lost.get(topic, 0) + pending
-        else:
-            self._pending.pop(topic, None)
+    def publishers(self, topic: str, count: int) -> None:
+        """After each look at the graph: ``topic`` has ``count`` publishers now."""
+        # one publisher at the last look and at most that one now (0: it has left since): the gaps
+        # are its own
+        confirmed = topic in self._single and count <= 1
+        pending = self._pending.pop(topic, 0)
+        if confirmed and pending:
+            self.lost[topic] = self.lost.get(topic, 0) + pending
+        if not confirmed or count != 1:  # the next messages may be another publisher's numbering
             self._last.pop(topic, None)
         if count == 1:
             self._single.add(topic)
@@ -97,7 +98,8 @@ class LossCounter:
             self._single.discard(topic)
 
     def message(self, topic: str, sequence: int | None) -> None:
-        """A message on ``topic`` with its publication sequence number (None: the middleware gives none)."""
+        """A message on ``topic`` with its publication sequence number (None: the middleware gives
+        none; rclpy passes None for a number the RMW does not support)."""
         if sequence is None or topic not in self._single:
             return
         last = self._last.get(topic)
@@ -417,17 +419,17 @@ class _Recorder:
                 self.release_held(sim_now)
 
     def finish(self) -> None:
-        """Write what is still held when the recording ends; count the losses a last look confirms."""
-        self.tick()
-        if self.held:
-            self.without_sim_time("no /clock came during the recording")
-        for topic in self.subscribed:
+        """Count the losses a last look at the graph confirms; write what is still held."""
+        for topic in self.subscribed:  # first: a write failing below (a full disk) keeps the count
             try:
                 publishers = self.node.get_publishers_info_by_topic(topic)
             except Exception:  # noqa: BLE001 - the context already shut down: its gaps stay unconfirmed
                 continue
-            self.losses.publishers(topic, len(publishers), final=True)
+            self.losses.publishers(topic, len(publishers))
         self.stats.lost = {t: n for t, n in self.losses.lost.items() if n}
+        self.tick()
+        if self.held:
+            self.without_sim_time("no /clock came during the recording")
 
     def _put(self, conn: Any, stamp: int, data: bytes) -> None:
         self.writer.write(conn, stamp, data)
@@ -491,7 +493,7 @@ def _record(node: Any, writer: Any, wanted: list[str], all_topics: bool, duratio
         warn(f"no publisher ever offered {', '.join(stats.never_seen)}: not in the bag")
     for topic, lost in sorted(stats.lost.items()):
         written = stats.per_topic.get(topic, 0)
-        warn(f"{topic}: {lost} of {lost + written} messages its publisher sent never reached the bag (the "
-             f"recording fell behind, or the network dropped them): record fewer or compressed topics, to a "
-             f"faster disk")
+        warn(f"{topic}: {lost} messages its publisher sent never reached the bag ({written} were written): "
+             "the recording fell behind (record fewer or compressed topics, to a faster disk), or a best-effort "
+             "topic lost them on the network")
     return stats
