@@ -1480,8 +1480,15 @@ def test_camera_info(ros, scene):
     finally:
         node.estimator.set_rig = set_rig
     assert node.estimator.rig is rig_before and 3 not in node._info_cameras
+
+    def in_use_logs():
+        return len(harness.error_logs("CameraInfo intrinsics in use", level=Log.INFO))
+
+    in_use = in_use_logs() + 1
     harness.info_pubs[3].publish(_equidistant_info(W, H))
     assert harness.wait_for(lambda: node.calibration_rebuilds == rebuilds + 2, 10)
+    # the log line follows the rebuild count: counted before the next change, or it would count there
+    assert harness.wait_for(lambda: in_use_logs() == in_use, 5)
     assert isinstance(node.estimator.rig.cameras[3].camera, EquidistantCamera)
 
     # a CameraInfo that keeps changing (two publishers on one topic): said as such once, and its
@@ -1493,9 +1500,6 @@ def test_camera_info(ros, scene):
     assert harness.wait_for(lambda: changes() == "1", 5)  # the retry after the failed sweep table is no change
     longer = _equidistant_info(W, H)
     longer.k = [1.01 * v if j in (0, 4) else v for j, v in enumerate(longer.k)]
-    def in_use_logs():
-        return len(harness.error_logs("CameraInfo intrinsics in use", level=Log.INFO))
-
     in_use = in_use_logs() + 1
     harness.info_pubs[3].publish(longer)
     assert harness.wait_for(lambda: node.calibration_rebuilds == rebuilds + 3, 10)
