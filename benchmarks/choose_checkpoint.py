@@ -86,15 +86,16 @@ def main() -> None:
         sys.exit(f"choose_checkpoint: not found: {', '.join(missing)}")
     results: dict[str, dict[str, dict[str, float]]] = {}
     scores: dict[str, dict[str, float]] = {}
+    totals: dict[str, float] = {}
     for label, path in zip(labels, paths):
         est = DepthEstimator(checkpoint=path, device=args.device, precision="fp32")
         results[label] = {s: evaluate_dataset(est, str(Path(args.data_root) / s), args.split, None,
                                               max_frames=args.max_frames, show_progress=False, grid="gt")
                           for s in args.sets}
         scores[label] = score_parts(results[label])
-        print(f"{label} ({args.split}, GT grid, fp32): score {sum(scores[label].values()):.3f}")
+        totals[label] = sum(scores[label].values())
+        print(f"{label} ({args.split}, GT grid, fp32): score {totals[label]:.3f}")
         print(format_table(results[label]))
-    totals = {label: sum(parts.values()) for label, parts in scores.items()}
     chosen = min(totals, key=totals.get)
     print("\nscore = sum over " + ", ".join(args.sets) + " of MAE + RMSE / 10 (bins; lower is better):")
     for label in sorted(totals, key=totals.get):
