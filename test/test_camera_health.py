@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from freeomnimvs_ros.ros.camera_health import (
-    CameraHealth, FrameVerdict, HealthThresholds, LowBitDepthProbe, classify_image,
+    CameraHealth, FrameVerdict, HealthThresholds, LowBitDepthProbe, classify_image, float_range_hint,
 )
 from freeomnimvs_ros.ros.image_conversion import scale_to_white_level
 
@@ -35,6 +35,26 @@ def test_classify_ok_black_saturated(dtype):
     half = img.copy()
     half[: img.shape[0] // 2][half[: img.shape[0] // 2] > 0] = scale  # bright sky, not broken
     assert classify_image(half, TH) is FrameVerdict.OK
+
+
+def test_float_image_in_0_255_is_saturated_and_its_hint_names_the_scaling():
+    """A driver's 0..255 data as 32FC1: every lit pixel is past full scale (1.0), so the frame is
+    'saturated' in the network's terms; the hint says why, and that the data is 0..255."""
+    img = _fisheye(dtype=np.uint8).astype(np.float32)
+    assert classify_image(img, TH) is FrameVerdict.SATURATED
+    hint = float_range_hint(img)
+    assert f"reaches {img[::4, ::4].max():g}" in hint and "(0..255 data?" in hint and "[0, 1]" in hint
+    assert "(0..65535 data?" in float_range_hint(img * 200.0)
+    assert "(unscaled data?" in float_range_hint(img * 1e4)
+    with_nan = img.copy()
+    with_nan[::4, ::4][0, 0] = np.nan  # non-finite pixels do not hide the peak
+    assert "(0..255 data?" in float_range_hint(with_nan)
+    # no hint for images in range, with HDR highlights a little over 1, or of integer type
+    in_range = _fisheye(dtype=np.float32)
+    assert float_range_hint(in_range) == ""
+    assert float_range_hint(np.where(in_range > 0.7, 1.3, in_range).astype(np.float32)) == ""
+    assert float_range_hint(np.full((8, 8), 255, np.uint8)) == ""
+    assert float_range_hint(np.full((8, 8), np.nan, np.float32)) == ""
 
 
 def test_classify_colour_and_disabled_black():

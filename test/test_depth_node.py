@@ -106,14 +106,18 @@ class Harness:
                   encoding: str = "mono8") -> Image:
         """``image`` as a mono8 message; ``vary``: with two pixels changed, so that consecutive frames
         are never bit-identical (the frozen check), as a real sensor's noise sees to. ``encoding``
-        relabels the mono8 bytes (a grey scene's Bayer mosaic has its grey at every colour site)."""
+        relabels the mono8 bytes (a grey scene's Bayer mosaic has its grey at every colour site);
+        ``32FC1`` sends their values (0..255) as floats, as a driver that does not scale them would."""
         img = image.copy()
         if vary:
             self.counter += 1
             img[0, 0] = self.counter % 256
             img[0, 1] = (self.counter // 256) % 256
-        msg = array_to_image(img, "mono8")
-        msg.encoding = encoding
+        if encoding == "32FC1":
+            msg = array_to_image(img.astype(np.float32), "32FC1")
+        else:
+            msg = array_to_image(img, "mono8")
+            msg.encoding = encoding
         msg.header.stamp.sec = stamp_sec
         msg.header.stamp.nanosec = nanosec
         msg.header.frame_id = "cam"
@@ -856,12 +860,13 @@ def test_sim_time_without_clock_keeps_timeouts_and_diagnostics_going(ros):
         assert all("no message" in h.reason for h in node.health)
 
 
-def _corrupt_camera_dropped_and_taken_back(node, harness, scene, cam, verdict, images, frozen=()):
-    """Sets of ``images`` (``frozen`` cameras unchanged) until camera ``cam`` is out of the answers,
-    dropped for ``verdict`` in its state, /diagnostics and the log; then clean sets take it back."""
+def _corrupt_camera_dropped_and_taken_back(node, harness, scene, cam, verdict, images, **publish):
+    """Sets of ``images`` (``publish``: ``frozen`` cameras unchanged, ``encodings``) until camera
+    ``cam`` is out of the answers, dropped for ``verdict`` in its state, /diagnostics and the log;
+    then clean sets take it back."""
     views = [i != cam for i in range(4)]
     reason = f"corrupt images ({verdict})"
-    stamp, _ = _answer_until_views(node, harness, images, views, frozen=frozen)
+    stamp, _ = _answer_until_views(node, harness, images, views, **publish)
     assert node.views_used_at(stamp * 10**9) == views
     assert not node.health[cam].usable and node.health[cam].reason == reason
     assert _usable_in_diagnostics(harness, cam, usable=False)
@@ -879,6 +884,17 @@ def test_black_or_saturated_camera_is_dropped_and_taken_back(ros, scene, verdict
     node, harness, _ = ros
     corrupt = [img if i != 1 else np.full_like(img, level) for i, img in enumerate(scene.images)]
     _corrupt_camera_dropped_and_taken_back(node, harness, scene, 1, verdict, corrupt)
+
+
+def test_float_camera_of_0_255_data_is_dropped_as_saturated_and_the_warning_says_why(ros, scene):
+    """A driver sending its 0..255 values as 32FC1 (read in [0, 1]): saturated in the network's terms,
+    and the warning names the scaling instead of leaving the user to look for overexposure."""
+    node, harness, _ = ros
+    _corrupt_camera_dropped_and_taken_back(node, harness, scene, 3, "saturated", scene.images,
+                                           encodings={3: "32FC1"})
+    logs = harness.error_logs(f"{TOPICS[3]}: saturated image (camera 4): float images are read as intensities "
+                              "in [0, 1] and this one reaches ", level=Log.WARN)
+    assert logs and "(0..255 data?" in logs[-1].msg, [m.msg for m in harness.logs if "saturated" in m.msg]
 
 
 def test_frozen_camera_is_dropped_and_taken_back(ros, scene):

@@ -42,11 +42,13 @@ from typing import Iterable
 import numpy as np
 
 __all__ = [
-    "CameraHealth", "FrameVerdict", "HealthThresholds", "LowBitDepthProbe", "classify_image", "full_scale", "rate_hz",
+    "CameraHealth", "FrameVerdict", "HealthThresholds", "LowBitDepthProbe", "classify_image", "float_range_hint",
+    "full_scale", "rate_hz",
 ]
 
 _SATURATION_LEVEL = 0.98
 _SUBSAMPLE = 4
+_FLOAT_OUT_OF_RANGE = 1.5  # a float image whose values reach this is not in [0, 1]
 _FRAME_SCALE_S = 0.1  # a clock offset below this is a frame or two at camera rates: a trigger phase, not a clock
 
 
@@ -146,6 +148,22 @@ def classify_image(image: np.ndarray, thresholds: HealthThresholds, step: int | 
         if n_sat >= thresholds.saturated_fraction * n_lit:
             return FrameVerdict.SATURATED
     return FrameVerdict.OK
+
+
+def float_range_hint(image: np.ndarray) -> str:
+    """Why a float image judged saturated may not be: its values plainly exceed the [0, 1] that float
+    intensities are read in (a driver publishing 0..255 or 0..65535 data as 32FC1). Empty otherwise."""
+    a = np.asarray(image)
+    if not np.issubdtype(a.dtype, np.floating) or a.size == 0:
+        return ""
+    sample = a[::_SUBSAMPLE, ::_SUBSAMPLE]
+    finite = sample[np.isfinite(sample)]
+    peak = float(finite.max()) if finite.size else 0.0
+    if not peak > _FLOAT_OUT_OF_RANGE:  # highlights a little over 1 are an HDR image's, not a scaling
+        return ""
+    scaling = "0..255" if peak <= 255.5 else "0..65535" if peak <= 65535.5 else "unscaled"
+    return (f": float images are read as intensities in [0, 1] and this one reaches {peak:g} ({scaling} data? "
+            "publish it as mono8/mono16, or scale it to [0, 1])")
 
 
 class CameraHealth:

@@ -51,7 +51,14 @@ from freeomnimvs_ros.core.config import ConfigError, NodeConfig, model_preset
 from freeomnimvs_ros.core.geometry.accuracy import IntrinsicsOffset, intrinsics_offset
 from freeomnimvs_ros.core.geometry.rig import RigCalibration, default_rig_path, load_rig
 from freeomnimvs_ros.core.output_filter import filter_depth
-from freeomnimvs_ros.ros.camera_health import CameraHealth, FrameVerdict, HealthThresholds, LowBitDepthProbe, rate_hz
+from freeomnimvs_ros.ros.camera_health import (
+    CameraHealth,
+    FrameVerdict,
+    HealthThresholds,
+    LowBitDepthProbe,
+    float_range_hint,
+    rate_hz,
+)
 from freeomnimvs_ros.ros.camera_info import (
     CameraInfoError,
     UnsupportedModel,
@@ -614,7 +621,8 @@ class DepthPipeline:
             # also while out of the view set: that is how it comes back
             self.alignment.add(i, stamp_ns, round(arrival * 1e9))
             if verdict is not FrameVerdict.OK and self._throttle((topic, verdict.value), _WARN_THROTTLE_S):
-                hint = _FROZEN_HINT if verdict is FrameVerdict.FROZEN else ""
+                hint = (_FROZEN_HINT if verdict is FrameVerdict.FROZEN
+                        else float_range_hint(image) if verdict is FrameVerdict.SATURATED else "")
                 self.get_logger().warn(f"{topic}: {verdict.value} image (camera {i + 1}){hint}")
             if not health.usable:
                 return
