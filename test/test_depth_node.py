@@ -1683,6 +1683,8 @@ def test_parameters_match_nodeconfig_and_params_file(ros, tmp_path):
         described = node.describe_parameter(name).description
         assert described.startswith(NodeConfig.description(name)) and NodeConfig.description(name) != ""
         assert described.endswith("[ros2 param set: while running]") == (name in RUNTIME_PARAMETERS)
+        assert node.describe_parameter(name).additional_constraints == NodeConfig.constraints(name)
+    assert node.describe_parameter("corrupt_frames").additional_constraints == ">= 1"
     erp = node.estimator.erp
     for name, value in {"erp_height": erp.height, "erp_width": erp.width, "erp_phi_max_deg": erp.phi_max_deg}.items():
         assert node.get_parameter(name).value == value and node.describe_parameter(name).read_only

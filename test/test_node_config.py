@@ -55,6 +55,24 @@ def test_out_of_range_parameter_is_named(field, value):
         NodeConfig(**{field: value})
 
 
+def test_constraints_in_words_are_the_ones_the_checks_refuse_with():
+    """``ros2 param describe`` shows what each parameter takes (additional_constraints): the same words
+    as the refusal of a value out of range, and the choices of a word parameter."""
+    for field, value in [("frozen_frames", 1), ("max_depth_ratio", 0.5), ("diagnostics_period", 0.0)]:
+        rule = NodeConfig.constraints(field)
+        with pytest.raises(ConfigError) as refused:
+            NodeConfig(**{field: value})
+        assert f"{field}={value!r} (must be {rule})" in str(refused.value)
+    assert NodeConfig.constraints("frozen_frames") == "0 (off) or >= 2"
+    assert NodeConfig.constraints("image_transport") == "one of raw, compressed"
+    assert NodeConfig.constraints("precision") == "one of auto, fp32, bf16, fp16"
+    assert NodeConfig.constraints("scan_min_height") == "finite; below scan_max_height"
+    assert NodeConfig.constraints("sync_jump_back").endswith("; 0 (off) or larger than sync_slop")
+    assert NodeConfig.constraints("frame_id") == ""  # any name
+    for word in ("raw", "compressed"):
+        NodeConfig(image_transport=word)  # every choice named is taken
+
+
 def test_the_bounds_themselves_are_in_range():
     from freeomnimvs_ros.core.config import (
         MAX_DIAGNOSTICS_PERIOD_S, MAX_ITERATIONS, MIN_OUTPUT_RATE_HZ, MIN_PERIOD_S,

@@ -365,6 +365,14 @@ MIN_PERIOD_S = 0.01  # camera_timeout, diagnostics_period
 MAX_DIAGNOSTICS_PERIOD_S = 3600.0
 
 
+# the values of the node's parameters that take one of a few words: for the check and the descriptors
+_NODE_CHOICES: dict[str, tuple[str, ...]] = {
+    "image_transport": ("raw", "compressed"),
+    "reliability": ("best_effort", "reliable"),
+    "precision": tuple(PRECISIONS),
+}
+
+
 @dataclass(frozen=True)
 class NodeConfig:
     """Every parameter of the ``depth_node`` (``ros/depth_node.py``), flat, with its default.
@@ -485,18 +493,30 @@ class NodeConfig:
             raise ConfigError(
                 f"image_topics ({len(self.image_topics)}) and camera_info_topics "
                 f"({len(self.camera_info_topics)}) must have one entry per rig camera")
-        if self.image_transport not in ("raw", "compressed"):
-            raise ConfigError(f"image_transport must be raw|compressed, got {self.image_transport!r}")
-        if self.reliability not in ("best_effort", "reliable"):
-            raise ConfigError(f"reliability must be best_effort|reliable, got {self.reliability!r}")
-        if self.precision not in PRECISIONS:
-            raise ConfigError(f"precision must be {'|'.join(PRECISIONS)}, got {self.precision!r}")
+        for name, allowed in _NODE_CHOICES.items():
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"{name} must be {'|'.join(allowed)}, got {getattr(self, name)!r}")
         if self.device != "auto" and self.device != "cpu" and not self.device.startswith("cuda"):
             raise ConfigError(f"device must be auto|cpu|cuda[:N], got {self.device!r}")
         if not self.checkpoint:
             raise ConfigError("checkpoint must be 'default', 'none' or a path")
-        # name -> (in range, the range, for the message)
-        checks = {
+        bad = [(name, rule) for name, (ok, rule) in self._range_checks().items() if not ok]
+        if bad:
+            raise ConfigError("depth_node: out of range: " + ", ".join(
+                f"{n}={getattr(self, n)!r} (must be {rule})" for n, rule in bad))
+        if not self.scan_min_height < self.scan_max_height:
+            raise ConfigError(f"scan_min_height ({self.scan_min_height}) must be below scan_max_height "
+                              f"({self.scan_max_height}); ros2 param set and ros2 param load apply one parameter at a "
+                              "time: move the bound that leads first, or set both through the node's "
+                              "set_parameters_atomically service")
+        if 0 < self.sync_jump_back <= self.sync_slop:  # messages reordered within a set are not a restart
+            raise ConfigError(f"sync_jump_back ({self.sync_jump_back}) must be 0 (off) or larger than "
+                              f"sync_slop ({self.sync_slop})")
+
+    def _range_checks(self) -> dict[str, tuple[bool, str]]:
+        """Parameter name -> (its value is in range, the range in words: for the error and ``ros2 param
+        describe``)."""
+        return {
             "qos_depth": (self.qos_depth >= 1, ">= 1"),
             "iterations": (0 <= self.iterations <= MAX_ITERATIONS, f"0 (the checkpoint's) to {MAX_ITERATIONS}"),
             "topk": (self.topk >= -1, ">= -1"),
@@ -524,18 +544,21 @@ class NodeConfig:
             "diagnostics_period": (MIN_PERIOD_S <= self.diagnostics_period <= MAX_DIAGNOSTICS_PERIOD_S,
                                    f"{MIN_PERIOD_S:g} to {MAX_DIAGNOSTICS_PERIOD_S:g} s"),
         }
-        bad = [(name, rule) for name, (ok, rule) in checks.items() if not ok]
-        if bad:
-            raise ConfigError("depth_node: out of range: " + ", ".join(
-                f"{n}={getattr(self, n)!r} (must be {rule})" for n, rule in bad))
-        if not self.scan_min_height < self.scan_max_height:
-            raise ConfigError(f"scan_min_height ({self.scan_min_height}) must be below scan_max_height "
-                              f"({self.scan_max_height}); ros2 param set and ros2 param load apply one parameter at a "
-                              "time: move the bound that leads first, or set both through the node's "
-                              "set_parameters_atomically service")
-        if 0 < self.sync_jump_back <= self.sync_slop:  # messages reordered within a set are not a restart
-            raise ConfigError(f"sync_jump_back ({self.sync_jump_back}) must be 0 (off) or larger than "
-                              f"sync_slop ({self.sync_slop})")
+
+    @staticmethod
+    def constraints(name: str) -> str:
+        """What values field ``name`` takes, in words (a ROS parameter descriptor's
+        ``additional_constraints``, shown by ``ros2 param describe``); empty for a free value."""
+        if name in _NODE_CHOICES:
+            return "one of " + ", ".join(_NODE_CHOICES[name])
+        rules = {"device": "auto, cpu, cuda or cuda:N", "checkpoint": "'default', 'none' or a path",
+                 "model_preset": "cpu or paper",
+                 "image_topics": "one topic per rig camera, in the rig's order",
+                 "camera_info_topics": "one topic per rig camera, as many as image_topics",
+                 **{n: rule for n, (_, rule) in NodeConfig()._range_checks().items()}}
+        pairs = {"scan_min_height": "below scan_max_height", "scan_max_height": "above scan_min_height",
+                 "sync_jump_back": "0 (off) or larger than sync_slop"}
+        return "; ".join(r for r in (rules.get(name, ""), pairs.get(name, "")) if r)
 
     @property
     def num_cameras(self) -> int:

@@ -243,7 +243,8 @@ class DepthPipeline:
             # rclpy types a parameter by its default: without dynamic typing a float parameter would
             # refuse an integer (black_level: 0, -p max_output_rate:=5) and stop the node
             descriptor = ParameterDescriptor(
-                description=parameter_description(f.name), dynamic_typing=isinstance(default, float))
+                description=parameter_description(f.name), additional_constraints=NodeConfig.constraints(f.name),
+                dynamic_typing=isinstance(default, float))
             self.declare_parameter(f.name, default, descriptor)
 
     def _read_config(self) -> NodeConfig:
@@ -1232,7 +1233,8 @@ def usage(executable: str = "depth_node", summary: str = "") -> str:
     for f in dataclasses.fields(NodeConfig):
         value = getattr(defaults, f.name)
         value = list(value) if isinstance(value, tuple) else value
-        lines.append(f"  {f.name} = {value!r}: {parameter_description(f.name)}")
+        takes = NodeConfig.constraints(f.name)
+        lines.append(f"  {f.name} = {value!r}: {parameter_description(f.name)}" + (f" (takes: {takes})" if takes else ""))
     lines += ["", "read-only:"] + [f"  {k}: {v}" for k, v in READ_ONLY_PARAMETERS.items()]
     return "\n".join(lines)
 
