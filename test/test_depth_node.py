@@ -1793,6 +1793,17 @@ def test_float_parameters_take_integer_values(ros):
     try:
         assert (node.cfg.black_level, node.cfg.max_output_rate, node.cfg.sync_jump_back) == (0.0, 5.0, 2.0)
         assert all(isinstance(v, float) for v in (node.cfg.black_level, node.cfg.max_output_rate))
+        # ros2 param get / dump read doubles back, from an override and from a later set alike
+        for name in ("black_level", "max_output_rate", "sync_jump_back"):
+            assert node.get_parameter(name).type_ == Parameter.Type.DOUBLE, name
+        assert node.set_parameters([Parameter("max_output_rate", value=4)])[0].successful
+        assert node.get_parameter("max_output_rate").type_ == Parameter.Type.DOUBLE
+        assert node.get_parameter("max_output_rate").value == 4.0 and node.cfg.max_output_rate == 4.0
+        assert node.get_parameter("cloud_stride").type_ == Parameter.Type.INTEGER  # integers stay
+        assert node.set_parameters([Parameter("cloud_stride", value=2)])[0].successful
+        assert node.get_parameter("cloud_stride").type_ == Parameter.Type.INTEGER
+        refused = node.set_parameters([Parameter("max_output_rate", value="fast")])[0]
+        assert not refused.successful and "must be a number" in refused.reason
     finally:
         node.destroy_node()
 

@@ -175,6 +175,10 @@ def _kv(key: str, value: Any) -> KeyValue:
     return KeyValue(key=key, value=str(value))
 
 
+def _is_integer(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def _number(name: str, value: Any) -> float:
     """A float parameter's value: rclpy types it dynamically, so an integer is a number too."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -236,6 +240,8 @@ class DepthPipeline:
 
     def _declare_parameters(self) -> None:
         defaults = NodeConfig()
+        self._float_parameters = {f.name for f in dataclasses.fields(NodeConfig)
+                                  if isinstance(getattr(defaults, f.name), float)}
         for f in dataclasses.fields(NodeConfig):
             default = getattr(defaults, f.name)
             if isinstance(default, tuple):
@@ -244,8 +250,17 @@ class DepthPipeline:
             # refuse an integer (black_level: 0, -p max_output_rate:=5) and stop the node
             descriptor = ParameterDescriptor(
                 description=parameter_description(f.name), additional_constraints=NodeConfig.constraints(f.name),
-                dynamic_typing=isinstance(default, float))
-            self.declare_parameter(f.name, default, descriptor)
+                dynamic_typing=f.name in self._float_parameters)
+            value = self.declare_parameter(f.name, default, descriptor).value
+            if f.name in self._float_parameters and _is_integer(value):  # an override's integer
+                self.set_parameters([Parameter(f.name, Parameter.Type.DOUBLE, float(value))])
+        # and an integer set later: either way ros2 param get and dump read back a double
+        self.add_pre_set_parameters_callback(self._integers_as_doubles)
+
+    def _integers_as_doubles(self, params: list[Parameter]) -> list[Parameter]:
+        """Integers given to the double parameters, as doubles (rclpy's pre-set callback)."""
+        return [Parameter(p.name, Parameter.Type.DOUBLE, float(p.value))
+                if p.name in self._float_parameters and _is_integer(p.value) else p for p in params]
 
     def _read_config(self) -> NodeConfig:
         """The parameters' current values as a checked :class:`NodeConfig`."""
