@@ -212,11 +212,17 @@ def _quaternionless_transform():
 @pytest.mark.parametrize("problem, message", [
     ("plumb_bob", "distortion_model 'plumb_bob'"),
     ("no tf for cam3", "no transform between 'cam1_optical' and 'cam3_optical'"),
+    # left out, as tf2 leaves it out: then camera 3 is not in the tree, and the error says so
+    ("nan tf for cam3", "'rig_mount' -> 'cam3_optical' left out: translation (nan,"),
+    ("nan tf for cam3", "no transform between 'cam1_optical' and 'cam3_optical'"),
     ("missing topic", "lacks /omni/cam5/camera_info"),
     ("wrong type", "/omni/cam2/camera_info is std_msgs/msg/String, not sensor_msgs/msg/CameraInfo"),
 ])
 def test_a_bag_that_cannot_give_a_rig_is_a_named_error(truth, tmp_path, capsys, problem, message):
     rig, _, base_from_cam = truth
+    if problem == "nan tf for cam3":
+        base_from_cam = [pose.copy() for pose in base_from_cam]
+        base_from_cam[2][0, 3] = np.nan
     _write_bag(tmp_path / "rig.bag", rig, base_from_cam, distortion="plumb_bob" if problem == "plumb_bob" else
                "equidistant", drop_frame="cam3_optical" if problem == "no tf for cam3" else None,
                info_topic_type="std_msgs/msg/String" if problem == "wrong type" else "sensor_msgs/msg/CameraInfo")

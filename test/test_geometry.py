@@ -527,3 +527,9 @@ def test_quaternions_and_the_transform_tree():
     tree.add("world", "island", [0, 0, 0], [0, 0, 0, 1])
     with pytest.raises(KeyError, match="no transform between 'cam' and 'island'"):
         tree.transform("cam", "island")
+    # a non-finite transform is refused, as tf2 refuses it, and the tree keeps the one it had
+    with pytest.raises(ValueError, match=r"translation \(nan, 0\.0, 1\.0\) is not finite"):
+        tree.add("other", "cam", [math.nan, 0.0, 1.0], [0, 0, 0, 1])
+    with pytest.raises(ValueError, match="not a rotation"):
+        tree.add("other", "cam", [0.0, 0.0, 1.0], [0, 0, math.inf, 1])
+    np.testing.assert_allclose(tree.transform("base_link", "cam") @ [0, 0, 0, 1], [0.0, 0.0, 4.0, 1.0], atol=1e-12)

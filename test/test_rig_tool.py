@@ -184,7 +184,7 @@ def test_a_kalibr_chain_through_the_imu_and_broken_chains(tmp_path, capsys):
         with pytest.raises(RigCalibrationError, match=message):
             rig_from_kalibr(broken(edit), 220.0, 1.0)
     folding = broken(lambda c: c["cam0"].update(distortion_coeffs=[0.02, -0.01, 0.002, -0.0015]))
-    with pytest.raises(RigCalibrationError, match=r"cameras\[0\]: the equidistant polynomial.*stops growing at "
+    with pytest.raises(RigCalibrationError, match=r"camchain\.cam0: the equidistant polynomial.*stops growing at "
                                                        r"99\.5 deg off the axis.*at most 198 deg"):
         rig_from_kalibr(folding, 220.0, 1.0)
     assert rig_from_kalibr(folding, 198.0, 1.0)[0].cameras[0].camera.max_fov_deg == 198.0

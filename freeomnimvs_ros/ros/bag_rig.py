@@ -139,10 +139,12 @@ def rig_from_bag(
         parent = parent_frame.lstrip("/") if parent_frame else tree.root_of(frames[0])
         parent_from_ref = tree.transform(parent, frames[0])
     except KeyError as exc:
-        raise BagToolError(f"{TF_STATIC_TOPIC}: {exc.args[0]}") from None
+        left_out = [w for w in warnings if w.startswith(f"{TF_STATIC_TOPIC}: ")]  # the likely cause
+        raise BagToolError(f"{TF_STATIC_TOPIC}: {exc.args[0]}"
+                           + "".join(f"; {w[len(TF_STATIC_TOPIC) + 2:]}" for w in left_out)) from None
     rig, rig_from_ref, origin = rig_from_camera_poses(
         cameras, [t[:3, :3] for t in ref_from_cam], [t[:3, 3] for t in ref_from_cam], max_fov_deg, min_depth,
-        str(bag))
+        str(bag), camera_names=[f"{topic} ({frame})" for topic, frame in zip(camera_info_topics, frames)])
     ref_from_rig = np.eye(4)
     ref_from_rig[:3, :3] = rig_from_ref.T @ ROS_AXES_IN_RIG  # omni_rig's REP 103 axes in the reference frame
     ref_from_rig[:3, 3] = origin

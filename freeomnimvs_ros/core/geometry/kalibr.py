@@ -19,7 +19,7 @@ around the horizon, with its centre column looking where the first camera looks.
 from __future__ import annotations
 
 import re
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -80,7 +80,8 @@ def rig_from_kalibr(
     # each camera in cam0's frame: rotation camera -> cam0 and its centre
     rotations = [t[:3, :3].T for t in cam0_to_cam]
     centres = [-t[:3, :3].T @ t[:3, 3] for t in cam0_to_cam]
-    rig, _, _ = rig_from_camera_poses(cameras, rotations, centres, max_fov_deg, min_depth, source)
+    rig, _, _ = rig_from_camera_poses(cameras, rotations, centres, max_fov_deg, min_depth, source,
+                                      camera_names=[f"{source}.{name}" for name in names])
     return rig, topics
 
 
@@ -122,13 +123,14 @@ def _rigid(value: Any, where: str) -> np.ndarray:
 
 def rig_from_camera_poses(
     cameras: list[dict[str, Any]], rotations: list[np.ndarray], centres: list[np.ndarray],
-    max_fov_deg: float, min_depth: float, source: str,
+    max_fov_deg: float, min_depth: float, source: str, camera_names: Sequence[str] | None = None,
 ) -> tuple[RigCalibration, np.ndarray, np.ndarray]:
     """The rig of cameras known in one reference frame (the first camera's, or any other).
 
     ``cameras``: each camera's intrinsics as a rig-YAML camera mapping (``model``, its values,
     ``image_size``); ``rotations``: each camera -> reference rotation (3x3); ``centres``: each
-    camera's centre in the reference frame (metres). The rig frame is chosen as the module says.
+    camera's centre in the reference frame (metres); ``camera_names``: what errors call each camera
+    (default ``source.cameras[i]``). The rig frame is chosen as the module says.
     Returns the rig, the rotation reference -> rig (its rows: the rig's x, y, z in the reference
     frame) and the rig's origin in the reference frame.
     """
@@ -149,5 +151,5 @@ def rig_from_camera_poses(
     rig = rig_from_dict({
         "config": {"omnimvs_sweep_min_depth": float(min_depth)},
         "cameras": [{"cam_id": i + 1, "max_fov": float(max_fov_deg), **cam} for i, cam in enumerate(posed)],
-    }, source)
+    }, source, camera_names=camera_names)
     return rig, rig_from_ref, origin

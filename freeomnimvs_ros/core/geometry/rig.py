@@ -329,13 +329,15 @@ def _invalid_pixels(raw: Mapping[str, Any], camera: CameraModel, where: str, bas
 
 def rig_from_dict(d: Mapping[str, Any], source: str = "<dict>",
                   base_dir: str | os.PathLike[str] | None = None,
-                  masks: Mapping[int, bytes] | None = None) -> RigCalibration:
+                  masks: Mapping[int, bytes] | None = None,
+                  camera_names: Sequence[str] | None = None) -> RigCalibration:
     """Validate and parse an OmniMVS-style rig configuration mapping.
 
     ``base_dir``: the folder that relative ``invalid_mask`` file names are looked up in; a named
     mask that is not found there is reported and not applied (the whole image is used).
     ``masks``: image bytes of the named masks by ``cam_id``, taken instead of the files (a bag
-    carries them so).
+    carries them so). ``camera_names``: what errors call each camera, for a mapping converted from
+    another source (``source.cam0`` of a Kalibr camchain); default ``source.cameras[i]``.
     """
     if not isinstance(d, Mapping):
         raise RigCalibrationError(f"{source}: top level must be a mapping")
@@ -347,7 +349,7 @@ def rig_from_dict(d: Mapping[str, Any], source: str = "<dict>",
     missing_masks: list[str] = []
     folder = Path(base_dir) if base_dir is not None else None
     for i, raw in enumerate(cams_raw):
-        where = f"{source}.cameras[{i}]"
+        where = camera_names[i] if camera_names is not None and i < len(camera_names) else f"{source}.cameras[{i}]"
         if not isinstance(raw, Mapping):
             raise RigCalibrationError(f"{where}: must be a mapping")
         try:

@@ -53,6 +53,8 @@ def _matrix(translation: Sequence[float], quaternion: Sequence[float]) -> np.nda
     m = np.eye(4)
     m[:3, :3] = quaternion_to_matrix(quaternion)
     m[:3, 3] = [float(v) for v in translation]
+    if not np.isfinite(m[:3, 3]).all():  # tf2 ignores such a transform too (TF_NAN_INPUT)
+        raise ValueError(f"translation {tuple(float(v) for v in translation)} is not finite")
     return m
 
 
@@ -68,10 +70,10 @@ class TransformTree:
         parent, child = parent.lstrip("/"), child.lstrip("/")  # TF2 frames carry no leading slash
         if parent == child:
             raise ValueError(f"transform from {parent!r} to itself")
+        t = _matrix(translation, quaternion)  # first: a transform refused leaves the tree as it was
         old = self._parent.get(child)
         if old is not None:  # a frame has one parent
             del self._edges[old][child], self._edges[child][old]
-        t = _matrix(translation, quaternion)
         self._edges[parent][child] = t
         self._edges[child][parent] = np.linalg.inv(t)
         self._parent[child] = parent
