@@ -331,6 +331,11 @@ def test_compare_pairs_cameras_by_id_scales_sizes_and_refuses_another_rig():
     swapped = dataclasses.replace(rig, cameras=[rig.cameras[1], rig.cameras[0], *rig.cameras[2:]])
     by_id = compare_rigs(rig, swapped)
     assert all(c.rotation_deg < 1e-9 and c.position_mm < 1e-9 for c in by_id.cameras) and not by_id.notes
+    assert by_id.closest_cam_ids == tuple(c.cam_id for c in rig.cameras)  # paired by id, each with itself
+    # cam_ids given in another order: each reference camera's look-alike is found by its direction
+    relabelled = dataclasses.replace(rig, cameras=[dataclasses.replace(c, cam_id=k) for c, k in
+                                                   zip(rig.cameras, (3, 1, 4, 2))])
+    assert compare_rigs(rig, relabelled).closest_cam_ids == (3, 1, 4, 2)
     renumbered = dataclasses.replace(rig, cameras=[dataclasses.replace(c, cam_id=c.cam_id + 10) for c in rig.cameras])
     assert "paired in rig order" in compare_rigs(rig, renumbered).notes[0]
     with pytest.raises(ValueError, match="4 and 3 cameras"):
@@ -436,7 +441,10 @@ def test_omni_rig_compare_prints_a_row_per_camera_and_names_what_differs(tmp_pat
     out = capsys.readouterr().out
     assert re.search(r"warning: camera\(s\) 1, 2, 3, 4 turned more than 45 deg from their namesakes: cameras listed "
                      r"in another order .*try --align", out), out
-    assert "turned more than 45" not in (main(["compare", str(reference), str(turned)]), capsys.readouterr().out)[1]
+    # and the pairing by direction: the reordered file's camera 2 is the reference's 1 (its 0th), and so on
+    assert f"by direction, {reordered}'s cameras 2, 4, 1, 3 are {reference}'s 1, 2, 3, 4: if so" in out, out
+    out = (main(["compare", str(reference), str(turned)]), capsys.readouterr().out)[1]
+    assert "turned more than 45" not in out and "by direction" not in out
     three = tmp_path / "three.yaml"
     data = load_rig(default_rig_path()).to_dict()
     data["cameras"] = data["cameras"][:3]

@@ -230,6 +230,10 @@ class RigDifference:
     aligned: bool  # the cameras compared after that fit (else in each YAML's frame as written)
     step_deg: float  # one depth step of the reference (:func:`depth_step_parallax`); nan without a baseline
     notes: list[str]
+    # the other's cam_ids in the pairing of least total turn, in the reference's camera order (after
+    # the frame fit when aligned): the order to list them in when they are out of order; empty for
+    # rigs too large to try every pairing
+    closest_cam_ids: tuple[int, ...] = ()
 
     @property
     def differing_cameras(self) -> list[CameraDifference]:
@@ -275,6 +279,22 @@ def _ray_differences(ref: RigCamera, oth: RigCamera, oth_rotation: np.ndarray, s
     return _shift_and_direction(ref_cam, ref.rotation, oth_cam, oth_rotation, px, keep, both_rays)
 
 
+MAX_CAMERAS_TO_REORDER = 8  # 8! pairings tried at most
+
+
+def closest_pairing(reference: RigCalibration, other: RigCalibration, other_to_ref: np.ndarray) -> tuple[int, ...]:
+    """The other's cam_ids, one per reference camera in its order, that pair the cameras with the
+    least total turn between them (``other_to_ref``: the rotation of the other's rig frame into the
+    reference's); empty above :data:`MAX_CAMERAS_TO_REORDER` cameras."""
+    n = reference.num_views
+    if n > MAX_CAMERAS_TO_REORDER:
+        return ()
+    turn = np.array([[rotation_angle_deg(ref.rotation, other_to_ref @ oth.rotation) for oth in other.cameras]
+                     for ref in reference.cameras])  # (n_ref, n_other) degrees
+    best = min(itertools.permutations(range(n)), key=lambda order: sum(turn[i, k] for i, k in enumerate(order)))
+    return tuple(other.cameras[k].cam_id for k in best)
+
+
 def compare_rigs(reference: RigCalibration, other: RigCalibration, align: bool = False,
                  stride: int = 8) -> RigDifference:
     """How far ``other``'s calibration is from ``reference``'s, camera by camera (paired by
@@ -318,4 +338,5 @@ def compare_rigs(reference: RigCalibration, other: RigCalibration, align: bool =
         cameras.append(CameraDifference(
             ref.cam_id, rotation_deg, 1000.0 * position_m, intrinsics_px, direction_deg,
             math.radians(direction_deg) / step_rad, position_m / reference.min_depth / step_rad))
-    return RigDifference(cameras, frame_rotation, frame_translation, align, step_deg, notes)
+    return RigDifference(cameras, frame_rotation, frame_translation, align, step_deg, notes,
+                         closest_pairing(reference, other, a_rot))
