@@ -1688,6 +1688,14 @@ def test_parameters_match_nodeconfig_and_params_file(ros, tmp_path):
     erp = node.estimator.erp
     for name, value in {"erp_height": erp.height, "erp_width": erp.width, "erp_phi_max_deg": erp.phi_max_deg}.items():
         assert node.get_parameter(name).value == value and node.describe_parameter(name).read_only
+    # use_sim_time is rclpy's: its time source switches the node's clock at once (the node reads
+    # stamps on the steady clock, so nothing of its own is to restart)
+    assert node.set_parameters([Parameter("use_sim_time", value=True)])[0].successful
+    try:
+        assert node.get_clock().ros_time_is_active
+    finally:
+        assert node.set_parameters([Parameter("use_sim_time", value=False)])[0].successful
+    assert not node.get_clock().ros_time_is_active
     result = node.set_parameters([Parameter("sync_slop", value=0.02)])[0]  # read at startup
     assert not result.successful and "restart" in result.reason and "max_depth_ratio" in result.reason
     assert node.get_parameter("sync_slop").value == 0.01 and node.cfg.sync_slop == 0.01

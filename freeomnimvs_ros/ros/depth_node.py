@@ -103,6 +103,7 @@ READ_ONLY_PARAMETERS = {
     "erp_width": "ERP output width in pixels, 360 degrees of longitude (read-only: set by the model)",
     "erp_phi_max_deg": "ERP latitude range is +-erp_phi_max_deg degrees (read-only: set by the model)",
 }
+_NODE_PARAMETERS = frozenset({f.name for f in dataclasses.fields(NodeConfig)} | set(READ_ONLY_PARAMETERS))
 CHECKPOINT_NONE = "none"
 _ERROR_THROTTLE_S = 5.0
 _WARN_THROTTLE_S = 10.0
@@ -535,9 +536,10 @@ class DepthPipeline:
         if self.cfg is None:
             return SetParametersResult(successful=True)
         # a fixed parameter set to its current value is no change (ros2 param load of the whole YAML);
-        # one not declared yet is being declared (the read-only ERP values)
-        fixed = [p.name for p in params if p.name not in RUNTIME_PARAMETERS and self.has_parameter(p.name)
-                 and not _same_value(p.value, self.get_parameter(p.name).value)]
+        # one not declared yet is being declared (the read-only ERP values). rclpy's own (use_sim_time,
+        # which its time source switches at once; the qos_overrides, read-only) are rclpy's to judge.
+        fixed = [p.name for p in params if p.name in _NODE_PARAMETERS and p.name not in RUNTIME_PARAMETERS
+                 and self.has_parameter(p.name) and not _same_value(p.value, self.get_parameter(p.name).value)]
         if fixed:
             return SetParametersResult(
                 successful=False, reason=f"depth_node parameters are read at startup ({', '.join(fixed)}); "
