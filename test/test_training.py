@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import json
 import math
+import re
 import shutil
 
 import numpy as np
@@ -945,8 +946,10 @@ def test_resumes_that_cannot_go_on_are_refused_by_name(tiny_dataset, tmp_path):
     with pytest.raises(CheckpointError, match=r"holds weights only \(no optimizer, scheduler: a final\.pt copied "
                                               r"there\?\).*--init-weights"):
         train(cfg, TINY, show_progress=False)
-    with pytest.raises(Exception, match=r"max_lr \(--lr\) must be a finite number > 0, got inf"):
-        dataclasses.replace(cfg, max_lr=math.inf)
+    for lr in (math.inf, 1e30, 0.0):  # 1e30: weights ruined at step 1 yet finite, every later loss NaN
+        with pytest.raises(Exception, match=rf"max_lr \(--lr\) must be a number > 0 and at most 1 .*got {re.escape(str(lr))}"):
+            dataclasses.replace(cfg, max_lr=lr)
+    assert dataclasses.replace(cfg, max_lr=1.0).max_lr == 1.0
 
 
 def test_weights_gone_non_finite_are_never_checkpointed(tiny_dataset, tmp_path, monkeypatch):

@@ -240,6 +240,9 @@ class SelfMaskConfig:
             raise ConfigError(f"self_mask.max_still_share must be in (0, 1], got {self.max_still_share}")
 
 
+MAX_LR = 1.0  # TrainConfig.max_lr
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Training run options (``omni_train``). The model options live in :class:`ModelConfig`."""
@@ -281,8 +284,11 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.epochs < 1:
             raise ConfigError("train: batch_size and epochs must be >= 1")
-        if not (math.isfinite(self.max_lr) and self.max_lr > 0):
-            raise ConfigError(f"train: max_lr (--lr) must be a finite number > 0, got {self.max_lr}")
+        # AdamW moves each weight by about lr per step: above 1 the first step ruins the weights while
+        # they stay finite, and every later loss is NaN
+        if not (math.isfinite(self.max_lr) and 0 < self.max_lr <= MAX_LR):
+            raise ConfigError(f"train: max_lr (--lr) must be a number > 0 and at most {MAX_LR:g} (AdamW moves "
+                              f"each weight by about that much per step; the default is 5e-4), got {self.max_lr}")
         if self.checkpoint_every < 1 or (self.max_steps is not None and self.max_steps < 1):
             raise ConfigError(f"train: checkpoint_every and max_steps must be >= 1, got {self.checkpoint_every} "
                               f"and {self.max_steps}")
