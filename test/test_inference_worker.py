@@ -67,6 +67,48 @@ def test_poke_runs_prepare_without_item():
         w.stop(5)
 
 
+def test_sets_submitted_during_a_long_prepare_replace_the_one_pending_when_it_began():
+    """A sweep-table rebuild (prepare) takes seconds: the set pending when it began was processed
+    after it, seconds stale, while newer sets waited."""
+    rebuilding, release, done = threading.Event(), threading.Event(), []
+    rebuilds = iter([True])
+
+    def prepare():
+        if next(rebuilds, False):
+            rebuilding.set()
+            release.wait(5)
+
+    w = LatestWorker(done.append, prepare=prepare)
+    try:
+        w.submit("old")
+        assert rebuilding.wait(5)
+        w.submit("newer")
+        w.submit("newest")
+        release.set()
+        assert w.wait_idle(5)
+        assert done == ["newest"] and w.dropped_stale == 2 and w.processed == 1
+    finally:
+        assert w.stop(5)
+
+
+def test_stop_during_prepare_processes_nothing():
+    rebuilding, release, done = threading.Event(), threading.Event(), []
+
+    def prepare():
+        rebuilding.set()
+        release.wait(5)
+
+    w = LatestWorker(done.append, prepare=prepare)
+    w.submit("set")
+    assert rebuilding.wait(5)
+    stopper = threading.Thread(target=w.stop, args=(5,))
+    stopper.start()
+    time.sleep(0.05)
+    release.set()
+    stopper.join(5)
+    assert not w.alive and done == []
+
+
 def test_stop_discards_pending_and_joins():
     gate, started = threading.Event(), threading.Event()
     done = []

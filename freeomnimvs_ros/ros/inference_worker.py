@@ -147,14 +147,18 @@ class LatestWorker(Generic[T]):
                     # (threading.TIMEOUT_MAX), and a wait past it raises and would end the worker
                     self._cond.wait(min(self._next_start() - time.monotonic(), _WAIT_SLICE_S)
                                     if self._has_pending else None)
-                item = self._pending if has_item else None
-                if has_item:
-                    self._pending, self._has_pending = None, False
                 self._poked = False
                 self._busy = True
+            item = None
             try:
                 if self._prepare is not None:
                     self._guarded(self._prepare)
+                # the item is taken after prepare: a sweep-table rebuild takes seconds, and the sets
+                # that came meanwhile replaced the one pending when it began (the newest wins)
+                with self._cond:
+                    has_item = has_item and self._has_pending  # stop() may have discarded it
+                    if has_item:
+                        item, self._pending, self._has_pending = self._pending, None, False
                 if has_item:
                     self._last_start = time.monotonic()  # the worker's own: read only on this thread
                     start = time.perf_counter()
