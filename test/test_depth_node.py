@@ -705,6 +705,40 @@ def test_camera_with_an_offset_clock_is_dropped_and_taken_back(ros, scene):
     assert node.views_used_at(stamp * 10**9) == [True] * 4
 
 
+def test_a_camera_matched_with_frames_whole_periods_apart_is_named_by_its_arrivals(ros, scene):
+    """Camera 4's images carry the stamps of the sets three before the others' (a clock whole frame
+    periods off, or a slow link): within the sync queue they are matched and fused, and were fused
+    without a word. Its arrivals, three periods from every other camera's, now get a warning and
+    /diagnostics arrival_lag_s; the camera stays in the view set."""
+    node, harness, _ = ros
+    started = time.time()
+
+    def warnings_here():
+        return [m for m in harness.error_logs(f"camera 4 ({TOPICS[3]}): its images arrive", level=Log.WARN)
+                if m.stamp.sec + m.stamp.nanosec * 1e-9 >= started]
+
+    sent: list[int] = []
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline and not warnings_here():
+        sent.append(harness.publish_set(scene.images, cams=(0, 1, 2)))
+        if len(sent) > 3:
+            harness.pubs[3].publish(harness.image_msg(scene.images[3], sent[-4]))
+        time.sleep(0.02)
+    (log, *_) = warnings_here()
+    assert " s after the other cameras' of the same stamps" in log.msg and "PTP / chrony" in log.msg, log.msg
+    assert node._arrival_lag_s[3] is not None and node._arrival_lag_s[3] > 0
+    assert node.health[3].usable and node.health[3].clock_offset_s is None
+    assert harness.wait_for(lambda: harness.camera_status(3) is not None and {
+        kv.key: kv.value for kv in harness.camera_status(3).values}["arrival_lag_s"] != "none", timeout=5)
+    # in step again: the lag is gone once its recent arrivals agree
+    deadline = time.monotonic() + WAIT
+    while node._arrival_lag_s[3] is not None and time.monotonic() < deadline:
+        harness.publish_set(scene.images)
+        time.sleep(0.02)
+    assert node._arrival_lag_s[3] is None
+    assert node._arrival_lag_s == [None] * 4
+
+
 def test_two_pairs_of_cameras_on_different_clocks_get_a_warning_not_a_guess(ros, scene):
     """Cameras 1-2 on one host, 3-4 on another 100.5 s ahead: no majority tells which clock is off,
     so nobody is dropped; a warning names what is seen. Aligned stamps bring the depth back."""

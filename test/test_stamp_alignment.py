@@ -34,7 +34,8 @@ def test_synchronised_cameras_are_all_fine_at_any_rates(rates, jitter_ms):
     for arrivals in (True, False):
         align = StampAlignment(4, slop_ns=10 * MS)
         _feed(align, [0, 0, 0, 0], frames=300, jitter_ns=jitter_ms * MS, rates=rates, arrivals=arrivals)
-        assert align.off_cameras(range(4)) == {}, (rates, jitter_ms, arrivals)
+        assessment = align.assess(range(4))
+        assert align.off_cameras(range(4)) == {} and assessment.lagging == {}, (rates, jitter_ms, arrivals)
     assert abs(align.offset_ns(0, 1)) <= 2 * jitter_ms * MS + 1
 
 
@@ -130,3 +131,25 @@ def test_a_camera_delivering_late_with_right_stamps_is_fine_within_the_sync_queu
                 arrival = 5 * 10**9 + f * PERIOD + 3 * MS + (late_ms * MS if cam == 3 else 0)
                 align.add(cam, 10**12 + f * PERIOD, arrival)
         assert (3 in align.off_cameras(range(4))) is off, late_ms
+        if not off:  # kept, but named: its arrivals cannot tell a slow link from a clock 6 periods off
+            assert align.assess(range(4)).lagging == {3: pytest.approx(0.2, abs=3e-3)}
+
+
+@pytest.mark.parametrize("offset_ms, lagging", [(8, False), (33, False), (66, True), (200, True), (-300, True)])
+def test_a_clock_off_by_whole_periods_is_matched_but_its_arrivals_name_it(offset_ms, lagging):
+    """Stamps 200 ms ahead are 6 periods and 2 ms from another frame's: within the slop, so the sync
+    fuses them with images taken 0.2 s apart. Their arrivals are 0.2 s early against every other
+    camera's: more than a frame period (+ slop) from all, where a latency spread is not. One
+    period (33 ms) is within that bound, the price of telling it from a driver a frame late."""
+    align = StampAlignment(4, slop_ns=10 * MS)
+    _feed(align, [0, 0, 0, offset_ms * MS])
+    assessment = align.assess(range(4))
+    assert all(v is None for v in assessment.verdicts.values())
+    if lagging:  # + = arrives later: a clock ahead pairs with later frames, so its own arrive earlier
+        assert list(assessment.lagging) == [3]
+        assert assessment.lagging[3] == pytest.approx(-round(offset_ms / 33) * PERIOD * 1e-9, abs=5e-3)
+    else:
+        assert assessment.lagging == {}
+    # with only two cameras besides it on the others' clock it is still named; with one, not
+    assert list(align.assess([0, 1, 3]).lagging) == ([3] if lagging else [])
+    assert align.assess([0, 3]).lagging == {}

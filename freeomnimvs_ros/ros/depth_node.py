@@ -379,6 +379,9 @@ class DepthPipeline:
         self._pending_info: dict[int, CameraInfo] = {}
         self._latest_info: dict[int, CameraInfo] = {}  # the latest equidistant CameraInfo of each camera
         self._frame_id_mismatches = [0] * n  # images whose header.frame_id is not the rig camera's
+        # the clock check's StampAlignment.lagging: arrivals a frame period or more from every other
+        # camera's of the same stamps (s, + = later), or None
+        self._arrival_lag_s: list[float | None] = [None] * n
         self._info_changes = [0] * n  # CameraInfo changes taken up per camera (the first one included)
         self._info_counted: list[tuple | None] = [None] * n  # the last one counted (kept when a rebuild fails)
         self._info_change_times: list[collections.deque[float]] = [
@@ -767,6 +770,15 @@ class DepthPipeline:
         for i, offset in assessment.verdicts.items():
             if self.health[i].set_clock_offset(offset):
                 self._camera_state_changed(i)
+        self._arrival_lag_s = [assessment.lagging.get(i) for i in range(len(self.health))]
+        for i, lag in assessment.lagging.items():
+            if self._throttle(("arrival_lag", i), _STAMP_OFFSET_WARN_S):
+                self.get_logger().warn(
+                    f"camera {i + 1} ({self.cfg.input_topics[i]}): its images arrive {abs(lag):.3f} s "
+                    f"{'after' if lag > 0 else 'before'} the other cameras' of the same stamps. Either a slow link "
+                    f"or driver (then all is well), or its clock is off by whole frame periods, and it is fused "
+                    f"with the others' images taken {abs(lag):.3f} s apart: check PTP / chrony on its host "
+                    "(/diagnostics: arrival_lag_s)")
         # no majority to tell which clock is off (two cameras, or two pairs): say what is seen
         pairs = [(a, b, off) for a, b, off in assessment.disagreeing
                  if self.health[a].usable and self.health[b].usable]
@@ -1077,6 +1089,7 @@ class DepthPipeline:
                     _kv("invalid_mask", self._invalid_mask_text(i)),
                     _kv("frame_id", self.base_rig.cameras[i].frame_id or "not in the rig calibration"),
                     _kv("frame_id_mismatches", self._frame_id_mismatches[i]),
+                    _kv("arrival_lag_s", "none" if self._arrival_lag_s[i] is None else self._arrival_lag_s[i]),
                 ]
                 statuses.append(status)
             sync = self.sync.stats()

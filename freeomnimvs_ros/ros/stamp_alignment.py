@@ -26,6 +26,7 @@ clock is wrong, and nothing is judged (:meth:`StampAlignment.disagreeing_pairs` 
 from __future__ import annotations
 
 import collections
+import dataclasses
 from dataclasses import dataclass
 from typing import Collection, Sequence
 
@@ -67,6 +68,11 @@ class Assessment:
 
     verdicts: dict[int, float | None]
     disagreeing: list[tuple[int, int, float]]
+    # cameras whose stamps agree with the others' but whose messages arrive more than a frame period
+    # (plus the slop) after or before every other camera's of the same stamps: a slow link, or a
+    # clock a whole number of periods off, whose images are fused with others taken that far apart.
+    # The two look alike in stamps and arrivals; the median arrival difference in seconds, + = later.
+    lagging: dict[int, float] = dataclasses.field(default_factory=dict)
 
 
 class StampAlignment:
@@ -165,7 +171,25 @@ class StampAlignment:
             cluster = [b for b in others if any(agree[(b, c)] for c in others if c != b)]
             if len(cluster) >= 2:
                 verdicts[a] = float(np.median([offset(a, b) for b in cluster])) * 1e-9
-        return Assessment(verdicts, disagreeing)
+        return Assessment(verdicts, disagreeing, self._lagging(cams, verdicts, pairing, windows))
+
+    def _lagging(self, cams: list[int], verdicts: dict[int, float | None], pairing: dict[tuple[int, int], _Pairing],
+                 windows: dict[int, _Window]) -> dict[int, float]:
+        """:attr:`Assessment.lagging`: of the cameras on the others' clock, those whose arrivals are
+        more than a frame period (+ slop) from every other's, judged when at least two others are."""
+        fine = [c for c in cams if verdicts.get(c, False) is None]
+        lagging = {}
+        for a in fine:
+            gaps = []
+            for b in (b for b in fine if b != a):
+                p, span = pairing[(a, b)], windows[b].queue_span_ns
+                if not p.paired or p.arrival_ns is None or span is None:
+                    break
+                gaps.append((p.arrival_ns, span / self.queue_size + self.slop_ns))  # (gap, a frame + slop)
+            else:
+                if len(gaps) >= 2 and all(abs(gap) > bound for gap, bound in gaps):
+                    lagging[a] = float(np.median([gap for gap, _ in gaps])) * 1e-9
+        return lagging
 
     def offset_ns(self, a: int, b: int) -> int | None:
         """The offset of ``a``'s clock from ``b``'s (see the module docstring); None without
