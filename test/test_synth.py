@@ -285,6 +285,15 @@ def test_a_folder_takes_no_frames_of_another_recipe_or_split(tmp_path):
         generate(wider, out, seed=0, indices=[4])
     assert generate(renderer, out, seed=0, indices=[4]) == [4]  # the same recipe: fine, and kept from now on
     assert "synth_recipe" in yaml.safe_load((out / "config.yaml").read_text())["dataset"]
+    # a rig calibration kept as the folder's config.yaml (no dataset: block) was written over, lost
+    for name, text in (("rig", yaml.safe_dump({k: v for k, v in config.items() if k != "dataset"})),
+                       ("list", "- a\n- b\n"), ("bad", "cameras: [\n")):
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / "config.yaml").write_text(text)
+        with pytest.raises(ValueError, match="no dataset: block|not YAML"):
+            generate(renderer, folder, seed=0, indices=[1])
+        assert (folder / "config.yaml").read_text() == text and not (folder / "cam1").exists()
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="the lock is POSIX flock")

@@ -65,9 +65,22 @@ def resolve_workers(workers: int) -> int:
 
 
 def _dataset_block(root: Path) -> dict[str, Any]:
-    """The ``dataset`` block of the folder's ``config.yaml`` (empty for a new folder)."""
-    config = root / "config.yaml"
-    return dict(((yaml.safe_load(config.read_text()) or {}).get("dataset") or {}) if config.is_file() else {})
+    """The ``dataset`` block of the folder's ``config.yaml`` (empty for a new folder). A
+    ``config.yaml`` without one is another file (a rig calibration copied there, say): writing the
+    dataset's over it would lose it, so it is refused."""
+    config = root / CONFIG_FILE
+    if not config.is_file():
+        return {}
+    try:
+        data = yaml.safe_load(config.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{config}: not YAML ({type(exc).__name__}), so no dataset's config.yaml: omni_synth "
+                           "would write over it; choose another --out") from None
+    block = data.get("dataset") if isinstance(data, Mapping) else None
+    if not isinstance(block, Mapping) or not block:
+        raise DatasetError(f"{config} has no dataset: block, so it is no dataset's config.yaml (a rig calibration "
+                           "kept there?): omni_synth would write over it; choose another --out, or move the file")
+    return dict(block)
 
 
 def _merged_range(ds: Mapping[str, Any], start: int, end: int) -> tuple[int, int]:
