@@ -243,11 +243,36 @@ def test_cli_is_byte_deterministic_loads_and_resumes(tmp_path, capsys):
     assert err.startswith("omni_synth: error: ") and f"image_height {H}, not {2 * H}" in err and "Traceback" not in err
     assert (a / "config.yaml").read_bytes() == config
     # a ground-truth size the dataset cannot hold, a negative start: named before anything is written
+    never = tmp_path / "never"
     for extra, message in ((["--gt-size", "16", "30"], "--gt-size H W: the ground truth is a full +-90 deg ERP, W = 2 x H"),
-                           (["--start-index", "-3"], "--start-index must be >= 0, got -3")):
-        with pytest.raises(SystemExit, match=message.replace("+", r"\+")):
-            cli.main(["--scene", "mixed", "--frames", "1", "--out", str(tmp_path / "never"), "--quiet", *extra])
-        assert not (tmp_path / "never").exists()
+                           (["--start-index", "-3"], "--start-index must be >= 0, got -3"),
+                           (["--frames", "0"], "--frames must be >= 1"),
+                           (["--workers", "-1"], "--workers: workers must be >= 0"),
+                           (["--occlusion", "--occlusion-out", str(never)], f"--occlusion-out {never} is --out itself")):
+        assert cli.main(["--scene", "mixed", "--frames", "1", "--out", str(never), "--quiet", *extra]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("omni_synth: error: ") and message in err, err
+        assert not never.exists()
+
+
+def test_a_preview_that_cannot_be_written_is_one_line(tmp_path, capsys):
+    out = tmp_path / "set"
+    (out / "preview.png").mkdir(parents=True)  # a folder where the picture goes
+    assert cli.main(["--scene", "mixed", "--frames", "1", "--size", str(H), str(W), "--out", str(out), "--quiet",
+                     "--preview"]) == 2
+    assert f"omni_synth: error: cannot write preview {out / 'preview.png'}" in capsys.readouterr().err
+
+
+def test_an_occluded_copy_grown_by_a_second_run_keeps_the_first_runs_frames_in_its_split(tmp_path):
+    """Frames 1-2, then 3-4 with --start-index, both into split 'test' with --occlusion: the copy's
+    splits.yaml held only the last run's frames, so evaluating it used half the set."""
+    out = tmp_path / "set"
+    _run_cli(out, "--occlusion", "--split-name", "test")
+    _run_cli(out, "--occlusion", "--split-name", "test", "--start-index", "3")
+    occ = Path(str(out) + "-occ")
+    assert yaml.safe_load((out / "splits.yaml").read_text()) == {"test": [1, 2, 3, 4]}
+    assert yaml.safe_load((occ / "splits.yaml").read_text()) == {"test": [1, 2, 3, 4]}
+    assert len(OmniMVSDataset(occ, split="test")) == 4
 
 
 def test_a_folder_takes_no_frames_of_another_recipe_or_split(tmp_path):

@@ -193,7 +193,11 @@ def _write_corrupted_copy(dataset: OmniMVSDataset, src: Path, dst: Path, seed: i
     if (src / SPLITS_FILE).is_file():
         written = set(dataset.indices)
         names = (yaml.safe_load((src / SPLITS_FILE).read_text()) or {}).keys()
-        kept = {name: [i for i in resolve_split(src, name, dataset.rig) if i in written] for name in names}
+        # the frames of an earlier copy into dst (a set grown by a later run) stay in their splits
+        before = (yaml.safe_load((dst / SPLITS_FILE).read_text()) or {}) if (dst / SPLITS_FILE).is_file() else {}
+        kept = {name: sorted({i for i in resolve_split(src, name, dataset.rig) if i in written}
+                             | set(resolve_split(dst, name, dataset.rig) if name in before else ()))
+                for name in names}
         write_splits(dst, {name: idx for name, idx in kept.items() if idx})
     widths = gt_widths(src)  # every GT width the source has (640, 320, ...), not only the reader's default
     for index in dataset.indices:

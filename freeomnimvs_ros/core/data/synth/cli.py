@@ -69,18 +69,23 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _body(argv: list[str] | None) -> int:
+    from ...config import ConfigError
+
     args = build_parser().parse_args(argv)
     if args.frames < 1:
-        raise SystemExit("--frames must be >= 1")
+        raise ConfigError("--frames must be >= 1")
     if args.start_index < 0:
-        raise SystemExit(f"--start-index must be >= 0, got {args.start_index}")
+        raise ConfigError(f"--start-index must be >= 0, got {args.start_index}")
     if args.gt_size is not None and args.gt_size[1] != 2 * args.gt_size[0]:  # what the dataset's reader takes
-        raise SystemExit(f"--gt-size H W: the ground truth is a full +-90 deg ERP, W = 2 x H; got {args.gt_size[0]} "
-                         f"{args.gt_size[1]}")
+        raise ConfigError(f"--gt-size H W: the ground truth is a full +-90 deg ERP, W = 2 x H; got {args.gt_size[0]} "
+                          f"{args.gt_size[1]}")
     try:
         workers = resolve_workers(args.workers)
     except ValueError as exc:
-        raise SystemExit(f"--workers: {exc} (0: one per available CPU)") from None
+        raise ConfigError(f"--workers: {exc} (0: one per available CPU)") from None
+    occ = (args.occlusion_out or str(Path(args.out).resolve()) + "-occ") if args.occlusion else None
+    if occ is not None and Path(occ).resolve() == Path(args.out).resolve():  # found before any frame is rendered
+        raise ConfigError(f"--occlusion-out {occ} is --out itself: the occluded copy needs a folder of its own")
     cfg = config_from_args(args)
     rig = load_rig(args.rig or default_rig_path())
     renderer = SynthRenderer(rig, cfg)
@@ -103,10 +108,9 @@ def _body(argv: list[str] | None) -> int:
               f" -> {args.out}")
     else:
         print(f"nothing to render: all {len(indices)} frames exist in {args.out}")
-    if args.occlusion:
+    if occ is not None:
         from ..corruption import corrupt_dataset
 
-        occ = args.occlusion_out or str(Path(args.out).resolve()) + "-occ"
         corrupt_dataset(args.out, occ, indices=indices, seed=args.occlusion_seed)
         print(f"occluded copy -> {occ}")
     if args.preview:

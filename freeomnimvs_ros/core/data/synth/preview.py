@@ -46,5 +46,7 @@ def write_preview(path: str | os.PathLike[str], images: Sequence[np.ndarray], in
     path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), contact_sheet(images, invdepth, width, max_invdepth),
                        [cv2.IMWRITE_PNG_COMPRESSION, 9]):
-        raise OSError(f"cannot write preview {path}")
+        from ...cli import OutputError
+
+        raise OutputError(f"cannot write preview {path} (a folder or file there that cannot be written?)")
     return path
