@@ -47,9 +47,10 @@ def _parser() -> argparse.ArgumentParser:
                         help="with --data: number of frames (from the first of the split; default 1)")
     parser.add_argument("--out", default="omni_demo_out", help="output folder (default: ./omni_demo_out)")
     parser.add_argument("--rig", default=None, help="rig YAML for the synthetic frame instead of the packaged Sunny rig")
-    parser.add_argument("--scene", default=SYNTH_SCENE, choices=["things", "indoor", "outdoor", "mixed"],
+    # None when not given: with --data they would be silently ignored, so giving them there is refused
+    parser.add_argument("--scene", default=None, choices=["things", "indoor", "outdoor", "mixed"],
                         help=f"synthetic scene type (default: {SYNTH_SCENE})")
-    parser.add_argument("--seed", type=int, default=SYNTH_SEED, help=f"synthetic scene seed (default: {SYNTH_SEED})")
+    parser.add_argument("--seed", type=int, default=None, help=f"synthetic scene seed (default: {SYNTH_SEED})")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda[:N] (default: auto)")
     parser.add_argument("--threads", type=int, default=None,
                         help="CPU threads for torch (default on CPU: 1, measured fastest on a shared 2-core machine)")
@@ -142,14 +143,15 @@ def _prediction_panels(result: "DepthResult", min_depth: float) -> list:
     ]
 
 
-def _write_sheet(path: Path, images: list, panels: list, title: str) -> Path:
+def _write_sheet(path: Path, images: list, panels: list, title: str, rig: "RigCalibration") -> Path:
     import cv2
 
     from freeomnimvs_ros.core.cli import OutputError
     from freeomnimvs_ros.core.visualize import contact_sheet
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), contact_sheet(images, panels, width=SHEET_WIDTH, title=title), [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+    if not cv2.imwrite(str(path), contact_sheet(images, panels, width=SHEET_WIDTH, title=title,
+                                             labels=[f"cam{c.cam_id}" for c in rig.cameras]), [cv2.IMWRITE_PNG_COMPRESSION, 9]):
         raise OutputError(f"could not write {path} (a full disk, a folder in its place?)")
     return path
 
@@ -178,7 +180,7 @@ def _run_synthetic(args: argparse.Namespace, estimator_kwargs: dict[str, Any], d
     print(format_table({name: metrics}))
     _print_published(name, metrics)
     title = f"omni_demo: {name} frame {SYNTH_INDEX}, {estimator.model_cfg.preset} model, {result.latency_s * 1000:.0f} ms"
-    path = _write_sheet(Path(args.out) / f"{name}.png", list(frame.images), panels, title)
+    path = _write_sheet(Path(args.out) / f"{name}.png", list(frame.images), panels, title, renderer.rig)
     print(f"wrote {path}")
     return 0
 
@@ -216,7 +218,7 @@ def _run_dataset(args: argparse.Namespace, estimator_kwargs: dict[str, Any], dev
             acc.update(result.invdepth, targets.invdepth, targets.eval_valid, targets.sky)
         else:
             panels = _prediction_panels(result, min_depth)
-        sheet = _write_sheet(out / f"{name}_{index:05d}.png", images, panels, title)
+        sheet = _write_sheet(out / f"{name}_{index:05d}.png", images, panels, title, dataset.rig)
         print(f"wrote {sheet} and {depth_path} (float32 depth in metres, +inf = far, "
               f"{result.erp.height}x{result.erp.width} ERP +-{result.erp.phi_max_deg:g} deg)")
     if acc is not None:
@@ -240,11 +242,21 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _main(argv: Sequence[str] | None) -> int:
+    from freeomnimvs_ros.core.config import ConfigError
+
     args = _parser().parse_args(argv)
     if args.frames < 1:
-        raise SystemExit("omni_demo: --frames must be >= 1")
+        raise ConfigError("--frames must be >= 1")
+    if args.threads is not None and args.threads < 1:
+        raise ConfigError(f"--threads must be >= 1 (leave it out for the default), got {args.threads}")
     if args.split is not None and args.data is None:
-        raise SystemExit("omni_demo: --split needs --data (the synthetic frame has no splits)")
+        raise ConfigError("--split needs --data (the synthetic frame has no splits)")
+    synthetic_only = [f"--{name}" for name in ("rig", "scene", "seed") if getattr(args, name) is not None]
+    if args.data is not None and synthetic_only:
+        raise ConfigError(f"{', '.join(synthetic_only)}: for the synthetic frame only; with --data the dataset's own "
+                          "config.yaml is the rig (copy the folder with another config.yaml to run it on another)")
+    args.scene = SYNTH_SCENE if args.scene is None else args.scene
+    args.seed = SYNTH_SEED if args.seed is None else args.seed
     # Imported after argument parsing so that --help needs neither numpy nor torch.
     import torch
 

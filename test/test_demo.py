@@ -136,8 +136,17 @@ def test_data_mode_takes_frames_from_the_split_asked_for(tiny_checkpoint, tmp_pa
                       "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("omni_demo: error: ") and "'tset'" in err and "Traceback" not in err
-    with pytest.raises(SystemExit, match="--split needs --data"):
-        demo.main(["--checkpoint", str(tiny_checkpoint), "--split", "test", "--out", str(out)])
+    # options that do not fit: one line, exit status 2, nothing run
+    for extra, message in ((["--split", "test"], "--split needs --data"),
+                           (["--data", str(root), "--rig", str(root / "config.yaml"), "--seed", "9"],
+                            "--rig, --seed: for the synthetic frame only; with --data the dataset's own config.yaml"),
+                           (["--data", str(root), "--scene", "indoor"], "--scene: for the synthetic frame only"),
+                           (["--threads", "-2"], "--threads must be >= 1"),
+                           (["--frames", "0"], "--frames must be >= 1")):
+        assert demo.main(["--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "never"), *extra]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"omni_demo: error: {message}"), err
+    assert not (tmp_path / "never").exists()
 
 
 def test_data_mode_with_gt_adds_gt_and_error_panels_and_metrics(tiny_checkpoint, tmp_path, capsys):
@@ -198,6 +207,12 @@ def test_contact_sheet_keeps_rgb_colours_and_stacks_panels():
     b, g, r = one[40, 40]  # centre of the first (RGB red) fisheye, now BGR
     assert r == 255 and b == 0 and g == 0
     assert one[:64, 80:].mean() < 40  # the absent camera is a dark tile
+    # each fisheye named by the rig's cam_id, not its position (a config.yaml listing them 2, 1)
+    named = visualize.contact_sheet([red_rgb, None], [("a", erp, bar)], width=160, labels=["cam2", "cam1"])
+    assert named.shape == one.shape and not np.array_equal(named[:20], one[:20])
+    assert np.array_equal(named[25:], one[25:])  # only the labels differ
+    assert np.array_equal(visualize.contact_sheet([red_rgb, None], [("a", erp, bar)], width=160,
+                                                  labels=["cam1", "cam2"]), one)
     # near (large inverse depth) is warm, far is dark; evaluate re-uses the same functions
     assert evaluate.colorize_invdepth is visualize.colorize_invdepth
     labels = [label for _, label in visualize.depth_ticks(1 / 1.65)]

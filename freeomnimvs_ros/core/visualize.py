@@ -116,9 +116,11 @@ def contact_sheet(
     panels: Sequence[tuple[str, np.ndarray, np.ndarray | None]],
     width: int = 1024,
     title: str = "",
+    labels: Sequence[str] | None = None,
 ) -> np.ndarray:
-    """One BGR picture: the fisheye images (grey or RGB, None = absent) in a row, then each ERP panel
-    (title, BGR map, colour bar or None) below.
+    """One BGR picture: the fisheye images (grey or RGB, None = absent) in a row, each named by its
+    ``labels`` entry (the rig's ``cam<cam_id>``; default ``cam1``, ``cam2``, ... by position), then
+    each ERP panel (title, BGR map, colour bar or None) below.
 
     ERP maps are enlarged with nearest-neighbour sampling so that model pixels stay visible.
     """
@@ -132,7 +134,7 @@ def contact_sheet(
         else:
             img = _to_bgr_u8(img)
             cell = _fit_width(img, tile, nearest=False)
-        _text(cell, f"cam{v + 1}", (6, 18))
+        _text(cell, labels[v] if labels is not None else f"cam{v + 1}", (6, 18))
         row.append(cell)
     height = max(c.shape[0] for c in row)
     row = [np.pad(c, ((0, height - c.shape[0]), (0, 0), (0, 0))) for c in row]
