@@ -311,6 +311,35 @@ def test_a_destroyed_node_lets_go_of_its_name_at_once(managed):
         second.destroy_node()
 
 
+def test_a_bad_output_qos_override_fails_configure_naming_it_before_the_network_loads(sweep_cache, capfd):
+    """``reliability: bogus`` for /omni/points: configure said only "RuntimeError: Unexpected QoS
+    override", after loading the network, and told nobody that the parameter is read-only (a restart
+    with a mended file is the way)."""
+    from lifecycle_msgs.msg import State
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    context = Context()
+    rclpy.init(context=context, domain_id=DOMAIN)
+    node = DepthLifecycleNode("lifecycle_qos_probe", context=context, parameter_overrides=[
+        Parameter("checkpoint", value="none"), Parameter("sweep_cache_dir", value=str(sweep_cache)),
+        Parameter("qos_overrides./omni/points.publisher.reliability", value="bogus")])
+    loads = []
+    load = node._load_estimator
+    node._load_estimator = lambda *args: loads.append(1) or load(*args)
+    try:
+        capfd.readouterr()
+        assert node.on_configure(State(id=State.PRIMARY_STATE_UNCONFIGURED)) == TransitionCallbackReturn.FAILURE
+        err = capfd.readouterr().err
+        assert "configure failed, the node stays unconfigured: output /omni/points: RuntimeError: Unexpected QoS " \
+               "override for policy `reliability`: `bogus`" in err, err
+        assert "qos_overrides./omni/points.publisher.* parameters" in err and "restart the node" in err
+        assert loads == [] and node.estimator is None and not node._outputs
+        assert not node.has_parameter("erp_width")  # declared by a configure that gets that far only
+    finally:
+        node.destroy_node()
+        context.try_shutdown()
+
+
 def test_a_stop_during_configure_is_not_reported_as_a_failed_configure(sweep_cache, capfd):
     """SIGTERM while configure loads the network shuts the context down, and the first publisher
     made after the load fails. The transition fails (the process is stopping), without an error

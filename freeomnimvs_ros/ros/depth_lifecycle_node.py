@@ -6,10 +6,12 @@ The same work, parameters and topics as ``depth_node`` (:class:`DepthPipeline`),
 the ROS 2 node lifecycle:
 
 * **unconfigured** (at start, and after ``cleanup``): parameters declared, nothing loaded; any
-  parameter but the read-only ``erp_*`` may be set, and is checked at ``configure``.
-* ``configure``: parameters read and checked, calibration and network loaded (the sweep table
-  built), output publishers created. A bad value fails the transition with an error naming it, and
-  the node stays unconfigured: set it and configure again.
+  parameter but the read-only ``erp_*`` and ``qos_overrides.*`` may be set, and is checked at
+  ``configure``.
+* ``configure``: parameters read and checked, output publishers created, calibration and network
+  loaded (the sweep table built). A bad value fails the transition with an error naming it, and
+  the node stays unconfigured: set it and configure again (a read-only ``qos_overrides`` value
+  takes a restart with a mended parameters file, and the error says so).
 * **inactive**: loaded, not subscribed, nothing published, no CPU spent on the network.
 * ``activate``: subscriptions, timers and the worker start, camera and sync state afresh.
 * **active**: as ``depth_node`` runs.
@@ -69,6 +71,10 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
         self._release()
         self.estimator = None
         self.cfg = None
+        import torch
+
+        if torch.cuda.is_initialized():  # the caching allocator would keep the network's GPU memory reserved
+            torch.cuda.empty_cache()
 
     # rclpy turns an exception in a transition into a silent ERROR: each one says what failed itself
 
@@ -78,7 +84,7 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
         except Exception as exc:  # noqa: BLE001 - a bad parameter, calibration or checkpoint
             self._unload()
             if not self.context.ok():
-                # SIGTERM while the network loaded: its first publisher failed on the shut-down
+                # SIGTERM while the network loaded: what came after the load failed on the shut-down
                 # context. A stop, not a bad parameter, and /rosout is gone: nothing to say
                 return TransitionCallbackReturn.FAILURE
             text = str(exc) if isinstance(exc, StartupError) else f"{type(exc).__name__}: {exc}"

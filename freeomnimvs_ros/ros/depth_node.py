@@ -283,10 +283,17 @@ class DepthPipeline:
         """An output publisher (a managed node's is a lifecycle publisher). Its history, depth and
         reliability take the standard ``qos_overrides.<topic>.publisher.*`` parameters."""
         create = getattr(self, self._create_publisher_method)
-        return create(msg_type, topic, qos, qos_overriding_options=QoSOverridingOptions.with_default_policies())
+        try:
+            return create(msg_type, topic, qos, qos_overriding_options=QoSOverridingOptions.with_default_policies())
+        except Exception as exc:  # noqa: BLE001 - rclpy's RuntimeError, InvalidQosOverridesError, type errors
+            name = self.resolve_topic_name(topic)
+            raise StartupError(
+                f"output {name}: {type(exc).__name__}: {exc}. Its qos_overrides.{name}.publisher.* parameters "
+                "(history: keep_last|keep_all, depth: an integer, reliability: reliable|best_effort) are read-only "
+                "once declared: correct them in the parameters file and restart the node") from None
 
     def _configure(self) -> None:
-        """Read the parameters, load the calibration and the network, create the output publishers."""
+        """Read the parameters, create the output publishers, load the calibration and the network."""
         self._previous_worker_stopped()
         self._release()  # publishers a failed clean-up left behind: one per topic
         self.cfg = cfg = self._read_config()
@@ -305,25 +312,7 @@ class DepthPipeline:
         else:  # mallopt cannot be undone: a managed node configured before with it keeps it
             self.allocator = (f"{self._allocator_set} (from an earlier configure: process-wide, a restart undoes it)"
                               if self._allocator_set else None)
-        self.base_rig = self._load_rig(cfg)
-        self.estimator = self._load_estimator(cfg, self.base_rig)
-        erp = self.estimator.erp
-        values = {"erp_height": erp.height, "erp_width": erp.width, "erp_phi_max_deg": float(erp.phi_max_deg)}
-        for name, value in values.items():
-            if not self.has_parameter(name):
-                self.declare_parameter(
-                    name, value, ParameterDescriptor(description=READ_ONLY_PARAMETERS[name], read_only=True),
-                    ignore_override=True,
-                )
-            elif self.get_parameter(name).value != value:  # a managed node configured again
-                raise StartupError(
-                    f"checkpoint {cfg.checkpoint!r} gives {name} {value}, but the read-only parameter is "
-                    f"{self.get_parameter(name).value} from the first configuration: restart the node to "
-                    "change the ERP grid")
-        self._calib_hw = [(c.camera.height, c.camera.width) for c in self.base_rig.cameras]
-        self._info_cameras: dict[int, Any] = {}  # camera index -> model from CameraInfo (applied)
-        self._info_offsets: dict[int, IntrinsicsOffset | None] = {}  # how far each applied one is from the rig YAML's
-        self.calibration_rebuilds = 0
+        # the outputs first: a bad qos_overrides value is found before seconds of network loading
         optional = {CONFIDENCE_TOPIC: cfg.publish_confidence, SCAN_TOPIC: cfg.publish_scan,
                     DEPTH_COLORMAP_TOPIC: cfg.publish_depth_colormap}
 
@@ -343,6 +332,26 @@ class DepthPipeline:
         self.scan_pub = output(LaserScan, SCAN_TOPIC)
         self.colormap_pub = output(Image, DEPTH_COLORMAP_TOPIC)
         self.diagnostics_pub = output(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+
+        self.base_rig = self._load_rig(cfg)
+        self.estimator = self._load_estimator(cfg, self.base_rig)
+        erp = self.estimator.erp
+        values = {"erp_height": erp.height, "erp_width": erp.width, "erp_phi_max_deg": float(erp.phi_max_deg)}
+        for name, value in values.items():
+            if not self.has_parameter(name):
+                self.declare_parameter(
+                    name, value, ParameterDescriptor(description=READ_ONLY_PARAMETERS[name], read_only=True),
+                    ignore_override=True,
+                )
+            elif self.get_parameter(name).value != value:  # a managed node configured again
+                raise StartupError(
+                    f"checkpoint {cfg.checkpoint!r} gives {name} {value}, but the read-only parameter is "
+                    f"{self.get_parameter(name).value} from the first configuration: restart the node to "
+                    "change the ERP grid")
+        self._calib_hw = [(c.camera.height, c.camera.width) for c in self.base_rig.cameras]
+        self._info_cameras: dict[int, Any] = {}  # camera index -> model from CameraInfo (applied)
+        self._info_offsets: dict[int, IntrinsicsOffset | None] = {}  # how far each applied one is from the rig YAML's
+        self.calibration_rebuilds = 0
 
     def _start_inputs(self) -> None:
         """Fresh camera, sync and timing state and counts (/diagnostics counts from here, as the sync
