@@ -10,7 +10,10 @@ with the prediction resampled (nearest) onto it, so that models of different
 ERP sizes are compared on the same pixels. A second table gives the published
 protocol's metrics (``pub_*``: % of the index range, mean over frames; see
 ``core/metrics.py``), the units of the published tables; with ``--grid gt`` they
-are computed as that code computes them.
+are computed as that code computes them, but for two details: the hole mask (DESIGN.md section 7)
+is found on the full +-90 deg map with longitude wrap, where the published code closes the cropped
+band without wrap (a few pixels at the band's edges and the seam differ), and predictions are
+clamped at inverse depth 0 before scoring.
 """
 
 from __future__ import annotations
