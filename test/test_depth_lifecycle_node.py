@@ -340,6 +340,43 @@ def test_a_bad_output_qos_override_fails_configure_naming_it_before_the_network_
         context.try_shutdown()
 
 
+def test_destroy_waits_for_a_transition_in_progress(sweep_cache):
+    """SIGTERM during configure: rclpy's executor shutdown does not wait for the service callback, so
+    run_node destroyed the node, its state machine too, under the configure still loading."""
+    context = Context()
+    rclpy.init(context=context, domain_id=DOMAIN)
+    node = DepthLifecycleNode("lifecycle_destroy_probe", context=context, parameter_overrides=[
+        Parameter("checkpoint", value="none"), Parameter("sweep_cache_dir", value=str(sweep_cache))])
+    loading, release = threading.Event(), threading.Event()
+    load = node._load_estimator
+
+    def slow_load(*args):
+        loading.set()
+        release.wait(10)
+        return load(*args)
+
+    node._load_estimator = slow_load
+    request = ChangeState.Request()
+    request.transition.id = Transition.TRANSITION_CONFIGURE
+    answers = []
+    transition = threading.Thread(target=lambda: answers.append(node._on_change_state(request, ChangeState.Response())))
+    destroyed = threading.Event()
+    try:
+        transition.start()
+        assert loading.wait(10)
+        destroyer = threading.Thread(target=lambda: (node.destroy_node(), destroyed.set()))
+        destroyer.start()
+        assert not destroyed.wait(0.5)  # waits for the configure
+        release.set()
+        transition.join(30)
+        destroyer.join(30)
+        assert destroyed.is_set() and answers and answers[0].success  # the configure ended whole
+        assert not node._outputs  # and destroy then let its publishers go
+    finally:
+        release.set()
+        context.try_shutdown()
+
+
 def test_a_stop_during_configure_is_not_reported_as_a_failed_configure(sweep_cache, capfd):
     """SIGTERM while configure loads the network shuts the context down, and the first publisher
     made after the load fails. The transition fails (the process is stopping), without an error

@@ -22,6 +22,7 @@ the ROS 2 node lifecycle:
 from __future__ import annotations
 
 import sys
+import threading
 from typing import Any
 
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
@@ -29,6 +30,8 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from freeomnimvs_ros.ros.depth_node import DepthPipeline, StartupError, run_node, usage
 
 __all__ = ["DepthLifecycleNode", "main"]
+
+_TRANSITION_WAIT_S = 30.0  # destroy_node waits this long for a transition in progress (a configure's load)
 
 
 class DepthLifecycleNode(DepthPipeline, LifecycleNode):
@@ -40,6 +43,8 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
 
     def __init__(self, node_name: str = "depth_node", **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
+        # held while a change_state request runs: destroy_node waits for it (see there)
+        self._transition_lock = threading.RLock()
         self._init_state()
         try:
             self._declare_parameters()
@@ -56,6 +61,10 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
             service.callback = self._on_change_state
 
     def _on_change_state(self, request: Any, response: Any) -> Any:
+        with self._transition_lock:
+            return self._change_state(request, response)
+
+    def _change_state(self, request: Any, response: Any) -> Any:
         transition = request.transition
         available = self._state_machine.available_transitions  # (id, label, start id, ...) per transition
         if not any((t[1] == transition.label) if transition.label else (t[0] == transition.id) for t in available):
@@ -140,8 +149,17 @@ class DepthLifecycleNode(DepthPipeline, LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def destroy_node(self) -> None:
-        self._teardown()
-        super().destroy_node()
+        # SIGTERM during a transition: rclpy's executor shutdown does not wait for the callback in
+        # progress, and the node (its state machine) was destroyed under a configure still loading
+        # ("state machine pointer is null"). The transition ends first, or is given up after a while.
+        lock = getattr(self, "_transition_lock", None)
+        waited = lock is not None and lock.acquire(timeout=_TRANSITION_WAIT_S)
+        try:
+            self._teardown()
+            super().destroy_node()
+        finally:
+            if waited:
+                lock.release()
         # rclpy's state machine holds the node's handle, and the node sits in a reference cycle with
         # its transition callbacks: without this the rcl node, and its /rosout publisher, lived on
         # until the garbage collector ran, whose clean-up then cut off the /rosout of any later

@@ -1344,7 +1344,7 @@ def run_node(make_node: Callable[[], Node], name: str, help_text: str, args: lis
     except StartupError as exc:
         if not rclpy.ok():
             # SIGTERM while the weights or the sweep table loaded: rclpy shut the context down, and
-            # the first publisher made after the load failed on it. A stop, not a failed start
+            # what came after the load (the subscriptions, timers) failed on it. A stop, not a failed start
             rclpy.logging.get_logger(name).info("stopped during startup")
             return 0
         rclpy.logging.get_logger(name).fatal(f"startup failed: {exc}")
