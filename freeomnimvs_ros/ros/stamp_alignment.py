@@ -21,6 +21,11 @@ arrival), or of the stamps when arrival times are not known.
 A camera is **off** when it agrees with none of the others while at least two of those agree with
 each other: with two cameras, or two pairs that disagree, there is no majority to tell which
 clock is wrong, and nothing is judged (:meth:`StampAlignment.disagreeing_pairs` says what is seen).
+
+A camera that agrees, but whose messages arrive more than a frame period (plus the slop) from every
+other camera's of the same stamps, is **lagging** (:attr:`Assessment.lagging`): a slow link, or a
+clock a whole number of periods off, whose images the sync fuses with others taken that far apart.
+Stamps and arrivals cannot tell the two apart, so it is named, not dropped.
 """
 
 from __future__ import annotations
