@@ -305,6 +305,42 @@ def test_unwritable_sweep_cache_only_warns(tmp_path, caplog):
     assert sweep.grid.shape == (4, 4, 8, 16, 2) and sweep.valid.any()
 
 
+def test_a_sweep_cache_write_that_fails_leaves_no_partial_file_and_writers_never_share_one(
+        tmp_path, monkeypatch, caplog):
+    """A full disk left the partial table behind (holding the last of the space); and the temporary
+    name was the process id's, so two threads (or two containers sharing the cache) building one
+    table wrote into one file."""
+    import freeomnimvs_ros.core.geometry.sweep as sweep_mod
+
+    rig = load_rig(default_rig_path())
+    erp = ErpConfig(8, 16, 45.0)
+    real_savez = np.savez
+
+    def full_disk(f, **arrays):
+        f.write(b"partial")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(sweep_mod.np, "savez", full_disk)
+    with caplog.at_level("WARNING"):
+        sweep = load_or_build_sweep_grid(rig, erp, 4, cache_dir=tmp_path)
+    assert "No space left on device" in caplog.text and sweep.valid.any()
+    assert list(tmp_path.iterdir()) == []  # nothing left, partial or whole
+    monkeypatch.setattr(sweep_mod.np, "savez", real_savez)
+    names, mkstemp = [], sweep_mod.tempfile.mkstemp
+
+    def recording(*args, **kwargs):
+        fd, name = mkstemp(*args, **kwargs)
+        names.append(name)
+        return fd, name
+
+    monkeypatch.setattr(sweep_mod.tempfile, "mkstemp", recording)
+    for _ in range(2):
+        (tmp_path / f"sweep_{sweep.key}.npz").unlink(missing_ok=True)
+        load_or_build_sweep_grid(rig, erp, 4, cache_dir=tmp_path)
+    assert len(set(names)) == 2 and all(".tmp." in Path(n).name for n in names)  # one name per writer
+    assert [p.name for p in tmp_path.iterdir()] == [f"sweep_{sweep.key}.npz"]
+
+
 def test_default_sweep_cache_dir_lookup_order(tmp_path, monkeypatch):
     from freeomnimvs_ros.core.geometry.sweep import default_cache_dir
 

@@ -9,6 +9,7 @@ import math
 import re
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -654,6 +655,16 @@ def test_average_checkpoints_is_the_mean_and_refuses_other_architectures(tmp_pat
     assert checkpoint_cli([str(tmp_path / "a.pt"), str(tmp_path / "x.pt"), "--average", str(tmp_path / "wide.pt")]) == 2
     assert "hidden_channels" in capsys.readouterr().err
     assert not (tmp_path / "bad.pt").exists() and not (tmp_path / "x.pt").exists()
+    # a source of another version of the code (a tensor missing or of another shape): named, no traceback
+    payload = read_checkpoint(tmp_path / "b.pt")
+    for name, edit in (("missing", lambda sd: sd.pop("tau_raw", None) if "tau_raw" in sd else sd.popitem()),
+                       ("shape", lambda sd: sd.update({k: torch.zeros(3) for k in list(sd)[:1]}))):
+        broken = {**payload, "state_dict": dict(payload["state_dict"])}
+        edit(broken["state_dict"])
+        torch.save(broken, tmp_path / f"{name}.pt")
+        with pytest.raises(CheckpointError):
+            average_checkpoints([tmp_path / "a.pt", tmp_path / f"{name}.pt"], tmp_path / "bad.pt")
+        assert not (tmp_path / "bad.pt").exists()
 
 
 def test_estimator_outputs_and_missing_camera(tmp_path):
@@ -678,6 +689,63 @@ def test_estimator_outputs_and_missing_camera(tmp_path):
     assert raw.consistency.shape == (1, TINY.num_invdepth // 2, 4, 16)
     with pytest.raises(ValueError, match="at least 2"):
         est.model_output([images[0], None, None, None])
+
+
+def test_estimator_gives_nan_depth_for_nan_output_and_refuses_images_of_another_shape(tmp_path):
+    """A NaN inverse depth (a broken network) came out as +inf depth, "free space" to a planner; and
+    480x640 images for a 768x800 calibration were resized into it, stretching every camera."""
+    from freeomnimvs_ros.core.inference import resolve_device
+
+    est = DepthEstimator(TINY, checkpoint=None, device="cpu", cache_dir=tmp_path)
+    images = [np.random.default_rng(v).integers(0, 255, (768, 800), dtype=np.uint8) for v in range(4)]
+    with torch.no_grad():
+        for p in est.model.parameters():
+            p.fill_(float("nan"))
+    broken = est.estimate(images)
+    assert np.isnan(broken.invdepth).all() and np.isnan(broken.depth).all()
+    est.estimate([cv2.resize(im, (400, 384)) for im in images])  # a scaling: fine
+    with pytest.raises(ValueError, match=r"image 2 is 480x640 \(HxW\), but the rig's camera 2 is calibrated at "
+                                         r"768x800: not a scaling"):
+        est.estimate([images[0], np.zeros((480, 640), np.uint8), images[2], images[3]])
+    with pytest.raises(ValueError, match="device must be auto, cpu or cuda"):
+        resolve_device("gpu")
+
+
+def test_a_cuda_device_past_the_last_is_refused_by_name(monkeypatch):
+    from freeomnimvs_ros.core.inference import resolve_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.raises(ValueError, match=r"device 'cuda:3': there are 1 CUDA devices \(cuda:0 to cuda:0\)"):
+        resolve_device("cuda:3")
+    with pytest.raises(ValueError, match="device must be auto, cpu or cuda"):
+        resolve_device("cuda:x")
+    assert resolve_device("cuda:0") == torch.device("cuda:0") and resolve_device("cuda") == torch.device("cuda")
+
+
+def test_estimator_calls_from_two_threads_keep_the_configured_topk(tmp_path):
+    """A per-call topk is set on the shared model config for the pass: two calls at once could leave
+    one call's topk as the lasting one."""
+    import threading
+
+    est = DepthEstimator(TINY, checkpoint=None, device="cpu", cache_dir=tmp_path)
+    images = [np.random.default_rng(v).integers(0, 255, (768, 800), dtype=np.uint8) for v in range(4)]
+    configured = est.model.cfg.topk
+    errors = []
+
+    def run(topk):
+        try:
+            for _ in range(3):
+                est.estimate(images, topk=topk, iterations=1)
+        except Exception as exc:  # noqa: BLE001
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=(k,)) for k in (None, 1, 2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not errors and est.model.cfg.topk == configured
 
 
 def test_estimator_keeps_its_rig_and_sweep_table_when_a_rebuild_fails(tmp_path, monkeypatch):

@@ -183,7 +183,8 @@ def average_checkpoints(sources: list[str | os.PathLike[str]], dst: str | os.Pat
     if len(sources) < 2:
         raise CheckpointError(f"averaging needs at least 2 checkpoints, got {len(sources)}")
     model, first = load_model(sources[0])  # the model to fill, and a check that the first one loads
-    payloads = [first, *(read_checkpoint(path) for path in sources[1:])]
+    # each loaded as a model too: a config or tensor missing, or a tensor of another shape, is named
+    payloads = [first, *(load_model(path)[1] for path in sources[1:])]
     first_cfg = first["model_config"]
     for path, payload in zip(sources[1:], payloads[1:]):
         differing = sorted(k for k in set(first_cfg) | set(payload["model_config"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -15,6 +16,7 @@ import torch
 from .checkpoint import default_checkpoint_path, load_model
 from .config import ErpConfig, ModelConfig
 from .data.samples import input_masks, prepare_images
+from .geometry.camera import aspect_matches
 from .geometry.erp import InvDepthHypotheses
 from .geometry.rig import RigCalibration, default_rig_path, load_rig
 from .geometry.sweep import SweepGrid, load_or_build_sweep_grid
@@ -32,7 +34,14 @@ def resolve_device(device: str) -> torch.device:
         raise ValueError("device 'cuda' requested but CUDA is not available")
     if device != "cpu" and not device.startswith("cuda"):
         raise ValueError(f"device must be auto, cpu or cuda[:N], got {device!r}")
-    return torch.device(device)
+    try:
+        resolved = torch.device(device)
+    except RuntimeError:  # "cuda:x", "cuda0"
+        raise ValueError(f"device must be auto, cpu or cuda[:N], got {device!r}") from None
+    if resolved.type == "cuda" and resolved.index is not None and resolved.index >= torch.cuda.device_count():
+        raise ValueError(f"device {device!r}: there are {torch.cuda.device_count()} CUDA devices (cuda:0 to "
+                         f"cuda:{torch.cuda.device_count() - 1})")
+    return resolved
 
 
 @dataclass
@@ -40,7 +49,7 @@ class DepthResult:
     """One ERP depth estimate."""
 
     invdepth: np.ndarray  # float32 (h, w), 1/m
-    depth: np.ndarray  # float32 (h, w), metres, +inf where the inverse depth is ~0
+    depth: np.ndarray  # float32 (h, w), metres, +inf where the inverse depth is ~0, NaN where it is NaN
     confidence: np.ndarray  # float32 (h, w) in [0, 1]
     erp: ErpConfig
     latency_s: float
@@ -74,6 +83,9 @@ class DepthEstimator:
             self.checkpoint = Path(checkpoint)
         self.model.eval().to(self.device)
         self.cache_dir = cache_dir
+        # a per-call topk is set on the shared model config for the forward pass: calls from two
+        # threads at once would leave one's setting behind
+        self._forward_lock = threading.RLock()
         self.sweep: SweepGrid | None = None
         self._sweep_tensors: tuple[torch.Tensor, torch.Tensor] | None = None
         self.rig: RigCalibration = rig if rig is not None else load_rig(default_rig_path())
@@ -95,7 +107,8 @@ class DepthEstimator:
         if topk != "keep":
             changes["topk"] = None if topk in (None, 0, "none") else int(topk)
         if changes:
-            self.model.cfg = replace(self.model.cfg, **changes)
+            with self._forward_lock:  # not while a pass runs: its end puts back the config it began with
+                self.model.cfg = replace(self.model.cfg, **changes)
 
     def set_rig(self, rig: RigCalibration) -> None:
         """Use ``rig``: the sweep table is rebuilt only when the geometry changed (and cached on disk)."""
@@ -126,6 +139,13 @@ class DepthEstimator:
         timed part: after image preparation, before the tensors go to the device)."""
         if len(images) != self.rig.num_views:
             raise ValueError(f"expected {self.rig.num_views} images (one per rig camera), got {len(images)}")
+        for v, (image, cam) in enumerate(zip(images, self.rig.cameras)):
+            # another size is scaled to the network's input; another shape would stretch the camera model
+            if image is not None and not aspect_matches(image.shape[0], image.shape[1], cam.camera.height,
+                                                        cam.camera.width):
+                raise ValueError(f"image {v + 1} is {image.shape[0]}x{image.shape[1]} (HxW), but the rig's camera "
+                                 f"{v + 1} is calibrated at {cam.camera.height}x{cam.camera.width}: not a scaling "
+                                 "(a crop, another sensor mode, or cameras out of order?)")
         batch_np, present_np = prepare_images(images, self.model_cfg, self._input_masks)
         if present_np.sum() < 2:
             raise ValueError(f"need at least 2 cameras, got {int(present_np.sum())}")
@@ -133,13 +153,14 @@ class DepthEstimator:
         batch = torch.from_numpy(batch_np)[None].to(self.device)
         present = torch.from_numpy(present_np)[None].to(self.device)
         grid, valid = self._sweep_tensors
-        cfg = self.model.cfg
-        self.configure(topk=topk)  # for this call only, as ``iterations``: configure() is the lasting change
-        try:
-            with autocast(self.device, self.precision):
-                out = self.model(batch, grid, valid, view_present=present, iters=iterations)
-        finally:
-            self.model.cfg = cfg
+        with self._forward_lock:
+            cfg = self.model.cfg
+            self.configure(topk=topk)  # for this call only, as ``iterations``: configure() is the lasting change
+            try:
+                with autocast(self.device, self.precision):
+                    out = self.model(batch, grid, valid, view_present=present, iters=iterations)
+            finally:
+                self.model.cfg = cfg
         return out, present_np, start
 
     @torch.no_grad()
@@ -159,8 +180,9 @@ class DepthEstimator:
         invdepth = self.hypotheses.index_to_invdepth(index).clamp_min(0)
         invdepth_np = invdepth.cpu().numpy().astype(np.float32)
         latency = time.perf_counter() - start
-        with np.errstate(divide="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore"):
             depth = np.where(invdepth_np > self.FAR_INVDEPTH, 1.0 / np.maximum(invdepth_np, 1e-12), math.inf)
+        depth[np.isnan(invdepth_np)] = math.nan  # no estimate (a broken network), not "far"
         return DepthResult(
             invdepth=invdepth_np,
             depth=depth.astype(np.float32),

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import tempfile
 import time
 import zipfile
 from dataclasses import dataclass
@@ -105,13 +106,20 @@ def load_or_build_sweep_grid(
         except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
             _LOG.warning("ignoring unreadable sweep cache %s (%s)", path, exc)
     sweep = build_sweep_grid(rig, erp, num_invdepth)
+    tmp: Path | None = None
     try:
         directory.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-        np.savez(tmp, grid=sweep.grid, valid=sweep.valid)
+        # a name of its own per writer (not per process id: two threads, or two containers sharing
+        # the cache, build the same table at once), matched by prune_sweep_cache's ".tmp." rule
+        fd, name = tempfile.mkstemp(dir=directory, prefix=f"sweep_{key}.", suffix=".tmp.npz")
+        tmp = Path(name)
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, grid=sweep.grid, valid=sweep.valid)
         os.replace(tmp, path)  # atomic: concurrent readers never see a partial file
-    except OSError as exc:  # a read-only home must not stop the node
+    except OSError as exc:  # a read-only home or a full disk must not stop the node
         _LOG.warning("cannot write sweep cache %s (%s); continuing without it", path, exc)
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)  # a partial table would hold the last of a full disk
     else:
         prune_sweep_cache(directory, SWEEP_CACHE_MAX_FILES)
     return sweep
