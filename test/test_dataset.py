@@ -262,7 +262,7 @@ def test_missing_config_and_bad_img_fmt(tmp_path):
 # ------------------------------------------------------------------ splits
 
 
-def test_published_splits_by_name(tmp_path):
+def test_published_splits_by_name(tmp_path, monkeypatch):
     for name, split, count, first, last in [
         ("omnithings", "train", 4096 + 5120, 1, 10240),
         ("omnithings", "test", 1024, 4097, 5120),
@@ -282,10 +282,20 @@ def test_published_splits_by_name(tmp_path):
     for name in ("sunny_mine", "Sunny-2", "omnithings_small"):
         root = tmp_path / name
         write_config(root, _rig(), 1, 10)
-        with pytest.raises(DatasetError, match=f"unknown split 'train' \\(published splits for this name: none"):
+        with pytest.raises(DatasetError, match=f"unknown split 'train' \\(folder name '{name}' is none of the "
+                                               "published sets \\(cloudy, omnihouse, omnithings, sunny, sunset, or "
+                                               "their -occ copies\\)"):
             OmniMVSDataset(root, split="train")
     write_config(tmp_path / "Sunny", _rig(), 1, 10)
     assert len(OmniMVSDataset(tmp_path / "Sunny", split="test")) == 300  # the name's case does not matter
+    # "." inside the folder, or a link to it, is the folder: its table is found as by its name
+    (tmp_path / "current").symlink_to(tmp_path / "sunny", target_is_directory=True)
+    assert len(OmniMVSDataset(tmp_path / "current", split="test")) == 300
+    monkeypatch.chdir(tmp_path / "sunny")
+    here = OmniMVSDataset(".", split="test")
+    assert len(here) == 300 and here.name == "sunny"
+    with pytest.raises(DatasetError, match=r"unknown split 'val' \(published splits for sunny: \['test', 'train'\]"):
+        OmniMVSDataset(".", split="val")
 
 
 def test_default_split_file_and_explicit_indices(tmp_path):

@@ -442,15 +442,18 @@ def resolve_split(root: str | os.PathLike[str], split: str | None, rig: RigCalib
         if split in table:
             return _parse_split_entry(table[split], f"{splits_file}: {split}")
     published = _published_name(name or root.name)
+    if published is None and not name:  # "." inside the folder, or a link to it: the folder's own name
+        published = _published_name(root.resolve().name)
     if split is not None and published and split in PUBLISHED_SPLITS[published]:
         return list(_ranges(*PUBLISHED_SPLITS[published][split]))
     if split is None or split == "all":
         return _config_range(rig, str(root / CONFIG_FILE))
-    known = sorted(PUBLISHED_SPLITS[published]) if published else []
-    raise DatasetError(
-        f"{root}: unknown split {split!r} (published splits for this name: {known or 'none'}; "
-        f"add it to {SPLITS_FILE})"
-    )
+    if published:
+        where = f"published splits for {published}: {sorted(PUBLISHED_SPLITS[published])}"
+    else:  # the published tables go by the folder's name
+        where = (f"folder name {root.resolve().name!r} is none of the published sets "
+                 f"({', '.join(sorted(PUBLISHED_SPLITS))}, or their {OCC_SUFFIX} copies), whose splits are built in")
+    raise DatasetError(f"{root}: unknown split {split!r} ({where}; add it to {SPLITS_FILE})")
 
 
 # ------------------------------------------------------------------ dataset
@@ -499,13 +502,13 @@ class OmniMVSDataset:
         latitude_rows(gt_width // 2, phi_max_deg)  # validates phi_max_deg
         self.phi_max_deg = float(phi_max_deg)
         self.gt_width = int(gt_width)
-        self.name = name or self.root.name
+        self.name = name or self.root.name or self.root.resolve().name  # "." names the folder it is
         if indices is not None and split is not None:
             raise ValueError("pass either split or indices, not both")
         if indices is not None:
             self.indices = [int(i) for i in indices]
         else:
-            self.indices = resolve_split(self.root, split, self.rig, self.name)
+            self.indices = resolve_split(self.root, split, self.rig, name)
         self.split = split
         self.has_gt = (self.root / (GT_DIR_FMT % self.gt_width)).is_dir()
         cam_dir = self.root / self.rig.cameras[0].img_dir
