@@ -21,8 +21,9 @@ from setuptools import find_packages, setup
 
 PACKAGE = "freeomnimvs_ros"
 
-# Pure-Python core + network. torch must stay pinned: a bare "torch" resolves to
-# a multi-GB CUDA build, torch==2.13.0 is the CPU wheel.
+# Pure-Python core + network. torch stays pinned to the version the weights and tests were made
+# with; which build pip takes is the index's: PyPI's is the multi-GB CUDA one, PyTorch's CPU index
+# (README, Quick start) the CPU one.
 INSTALL_REQUIRES = [
     "torch==2.13.0",
     "numpy==2.4.6",

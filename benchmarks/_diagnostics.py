@@ -30,10 +30,10 @@ def diagnostic_parser(doc: str, max_frames: int) -> argparse.ArgumentParser:
 
 
 def open_diagnostic(args: argparse.Namespace) -> tuple[DepthEstimator, ModelSampleSet, float]:
-    """The checkpoint on the CPU with ``args.threads``, set to the dataset's rig: (estimator,
+    """The checkpoint on the CPU in fp32 with ``args.threads``, set to the dataset's rig: (estimator,
     samples on the model's grid, the rig's minimum depth)."""
     torch.set_num_threads(args.threads)
-    est = DepthEstimator(checkpoint=args.checkpoint, device="cpu")
+    est = DepthEstimator(checkpoint=args.checkpoint, device="cpu", precision="fp32")  # the README's tables are fp32
     dataset = OmniMVSDataset(args.data, split=args.split)
     samples = ModelSampleSet(dataset, est.model_cfg)
     est.set_rig(dataset.rig)
