@@ -788,8 +788,16 @@ def test_twelve_bit_images_in_mono16_get_a_warning_naming_image_white_level(ros,
         time.sleep(0.02)
     logs = harness.error_logs("image_white_level: 4095", level=Log.WARN)
     assert logs and "a 12-bit sensor?" in logs[0].msg and "16x too dark" in logs[0].msg
-    # the dim 12-bit frames were still used (they are not black at this exposure): depth from all four
-    assert all(h.usable for h in node.health)
+    # the dim 12-bit frames were still used (they are not black at this exposure): depth from all
+    # four. (A loaded machine can stall the publishing past camera_timeout for a moment, as a fresh
+    # clone's CI once did: the camera is back with its next frame, unless its frames are refused.)
+    deadline = time.monotonic() + WAIT
+    while not all(h.usable for h in node.health) and time.monotonic() < deadline:
+        stamp = harness.next_stamp()
+        for cam in range(4):
+            harness.pubs[cam].publish(mono16(cam, stamp))
+        time.sleep(0.02)
+    assert all(h.usable for h in node.health), [h.reason for h in node.health]
     # with image_white_level: 4095 a dim 12-bit frame (10 % of its range, 0.6 % of 16 bits) is not black
     side, _ = _side_node("depth_node_12bit", "/twelve", ros[2], checkpoint="none", image_white_level=4095)
     try:
