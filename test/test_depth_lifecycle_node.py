@@ -207,7 +207,10 @@ def test_the_lifecycle_loads_runs_pauses_and_unloads_when_told(managed, images):
     assert manager.transition(Transition.TRANSITION_ACTIVATE)
     assert manager.state() == "active"
     manager.wait_depth(images)
-    assert all(h.usable for h in node.health)
+    deadline = time.monotonic() + WAIT  # a camera a loaded machine timed out for a moment is back with its next set
+    while not all(h.usable for h in node.health) and time.monotonic() < deadline:
+        manager.publish_sets(images, 0.3)
+    assert all(h.usable for h in node.health), [h.reason for h in node.health]
     # while configured, startup parameters are refused with the way to change them; runtime ones apply
     ok, reason = manager.set("sync_slop", 0.02)
     assert not ok and "cleanup" in reason

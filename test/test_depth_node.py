@@ -60,7 +60,10 @@ H, W = 192, 200
 TOPICS = [f"/omni/cam{i}/image_raw" for i in range(1, 5)]
 INFO_TOPICS = [f"/omni/cam{i}/camera_info" for i in range(1, 5)]
 WAIT = 20.0  # generous upper bound for one inference on a loaded 2-core machine
-CAMERA_TIMEOUT = 1.0  # the shared node's; a loaded CI machine stalled publishing up to 1.2 s, the tests retry past that
+# the shared node's; a loaded 2-core machine delivers a camera's messages up to 2.8 s late now and
+# then, so the tests wait or retry past a camera dropped for a moment instead of checking one instant.
+# (3 s was tried: stale clock-check windows then outlived the tests, and the offset-clock test slowed.)
+CAMERA_TIMEOUT = 1.0
 
 
 class Harness:
@@ -665,12 +668,22 @@ def test_camera_sending_only_unusable_images_is_dropped_and_taken_back(ros, scen
     assert _usable_in_diagnostics(harness, 1, usable=True)
 
 
+def _fresh_clock_windows(node) -> None:
+    """Forget the stamps the clock check holds (as a camera timeout would): an earlier test's camera
+    that sent only unusable images for a while keeps a window older than the others', which the
+    check can judge off too until the window refreshes."""
+    with node._lock:
+        for i in range(len(node.health)):
+            node.alignment.forget(i)
+
+
 def test_camera_with_an_offset_clock_is_dropped_and_taken_back(ros, scene):
     """Camera 4 stamped by a host whose clock is 100.5 s ahead (no PTP): no set could ever be complete
     with it, and the other three's messages would be the ones dropped. It leaves the view set with
     its offset named, the other three give the depth, and it returns once its clock agrees. (The
     harness's sets are 1 s apart: an offset of whole seconds would pair camera 4 with a later set.)"""
     node, harness, _ = ros
+    _fresh_clock_windows(node)
 
     def publish(offset_s: float) -> int:
         stamp = harness.publish_set(scene.images, cams=(0, 1, 2))
@@ -718,12 +731,12 @@ def test_a_camera_matched_with_frames_whole_periods_apart_is_named_by_its_arriva
                 if m.stamp.sec + m.stamp.nanosec * 1e-9 >= started]
 
     sent: list[int] = []
-    deadline = time.monotonic() + WAIT
-    while time.monotonic() < deadline and not warnings_here():
+    deadline = time.monotonic() + 2 * WAIT
+    while time.monotonic() < deadline and not warnings_here():  # 20 Hz: three sets are 0.15 s
         sent.append(harness.publish_set(scene.images, cams=(0, 1, 2)))
         if len(sent) > 3:
             harness.pubs[3].publish(harness.image_msg(scene.images[3], sent[-4]))
-        time.sleep(0.02)
+        time.sleep(0.05)
     (log, *_) = warnings_here()
     assert " s after the other cameras' of the same stamps" in log.msg and "PTP / chrony" in log.msg, log.msg
     assert node._arrival_lag_s[3] is not None and node._arrival_lag_s[3] > 0
@@ -731,11 +744,10 @@ def test_a_camera_matched_with_frames_whole_periods_apart_is_named_by_its_arriva
     assert harness.wait_for(lambda: harness.camera_status(3) is not None and {
         kv.key: kv.value for kv in harness.camera_status(3).values}["arrival_lag_s"] != "none", timeout=5)
     # in step again: the lag is gone once its recent arrivals agree
-    deadline = time.monotonic() + WAIT
-    while node._arrival_lag_s[3] is not None and time.monotonic() < deadline:
+    deadline = time.monotonic() + 2 * WAIT
+    while any(lag is not None for lag in node._arrival_lag_s) and time.monotonic() < deadline:
         harness.publish_set(scene.images)
-        time.sleep(0.02)
-    assert node._arrival_lag_s[3] is None
+        time.sleep(0.05)
     assert node._arrival_lag_s == [None] * 4
 
 
@@ -750,11 +762,11 @@ def test_two_pairs_of_cameras_on_different_clocks_get_a_warning_not_a_guess(ros,
                 if m.stamp.sec + m.stamp.nanosec * 1e-9 >= started]
 
     deadline = time.monotonic() + WAIT
-    while time.monotonic() < deadline and not warnings_here():
+    while time.monotonic() < deadline and not warnings_here():  # 10 Hz: 50 Hz starved a loaded machine
         stamp = harness.publish_set(scene.images, cams=(0, 1))
         for cam in (2, 3):
             harness.pubs[cam].publish(harness.image_msg(scene.images[cam], stamp + 100, nanosec=500_000_000))
-        time.sleep(0.02)
+        time.sleep(0.1)
     (log, *_) = warnings_here()
     assert "no majority tells which clock is off" in log.msg
     # each pair named joins the two hosts: which pairs the first check sees depends on the stamps
@@ -762,6 +774,14 @@ def test_two_pairs_of_cameras_on_different_clocks_get_a_warning_not_a_guess(ros,
     pairs = re.findall(r"camera (\d) [+-][\d.]+ s from camera (\d)", log.msg)
     assert pairs and all(len({a, b} & {"1", "2"}) == 1 for a, b in pairs), log.msg
     assert all(h.clock_offset_s is None for h in node.health)
+    # aligned again: while the +100 s stamps are still in the recent windows, the cameras of the
+    # first host and the aligned one can outvote the other (seen: "+105.745 s off"), until it too
+    # has enough aligned stamps
+    deadline = time.monotonic() + 2 * WAIT
+    while not all(h.usable for h in node.health) and time.monotonic() < deadline:
+        harness.publish_set(scene.images)
+        time.sleep(0.05)
+    assert all(h.usable for h in node.health), [h.reason for h in node.health]
     stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
     assert node.views_used_at(stamp * 10**9) == [True] * 4
 
@@ -1457,7 +1477,9 @@ def test_max_output_rate_caps_the_depth_rate(ros, scene):
     sets_sent = len(stamps)
     # /diagnostics shows the rate published at (over 5 s: with the one answer that came at once
     # after the slow first one, since the cap spaces the starts)
-    assert 1.5 <= rate_shown[0] <= 2.5, rate_shown
+    # (at least 1 Hz: a camera dropped for a moment on a loaded machine leaves a 0.5 s slot with no
+    # complete set, and 1.15 Hz was seen; the cap itself is held by the gaps below)
+    assert 1.0 <= rate_shown[0] <= 2.5, rate_shown
     during = [t for t, _ in arrivals if t >= start]
     assert arrivals and 3 <= len(during) <= 8, (len(during), sets_sent)  # 3 s at 2 Hz, not ~30 answers
     # after the first (real, slow) answer: the starts are 0.5 s apart, each one, and so are the

@@ -103,7 +103,9 @@ def test_stop_during_prepare_processes_nothing():
     assert rebuilding.wait(5)
     stopper = threading.Thread(target=w.stop, args=(5,))
     stopper.start()
-    time.sleep(0.05)
+    deadline = time.monotonic() + 5
+    while not w._stop and time.monotonic() < deadline:  # stop() has begun (no sleep: a loaded machine)
+        time.sleep(0.005)
     release.set()
     stopper.join(5)
     assert not w.alive and done == []

@@ -22,8 +22,8 @@ A camera is **off** when it agrees with none of the others while at least two of
 each other: with two cameras, or two pairs that disagree, there is no majority to tell which
 clock is wrong, and nothing is judged (:meth:`StampAlignment.disagreeing_pairs` says what is seen).
 
-A camera that agrees, but whose messages arrive more than a frame period (plus the slop) from every
-other camera's of the same stamps, is **lagging** (:attr:`Assessment.lagging`): a slow link, or a
+A camera that agrees, but whose messages arrive more than a frame period (plus the slop, and at
+least 50 ms) from every other camera's of the same stamps, is **lagging** (:attr:`Assessment.lagging`): a slow link, or a
 clock a whole number of periods off, whose images the sync fuses with others taken that far apart.
 Stamps and arrivals cannot tell the two apart, so it is named, not dropped.
 """
@@ -38,6 +38,10 @@ from typing import Collection, Sequence
 import numpy as np
 
 __all__ = ["Assessment", "StampAlignment"]
+
+# lagging needs arrivals this far apart at least: executor callbacks of a loaded host, which the
+# arrival times are taken in, run tens of milliseconds late, at high camera rates over a frame
+LAG_FLOOR_NS = 50_000_000
 
 
 @dataclass(frozen=True)
@@ -190,7 +194,8 @@ class StampAlignment:
                 p, span = pairing[(a, b)], windows[b].queue_span_ns
                 if not p.paired or p.arrival_ns is None or span is None:
                     break
-                gaps.append((p.arrival_ns, span / self.queue_size + self.slop_ns))  # (gap, a frame + slop)
+                # (gap, a frame + slop, and at least the callbacks' jitter on a busy host)
+                gaps.append((p.arrival_ns, max(span / self.queue_size + self.slop_ns, LAG_FLOOR_NS)))
             else:
                 if len(gaps) >= 2 and all(abs(gap) > bound for gap, bound in gaps):
                     lagging[a] = float(np.median([gap for gap, _ in gaps])) * 1e-9
