@@ -1492,7 +1492,9 @@ def test_max_output_rate_caps_the_depth_rate(ros, scene):
     published = list(node._published_at)
     gaps = [b - a for a, b in zip(published[1:], published[2:])]
     assert len(published) >= 4 and statistics.median(gaps) > 0.45, gaps
-    assert node.worker.dropped_stale > 0.5 * sets_sent  # the sets in between were replaced, not queued
+    # the sets in between were replaced, not queued: most of those that came (on a loaded machine
+    # fewer sets than were published complete, so they are counted as the worker got them)
+    assert node.worker.dropped_stale > 0.5 * (node.worker.submitted - 1), (node.worker.submitted, sets_sent)
 
 
 def _equidistant_info(width, height, model="equidistant"):

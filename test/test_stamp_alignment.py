@@ -153,3 +153,17 @@ def test_a_clock_off_by_whole_periods_is_matched_but_its_arrivals_name_it(offset
     # with only two cameras besides it on the others' clock it is still named; with one, not
     assert list(align.assess([0, 1, 3]).lagging) == ([3] if lagging else [])
     assert align.assess([0, 3]).lagging == {}
+
+
+def test_arrivals_in_bursts_do_not_shrink_what_the_sync_queue_holds():
+    """A starved executor delivers messages in bursts: their median arrival gap collapses to a
+    millisecond, and a camera 0.3 s late with right stamps (matched by the sync's queue) was no
+    longer judged to agree. The queue's span now also goes by the stamps' period."""
+    align = StampAlignment(4, slop_ns=10 * MS)
+    for f in range(60):
+        burst = 5 * 10**9 + (f // 5 + 1) * 5 * PERIOD  # five frames at once
+        for cam in range(4):
+            align.add(cam, 10**12 + f * PERIOD, burst + (300 * MS if cam == 2 else 0) + cam * MS)
+    assessment = align.assess(range(4))
+    assert assessment.verdicts == {0: None, 1: None, 2: None, 3: None}
+    assert list(assessment.lagging) == [2] and assessment.lagging[2] == pytest.approx(0.3, abs=5e-3)

@@ -10,7 +10,7 @@ and name the problem, and bring it back once its stamps agree again.
 For cameras ``a`` and ``b``, each of ``a``'s recent stamps inside the time ``b``'s recent stamps
 cover is paired with the nearest of them. The two *agree* when, over those pairs, the median stamp
 distance is within a tolerance (the slop) either way, and the median arrival-time difference is
-within what the sync's queue of ``b`` holds (``queue_size`` messages at its arrival rate): stamps a
+within what the sync's queue of ``b`` holds (``queue_size`` messages at its rate): stamps a
 whole number of frame periods apart pair up too, but then their messages arrive that far apart,
 and a message later than the queue lasts is never matched anyway. A camera at half the rate of another finds a partner for each
 of its stamps, although the faster one does not, hence "either way". The offset of ``a`` from
@@ -56,12 +56,13 @@ class _Pairing:
 
 @dataclass(frozen=True)
 class _Window:
-    """A camera's recent stamps, their arrival times (None if not all known) and how long its sync
-    queue lasts at its arrival rate."""
+    """A camera's recent stamps, their arrival times (None if not all known), how long its sync
+    queue lasts at its rate, and its arrival period."""
 
     stamps: np.ndarray
     arrivals: np.ndarray | None
     queue_span_ns: float | None
+    period_ns: float | None = None  # median gap between its arrivals
 
 
 @dataclass(frozen=True)
@@ -114,9 +115,13 @@ class StampAlignment:
         if any(t is None for _, t in recent):
             return _Window(stamps, None, None)
         arrivals = np.fromiter((t for _, t in recent), dtype=np.int64, count=len(recent))
-        # how long the sync's queue of this camera lasts: a message later than that is never matched
+        # the frame period, by arrivals; and how long the sync's queue of this camera lasts (a
+        # message later than that is never matched), by the longer of the arrivals' and the stamps'
+        # periods: arrivals come in bursts on a busy host (an executor starved for a moment delivers
+        # several at once), and their median gap then collapses, where the stamps' does not
         period = float(np.median(np.diff(np.sort(arrivals)))) if len(arrivals) > 1 else 0.0
-        return _Window(stamps, arrivals, self.queue_size * period)
+        stamp_period = float(np.median(np.diff(np.sort(stamps)))) if len(stamps) > 1 else 0.0
+        return _Window(stamps, arrivals, self.queue_size * max(period, stamp_period), period)
 
     def _pairing(self, mine: _Window, theirs_window: _Window) -> _Pairing:
         """``a``'s stamps (``mine``) paired with ``b``'s nearest (module docstring)."""
@@ -191,11 +196,11 @@ class StampAlignment:
         for a in fine:
             gaps = []
             for b in (b for b in fine if b != a):
-                p, span = pairing[(a, b)], windows[b].queue_span_ns
-                if not p.paired or p.arrival_ns is None or span is None:
+                p, period = pairing[(a, b)], windows[b].period_ns
+                if not p.paired or p.arrival_ns is None or period is None:
                     break
                 # (gap, a frame + slop, and at least the callbacks' jitter on a busy host)
-                gaps.append((p.arrival_ns, max(span / self.queue_size + self.slop_ns, LAG_FLOOR_NS)))
+                gaps.append((p.arrival_ns, max(period + self.slop_ns, LAG_FLOOR_NS)))
             else:
                 if len(gaps) >= 2 and all(abs(gap) > bound for gap, bound in gaps):
                     lagging[a] = float(np.median([gap for gap, _ in gaps])) * 1e-9
