@@ -8,6 +8,7 @@ down into the core; no module keeps defaults of its own.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping, TypeVar, get_args
@@ -555,16 +556,7 @@ class NodeConfig:
     def constraints(name: str) -> str:
         """What values field ``name`` takes, in words (a ROS parameter descriptor's
         ``additional_constraints``, shown by ``ros2 param describe``); empty for a free value."""
-        if name in _NODE_CHOICES:
-            return "one of " + ", ".join(_NODE_CHOICES[name])
-        rules = {"device": "auto, cpu, cuda or cuda:N", "checkpoint": "'default', 'none' or a path",
-                 "model_preset": "cpu or paper",
-                 "image_topics": "one topic per rig camera, in the rig's order",
-                 "camera_info_topics": "one topic per rig camera, as many as image_topics",
-                 **{n: rule for n, (_, rule) in NodeConfig()._range_checks().items()}}
-        pairs = {"scan_min_height": "below scan_max_height", "scan_max_height": "above scan_min_height",
-                 "sync_jump_back": "0 (off) or larger than sync_slop"}
-        return "; ".join(r for r in (rules.get(name, ""), pairs.get(name, "")) if r)
+        return _node_constraints().get(name, "")
 
     @property
     def num_cameras(self) -> int:
@@ -597,6 +589,21 @@ class NodeConfig:
     def description(name: str) -> str:
         """The ROS parameter description of field ``name``."""
         return {f.name: f.metadata["description"] for f in dataclasses.fields(NodeConfig)}[name]
+
+
+@functools.cache
+def _node_constraints() -> dict[str, str]:
+    """:meth:`NodeConfig.constraints` of every field that has one (the range rules read from a
+    default config once)."""
+    rules = {"device": "auto, cpu, cuda or cuda:N", "checkpoint": "'default', 'none' or a path",
+             "model_preset": "cpu or paper",
+             "image_topics": "one topic per rig camera, in the rig's order",
+             "camera_info_topics": "one topic per rig camera, as many as image_topics",
+             **{n: "one of " + ", ".join(allowed) for n, allowed in _NODE_CHOICES.items()},
+             **{n: rule for n, (_, rule) in NodeConfig()._range_checks().items()}}
+    pairs = {"scan_min_height": "below scan_max_height", "scan_max_height": "above scan_min_height",
+             "sync_jump_back": "0 (off) or larger than sync_slop"}
+    return {n: "; ".join(r for r in (rules.get(n, ""), pairs.get(n, "")) if r) for n in {*rules, *pairs}}
 
 
 # ---------------------------------------------------------------- helpers

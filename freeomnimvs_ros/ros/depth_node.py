@@ -104,6 +104,8 @@ READ_ONLY_PARAMETERS = {
     "erp_phi_max_deg": "ERP latitude range is +-erp_phi_max_deg degrees (read-only: set by the model)",
 }
 _NODE_PARAMETERS = frozenset({f.name for f in dataclasses.fields(NodeConfig)} | set(READ_ONLY_PARAMETERS))
+# the double parameters (their defaults are floats): typed dynamically, and integers given them become doubles
+_FLOAT_PARAMETERS = frozenset(f.name for f in dataclasses.fields(NodeConfig) if isinstance(f.default, float))
 CHECKPOINT_NONE = "none"
 _ERROR_THROTTLE_S = 5.0
 _WARN_THROTTLE_S = 10.0
@@ -241,8 +243,6 @@ class DepthPipeline:
 
     def _declare_parameters(self) -> None:
         defaults = NodeConfig()
-        self._float_parameters = {f.name for f in dataclasses.fields(NodeConfig)
-                                  if isinstance(getattr(defaults, f.name), float)}
         for f in dataclasses.fields(NodeConfig):
             default = getattr(defaults, f.name)
             if isinstance(default, tuple):
@@ -251,9 +251,9 @@ class DepthPipeline:
             # refuse an integer (black_level: 0, -p max_output_rate:=5) and stop the node
             descriptor = ParameterDescriptor(
                 description=parameter_description(f.name), additional_constraints=NodeConfig.constraints(f.name),
-                dynamic_typing=f.name in self._float_parameters)
+                dynamic_typing=f.name in _FLOAT_PARAMETERS)
             value = self.declare_parameter(f.name, default, descriptor).value
-            if f.name in self._float_parameters and _is_integer(value):  # an override's integer
+            if f.name in _FLOAT_PARAMETERS and _is_integer(value):  # an override's integer
                 self.set_parameters([Parameter(f.name, Parameter.Type.DOUBLE, float(value))])
         # and an integer set later: either way ros2 param get and dump read back a double
         self.add_pre_set_parameters_callback(self._integers_as_doubles)
@@ -261,14 +261,14 @@ class DepthPipeline:
     def _integers_as_doubles(self, params: list[Parameter]) -> list[Parameter]:
         """Integers given to the double parameters, as doubles (rclpy's pre-set callback)."""
         return [Parameter(p.name, Parameter.Type.DOUBLE, float(p.value))
-                if p.name in self._float_parameters and _is_integer(p.value) else p for p in params]
+                if p.name in _FLOAT_PARAMETERS and _is_integer(p.value) else p for p in params]
 
     def _read_config(self) -> NodeConfig:
         """The parameters' current values as a checked :class:`NodeConfig`."""
-        defaults, values = NodeConfig(), {}
+        values = {}
         for f in dataclasses.fields(NodeConfig):
             value = self.get_parameter(f.name).value
-            if isinstance(getattr(defaults, f.name), float):
+            if f.name in _FLOAT_PARAMETERS:
                 try:
                     value = _number(f.name, value)
                 except ValueError as exc:
@@ -1273,7 +1273,8 @@ def usage(executable: str = "depth_node", summary: str = "") -> str:
         value = getattr(defaults, f.name)
         value = list(value) if isinstance(value, tuple) else value
         takes = NodeConfig.constraints(f.name)
-        lines.append(f"  {f.name} = {value!r}: {parameter_description(f.name)}" + (f" (takes: {takes})" if takes else ""))
+        lines.append(f"  {f.name} = {value!r}: {parameter_description(f.name)}"
+                     + (f" (takes: {takes})" if takes else ""))
     lines += ["", "read-only:"] + [f"  {k}: {v}" for k, v in READ_ONLY_PARAMETERS.items()]
     return "\n".join(lines)
 

@@ -23,9 +23,10 @@ each other: with two cameras, or two pairs that disagree, there is no majority t
 clock is wrong, and nothing is judged (:meth:`StampAlignment.disagreeing_pairs` says what is seen).
 
 A camera that agrees, but whose messages arrive more than a frame period (plus the slop, and at
-least 50 ms) from every other camera's of the same stamps, is **lagging** (:attr:`Assessment.lagging`): a slow link, or a
-clock a whole number of periods off, whose images the sync fuses with others taken that far apart.
-Stamps and arrivals cannot tell the two apart, so it is named, not dropped.
+least 50 ms) from every other camera's of the same stamps, is **lagging**
+(:attr:`Assessment.lagging`): a slow link, or a clock a whole number of periods off, whose images
+the sync fuses with others taken that far apart. Stamps and arrivals cannot tell the two apart, so
+it is named, not dropped.
 """
 
 from __future__ import annotations
@@ -79,8 +80,9 @@ class Assessment:
     verdicts: dict[int, float | None]
     disagreeing: list[tuple[int, int, float]]
     # cameras whose stamps agree with the others' but whose messages arrive more than a frame period
-    # (plus the slop) after or before every other camera's of the same stamps: a slow link, or a
-    # clock a whole number of periods off, whose images are fused with others taken that far apart.
+    # (plus the slop, at least LAG_FLOOR_NS) after or before every other camera's of the same stamps:
+    # a slow link, or a clock a whole number of periods off, whose images are fused with others taken
+    # that far apart.
     # The two look alike in stamps and arrivals; the median arrival difference in seconds, + = later.
     lagging: dict[int, float] = dataclasses.field(default_factory=dict)
 
