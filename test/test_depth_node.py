@@ -1381,8 +1381,13 @@ def test_lazy_runs_the_network_only_while_an_output_has_a_subscriber(ros, scene)
         assert node.scan_pub.get_subscription_count() == 0, "the listener's subscription is still matched"
         send_sets(1.0)
         idle_calls, idle_dropped = len(calls), sync_value("dropped_no_subscribers")
-        send_sets(1.5)
-        assert sync_value("dropped_no_subscribers") > idle_dropped
+        # sent until some are dropped: a loaded machine can stall the node's executor for seconds
+        deadline = time.monotonic() + WAIT
+        while sync_value("dropped_no_subscribers") <= idle_dropped + 3 and time.monotonic() < deadline:
+            send_sets(0.5)
+        assert sync_value("dropped_no_subscribers") > idle_dropped + 3, (
+            f"no sets dropped as unsubscribed: {len(calls) - idle_calls} run, sync {node.sync.stats()}, "
+            f"too few cameras {node.dropped_too_few_cameras}")
         assert len(calls) <= idle_calls + 1  # at most the set already in the worker when the last one left
 
         node.set_parameters([Parameter("lazy", value=False)])
