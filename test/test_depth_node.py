@@ -660,12 +660,13 @@ def test_camera_sending_only_unusable_images_is_dropped_and_taken_back(ros, scen
     assert node.views_used_at(stamp * 10**9) == views
     health = node.health[1]
     assert health.alive and not health.usable and health.reason.startswith("bad input (size: ")
-    assert _usable_in_diagnostics(harness, 1, usable=False)
-    assert "does not fit the calibration size" in harness.camera_status(1).message
+    status = _usable_in_diagnostics(harness, 1, False, lambda: harness.publish_set(scene.images, replace={1: wrong}),
+                                    also=lambda st: "does not fit the calibration size" in st.message)
+    assert status, f"camera 2's status: {harness.camera_status(1)}"
     assert harness.error_logs(f"camera 2 ({TOPICS[1]}) dropped from the view set: bad input (size: ", level=Log.WARN)
     stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
     assert node.views_used_at(stamp * 10**9) == [True] * 4 and node.health[1].usable
-    assert _usable_in_diagnostics(harness, 1, usable=True)
+    assert _usable_in_diagnostics(harness, 1, True, lambda: harness.publish_set(scene.images))
 
 
 def _fresh_clock_windows(node) -> None:
@@ -706,8 +707,10 @@ def test_camera_with_an_offset_clock_is_dropped_and_taken_back(ros, scene):
     assert health.alive and not health.usable and health.clock_offset_s > 10
     assert " s off the other cameras'" in health.reason and "stamps +" in health.reason
     # (logged when first found, from the stamps of that moment, so only the sign is certain there)
-    assert harness.error_logs(f"camera 4 ({TOPICS[3]}) dropped from the view set: stamps +", level=Log.WARN)
-    assert _usable_in_diagnostics(harness, 3, usable=False)
+    assert harness.wait_for(lambda: harness.error_logs(
+        f"camera 4 ({TOPICS[3]}) dropped from the view set: stamps +", level=Log.WARN))
+    assert _usable_in_diagnostics(harness, 3, False, lambda: publish(100.5),
+                                  also=lambda st: " s off the other cameras'" in st.message)
     # the clock is fixed: once most of its recent stamps agree, it is back
     deadline = time.monotonic() + WAIT
     while not node.health[3].usable and time.monotonic() < deadline:
@@ -731,18 +734,22 @@ def test_a_camera_matched_with_frames_whole_periods_apart_is_named_by_its_arriva
                 if m.stamp.sec + m.stamp.nanosec * 1e-9 >= started]
 
     sent: list[int] = []
-    deadline = time.monotonic() + 2 * WAIT
-    while time.monotonic() < deadline and not warnings_here():  # 20 Hz: three sets are 0.15 s
+
+    def send_lagged():  # camera 4 sends the stamp of the set three before
         sent.append(harness.publish_set(scene.images, cams=(0, 1, 2)))
         if len(sent) > 3:
             harness.pubs[3].publish(harness.image_msg(scene.images[3], sent[-4]))
+
+    deadline = time.monotonic() + 2 * WAIT
+    while time.monotonic() < deadline and not warnings_here():  # 20 Hz: three sets are 0.15 s
+        send_lagged()
         time.sleep(0.05)
     (log, *_) = warnings_here()
     assert " s after the other cameras' of the same stamps" in log.msg and "PTP / chrony" in log.msg, log.msg
     assert node._arrival_lag_s[3] is not None and node._arrival_lag_s[3] > 0
     assert node.health[3].usable and node.health[3].clock_offset_s is None
-    assert harness.wait_for(lambda: harness.camera_status(3) is not None and {
-        kv.key: kv.value for kv in harness.camera_status(3).values}["arrival_lag_s"] != "none", timeout=5)
+    assert _usable_in_diagnostics(harness, 3, True, send_lagged, also=lambda st: {
+        kv.key: kv.value for kv in st.values}["arrival_lag_s"] != "none")
     # in step again: the lag is gone once its recent arrivals agree
     deadline = time.monotonic() + 2 * WAIT
     while any(lag is not None for lag in node._arrival_lag_s) and time.monotonic() < deadline:
@@ -833,12 +840,29 @@ def test_twelve_bit_images_in_mono16_get_a_warning_naming_image_white_level(ros,
         side.destroy_node()
 
 
-def _usable_in_diagnostics(harness, index, usable):
+def _diagnosed(harness, send, predicate, timeout: float = WAIT):
+    """Call ``send()`` (publish a set) until ``predicate()`` holds on the latest /diagnostics (harness
+    lock held); returns its value, or None after ``timeout``. Sent while waiting: CAMERA_TIMEOUT
+    after the last set every camera times out, which changes what /diagnostics says, and a stall
+    of the node's executor can spend that second before the status is read."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        send()
+        value = harness.wait_for(predicate, timeout=0.25)
+        if value:
+            return value
+    return None
+
+
+def _usable_in_diagnostics(harness, index, usable, send, also=lambda status: True):
+    """Camera ``index``'s /diagnostics status, once it is OK (``usable``) or WARN and ``also(status)``
+    holds, sets of ``send()`` published meanwhile (:func:`_diagnosed`); None if it never is."""
+    level = DiagnosticStatus.OK if usable else DiagnosticStatus.WARN
+
     def check():
         status = harness.camera_status(index)
-        level = DiagnosticStatus.OK if usable else DiagnosticStatus.WARN
-        return status is not None and status.level == level
-    return harness.wait_for(check, timeout=5)
+        return status is not None and status.level == level and also(status) and status
+    return _diagnosed(harness, send, check)
 
 
 def test_dropped_camera_degraded_and_recovery(ros, scene):
@@ -847,20 +871,23 @@ def test_dropped_camera_degraded_and_recovery(ros, scene):
     # set or two (seen in fresh-clone runs as [T, T, F, F] and [F, T, T, F]), the timeout doing its job.
     stamp, _ = _answer_until_views(node, harness, scene.images, [True, True, True, False], cams=(0, 1, 2))
     assert node.views_used_at(stamp * 10**9) == [True, True, True, False]
-    assert _usable_in_diagnostics(harness, 3, usable=False)
-    status = harness.camera_status(3)
-    assert "no message" in status.message
-    inference = harness.inference_status()
-    values = {kv.key: kv.value for kv in inference.values}
-    assert inference.level == DiagnosticStatus.WARN and values["cameras_alive"] == "3/4"
+
+    def degraded():  # camera 4 silent, the other three running
+        inference = harness.inference_status()
+        values = {kv.key: kv.value for kv in inference.values}
+        return inference.level == DiagnosticStatus.WARN and values["cameras_alive"] == "3/4" and inference
+    status = _usable_in_diagnostics(harness, 3, False, lambda: harness.publish_set(scene.images, cams=(0, 1, 2)),
+                                    also=lambda st: "no message" in st.message and degraded())
+    assert status, (harness.camera_status(3), harness.inference_status())
+    values = {kv.key: kv.value for kv in harness.inference_status().values}
     # malloc_tuning defaults to true: on glibc the node says what it set
     assert values["allocator"].startswith("glibc malloc") == has_glibc_malloc()
-    assert harness.error_logs("camera 4 (/omni/cam4/image_raw) dropped", level=Log.WARN)
+    assert harness.wait_for(lambda: harness.error_logs("camera 4 (/omni/cam4/image_raw) dropped", level=Log.WARN))
     # camera 4 returns
     stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
     assert node.views_used_at(stamp * 10**9) == [True] * 4
-    assert _usable_in_diagnostics(harness, 3, usable=True)
-    assert harness.error_logs("camera 4 (/omni/cam4/image_raw) is back", level=Log.INFO)
+    assert _usable_in_diagnostics(harness, 3, True, lambda: harness.publish_set(scene.images))
+    assert harness.wait_for(lambda: harness.error_logs("camera 4 (/omni/cam4/image_raw) is back", level=Log.INFO))
 
 
 def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene):
@@ -894,13 +921,19 @@ def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene)
         _wait_connected(harness, pubs, [])
         assert harness.wait_for(lambda: not any(h.alive for h in node.health), timeout=camera_timeout + WAIT)
         lag = 3  # camera 3's messages arrive 3 sets (0.3 s) late: a load spike on a small machine
-        stamps = [2000 + tick for tick in range(50)]  # 5 s: past the 3 s grace
-        for tick, stamp in enumerate(stamps):
-            publish(0, stamp)
-            publish(1, stamp)
+        stamps = [2000 + tick for tick in range(50)]
+        deadline = time.monotonic() + 5.0 + WAIT
+        tick = 0
+        # 5 s, past the 3 s grace, and on until three sets came (a stall of the node can take the
+        # last seconds of them)
+        while tick < 50 or (len(matched_views) < 3 and time.monotonic() < deadline):
+            publish(0, stamps[tick])
+            publish(1, stamps[tick])
             if tick >= lag:
                 publish(2, stamps[tick - lag])
             time.sleep(0.1)
+            tick += 1
+            stamps.append(stamps[-1] + 1)
         assert harness.wait_for(lambda: len(matched_views) >= 3, timeout=WAIT)
         assert all(views == [True, True, True, False] for views in matched_views), matched_views
 
@@ -931,11 +964,12 @@ def _corrupt_camera_dropped_and_taken_back(node, harness, scene, cam, verdict, i
     stamp, _ = _answer_until_views(node, harness, images, views, **publish)
     assert node.views_used_at(stamp * 10**9) == views
     assert not node.health[cam].usable and node.health[cam].reason == reason
-    assert _usable_in_diagnostics(harness, cam, usable=False)
-    status = harness.camera_status(cam)
-    assert status.message == reason
-    assert f"'{verdict}'" in {kv.key: kv.value for kv in status.values}["corrupt_frames"]
-    assert harness.error_logs(f"camera {cam + 1} ({TOPICS[cam]}) dropped from the view set: {reason}", level=Log.WARN)
+    status = _usable_in_diagnostics(
+        harness, cam, False, lambda: harness.publish_set(images, **publish),
+        also=lambda st: st.message == reason and f"'{verdict}'" in {kv.key: kv.value for kv in st.values}["corrupt_frames"])
+    assert status, f"camera {cam + 1}'s status: {harness.camera_status(cam)}"
+    assert harness.wait_for(lambda: harness.error_logs(
+        f"camera {cam + 1} ({TOPICS[cam]}) dropped from the view set: {reason}", level=Log.WARN))
     # the camera recovers: corrupt_frames good frames take it back
     stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
     assert node.views_used_at(stamp * 10**9) == [True] * 4 and node.health[cam].usable
@@ -967,8 +1001,10 @@ def test_frozen_camera_is_dropped_and_taken_back(ros, scene):
     _corrupt_camera_dropped_and_taken_back(node, harness, scene, 2, "frozen", scene.images, frozen=(2,))
     assert node.health[2].corrupt_verdicts["frozen"] > frozen_before
     # the warning says where else such frames come from, and how to turn the check off
-    assert harness.error_logs(f"{TOPICS[2]}: frozen image (camera 3): bit-identical frames", level=Log.WARN)
-    assert harness.error_logs("simulated camera without noise (frozen_frames: 0 turns the check off)", level=Log.WARN)
+    assert harness.wait_for(lambda: harness.error_logs(
+        f"{TOPICS[2]}: frozen image (camera 3): bit-identical frames", level=Log.WARN))
+    assert harness.wait_for(lambda: harness.error_logs(
+        "simulated camera without noise (frozen_frames: 0 turns the check off)", level=Log.WARN))
 
 
 def test_fewer_than_two_usable_cameras_give_no_depth_and_an_error_then_recover(ros, scene):
@@ -998,11 +1034,15 @@ def test_fewer_than_two_usable_cameras_give_no_depth_and_an_error_then_recover(r
     assert node.views_used_at(stamp * 10**9) == [True] * 4
     with harness.lock:
         assert not [m for m in harness.depth if m.header.stamp.sec in stamps]
-    assert harness.wait_for(lambda: harness.inference_status().level == DiagnosticStatus.OK, timeout=5)
+    assert _diagnosed(harness, lambda: harness.publish_set(scene.images),
+                      lambda: harness.inference_status().level == DiagnosticStatus.OK), harness.inference_status()
 
 
-def test_failed_inference_is_logged_counted_and_survived(ros, scene):
+def test_failed_inference_is_logged_counted_and_survived(ros, scene, monkeypatch):
     node, harness, _ = ros
+    # the failure shows for _ERROR_WINDOW_S (5 s): a stall between the failure and the reading of
+    # /diagnostics must not age it out
+    monkeypatch.setattr("freeomnimvs_ros.ros.depth_node._ERROR_WINDOW_S", 60.0)
     _answer(harness, scene.images)  # settled: every camera usable
     errors = node.worker.errors
     estimate = node.estimator.estimate
@@ -1026,7 +1066,8 @@ def test_failed_inference_is_logged_counted_and_survived(ros, scene):
     def failure_shown():
         status = harness.inference_status()
         return status is not None and status.level == DiagnosticStatus.WARN and "injected failure" in status.message
-    assert harness.wait_for(failure_shown, timeout=5), "the inference status stayed OK after a failed set"
+    assert _diagnosed(harness, lambda: harness.publish_set(scene.images), failure_shown), (
+        f"the inference status stayed OK after a failed set: {harness.inference_status()}")
     def counted():
         status = harness.inference_status()
         values = {} if status is None else {kv.key: kv.value for kv in status.values}
@@ -1356,11 +1397,18 @@ def test_lazy_runs_the_network_only_while_an_output_has_a_subscriber(ros, scene)
         while not node.sync.stats()["matched"] and time.monotonic() < deadline:
             send_sets(0.5)
         assert node.sync.stats()["matched"]
+
+        def idle_shown():
+            status = inference_status()
+            return status.level == DiagnosticStatus.OK and "idle (lazy)" in status.message
+
         send_sets(6.0)  # longer than the 5 s after which sets without depth would be warned about
+        deadline = time.monotonic() + WAIT  # and on, if a stall of the node held some of them
+        while (sync_value("dropped_no_subscribers") < 10 or not idle_shown()) and time.monotonic() < deadline:
+            send_sets(0.5)
         assert not calls and node.published == 0
         assert sync_value("dropped_no_subscribers") >= 10
-        status = inference_status()
-        assert status.level == DiagnosticStatus.OK and "idle (lazy)" in status.message, status.message
+        assert idle_shown(), inference_status().message
 
         # the subscriber on a node of its own, spun and destroyed apart: a subscription destroyed while
         # its executor spins can leave rclpy a failed task to report
@@ -1372,6 +1420,9 @@ def test_lazy_runs_the_network_only_while_an_output_has_a_subscriber(ros, scene)
             while not got and time.monotonic() < deadline:
                 send_sets(0.5)
             assert got and calls
+            deadline = time.monotonic() + WAIT
+            while inference_status().message != "ok" and time.monotonic() < deadline:
+                send_sets(0.5)
             status = inference_status()
             assert status.level == DiagnosticStatus.OK and status.message == "ok", status.message
 
@@ -1450,7 +1501,7 @@ def test_max_output_rate_caps_the_depth_rate(ros, scene):
     estimate, first, called_at = node.estimator.estimate, [], []
 
     def instant(*args, **kwargs):
-        called_at.append(time.monotonic())  # where the rate cap acts: the start of each set's work
+        called_at.append(node.worker._last_start)  # where the rate cap acts: the start of each set's work
         if not first:
             first.append(estimate(*args, **kwargs))
         return dataclasses.replace(first[0])
@@ -1465,35 +1516,46 @@ def test_max_output_rate_caps_the_depth_rate(ros, scene):
     with _spinning(node, tester):
         _wait_connected(harness, pubs, [sub])
         stamps = []
-        while not arrivals and len(stamps) < 100:  # the first (real) inference
+
+        def send_set():
             stamps.append(harness.next_stamp())
             for cam, pub in enumerate(pubs):
                 pub.publish(harness.image_msg(scene.images[cam], stamps[-1]))
             time.sleep(0.1)
+
+        deadline = time.monotonic() + 3 * WAIT
+        while not arrivals and time.monotonic() < deadline:  # the first (real) inference
+            send_set()
+        assert arrivals, "no depth from the rate-capped node"
+        # at least 3 s of sets, and until 3 depths came after the first (a stall of the node can
+        # take a second of them)
         start = time.monotonic()
-        while time.monotonic() - start < 3.0:
-            stamps.append(harness.next_stamp())
-            for cam, pub in enumerate(pubs):
-                pub.publish(harness.image_msg(scene.images[cam], stamps[-1]))
-            time.sleep(0.1)
-        inference = next(st for st in node.diagnostics().status if st.name.endswith("inference"))
-        rate_shown.append(float({kv.key: kv.value for kv in inference.values}["output_rate_hz"]))
+        while time.monotonic() - start < 3.0 or (
+                len([t for t, _ in arrivals if t >= start]) < 3 and time.monotonic() - start < WAIT):
+            send_set()
+            if time.monotonic() - start >= 2.0:  # the 5 s window holds mostly capped outputs by now
+                inference = next(st for st in node.diagnostics().status if st.name.endswith("inference"))
+                rate_shown.append(float({kv.key: kv.value for kv in inference.values}["output_rate_hz"]))
+        elapsed = time.monotonic() - start
         time.sleep(0.7)
     sets_sent = len(stamps)
     # /diagnostics shows the rate published at (over 5 s: with the one answer that came at once
-    # after the slow first one, since the cap spaces the starts)
-    # (at least 1 Hz: a camera dropped for a moment on a loaded machine leaves a 0.5 s slot with no
-    # complete set, and 1.15 Hz was seen; the cap itself is held by the gaps below)
-    assert 1.0 <= rate_shown[0] <= 2.5, rate_shown
+    # after the slow first one, since the cap spaces the starts): never above the cap's 2 Hz and
+    # its one early answer; at least 1 Hz at some point (a camera dropped for a moment on a loaded
+    # machine leaves a 0.5 s slot with no complete set, and 1.15 Hz was seen once; the cap itself is
+    # held by the gaps below)
+    assert rate_shown and max(rate_shown) <= 2.5 and max(rate_shown) >= 1.0, rate_shown
     during = [t for t, _ in arrivals if t >= start]
-    assert arrivals and 3 <= len(during) <= 8, (len(during), sets_sent)  # 3 s at 2 Hz, not ~30 answers
-    # after the first (real, slow) answer: the starts are 0.5 s apart, each one, and so are the
+    # 3 s or more at 2 Hz, not an answer to each of the ~10 sets a second
+    assert 3 <= len(during) <= 2 * elapsed + 2, (len(during), elapsed, sets_sent)
+    # after the first (real, slow) answer: the starts (the worker's own times, where the cap acts)
+    # are 0.5 s apart, each one, and so are the
     # outputs, typically. The outputs are timed where the node publishes (the tester's receive times
     # carry its own executor's stalls: a 0.76 s gap then a 0.13 s one were seen on a loaded machine),
     # but a stall while one set is packed still shortens the gap after it (0.24 s was seen in CI), so
     # only their median is held to the cap
     start_gaps = [b - a for a, b in zip(called_at[1:], called_at[2:])]
-    assert len(called_at) >= 4 and min(start_gaps) > 0.45, start_gaps
+    assert len(called_at) >= 4 and min(start_gaps) >= 0.5 - 1e-6, start_gaps
     published = list(node._published_at)
     gaps = [b - a for a, b in zip(published[1:], published[2:])]
     assert len(published) >= 4 and statistics.median(gaps) > 0.45, gaps
@@ -1516,7 +1578,7 @@ def test_camera_info(ros, scene):
     _answer(harness, scene.images)  # images first: CameraInfo is checked against their size
     harness.info_pubs[2].publish(_equidistant_info(W, H, model="plumb_bob"))
     assert harness.wait_for(lambda: harness.error_logs("'plumb_bob' is not supported", level=Log.WARN), 5)
-    assert harness.error_logs(INFO_TOPICS[2], level=Log.WARN)
+    assert harness.wait_for(lambda: harness.error_logs(INFO_TOPICS[2], level=Log.WARN))
     camera3 = node.base_rig.cameras[2].camera.to_dict()
     # rejected: 4:3 CameraInfo for 200x192 images
     harness.info_pubs[1].publish(_equidistant_info(640, 480))
@@ -1537,7 +1599,8 @@ def test_camera_info(ros, scene):
     assert list(cam.k) == [0.0] * 4
     np.testing.assert_allclose(node.estimator.rig.cameras[0].rotation, node.base_rig.cameras[0].rotation)
     assert node.estimator.rig.cameras[2].camera.to_dict() == camera3  # plumb_bob: the rig's intrinsics kept
-    assert harness.error_logs("camera 3 keeps the rig calibration's intrinsics", level=Log.WARN)
+    assert harness.wait_for(lambda: harness.error_logs(
+        "camera 3 keeps the rig calibration's intrinsics", level=Log.WARN))
     # a plumb_bob CameraInfo after an equidistant one: the warning says which intrinsics stay
     harness.info_pubs[0].publish(_equidistant_info(2 * W, 2 * H, model="plumb_bob"))
     assert harness.wait_for(lambda: harness.error_logs(
