@@ -82,6 +82,17 @@ def _wait_subscribed(publishers, timeout: float = WAIT) -> None:
     assert all(p.get_subscription_count() >= 1 for p in publishers), "the recorder never subscribed"
 
 
+def _wait(predicate, timeout: float = WAIT):
+    """``predicate()``'s value once it is true (polled), or None after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.02)
+    return None
+
+
 def _bag(path: Path) -> dict[str, tuple[str, list, list[bytes]]]:
     """topic -> (type, offered QoS profiles, [raw CDR]) as rosbags reads the bag."""
     out: dict[str, tuple[str, list, list[bytes]]] = {}
@@ -113,7 +124,8 @@ def test_named_topics_are_recorded_whole_in_order_with_their_publishers_qos(cont
             images.publish(image)
             time.sleep(0.05)
         assert chatter.wait_for_all_acked(Duration(seconds=WAIT))
-        time.sleep(1.0)  # best effort has no acks: let it arrive
+        # no wait: what the recorder's queue holds when it stops is written (all 20 acknowledged
+        # messages), and best effort's images came with them
     finally:
         stats = rec.finish()
         for pub in (latched, images, chatter):
@@ -156,7 +168,6 @@ def test_all_records_late_topics_but_not_hidden_ones(contexts, tmp_path):
             late.publish(String(data=f"late {k}"))
             hidden.publish(String(data="not recorded"))
         assert late.wait_for_all_acked(Duration(seconds=WAIT))
-        time.sleep(0.5)
     finally:
         stats = rec.finish()
         for pub in pubs:
@@ -175,7 +186,14 @@ def test_messages_the_recording_fell_behind_on_are_counted_as_lost(contexts, tmp
     node, rec_ctx = contexts
     monkeypatch.setattr(bag_record, "QUEUE_DEPTH", 2)
     real_put = bag_record._Recorder._put
-    monkeypatch.setattr(bag_record._Recorder, "_put", lambda self, *a: (time.sleep(0.05), real_put(self, *a)))
+    put: list[bytes] = []  # the data written, as the recording thread writes it
+
+    def slow_put(self, conn, stamp, data):
+        time.sleep(0.05)
+        real_put(self, conn, stamp, data)
+        put.append(bytes(data))
+
+    monkeypatch.setattr(bag_record._Recorder, "_put", slow_put)
     burst = node.create_publisher(String, "/rec/burst", 100)
     out = tmp_path / "lossy_bag"
     rec = _Recording(out, topics=["/rec/burst"], context=rec_ctx)
@@ -183,11 +201,12 @@ def test_messages_the_recording_fell_behind_on_are_counted_as_lost(contexts, tmp
         _wait_subscribed([burst])
         burst.publish(String(data="first"))
         assert burst.wait_for_all_acked(Duration(seconds=WAIT))
-        time.sleep(1.0)  # written before the burst: the count starts from it
+        # written before the burst: the count starts from it
+        assert _wait(lambda: any(b"first" in data for data in put)), "the first message was not written"
         for k in range(40):
             burst.publish(String(data=f"burst {k}"))
         assert burst.wait_for_all_acked(Duration(seconds=WAIT))
-        time.sleep(1.5)  # what the queue kept is written
+        assert _wait(lambda: any(b"burst 39" in data for data in put)), "the burst's last message was not written"
     finally:
         stats = rec.finish()
         node.destroy_publisher(burst)
@@ -197,6 +216,31 @@ def test_messages_the_recording_fell_behind_on_are_counted_as_lost(contexts, tmp
                "written)" in w for w in rec.warnings)
     assert f"{41 - written} lost before they reached the bag" in stats.summary()
     assert [deserialize_message(raw, String) for raw in _bag(out)["/rec/burst"][2]][-1] == String(data="burst 39")
+
+
+def test_what_was_received_before_the_stop_is_written(contexts, tmp_path, monkeypatch):
+    """Messages acknowledged to their publisher (in the recorder's queue, not yet taken) when the
+    recording stops are written before the bag closes: a recorder slowed to 20 ms a message, ten
+    messages, stopped as soon as they are acknowledged."""
+    from freeomnimvs_ros.ros import bag_record
+
+    node, rec_ctx = contexts
+    real_put = bag_record._Recorder._put
+    monkeypatch.setattr(bag_record._Recorder, "_put", lambda self, *a: (time.sleep(0.02), real_put(self, *a)))
+    pub = node.create_publisher(String, "/rec/drain", 100)
+    out = tmp_path / "drain_bag"
+    rec = _Recording(out, topics=["/rec/drain"], context=rec_ctx)
+    try:
+        _wait_subscribed([pub])
+        sent = [String(data=f"drain {k}") for k in range(10)]
+        for msg in sent:
+            pub.publish(msg)
+        assert pub.wait_for_all_acked(Duration(seconds=WAIT))
+    finally:
+        stats = rec.finish()
+        node.destroy_publisher(pub)
+    assert stats.interrupted and stats.per_topic["/rec/drain"] == 10 and stats.lost == {}
+    assert [deserialize_message(raw, String) for raw in _bag(out)["/rec/drain"][2]] == sent
 
 
 def test_two_publishers_numbering_is_no_loss(contexts, tmp_path):
@@ -219,7 +263,6 @@ def test_two_publishers_numbering_is_no_loss(contexts, tmp_path):
             time.sleep(0.02)
         for pub in (first, second):
             assert pub.wait_for_all_acked(Duration(seconds=WAIT))
-        time.sleep(0.5)
     finally:
         stats = rec.finish()
         for pub in (first, second):
@@ -285,12 +328,23 @@ def _log_times(path: Path, topic: str) -> list[int]:
         return [t for conn, t, _ in reader.messages() if conn.topic == topic]
 
 
-def test_use_sim_time_stamps_with_clock_and_holds_what_came_before_it(contexts, tmp_path):
+def test_use_sim_time_stamps_with_clock_and_holds_what_came_before_it(contexts, tmp_path, monkeypatch):
     """--use-sim-time: log times from /clock (a replay's), messages before the first /clock written
     at its time; without any /clock, the receive times and a warning (nothing is lost)."""
     from rosgraph_msgs.msg import Clock
 
+    from freeomnimvs_ros.ros import bag_record
+
     node, rec_ctx = contexts
+    live: list = []  # the recording's _Recorder, to wait on its clock and its count, not on sleeps
+    real_tick = bag_record._Recorder.tick
+
+    def tick(self):
+        if not live:
+            live.append(self)
+        real_tick(self)
+
+    monkeypatch.setattr(bag_record._Recorder, "tick", tick)
     chatter = node.create_publisher(String, "/rec/simchat", 10)
     clock = node.create_publisher(Clock, "/clock", 10)
     out = tmp_path / "sim_bag"
@@ -300,15 +354,19 @@ def test_use_sim_time_stamps_with_clock_and_holds_what_came_before_it(contexts, 
         chatter.publish(String(data="before any clock"))
         assert chatter.wait_for_all_acked(Duration(seconds=WAIT))
         time.sleep(0.3)
+        written = 1  # the held one, once the first /clock came
         for sec, count in ((1000, 2), (1001, 3)):
-            for _ in range(3):  # the clock's subscription is best effort: one may be dropped
+            # the recorder's clock has taken it (the clock's subscription is best effort: sent again)
+            deadline = time.monotonic() + WAIT
+            while time.monotonic() < deadline and not (
+                    live and live[0].sim_clock.now().nanoseconds == sec * 10**9):
                 clock.publish(Clock(clock=Time(sec=sec)))
                 time.sleep(0.1)
-            time.sleep(0.3)  # the recorder's clock has taken it
             for k in range(count):
                 chatter.publish(String(data=f"at {sec} #{k}"))
             assert chatter.wait_for_all_acked(Duration(seconds=WAIT))
-            time.sleep(0.3)
+            written += count  # written before the next /clock comes, or they would take its time
+            assert _wait(lambda: live[0].stats.per_topic["/rec/simchat"] == written), live[0].stats.per_topic
     finally:
         stats = rec.finish()
         node.destroy_publisher(clock)
@@ -322,7 +380,6 @@ def test_use_sim_time_stamps_with_clock_and_holds_what_came_before_it(contexts, 
         before = time.time_ns()
         chatter.publish(String(data="no clock"))
         assert chatter.wait_for_all_acked(Duration(seconds=WAIT))
-        time.sleep(0.3)
     finally:
         stats = rec.finish()
         node.destroy_publisher(chatter)
@@ -498,6 +555,21 @@ def _bag_rows(path: Path) -> int:
         return db.execute("SELECT COUNT(*) FROM messages").fetchone()[0]
 
 
+def _wait_committed(path: Path, proc: subprocess.Popen) -> None:
+    """Until the recording in ``proc`` has committed a message (every second while it runs)."""
+    import sqlite3
+
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            if _bag_rows(path) > 0:
+                return
+        except sqlite3.Error:  # not created yet, or its table not yet
+            pass
+        time.sleep(0.1)
+    raise AssertionError(f"no message committed to {path} within {WAIT} s (exit {proc.poll()})")
+
+
 @pytest.fixture()
 def chatter(contexts):
     """A publisher on /rec/cli sending every 20 ms on a thread."""
@@ -526,7 +598,7 @@ def test_cli_duration_and_max_messages(chatter, tmp_path, capsys, monkeypatch):
     """The CLI's own context, ended by --duration, then by --max-messages (exactly that many)."""
     monkeypatch.setenv("ROS_DOMAIN_ID", str(DOMAIN))
     out = tmp_path / "duration_bag"
-    assert main(["record", str(out), "/rec/cli", "--duration", "5", "--quiet"]) == 0
+    assert main(["record", str(out), "/rec/cli", "--duration", "10", "--quiet"]) == 0
     printed = capsys.readouterr().out
     assert "/rec/cli (std_msgs/msg/String):" in printed and "wrote" in printed
     assert len(_bag(out)["/rec/cli"][2]) > 0
@@ -546,7 +618,7 @@ def test_a_stop_signal_ends_the_recording_with_a_whole_bag(chatter, tmp_path, si
     out = tmp_path / "signal_bag"
     proc, lines = _recording_process(out, "/rec/cli", background=background)
     try:
-        time.sleep(1.0)  # some messages recorded
+        _wait_committed(out, proc)  # some messages recorded
         for sig in signals:
             proc.send_signal(sig)
             time.sleep(0.05)
@@ -565,7 +637,7 @@ def test_a_killed_recording_keeps_what_it_had_committed(chatter, tmp_path, capsy
     out = tmp_path / "killed_bag"
     proc, _ = _recording_process(out, "/rec/cli")
     try:
-        time.sleep(2.5)
+        _wait_committed(out, proc)  # committed while it runs: without the periodic commits, none until it closes
         proc.kill()
         proc.wait(WAIT)
     finally:

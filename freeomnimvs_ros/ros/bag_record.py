@@ -36,6 +36,7 @@ NODE_NAME = "omni_bag_recorder"
 QUEUE_DEPTH = 100  # keep-last depth of every subscription: bursts wait here while the bag is written
 GRAPH_POLL_S = 0.5  # how often the graph is looked at for new topics and publishers
 COMMIT_PERIOD_S = 1.0  # sqlite3: what was received is committed this often, so a killed recording keeps it
+DRAIN_S = 1.0  # at the end: how long messages already received (but not yet taken) are still written
 HOLD_BYTES = 512 * 2**20  # use_sim_time: messages held until the first /clock, at most this much
 _HELD_OVERHEAD = 128  # bytes of Python objects per held message, counted with its data
 # RMW_DURATION_INFINITE as Jazzy's rosbag2 writes it in a bag's QoS profiles (INT64_MAX ns)
@@ -177,7 +178,9 @@ def record_bag(
     ``context``: an initialised rclpy context to use (left running); None: a private one
     (``ROS_DOMAIN_ID`` etc. from the environment), shut down at the end. Called on the main thread,
     SIGINT, SIGTERM and SIGHUP end the recording between two messages, and a second one does not
-    break the closing. The bag is closed with its metadata however the recording ends (sqlite3
+    break the closing. What the subscriptions had already received when the recording ended is
+    written first (up to :data:`DRAIN_S`: a reliable message its publisher saw acknowledged is in
+    the bag). The bag is closed with its metadata however the recording ends (sqlite3
     bags are also committed every second, so even a killed recording keeps what it had up to the
     last second, and ``omni_bag`` reads such a folder through its ``.db3`` file). ``warn`` gets the
     topics that cannot be (fully) recorded, ``info`` each subscription as it is made.
@@ -453,6 +456,23 @@ def _commit(writer: Any) -> None:
         conn.commit()
 
 
+def _drain(executor: Any, recorder: _Recorder, stats: RecordStats, max_messages: int | None,
+           seconds: float = DRAIN_S) -> None:
+    """Write what the subscriptions already hold before the bag closes: a reliable message its
+    publisher saw acknowledged is in the recorder's queue, and a stop between two spins would
+    drop it. Until a few spins in a row take nothing, ``max_messages`` are written, or ``seconds``
+    (a topic still streaming)."""
+    deadline = time.monotonic() + seconds
+    idle_spins = 0
+    while idle_spins < 3 and time.monotonic() < deadline:
+        before = stats.written + len(recorder.held)
+        if max_messages is not None and before >= max_messages:
+            return
+        executor.spin_once(timeout_sec=0.0)
+        recorder.tick()
+        idle_spins = idle_spins + 1 if stats.written + len(recorder.held) == before else 0
+
+
 def _record(node: Any, writer: Any, wanted: list[str], all_topics: bool, duration: float | None,
             max_messages: int | None, show_progress: bool, stop: threading.Event,
             warn: Callable[[str], None], info: Callable[[str], None], sim_clock: Any = None) -> RecordStats:
@@ -482,7 +502,8 @@ def _record(node: Any, writer: Any, wanted: list[str], all_topics: bool, duratio
                     next_commit = now + COMMIT_PERIOD_S
                 executor.spin_once(timeout_sec=0.05)
                 recorder.tick()
-        stats.interrupted = stop.is_set()
+            stats.interrupted = stop.is_set()
+            _drain(executor, recorder, stats, max_messages)
     except KeyboardInterrupt:  # Ctrl-C where rclpy's signal handlers, not ours, are installed
         stats.interrupted = True
     finally:
