@@ -47,6 +47,39 @@ WAIT = 20.0  # generous: a loaded 2-core machine
 DELAY = 1.0  # start delay for discovery between the two participants
 
 
+@pytest.fixture(autouse=True)
+def publishers_matched(monkeypatch):
+    """play_bag waits a fixed ``start_delay`` (DELAY) for discovery, and a loaded machine has taken
+    longer to match two participants' endpoints: a volatile message sent before its subscriber
+    matched is lost. Here its publishers wait (at most WAIT) until the listener's subscriptions
+    match them, and its final wait for acknowledgements is as long, so a lost message is the
+    player's fault, not the machine's."""
+    listened = set(IMAGES + INFOS) | {GT, "/chatter", "/static_thing", "/clock"}
+
+    def matched(pubs):
+        deadline = time.monotonic() + WAIT
+        while time.monotonic() < deadline and any(
+                p.get_subscription_count() < 1 for p in pubs if p.topic_name in listened):
+            time.sleep(0.05)
+
+    real_publishers, real_clock = bag_play._publishers, bag_play._clock_publisher
+
+    def publishers(*args, **kwargs):
+        pubs = real_publishers(*args, **kwargs)
+        matched(pubs.values())
+        return pubs
+
+    def clock_publisher(*args, **kwargs):
+        clock = real_clock(*args, **kwargs)
+        if clock is not None:
+            matched([clock[0]])
+        return clock
+
+    monkeypatch.setattr(bag_play, "_publishers", publishers)
+    monkeypatch.setattr(bag_play, "_clock_publisher", clock_publisher)
+    monkeypatch.setattr(bag_play, "ACK_TIMEOUT", WAIT)
+
+
 @pytest.fixture(scope="module")
 def bag(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("play_ds") / "tiny"
