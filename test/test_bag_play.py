@@ -405,8 +405,13 @@ def test_ctrl_c_stops_a_looping_cli_cleanly(tmp_path, ros):
                              "--quiet", "--start-delay", "0"], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        heard = listener.wait_until(lambda: any(m.data.startswith("cli") for m in listener.typed.get("/chatter", [])),
-                                    timeout=30)
+        def heard_it():
+            return any(m.data.startswith("cli") for m in listener.typed.get("/chatter", []))
+
+        # (or it exited: the assertions below show why)
+        listener.wait_until(lambda: proc.poll() is not None or heard_it(), timeout=3 * WAIT)
+        with listener.lock:
+            heard = heard_it()
         proc.send_signal(signal.SIGINT)
         try:
             out, err = proc.communicate(timeout=WAIT)

@@ -127,7 +127,7 @@ class Manager:
     def logged(self, text: str, level: int = Log.ERROR) -> list[str]:
         """The node's /rosout messages at ``level`` or above holding ``text``, waiting a while for one
         (the log arrives on another thread than the service's answer)."""
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + WAIT
         while True:
             with self.lock:
                 found = [m.msg for m in self.logs if m.level >= level and text in m.msg]
@@ -221,7 +221,7 @@ def test_the_lifecycle_loads_runs_pauses_and_unloads_when_told(managed, images):
     assert manager.state() == "inactive"
     assert not node.worker.alive and node._inputs == []
     assert node.count_subscribers(TOPICS[0]) == 0
-    deadline = time.monotonic() + 5
+    deadline = time.monotonic() + WAIT
     while _subscribers(manager) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert _subscribers(manager) == 0
@@ -355,7 +355,7 @@ def test_destroy_waits_for_a_transition_in_progress(sweep_cache):
 
     def slow_load(*args):
         loading.set()
-        release.wait(10)
+        release.wait(WAIT)
         return load(*args)
 
     node._load_estimator = slow_load
@@ -366,7 +366,7 @@ def test_destroy_waits_for_a_transition_in_progress(sweep_cache):
     destroyed = threading.Event()
     try:
         transition.start()
-        assert loading.wait(10)
+        assert loading.wait(WAIT)
         destroyer = threading.Thread(target=lambda: (node.destroy_node(), destroyed.set()))
         destroyer.start()
         assert not destroyed.wait(0.5)  # waits for the configure

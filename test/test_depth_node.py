@@ -2004,12 +2004,34 @@ def test_params_file_loads_in_rclpy(ros):
 
 # Last in the file: the bag's cameras are the fixture node's topics too, and its early stamps make
 # that node restart its matching; no test after this one relies on its state.
-def test_a_recorded_dataset_played_with_clock_gives_depth_in_a_sim_time_node(ros, scene, tmp_path):
+def test_a_recorded_dataset_played_with_clock_gives_depth_in_a_sim_time_node(ros, scene, tmp_path, monkeypatch):
     """The replay story end to end: ``omni_bag record-dataset``, ``omni_bag play --clock`` and a node
     with ``use_sim_time``: depth for the bag's frames, at their stamps, and the node's clock follows."""
     from freeomnimvs_ros.core.data.omnimvs import write_config, write_sample
+    from freeomnimvs_ros.ros import bag_play
     from freeomnimvs_ros.ros.bag_play import play_bag
     from freeomnimvs_ros.ros.bag_tools import record_dataset
+
+    # the player's fixed start delay is its wait for discovery; here its publishers also wait until
+    # both nodes' camera subscriptions (and the replay node's /clock) matched them
+    real_publishers, real_clock = bag_play._publishers, bag_play._clock_publisher
+
+    def matched(pubs, count):
+        assert harness.wait_for(lambda: all(p.get_subscription_count() >= count for p in pubs)), [
+            (p.topic_name, p.get_subscription_count()) for p in pubs]
+
+    def publishers(*args, **kwargs):
+        pubs = real_publishers(*args, **kwargs)
+        matched([p for p in pubs.values() if p.topic_name.endswith("image_raw")], 2)
+        return pubs
+
+    def clock_publisher(*args, **kwargs):
+        clock = real_clock(*args, **kwargs)
+        matched([clock[0]], 1)
+        return clock
+
+    monkeypatch.setattr(bag_play, "_publishers", publishers)
+    monkeypatch.setattr(bag_play, "_clock_publisher", clock_publisher)
 
     _, harness, cache = ros
     data = tmp_path / "set"
@@ -2074,7 +2096,7 @@ def test_spin_until_shutdown_notices_a_shutdown_that_woke_no_one(executor_type):
         assert not stopped.wait(0.6)  # nothing to do: it waits
         with context.handle:
             context.handle.shutdown()  # what the signal thread does, after its wake-up has been spent
-        assert stopped.wait(5.0), "the spin slept through the shutdown"
+        assert stopped.wait(WAIT), "the spin slept through the shutdown"
         assert not failed, failed
     finally:
         executor.shutdown(timeout_sec=1.0)
@@ -2127,7 +2149,7 @@ def test_spin_until_shutdown_ends_when_the_executor_is_shut_down():
     try:
         time.sleep(0.3)
         executor.shutdown(timeout_sec=1.0)
-        thread.join(3.0)
+        thread.join(WAIT)
         assert not thread.is_alive() and context.ok()
     finally:
         context.try_shutdown()

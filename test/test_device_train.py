@@ -25,7 +25,9 @@ def test_device_train_leaves_at_most_eight_files_the_device_brings_back(tmp_path
     out = tmp_path / "out"
     env = {**os.environ, **TINY_RECIPE, "PYTHON": sys.executable, "BATCH": "2", "PROBE_STEPS": "12",
            "MAX_STEPS": "4", "JOBS": "1", "OUT": str(out), "WORK": str(tmp_path / "work"),
-           "DATA": str(tmp_path / "data")}
+           "DATA": str(tmp_path / "data"),
+           # the GPU call's 540 s deadline would cut a slow CPU's tiny run short; 900 s bounds it here
+           "DEADLINE_S": "3600"}
     proc = subprocess.run(["bash", str(SCRIPT)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     files = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())

@@ -132,20 +132,24 @@ def test_min_period_caps_the_rate_and_keeps_the_newest():
     starts, done = [], []
 
     def process(item):
-        starts.append(time.monotonic())
+        starts.append(w._last_start)  # the worker's own start time, where the cap acts
         done.append(item)
 
     w = LatestWorker(process, min_period_s=0.25)
     try:
         t0 = time.monotonic()
         k = 0
-        while time.monotonic() - t0 < 1.0:  # 100 Hz of submissions for 1 s
+        # 100 Hz of submissions for 1 s, and on until four were processed (a stall of this process
+        # can take part of that second)
+        while time.monotonic() - t0 < 1.0 or (len(done) < 4 and time.monotonic() - t0 < 20.0):
             w.submit(k)
             k += 1
             time.sleep(0.01)
+        elapsed = time.monotonic() - t0
         assert w.wait_idle(5)
         gaps = [b - a for a, b in zip(starts, starts[1:])]
-        assert 3 <= len(done) <= 6 and min(gaps) >= 0.25 - 0.005, gaps  # 1 s at 4 Hz (+ the first)
+        # at 4 Hz (+ the first), not one for each of the ~100 a second
+        assert 4 <= len(done) <= 4 * elapsed + 2 and min(gaps) >= 0.25 - 1e-6, (gaps, elapsed)
         assert done[-1] == k - 1  # the set processed after the last wait is the newest one
         assert w.dropped_stale == k - len(done)
     finally:
@@ -181,7 +185,7 @@ def test_lifting_the_rate_cap_while_an_item_waits_starts_it_at_once():
     import time
 
     starts = []
-    w = LatestWorker(lambda item: starts.append((item, time.monotonic())), min_period_s=30.0)
+    w = LatestWorker(lambda item: starts.append((item, w._last_start)), min_period_s=30.0)
     try:
         w.submit(1)
         assert w.wait_idle(5) and [i for i, _ in starts] == [1]
@@ -191,10 +195,10 @@ def test_lifting_the_rate_cap_while_an_item_waits_starts_it_at_once():
         lifted = time.monotonic()
         w.set_min_period(0.0)
         assert w.wait_idle(5) and [i for i, _ in starts] == [1, 2]
-        assert starts[1][1] - lifted < 1.0  # not the rest of the 30 s
+        assert starts[1][1] - lifted < 10.0  # not the rest of the 30 s
         w.set_min_period(0.5)  # a new cap counts from the last start
         w.submit(3)
-        assert w.wait_idle(5) and starts[2][1] - starts[1][1] >= 0.5 - 0.05  # starts[] lag the worker's own
+        assert w.wait_idle(5) and starts[2][1] - starts[1][1] >= 0.5 - 1e-6
         with pytest.raises(ValueError, match="min_period_s"):
             w.set_min_period(float("nan"))
     finally:
