@@ -124,6 +124,7 @@ def test_named_topics_are_recorded_whole_in_order_with_their_publishers_qos(cont
             images.publish(image)
             time.sleep(0.05)
         assert chatter.wait_for_all_acked(Duration(seconds=WAIT))
+        assert latched.wait_for_all_acked(Duration(seconds=WAIT))
         # no wait: what the recorder's queue holds when it stops is written (all 20 acknowledged
         # messages), and best effort's images came with them
     finally:
@@ -598,7 +599,7 @@ def test_cli_duration_and_max_messages(chatter, tmp_path, capsys, monkeypatch):
     """The CLI's own context, ended by --duration, then by --max-messages (exactly that many)."""
     monkeypatch.setenv("ROS_DOMAIN_ID", str(DOMAIN))
     out = tmp_path / "duration_bag"
-    assert main(["record", str(out), "/rec/cli", "--duration", "10", "--quiet"]) == 0
+    assert main(["record", str(out), "/rec/cli", "--duration", "8", "--quiet"]) == 0
     printed = capsys.readouterr().out
     assert "/rec/cli (std_msgs/msg/String):" in printed and "wrote" in printed
     assert len(_bag(out)["/rec/cli"][2]) > 0

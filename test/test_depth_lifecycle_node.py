@@ -124,13 +124,15 @@ class Manager:
                 return got[0]
         raise AssertionError(f"no depth for any of {len(stamps)} sets within {WAIT} s")
 
-    def logged(self, text: str, level: int = Log.ERROR) -> list[str]:
-        """The node's /rosout messages at ``level`` or above holding ``text``, waiting a while for one
-        (the log arrives on another thread than the service's answer)."""
+    def logged(self, text: str, level: int = Log.ERROR, also: tuple[str, ...] = ()) -> list[str]:
+        """The node's /rosout messages at ``level`` or above holding ``text`` (and every one of
+        ``also``), waiting a while for one (the log arrives on another thread than the service's
+        answer, and an earlier message may hold ``text`` alone)."""
         deadline = time.monotonic() + WAIT
         while True:
             with self.lock:
-                found = [m.msg for m in self.logs if m.level >= level and text in m.msg]
+                found = [m.msg for m in self.logs
+                         if m.level >= level and text in m.msg and all(part in m.msg for part in also)]
             if found or time.monotonic() > deadline:
                 return found
             time.sleep(0.05)
@@ -182,12 +184,12 @@ def test_the_lifecycle_loads_runs_pauses_and_unloads_when_told(managed, images):
     # a bad value fails configure, naming it; the node stays unconfigured and can be configured once fixed
     assert not manager.transition(Transition.TRANSITION_CONFIGURE)
     assert manager.state() == "unconfigured" and node.estimator is None
-    assert any("sync_slop" in text for text in manager.logged("configure failed"))
+    assert manager.logged("configure failed", also=("sync_slop",))
     assert manager.set("sync_slop", 0.01)[0]
     # a topic name rclpy would refuse only when subscribing is refused at configure, before any loading
     assert manager.set("image_topics", [*TOPICS[:3], "/omni/cam 4"])[0]
     assert not manager.transition(Transition.TRANSITION_CONFIGURE)
-    assert any("image_topics" in text and "/omni/cam 4" in text for text in manager.logged("configure failed"))
+    assert manager.logged("configure failed", also=("image_topics", "/omni/cam 4"))
     assert node.estimator is None
     assert manager.set("image_topics", TOPICS)[0]
     assert manager.transition(Transition.TRANSITION_CONFIGURE)
@@ -275,7 +277,7 @@ def test_configure_again_with_another_erp_grid_is_refused_naming_the_restart(man
     monkeypatch.setattr(node, "_load_estimator", lambda cfg, rig: other)
     assert not manager.transition(Transition.TRANSITION_CONFIGURE)
     assert manager.state() == "unconfigured"
-    assert any("erp_height" in text and "restart the node" in text for text in manager.logged("configure failed"))
+    assert manager.logged("configure failed", also=("erp_height", "restart the node"))
     monkeypatch.undo()
     assert manager.transition(Transition.TRANSITION_CONFIGURE)
     assert node.get_parameter("erp_width").value == erp.width

@@ -663,7 +663,8 @@ def test_camera_sending_only_unusable_images_is_dropped_and_taken_back(ros, scen
     status = _usable_in_diagnostics(harness, 1, False, lambda: harness.publish_set(scene.images, replace={1: wrong}),
                                     also=lambda st: "does not fit the calibration size" in st.message)
     assert status, f"camera 2's status: {harness.camera_status(1)}"
-    assert harness.error_logs(f"camera 2 ({TOPICS[1]}) dropped from the view set: bad input (size: ", level=Log.WARN)
+    assert harness.wait_for(lambda: harness.error_logs(
+        f"camera 2 ({TOPICS[1]}) dropped from the view set: bad input (size: ", level=Log.WARN))
     stamp, _ = _answer_until_views(node, harness, scene.images, [True] * 4)
     assert node.views_used_at(stamp * 10**9) == [True] * 4 and node.health[1].usable
     assert _usable_in_diagnostics(harness, 1, True, lambda: harness.publish_set(scene.images))
@@ -1533,11 +1534,11 @@ def test_max_output_rate_caps_the_depth_rate(ros, scene):
         while time.monotonic() - start < 3.0 or (
                 len([t for t, _ in arrivals if t >= start]) < 3 and time.monotonic() - start < WAIT):
             send_set()
-            if time.monotonic() - start >= 2.0:  # the 5 s window holds mostly capped outputs by now
+            if time.monotonic() - start >= 2.5:  # the 5 s window holds mostly capped outputs by now
                 inference = next(st for st in node.diagnostics().status if st.name.endswith("inference"))
                 rate_shown.append(float({kv.key: kv.value for kv in inference.values}["output_rate_hz"]))
-        elapsed = time.monotonic() - start
         time.sleep(0.7)
+        elapsed = time.monotonic() - start  # the arrivals counted below come until here
     sets_sent = len(stamps)
     # /diagnostics shows the rate published at (over 5 s: with the one answer that came at once
     # after the slow first one, since the cap spaces the starts): never above the cap's 2 Hz and

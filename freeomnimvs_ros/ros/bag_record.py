@@ -37,6 +37,9 @@ QUEUE_DEPTH = 100  # keep-last depth of every subscription: bursts wait here whi
 GRAPH_POLL_S = 0.5  # how often the graph is looked at for new topics and publishers
 COMMIT_PERIOD_S = 1.0  # sqlite3: what was received is committed this often, so a killed recording keeps it
 DRAIN_S = 1.0  # at the end: how long messages already received (but not yet taken) are still written
+# a spin that writes nothing need not mean an empty queue: each zero-timeout wait ends with one
+# empty spin, and /clock (use_sim_time) or a QoS event can take others
+DRAIN_IDLE_SPINS = 10
 HOLD_BYTES = 512 * 2**20  # use_sim_time: messages held until the first /clock, at most this much
 _HELD_OVERHEAD = 128  # bytes of Python objects per held message, counted with its data
 # RMW_DURATION_INFINITE as Jazzy's rosbag2 writes it in a bag's QoS profiles (INT64_MAX ns)
@@ -179,8 +182,10 @@ def record_bag(
     (``ROS_DOMAIN_ID`` etc. from the environment), shut down at the end. Called on the main thread,
     SIGINT, SIGTERM and SIGHUP end the recording between two messages, and a second one does not
     break the closing. What the subscriptions had already received when the recording ended is
-    written first (up to :data:`DRAIN_S`: a reliable message its publisher saw acknowledged is in
-    the bag). The bag is closed with its metadata however the recording ends (sqlite3
+    written first (for up to :data:`DRAIN_S`, so a recording that is behind may run that much past
+    ``duration``; a reliable message its publisher saw acknowledged is in the bag unless the
+    keep-last queue overflowed, which is counted as lost; not after a KeyboardInterrupt from
+    rclpy's own signal handlers). The bag is closed with its metadata however the recording ends (sqlite3
     bags are also committed every second, so even a killed recording keeps what it had up to the
     last second, and ``omni_bag`` reads such a folder through its ``.db3`` file). ``warn`` gets the
     topics that cannot be (fully) recorded, ``info`` each subscription as it is made.
@@ -460,15 +465,20 @@ def _drain(executor: Any, recorder: _Recorder, stats: RecordStats, max_messages:
            seconds: float = DRAIN_S) -> None:
     """Write what the subscriptions already hold before the bag closes: a reliable message its
     publisher saw acknowledged is in the recorder's queue, and a stop between two spins would
-    drop it. Until a few spins in a row take nothing, ``max_messages`` are written, or ``seconds``
-    (a topic still streaming)."""
+    drop it. Until DRAIN_IDLE_SPINS spins in a row take nothing, ``max_messages`` are written, the
+    context is shut down, or ``seconds`` (a topic still streaming)."""
+    from rclpy.executors import ExternalShutdownException, ShutdownException
+
     deadline = time.monotonic() + seconds
     idle_spins = 0
-    while idle_spins < 3 and time.monotonic() < deadline:
+    while idle_spins < DRAIN_IDLE_SPINS and time.monotonic() < deadline and executor.context.ok():
         before = stats.written + len(recorder.held)
         if max_messages is not None and before >= max_messages:
             return
-        executor.spin_once(timeout_sec=0.0)
+        try:
+            executor.spin_once(timeout_sec=0.0)
+        except (ExternalShutdownException, ShutdownException):  # shut down meanwhile: what was taken stays
+            return
         recorder.tick()
         idle_spins = idle_spins + 1 if stats.written + len(recorder.held) == before else 0
 
