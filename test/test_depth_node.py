@@ -922,19 +922,17 @@ def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene)
         _wait_connected(harness, pubs, [])
         assert harness.wait_for(lambda: not any(h.alive for h in node.health), timeout=camera_timeout + WAIT)
         lag = 3  # camera 3's messages arrive 3 sets (0.3 s) late: a load spike on a small machine
-        stamps = [2000 + tick for tick in range(50)]
         deadline = time.monotonic() + 5.0 + WAIT
         tick = 0
-        # 5 s, past the 3 s grace, and on until three sets came (a stall of the node can take the
-        # last seconds of them)
+        # 5 s (stamps 2000, 2001, ...), past the 3 s grace, and on until three sets came (a stall of
+        # the node can take the last seconds of them)
         while tick < 50 or (len(matched_views) < 3 and time.monotonic() < deadline):
-            publish(0, stamps[tick])
-            publish(1, stamps[tick])
+            publish(0, 2000 + tick)
+            publish(1, 2000 + tick)
             if tick >= lag:
-                publish(2, stamps[tick - lag])
+                publish(2, 2000 + tick - lag)
             time.sleep(0.1)
             tick += 1
-            stamps.append(stamps[-1] + 1)
         assert harness.wait_for(lambda: len(matched_views) >= 3, timeout=WAIT)
         assert all(views == [True, True, True, False] for views in matched_views), matched_views
 
