@@ -388,6 +388,64 @@ def test_cli_errors_help_and_own_context(bag, tmp_path, capsys, monkeypatch):
     assert "published 27 messages on 9 topics" in capsys.readouterr().out
 
 
+def _string_bag(path: Path, topic: str, count: int = 3) -> Path:
+    """A bag of ``count`` std_msgs/String messages on ``topic``, 0.1 s apart."""
+    with Writer(path, version=8) as writer:
+        conn = writer.add_connection(topic, "std_msgs/msg/String", typestore=TS)
+        for k in range(count):
+            writer.write(conn, NS + k * NS // 10,
+                         TS.serialize_cdr(TS.types["std_msgs/msg/String"](data=f"{topic} {k}"), "std_msgs/msg/String"))
+    return path
+
+
+def test_wait_for_subscribers_holds_the_first_message_until_a_late_subscriber_is_there(tmp_path, ros):
+    """A subscriber that appears a second after the player started (a node still loading) gets every
+    message: without the wait, with no start delay, the player would have sent them to no one."""
+    player_ctx, listener = ros
+    bag = _string_bag(tmp_path / "late", "/late_listener")
+    heard: list[str] = []
+    late_sub = []
+    subscribe_later = threading.Timer(1.0, lambda: late_sub.append(listener.node.create_subscription(
+        String, "/late_listener", lambda m: heard.append(m.data), 10)))
+    subscribe_later.start()
+    try:
+        t0 = time.monotonic()
+        stats = play_bag(bag, rate=float("inf"), context=player_ctx, start_delay=0, wait_for_subscribers=True,
+                         wait_timeout=WAIT)
+        assert stats.published == 3 and not stats.interrupted
+        assert time.monotonic() - t0 >= 1.0  # it did wait for the subscriber
+        assert listener.wait_until(lambda: len(heard) >= 3), heard
+        assert heard == [f"/late_listener {k}" for k in range(3)]
+    finally:
+        subscribe_later.cancel()
+        for sub in late_sub:
+            listener.node.destroy_subscription(sub)
+
+
+def test_wait_for_subscribers_gives_up_naming_the_topics_or_stops(tmp_path, ros, capsys, monkeypatch):
+    player_ctx, _ = ros
+    bag = _string_bag(tmp_path / "unheard", "/nobody_listens")
+    t0 = time.monotonic()
+    with pytest.raises(BagToolError, match=r"no subscriber on /nobody_listens after 0.5 s.*nothing was published"):
+        play_bag(bag, context=player_ctx, start_delay=0, wait_for_subscribers=True, wait_timeout=0.5)
+    assert 0.5 <= time.monotonic() - t0 < WAIT
+    # the stop event ends an unlimited wait, as it ends a playback
+    stop = threading.Event()
+    threading.Timer(0.3, stop.set).start()
+    stats = play_bag(bag, context=player_ctx, start_delay=0, wait_for_subscribers=True, stop=stop)
+    assert stats.interrupted and stats.published == 0
+    with pytest.raises(BagToolError, match="--wait-timeout must be >= 0"):
+        play_bag(bag, context=player_ctx, wait_for_subscribers=True, wait_timeout=-1.0)
+    # the CLI: what it waits for on stderr, the timeout as an error; a timeout without the wait is refused
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(DOMAIN))
+    assert main(["play", str(bag), "--wait-for-subscribers", "--wait-timeout", "0.3", "--start-delay", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "waiting for a subscriber on /nobody_listens (at most 0.3 s)" in err
+    assert "no subscriber on /nobody_listens after 0.3 s" in err and "Traceback" not in err
+    assert main(["play", str(bag), "--wait-timeout", "3"]) == 2
+    assert "give both, or neither" in capsys.readouterr().err
+
+
 def test_ctrl_c_stops_a_looping_cli_cleanly(tmp_path, ros):
     """A separate process (python -m ...bag_tools play --loop), stopped with SIGINT once it is heard."""
     _, listener = ros

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -32,6 +33,7 @@ QOS_DEPTH = 10  # reliable, keep-last 10, volatile: the QoS of every publisher b
 NODE_NAME = "omni_bag_player"
 _NS = 1_000_000_000
 ACK_TIMEOUT = 2.0  # s; at the end, how long reliable subscribers get to acknowledge the last messages
+SUBSCRIBER_POLL_S = 0.05  # how often --wait-for-subscribers looks at the publishers' matched subscriptions
 
 
 @dataclass
@@ -114,6 +116,8 @@ def play_bag(
     show_progress: bool = False,
     stop: threading.Event | None = None,
     warn: Callable[[str], None] = stderr_warning,
+    wait_for_subscribers: bool = False,
+    wait_timeout: float = math.inf,
 ) -> PlayStats:
     """Publish the messages of ``bag`` in log-time order; returns what was published.
 
@@ -123,10 +127,16 @@ def play_bag(
     a private one (``ROS_DOMAIN_ID`` etc. from the environment), shut down at
     the end. Ctrl-C (KeyboardInterrupt) or setting ``stop`` ends the playback
     cleanly with ``interrupted`` set; ``warn`` receives the skipped-type warnings.
+    ``wait_for_subscribers``: before ``start_delay``, wait until every played
+    topic (and /clock with ``clock``) has a subscriber, at most ``wait_timeout``
+    seconds (then a :class:`BagToolError` naming the topics still without one,
+    and nothing is published).
     """
     _check_rate(rate)
     if not (math.isfinite(start_delay) and start_delay >= 0):
         raise BagToolError(f"--start-delay must be >= 0 seconds, got {start_delay}")
+    if math.isnan(wait_timeout) or wait_timeout < 0:
+        raise BagToolError(f"--wait-timeout must be >= 0 seconds (inf: no limit), got {wait_timeout}")
     stop = stop if stop is not None else threading.Event()
     reader = _open_reader(bag, warn)
     try:
@@ -149,7 +159,8 @@ def play_bag(
         try:
             node = rclpy.create_node(NODE_NAME, context=context, start_parameter_services=False)
             try:
-                return _play(node, reader, conns, rate, loop, start_delay, clock, show_progress, stop, warn)
+                wait = wait_timeout if wait_for_subscribers else None
+                return _play(node, reader, conns, rate, loop, start_delay, clock, show_progress, stop, warn, wait)
             finally:
                 node.destroy_node()
         finally:
@@ -219,8 +230,10 @@ def _clock_publisher(node: Any, enabled: bool) -> tuple[Any, Any] | None:
 
 
 def _play(node: Any, reader: Any, conns: Sequence[Any], rate: float, loop: bool, start_delay: float,
-          clock: bool, show_progress: bool, stop: threading.Event, warn: Callable[[str], None]) -> PlayStats:
-    """Create the publishers, wait ``start_delay``, then play one pass (or loop) and wait for the acks."""
+          clock: bool, show_progress: bool, stop: threading.Event, warn: Callable[[str], None],
+          subscriber_wait: float | None) -> PlayStats:
+    """Create the publishers, wait for subscribers (at most ``subscriber_wait`` s; None: not at all)
+    and ``start_delay``, then play one pass (or loop) and wait for the acks."""
     from tqdm import tqdm
 
     stats = PlayStats()
@@ -232,6 +245,12 @@ def _play(node: Any, reader: Any, conns: Sequence[Any], rate: float, loop: bool,
     total = sum(c.msgcount for c in playable)
     span = _Span()
     try:
+        if subscriber_wait is not None:
+            waited = list(pubs.values()) + ([clock_pub[0]] if clock_pub else [])
+            report = (lambda text: print(f"omni_bag: {text}", file=sys.stderr)) if show_progress else None
+            if not _wait_for_subscribers(waited, subscriber_wait, stop, report):
+                stats.interrupted = True
+                return stats
         if not _wait_until(time.monotonic() + start_delay, stop):  # let subscribers discover the publishers
             stats.interrupted = True
             return stats
@@ -252,6 +271,32 @@ def _play(node: Any, reader: Any, conns: Sequence[Any], rate: float, loop: bool,
         return stats
     finally:
         stats.duration_s = span.seconds()
+
+
+def _wait_for_subscribers(publishers: Sequence[Any], timeout: float, stop: threading.Event,
+                          report: Callable[[str], None] | None) -> bool:
+    """Wait until each publisher has matched a subscription (DDS: from then on it sends to it, and a
+    reliable subscriber gets every message); False if ``stop`` is set first. ``report`` hears which
+    topics are still waited for, at the start and whenever that changes."""
+    unique = list({id(p): p for p in publishers}.values())  # publishers are shared between connections
+    deadline = time.monotonic() + timeout
+    said: list[str] | None = None
+    while True:
+        missing = sorted(p.topic_name for p in unique if p.get_subscription_count() < 1)
+        if not missing:
+            if said and report is not None:
+                report("every topic has a subscriber: playing")
+            return True
+        if report is not None and missing != said:
+            limit = "" if math.isinf(timeout) else f" (at most {timeout:g} s)"
+            report(f"waiting for a subscriber on {', '.join(missing)}{limit}; Ctrl-C to stop")
+            said = missing
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise BagToolError(f"no subscriber on {', '.join(missing)} after {timeout:g} s "
+                               "(--wait-for-subscribers): nothing was published")
+        if stop.wait(min(SUBSCRIBER_POLL_S, left)):
+            return False
 
 
 @dataclass

@@ -1306,6 +1306,12 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--start-delay", type=float, default=1.0, metavar="S",
                     help="seconds to wait after creating the publishers, for discovery (default 1)")
     pl.add_argument("--clock", action="store_true", help="also publish rosgraph_msgs/Clock on /clock from the log time")
+    pl.add_argument("--wait-for-subscribers", action="store_true",
+                    help="before the start delay, wait until every played topic (and /clock with --clock) "
+                         "has at least one subscriber")
+    pl.add_argument("--wait-timeout", type=float, default=math.inf, metavar="S",
+                    help="with --wait-for-subscribers: give up after S seconds, publishing nothing "
+                         "(default: wait until Ctrl-C)")
     pl.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -1471,8 +1477,11 @@ def _run_mask(args: argparse.Namespace) -> int:
 def _run_play(args: argparse.Namespace) -> int:
     from .bag_play import play_bag  # imports rclpy when it plays: the other subcommands stay rclpy-free
 
+    if args.wait_timeout != math.inf and not args.wait_for_subscribers:
+        raise BagToolError("--wait-timeout is the limit of --wait-for-subscribers: give both, or neither")
     stats = play_bag(args.bag, rate=math.inf if args.as_fast_as_possible else args.rate, topics=args.topics,
-                     loop=args.loop, start_delay=args.start_delay, clock=args.clock, show_progress=not args.quiet)
+                     loop=args.loop, start_delay=args.start_delay, clock=args.clock, show_progress=not args.quiet,
+                     wait_for_subscribers=args.wait_for_subscribers, wait_timeout=args.wait_timeout)
     print(stats.summary())
     return 130 if stats.interrupted else 0  # 128 + SIGINT, as main() answers Ctrl-C elsewhere
 
