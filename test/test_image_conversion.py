@@ -60,6 +60,9 @@ def test_round_trip_every_encoding(encoding: str) -> None:
     assert len(msg.data) == msg.step * H
     assert msg.is_bigendian == int(sys.byteorder == "big" and enc.dtype.itemsize > 1)
     assert msg.header.frame_id == "cam0" and msg.header.stamp.sec == 12
+    other = array_to_image(a, encoding, header, frame_id="cam9")
+    assert (other.header.frame_id, other.header.stamp.sec) == ("cam9", 12)
+    assert header.frame_id == "cam0" and msg.header.frame_id == "cam0"  # a shared header stays as it was
     back = image_to_array(msg)
     expected = a[..., :3] if enc.channels == 4 else a
     assert back.dtype == enc.dtype and back.shape == expected.shape
@@ -308,7 +311,9 @@ def test_compressed_jpeg_decodes_close_and_in_rgb_order() -> None:
     [
         ("jpeg", b"", ["empty data", "/cam1"]),
         ("jpeg", b"\xff\xd8 not really a jpeg", ["cannot decode", "a JPEG without a readable frame header", "/cam1"]),
-        ("jpeg", b"\x00\x01 not an image", ["cannot decode", "not a JPEG or PNG", "/cam1"]),
+        ("jpeg", b"\x00\x01 not an image", ["cannot decode", "not a JPEG, PNG or TIFF image", "/cam1"]),
+        ("tiff", b"II*\x00\x08\x00\x00\x00\x00\x00", ["a TIFF without a readable ImageWidth", "/cam1"]),
+        ("png", b"\x89PNG\r\n\x1a\n truncated", ["cannot decode", "not a readable PNG image", "/cam1"]),
         ("16UC1; compressedDepth png", b"\x00" * 20, ["compressedDepth", "/cam1"]),
     ],
 )
@@ -317,6 +322,74 @@ def test_bad_compressed_payloads_raise_named_errors(fmt: str, data: bytes, words
         compressed_to_array(fmt, data, topic="/cam1")
     for word in words:
         assert word in str(err.value)
+
+
+def _tiff(image: np.ndarray, order: str, size_type: int) -> bytes:
+    """An uncompressed one-strip grey TIFF written by hand: byte ``order`` "little" (II) or "big"
+    (MM), ImageWidth and ImageLength as SHORT (3) or LONG (4) fields."""
+    height, width = image.shape
+    bits = image.dtype.itemsize * 8
+    pixels = image.astype(image.dtype.newbyteorder("<" if order == "little" else ">")).tobytes()
+    entries = [(256, size_type, width), (257, size_type, height), (258, 3, bits), (259, 3, 1), (262, 3, 1),
+               (273, 4, 0), (277, 3, 1), (278, 4, height), (279, 4, len(pixels))]  # 273: offset, set below
+    ifd_size = 2 + 12 * len(entries) + 4
+    entries[5] = (273, 4, 8 + ifd_size)  # the pixels follow the directory
+
+    def value(kind: int, v: int) -> bytes:  # a SHORT fills the first two of the entry's four value bytes
+        return v.to_bytes(2, order) + b"\x00\x00" if kind == 3 else v.to_bytes(4, order)
+
+    out = (b"II*\x00" if order == "little" else b"MM\x00*") + (8).to_bytes(4, order) + len(entries).to_bytes(2, order)
+    for tag, kind, v in entries:
+        out += tag.to_bytes(2, order) + kind.to_bytes(2, order) + (1).to_bytes(4, order) + value(kind, v)
+    return out + bytes(4) + pixels
+
+
+@pytest.mark.parametrize(("order", "size_type", "dtype"),
+                         [("little", 3, np.uint8), ("big", 4, np.uint8), ("big", 3, np.uint16), ("little", 4, np.uint16)])
+def test_tiff_payloads_decode_and_a_huge_claim_is_refused(order: str, size_type: int, dtype, monkeypatch) -> None:
+    """image_transport's compressed plugin also writes TIFF: decoded (8- and 16-bit grey, either byte
+    order), its size read from the first image directory, a huge claim refused before decoding."""
+    from freeomnimvs_ros.ros.image_conversion import compressed_image_size
+
+    image = (np.arange(7 * 11).reshape(7, 11) * (700 if dtype == np.uint16 else 3)).astype(dtype)
+    data = _tiff(image, order, size_type)
+    assert compressed_image_size(np.frombuffer(data, np.uint8)) == (7, 11)
+    out = compressed_to_array(f"mono{image.dtype.itemsize * 8}; tiff compressed", data, topic="/cam1")
+    assert out.dtype == dtype
+    np.testing.assert_array_equal(out, image)
+    huge = bytearray(data)  # ImageWidth and ImageLength (the first two entries) claim 60000 each
+    nbytes = 2 if size_type == 3 else 4
+    for value_at in (10 + 8, 10 + 12 + 8):
+        huge[value_at:value_at + nbytes] = (60000).to_bytes(nbytes, order)
+    import cv2
+
+    def must_not_decode(*args):
+        raise AssertionError("decoded despite the header")
+
+    monkeypatch.setattr(cv2, "imdecode", must_not_decode)
+    with pytest.raises(ImageConversionError, match="claims 60000 x 60000 pixels.*not decoded"):
+        compressed_to_array("mono8; tiff compressed", bytes(huge), topic="/cam1")
+
+
+def test_a_colour_tiff_from_opencv_decodes_and_other_image_formats_are_refused(monkeypatch) -> None:
+    """OpenCV (as image_transport) writes its own TIFF layout: decoded as RGB. A BMP, which OpenCV
+    would decode too, is no image_transport format and is refused without being decoded."""
+    import cv2
+
+    rgb = np.zeros((9, 13, 3), np.uint8)
+    rgb[..., 0], rgb[..., 2] = 200, 40
+    ok, tiff = cv2.imencode(".tiff", np.ascontiguousarray(rgb[..., ::-1]))
+    assert ok
+    np.testing.assert_array_equal(compressed_to_array("bgr8; tiff compressed bgr8", tiff.tobytes()), rgb)
+    ok, bmp = cv2.imencode(".bmp", rgb)
+    assert ok
+
+    def must_not_decode(*args):
+        raise AssertionError("a BMP was decoded")
+
+    monkeypatch.setattr(cv2, "imdecode", must_not_decode)
+    with pytest.raises(ImageConversionError, match=r"not a JPEG, PNG or TIFF image \(it starts with b'BM"):
+        compressed_to_array("bgr8; jpeg compressed bgr8", bmp.tobytes(), topic="/cam1")
 
 
 def _with_claimed_size(codec: str, height: int, width: int) -> bytes:

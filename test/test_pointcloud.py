@@ -153,6 +153,14 @@ def test_pack_unorganized_input_and_errors() -> None:
     cloud = unpack_pointcloud2(msg)
     assert (msg.width, cloud["intensity"].tolist()) == (2, [[7.0, 9.0]])
     assert cloud["z"].tolist() == [[3.0, 6.0]]
+    # +-inf (or a float64 beyond float32's range) is no point either: NaN in all three, as PCL expects
+    odd = np.array([[np.inf, 0, 0], [1, 2, 3], [0, -np.inf, 1], [1e39, 0, 0]], np.float64)
+    cloud = unpack_pointcloud2(pack_pointcloud2(odd, organized=True))
+    for i in (0, 2, 3):
+        assert all(np.isnan(cloud[c][0, i]) for c in "xyz"), i
+    assert [cloud[c][0, 1] for c in "xyz"] == [1.0, 2.0, 3.0]
+    dense = pack_pointcloud2(odd, np.arange(4.0), organized=False)
+    assert (dense.width, dense.is_dense, unpack_pointcloud2(dense)["intensity"].tolist()) == (1, True, [[1.0]])
     empty = pack_pointcloud2(np.full((4, 3), np.nan, np.float32), organized=False)
     assert (empty.height, empty.width, len(empty.data)) == (1, 0, 0)
     with pytest.raises(PointCloudError, match="shape"):

@@ -98,3 +98,21 @@ def test_laserscan_message_clips_beyond_range_max_to_no_return():
     assert msg.range_max == 5.0 and msg.range_min == 0.0 and len(ranges) == 384
     assert ranges[383] == pytest.approx(2.0, rel=1e-5) and np.isposinf(ranges[:383]).all()
     assert (msg.angle_max - msg.angle_min) / msg.angle_increment + 1 == pytest.approx(384)
+
+
+def test_laserscan_range_max_without_limit_fits_the_field_and_a_bad_one_is_refused():
+    """range_max inf: float32's largest value (3.4028234663852886e38) is above the bound rosidl checks
+    the field against, so a checked message (ROS_PYTHON_CHECK_FIELDS) refused it."""
+    pytest.importorskip("sensor_msgs")
+    from sensor_msgs.msg import LaserScan
+    from std_msgs.msg import Header
+
+    from freeomnimvs_ros.ros.laserscan import depth_to_laserscan
+
+    msg = depth_to_laserscan(_round_wall(6.0), ERP, Header(frame_id="omni_rig"), -0.3, 0.3, range_max=math.inf)
+    assert 3.4e38 < msg.range_max <= 3.402823466e38
+    LaserScan(check_fields=True).range_max = msg.range_max  # the field's own check: no AssertionError
+    assert np.allclose(np.asarray(msg.ranges), 6.0, rtol=1e-5)  # nothing beyond the limit
+    for bad in (0.0, -1.0, math.nan):
+        with pytest.raises(ValueError, match="range_max must be > 0"):
+            depth_to_laserscan(_round_wall(6.0), ERP, Header(), -0.3, 0.3, range_max=bad)

@@ -283,8 +283,8 @@ def array_to_image(
     msg = Image(check_fields=True)  # a checked message keeps an array('B') as-is (no 2nd copy)
     if header is not None:
         msg.header = header
-    if frame_id is not None:
-        msg.header.frame_id = frame_id
+    if frame_id is not None:  # a new header: the caller's, shared between messages, stays as it was
+        msg.header = type(msg.header)(stamp=msg.header.stamp, frame_id=frame_id)
     msg.height = height
     msg.width = width
     msg.encoding = encoding
@@ -298,7 +298,8 @@ MAX_COMPRESSED_PIXELS = 1 << 26  # 64 Mpx (8192 x 8192): far above any fisheye, 
 
 
 def compressed_image_size(buf: np.ndarray) -> tuple[int, int] | None:
-    """(height, width) from a PNG's IHDR or a JPEG's frame header, without decoding; None if not found.
+    """(height, width) from a PNG's IHDR, a JPEG's frame header or a TIFF's first image directory,
+    without decoding; None if not found.
 
     Read before decoding so that a corrupt or hostile header (a PNG claiming 60000 x 60000 pixels)
     is refused instead of allocating gigabytes.
@@ -312,12 +313,51 @@ def _head(buf: np.ndarray) -> memoryview:
     return memoryview(np.ascontiguousarray(buf)).cast("B")
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_TIFF_SIGNATURES = {b"II*\x00": "little", b"MM\x00*": "big"}  # classic TIFF; BigTIFF is not image_transport's
+
+
+def _codec(head: bytes | memoryview) -> str | None:
+    """``"jpeg"``, ``"png"`` or ``"tiff"`` from a payload's signature (image_transport's compressed
+    formats), or None for anything else."""
+    if head[:2] == b"\xff\xd8":
+        return "jpeg"
+    if head[:8] == _PNG_SIGNATURE:
+        return "png"
+    return "tiff" if bytes(head[:4]) in _TIFF_SIGNATURES else None
+
+
 def _header_size(head: bytes | memoryview) -> tuple[int, int] | None:
     """:func:`compressed_image_size` of a payload's first bytes."""
-    if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24 and head[12:16] == b"IHDR":
+    if head[:8] == _PNG_SIGNATURE and len(head) >= 24 and head[12:16] == b"IHDR":
         return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+    if bytes(head[:4]) in _TIFF_SIGNATURES:
+        return _tiff_size(head)
     frame = _jpeg_frame_header(head)
     return None if frame is None else frame[1:]
+
+
+_TIFF_SHORT, _TIFF_LONG = 3, 4  # the two field types TIFF allows for ImageWidth (256) and ImageLength (257)
+
+
+def _tiff_size(data: bytes | memoryview) -> tuple[int, int] | None:
+    """(height, width) from the ImageLength and ImageWidth fields of a TIFF's first image file
+    directory (the page OpenCV decodes); None if the directory or either field is not there."""
+    order = _TIFF_SIGNATURES[bytes(data[:4])]
+    if len(data) < 8:
+        return None
+    ifd = int.from_bytes(data[4:8], order)
+    if ifd < 8 or ifd + 2 > len(data):
+        return None
+    fields: dict[int, int] = {}
+    count = int.from_bytes(data[ifd:ifd + 2], order)
+    for entry in range(ifd + 2, min(ifd + 2 + 12 * count, len(data) - 11), 12):  # 12-byte entries
+        tag, kind = int.from_bytes(data[entry:entry + 2], order), int.from_bytes(data[entry + 2:entry + 4], order)
+        if tag in (256, 257) and kind in (_TIFF_SHORT, _TIFF_LONG):
+            # one value, held in the entry itself (a SHORT in the first two of its four bytes)
+            nbytes = 2 if kind == _TIFF_SHORT else 4
+            fields[tag] = int.from_bytes(data[entry + 8:entry + 8 + nbytes], order)
+    return (fields[257], fields[256]) if 256 in fields and 257 in fields else None
 
 
 _JPEG_MAX_SEGMENTS = 4096  # before the frame header; real files have tens (a hostile one: not searched on)
@@ -364,11 +404,22 @@ def _checked_payload(fmt: str, data: Any, topic: str | None) -> tuple[np.ndarray
     if buf.size == 0:
         raise ImageConversionError(f"{_where(topic)}empty data in a CompressedImage (format {fmt!r})")
     head = _head(buf)
+    codec = _codec(head)
+    if codec is None:  # OpenCV would decode BMP, WebP, ... too, beyond the size cap's reach
+        raise ImageConversionError(
+            f"{_where(topic)}cannot decode {buf.size} bytes of CompressedImage data (format {fmt!r}): "
+            f"not a JPEG, PNG or TIFF image (it starts with {bytes(head[:4])!r})"
+        )
     size = _header_size(head)
-    if size is None and head[:2] == b"\xff\xd8":  # unreadable, or hiding its size from the cap below
+    if size is None and codec == "jpeg":  # unreadable, or hiding its size from the cap below
         raise ImageConversionError(
             f"{_where(topic)}cannot decode CompressedImage data (format {fmt!r}): a JPEG without a readable frame "
             f"header in its first {_JPEG_MAX_SEGMENTS} segments, not decoded"
+        )
+    if size is None and codec == "tiff":
+        raise ImageConversionError(
+            f"{_where(topic)}cannot decode CompressedImage data (format {fmt!r}): a TIFF without a readable "
+            "ImageWidth and ImageLength in its first image directory, not decoded"
         )
     if size is not None and size[0] * size[1] > MAX_COMPRESSED_PIXELS:
         raise ImageConversionError(
@@ -384,9 +435,10 @@ def _source_encoding(fmt: str) -> str:
 
 
 def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.ndarray:
-    """Decode a ``sensor_msgs/CompressedImage`` payload (JPEG or PNG), same layout as :func:`image_to_array`.
+    """Decode a ``sensor_msgs/CompressedImage`` payload (JPEG, PNG or TIFF: image_transport's
+    ``compressed`` formats), same layout as :func:`image_to_array`.
 
-    Grey images come out as ``(H, W)`` ``uint8`` (or ``uint16`` for 16-bit PNG),
+    Grey images come out as ``(H, W)`` ``uint8`` (or ``uint16`` for 16-bit PNG or TIFF),
     colour as ``(H, W, 3)`` ``uint8`` **RGB** (alpha dropped). ``fmt`` is the
     message's ``format`` (image_transport writes e.g. ``"bgr8; jpeg compressed
     bgr8"``); the codec is recognised from the data itself. A Bayer mosaic
@@ -407,7 +459,7 @@ def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.
     if decoded is None:
         raise ImageConversionError(
             f"{_where(topic)}cannot decode {buf.size} bytes of CompressedImage data (format {fmt!r}): "
-            "not a JPEG or PNG image"
+            f"not a readable {_codec(_head(buf)).upper()} image"
         )
     if decoded.dtype not in (np.uint8, np.uint16):
         raise ImageConversionError(f"{_where(topic)}decoded image has unsupported dtype {decoded.dtype}")

@@ -135,10 +135,11 @@ def pack_pointcloud2(
 ) -> PointCloud2:
     """Pack ``(h, w, 3)`` or ``(N, 3)`` points (+ intensity of the same leading shape).
 
-    ``organized=True`` keeps the grid (``(N, 3)`` gives ``1 x N``) and
-    invalid (non-finite) points stay NaN; ``organized=False`` removes points
-    with any non-finite coordinate and gives ``1 x M``, ``is_dense = True``.
-    ``intensity=None`` packs 0.
+    ``organized=True`` keeps the grid (``(N, 3)`` gives ``1 x N``) and a point
+    with any non-finite coordinate (NaN, or +-inf, also one beyond float32's
+    range) becomes NaN in all three, as PCL and RViz expect of an invalid
+    point; ``organized=False`` removes those points and gives ``1 x M``,
+    ``is_dense = True``. ``intensity=None`` packs 0.
     """
     pts = np.asarray(points_xyz)
     if pts.ndim not in (2, 3) or pts.shape[-1] != 3:
@@ -155,19 +156,22 @@ def pack_pointcloud2(
     else:
         inten = None
     height, width = lead if len(lead) == 2 else (1, lead[0])
+    with np.errstate(over="ignore"):  # a float64 beyond float32's range: inf, then invalid below
+        pts32 = pts.reshape(-1, 3).astype(np.float32)
+    finite = np.isfinite(pts32).all(axis=-1)
     if organized:
-        finite = None
+        pts32[~finite] = np.nan
+        keep = slice(None)
     else:
-        finite = np.isfinite(pts).all(axis=-1)
+        keep = finite
         height, width = 1, int(np.count_nonzero(finite))
     cols = _new_cloud(height, width)
-    src = pts.reshape(-1, 3) if finite is None else pts[finite]
-    cols[:, :3] = src
+    cols[:, :3] = pts32[keep]
     if inten is None:
         cols[:, 3] = 0.0
     else:
-        cols[:, 3] = inten.reshape(-1) if finite is None else inten[finite]
-    is_dense = True if finite is not None else bool(np.isfinite(src).all())
+        cols[:, 3] = inten.reshape(-1)[keep]
+    is_dense = bool(finite[keep].all())
     return _cloud_msg(cols, height, width, header, is_dense)
 
 
