@@ -636,19 +636,58 @@ def test_evaluate_scales_16_bit_images_to_the_white_level_as_the_node(dataset, c
     assert "--image-white-level must be 0 (off) or 2..65535" in capsys.readouterr().err
 
 
-def test_evaluate_leaves_the_nodes_output_topics_out_of_the_cameras(dataset, checkpoint, tmp_path):
+@pytest.mark.parametrize("namespace", ["", "/robot1"])
+def test_evaluate_leaves_the_nodes_output_topics_out_of_the_cameras(dataset, checkpoint, tmp_path, namespace):
     """A `ros2 bag record -a` of a running node holds its /omni/depth_colormap (bgr8) and the other
-    outputs: the camera topics are still found without --image-topics."""
+    outputs, under the node's namespace if it has one: the camera topics are still found without
+    --image-topics."""
     frames = [OmniMVSDataset(dataset).load_images(k) for k in (1, 2, 3)]
     bag = _camera_bag(tmp_path / "record_all", frames, extra={
-        "/omni/depth_colormap": (np.zeros((8, 32, 3), np.uint8), "bgr8"),
-        "/omni/depth": (np.ones((8, 32), np.float32), "32FC1"),
-        "/omni/confidence": (np.ones((8, 32), np.float32), "32FC1"),
+        f"{namespace}/omni/depth_colormap": (np.zeros((8, 32, 3), np.uint8), "bgr8"),
+        f"{namespace}/omni/depth": (np.ones((8, 32), np.float32), "32FC1"),
+        f"{namespace}/omni/confidence": (np.ones((8, 32), np.float32), "32FC1"),
     })
+    stale = tmp_path / "o" / "metrics.json"  # an earlier bag's, in the same --out: this bag has no GT
+    stale.parent.mkdir()
+    stale.write_text('{"results": {"mae": 1.0}}')
     report = evaluate_bag(bag, str(checkpoint), rig_path=str(dataset / "config.yaml"), out_dir=tmp_path / "o",
                           images=0, show_progress=False)
     assert report.sets == 3 and not report.bad_messages
+    assert not stale.exists() and any(f"removed the earlier {stale}" in n for n in report.notes)
     assert report.notes[0] == "rig order: " + ", ".join(f"camera {v} = /omni/cam{v}/image_raw" for v in range(1, 5))
+
+
+@pytest.mark.parametrize(("topics", "expected"), [
+    (["/cam2/image_raw", "/cam10/image_raw", "/cam1/image_raw"], [2, 0, 1]),  # natural, not text order
+    (["/cam_front_1/image_raw", "/cam_right_2/image_raw", "/cam_back_3/image_raw", "/cam_left_4/image_raw"],
+     [0, 1, 2, 3]),  # the number, whatever the rest of the names (text order: back, front, left, right)
+    (["/front/cam1/image_raw", "/right/cam2/image_raw", "/back/cam3/image_raw", "/left/cam4/image_raw"],
+     [0, 1, 2, 3]),
+    (["/robot2/camera_1/image_raw", "/robot2/camera_0/image_raw"], [1, 0]),  # the namespace's number is shared
+    (["/cam1/left1", "/cam2/left2"], [0, 1]),  # two numbers that agree
+    (["/front/image_raw"], [0]),  # one camera: nothing to order
+])
+def test_rig_order_is_read_from_the_camera_number(topics, expected):
+    assert bag_tools.rig_order(topics) == [topics[i] for i in expected]
+
+
+@pytest.mark.parametrize("topics", [
+    ["/front/image_raw", "/left/image_raw"],  # no number
+    ["/cam1/image_raw", "/cam1/image_rect"],  # the same number
+    ["/camera/image_raw", "/camera2/image_raw"],  # one without
+    ["/cam1/x2", "/cam2/x1"],  # two numbers that disagree
+    ["/cam01/image_raw", "/cam1/image_raw"],  # the same camera number, written twice
+])
+def test_rig_order_refuses_names_that_do_not_tell_it(topics):
+    with pytest.raises(BagToolError, match="cannot tell the rig order.*pass --image-topics"):
+        bag_tools.rig_order(topics)
+
+
+def test_ground_truth_too_near_or_without_depth_is_not_sky():
+    """REP 117: -inf is too near to measure, +inf no return (sky); 0 and negative depths are none."""
+    inv = bag_tools.depth_to_invdepth(np.array([np.inf, 4.0, -np.inf, 0.0, -2.0, np.nan], np.float32))
+    assert inv[0] == 0.0 and inv[1] == pytest.approx(0.25)
+    assert np.isnan(inv[2:]).all()
 
 
 def test_bag_tools_output_topics_are_the_nodes():

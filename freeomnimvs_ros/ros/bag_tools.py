@@ -67,6 +67,7 @@ __all__ = [
     "evaluate_bag",
     "main",
     "record_dataset",
+    "rig_order",
 ]
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
@@ -78,8 +79,14 @@ GT_TOPIC = "/omni/depth_gt"
 DEPTH_TOPIC = "/omni/depth"
 CONFIDENCE_TOPIC = "/omni/confidence"
 DEPTH_COLORMAP_TOPIC = "/omni/depth_colormap"
-# Image topics that are never camera input: a `ros2 bag record -a` of a running node holds its outputs too
+# Image topics that are never camera input: a `ros2 bag record -a` of a running node holds its outputs
+# too, under the node's namespace (/robot1/omni/depth) when it has one
 NOT_CAMERA_TOPICS = (GT_TOPIC, DEPTH_TOPIC, CONFIDENCE_TOPIC, DEPTH_COLORMAP_TOPIC)
+
+
+def _is_camera_candidate(topic: str) -> bool:
+    """Whether an image topic may be camera input: not the ground truth nor a node output, in any namespace."""
+    return not any(topic == t or topic.endswith(t) for t in NOT_CAMERA_TOPICS)
 RIG_KEY = "freeomnimvs_ros.rig_yaml"
 FRAMES_KEY = "freeomnimvs_ros.frames"
 MASK_KEY_FMT = "freeomnimvs_ros.invalid_mask.cam%d"  # base64 PNG of that camera's invalid_mask
@@ -232,12 +239,14 @@ def invdepth_to_depth(invdepth: Any):
 
 
 def depth_to_invdepth(depth: Any):
-    """Inverse of :func:`invdepth_to_depth` (+inf -> 0)."""
+    """Inverse of :func:`invdepth_to_depth` (+inf -> 0: sky); a depth <= 0 or -inf (REP 117: too
+    near to measure) is no depth and gives NaN, as NaN does."""
     import numpy as np
 
     d = np.asarray(depth, np.float32)
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(np.isposinf(d), np.float32(0.0), np.float32(1.0) / d).astype(np.float32)
+        return np.where(np.isposinf(d), np.float32(0.0),
+                        np.where(d > 0, np.float32(1.0) / d, np.float32(np.nan))).astype(np.float32)
 
 
 # ------------------------------------------------------------------ bag access
@@ -634,7 +643,7 @@ def _choose_image_topics(reader: Any, image_topics: Sequence[str] | None) -> lis
         messages[(c.topic, c.msgtype)] = messages.get((c.topic, c.msgtype), 0) + c.msgcount
     for with_messages in (True, False):
         for msgtype in CAMERA_TYPES:
-            topics = sorted((t for t, m in available.items() if msgtype in m and t not in NOT_CAMERA_TOPICS
+            topics = sorted((t for t, m in available.items() if msgtype in m and _is_camera_candidate(t)
                              and (messages[(t, msgtype)] > 0 or not with_messages)), key=_natural_key)
             if topics:
                 break
@@ -644,13 +653,28 @@ def _choose_image_topics(reader: Any, image_topics: Sequence[str] | None) -> lis
         listed = ", ".join(f"{t} ({types(t)})" for t in sorted(available)) or "none"
         raise BagToolError(f"the bag has no camera image topics (sensor_msgs/Image other than "
                            f"{', '.join(NOT_CAMERA_TOPICS)}, or CompressedImage); topics: {listed}")
-    # the rig order is read from the camera numbers in the names (cam1..cam4, camera_0..): names
-    # without one (front, left, ...) have no order to read, and sorting them would be a guess
-    numbers = [re.findall(r"\d+", t) for t in topics]
-    if len(topics) > 1 and (not all(numbers) or len({tuple(n) for n in numbers}) < len(topics)):
-        raise BagToolError(f"cannot tell the rig order of the camera topics {', '.join(topics)} from their names "
-                           f"(no camera number in each); pass --image-topics, one per rig camera, in rig order")
-    return topics
+    return rig_order(topics)
+
+
+def rig_order(topics: Sequence[str]) -> list[str]:
+    """Camera topics in rig order, read from the camera number in their names: the one number that
+    tells them apart (``/cam1``.., ``/cam_front_1``.., ``/robot2/camera_0``..), whatever the rest of
+    the names. Names without such a number (``/front``, ``/left``, ...) have no order to read, and
+    any would be a guess: a :class:`BagToolError` asking for ``--image-topics``."""
+    topics = list(topics)
+    if len(topics) < 2:
+        return topics
+    numbers = [[int(n) for n in re.findall(r"\d+", t)] for t in topics]
+    count = len(numbers[0])
+    if count and all(len(n) == count for n in numbers):
+        differing = [k for k in range(count) if len({n[k] for n in numbers}) > 1]
+        order = sorted(range(len(topics)), key=lambda i: [numbers[i][k] for k in differing])
+        # every differing number rises along that order (cam1/left1, cam2/left2 agree; cam1/x2, cam2/x1 do not)
+        if differing and all(numbers[a][k] < numbers[b][k] for a, b in zip(order, order[1:]) for k in differing):
+            return [topics[i] for i in order]
+    raise BagToolError(f"cannot tell the rig order of the camera topics {', '.join(topics)} from their names "
+                       "(no one camera number in each tells them apart); pass --image-topics, one per rig camera, "
+                       "in rig order")
 
 
 def _embedded_masks(rig: Any, root: Path) -> dict[str, str]:
@@ -974,6 +998,10 @@ def evaluate_bag(
         acc = MetricAccumulator(min_depth=rig.min_depth) if gt_conns else None
 
         out_dir.mkdir(parents=True, exist_ok=True)  # before the output bag: a bad --out leaves nothing behind
+        stale = out_dir / "metrics.json"
+        if stale.is_file():  # an earlier bag's numbers must not pass for this one's (none without GT)
+            stale.unlink()
+            report.notes.append(f"removed the earlier {stale} (this run writes its own only with ground truth)")
         if write_bag is not None:
             writer = _opened(_new_writer(write_bag, storage))  # assigned once open: close() needs an opened one
             depth_conn = writer.add_connection(DEPTH_TOPIC, IMAGE_TYPE, typestore=ts)
