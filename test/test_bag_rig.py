@@ -234,6 +234,25 @@ def test_a_bag_that_cannot_give_a_rig_is_a_named_error(truth, tmp_path, capsys, 
     assert not (tmp_path / "r.yaml").exists()
 
 
+@pytest.mark.parametrize(("option", "name", "message"), [
+    ("--coverage", "coverage", "not an image file name OpenCV can write"),  # no extension
+    ("--coverage", "a_folder.png", "is a folder: give a file name"),
+    ("--out", "a_folder.png", "is a folder: give a file name"),
+])
+def test_an_output_that_cannot_be_written_is_refused_before_the_rig_is_written(truth, tmp_path, capsys, option, name,
+                                                                              message):
+    """A coverage picture that cannot be written failed with a traceback after the rig YAML was written."""
+    rig, _, base_from_cam = truth
+    _write_bag(tmp_path / "rig.bag", rig, base_from_cam)
+    (tmp_path / "a_folder.png").mkdir()
+    outputs = {"--out": str(tmp_path / "r.yaml"), "--coverage": str(tmp_path / "c.png"), option: str(tmp_path / name)}
+    assert main(["rig", str(tmp_path / "rig.bag"), "--camera-info", *INFO_TOPICS, "--max-fov", "220",
+                 "--min-depth", "1.65", *[x for kv in outputs.items() for x in kv]]) == 2
+    err = capsys.readouterr().err
+    assert f"{option} {tmp_path / name}" in err and message in err and "Traceback" not in err, err
+    assert not (tmp_path / "r.yaml").exists() and not (tmp_path / "c.png").exists()
+
+
 @pytest.mark.parametrize("pitch_deg, roll_deg, yaw_deg", [(-90, 17, 0), (90, -30, 0), (90, 0, 25), (20, 10, -70)])
 def test_the_urdf_rpy_gives_the_rotation_also_at_gimbal_lock(pitch_deg, roll_deg, yaw_deg):
     """At pitch +-90 deg roll and yaw turn about one axis; the rpy printed must still rebuild R."""

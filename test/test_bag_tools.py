@@ -413,6 +413,22 @@ def test_evaluate_names_its_assumptions_and_refuses_guesses(dataset, recorded, c
     assert "NaN" not in text and json.loads(text)["results"]["mae"] is None
     depth = _read_all(tmp_path / "s_depth")["/omni/depth"]
     assert [t - (m.header.stamp.sec * NS + m.header.stamp.nanosec) for t, m in depth] == [7 * NS] * 3
+    # ground truth in millimetres (16UC1): every message refused, and the error says so (not the clock)
+    millimetres = tmp_path / "mm"
+    with Reader(recorded) as reader, Writer(millimetres, version=8) as writer:
+        out = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=TS) for c in reader.connections}
+        for conn, t, raw in reader.messages():
+            if conn.topic == bag_tools.GT_TOPIC:
+                stamp = TS.deserialize_cdr(raw, conn.msgtype).header.stamp
+                raw = TS.serialize_cdr(array_to_bag_image(np.full((320, 640), 3000, np.uint16),
+                                                          stamp.sec * NS + stamp.nanosec, "omni_rig", "16UC1"),
+                                       conn.msgtype)
+            writer.write(out[conn.id], t, raw)
+    rc = main(["evaluate", str(millimetres), *ckpt, "--rig", str(dataset / "config.yaml"), "--out",
+               str(tmp_path / "mm_out"), "--images", "0", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "none of the bag's ground truth (/omni/depth_gt) messages was usable" in err, err
+    assert "ground truth must be 32FC1" in err and "another clock" not in err
     # options that cannot work are user errors, without a traceback and without a bag left behind
     for args, message in ((["--device", "gpu"], "--device"), (["--threads", "-1"], "--threads"),
                           (["--out", str(storage_file), "--write-bag", str(tmp_path / "w")], "exists")):

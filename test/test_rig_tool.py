@@ -196,6 +196,11 @@ def test_a_kalibr_chain_through_the_imu_and_broken_chains(tmp_path, capsys):
         assert main(["from-kalibr", str(tmp_path / "camchain.yaml"), *[x for kv in args.items() for x in kv],
                      "--out", str(tmp_path / "rig.yaml"), "--erp", "24x96"]) == 2
         assert message in capsys.readouterr().err
+    # a coverage picture that cannot be written: refused before the rig YAML is written
+    assert main(["from-kalibr", str(tmp_path / "camchain.yaml"), "--max-fov", "220", "--min-depth", "1.0",
+                 "--out", str(tmp_path / "rig.yaml"), "--erp", "24x96", "--coverage", str(tmp_path / "cov")]) == 2
+    assert "not an image file name OpenCV can write" in capsys.readouterr().err
+    assert not (tmp_path / "rig.yaml").exists()
     assert main(["from-kalibr", str(tmp_path / "camchain.yaml"), "--max-fov", "220", "--min-depth", "1.0",
                  "--out", str(tmp_path / "rig.yaml"), "--erp", "24x96"]) == 0
     assert "pinhole-equi cameras were calibrated by Kalibr on rays less than 90 deg" in capsys.readouterr().err

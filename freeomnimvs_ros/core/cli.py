@@ -10,7 +10,9 @@ or split that does not exist, a checkpoint that does not fit, an option value ou
 from __future__ import annotations
 
 import errno
+import os
 import sys
+from pathlib import Path
 from typing import Callable, Sequence
 
 # an OSError with one of these is about the disk a command writes to, not a bug
@@ -19,6 +21,25 @@ _DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EROFS, errno.EDQUOT})
 
 class OutputError(OSError):
     """An output the command cannot write (a full disk, a read-only folder), naming it."""
+
+
+def check_writable(option: str, path: str | Path, image: bool = False) -> None:
+    """Raise :class:`OutputError` before any work when the file ``path`` (given as ``option``) cannot
+    be written: a folder in its place, a folder without write permission, or, with ``image``, a
+    name that names no image format OpenCV writes. Folders that do not exist yet are fine (made)."""
+    path = Path(path)
+    if image:
+        import cv2
+
+        if not cv2.haveImageWriter(str(path)):
+            raise OutputError(f"{option} {path}: not an image file name OpenCV can write (use .png or .jpg)")
+    if path.is_dir():
+        raise OutputError(f"{option} {path} is a folder: give a file name")
+    folder = path.parent.resolve()
+    while not folder.exists():  # the nearest folder that exists is where the new ones are made
+        folder = folder.parent
+    if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputError(f"{option} {path}: cannot write in {folder}")
 
 
 def input_errors() -> tuple[type[BaseException], ...]:

@@ -41,7 +41,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .cli import run_cli
+from .cli import OutputError, check_writable, run_cli
 from .config import ErpConfig, ModelConfig
 from .geometry.accuracy import (
     DIRECTION_QUANTILE,
@@ -223,6 +223,8 @@ def _body(argv: Sequence[str] | None) -> int:
         raise ValueError(f"--phi-max must be in (0, 90] degrees, got {args.phi_max}")
     erp = ErpConfig(args.erp[0], args.erp[1], args.phi_max)
     if args.command == "check":
+        if args.out is not None:
+            check_writable("--out", args.out, image=True)
         return print_rig_check(load_rig(args.rig), args.rig, erp, args.out)
     from .geometry.kalibr import rig_from_kalibr
     from .geometry.rig import read_calibration_yaml
@@ -231,6 +233,9 @@ def _body(argv: Sequence[str] | None) -> int:
         raise ValueError(f"--max-fov must be in (0, 360] degrees, got {args.max_fov}")
     if not (math.isfinite(args.min_depth) and args.min_depth > 0):
         raise ValueError(f"--min-depth must be > 0 metres, got {args.min_depth}")
+    check_writable("--out", args.out)  # before the YAML is written: nothing half done
+    if args.coverage is not None:
+        check_writable("--coverage", args.coverage, image=True)
     path = Path(args.camchain)
     camchain = read_calibration_yaml(path, "Kalibr camchain")
     rig, topics = rig_from_kalibr(camchain, args.max_fov, args.min_depth, str(path))
@@ -288,7 +293,7 @@ def print_rig_check(rig: RigCalibration, name: str, erp: ErpConfig, picture: str
 
         Path(picture).parent.mkdir(parents=True, exist_ok=True)
         if not cv2.imwrite(str(picture), coverage_picture(report)):
-            raise OSError(f"cannot write {picture}")
+            raise OutputError(f"cannot write the coverage picture {picture} (a full disk, a read-only folder?)")
         print(f"coverage picture: {picture}")
     return 0
 

@@ -8,7 +8,6 @@ one ``invalid_mask`` PNG per camera beside it, and a picture to check them on.
 from __future__ import annotations
 
 import dataclasses
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -194,22 +193,13 @@ def check_outputs(out: str | Path, picture: str | Path, rig: str | Path | None =
     """Fail before the bag is read, so that nothing is half written, when ``out`` or ``picture``
     cannot be written: a folder in their place, a folder without write permission, a picture name
     that names no image format OpenCV writes, or ``out`` the input ``rig`` itself."""
-    import cv2
+    from ..core.cli import check_writable
 
     if rig is not None and Path(out).resolve() == Path(rig).resolve():
         # the input would be lost: a dataset's config.yaml its dataset section, any YAML its comments
         raise BagToolError(f"--out {out} is the input --rig: write the masked rig to a new file")
-
-    if not cv2.haveImageWriter(str(picture)):
-        raise BagToolError(f"--picture {picture}: not an image file name OpenCV can write (use .png or .jpg)")
-    for option, path in (("--out", Path(out)), ("--picture", Path(picture))):
-        if path.is_dir():
-            raise BagToolError(f"{option} {path} is a folder: give a file name")
-        folder = path.parent.resolve()
-        while not folder.exists():  # the nearest folder that exists is where the new ones are made
-            folder = folder.parent
-        if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
-            raise BagToolError(f"{option} {path}: cannot write in {folder}")
+    check_writable("--picture", picture, image=True)
+    check_writable("--out", out)
 
 
 def describe(made: MasksFromBag, out: str | Path, files: Sequence[Path | None]) -> list[str]:

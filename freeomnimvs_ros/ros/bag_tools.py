@@ -555,6 +555,7 @@ class EvalReport:
     inference_errors: int = 0
     dropped_unmatched: int = 0  # images that found no complete set
     gt_unmatched: int = 0  # GT messages without an estimated set within the slop
+    gt_usable: int = 0  # GT messages read as 32FC1 depth on the ERP grid (matched to a set or not)
     duplicates: int = 0  # images / GT a topic held twice (two overlapping recordings merged): read once
     sets_without_gt: int = 0
     gt_too_near: int = 0  # frames whose GT is nearer than the rig's min depth (outside the sweep)
@@ -1133,6 +1134,7 @@ def evaluate_bag(
                 except ImageConversionError as exc:
                     count_bad(conn.topic, str(exc))
                     continue
+                report.gt_usable += 1
                 gt_full = depth_to_invdepth(depth)
                 match = nearest(pending, stamp)
                 if match is not None:
@@ -1432,8 +1434,13 @@ def _run(args: argparse.Namespace) -> int:
             print("omni_bag: error: no complete image set could be estimated", file=sys.stderr)
             return 1
         if report.metrics is not None and not report.metrics["n_frames"]:
-            print(f"omni_bag: error: the bag has ground truth ({GT_TOPIC}) but no set matched it within the slop "
-                  f"(stamps of another clock?): no metrics", file=sys.stderr)
+            if not report.gt_usable:
+                print(f"omni_bag: error: none of the bag's ground truth ({GT_TOPIC}) messages was usable "
+                      f"(32FC1 metres on a +-90 deg (h, 2h) grid; the notes say what each was): no metrics",
+                      file=sys.stderr)
+            else:
+                print(f"omni_bag: error: the bag has ground truth ({GT_TOPIC}) but no set matched it within the "
+                      f"slop (stamps of another clock?): no metrics", file=sys.stderr)
             return 1
         return 0
     raise AssertionError(args.command)
@@ -1442,8 +1449,12 @@ def _run(args: argparse.Namespace) -> int:
 def _run_rig(args: argparse.Namespace) -> int:
     from ..core.geometry.rig import load_rig
     from ..core.rig_tool import default_check_erp, print_rig_check, write_rig_yaml
+    from ..core.cli import check_writable
     from .bag_rig import rig_from_bag
 
+    check_writable("--out", args.out)  # before the bag is read and the YAML written: nothing half done
+    if args.coverage is not None:
+        check_writable("--coverage", args.coverage, image=True)
     made = rig_from_bag(args.bag, args.camera_info, args.max_fov, args.min_depth, args.parent_frame)
     for warning in made.warnings:
         stderr_warning(warning)
