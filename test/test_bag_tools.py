@@ -919,6 +919,29 @@ def test_killed_mcap_and_storage_files_without_metadata_are_named(tmp_path, caps
     assert "has no metadata.yaml and 2 storage files (a_0.db3, b_0.db3): give one of them" in capsys.readouterr().err
 
 
+def test_one_storage_file_of_a_split_bag_is_read_with_a_warning(tmp_path, capsys):
+    """`ros2 bag record --max-bag-size` splits a recording into several storage files: given one of
+    them, only its messages are read, and the warning says so and names the folder."""
+    import shutil
+
+    import yaml
+
+    path = tmp_path / "split"
+    with Writer(path, version=8) as writer:
+        conn = writer.add_connection("/x", "std_msgs/msg/String", typestore=TS)
+        writer.write(conn, NS, TS.serialize_cdr(TS.types["std_msgs/msg/String"](data="hi"), "std_msgs/msg/String"))
+    first = next(path.glob("*.db3"))
+    assert main(["info", str(first)]) == 0
+    assert "storage files of the bag" not in capsys.readouterr().err  # one file: the whole bag
+    shutil.copy(first, path / "split_1.db3")  # as a split recording's metadata lists them
+    meta = yaml.safe_load((path / "metadata.yaml").read_text())
+    meta["rosbag2_bagfile_information"]["relative_file_paths"].append("split_1.db3")
+    (path / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    assert main(["info", str(first)]) == 0
+    err = capsys.readouterr().err
+    assert f"{first.name} is one of the 2 storage files of the bag {path}" in err and f"give the folder {path}" in err
+
+
 def test_record_without_rclpy_is_a_one_line_error(tmp_path, monkeypatch, capsys):
     for name in [m for m in sys.modules if m == "rclpy" or m.startswith("rclpy.")]:
         monkeypatch.delitem(sys.modules, name)

@@ -275,6 +275,11 @@ def _open_reader(path: str | Path, warn: Callable[[str], None] = stderr_warning)
         elif len(storage) > 1:
             raise BagToolError(f"{path} has no metadata.yaml and {len(storage)} storage files "
                                f"({', '.join(f.name for f in storage)}): give one of them as the bag")
+    elif path.is_file():
+        split = _split_files(path.parent / "metadata.yaml")
+        if len(split) > 1 and path.name in split:
+            warn(f"{path.name} is one of the {len(split)} storage files of the bag {path.parent} (a split "
+                 f"recording): only its messages are read; give the folder {path.parent} to read them all")
     reader = Reader(path)
     try:
         reader.open()
@@ -285,6 +290,17 @@ def _open_reader(path: str | Path, warn: Callable[[str], None] = stderr_warning)
                                "the chunks it holds") from None
         raise
     return reader
+
+
+def _split_files(meta: Path) -> list[str]:
+    """The storage file names a bag's ``metadata.yaml`` lists ([] if none or unreadable)."""
+    import yaml
+
+    try:
+        info = (yaml.safe_load(meta.read_text()) or {}).get("rosbag2_bagfile_information") or {}
+        return [Path(str(f)).name for f in info.get("relative_file_paths") or []]
+    except (OSError, yaml.YAMLError, AttributeError):
+        return []
 
 
 def bag_custom_data(path: str | Path) -> dict[str, str]:
