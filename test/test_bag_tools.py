@@ -652,6 +652,25 @@ def test_evaluate_scales_16_bit_images_to_the_white_level_as_the_node(dataset, c
     assert "--image-white-level must be 0 (off) or 2..65535" in capsys.readouterr().err
 
 
+def test_evaluate_refuses_float_images_outside_0_1_and_reads_those_inside(dataset, checkpoint, tmp_path,
+                                                                          estimator_calls):
+    """32FC1 images holding 0..255 data were clipped to [0, 1]: white images, garbage depth and metrics
+    without a word. They are bad messages now, named as the node names them; [0, 1] ones are read."""
+    from freeomnimvs_ros.core.data.samples import to_gray_unit
+
+    frames8 = [OmniMVSDataset(dataset).load_images(k) for k in (1, 2, 3)]
+    unit = _camera_bag(tmp_path / "unit", [[im.astype(np.float32) / 255 for im in f] for f in frames8])
+    scaled = _camera_bag(tmp_path / "scaled", [[im.astype(np.float32) for im in f] for f in frames8])
+    common = dict(rig_path=str(dataset / "config.yaml"), images=0, show_progress=False)
+    report = evaluate_bag(unit, str(checkpoint), out_dir=tmp_path / "u", **common)
+    assert report.sets == 3 and not report.bad_messages
+    np.testing.assert_allclose(to_gray_unit(estimator_calls[0][1][0]), to_gray_unit(frames8[0][0]), atol=1e-6)
+    report = evaluate_bag(scaled, str(checkpoint), out_dir=tmp_path / "s", **common)
+    assert report.sets == 0 and report.bad_messages == {f"/omni/cam{v}/image_raw": 3 for v in range(1, 5)}
+    assert any("not used: float images are read as intensities in [0, 1] and this one reaches 2" in n
+               and "0..255 data?" in n for n in report.notes), report.notes
+
+
 @pytest.mark.parametrize("namespace", ["", "/robot1"])
 def test_evaluate_leaves_the_nodes_output_topics_out_of_the_cameras(dataset, checkpoint, tmp_path, namespace):
     """A `ros2 bag record -a` of a running node holds its /omni/depth_colormap (bgr8) and the other

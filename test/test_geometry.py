@@ -270,7 +270,7 @@ def test_the_sweep_cache_keeps_the_most_recently_used_tables(tmp_path, monkeypat
     assert sweep_mod.prune_sweep_cache(tmp_path, 0) == [writing]
 
 
-@pytest.mark.parametrize("damage", ["truncated", "foreign", "empty"])
+@pytest.mark.parametrize("damage", ["truncated", "foreign", "empty", "npy", "wrong shape", "wrong dtype"])
 def test_unreadable_sweep_cache_is_rebuilt(tmp_path, damage, caplog):
     rig = load_rig(default_rig_path())
     erp = ErpConfig(8, 16, 45.0)
@@ -278,7 +278,11 @@ def test_unreadable_sweep_cache_is_rebuilt(tmp_path, damage, caplog):
     path = tmp_path / f"sweep_{good.key}.npz"
     payload = {"truncated": path.read_bytes()[:200],  # a zip cut short (an interrupted copy)
                "foreign": _npz_bytes(tmp_path, other=np.zeros(3)),  # a readable npz without our arrays
-               "empty": b""}[damage]
+               "empty": b"",
+               "npy": _npy_bytes(tmp_path, good.grid),  # a bare array: np.load gives no archive
+               # our key names, another table's layout (another rig's camera count) or dtypes
+               "wrong shape": _npz_bytes(tmp_path, grid=good.grid[:3], valid=good.valid[:3]),
+               "wrong dtype": _npz_bytes(tmp_path, grid=good.grid.astype(np.float64), valid=good.valid)}[damage]
     path.write_bytes(payload)
     with caplog.at_level("WARNING"):
         again = load_or_build_sweep_grid(rig, erp, 4, cache_dir=tmp_path)
@@ -286,6 +290,12 @@ def test_unreadable_sweep_cache_is_rebuilt(tmp_path, damage, caplog):
     assert np.array_equal(again.grid, good.grid) and np.array_equal(again.valid, good.valid)
     with np.load(path) as data:  # and the cache file was written again
         assert np.array_equal(data["grid"], good.grid)
+
+
+def _npy_bytes(tmp_path, array) -> bytes:
+    other = tmp_path / "other.npy"
+    np.save(other, array)
+    return other.read_bytes()
 
 
 def _npz_bytes(tmp_path, **arrays) -> bytes:

@@ -308,6 +308,8 @@ def test_config_validation_and_presets():
         dataclasses.replace(cpu, erp=ErpConfig(64, 250, 45.0))
     with pytest.raises(ConfigError):
         model_preset("nope")
+    with pytest.raises(ConfigError, match="in_channels must be 1"):  # the input pipeline is grey
+        dataclasses.replace(cpu, in_channels=3)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA not available")

@@ -711,6 +711,31 @@ def test_estimator_gives_nan_depth_for_nan_output_and_refuses_images_of_another_
         resolve_device("gpu")
 
 
+def test_a_rig_set_during_a_pass_does_not_mix_into_it(tmp_path, monkeypatch):
+    """set_rig from another thread while estimate() runs (a CameraInfo applied by the node's
+    executor, say) swapped the hypotheses under the pass: its depth came out in the new rig's
+    inverse-depth steps. The pass now keeps the rig it began with; the next one uses the new."""
+    est = DepthEstimator(TINY, checkpoint=None, device="cpu", cache_dir=tmp_path)
+    images = [np.random.default_rng(v).integers(0, 255, (768, 800), dtype=np.uint8) for v in range(4)]
+    before = est.estimate(images)
+    nearer = dataclasses.replace(est.rig, min_depth=est.rig.min_depth / 2)  # other inverse-depth steps
+    real_forward = type(est.model).forward
+    swapped = []
+
+    def forward_with_a_swap(self, *args, **kwargs):
+        if not swapped:  # in the middle of the pass (the lock is re-entrant: this thread may take it)
+            swapped.append(True)
+            est.set_rig(nearer)
+        return real_forward(self, *args, **kwargs)
+
+    monkeypatch.setattr(type(est.model), "forward", forward_with_a_swap)
+    during = est.estimate(images)
+    np.testing.assert_allclose(during.invdepth, before.invdepth, rtol=1e-5, atol=1e-7)
+    assert est.rig is nearer
+    after = est.estimate(images)  # the new rig from the next pass on: another table and step
+    assert not np.allclose(after.invdepth, before.invdepth)
+
+
 def test_a_cuda_device_past_the_last_is_refused_by_name(monkeypatch):
     from freeomnimvs_ros.core.inference import resolve_device
 

@@ -66,6 +66,8 @@ class ModelConfig:
     in_channels: int = 1  # grayscale input
 
     def __post_init__(self) -> None:
+        if self.in_channels != 1:  # the input pipeline gives grey images: another count fails every frame
+            raise ConfigError(f"model.in_channels must be 1 (grey input), got {self.in_channels}")
         if self.fusion not in ("vct", "mean", "romni"):
             raise ConfigError(f"model.fusion must be vct|mean|romni, got {self.fusion!r}")
         if self.topk is not None and self.topk < 1:

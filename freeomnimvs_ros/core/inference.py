@@ -120,9 +120,10 @@ class DepthEstimator:
         # and its table together, and the same rig can be tried again
         sweep = load_or_build_sweep_grid(rig, cfg.sweep_erp, cfg.sweep_num_invdepth, self.cache_dir)
         sweep_tensors = (torch.from_numpy(sweep.grid).to(self.device), torch.from_numpy(sweep.valid).to(self.device))
-        self.rig, self.sweep, self._sweep_tensors = rig, sweep, sweep_tensors
-        self.hypotheses = InvDepthHypotheses(cfg.num_invdepth, rig.min_depth)
-        self._input_masks = input_masks(rig, cfg)
+        hypotheses, masks = InvDepthHypotheses(cfg.num_invdepth, rig.min_depth), input_masks(rig, cfg)
+        with self._forward_lock:  # all at once: a pass in another thread reads one rig's, never a mix
+            self.rig, self.sweep, self._sweep_tensors = rig, sweep, sweep_tensors
+            self.hypotheses, self._input_masks = hypotheses, masks
 
     @torch.no_grad()
     def model_output(
@@ -134,25 +135,27 @@ class DepthEstimator:
 
     def _forward(
         self, images: Sequence[np.ndarray | None], iterations: int | None, topk: int | None | str,
-    ) -> tuple[ModelOutput, np.ndarray, float]:
+    ) -> tuple[ModelOutput, np.ndarray, float, InvDepthHypotheses]:
         """Validated, prepared forward pass: (output, views present, perf_counter at the start of the
-        timed part: after image preparation, before the tensors go to the device)."""
-        if len(images) != self.rig.num_views:
-            raise ValueError(f"expected {self.rig.num_views} images (one per rig camera), got {len(images)}")
-        for v, (image, cam) in enumerate(zip(images, self.rig.cameras)):
+        timed part: after image preparation, before the tensors go to the device, and the hypotheses
+        of the rig it ran with)."""
+        with self._forward_lock:  # one rig's state throughout, whatever set_rig does meanwhile
+            rig, masks, (grid, valid), hypotheses = self.rig, self._input_masks, self._sweep_tensors, self.hypotheses
+        if len(images) != rig.num_views:
+            raise ValueError(f"expected {rig.num_views} images (one per rig camera), got {len(images)}")
+        for v, (image, cam) in enumerate(zip(images, rig.cameras)):
             # another size is scaled to the network's input; another shape would stretch the camera model
             if image is not None and not aspect_matches(image.shape[0], image.shape[1], cam.camera.height,
                                                         cam.camera.width):
                 raise ValueError(f"image {v + 1} is {image.shape[0]}x{image.shape[1]} (HxW), but the rig's camera "
                                  f"{v + 1} is calibrated at {cam.camera.height}x{cam.camera.width}: not a scaling "
                                  "(a crop, another sensor mode, or cameras out of order?)")
-        batch_np, present_np = prepare_images(images, self.model_cfg, self._input_masks)
+        batch_np, present_np = prepare_images(images, self.model_cfg, masks)
         if present_np.sum() < 2:
             raise ValueError(f"need at least 2 cameras, got {int(present_np.sum())}")
         start = time.perf_counter()
         batch = torch.from_numpy(batch_np)[None].to(self.device)
         present = torch.from_numpy(present_np)[None].to(self.device)
-        grid, valid = self._sweep_tensors
         with self._forward_lock:
             cfg = self.model.cfg
             self.configure(topk=topk)  # for this call only, as ``iterations``: configure() is the lasting change
@@ -161,7 +164,7 @@ class DepthEstimator:
                     out = self.model(batch, grid, valid, view_present=present, iters=iterations)
             finally:
                 self.model.cfg = cfg
-        return out, present_np, start
+        return out, present_np, start, hypotheses
 
     @torch.no_grad()
     def estimate(
@@ -174,10 +177,10 @@ class DepthEstimator:
 
         ``iterations`` and ``topk`` override the configured ones for this call only (None and
         ``"keep"``: the configured ones); :meth:`configure` changes them for every later call."""
-        out, present_np, start = self._forward(images, iterations, topk)
+        out, present_np, start, hypotheses = self._forward(images, iterations, topk)
         index = out.index_predictions[-1][0].float()
         confidence = out.confidence[0].float().clamp(0, 1)
-        invdepth = self.hypotheses.index_to_invdepth(index).clamp_min(0)
+        invdepth = hypotheses.index_to_invdepth(index).clamp_min(0)
         invdepth_np = invdepth.cpu().numpy().astype(np.float32)
         latency = time.perf_counter() - start
         with np.errstate(divide="ignore", invalid="ignore"):

@@ -865,7 +865,7 @@ def evaluate_bag(
     from ..core.metrics import (
         PUBLISHED_METRIC_NAMES, MetricAccumulator, format_table, invdepth_to_index, json_numbers, nearer_than_sweep,
     )
-    from .camera_health import LowBitDepthProbe
+    from .camera_health import LowBitDepthProbe, float_range_hint
     from .camera_info import CameraInfoError, camera_from_info, check_image_size
     from .image_conversion import ImageConversionError, scale_to_white_level
     from .sync import ApproximateTimeSync
@@ -1171,6 +1171,9 @@ def evaluate_bag(
                     apply_camera_info(stamp / _NS)
                 cam = rig.cameras[i].camera
                 check_image_size(image.shape[0], image.shape[1], cam.height, cam.width, f"{conn.topic} image")
+                out_of_range = float_range_hint(image)  # 0..255 data as 32FC1 would be read as a white image
+                if out_of_range:
+                    raise ImageConversionError(f"{conn.topic}: not used{out_of_range}")
             except (ImageConversionError, CameraInfoError) as exc:
                 count_bad(conn.topic, str(exc))
                 continue

@@ -17,7 +17,10 @@ if TYPE_CHECKING:
 
 
 def to_gray_unit(image: np.ndarray) -> np.ndarray:
-    """Any uint8 / uint16 / float image, grey or RGB(A), -> float32 (H, W) grey in [0, 1]."""
+    """Any uint8 / uint16 / float image, grey or RGB(A), -> float32 (H, W) grey in [0, 1].
+
+    Float images are intensities in [0, 1] and are clipped to it: 0..255 data as float would come
+    out white (the node and ``omni_bag evaluate`` refuse such images, naming them)."""
     img = np.asarray(image)
     if img.ndim == 3:
         if img.shape[2] == 4:

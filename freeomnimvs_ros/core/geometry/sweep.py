@@ -79,6 +79,16 @@ SWEEP_CACHE_MAX_FILES = 32
 STALE_TMP_S = 3600.0  # a table being written for longer than this was left by a writer that died
 
 
+def _check_cached(sweep: SweepGrid, num_views: int, num_invdepth: int) -> None:
+    """ValueError unless a table read from the cache has the layout this rig, ERP and hypothesis
+    count give (a foreign or hand-edited file that kept our key names)."""
+    expected = (num_views, num_invdepth, sweep.erp.height, sweep.erp.width)
+    if (sweep.grid.dtype != np.float32 or sweep.grid.shape != (*expected, 2) or sweep.valid.dtype != np.bool_
+            or sweep.valid.shape != expected):
+        raise ValueError(f"grid {sweep.grid.dtype} {sweep.grid.shape} and valid {sweep.valid.dtype} "
+                         f"{sweep.valid.shape}, not float32 {(*expected, 2)} and bool {expected}")
+
+
 def default_cache_dir() -> Path:
     env = os.environ.get("FREEOMNIMVS_CACHE")
     if env:
@@ -97,13 +107,16 @@ def load_or_build_sweep_grid(
     if path.is_file():
         try:
             with np.load(path) as data:
+                if not isinstance(data, np.lib.npyio.NpzFile):  # np.load gives an array for a .npy file
+                    raise ValueError("not an .npz archive")
                 sweep = SweepGrid(data["grid"], data["valid"], erp, hyps, key)
+            _check_cached(sweep, len(rig.cameras), num_invdepth)
             _touch(path)  # used now: the last to be pruned
             return sweep
         except FileNotFoundError:  # pruned by another process meanwhile: a plain miss
             pass
-        # a truncated (BadZipFile), empty (EOFError) or foreign file: rebuild it
-        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        # a truncated (BadZipFile), empty (EOFError), foreign or wrong-shaped file: rebuild it
+        except (OSError, KeyError, ValueError, EOFError, TypeError, AttributeError, zipfile.BadZipFile) as exc:
             _LOG.warning("ignoring unreadable sweep cache %s (%s)", path, exc)
     sweep = build_sweep_grid(rig, erp, num_invdepth)
     tmp: Path | None = None
