@@ -62,6 +62,12 @@ def test_classify_colour_and_disabled_black():
     assert classify_image(rgb, TH) is FrameVerdict.OK
     off = HealthThresholds(black_level=0.0, saturated_fraction=0.95, frozen_frames=0, corrupt_frames=1)
     assert classify_image(np.zeros((8, 8), np.uint8), off) is FrameVerdict.OK
+    # saturated_fraction 1 disables the saturation check (the sun in every camera, a white sim sky):
+    # a fully saturated frame then counted as saturated still, every lit pixel being so
+    white = np.full((96, 100), 255, np.uint8)
+    assert classify_image(white, TH) is FrameVerdict.SATURATED
+    no_saturation = HealthThresholds(black_level=0.01, saturated_fraction=1.0, frozen_frames=0, corrupt_frames=1)
+    assert classify_image(white, no_saturation) is FrameVerdict.OK
     with pytest.raises(ValueError):
         classify_image(np.zeros((0, 4), np.uint8), TH)
 

@@ -62,7 +62,7 @@ class FrameVerdict(str, enum.Enum):
 @dataclass(frozen=True)
 class HealthThresholds:
     black_level: float = 0.01  # fraction of full scale; 0 disables
-    saturated_fraction: float = 0.95  # of the lit pixels; 1.0 still detects fully saturated images
+    saturated_fraction: float = 0.95  # of the lit pixels; 1 disables the check
     frozen_frames: int = 10  # 0 disables
     corrupt_frames: int = 3
 
@@ -143,7 +143,7 @@ def classify_image(image: np.ndarray, thresholds: HealthThresholds, step: int | 
         return FrameVerdict.BLACK
     lit = values > max(thresholds.black_level, 1e-6) * scale
     n_lit = int(np.count_nonzero(lit))
-    if n_lit:
+    if n_lit and thresholds.saturated_fraction < 1:  # 1 disables the check, as documented
         n_sat = int(np.count_nonzero(values >= _SATURATION_LEVEL * scale))
         if n_sat >= thresholds.saturated_fraction * n_lit:
             return FrameVerdict.SATURATED
