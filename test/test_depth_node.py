@@ -937,21 +937,37 @@ def test_camera_heard_late_after_all_silent_is_not_cut_from_the_sets(ros, scene)
         assert all(views == [True, True, True, False] for views in matched_views), matched_views
 
 
-def test_sim_time_without_clock_keeps_timeouts_and_diagnostics_going(ros):
+def test_sim_time_without_clock_keeps_timeouts_and_diagnostics_going(ros, scene):
     """``use_sim_time`` with no /clock (a bag played without ``--clock``, a paused simulator): ROS
-    time stands still, yet silent cameras still time out and /diagnostics still comes."""
+    time stands still, yet silent cameras still time out and /diagnostics still comes; and once
+    depth has gone out for a few seconds so, a warning says that no /clock comes."""
     _, harness, cache = ros
-    node, _ = _side_node("depth_node_simtime", "/stcheck", cache, checkpoint="none", iterations=1,
-                         use_sim_time=True, camera_timeout=0.5, diagnostics_period=0.3)
+    node, topics = _side_node("depth_node_simtime", "/stcheck", cache, checkpoint="none", iterations=1,
+                              use_sim_time=True, camera_timeout=0.5, diagnostics_period=0.3)
     tester = rclpy.create_node("simtime_tester")
     diagnostics = []
     sub = tester.create_subscription(DiagnosticArray, "/stcheck/diagnostics", diagnostics.append, 10)
+    pubs = [tester.create_publisher(Image, t, 10) for t in topics]
     with _spinning(node, tester):
-        _wait_connected(harness, [], [sub])
+        _wait_connected(harness, pubs, [sub])
         assert node.get_clock().now().nanoseconds == 0  # sim time, and no /clock on this test's domain
         assert harness.wait_for(lambda: len(diagnostics) >= 3, timeout=WAIT), "no /diagnostics on sim time"
         assert harness.wait_for(lambda: not any(h.alive for h in node.health), timeout=WAIT)
         assert all("no message" in h.reason for h in node.health)
+
+        def no_clock_warned():
+            return [m for m in harness.logs if m.name == "depth_node_simtime" and "no /clock has come" in m.msg]
+
+        published = node.published
+        deadline = time.monotonic() + 3 * WAIT
+        while not no_clock_warned() and time.monotonic() < deadline:
+            stamp = harness.next_stamp()
+            for cam, pub in enumerate(pubs):
+                pub.publish(harness.image_msg(scene.images[cam], stamp))
+            time.sleep(0.2)
+        assert harness.wait_for(no_clock_warned), f"no warning after {node.published - published} outputs"
+        assert node.published - published >= 2  # said of depth going out, after a few seconds of it
+        assert "a bag played without --clock?" in no_clock_warned()[0].msg
 
 
 def _corrupt_camera_dropped_and_taken_back(node, harness, scene, cam, verdict, images, **publish):

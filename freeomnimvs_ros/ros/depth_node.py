@@ -115,6 +115,7 @@ _WORKER_STOP_S = 10.0  # destroy_node waits this long for a set in progress
 _INFO_FLAP_CHANGES = 3
 _INFO_FLAP_WINDOW_S = 30.0
 _STAMP_OFFSET_WARN_S = 60.0  # the images' stamps this far from the node's clock: another clock
+_NO_CLOCK_WARN_S = 3.0  # outputs this long with sim time still at 0: no /clock is coming (a bag without --clock)
 _CLOCK_CHECK_PERIOD_S = 0.5  # how often the cameras' clocks are compared (a few ms each time)
 _REASON_CHARS = 160  # a bad-input reason in /diagnostics and the log: the problem, not a whole traceback
 _FROZEN_HINT = (": bit-identical frames, a driver repeating its buffer or a simulated camera without noise "
@@ -366,6 +367,7 @@ class DepthPipeline:
         self.dropped_no_subscribers = 0
         self.published = 0
         self._stamp_offset_s = math.nan  # the node's clock minus the last output's stamp
+        self._clockless_since: float | None = None  # first output of the current spell with sim time at 0
         self._published_at: collections.deque[float] = collections.deque(maxlen=32)  # monotonic
         self.timings: collections.deque[dict[str, float]] = collections.deque(maxlen=200)
         thresholds = HealthThresholds(cfg.black_level, cfg.saturated_fraction, cfg.frozen_frames, cfg.corrupt_frames)
@@ -858,6 +860,23 @@ class DepthPipeline:
         if self.worker is not None:
             self.worker.submit(_Job(frames, stamp_ns, time.monotonic()))
 
+    def _warn_without_clock(self, now_ns: int, now_s: float) -> None:
+        """Sim time that stays at 0 while depth goes out: nothing publishes /clock (a bag played
+        without --clock), so every sim-time consumer (TF, a costmap) is at time 0 while the outputs
+        carry the images' stamps. The stamp-offset warning cannot say so (there is no clock to
+        compare with); this says it, once a minute, after a few seconds of it (the first /clock may
+        come a little after the first set)."""
+        if now_ns:
+            self._clockless_since = None
+            return
+        if self._clockless_since is None:
+            self._clockless_since = now_s
+        elif now_s - self._clockless_since >= _NO_CLOCK_WARN_S and self._throttle(("no_clock",), _STAMP_OFFSET_WARN_S):
+            self.get_logger().warn(
+                f"use_sim_time is true but no /clock has come in {now_s - self._clockless_since:.0f} s of depth "
+                "output: this node's clock stands at 0 while the outputs carry the images' stamps (a bag played "
+                "without --clock? omni_bag play --clock / ros2 bag play --clock, or use_sim_time: false)")
+
     def _output_subscribed(self) -> bool:
         """Whether any node subscribes to an output (``/diagnostics`` aside)."""
         return any(pub.get_subscription_count() for pub in self._outputs if pub is not self.diagnostics_pub)
@@ -1017,6 +1036,7 @@ class DepthPipeline:
         now_ns = self.get_clock().now().nanoseconds
         # sim time before the first /clock reads 0: no clock to compare with yet
         stamp_offset_s = (now_ns - job.stamp_ns) / 1e9 if now_ns else math.nan
+        self._warn_without_clock(now_ns, end)
         if abs(stamp_offset_s) > _STAMP_OFFSET_WARN_S and self._throttle(("stamp_offset",), _STAMP_OFFSET_WARN_S):
             sim = self.get_parameter("use_sim_time").value
             self.get_logger().warn(
