@@ -717,23 +717,27 @@ def test_a_rig_set_during_a_pass_does_not_mix_into_it(tmp_path, monkeypatch):
     inverse-depth steps. The pass now keeps the rig it began with; the next one uses the new."""
     est = DepthEstimator(TINY, checkpoint=None, device="cpu", cache_dir=tmp_path)
     images = [np.random.default_rng(v).integers(0, 255, (768, 800), dtype=np.uint8) for v in range(4)]
-    before = est.estimate(images)
     nearer = dataclasses.replace(est.rig, min_depth=est.rig.min_depth / 2)  # other inverse-depth steps
     real_forward = type(est.model).forward
-    swapped = []
+    passes = []
 
     def forward_with_a_swap(self, *args, **kwargs):
-        if not swapped:  # in the middle of the pass (the lock is re-entrant: this thread may take it)
-            swapped.append(True)
+        out = real_forward(self, *args, **kwargs)
+        # a known index (untrained weights may answer index 0: inverse depth 0 under any rig)
+        out.index_predictions[-1].fill_(10.0)
+        passes.append(True)
+        if len(passes) == 2:  # in the middle of the second pass (the lock is re-entrant: this thread may take it)
             est.set_rig(nearer)
-        return real_forward(self, *args, **kwargs)
+        return out
 
     monkeypatch.setattr(type(est.model), "forward", forward_with_a_swap)
+    before = est.estimate(images)
+    np.testing.assert_allclose(before.invdepth, est.hypotheses.index_to_invdepth(torch.tensor(10.0)).item(), rtol=1e-6)
     during = est.estimate(images)
-    np.testing.assert_allclose(during.invdepth, before.invdepth, rtol=1e-5, atol=1e-7)
     assert est.rig is nearer
-    after = est.estimate(images)  # the new rig from the next pass on: another table and step
-    assert not np.allclose(after.invdepth, before.invdepth)
+    np.testing.assert_allclose(during.invdepth, before.invdepth, rtol=1e-6)  # the rig the pass began with
+    after = est.estimate(images)  # the new rig from the next pass on: twice the inverse-depth step
+    np.testing.assert_allclose(after.invdepth, 2 * before.invdepth, rtol=1e-5)
 
 
 def test_a_cuda_device_past_the_last_is_refused_by_name(monkeypatch):
