@@ -86,7 +86,7 @@ NOT_CAMERA_TOPICS = (GT_TOPIC, DEPTH_TOPIC, CONFIDENCE_TOPIC, DEPTH_COLORMAP_TOP
 
 def _is_camera_candidate(topic: str) -> bool:
     """Whether an image topic may be camera input: not the ground truth nor a node output, in any namespace."""
-    return not any(topic == t or topic.endswith(t) for t in NOT_CAMERA_TOPICS)
+    return not topic.endswith(NOT_CAMERA_TOPICS)
 RIG_KEY = "freeomnimvs_ros.rig_yaml"
 FRAMES_KEY = "freeomnimvs_ros.frames"
 MASK_KEY_FMT = "freeomnimvs_ros.invalid_mask.cam%d"  # base64 PNG of that camera's invalid_mask
@@ -276,7 +276,7 @@ def _open_reader(path: str | Path, warn: Callable[[str], None] = stderr_warning)
             raise BagToolError(f"{path} has no metadata.yaml and {len(storage)} storage files "
                                f"({', '.join(f.name for f in storage)}): give one of them as the bag")
     elif path.is_file():
-        split = _split_files(path.parent / "metadata.yaml")
+        split = _split_files(path)
         if len(split) > 1 and path.name in split:
             warn(f"{path.name} is one of the {len(split)} storage files of the bag {path.parent} (a split "
                  f"recording): only its messages are read; give the folder {path.parent} to read them all")
@@ -292,20 +292,9 @@ def _open_reader(path: str | Path, warn: Callable[[str], None] = stderr_warning)
     return reader
 
 
-def _split_files(meta: Path) -> list[str]:
-    """The storage file names a bag's ``metadata.yaml`` lists ([] if none or unreadable)."""
-    import yaml
-
-    try:
-        info = (yaml.safe_load(meta.read_text()) or {}).get("rosbag2_bagfile_information") or {}
-        return [Path(str(f)).name for f in info.get("relative_file_paths") or []]
-    except (OSError, yaml.YAMLError, AttributeError):
-        return []
-
-
-def bag_custom_data(path: str | Path) -> dict[str, str]:
-    """``custom_data`` of a bag's ``metadata.yaml`` ({} if none). ``path`` is the bag folder or one
-    of its storage files (``bag_0.db3``, ``bag_0.mcap``), which rosbags opens as well."""
+def _bagfile_information(path: str | Path) -> dict[str, Any]:
+    """``rosbag2_bagfile_information`` of a bag's ``metadata.yaml`` ({} if none or not YAML).
+    ``path`` is the bag folder or one of its storage files (``bag_0.db3``, ``bag_0.mcap``)."""
     import yaml
 
     path = Path(path)
@@ -316,8 +305,22 @@ def bag_custom_data(path: str | Path) -> dict[str, str]:
         data = yaml.safe_load(meta.read_text()) or {}
     except yaml.YAMLError:
         return {}
-    info = data.get("rosbag2_bagfile_information", {}) if isinstance(data, dict) else {}
-    return dict(info.get("custom_data") or {})
+    info = data.get("rosbag2_bagfile_information") if isinstance(data, dict) else None
+    return info if isinstance(info, dict) else {}
+
+
+def _split_files(storage_file: Path) -> list[str]:
+    """The storage file names the ``metadata.yaml`` beside ``storage_file`` lists ([] if none or unreadable)."""
+    try:
+        return [Path(str(f)).name for f in _bagfile_information(storage_file).get("relative_file_paths") or []]
+    except OSError:
+        return []
+
+
+def bag_custom_data(path: str | Path) -> dict[str, str]:
+    """``custom_data`` of a bag's ``metadata.yaml`` ({} if none). ``path`` is the bag folder or one
+    of its storage files (``bag_0.db3``, ``bag_0.mcap``), which rosbags opens as well."""
+    return dict(_bagfile_information(path).get("custom_data") or {})
 
 
 def _storage_plugin(name: str):

@@ -329,9 +329,12 @@ def _codec(head: bytes | memoryview) -> str | None:
 
 def _header_size(head: bytes | memoryview) -> tuple[int, int] | None:
     """:func:`compressed_image_size` of a payload's first bytes."""
-    if head[:8] == _PNG_SIGNATURE and len(head) >= 24 and head[12:16] == b"IHDR":
-        return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
-    if bytes(head[:4]) in _TIFF_SIGNATURES:
+    codec = _codec(head)
+    if codec == "png":
+        if len(head) >= 24 and head[12:16] == b"IHDR":
+            return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+        return None
+    if codec == "tiff":
         return _tiff_size(head)
     frame = _jpeg_frame_header(head)
     return None if frame is None else frame[1:]
@@ -447,7 +450,7 @@ def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.
     does. ``compressedDepth`` payloads (a depth image with its own header) are
     refused: they are not camera images.
     """
-    buf, _ = _checked_payload(fmt, data, topic)
+    buf, head = _checked_payload(fmt, data, topic)
     import cv2
 
     try:
@@ -459,7 +462,7 @@ def compressed_to_array(fmt: str, data: Any, *, topic: str | None = None) -> np.
     if decoded is None:
         raise ImageConversionError(
             f"{_where(topic)}cannot decode {buf.size} bytes of CompressedImage data (format {fmt!r}): "
-            f"not a readable {_codec(_head(buf)).upper()} image"
+            f"not a readable {_codec(head).upper()} image"
         )
     if decoded.dtype not in (np.uint8, np.uint16):
         raise ImageConversionError(f"{_where(topic)}decoded image has unsupported dtype {decoded.dtype}")

@@ -106,16 +106,15 @@ def load_or_build_sweep_grid(
     hyps = InvDepthHypotheses(num_invdepth, rig.min_depth)
     if path.is_file():
         try:
-            with np.load(path) as data:
-                if not isinstance(data, np.lib.npyio.NpzFile):  # np.load gives an array for a .npy file
-                    raise ValueError("not an .npz archive")
+            with np.load(path) as data:  # a .npy file gives an array: no context manager (TypeError)
                 sweep = SweepGrid(data["grid"], data["valid"], erp, hyps, key)
             _check_cached(sweep, len(rig.cameras), num_invdepth)
             _touch(path)  # used now: the last to be pruned
             return sweep
         except FileNotFoundError:  # pruned by another process meanwhile: a plain miss
             pass
-        # a truncated (BadZipFile), empty (EOFError), foreign or wrong-shaped file: rebuild it
+        # a truncated (BadZipFile), empty (EOFError), bare .npy (TypeError; AttributeError before
+        # Python 3.11), foreign or wrong-shaped file: rebuild it
         except (OSError, KeyError, ValueError, EOFError, TypeError, AttributeError, zipfile.BadZipFile) as exc:
             _LOG.warning("ignoring unreadable sweep cache %s (%s)", path, exc)
     sweep = build_sweep_grid(rig, erp, num_invdepth)
