@@ -388,13 +388,15 @@ def test_cli_errors_help_and_own_context(bag, tmp_path, capsys, monkeypatch):
     assert "published 27 messages on 9 topics" in capsys.readouterr().out
 
 
-def _string_bag(path: Path, topic: str, count: int = 3) -> Path:
-    """A bag of ``count`` std_msgs/String messages on ``topic``, 0.1 s apart."""
+def _string_bag(path: Path, topic: str, count: int = 3, text: str | None = None) -> Path:
+    """A bag of ``count`` std_msgs/String messages on ``topic``, 0.1 s apart: ``"<text> <k>"``
+    (``text`` defaults to the topic)."""
+    text = topic if text is None else text
     with Writer(path, version=8) as writer:
         conn = writer.add_connection(topic, "std_msgs/msg/String", typestore=TS)
         for k in range(count):
             writer.write(conn, NS + k * NS // 10,
-                         TS.serialize_cdr(TS.types["std_msgs/msg/String"](data=f"{topic} {k}"), "std_msgs/msg/String"))
+                         TS.serialize_cdr(TS.types["std_msgs/msg/String"](data=f"{text} {k}"), "std_msgs/msg/String"))
     return path
 
 
@@ -449,12 +451,8 @@ def test_wait_for_subscribers_gives_up_naming_the_topics_or_stops(tmp_path, ros,
 def test_ctrl_c_stops_a_looping_cli_cleanly(tmp_path, ros):
     """A separate process (python -m ...bag_tools play --loop), stopped with SIGINT once it is heard."""
     _, listener = ros
-    path = tmp_path / "cli_bag"
-    with Writer(path, version=8) as writer:  # data no other test sends: what is heard comes from this process
-        conn = writer.add_connection("/chatter", "std_msgs/msg/String", typestore=TS)
-        for k in range(3):
-            writer.write(conn, NS + k * NS // 10,
-                         TS.serialize_cdr(TS.types["std_msgs/msg/String"](data=f"cli {k}"), "std_msgs/msg/String"))
+    # data no other test sends: what is heard comes from this process
+    path = _string_bag(tmp_path / "cli_bag", "/chatter", text="cli")
     listener.reset()
     # PYTHONFAULTHANDLER: should it not stop, SIGABRT makes it print every thread's stack
     env = {**os.environ, "PYTHONPATH": str(ROOT), "ROS_DOMAIN_ID": str(DOMAIN), "OMP_NUM_THREADS": "1",
