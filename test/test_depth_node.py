@@ -1542,11 +1542,12 @@ def test_max_output_rate_caps_the_depth_rate(ros, scene):
         while not arrivals and time.monotonic() < deadline:  # the first (real) inference
             send_set()
         assert arrivals, "no depth from the rate-capped node"
-        # at least 3 s of sets, and until 3 depths came after the first (a stall of the node can
-        # take a second of them)
+        # at least 3 s of sets, until 3 depths came after the first and the shown rate reached 1 Hz
+        # once (a stall of the node can take a second of them, and lowers the shown rate for a while)
         start = time.monotonic()
         while time.monotonic() - start < 3.0 or (
-                len([t for t, _ in arrivals if t >= start]) < 3 and time.monotonic() - start < WAIT):
+                (len([t for t, _ in arrivals if t >= start]) < 3 or max(rate_shown, default=0.0) < 1.0)
+                and time.monotonic() - start < WAIT):
             send_set()
             if time.monotonic() - start >= 2.5:  # the 5 s window holds mostly capped outputs by now
                 inference = next(st for st in node.diagnostics().status if st.name.endswith("inference"))
